@@ -1,0 +1,107 @@
+"""Shared benchmark plumbing: devices, synchronised timing, peak memory, metadata for the report.
+
+Every benchmark calls :func:`measure`, which
+1. runs the callable once (warm-up: kernel compilation, caches),
+2. measures its peak memory (CUDA: ``torch.cuda.max_memory_allocated`` above the baseline; CPU: the growth
+   of the process's peak resident set, reset through ``/proc/self/clear_refs``),
+3. times it with pytest-benchmark, synchronising CUDA inside the timed call,
+and stores op/case/backend/device/peak memory in ``benchmark.extra_info`` for :mod:`bench.report`.
+"""
+from __future__ import annotations
+
+import os
+from typing import Callable
+
+import pytest
+import torch
+
+
+def _warp_cuda() -> bool:
+    if not torch.cuda.is_available():
+        return False
+    try:
+        from miretr_fast.bindings import runtime
+
+        return runtime.cuda_available()
+    except Exception:  # noqa: BLE001
+        return False
+
+
+DEVICES = ["cpu"] + (["cuda"] if _warp_cuda() else [])
+QUICK = os.environ.get("MIRETR_BENCH_QUICK") == "1"
+
+
+def device_params(cpu_ok: bool = True):
+    """pytest params for the devices present; CPU can be excluded for sizes too large for it."""
+    return [d for d in DEVICES if cpu_ok or d != "cpu"]
+
+
+def sync(device: str) -> None:
+    if device == "cuda":
+        torch.cuda.synchronize()
+
+
+def _rss_peak_kb() -> int | None:
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+def _rss_kb() -> int | None:
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+def peak_memory_mb(fn: Callable[[], object], device: str) -> float | None:
+    """Peak extra memory (MiB) one call of ``fn`` needs, above what was allocated before it."""
+    if device == "cuda":
+        torch.cuda.synchronize()
+        torch.cuda.reset_peak_memory_stats()
+        base = torch.cuda.memory_allocated()
+        fn()
+        torch.cuda.synchronize()
+        return (torch.cuda.max_memory_allocated() - base) / 2**20
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")  # resets VmHWM to the current RSS
+    except OSError:
+        return None
+    base = _rss_kb()
+    fn()
+    peak = _rss_peak_kb()
+    if base is None or peak is None:
+        return None
+    return max(0, peak - base) / 1024
+
+
+def measure(benchmark, fn: Callable[[], object], *, op: str, case: str, backend: str, device: str,
+            rounds: int | None = None, **extra) -> None:
+    """Warm up, record peak memory, then time ``fn`` (synchronised) with pytest-benchmark."""
+    fn()
+    sync(device)
+    mem = peak_memory_mb(fn, device)
+
+    def timed():
+        fn()
+        sync(device)
+
+    benchmark.extra_info.update(op=op, case=case, backend=backend, device=device, peak_mem_mb=mem, **extra)
+    if device == "cuda":
+        benchmark.extra_info["device_name"] = torch.cuda.get_device_name()
+    if rounds is None:
+        rounds = 3 if QUICK else (5 if device == "cpu" else 20)
+    benchmark.pedantic(timed, rounds=rounds, iterations=1, warmup_rounds=1 if device == "cuda" else 0)
+
+
+skip_unless_cuda = pytest.mark.skipif("cuda" not in DEVICES, reason="needs CUDA")

@@ -1,0 +1,155 @@
+"""Warp runtime plumbing, in one place.
+
+* :func:`ensure_init` initialises Warp lazily and quietly, and points its kernel cache at
+  ``$MIRETR_FAST_KERNEL_CACHE`` when set (otherwise Warp's default, ``~/.cache/warp/<version>``, or
+  ``$WARP_CACHE_PATH``).
+* :func:`warp_device` maps a torch device to a Warp device; :func:`check_device` raises a clear error for
+  devices Warp cannot use.
+* :func:`launch` launches a kernel on torch's *current* CUDA stream, so Warp work is ordered with the torch
+  work around it without synchronisation; :func:`torch_stream` scopes Warp utilities (sorts, scans) likewise.
+* :func:`wp_array` is a zero-copy view of a torch tensor (``wp.from_torch``); all memory the bindings use
+  is allocated by torch, so torch's caching allocator reuses it and ``torch.cuda.max_memory_allocated``
+  accounts for it.
+* :func:`precompile` builds every kernel module for a device ahead of time (``miretr-fast info --warmup``).
+"""
+from __future__ import annotations
+
+import contextlib
+import importlib
+import os
+import pkgutil
+from typing import Iterator, Sequence
+
+import torch
+import warp as wp
+
+from miretr_fast.ops._dispatch import BackendError
+
+_initialized = False
+_streams: dict[tuple[int, int], wp.Stream] = {}
+
+_WP_DTYPES = {
+    torch.float32: wp.float32,
+    torch.float64: wp.float64,
+    torch.int32: wp.int32,
+    torch.int64: wp.int64,
+    torch.bool: wp.bool,
+    torch.uint8: wp.uint8,
+}
+
+
+def ensure_init() -> None:
+    """Initialise Warp once, quietly, with the project's kernel cache location."""
+    global _initialized
+    if _initialized:
+        return
+    if not os.environ.get("MIRETR_FAST_VERBOSE"):
+        wp.config.log_level = wp.LOG_WARNING  # no init banner or per-module load lines
+    cache = os.environ.get("MIRETR_FAST_KERNEL_CACHE")
+    if cache:
+        wp.config.kernel_cache_dir = cache
+    wp.init()
+    _initialized = True
+
+
+def kernel_cache_dir() -> str:
+    ensure_init()
+    return str(wp.config.kernel_cache_dir)
+
+
+def cuda_available() -> bool:
+    """True when Warp can run on CUDA here (driver and a device present)."""
+    ensure_init()
+    return wp.is_cuda_available()
+
+
+def check_device(device: torch.device) -> None:
+    ensure_init()
+    if device.type == "cpu":
+        return
+    if device.type == "cuda":
+        if not cuda_available():
+            raise BackendError(f"backend 'warp' cannot run on {device}: Warp sees no CUDA device here")
+        return
+    raise BackendError(f"backend 'warp' cannot run on device {device}; it supports cpu and cuda")
+
+
+def warp_device(device: torch.device) -> wp.Device:
+    ensure_init()
+    if device.type == "cuda":
+        index = device.index if device.index is not None else torch.cuda.current_device()
+        return wp.get_device(f"cuda:{index}")
+    if device.type == "cpu":
+        return wp.get_device("cpu")
+    raise BackendError(f"backend 'warp' cannot run on device {device}")
+
+
+def _stream_for(device: torch.device) -> wp.Stream | None:
+    if device.type != "cuda":
+        return None
+    ts = torch.cuda.current_stream(device)
+    key = (ts.device.index, ts.cuda_stream)
+    stream = _streams.get(key)
+    if stream is None:
+        stream = wp.stream_from_torch(ts)
+        _streams[key] = stream
+    return stream
+
+
+@contextlib.contextmanager
+def torch_stream(device: torch.device) -> Iterator[None]:
+    """Run the Warp calls inside on torch's current stream of ``device`` (no-op on CPU)."""
+    stream = _stream_for(device)
+    if stream is None:
+        yield
+    else:
+        with wp.ScopedStream(stream, sync_enter=False, sync_exit=False):
+            yield
+
+
+def wp_array(t: torch.Tensor, dtype=None) -> wp.array:
+    """Zero-copy Warp view of ``t`` (made contiguous first). ``dtype`` may be a Warp vector type, e.g.
+    ``wp.vec3d`` for an (N, 3) float64 tensor."""
+    if not t.is_contiguous():
+        t = t.contiguous()
+    if dtype is None:
+        dtype = _WP_DTYPES[t.dtype]
+    return wp.from_torch(t, dtype=dtype, requires_grad=False)
+
+
+def launch(kernel, dim: int | Sequence[int], inputs: Sequence, device: torch.device, block_dim: int = 256) -> None:
+    """Launch ``kernel`` over ``dim`` threads on ``device``, on torch's current CUDA stream."""
+    if (isinstance(dim, int) and dim == 0) or (not isinstance(dim, int) and 0 in tuple(dim)):
+        return
+    wp.launch(
+        kernel,
+        dim=dim,
+        inputs=list(inputs),
+        device=warp_device(device),
+        stream=_stream_for(device),
+        block_dim=block_dim,
+    )
+
+
+def vec3_dtype(dtype: torch.dtype):
+    """The Warp 3-vector type matching a torch float dtype."""
+    return wp.vec3d if dtype == torch.float64 else wp.vec3f
+
+
+def kernel_modules() -> list[str]:
+    """Names of all kernel modules (every module of :mod:`miretr_fast.kernels`)."""
+    import miretr_fast.kernels as pkg  # noqa: PLC0415
+
+    return sorted(
+        f"{pkg.__name__}.{m.name}" for m in pkgutil.walk_packages(pkg.__path__) if not m.name.startswith("_")
+    )
+
+
+def precompile(device: str = "cpu") -> list[str]:
+    """Compile (or load from the cache) every kernel module for ``device``; returns the module names."""
+    ensure_init()
+    names = kernel_modules()
+    for name in names:
+        module = importlib.import_module(name)
+        wp.load_module(module=module, device=device)
+    return names

@@ -1,0 +1,16 @@
+"""The public op API: validation + dispatch to a backend ("torch" reference or "warp" kernels).
+
+Model and pipeline code calls these functions only, never a kernel directly, so switching the backend
+(:func:`set_backend`, :func:`use_backend`, or per call ``backend=``) swaps every kernel at once.
+"""
+from ._dispatch import BACKENDS, BackendError, get_backend, set_backend, use_backend
+from .grid_subsample import grid_subsample
+
+__all__ = [
+    "BACKENDS",
+    "BackendError",
+    "get_backend",
+    "set_backend",
+    "use_backend",
+    "grid_subsample",
+]

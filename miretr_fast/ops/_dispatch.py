@@ -1,0 +1,83 @@
+"""Backend selection: which implementation of an op runs.
+
+Two backends share one signature per op:
+
+* ``"torch"``: :mod:`miretr_fast.reference`, pure torch, the oracle for parity and the speed baseline;
+* ``"warp"``: :mod:`miretr_fast.bindings`, torch autograd functions around the Warp kernels.
+
+The default comes from, in order: the innermost :func:`use_backend` block, :func:`set_backend`, the
+environment variable ``MIRETR_FAST_BACKEND``, and finally ``"warp"``. A per-call ``backend=`` wins over all.
+"""
+from __future__ import annotations
+
+import contextlib
+import contextvars
+import importlib
+import os
+from typing import Callable, Iterator
+
+import torch
+
+BACKENDS = ("torch", "warp")
+_PACKAGES = {"torch": "miretr_fast.reference", "warp": "miretr_fast.bindings"}
+# Devices each backend can run on (torch device types).
+_DEVICE_TYPES = {"torch": None, "warp": ("cpu", "cuda")}
+
+
+class BackendError(ValueError):
+    """A backend name is unknown, or the backend cannot run on the tensor's device."""
+
+
+def _check_name(name: object) -> str:
+    if not isinstance(name, str) or name not in BACKENDS:
+        raise BackendError(f"backend must be one of {BACKENDS}, got {name!r}")
+    return name
+
+
+_default = _check_name(os.environ.get("MIRETR_FAST_BACKEND", "warp"))
+_scoped: contextvars.ContextVar[str | None] = contextvars.ContextVar("miretr_fast_backend", default=None)
+
+
+def set_backend(name: str) -> None:
+    """Set the process-wide default backend (``"torch"`` or ``"warp"``)."""
+    global _default
+    _default = _check_name(name)
+
+
+def get_backend() -> str:
+    """The backend an op called with ``backend=None`` uses here and now."""
+    scoped = _scoped.get()
+    return scoped if scoped is not None else _default
+
+
+@contextlib.contextmanager
+def use_backend(name: str) -> Iterator[str]:
+    """Context manager: ops inside the block default to backend ``name`` (thread- and task-local)."""
+    token = _scoped.set(_check_name(name))
+    try:
+        yield name
+    finally:
+        _scoped.reset(token)
+
+
+def resolve_backend(backend: str | None, device: torch.device) -> str:
+    """The backend to run for a call with ``backend`` on tensors living on ``device``."""
+    name = get_backend() if backend is None else _check_name(backend)
+    allowed = _DEVICE_TYPES[name]
+    if allowed is not None and device.type not in allowed:
+        raise BackendError(f"backend {name!r} cannot run on device {device}; it supports {allowed}")
+    if name == "warp":
+        from miretr_fast.bindings import runtime  # noqa: PLC0415  (imports warp lazily)
+
+        runtime.check_device(device)
+    return name
+
+
+def implementation(backend: str, module: str, function: str) -> Callable:
+    """The function ``function`` of backend package submodule ``module`` (e.g. ``"grid_subsample"``)."""
+    return getattr(importlib.import_module(f"{_PACKAGES[backend]}.{module}"), function)
+
+
+def dispatch(backend: str | None, device: torch.device, module: str, function: str) -> Callable:
+    """Resolve the backend for ``device`` and return its implementation of ``module.function``."""
+    return implementation(resolve_backend(backend, device), module, function)

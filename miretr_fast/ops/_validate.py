@@ -1,0 +1,127 @@
+"""Input checks shared by the public ops.
+
+Every check raises ``TypeError`` (wrong Python/tensor type or dtype) or ``ValueError`` (wrong shape, value or
+device) whose message names the argument and what was expected. Ops validate before dispatching, so both
+backends see the same, already-checked inputs.
+"""
+from __future__ import annotations
+
+import math
+from numbers import Integral, Real
+
+import torch
+
+FLOAT_DTYPES = (torch.float32, torch.float64)
+INT_DTYPES = (torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)
+
+
+def tensor(x: object, name: str) -> torch.Tensor:
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+    return x
+
+
+def float_tensor(x: object, name: str, shape: tuple[int | None, ...], finite: bool = True) -> torch.Tensor:
+    """A float32/float64 tensor of ``shape`` (``None`` = any size along that dim), finite unless told."""
+    x = tensor(x, name)
+    if x.dtype not in FLOAT_DTYPES:
+        raise TypeError(f"{name} must be float32 or float64, got {x.dtype}")
+    check_shape(x, name, shape)
+    if x.device.type == "meta":
+        raise ValueError(f"{name} is on the meta device, which holds no data; no backend can run on it")
+    if finite and x.numel() > 0 and not bool(torch.isfinite(x).all()):
+        raise ValueError(f"{name} contains NaN or inf")
+    return x
+
+
+def points(x: object, name: str = "points") -> torch.Tensor:
+    """(N, 3) float32/float64 coordinates, all finite."""
+    return float_tensor(x, name, (None, 3))
+
+
+def check_shape(x: torch.Tensor, name: str, shape: tuple[int | None, ...]) -> None:
+    ok = x.dim() == len(shape) and all(s is None or s == d for s, d in zip(shape, x.shape))
+    if not ok:
+        want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+        raise ValueError(f"{name} must have shape {want}, got {tuple(x.shape)}")
+
+
+def same_device(device: torch.device, **tensors: torch.Tensor | None) -> None:
+    for name, t in tensors.items():
+        if t is not None and t.device != device:
+            raise ValueError(f"{name} is on {t.device} but the other inputs are on {device}")
+
+
+def same_dtype(dtype: torch.dtype, **tensors: torch.Tensor | None) -> None:
+    for name, t in tensors.items():
+        if t is not None and t.dtype != dtype:
+            raise TypeError(f"{name} must have dtype {dtype} like the other inputs, got {t.dtype}")
+
+
+def lengths(x: object, name: str, total: int, device: torch.device) -> torch.Tensor:
+    """Per-cloud sizes of a stacked batch: 1-D, integer, non-negative, summing to ``total``.
+
+    Accepts a tensor (any device) or a sequence of ints; returns int64 on ``device``.
+    """
+    if isinstance(x, (list, tuple)):
+        if not all(isinstance(v, Integral) and not isinstance(v, bool) for v in x):
+            raise TypeError(f"{name} must contain integers")
+        x = torch.tensor(list(x), dtype=torch.int64)
+    x = tensor(x, name)
+    if x.dtype not in INT_DTYPES:
+        raise TypeError(f"{name} must be an integer tensor, got {x.dtype}")
+    if x.dim() != 1:
+        raise ValueError(f"{name} must be 1-D (one size per cloud), got shape {tuple(x.shape)}")
+    x = x.to(device=device, dtype=torch.int64)
+    if x.numel() > 0 and bool((x < 0).any()):
+        raise ValueError(f"{name} must be non-negative, got {x.tolist() if x.numel() < 20 else 'negative entries'}")
+    s = int(x.sum()) if x.numel() else 0
+    if s != total:
+        raise ValueError(f"{name} must sum to {total} (the number of stacked points), got {s}")
+    return x
+
+
+def positive_float(x: object, name: str) -> float:
+    """A finite real > 0 (Python number or 0-d tensor)."""
+    if isinstance(x, torch.Tensor):
+        if x.numel() != 1:
+            raise ValueError(f"{name} must be a scalar, got shape {tuple(x.shape)}")
+        x = x.item()
+    if isinstance(x, bool) or not isinstance(x, Real):
+        raise TypeError(f"{name} must be a real number, got {type(x).__name__}")
+    x = float(x)
+    if not math.isfinite(x) or x <= 0:
+        raise ValueError(f"{name} must be a finite number > 0, got {x}")
+    return x
+
+
+def positive_int(x: object, name: str) -> int:
+    """An integer >= 1 (Python int or 0-d integer tensor)."""
+    if isinstance(x, torch.Tensor) and x.numel() == 1 and x.dtype in INT_DTYPES:
+        x = int(x.item())
+    if isinstance(x, bool) or not isinstance(x, Integral):
+        raise TypeError(f"{name} must be an integer, got {type(x).__name__}")
+    if x < 1:
+        raise ValueError(f"{name} must be >= 1, got {x}")
+    return int(x)
+
+
+def index_tensor(x: object, name: str, shape: tuple[int | None, ...], upper: int) -> torch.Tensor:
+    """An integer index tensor with values in [0, upper] (``upper`` itself is the padding index)."""
+    x = tensor(x, name)
+    if x.dtype not in INT_DTYPES:
+        raise TypeError(f"{name} must be an integer tensor, got {x.dtype}")
+    check_shape(x, name, shape)
+    if x.numel() > 0:
+        lo, hi = int(x.min()), int(x.max())
+        if lo < 0 or hi > upper:
+            raise ValueError(f"{name} values must lie in [0, {upper}] ({upper} = padding), got range [{lo}, {hi}]")
+    return x.to(torch.int64)
+
+
+def bool_tensor(x: object, name: str, shape: tuple[int | None, ...]) -> torch.Tensor:
+    x = tensor(x, name)
+    if x.dtype != torch.bool:
+        raise TypeError(f"{name} must be a bool tensor, got {x.dtype}")
+    check_shape(x, name, shape)
+    return x
