@@ -1,0 +1,1 @@
+"""Subcommands of the ``miretr-fast`` CLI, one module each (see :mod:`miretr_fast.cli`)."""
