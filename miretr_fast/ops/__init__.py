@@ -5,6 +5,7 @@ Model and pipeline code calls these functions only, never a kernel directly, so 
 """
 from ._dispatch import BACKENDS, BackendError, get_backend, set_backend, use_backend
 from .grid_subsample import grid_subsample
+from .kpconv import kpconv, max_pool, nearest_upsample
 
 __all__ = [
     "BACKENDS",
@@ -13,4 +14,7 @@ __all__ = [
     "set_backend",
     "use_backend",
     "grid_subsample",
+    "kpconv",
+    "max_pool",
+    "nearest_upsample",
 ]

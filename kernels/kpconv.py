@@ -1,0 +1,149 @@
+"""KPConv kernels: fused gather + influence + aggregation, and its transposed scatter for the backward.
+
+Notation: M queries, S supports, H neighbour slots per query (padding index S), K kernel points, C input
+channels. The influence of support s on kernel point k of query i is
+``h = max(0, 1 - |s_s - q_i - k_k| / sigma)``; it is recomputed from coordinates wherever needed, so no
+(M, H, K) or (M, H, C) tensor ever exists.
+
+* ``neighbor_scale``: one thread per query, ``scale[i] = 1 / max(1, #valid neighbours with positive feature
+  row sum)`` (the row-sum flags come from torch so both backends agree on them exactly).
+* ``aggregate``: one thread per (query, kernel point, block of 4 channels) writes
+  ``agg[i, k, c] = scale[i] * sum_j h(i, j, k) * f[idx[i, j], c]``. Channel blocks are the fastest launch
+  dimension, so a warp reads contiguous feature rows and writes contiguous output. A block of 4 channels
+  shares each influence, cutting the redundant distance computations by 4.
+* ``scatter_features_grad``: the adjoint. One thread per (support, block of 4 channels) walks the support's
+  entries of the transposed neighbour list (flat slots ``i * H + j`` grouped by support, built by a stable
+  sort in the binding) and sums ``h * scale[i] * grad_agg[i, k, c]`` over its queries and kernel points.
+  Every output element is written by one thread in a fixed order: deterministic, no float atomics.
+"""
+from typing import Any
+
+import warp as wp
+
+CHANNEL_BLOCK = 4
+
+
+@wp.kernel
+def neighbor_scale(
+    neighbor_idx: wp.array2d(dtype=wp.int64),
+    positive: wp.array(dtype=wp.uint8),
+    num_supports: int,
+    scale: wp.array(dtype=Any),
+):
+    i = wp.tid()
+    count = int(0)
+    for j in range(neighbor_idx.shape[1]):
+        s = int(neighbor_idx[i, j])
+        if s < num_supports:
+            if positive[s] != wp.uint8(0):
+                count += 1
+    scale[i] = type(scale[i])(1.0) / type(scale[i])(wp.max(count, 1))
+
+
+@wp.kernel
+def aggregate(
+    q_points: wp.array(dtype=Any),
+    s_points: wp.array(dtype=Any),
+    neighbor_idx: wp.array2d(dtype=wp.int64),
+    features: wp.array2d(dtype=Any),
+    kernel_points: wp.array(dtype=Any),
+    inv_sigma: Any,
+    scale: wp.array(dtype=Any),
+    agg: wp.array3d(dtype=Any),
+):
+    i, k, b = wp.tid()
+    num_supports = s_points.shape[0]
+    channels = features.shape[1]
+    c0 = b * 4
+    center = q_points[i] + kernel_points[k]
+    one = type(inv_sigma)(1.0)
+    zero = type(inv_sigma)(0.0)
+    a0 = zero
+    a1 = zero
+    a2 = zero
+    a3 = zero
+    for j in range(neighbor_idx.shape[1]):
+        s = int(neighbor_idx[i, j])
+        if s < num_supports:
+            h = one - wp.length(s_points[s] - center) * inv_sigma
+            if h > zero:
+                a0 += h * features[s, c0]
+                if c0 + 1 < channels:
+                    a1 += h * features[s, c0 + 1]
+                if c0 + 2 < channels:
+                    a2 += h * features[s, c0 + 2]
+                if c0 + 3 < channels:
+                    a3 += h * features[s, c0 + 3]
+    w = scale[i]
+    agg[i, k, c0] = a0 * w
+    if c0 + 1 < channels:
+        agg[i, k, c0 + 1] = a1 * w
+    if c0 + 2 < channels:
+        agg[i, k, c0 + 2] = a2 * w
+    if c0 + 3 < channels:
+        agg[i, k, c0 + 3] = a3 * w
+
+
+@wp.kernel
+def scatter_features_grad(
+    q_points: wp.array(dtype=Any),
+    s_points: wp.array(dtype=Any),
+    offsets: wp.array(dtype=wp.int64),
+    slots: wp.array(dtype=wp.int64),
+    num_slots_per_query: int,
+    kernel_points: wp.array(dtype=Any),
+    inv_sigma: Any,
+    scale: wp.array(dtype=Any),
+    grad_agg: wp.array3d(dtype=Any),
+    grad_features: wp.array2d(dtype=Any),
+):
+    s, b = wp.tid()
+    channels = grad_features.shape[1]
+    c0 = b * 4
+    p = s_points[s]
+    one = type(inv_sigma)(1.0)
+    zero = type(inv_sigma)(0.0)
+    a0 = zero
+    a1 = zero
+    a2 = zero
+    a3 = zero
+    for e in range(int(offsets[s]), int(offsets[s + 1])):
+        i = int(slots[e]) // num_slots_per_query
+        rel = p - q_points[i]
+        w = scale[i]
+        for k in range(kernel_points.shape[0]):
+            h = one - wp.length(rel - kernel_points[k]) * inv_sigma
+            if h > zero:
+                hw = h * w
+                a0 += hw * grad_agg[i, k, c0]
+                if c0 + 1 < channels:
+                    a1 += hw * grad_agg[i, k, c0 + 1]
+                if c0 + 2 < channels:
+                    a2 += hw * grad_agg[i, k, c0 + 2]
+                if c0 + 3 < channels:
+                    a3 += hw * grad_agg[i, k, c0 + 3]
+    grad_features[s, c0] = a0
+    if c0 + 1 < channels:
+        grad_features[s, c0 + 1] = a1
+    if c0 + 2 < channels:
+        grad_features[s, c0 + 2] = a2
+    if c0 + 3 < channels:
+        grad_features[s, c0 + 3] = a3
+
+
+for _scalar, _vec in ((wp.float32, wp.vec3f), (wp.float64, wp.vec3d)):
+    _pts = wp.array(dtype=_vec)
+    _f2 = wp.array2d(dtype=_scalar)
+    _f3 = wp.array3d(dtype=_scalar)
+    _f1 = wp.array(dtype=_scalar)
+    wp.overload(neighbor_scale, {"scale": _f1})
+    wp.overload(
+        aggregate,
+        {"q_points": _pts, "s_points": _pts, "features": _f2, "kernel_points": _pts, "inv_sigma": _scalar,
+         "scale": _f1, "agg": _f3},
+    )
+    wp.overload(
+        scatter_features_grad,
+        {"q_points": _pts, "s_points": _pts, "kernel_points": _pts, "inv_sigma": _scalar, "scale": _f1,
+         "grad_agg": _f3, "grad_features": _f2},
+    )
