@@ -1,83 +1,123 @@
-"""Grid subsampling kernels: per-cloud voxel indices, sort-based grouping, barycenters and their gradient.
+"""Grid subsampling kernels: per-cloud bounds, sort keys, voxel runs, barycenters and their gradient.
 
 Pipeline (launched by :mod:`miretr_fast.bindings.grid_subsample`):
 
-1. ``cloud_min`` / ``cloud_extent``: per-cloud minimum corner and the largest voxel index per axis;
-2. ``voxel_index`` + ``pack_keys``: a 64-bit key per point, ``base[cloud] + ix + nx * (iy + ny * iz)``, which
-   orders by (cloud, z, y, x); when the key space of the batch does not fit in 63 bits the binding falls back
-   to a stable multi-pass sort with ``gather_component`` (one pass per axis, then the cloud);
-3. a radix sort of (key, point index) pairs, ``mark_voxel_starts`` + an inclusive scan give voxel ids;
-4. ``voxel_barycenters``: each voxel sums its contiguous run of sorted points in float64 (deterministic: no
-   float atomics) and records, per input point, its voxel (for the backward);
+1. ``cloud_bounds``: each thread scans a contiguous chunk of points, writes their cloud ids and folds the
+   chunk's per-cloud min/max corner into the (B, 3) bounds with one atomic per chunk and cloud (min/max are
+   exact, so the result is deterministic). The host then derives the grid origin and the voxel extent of
+   every cloud: floor((p - origin) / v) is monotone in p, so the largest index is that of the max corner.
+2. ``packed_keys``: one 64-bit key per point, ``base[cloud] + ix + nx * (iy + ny * iz)``, which orders by
+   (cloud, z, y, x). When the batch's key space does not fit in 62 bits the binding falls back to
+   ``voxel_index`` + stable radix passes per axis and then the cloud (``gather_component``).
+3. a radix sort of (key, point index) pairs limited to the key space's bit length; ``key_run_starts`` (or
+   ``index_run_starts`` for the fallback) flags the first point of every voxel; an inclusive scan numbers
+   the voxels; ``voxel_starts`` records where each voxel's run begins.
+4. ``voxel_barycenters``: each voxel sums its run in float64 (no float atomics: deterministic) and, when a
+   gradient is needed, records per input point its voxel; ``voxels_per_cloud`` gives the output lengths.
 5. ``barycenter_grad``: d points[i] = d out[voxel(i)] / count(voxel(i)).
 
-Voxel indices are computed in float64 exactly as the torch reference does, so both agree bit for bit.
+Voxel indices use the same float64 operation sequence as the torch reference, so both agree bit for bit.
 """
 from typing import Any
 
 import warp as wp
 
-INDEX_LIMIT = 4.0e18  # largest voxel index per axis; keeps every int64 conversion and product safe
+INDEX_LIMIT = 4.0e18  # the largest voxel index per axis; keeps every int64 conversion and product safe
 
 
 @wp.kernel
-def cloud_min(points: wp.array(dtype=Any), cloud: wp.array(dtype=wp.int32), mins: wp.array2d(dtype=wp.float64)):
-    i = wp.tid()
-    p = points[i]
-    c = cloud[i]
-    for d in range(3):
-        wp.atomic_min(mins, c, d, wp.float64(p[d]))
+def cloud_bounds(
+    points: wp.array(dtype=Any),
+    offsets: wp.array(dtype=wp.int64),
+    num_clouds: int,
+    chunk: int,
+    cloud: wp.array(dtype=wp.int32),
+    lo: wp.array2d(dtype=wp.float64),
+    hi: wp.array2d(dtype=wp.float64),
+):
+    t = wp.tid()
+    n = wp.int64(points.shape[0])
+    begin = wp.int64(t) * wp.int64(chunk)
+    end = wp.min(begin + wp.int64(chunk), n)
+    # cloud of the chunk's first point: binary search over the offsets
+    a = int(0)
+    b = num_clouds - 1
+    while a < b:
+        mid = (a + b + 1) // 2
+        if offsets[mid] <= begin:
+            a = mid
+        else:
+            b = mid - 1
+    c = a
+    next_start = offsets[c + 1]
+    big = wp.float64(1.0e308)
+    mn = wp.vec3d(big, big, big)
+    mx = wp.vec3d(-big, -big, -big)
+    i = begin
+    while i < end:
+        while i >= next_start:  # crossing into the next (possibly empty) cloud: flush
+            for d in range(3):
+                wp.atomic_min(lo, c, d, mn[d])
+                wp.atomic_max(hi, c, d, mx[d])
+            mn = wp.vec3d(big, big, big)
+            mx = wp.vec3d(-big, -big, -big)
+            c += 1
+            next_start = offsets[c + 1]
+        p = points[int(i)]
+        q = wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
+        mn = wp.min(mn, q)
+        mx = wp.max(mx, q)
+        cloud[int(i)] = c
+        i += wp.int64(1)
+    if begin < end:
+        for d in range(3):
+            wp.atomic_min(lo, c, d, mn[d])
+            wp.atomic_max(hi, c, d, mx[d])
 
 
 @wp.func
-def voxel_coord(x: wp.float64, lo: wp.float64, v: wp.float64):
-    # identical operation sequence to the torch reference: origin = floor(min / v) * v; floor((x - origin) / v)
-    origin = wp.floor(lo / v) * v
-    return wp.floor((x - origin) / v)
+def voxel_coord(x: wp.float64, origin: wp.float64, v: wp.float64):
+    return wp.int64(wp.floor((x - origin) / v))
 
 
 @wp.kernel
-def cloud_extent(
+def packed_keys(
     points: wp.array(dtype=Any),
     cloud: wp.array(dtype=wp.int32),
-    mins: wp.array2d(dtype=wp.float64),
+    origin: wp.array(dtype=wp.vec3d),
     voxel: wp.float64,
-    max_index: wp.array2d(dtype=wp.float64),
-):
-    i = wp.tid()
-    p = points[i]
-    c = cloud[i]
-    for d in range(3):
-        wp.atomic_max(max_index, c, d, voxel_coord(wp.float64(p[d]), mins[c, d], voxel))
-
-
-@wp.kernel
-def voxel_index(
-    points: wp.array(dtype=Any),
-    cloud: wp.array(dtype=wp.int32),
-    mins: wp.array2d(dtype=wp.float64),
-    voxel: wp.float64,
-    index: wp.array2d(dtype=wp.int64),
-):
-    i = wp.tid()
-    p = points[i]
-    c = cloud[i]
-    for d in range(3):
-        index[i, d] = wp.int64(voxel_coord(wp.float64(p[d]), mins[c, d], voxel))
-
-
-@wp.kernel
-def pack_keys(
-    index: wp.array2d(dtype=wp.int64),
-    cloud: wp.array(dtype=wp.int32),
-    dims: wp.array2d(dtype=wp.int64),
+    dims: wp.array(dtype=wp.vec3l),
     base: wp.array(dtype=wp.int64),
     keys: wp.array(dtype=wp.int64),
     order: wp.array(dtype=wp.int32),
 ):
     i = wp.tid()
     c = cloud[i]
-    keys[i] = base[c] + index[i, 0] + dims[c, 0] * (index[i, 1] + dims[c, 1] * index[i, 2])
+    p = points[i]
+    o = origin[c]
+    ix = voxel_coord(wp.float64(p[0]), o[0], voxel)
+    iy = voxel_coord(wp.float64(p[1]), o[1], voxel)
+    iz = voxel_coord(wp.float64(p[2]), o[2], voxel)
+    dim = dims[c]
+    keys[i] = base[c] + ix + dim[0] * (iy + dim[1] * iz)
+    order[i] = i
+
+
+@wp.kernel
+def voxel_index(
+    points: wp.array(dtype=Any),
+    cloud: wp.array(dtype=wp.int32),
+    origin: wp.array(dtype=wp.vec3d),
+    voxel: wp.float64,
+    index: wp.array2d(dtype=wp.int64),
+    order: wp.array(dtype=wp.int32),
+):
+    i = wp.tid()
+    c = cloud[i]
+    p = points[i]
+    o = origin[c]
+    for d in range(3):
+        index[i, d] = voxel_coord(wp.float64(p[d]), o[d], voxel)
     order[i] = i
 
 
@@ -89,7 +129,7 @@ def gather_component(
     order: wp.array(dtype=wp.int32),
     keys: wp.array(dtype=wp.int64),
 ):
-    """keys[j] = component of point order[j]; component 3 means the cloud id (for multi-pass sorting)."""
+    """keys[j] = the component of point order[j]; component 3 is the cloud id (multi-pass sorting)."""
     j = wp.tid()
     i = order[j]
     if component == 3:
@@ -99,13 +139,16 @@ def gather_component(
 
 
 @wp.kernel
-def iota(order: wp.array(dtype=wp.int32)):
-    i = wp.tid()
-    order[i] = i
+def key_run_starts(keys: wp.array(dtype=wp.int64), flags: wp.array(dtype=wp.int32)):
+    j = wp.tid()
+    if j == 0 or keys[j] != keys[j - 1]:
+        flags[j] = 1
+    else:
+        flags[j] = 0
 
 
 @wp.kernel
-def mark_voxel_starts(
+def index_run_starts(
     order: wp.array(dtype=wp.int32),
     index: wp.array2d(dtype=wp.int64),
     cloud: wp.array(dtype=wp.int32),
@@ -118,8 +161,7 @@ def mark_voxel_starts(
     a = order[j]
     b = order[j - 1]
     same = cloud[a] == cloud[b] and index[a, 0] == index[b, 0] and index[a, 1] == index[b, 1]
-    same = same and index[a, 2] == index[b, 2]
-    if same:
+    if same and index[a, 2] == index[b, 2]:
         flags[j] = 0
     else:
         flags[j] = 1
@@ -137,39 +179,49 @@ def voxel_barycenters(
     points: wp.array(dtype=Any),
     order: wp.array(dtype=wp.int32),
     starts: wp.array(dtype=wp.int32),
-    cloud: wp.array(dtype=wp.int32),
+    need_inverse: int,
     out: wp.array(dtype=Any),
     counts: wp.array(dtype=wp.int32),
-    inverse: wp.array(dtype=wp.int64),
-    out_lengths: wp.array(dtype=wp.int64),
+    inverse: wp.array(dtype=wp.int32),
 ):
     v = wp.tid()
     begin = starts[v]
     end = starts[v + 1]
-    sx = wp.float64(0.0)
-    sy = wp.float64(0.0)
-    sz = wp.float64(0.0)
+    s = wp.vec3d()
     for j in range(begin, end):
         i = order[j]
         p = points[i]
-        sx += wp.float64(p[0])
-        sy += wp.float64(p[1])
-        sz += wp.float64(p[2])
-        inverse[i] = wp.int64(v)
-    n = wp.float64(end - begin)
+        s += wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
+        if need_inverse != 0:
+            inverse[i] = v
+    s = s / wp.float64(end - begin)
     q = out[v]
-    q[0] = type(q[0])(sx / n)
-    q[1] = type(q[0])(sy / n)
-    q[2] = type(q[0])(sz / n)
+    for d in range(3):
+        q[d] = type(q[0])(s[d])
     out[v] = q
     counts[v] = end - begin
-    wp.atomic_add(out_lengths, cloud[order[begin]], wp.int64(1))
+
+
+@wp.kernel
+def voxels_per_cloud(offsets: wp.array(dtype=wp.int64), voxel_id: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.int64)):
+    """Sorted positions [offsets[b], offsets[b+1]) hold cloud b, so its voxel count is a difference of the
+    inclusive voxel numbering at the run's two ends (no atomics)."""
+    b = wp.tid()
+    first = offsets[b]
+    last = offsets[b + 1]
+    if last == first:
+        out[b] = wp.int64(0)
+        return
+    before = int(0)
+    if first > wp.int64(0):
+        before = voxel_id[int(first) - 1]
+    out[b] = wp.int64(voxel_id[int(last) - 1] - before)
 
 
 @wp.kernel
 def barycenter_grad(
     grad_out: wp.array(dtype=Any),
-    inverse: wp.array(dtype=wp.int64),
+    inverse: wp.array(dtype=wp.int32),
     counts: wp.array(dtype=wp.int32),
     grad_points: wp.array(dtype=Any),
 ):
@@ -181,8 +233,8 @@ def barycenter_grad(
 
 for _vec in (wp.vec3f, wp.vec3d):
     _pts = wp.array(dtype=_vec)
-    wp.overload(cloud_min, {"points": _pts})
-    wp.overload(cloud_extent, {"points": _pts})
+    wp.overload(cloud_bounds, {"points": _pts})
+    wp.overload(packed_keys, {"points": _pts})
     wp.overload(voxel_index, {"points": _pts})
     wp.overload(voxel_barycenters, {"points": _pts, "out": _pts})
     wp.overload(barycenter_grad, {"grad_out": _pts, "grad_points": _pts})

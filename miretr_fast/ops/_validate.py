@@ -29,8 +29,10 @@ def float_tensor(x: object, name: str, shape: tuple[int | None, ...], finite: bo
     check_shape(x, name, shape)
     if x.device.type == "meta":
         raise ValueError(f"{name} is on the meta device, which holds no data; no backend can run on it")
-    if finite and x.numel() > 0 and not bool(torch.isfinite(x).all()):
-        raise ValueError(f"{name} contains NaN or inf")
+    if finite and x.numel() > 0:
+        lo, hi = torch.aminmax(x.detach())  # one pass; NaN propagates into both
+        if not (math.isfinite(float(lo)) and math.isfinite(float(hi))):
+            raise ValueError(f"{name} contains NaN or inf")
     return x
 
 
