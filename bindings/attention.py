@@ -1,0 +1,153 @@
+"""``masked_local_attention`` on Warp: fused gather/score/softmax kernels with a recomputing backward.
+
+Inputs are validated by :func:`miretr_fast.ops.masked_local_attention`. Saved for the backward: the inputs,
+the output, the (N, K) keep flags and the (N, H) logsumexp; the (N, H, K) scores are recomputed. The gradient
+into keys and values walks a key -> (query, slot) list built by one stable sort of the neighbour indices, so
+it is deterministic (no float atomics). No host synchronisation.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+import warp as wp
+
+from miretr_fast.kernels import attention as kern
+from . import runtime
+
+
+def _dummy(like: torch.Tensor, dims: int) -> torch.Tensor:
+    """A 1-element tensor standing in for an absent optional input (never read by the kernels)."""
+    return torch.zeros((1,) * dims, dtype=like.dtype, device=like.device)
+
+
+def _scalar(dtype: torch.dtype, x: float):
+    """A Warp scalar of the float dtype ``dtype`` (kernel overloads are typed)."""
+    return wp.float64(x) if dtype == torch.float64 else wp.float32(x)
+
+
+def keep_flags(neighbor_idx: torch.Tensor, num_keys: int, mask: torch.Tensor | None) -> torch.Tensor:
+    """(N, K) int32 keep flags (see :func:`miretr_fast.reference.attention.keep_slots`)."""
+    n, kk = neighbor_idx.shape
+    keep = torch.empty((n, kk), dtype=torch.int32, device=neighbor_idx.device)
+    mask_t = mask.contiguous() if mask is not None else torch.ones((1, 1), dtype=torch.bool, device=keep.device)
+    runtime.launch(
+        kern.row_keep, n,
+        [runtime.wp_array(neighbor_idx), runtime.wp_array(mask_t), int(mask is not None), num_keys,
+         runtime.wp_array(keep)],
+        keep.device,
+    )
+    return keep
+
+
+def key_slot_lists(neighbor_idx: torch.Tensor, num_keys: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(starts (M + 1,), slots (N*K,)) int64: the flat slots i*K + c listing key j are
+    ``slots[starts[j]:starts[j + 1]]``, in increasing order (padding slots sort last and are not listed)."""
+    flat = neighbor_idx.reshape(-1)
+    slots = torch.sort(flat, stable=True).indices
+    counts = torch.bincount(flat, minlength=num_keys + 1)[:num_keys]
+    starts = torch.zeros(num_keys + 1, dtype=torch.int64, device=flat.device)
+    torch.cumsum(counts, 0, out=starts[1:])
+    return starts, slots
+
+
+class MaskedLocalAttentionFunction(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, q, k, v, neighbor_idx, rel, bias, mask, return_weights):
+        n, h, d = q.shape
+        m, kk = k.shape[0], neighbor_idx.shape[1]
+        device, dtype = q.device, q.dtype
+        scale = _scalar(dtype, 1.0 / math.sqrt(d))
+        keep = keep_flags(neighbor_idx, m, mask)
+        rel_t = rel if rel is not None else _dummy(q, 4)
+        bias_t = bias if bias is not None else _dummy(q, 3)
+        k_t = k if m > 0 else _dummy(q, 3)
+        v_t = v if m > 0 else _dummy(q, 3)
+        scores = torch.empty((n, h, kk), dtype=dtype, device=device)
+        runtime.launch(
+            kern.attention_scores, (n, kk, h),
+            [runtime.wp_array(q), runtime.wp_array(k_t), runtime.wp_array(rel_t), runtime.wp_array(bias_t),
+             runtime.wp_array(neighbor_idx), runtime.wp_array(keep), int(rel is not None), int(bias is not None),
+             scale, runtime.wp_array(scores)],
+            device,
+        )
+        out = torch.empty((n, h, d), dtype=dtype, device=device)
+        lse = torch.empty((n, h), dtype=dtype, device=device)
+        weights = torch.empty((n, h, kk), dtype=dtype, device=device) if return_weights else scores
+        runtime.launch(
+            kern.softmax_weighted_sum, (n, h, d),
+            [runtime.wp_array(scores), runtime.wp_array(v_t), runtime.wp_array(neighbor_idx), runtime.wp_array(keep),
+             int(return_weights), runtime.wp_array(out), runtime.wp_array(lse), runtime.wp_array(weights)],
+            device,
+        )
+        del scores
+        ctx.save_for_backward(q, k, v, neighbor_idx, rel, bias, keep, lse, out, weights if return_weights else None)
+        ctx.return_weights = return_weights
+        if return_weights:
+            return out, weights
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out, grad_weights=None):
+        q, k, v, neighbor_idx, rel, bias, keep, lse, out, weights = ctx.saved_tensors
+        n, h, d = q.shape
+        m, kk = k.shape[0], neighbor_idx.shape[1]
+        device, dtype = q.device, q.dtype
+        scale = _scalar(dtype, 1.0 / math.sqrt(d))
+        need = ctx.needs_input_grad
+        grad_out = grad_out.contiguous() if grad_out is not None else torch.zeros_like(out)
+        has_gw = ctx.return_weights and grad_weights is not None
+        if has_gw:
+            grad_weights = grad_weights.contiguous()
+            weights_delta = (weights * grad_weights).sum(-1)  # the weights' share of sum_c P_c dP_c
+        else:
+            grad_weights, weights_delta = _dummy(q, 3), _dummy(q, 2)
+        want_rel = rel is not None and need[4]
+        want_bias = bias is not None and need[5]
+        rel_t = rel if rel is not None else _dummy(q, 4)
+        bias_t = bias if bias is not None else _dummy(q, 3)
+        k_t = k if m > 0 else _dummy(q, 3)
+        v_t = v if m > 0 else _dummy(q, 3)
+        prob = torch.empty((n, h, kk), dtype=dtype, device=device)
+        dscore = torch.empty((n, h, kk), dtype=dtype, device=device)
+        grad_rel = torch.empty((n, kk, h, d), dtype=dtype, device=device) if want_rel else _dummy(q, 4)
+        grad_bias = torch.empty((n, kk, h), dtype=dtype, device=device) if want_bias else _dummy(q, 3)
+        runtime.launch(
+            kern.attention_backward_rows, (n, kk, h),
+            [runtime.wp_array(q), runtime.wp_array(k_t), runtime.wp_array(v_t), runtime.wp_array(rel_t),
+             runtime.wp_array(bias_t), runtime.wp_array(neighbor_idx), runtime.wp_array(keep), runtime.wp_array(lse),
+             runtime.wp_array(out), runtime.wp_array(grad_out), runtime.wp_array(grad_weights),
+             runtime.wp_array(weights_delta), int(rel is not None), int(bias is not None), int(has_gw),
+             int(want_rel), int(want_bias), scale, runtime.wp_array(prob), runtime.wp_array(dscore),
+             runtime.wp_array(grad_rel), runtime.wp_array(grad_bias)],
+            device,
+        )
+        grad_q = grad_k = grad_v = None
+        if need[0]:
+            grad_q = torch.empty((n, h, d), dtype=dtype, device=device)
+            runtime.launch(
+                kern.attention_grad_q, (n, h, d),
+                [runtime.wp_array(k_t), runtime.wp_array(rel_t), runtime.wp_array(neighbor_idx),
+                 runtime.wp_array(keep), runtime.wp_array(dscore), int(rel is not None), scale,
+                 runtime.wp_array(grad_q)],
+                device,
+            )
+        if need[1] or need[2]:
+            starts, slots = key_slot_lists(neighbor_idx, m)
+            grad_k = torch.empty((m, h, d), dtype=dtype, device=device)
+            grad_v = torch.empty((m, h, d), dtype=dtype, device=device)
+            runtime.launch(
+                kern.attention_grad_kv, (m, h, d),
+                [runtime.wp_array(q), runtime.wp_array(grad_out), runtime.wp_array(prob), runtime.wp_array(dscore),
+                 runtime.wp_array(starts), runtime.wp_array(slots), kk, scale, runtime.wp_array(grad_k),
+                 runtime.wp_array(grad_v)],
+                device,
+            )
+        return (grad_q, grad_k if need[1] else None, grad_v if need[2] else None, None,
+                grad_rel if want_rel else None, grad_bias if want_bias else None, None, None)
+
+
+def masked_local_attention(q, k, v, neighbor_idx, rel=None, bias=None, mask=None, return_weights=False):
+    """Warp implementation of :func:`miretr_fast.ops.masked_local_attention` (validated inputs)."""
+    contig = [t.contiguous() if t is not None else None for t in (q, k, v, neighbor_idx, rel, bias, mask)]
+    return MaskedLocalAttentionFunction.apply(*contig, return_weights)
