@@ -1,0 +1,192 @@
+"""Batched weighted Procrustes kernels: one thread block per candidate (a segment of correspondences).
+
+Launch layout (see :mod:`miretr_fast.bindings.procrustes`): ``dim = (C, lanes)``, ``block_dim = lanes``, so
+block ``c`` is candidate ``c`` and its lanes stride over the segment (coalesced loads); per-lane partial sums
+are combined with ``wp.tile_sum`` (a fixed-order block reduction: deterministic, no float atomics). On CPU
+``lanes`` is 1 and one thread walks the whole segment.
+
+Per candidate, with weights w_i over its segment, W = sum w_i:
+
+* two passes over the segment: weighted centroids x_bar, y_bar, then the centred cross-covariance
+  ``M = sum w_i (y_i - y_bar)(x_i - x_bar)^T`` (the second pass re-reads the segment from cache and avoids the
+  cancellation of the one-pass ``sum w y x^T - W y_bar x_bar^T`` far from the origin);
+* ``wp.svd3(M) = U diag(s) V^T`` with det U = det V = +1 and ``s[2]`` carrying the sign of det M, so
+  ``R = U V^T`` is already the reflection-fixed maximiser of tr(R^T M); ``t = y_bar - R x_bar``;
+* W = 0 gives R = I, t = 0, valid = False.
+
+Backward (``procrustes_backward``): with G = dL/dR - dL/dt x_bar^T and Gt = U^T G V, the polar-factor
+derivative is ``dL/dM = U K V^T`` with K skew, ``K_ij = (Gt_ij - Gt_ji) / (s_i + s_j)`` (signed s); these
+denominators only vanish when the rotation itself is undetermined (rank <= 1, or s_2 = -s_3 after the
+reflection fix), where the component is set to zero instead. Then per point (the centroid terms of M cancel):
+``dL/dy_i = w_i Gamma x_c + w_i/W g_t``, ``dL/dx_i = w_i Gamma^T y_c - w_i/W R^T g_t``,
+``dL/dw_i = y_c . Gamma x_c + (y_c - R x_c) . g_t / W``.
+"""
+from typing import Any
+
+import warp as wp
+
+
+@wp.func
+def rotation_from_covariance(m: Any):
+    """(R, U, s, V) for the 3x3 cross-covariance ``m``: the proper rotation maximising tr(R^T m).
+
+    ``wp.svd3`` runs a fixed number of Jacobi sweeps, which leaves fp32 rotations ~1e-6 off; R is polished by
+    one Newton-Schulz orthonormalisation and one Newton step of tr(R^T m) over R exp([w]x) (Hessian
+    tr(P) I - sym(P), P = R^T m, whose eigenvalues are s_i + s_j), skipped where that Hessian is near singular
+    (the rotation is then not unique anyway).
+    """
+    u, s, v = wp.svd3(m)
+    one = s[0] * type(s[0])(0.0) + type(s[0])(1.0)
+    eye = wp.identity(n=3, dtype=type(s[0]))
+    r = u * wp.transpose(v)
+    r = r * (type(s[0])(3.0) * eye - wp.transpose(r) * r) * type(s[0])(0.5)
+    if s[0] > type(s[0])(0.0):
+        p = wp.transpose(r) * m * (one / s[0])
+        b = wp.vector(p[2, 1] - p[1, 2], p[0, 2] - p[2, 0], p[1, 0] - p[0, 1])
+        h = wp.trace(p) * eye - type(s[0])(0.5) * (p + wp.transpose(p))
+        if wp.determinant(h) > type(s[0])(1.0e-3):
+            w = wp.inverse(h) * b
+            kx = wp.skew(w)
+            r = r * (eye + kx + type(s[0])(0.5) * kx * kx)
+    return r, u, s, v
+
+
+@wp.func
+def skew_gradient(g: Any, u: Any, s: Any, v: Any, eps: Any):
+    """dL/dM for R = polar(M) given dL/dR = ``g`` (see the module docstring); ``eps`` is relative to s_0."""
+    gt = wp.transpose(u) * g * v
+    floor = eps * s[0]
+    k = g * type(eps)(0.0)
+    for i in range(3):
+        for j in range(i + 1, 3):
+            den = s[i] + s[j]
+            if den > floor:
+                kij = (gt[i, j] - gt[j, i]) / den
+                k[i, j] = kij
+                k[j, i] = -kij
+    return u * k * wp.transpose(v)
+
+
+@wp.kernel
+def procrustes_forward(
+    src: wp.array(dtype=Any),
+    ref: wp.array(dtype=Any),
+    weights: wp.array(dtype=Any),
+    offsets: wp.array(dtype=wp.int64),
+    rot: wp.array(dtype=Any),
+    trans: wp.array(dtype=Any),
+    valid: wp.array(dtype=wp.bool),
+    u_out: wp.array(dtype=Any),
+    s_out: wp.array(dtype=Any),
+    v_out: wp.array(dtype=Any),
+    src_mean: wp.array(dtype=Any),
+    ref_mean: wp.array(dtype=Any),
+    wsum: wp.array(dtype=Any),
+):
+    c, lane = wp.tid()
+    lanes = wp.block_dim()
+    begin = int(offsets[c])
+    end = int(offsets[c + 1])
+    zero = type(wsum[c])(0.0)
+    # pass 1: total weight and weighted sums
+    sw = zero
+    sx = wp.vector(zero, zero, zero)
+    sy = wp.vector(zero, zero, zero)
+    for j in range(begin + lane, end, lanes):
+        w = weights[j]
+        sw += w
+        sx += w * src[j]
+        sy += w * ref[j]
+    tw = wp.tile_sum(wp.tile(sw))[0]
+    tx = wp.tile_sum(wp.tile(sx, preserve_type=True))[0]
+    ty = wp.tile_sum(wp.tile(sy, preserve_type=True))[0]
+    inv = zero
+    if tw > zero:
+        inv = type(zero)(1.0) / tw
+    xm = tx * inv
+    ym = ty * inv
+    # pass 2: centred cross-covariance sum w (y - y_bar)(x - x_bar)^T
+    m = wp.outer(sx, sy) * zero
+    for j in range(begin + lane, end, lanes):
+        m += weights[j] * wp.outer(ref[j] - ym, src[j] - xm)
+    tm = wp.tile_sum(wp.tile(m, preserve_type=True))[0]
+    r, u, s, v = rotation_from_covariance(tm)
+    if lane == 0:
+        if tw > zero:
+            rot[c] = r
+            trans[c] = ym - r * xm
+            valid[c] = True
+        else:
+            rot[c] = wp.identity(n=3, dtype=type(zero))
+            trans[c] = xm * zero
+            valid[c] = False
+        u_out[c] = u
+        s_out[c] = s
+        v_out[c] = v
+        src_mean[c] = xm
+        ref_mean[c] = ym
+        wsum[c] = tw
+
+
+@wp.kernel
+def procrustes_backward(
+    src: wp.array(dtype=Any),
+    ref: wp.array(dtype=Any),
+    weights: wp.array(dtype=Any),
+    offsets: wp.array(dtype=wp.int64),
+    rot: wp.array(dtype=Any),
+    u_in: wp.array(dtype=Any),
+    s_in: wp.array(dtype=Any),
+    v_in: wp.array(dtype=Any),
+    src_mean: wp.array(dtype=Any),
+    ref_mean: wp.array(dtype=Any),
+    wsum: wp.array(dtype=Any),
+    grad_rot: wp.array(dtype=Any),
+    grad_trans: wp.array(dtype=Any),
+    eps: Any,
+    grad_src: wp.array(dtype=Any),
+    grad_ref: wp.array(dtype=Any),
+    grad_weights: wp.array(dtype=Any),
+):
+    c, lane = wp.tid()
+    lanes = wp.block_dim()
+    begin = int(offsets[c])
+    end = int(offsets[c + 1])
+    zero = type(eps)(0.0)
+    tw = wsum[c]
+    if tw > zero:
+        r = rot[c]
+        xm = src_mean[c]
+        ym = ref_mean[c]
+        gt = grad_trans[c]
+        g = grad_rot[c] - wp.outer(gt, xm)
+        gam = skew_gradient(g, u_in[c], s_in[c], v_in[c], eps)
+        inv = type(eps)(1.0) / tw
+        rgt = wp.transpose(r) * gt
+        for j in range(begin + lane, end, lanes):
+            w = weights[j]
+            xc = src[j] - xm
+            yc = ref[j] - ym
+            grad_ref[j] = w * (gam * xc) + (w * inv) * gt
+            grad_src[j] = w * (wp.transpose(gam) * yc) - (w * inv) * rgt
+            grad_weights[j] = wp.dot(yc, gam * xc) + wp.dot(yc - r * xc, gt) * inv
+    else:
+        for j in range(begin + lane, end, lanes):
+            grad_ref[j] = ref[j] * zero
+            grad_src[j] = src[j] * zero
+            grad_weights[j] = zero
+
+
+for _s, _v, _m in ((wp.float32, wp.vec3f, wp.mat33f), (wp.float64, wp.vec3d, wp.mat33d)):
+    _va, _ma, _sa = wp.array(dtype=_v), wp.array(dtype=_m), wp.array(dtype=_s)
+    wp.overload(
+        procrustes_forward,
+        {"src": _va, "ref": _va, "weights": _sa, "rot": _ma, "trans": _va, "u_out": _ma, "s_out": _va,
+         "v_out": _ma, "src_mean": _va, "ref_mean": _va, "wsum": _sa},
+    )
+    wp.overload(
+        procrustes_backward,
+        {"src": _va, "ref": _va, "weights": _sa, "rot": _ma, "u_in": _ma, "s_in": _va, "v_in": _ma,
+         "src_mean": _va, "ref_mean": _va, "wsum": _sa, "grad_rot": _ma, "grad_trans": _va, "eps": _s,
+         "grad_src": _va, "grad_ref": _va, "grad_weights": _sa},
+    )
