@@ -4,8 +4,11 @@ Model and pipeline code calls these functions only, never a kernel directly, so 
 (:func:`set_backend`, :func:`use_backend`, or per call ``backend=``) swaps every kernel at once.
 """
 from ._dispatch import BACKENDS, BackendError, get_backend, set_backend, use_backend
+from .attention import masked_local_attention
+from .geodesic import geodesic_distances
 from .grid_subsample import grid_subsample
 from .kpconv import kpconv, max_pool, nearest_upsample
+from .procrustes import weighted_procrustes
 
 __all__ = [
     "BACKENDS",
@@ -14,7 +17,10 @@ __all__ = [
     "set_backend",
     "use_backend",
     "grid_subsample",
+    "masked_local_attention",
+    "geodesic_distances",
     "kpconv",
     "max_pool",
     "nearest_upsample",
+    "weighted_procrustes",
 ]
