@@ -55,7 +55,8 @@ def aggregate(
     num_supports = s_points.shape[0]
     channels = features.shape[1]
     c0 = b * 4
-    center = q_points[i] + kernel_points[k]
+    q = q_points[i]
+    kp = kernel_points[k]
     one = type(inv_sigma)(1.0)
     zero = type(inv_sigma)(0.0)
     a0 = zero
@@ -65,7 +66,8 @@ def aggregate(
     for j in range(neighbor_idx.shape[1]):
         s = int(neighbor_idx[i, j])
         if s < num_supports:
-            h = one - wp.length(s_points[s] - center) * inv_sigma
+            # (s - q) - k, never s - (q + k): s - q is exact for nearby points even far from the origin
+            h = one - wp.length((s_points[s] - q) - kp) * inv_sigma
             if h > zero:
                 a0 += h * features[s, c0]
                 if c0 + 1 < channels:
