@@ -1,0 +1,104 @@
+"""``log_sinkhorn`` on Warp: one fused forward launch, and a two-launch exact backward from stored duals.
+
+Inputs are validated by :func:`miretr_fast.ops.log_sinkhorn` (masks given, alpha a 0-d tensor of the
+scores' dtype on their device). Buffers are torch tensors viewed by Warp without copies, on torch's current
+stream; no host synchronisation.
+
+Memory: the forward keeps the duals of every iteration only when a gradient is needed,
+``num_iters * (M + N + 2)`` values per matrix (26 MB for 128 x 257 x 257 x 100 iterations in fp32),
+never the per-iteration matrices.
+"""
+from __future__ import annotations
+
+import torch
+from torch.autograd.function import once_differentiable
+
+from miretr_fast.kernels import sinkhorn as k
+from . import runtime
+
+
+def _block_dim(device: torch.device) -> int:
+    return k.BLOCK_DIM if device.type == "cuda" else 1
+
+
+def _launch_tiled(kernel, batch: int, inputs: list, device: torch.device) -> None:
+    """One thread block per matrix (what ``wp.launch_tiled`` does), on torch's current stream."""
+    bd = _block_dim(device)
+    runtime.launch(kernel, (batch, bd), inputs, device, block_dim=bd)
+
+
+def _counts(row_mask: torch.Tensor, col_mask: torch.Tensor) -> torch.Tensor:
+    """(B, 2) int32: numbers of valid rows and columns per matrix."""
+    return torch.stack([row_mask.sum(1), col_mask.sum(1)], 1).to(torch.int32).contiguous()
+
+
+def _views(scores, alpha, row_mask, col_mask, counts):
+    return [runtime.wp_array(scores), runtime.wp_array(alpha.reshape(1)), runtime.wp_array(row_mask),
+            runtime.wp_array(col_mask), runtime.wp_array(counts)]
+
+
+def forward_duals(scores: torch.Tensor, alpha: torch.Tensor, num_iters: int, row_mask: torch.Tensor,
+                  col_mask: torch.Tensor, store_all: bool):
+    """Run the fused forward. Returns ``(out (B, M+1, N+1), U, V, counts)``; with ``store_all`` U is
+    (B, T, M+1) (u_t in slot t-1) and V (B, T+1, N+1) (v_t in slot t), otherwise one slot each."""
+    runtime.ensure_init()
+    b, m, n = scores.shape
+    device = scores.device
+    slots = num_iters if store_all else 1
+    counts = _counts(row_mask, col_mask)
+    U = torch.empty((b, slots, m + 1), dtype=scores.dtype, device=device)
+    V = torch.empty((b, slots + 1 if store_all else 1, n + 1), dtype=scores.dtype, device=device)
+    out = torch.empty((b, m + 1, n + 1), dtype=scores.dtype, device=device)
+    _launch_tiled(k.sinkhorn_forward, b,
+                  _views(scores, alpha, row_mask, col_mask, counts)
+                  + [num_iters, int(store_all), runtime.wp_array(U), runtime.wp_array(V),
+                     runtime.wp_array(out)], device)
+    return out, U, V, counts
+
+
+def backward(scores, alpha, num_iters, row_mask, col_mask, counts, U, V, grad_out):
+    """Gradients (grad_scores (B, M, N), grad_alpha 0-d) of the unrolled iterations."""
+    runtime.ensure_init()
+    b, m, n = scores.shape
+    device = scores.device
+    grad_out = grad_out.contiguous()
+    GU = torch.empty((b, num_iters, m + 1), dtype=scores.dtype, device=device)
+    GV = torch.empty((b, num_iters, n + 1), dtype=scores.dtype, device=device)
+    common = _views(scores, alpha, row_mask, col_mask, counts) + [num_iters, runtime.wp_array(U),
+                                                                   runtime.wp_array(V), runtime.wp_array(grad_out)]
+    _launch_tiled(k.sinkhorn_backward_duals, b, common + [runtime.wp_array(GU), runtime.wp_array(GV)], device)
+    grad_scores = torch.empty_like(scores)
+    dust = torch.empty((b, m + n + 1), dtype=scores.dtype, device=device)
+    runtime.launch(k.sinkhorn_backward_scores, (b, m + 1, n + 1),
+                   common + [runtime.wp_array(GU), runtime.wp_array(GV), runtime.wp_array(grad_scores),
+                             runtime.wp_array(dust)], device)
+    return grad_scores, dust.sum()
+
+
+class LogSinkhornFunction(torch.autograd.Function):
+    """Autograd wrapper: fused Warp forward; backward through the unrolled iterations from stored duals."""
+
+    @staticmethod
+    def forward(ctx, scores, alpha, num_iters, row_mask, col_mask):
+        store = ctx.needs_input_grad[0] or ctx.needs_input_grad[1]  # grad mode is off inside forward
+        out, U, V, counts = forward_duals(scores, alpha, num_iters, row_mask, col_mask, store)
+        if store:
+            ctx.save_for_backward(scores, alpha, row_mask, col_mask, counts, U, V)
+        ctx.num_iters = num_iters
+        return out
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out):
+        scores, alpha, row_mask, col_mask, counts, U, V = ctx.saved_tensors
+        grad_scores, grad_alpha = backward(scores, alpha, ctx.num_iters, row_mask, col_mask, counts, U, V, grad_out)
+        return (grad_scores if ctx.needs_input_grad[0] else None,
+                grad_alpha.reshape(alpha.shape) if ctx.needs_input_grad[1] else None,
+                None, None, None)
+
+
+def log_sinkhorn(scores: torch.Tensor, alpha: torch.Tensor, num_iters: int, row_mask: torch.Tensor,
+                 col_mask: torch.Tensor) -> torch.Tensor:
+    """Warp implementation of :func:`miretr_fast.ops.log_sinkhorn` (validated inputs)."""
+    return LogSinkhornFunction.apply(scores.contiguous(), alpha, num_iters, row_mask.contiguous(),
+                                     col_mask.contiguous())

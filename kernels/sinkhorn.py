@@ -1,0 +1,302 @@
+"""Log-domain Sinkhorn kernels with a dustbin row/column: fused forward and the exact unrolled backward.
+
+Layout for one problem b with M + 1 rows and N + 1 columns (row M and column N are the dustbin, value
+alpha): ``scores`` (B, M, N) is read directly, the dustbin is never materialised. ``counts[b] = (m, n)``
+are the numbers of valid rows and columns; a matrix is active when both are > 0.
+
+* :func:`sinkhorn_forward` (``wp.launch_tiled``, one thread block per matrix): every iteration in one launch.
+  A thread owns rows (then columns) in a block-stride loop and reduces them sequentially with a one-pass
+  max-shifted log-sum-exp, so no cross-thread reduction is needed; a block barrier separates the u and v
+  half-steps. The matrix (264 KB at 257 x 257 fp32) does not fit in shared memory; it is streamed from
+  L1/L2 twice per iteration (all 128 matrices of a typical batch, 34 MB, stay L2-resident on an H100).
+  The duals of iteration t are written to ``U[b, t]`` / ``V[b, t]``, the buffers the backward needs anyway
+  (with ``store_all = 0`` one slot is reused); their reads are block-uniform, i.e. broadcasts from L1.
+  Invalid rows/columns hold dual -inf, which removes them from every log-sum-exp without a mask test in the
+  inner loops (the dustbin entry, always valid in an active matrix, seeds each reduction so the running
+  maximum is finite).
+* :func:`sinkhorn_backward_duals` (one block per matrix): the reverse sweep over the iterations. With
+  P_t = exp(Z + v_{t-1} + u_t - log mu) (row softmax of u_t's update) and Q_t = exp(Z + u_t + v_t - log nu)
+  (column softmax of v_t's update), the adjoints obey gv_T = colsum(G), gu_T = rowsum(G) - rowsum(gv_T Q_T),
+  gv_{t-1} = -colsum(gu_t P_t), gu_{t-1} = -rowsum(gv_{t-1} Q_{t-1}). It stores gu_t, gv_t only.
+* :func:`sinkhorn_backward_scores` (one thread per entry, fully parallel): dZ = G - sum_t (gv_t Q_t + gu_t P_t),
+  recomputing the softmax weights from scores and the stored duals; never a per-iteration matrix. The
+  dustbin entries' gradients go to ``dust`` (B, M + 1 + N) for the alpha gradient (summed by torch).
+
+No float atomics anywhere: every value is owned by one thread, so results are deterministic.
+"""
+from typing import Any
+
+import warp as wp
+
+# Compile without adjoints: the backward is written by hand (faster builds, smaller modules).
+wp.set_module_options({"enable_backward": False})
+
+FILL = wp.constant(-1.0e12)  # value of padded entries; equals miretr_fast.reference.sinkhorn.FILL
+BLOCK_DIM = 288  # 9 warps: one row/column per thread for the 257 x 257 problems of MIRETR
+
+
+@wp.func
+def block_barrier():
+    # Warp has no bare __syncthreads builtin; a multi-warp tile reduction synchronises the whole block
+    # (and with it makes the block's global writes visible). On CPU a block is one thread: a no-op.
+    wp.tile_sum(wp.tile(wp.int32(0)))
+
+
+@wp.func
+def lse_push(x: Any, mx: Any, s: Any):
+    """One step of a running log-sum-exp (mx, s) -> returns the updated (mx, s)."""
+    if x > mx:
+        return x, s * wp.exp(mx - x) + type(s)(1.0)
+    return mx, s + wp.exp(x - mx)
+
+
+@wp.func
+def log_mu(i: int, rows: int, valid: bool, m: int, n: int, zero: Any):
+    """Log row marginal: -log(m + n) for a valid row, log(n) - log(m + n) for the dustbin row (i == rows)."""
+    if not valid:
+        return zero - type(zero)(wp.inf)
+    lt = wp.log(type(zero)(m + n))
+    if i == rows:
+        return wp.log(type(zero)(n)) - lt
+    return zero - lt
+
+
+@wp.func
+def row_valid(mask: wp.array2d(dtype=wp.bool), b: int, i: int, rows: int):
+    if i == rows:
+        return True
+    return mask[b, i]
+
+
+@wp.kernel
+def sinkhorn_forward(
+    scores: wp.array3d(dtype=Any),
+    alpha: wp.array(dtype=Any),
+    row_mask: wp.array2d(dtype=wp.bool),
+    col_mask: wp.array2d(dtype=wp.bool),
+    counts: wp.array2d(dtype=wp.int32),
+    num_iters: int,
+    store_all: int,
+    U: wp.array3d(dtype=Any),
+    V: wp.array3d(dtype=Any),
+    out: wp.array3d(dtype=Any),
+):
+    """U (B, S, M+1) holds u_t in slot (t-1)*store_all; V (B, S+1, N+1) holds v_t in slot t*store_all."""
+    b, lane = wp.tid()
+    bd = wp.block_dim()
+    M = scores.shape[1]
+    N = scores.shape[2]
+    R = M + 1
+    C = N + 1
+    m = counts[b, 0]
+    n = counts[b, 1]
+    a = alpha[0]
+    zero = a - a
+    neg_inf = zero - type(zero)(wp.inf)
+    fill = zero + type(zero)(FILL)
+    if m == 0 or n == 0:
+        for e in range(lane, R * C, bd):
+            out[b, e // C, e % C] = fill
+        return
+
+    for j in range(lane, C, bd):
+        if row_valid(col_mask, b, j, N):
+            V[b, 0, j] = zero
+        else:
+            V[b, 0, j] = neg_inf
+    block_barrier()
+
+    for t in range(num_iters):
+        su = t * store_all
+        sv = t * store_all
+        sv1 = (t + 1) * store_all
+        # u_t = log mu - LSE_j(Z_ij + v_{t-1, j})
+        for i in range(lane, R, bd):
+            valid = row_valid(row_mask, b, i, M)
+            u = neg_inf
+            if valid:
+                mx = a + V[b, sv, N]
+                s = zero + type(zero)(1.0)
+                if i < M:
+                    for j in range(N):
+                        mx, s = lse_push(scores[b, i, j] + V[b, sv, j], mx, s)
+                else:
+                    for j in range(N):
+                        mx, s = lse_push(a + V[b, sv, j], mx, s)
+                u = log_mu(i, M, True, m, n, zero) - (mx + wp.log(s))
+            U[b, su, i] = u
+        block_barrier()
+        # v_t = log nu - LSE_i(Z_ij + u_t, i)
+        for j in range(lane, C, bd):
+            valid = row_valid(col_mask, b, j, N)
+            v = neg_inf
+            if valid:
+                mx = a + U[b, su, M]
+                s = zero + type(zero)(1.0)
+                if j < N:
+                    for i in range(M):
+                        mx, s = lse_push(scores[b, i, j] + U[b, su, i], mx, s)
+                else:
+                    for i in range(M):
+                        mx, s = lse_push(a + U[b, su, i], mx, s)
+                v = log_mu(j, N, True, n, m, zero) - (mx + wp.log(s))
+            V[b, sv1, j] = v
+        block_barrier()
+
+    su = (num_iters - 1) * store_all
+    sv = num_iters * store_all
+    lt = wp.log(type(zero)(m + n))
+    for e in range(lane, R * C, bd):
+        i = e // C
+        j = e % C
+        r = fill
+        if row_valid(row_mask, b, i, M) and row_valid(col_mask, b, j, N):
+            z = a
+            if i < M and j < N:
+                z = scores[b, i, j]
+            r = z + U[b, su, i] + V[b, sv, j] + lt
+        out[b, i, j] = r
+
+
+@wp.func
+def marg_or_zero(i: int, rows: int, valid: bool, m: int, n: int, zero: Any):
+    # In the backward an invalid row's log marginal is taken as 0 so exp(Z + (-inf) - 0) = 0, not NaN.
+    if valid:
+        return log_mu(i, rows, True, m, n, zero)
+    return zero
+
+
+@wp.kernel
+def sinkhorn_backward_duals(
+    scores: wp.array3d(dtype=Any),
+    alpha: wp.array(dtype=Any),
+    row_mask: wp.array2d(dtype=wp.bool),
+    col_mask: wp.array2d(dtype=wp.bool),
+    counts: wp.array2d(dtype=wp.int32),
+    num_iters: int,
+    U: wp.array3d(dtype=Any),
+    V: wp.array3d(dtype=Any),
+    grad_out: wp.array3d(dtype=Any),
+    GU: wp.array3d(dtype=Any),
+    GV: wp.array3d(dtype=Any),
+):
+    """GU (B, T, M+1): adjoint of u_t in slot t-1; GV (B, T, N+1): adjoint of v_t in slot t-1 (t = 1..T)."""
+    b, lane = wp.tid()
+    bd = wp.block_dim()
+    M = scores.shape[1]
+    N = scores.shape[2]
+    R = M + 1
+    C = N + 1
+    m = counts[b, 0]
+    n = counts[b, 1]
+    a = alpha[0]
+    zero = a - a
+    if m == 0 or n == 0:
+        return
+    T = num_iters
+    # gv_T = column sums of G over valid rows
+    for j in range(lane, C, bd):
+        g = zero
+        if row_valid(col_mask, b, j, N):
+            for i in range(R):
+                if row_valid(row_mask, b, i, M):
+                    g += grad_out[b, i, j]
+        GV[b, T - 1, j] = g
+    block_barrier()
+    for k in range(T):
+        t = T - k  # iteration being reversed (1-based); u_t is in slot t-1, v_t in V slot t
+        # gu_t = [t == T] rowsum(G) - sum_j gv_t,j Q_t(ij),  Q_t = exp(Z + u_t + v_t - log nu)
+        for i in range(lane, R, bd):
+            g = zero
+            if row_valid(row_mask, b, i, M):
+                ui = U[b, t - 1, i]
+                if t == T:
+                    for j in range(C):
+                        if row_valid(col_mask, b, j, N):
+                            g += grad_out[b, i, j]
+                acc = zero
+                for j in range(C):
+                    gv = GV[b, t - 1, j]
+                    z = a
+                    if i < M and j < N:
+                        z = scores[b, i, j]
+                    lnu = marg_or_zero(j, N, row_valid(col_mask, b, j, N), n, m, zero)
+                    acc += gv * wp.exp(z + ui + V[b, t, j] - lnu)
+                g -= acc
+            GU[b, t - 1, i] = g
+        block_barrier()
+        if t > 1:
+            # gv_{t-1} = -sum_i gu_t,i P_t(ij),  P_t = exp(Z + v_{t-1} + u_t - log mu)
+            for j in range(lane, C, bd):
+                g = zero
+                if row_valid(col_mask, b, j, N):
+                    vj = V[b, t - 1, j]
+                    for i in range(R):
+                        gu = GU[b, t - 1, i]
+                        z = a
+                        if i < M and j < N:
+                            z = scores[b, i, j]
+                        lmu = marg_or_zero(i, M, row_valid(row_mask, b, i, M), m, n, zero)
+                        g -= gu * wp.exp(z + vj + U[b, t - 1, i] - lmu)
+                GV[b, t - 2, j] = g
+            block_barrier()
+
+
+@wp.kernel
+def sinkhorn_backward_scores(
+    scores: wp.array3d(dtype=Any),
+    alpha: wp.array(dtype=Any),
+    row_mask: wp.array2d(dtype=wp.bool),
+    col_mask: wp.array2d(dtype=wp.bool),
+    counts: wp.array2d(dtype=wp.int32),
+    num_iters: int,
+    U: wp.array3d(dtype=Any),
+    V: wp.array3d(dtype=Any),
+    grad_out: wp.array3d(dtype=Any),
+    GU: wp.array3d(dtype=Any),
+    GV: wp.array3d(dtype=Any),
+    grad_scores: wp.array3d(dtype=Any),
+    dust: wp.array2d(dtype=Any),
+):
+    """One thread per (b, i, j) of the (M+1) x (N+1) problem. dust[b, i] (i <= M) gets column N's entries,
+    dust[b, M + 1 + j] (j < N) row M's."""
+    b, i, j = wp.tid()
+    M = scores.shape[1]
+    N = scores.shape[2]
+    m = counts[b, 0]
+    n = counts[b, 1]
+    a = alpha[0]
+    zero = a - a
+    g = zero
+    if m > 0 and n > 0 and row_valid(row_mask, b, i, M) and row_valid(col_mask, b, j, N):
+        z = a
+        if i < M and j < N:
+            z = scores[b, i, j]
+        lmu = log_mu(i, M, True, m, n, zero)
+        lnu = log_mu(j, N, True, n, m, zero)
+        g = grad_out[b, i, j]
+        acc = zero
+        v_prev = V[b, 0, j]
+        for t in range(1, num_iters + 1):
+            ui = U[b, t - 1, i]
+            vt = V[b, t, j]
+            acc += GV[b, t - 1, j] * wp.exp(z + ui + vt - lnu) + GU[b, t - 1, i] * wp.exp(z + v_prev + ui - lmu)
+            v_prev = vt
+        g -= acc
+    if i < M and j < N:
+        grad_scores[b, i, j] = g
+    elif j == N:
+        dust[b, i] = g
+    else:
+        dust[b, M + 1 + j] = g
+
+
+for _t in (wp.float32, wp.float64):
+    _a3 = wp.array3d(dtype=_t)
+    _a1 = wp.array(dtype=_t)
+    wp.overload(sinkhorn_forward, {"scores": _a3, "alpha": _a1, "U": _a3, "V": _a3, "out": _a3})
+    wp.overload(sinkhorn_backward_duals, {"scores": _a3, "alpha": _a1, "U": _a3, "V": _a3, "grad_out": _a3,
+                                          "GU": _a3, "GV": _a3})
+    wp.overload(sinkhorn_backward_scores, {"scores": _a3, "alpha": _a1, "U": _a3, "V": _a3, "grad_out": _a3,
+                                           "GU": _a3, "GV": _a3, "grad_scores": _a3,
+                                           "dust": wp.array2d(dtype=_t)})
