@@ -9,6 +9,7 @@ from .geodesic import geodesic_distances
 from .grid_subsample import grid_subsample
 from .kpconv import kpconv, max_pool, nearest_upsample
 from .procrustes import weighted_procrustes
+from .sinkhorn import log_sinkhorn
 
 __all__ = [
     "BACKENDS",
@@ -23,4 +24,5 @@ __all__ = [
     "max_pool",
     "nearest_upsample",
     "weighted_procrustes",
+    "log_sinkhorn",
 ]
