@@ -1,0 +1,246 @@
+"""``radius_search``, ``knn`` and ``radius_count`` on Warp: a sorted sparse cell grid + one thread per query.
+
+Inputs are already validated by :mod:`miretr_fast.ops.neighbors`. All buffers are torch tensors viewed by
+Warp without copies, on torch's current stream. Host syncs: one read of the per-cloud bounding boxes (B x 6
+values, to choose cell sizes and key packing); kNN adds one read of the per-cloud occupied-cell counts to
+refine its cell size. Outputs are integer indices (and, for kNN, squared distances): nothing to differentiate
+here; :func:`miretr_fast.ops.knn` recomputes differentiable distances from the indices when asked.
+
+Cell sizes. Radius search: ``radius * (1 + 1e-4)`` (so the 3x3x3 stencil provably holds every neighbour
+despite float rounding), enlarged when a cloud's extent would need more than ``axis_cap`` cells per axis
+(far-off points: the grid stays sparse either way, only the key space is bounded). kNN: first a volumetric
+estimate (about k points per cell if the cloud filled its box), then, since real clouds are surfaces, shrunk
+once so that occupied cells hold about ``max(2, k / 2)`` points on average (surface scaling, one rebuild).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import warp as wp
+
+from miretr_fast.kernels import cell_grid as g
+from miretr_fast.kernels import neighbors as k
+from . import runtime
+from .batching import cloud_ids
+
+_KEY_BITS = 62
+_MAX_AXIS = 1 << 20  # cell coordinates stay int32
+
+
+@dataclass
+class CellGrid:
+    """A built grid (see :mod:`miretr_fast.kernels.cell_grid`); all tensors on the supports' device."""
+
+    sorted_points: torch.Tensor  # (Ns, 3) supports in cell order
+    sorted_index: torch.Tensor  # (Ns,) int32 stacked support index of each sorted point
+    origin: torch.Tensor  # (B, 3) float64
+    cell: torch.Tensor  # (B,) float64
+    dims: torch.Tensor  # (B, 3) int64, 0 for an empty cloud
+    base: torch.Tensor  # (B,) int64 first key of each cloud
+    cell_keys: torch.Tensor  # (Ns,) int64, first num_cells sorted unique
+    cell_start: torch.Tensor  # (Ns + 1,) int32
+    num_cells: torch.Tensor  # (1,) int32
+    occupied: torch.Tensor  # (B,) int64 occupied cells per cloud
+
+    def args(self, vec) -> list:
+        return [
+            runtime.wp_array(self.sorted_points, vec), runtime.wp_array(self.sorted_index),
+            runtime.wp_array(self.origin), runtime.wp_array(self.cell), runtime.wp_array(self.dims),
+            runtime.wp_array(self.base), runtime.wp_array(self.cell_keys), runtime.wp_array(self.cell_start),
+            runtime.wp_array(self.num_cells),
+        ]
+
+
+def _bounds(points: torch.Tensor, cloud: torch.Tensor, b: int):
+    device = points.device
+    mins = torch.full((b, 3), math.inf, dtype=torch.float64, device=device)
+    maxs = torch.full((b, 3), -math.inf, dtype=torch.float64, device=device)
+    vec = runtime.vec3_dtype(points.dtype)
+    runtime.launch(g.cloud_bounds, points.shape[0],
+                   [runtime.wp_array(points, vec), runtime.wp_array(cloud), runtime.wp_array(mins),
+                    runtime.wp_array(maxs)], device)
+    both = torch.cat([mins, maxs], 1).cpu()
+    return both[:, :3], both[:, 3:]
+
+
+def _axis_cap(b: int) -> int:
+    return max(2, min(_MAX_AXIS, int((2.0**_KEY_BITS / max(b, 1)) ** (1.0 / 3.0)) - 1))
+
+
+def _layout(mins: torch.Tensor, maxs: torch.Tensor, counts: list[int], cells: list[float]):
+    """Host-side grid layout per cloud: origin, cell size (enlarged to the axis cap), dims, key base."""
+    b = len(counts)
+    cap = _axis_cap(b)
+    origin = torch.zeros((b, 3), dtype=torch.float64)
+    cell = torch.ones(b, dtype=torch.float64)
+    dims = torch.zeros((b, 3), dtype=torch.int64)
+    base = torch.zeros(b, dtype=torch.int64)
+    total = 0
+    for c in range(b):
+        base[c] = total
+        if counts[c] == 0:
+            continue
+        ext = (maxs[c] - mins[c]).tolist()
+        h = max(cells[c], max(ext) / (cap - 1), 1e-300)
+        # the same float64 expression as the kernels' cell_coord for the largest coordinate
+        d = [int(math.floor(e / h)) + 1 for e in ext]
+        d = [min(max(x, 1), cap) for x in d]
+        origin[c] = mins[c]
+        cell[c] = h
+        dims[c] = torch.tensor(d)
+        total += d[0] * d[1] * d[2]
+    return origin, cell, dims, base, total
+
+
+def _build(points: torch.Tensor, cloud: torch.Tensor, origin, cell, dims, base, total: int) -> CellGrid:
+    device, n, b = points.device, points.shape[0], dims.shape[0]
+    origin, cell, dims, base = (t.to(device) for t in (origin, cell, dims, base))
+    vec = runtime.vec3_dtype(points.dtype)
+    keys = torch.empty(2 * n, dtype=torch.int64, device=device)
+    order = torch.empty(2 * n, dtype=torch.int32, device=device)
+    flags = torch.empty(n, dtype=torch.int32, device=device)
+    cell_id = torch.empty(n, dtype=torch.int32, device=device)
+    cell_keys = torch.empty(n, dtype=torch.int64, device=device)
+    cell_start = torch.empty(n + 1, dtype=torch.int32, device=device)
+    sorted_points = torch.empty((n, 3), dtype=points.dtype, device=device)
+    wpts = runtime.wp_array(points, vec)
+    with runtime.torch_stream(device):
+        runtime.launch(g.cell_keys_kernel, n,
+                       [wpts, runtime.wp_array(cloud), runtime.wp_array(origin), runtime.wp_array(cell),
+                        runtime.wp_array(dims), runtime.wp_array(base), runtime.wp_array(keys),
+                        runtime.wp_array(order)], device)
+        wp.utils.radix_sort_pairs(runtime.wp_array(keys), runtime.wp_array(order), n, 0,
+                                  max(1, (max(total, 2) - 1).bit_length()))
+        skeys = keys[:n]
+        runtime.launch(g.mark_cell_starts, n, [runtime.wp_array(skeys), runtime.wp_array(flags)], device)
+        wp.utils.array_scan(runtime.wp_array(flags), runtime.wp_array(cell_id), inclusive=True)
+        runtime.launch(g.scatter_cells, n,
+                       [runtime.wp_array(skeys), runtime.wp_array(flags), runtime.wp_array(cell_id),
+                        runtime.wp_array(cell_keys), runtime.wp_array(cell_start)], device)
+        sorder = order[:n]
+        runtime.launch(g.gather_sorted, n, [wpts, runtime.wp_array(sorder), runtime.wp_array(sorted_points, vec)],
+                       device)
+    occupied = torch.zeros(b, dtype=torch.int64, device=device)
+    occupied.index_add_(0, cloud[sorder.long()].long(), flags.long())
+    return CellGrid(sorted_points, sorder, origin, cell, dims, base, cell_keys, cell_start, cell_id[n - 1:],
+                    occupied)
+
+
+def radius_grid(s_points: torch.Tensor, s_lengths: torch.Tensor, radius: float) -> CellGrid:
+    """Grid for radius queries: cells at least ``radius`` wide."""
+    cloud = cloud_ids(s_lengths, s_points.shape[0])
+    b = s_lengths.numel()
+    mins, maxs = _bounds(s_points, cloud, b)
+    counts = s_lengths.tolist()
+    layout = _layout(mins, maxs, counts, [radius * (1.0 + 1e-4)] * b)
+    return _build(s_points, cloud, *layout)
+
+
+def knn_grid(s_points: torch.Tensor, s_lengths: torch.Tensor, kk: int) -> CellGrid:
+    """Grid for kNN queries: about max(2, k / 2) points per occupied cell (see the module docstring)."""
+    cloud = cloud_ids(s_lengths, s_points.shape[0])
+    b = s_lengths.numel()
+    mins, maxs = _bounds(s_points, cloud, b)
+    counts = s_lengths.tolist()
+    cells = []
+    for c in range(b):
+        if counts[c] == 0:
+            cells.append(1.0)
+            continue
+        ext = (maxs[c] - mins[c]).tolist()
+        emax = max(ext)
+        if emax == 0.0:
+            cells.append(1.0)  # all points coincide: one cell
+            continue
+        vol = math.prod(max(e, emax * 1e-3) for e in ext)
+        cells.append((vol * min(kk, counts[c]) / counts[c]) ** (1.0 / 3.0))
+    layout = _layout(mins, maxs, counts, cells)
+    grid = _build(s_points, cloud, *layout)
+    occupied = grid.occupied.cpu().tolist()
+    target = max(2.0, kk / 2.0)
+    refined, changed = [], False
+    for c in range(b):
+        h = float(layout[1][c])
+        if counts[c] > 0 and occupied[c] > 0 and counts[c] / occupied[c] > 2.0 * target:
+            h *= max(0.125, math.sqrt(target * occupied[c] / counts[c]))  # bounded: rings stay few
+            changed = True
+        refined.append(h)
+    if not changed:
+        return grid
+    return _build(s_points, cloud, *_layout(mins, maxs, counts, refined))
+
+
+def _query_args(q_points: torch.Tensor, q_lengths: torch.Tensor):
+    vec = runtime.vec3_dtype(q_points.dtype)
+    q_cloud = cloud_ids(q_lengths, q_points.shape[0])
+    return vec, [runtime.wp_array(q_points, vec), runtime.wp_array(q_cloud)]
+
+
+def _scalar(dtype: torch.dtype):
+    return wp.float64 if dtype == torch.float64 else wp.float32
+
+
+def radius_count(q_points, s_points, q_lengths, s_lengths, radius: float) -> torch.Tensor:
+    """(Nq,) int64 number of same-cloud supports with squared distance < radius^2 (uncapped)."""
+    device, nq = q_points.device, q_points.shape[0]
+    counts = torch.zeros(nq, dtype=torch.int64, device=device)
+    if nq == 0 or s_points.shape[0] == 0:
+        return counts
+    q_points, s_points = q_points.contiguous(), s_points.contiguous()
+    grid = radius_grid(s_points, s_lengths, radius)
+    vec, qargs = _query_args(q_points, q_lengths)
+    gargs = grid.args(vec)
+    r2 = _scalar(q_points.dtype)(radius * radius)
+    runtime.launch(k.radius_count, nq, qargs + [gargs[0]] + gargs[2:] + [r2, runtime.wp_array(counts)], device)
+    return counts
+
+
+def radius_search(q_points, s_points, q_lengths, s_lengths, radius: float, neighbor_limit: int) -> torch.Tensor:
+    """Warp implementation of :func:`miretr_fast.ops.radius_search` (validated inputs)."""
+    device, nq, ns = q_points.device, q_points.shape[0], s_points.shape[0]
+    out = torch.full((nq, neighbor_limit), ns, dtype=torch.int64, device=device)
+    if nq == 0 or ns == 0:
+        return out
+    q_points, s_points = q_points.contiguous(), s_points.contiguous()
+    limit = neighbor_limit
+    if limit > k.CAPACITIES[-1]:
+        # Larger than any compiled capacity: no query can return more than its neighbour count.
+        top = int(radius_count(q_points, s_points, q_lengths, s_lengths, radius).max())
+        limit = max(1, min(limit, top))
+    kernel = k.radius_select_kernel(limit, _scalar(q_points.dtype))
+    grid = radius_grid(s_points, s_lengths, radius)
+    vec, qargs = _query_args(q_points, q_lengths)
+    r2 = _scalar(q_points.dtype)(radius * radius)
+    view = out[:, :limit] if limit < neighbor_limit else out
+    body = torch.empty((nq, limit), dtype=torch.int64, device=device) if limit < neighbor_limit else out
+    runtime.launch(kernel, nq, qargs + grid.args(vec) + [r2, limit, wp.int64(ns), runtime.wp_array(body)], device)
+    if body is not out:
+        view.copy_(body)
+    return out
+
+
+def knn(q_points, s_points, kk: int, q_lengths, s_lengths):
+    """Warp implementation of :func:`miretr_fast.ops.knn` (validated inputs; lengths are tensors)."""
+    device, nq, ns = q_points.device, q_points.shape[0], s_points.shape[0]
+    dist = torch.full((nq, kk), math.inf, dtype=q_points.dtype, device=device)
+    index = torch.full((nq, kk), ns, dtype=torch.int64, device=device)
+    if nq == 0 or ns == 0:
+        return dist, index
+    q_points, s_points = q_points.contiguous(), s_points.contiguous()
+    width = kk
+    if kk > k.CAPACITIES[-1]:
+        # No query can have more candidates than its cloud holds.
+        width = max(1, min(kk, int(s_lengths.max())))
+    kernel = k.knn_select_kernel(width, _scalar(q_points.dtype))
+    grid = knn_grid(s_points, s_lengths, width)
+    vec, qargs = _query_args(q_points, q_lengths)
+    d_body = dist if width == kk else torch.empty((nq, width), dtype=q_points.dtype, device=device)
+    i_body = index if width == kk else torch.empty((nq, width), dtype=torch.int64, device=device)
+    runtime.launch(kernel, nq, qargs + grid.args(vec) + [width, wp.int64(ns), runtime.wp_array(d_body),
+                                                          runtime.wp_array(i_body)], device)
+    if width != kk:
+        dist[:, :width].copy_(d_body)
+        index[:, :width].copy_(i_body)
+    return dist, index

@@ -1,0 +1,144 @@
+"""A sparse uniform cell grid over a stacked batch of support clouds, built by sorting.
+
+Per cloud ``c`` the grid has an origin ``origin[c]`` (the cloud's minimum corner, float64), a cell size
+``cell[c]`` and ``dims[c]`` cells per axis; a point's cell is ``floor((p - origin) / cell)`` (float64,
+clamped to the grid). Cell keys ``base[c] + ix + nx * (iy + ny * iz)`` are disjoint between clouds, so one
+radix sort of (key, point index) pairs groups every cloud's points by cell in a single launch sequence.
+Only occupied cells are stored: ``cell_keys`` (sorted, unique) and ``cell_start`` (the first sorted point of
+each cell, ``cell_start[num_cells] = N``), so empty space costs no memory; a query finds a run of cells
+along x (contiguous keys) with two binary searches.
+
+Pipeline (launched by :mod:`miretr_fast.bindings.neighbors`): ``cloud_bounds`` -> host picks cell sizes ->
+``cell_keys_kernel`` -> radix sort -> ``mark_cell_starts`` + inclusive scan -> ``scatter_cells`` +
+``gather_sorted``.
+"""
+from typing import Any
+
+import warp as wp
+
+wp.set_module_options({"enable_backward": False, "fuse_fp": False})
+
+
+@wp.kernel
+def cloud_bounds(
+    points: wp.array(dtype=Any),
+    cloud: wp.array(dtype=wp.int32),
+    mins: wp.array2d(dtype=wp.float64),
+    maxs: wp.array2d(dtype=wp.float64),
+):
+    """Per-cloud bounding box (min/max are order independent, so the atomics are deterministic)."""
+    i = wp.tid()
+    p = points[i]
+    c = cloud[i]
+    for d in range(3):
+        wp.atomic_min(mins, c, d, wp.float64(p[d]))
+        wp.atomic_max(maxs, c, d, wp.float64(p[d]))
+
+
+@wp.func
+def cell_coord(x: wp.float64, lo: wp.float64, h: wp.float64, n: wp.int64):
+    """Cell index of coordinate x along one axis, clamped to [0, n - 1]."""
+    f = wp.floor((x - lo) / h)
+    f = wp.max(f, wp.float64(0.0))
+    f = wp.min(f, wp.float64(n - wp.int64(1)))
+    return wp.int32(f)
+
+
+@wp.func
+def cell_key(c: int, ix: int, iy: int, iz: int, dims: wp.array2d(dtype=wp.int64), base: wp.array(dtype=wp.int64)):
+    return base[c] + wp.int64(ix) + dims[c, 0] * (wp.int64(iy) + dims[c, 1] * wp.int64(iz))
+
+
+@wp.func
+def lower_bound(keys: wp.array(dtype=wp.int64), n: int, key: wp.int64):
+    """First position in sorted keys[0:n] whose key is >= key."""
+    lo = int(0)
+    hi = n
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if keys[mid] < key:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+@wp.func
+def cell_run(
+    c: int,
+    x0: int,
+    x1: int,
+    iy: int,
+    iz: int,
+    dims: wp.array2d(dtype=wp.int64),
+    base: wp.array(dtype=wp.int64),
+    cell_keys: wp.array(dtype=wp.int64),
+    cell_start: wp.array(dtype=wp.int32),
+    num_cells: int,
+):
+    """Sorted-point range [begin, end) of the occupied cells x0..x1 of row (iy, iz) of cloud c."""
+    a = lower_bound(cell_keys, num_cells, cell_key(c, x0, iy, iz, dims, base))
+    b = lower_bound(cell_keys, num_cells, cell_key(c, x1, iy, iz, dims, base) + wp.int64(1))
+    return wp.vec2i(cell_start[a], cell_start[b])
+
+
+@wp.kernel
+def cell_keys_kernel(
+    points: wp.array(dtype=Any),
+    cloud: wp.array(dtype=wp.int32),
+    origin: wp.array2d(dtype=wp.float64),
+    cell: wp.array(dtype=wp.float64),
+    dims: wp.array2d(dtype=wp.int64),
+    base: wp.array(dtype=wp.int64),
+    keys: wp.array(dtype=wp.int64),
+    order: wp.array(dtype=wp.int32),
+):
+    i = wp.tid()
+    p = points[i]
+    c = cloud[i]
+    h = cell[c]
+    ix = cell_coord(wp.float64(p[0]), origin[c, 0], h, dims[c, 0])
+    iy = cell_coord(wp.float64(p[1]), origin[c, 1], h, dims[c, 1])
+    iz = cell_coord(wp.float64(p[2]), origin[c, 2], h, dims[c, 2])
+    keys[i] = cell_key(c, ix, iy, iz, dims, base)
+    order[i] = i
+
+
+@wp.kernel
+def mark_cell_starts(keys: wp.array(dtype=wp.int64), flags: wp.array(dtype=wp.int32)):
+    j = wp.tid()
+    if j == 0 or keys[j] != keys[j - 1]:
+        flags[j] = 1
+    else:
+        flags[j] = 0
+
+
+@wp.kernel
+def scatter_cells(
+    keys: wp.array(dtype=wp.int64),
+    flags: wp.array(dtype=wp.int32),
+    cell_id: wp.array(dtype=wp.int32),
+    cell_keys: wp.array(dtype=wp.int64),
+    cell_start: wp.array(dtype=wp.int32),
+):
+    """Unique sorted cell keys and their first sorted point; the sentinel cell_start[num_cells] = N."""
+    j = wp.tid()
+    n = keys.shape[0]
+    if flags[j] == 1:
+        cell_keys[cell_id[j] - 1] = keys[j]
+        cell_start[cell_id[j] - 1] = j
+    if j == n - 1:
+        cell_start[cell_id[j]] = n
+
+
+@wp.kernel
+def gather_sorted(points: wp.array(dtype=Any), order: wp.array(dtype=wp.int32), sorted_points: wp.array(dtype=Any)):
+    j = wp.tid()
+    sorted_points[j] = points[order[j]]
+
+
+for _vec in (wp.vec3f, wp.vec3d):
+    _pts = wp.array(dtype=_vec)
+    wp.overload(cloud_bounds, {"points": _pts})
+    wp.overload(cell_keys_kernel, {"points": _pts})
+    wp.overload(gather_sorted, {"points": _pts, "sorted_points": _pts})
