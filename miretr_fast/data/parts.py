@@ -65,13 +65,14 @@ def sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int, rng: np.rand
     return (1 - r1)[:, None] * tri[:, 0] + (r1 * (1 - r2))[:, None] * tri[:, 1] + (r1 * r2)[:, None] * tri[:, 2]
 
 
-def diameter(vertices: np.ndarray) -> float:
-    """Largest pairwise distance (over the convex hull's vertices)."""
-    from scipy.spatial import ConvexHull  # noqa: PLC0415
-
-    hull = vertices[ConvexHull(vertices).vertices]
-    d = hull[:, None, :] - hull[None, :, :]
-    return float(np.sqrt((d * d).sum(-1).max()))
+def diameter(vertices: np.ndarray, chunk: int = 1024) -> float:
+    """Largest pairwise distance between vertices (brute force in chunks; exact)."""
+    v = np.asarray(vertices, dtype=np.float64)
+    best = 0.0
+    for a in range(0, len(v), chunk):
+        d = v[a:a + chunk, None, :] - v[None, :, :]
+        best = max(best, float((d * d).sum(-1).max()))
+    return float(np.sqrt(best))
 
 
 # --------------------------------------------------------------------------- family builders (unit scale)

@@ -1,0 +1,191 @@
+"""Bin protocol: 5-30 copies stacked in a tote and seen by a depth camera above it (Warp ray casting).
+
+1. Settling (:func:`stack_parts`): copies are dropped one by one at random xy inside the bin onto a height
+   field of the pile (max z per cell, dilated by one cell). A copy rests where its lowest point per cell
+   clears the pile plus a small gap, so copies never interpenetrate (a conservative "simple stacking").
+   Most copies lie on their flattest side (smallest principal axis up, tilted up to 20 degrees), the rest
+   take any orientation.
+2. Rendering (:func:`render_depth`): one Warp BVH over the posed copies, the floor and four walls; one ray
+   per pixel of a pinhole camera looking straight down. The kernel returns only the hit face; hit points are
+   recomputed in float64 on the host from that face, and depth noise is drawn with numpy from the scene
+   seed, so CPU and CUDA give the same scene.
+3. Hits are voxelized per instance (labels: copy index, -1 for floor and walls) on a grid whose layers are
+   centred on the floor plane.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .config import DataConfig
+from .geometry import axis_angle, make_pose, nearest, random_rotation, rotation_between, transform, voxel_downsample
+from .parts import Part, random_part, sample_surface
+from .sampling import sample_cloud, scene_rng
+from .scene import Scene
+
+
+def _box(lo, hi) -> tuple[np.ndarray, np.ndarray]:
+    """Axis-aligned box mesh (8 vertices, 12 outward triangles)."""
+    x0, y0, z0 = lo
+    x1, y1, z1 = hi
+    v = np.array([[x0, y0, z0], [x1, y0, z0], [x1, y1, z0], [x0, y1, z0],
+                  [x0, y0, z1], [x1, y0, z1], [x1, y1, z1], [x0, y1, z1]], dtype=np.float64)
+    f = np.array([[0, 2, 1], [0, 3, 2], [4, 5, 6], [4, 6, 7], [0, 1, 5], [0, 5, 4],
+                  [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7]], dtype=np.int64)
+    return v, f
+
+
+def bin_meshes(config: DataConfig) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Floor slab (top at z = 0) and four walls around the interior, centred at the origin."""
+    ax, ay = config.bin_interior[0] / 2, config.bin_interior[1] / 2
+    t, h = config.bin_wall_thickness, config.bin_wall_height
+    return [
+        _box((-ax - t, -ay - t, -t), (ax + t, ay + t, 0.0)),
+        _box((-ax - t, -ay - t, 0.0), (-ax, ay + t, h)),
+        _box((ax, -ay - t, 0.0), (ax + t, ay + t, h)),
+        _box((-ax, -ay - t, 0.0), (ax, -ay, h)),
+        _box((-ax, ay, 0.0), (ax, ay + t, h)),
+    ]
+
+
+def _dilate(h: np.ndarray) -> np.ndarray:
+    """3x3 max filter (edge cells see only existing neighbours)."""
+    p = np.pad(h, 1, mode="edge")
+    out = h.copy()
+    for dx in (0, 1, 2):
+        for dy in (0, 1, 2):
+            out = np.maximum(out, p[dx:dx + h.shape[0], dy:dy + h.shape[1]])
+    return out
+
+
+def _orientation(samples: np.ndarray, config: DataConfig, rng: np.random.Generator) -> np.ndarray:
+    if rng.random() >= config.flat_probability:
+        return random_rotation(rng)
+    centred = samples - samples.mean(0)
+    _, vecs = np.linalg.eigh(centred.T @ centred)
+    up = vecs[:, 0] * (1 if rng.random() < 0.5 else -1)  # smallest-variance axis: the flattest side down
+    r = rotation_between(up, np.array([0.0, 0.0, 1.0]))
+    yaw = axis_angle(np.array([0.0, 0.0, 1.0]), rng.uniform(0, 2 * np.pi))
+    tilt_axis = np.array([np.cos(a := rng.uniform(0, 2 * np.pi)), np.sin(a), 0.0])
+    tilt = axis_angle(tilt_axis, np.deg2rad(rng.uniform(0, 20)))
+    return tilt @ yaw @ r
+
+
+def stack_parts(part: Part, k: int, config: DataConfig, rng: np.random.Generator) -> np.ndarray:
+    """Poses (k, 4, 4) of k copies settled in the bin without interpenetration."""
+    c = config.stack_cell
+    lx, ly = config.bin_interior
+    nx, ny = int(np.ceil(lx / c)), int(np.ceil(ly / c))
+    height = np.zeros((nx, ny))
+    # stacking samples: dense enough (< one cell apart) that per-cell extremes bound the surface
+    n = int(min(200_000, max(2000, np.ceil(part.area / (0.5 * c) ** 2))))
+    samples = np.concatenate([sample_surface(part.vertices, part.faces, n, rng), part.vertices])
+    poses = []
+    margin = 0.5 * c
+    for _ in range(k):
+        rot = _orientation(samples, config, rng)
+        p = samples @ rot.T
+        lo, hi = p.min(0), p.max(0)
+        ox = rng.uniform(-lx / 2 - lo[0] + margin, lx / 2 - hi[0] - margin) if hi[0] - lo[0] < lx - 2 * margin else -0.5 * (lo[0] + hi[0])
+        oy = rng.uniform(-ly / 2 - lo[1] + margin, ly / 2 - hi[1] - margin) if hi[1] - lo[1] < ly - 2 * margin else -0.5 * (lo[1] + hi[1])
+        ix = np.clip(np.floor((p[:, 0] + ox + lx / 2) / c).astype(np.int64), 0, nx - 1)
+        iy = np.clip(np.floor((p[:, 1] + oy + ly / 2) / c).astype(np.int64), 0, ny - 1)
+        cell = ix * ny + iy
+        zmin = np.full(nx * ny, np.inf)
+        zmax = np.full(nx * ny, -np.inf)
+        np.minimum.at(zmin, cell, p[:, 2])
+        np.maximum.at(zmax, cell, p[:, 2])
+        used = np.isfinite(zmin)
+        oz = float(np.max(_dilate(height).reshape(-1)[used] - zmin[used])) + config.stack_gap
+        flat = height.reshape(-1)
+        flat[used] = np.maximum(flat[used], zmax[used] + oz)
+        poses.append(make_pose(rot, (ox, oy, oz)))
+    return np.stack(poses)
+
+
+def camera_rays(config: DataConfig, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Camera pose (4, 4) looking down -z, its origin (3,) and unit ray directions (H*W, 3), float64.
+
+    The focal length makes the image cover the bin's outer footprint."""
+    w, h = config.image_size
+    t = config.bin_wall_thickness
+    jitter = rng.uniform(-config.camera_jitter, config.camera_jitter, size=2)
+    origin = np.array([jitter[0], jitter[1], config.camera_height])
+    half = max((config.bin_interior[0] / 2 + t) / (w / 2), (config.bin_interior[1] / 2 + t) / (h / 2))
+    f = config.camera_height / half  # pixels per unit depth
+    u, v = np.meshgrid(np.arange(w) + 0.5 - w / 2, np.arange(h) + 0.5 - h / 2)
+    d = np.stack([u.reshape(-1) / f, -v.reshape(-1) / f, -np.ones(w * h)], 1)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    cam = np.eye(4)
+    cam[:3, :3] = np.diag([1.0, -1.0, -1.0])  # camera x right, y down, z forward (looking down)
+    cam[:3, 3] = origin
+    return cam, origin, d
+
+
+def render_depth(vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray, directions: np.ndarray,
+                 device: str = "cpu") -> tuple[np.ndarray, np.ndarray]:
+    """Ray-cast (Warp) and return (hit face (R,) int64, -1 = miss; ray length t (R,) float64).
+
+    t is recomputed in float64 from the hit face's plane, so it does not depend on the device's rounding."""
+    from miretr_fast.bindings.raycast import RayMesh  # noqa: PLC0415
+
+    face = RayMesh(vertices, faces, device=device).cast(origin, directions).cpu().numpy()
+    t = np.full(len(face), np.nan)
+    hit = face >= 0
+    tri = vertices[faces[face[hit]]]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    t[hit] = np.einsum("ij,ij->i", n, tri[:, 0] - origin) / np.einsum("ij,ij->i", n, directions[hit])
+    return face, t
+
+
+def make_bin_scene(split: str, seed: int, config: DataConfig = DataConfig(), device: str = "cpu",
+                   num_instances: int | None = None, family: str | None = None) -> Scene:
+    """Generate one bin-protocol scene, deterministic in (split, seed, config) and the same on any device.
+
+    ``num_instances`` / ``family`` override the random draws (tests use them to keep scenes small)."""
+    rng = scene_rng("bin", split, seed)
+    if family is None:
+        part = random_part(split, rng, config.diameter_range)
+    else:
+        from .parts import make_part  # noqa: PLC0415
+
+        part = make_part(family, rng, config.diameter_range)
+    lo, hi = config.bin_instances
+    k = int(num_instances) if num_instances is not None else int(rng.integers(lo, hi + 1))
+    if k < 1:
+        raise ValueError(f"num_instances must be >= 1, got {k}")
+    model = sample_cloud(part, config, rng)
+    poses = stack_parts(part, k, config, rng)
+
+    verts, faces, owner = [], [], []
+    offset = 0
+    pieces = [(transform(p, part.vertices), part.faces, i) for i, p in enumerate(poses)]
+    pieces += [(v, f, -1) for v, f in bin_meshes(config)]
+    for v, f, lab in pieces:
+        verts.append(v)
+        faces.append(f + offset)
+        owner.append(np.full(len(f), lab, dtype=np.int64))
+        offset += len(v)
+    verts, faces, owner = np.concatenate(verts), np.concatenate(faces), np.concatenate(owner)
+
+    cam, origin, dirs = camera_rays(config, rng)
+    noise = rng.normal(0.0, config.depth_noise, size=len(dirs)) if config.depth_noise > 0 else np.zeros(len(dirs))
+    face, t = render_depth(verts, faces, origin, dirs, device)
+    hit = face >= 0
+    hits = origin + dirs[hit] * (t[hit] + noise[hit])[:, None]
+    # a fixed grid with the floor in the middle of a voxel layer, so depth noise does not split the floor
+    # into two layers of voxels
+    v = config.voxel_size
+    corner = np.floor((hits.min(0) if len(hits) else np.zeros(3)) / v) * v
+    corner[2] = -0.5 * v - v * np.ceil(max(0.0, -0.5 * v - corner[2]) / v)
+    points, labels = voxel_downsample(hits, v, owner[face[hit]], origin=corner)
+
+    visibility = np.zeros(k, dtype=np.float32)
+    for i in range(k):
+        own = points[labels == i]
+        if len(own):
+            d, _ = nearest(transform(poses[i], model), own)
+            visibility[i] = float((d < config.voxel_size).mean())
+    return Scene(points=points.astype(np.float32), labels=labels, model_points=model.astype(np.float32),
+                 poses=poses, visibility=visibility, symmetric=part.symmetric, diameter=part.diameter,
+                 family=part.family, protocol="bin", split=split, seed=int(seed), mesh_vertices=part.vertices,
+                 mesh_faces=part.faces, camera=cam)
