@@ -7,9 +7,12 @@ from .blocks import (
     UnaryBlock,
     nearest_upsample,
 )
+from .geometric_embedding import GeodesicEmbedding, GeometricStructureEmbedding
 from .kpconv import KPConv, kernel_disposition, kernel_points
 
 __all__ = [
+    "GeodesicEmbedding",
+    "GeometricStructureEmbedding",
     "GroupNorm",
     "KPConv",
     "NearestUpsampleBlock",
