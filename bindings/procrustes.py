@@ -23,12 +23,17 @@ def lanes_for(device: torch.device, cuda_lanes: int = CUDA_LANES) -> int:
     return cuda_lanes if device.type == "cuda" else 1
 
 
-def _mat(t: torch.Tensor):
+def mat33_array(t: torch.Tensor):
+    """Zero-copy Warp mat33 view of an (N, 3, 3) float32/float64 tensor."""
     return runtime.wp_array(t, wp.mat33d if t.dtype == torch.float64 else wp.mat33f)
 
 
-def _vec(t: torch.Tensor):
+def vec3_array(t: torch.Tensor):
+    """Zero-copy Warp vec3 view of an (N, 3) float32/float64 tensor."""
     return runtime.wp_array(t, runtime.vec3_dtype(t.dtype))
+
+
+m3, v3, a = mat33_array, vec3_array, runtime.wp_array
 
 
 class WeightedProcrustesFunction(torch.autograd.Function):
@@ -50,8 +55,8 @@ class WeightedProcrustesFunction(torch.autograd.Function):
         lanes = lanes_for(device)
         runtime.launch(
             k.procrustes_forward, (c, lanes),
-            [_vec(src), _vec(ref), runtime.wp_array(weights), runtime.wp_array(offsets), _mat(rot), _vec(trans),
-             runtime.wp_array(valid), _mat(u), _vec(s), _mat(v), _vec(xm), _vec(ym), runtime.wp_array(wsum)],
+            [v3(src), v3(ref), a(weights), a(offsets), m3(rot), v3(trans), a(valid), m3(u), v3(s), m3(v), v3(xm),
+             v3(ym), a(wsum)],
             device, block_dim=lanes,
         )
         ctx.save_for_backward(src, ref, weights, offsets, rot, u, s, v, xm, ym, wsum)
@@ -67,13 +72,12 @@ class WeightedProcrustesFunction(torch.autograd.Function):
         g_src = torch.empty_like(src)
         g_ref = torch.empty_like(ref)
         g_w = torch.empty_like(weights)
-        eps = wp.float64(BACKWARD_EPS[src.dtype]) if src.dtype == torch.float64 else wp.float32(BACKWARD_EPS[src.dtype])
+        eps = (wp.float64 if src.dtype == torch.float64 else wp.float32)(BACKWARD_EPS[src.dtype])
         lanes = lanes_for(src.device, 64)
         runtime.launch(
             k.procrustes_backward, (c, lanes),
-            [_vec(src), _vec(ref), runtime.wp_array(weights), runtime.wp_array(offsets), _mat(rot), _mat(u), _vec(s),
-             _mat(v), _vec(xm), _vec(ym), runtime.wp_array(wsum), _mat(grad_rot), _vec(grad_trans), eps,
-             _vec(g_src), _vec(g_ref), runtime.wp_array(g_w)],
+            [v3(src), v3(ref), a(weights), a(offsets), m3(rot), m3(u), v3(s), m3(v), v3(xm), v3(ym), a(wsum),
+             m3(grad_rot), v3(grad_trans), eps, v3(g_src), v3(g_ref), a(g_w)],
             src.device, block_dim=lanes,
         )
         return g_src, g_ref, g_w, None
