@@ -32,9 +32,23 @@ def _counts(row_mask: torch.Tensor, col_mask: torch.Tensor) -> torch.Tensor:
     return torch.stack([row_mask.sum(1), col_mask.sum(1)], 1).to(torch.int32).contiguous()
 
 
+# Device types whose row half-steps read a transposed copy (tests switch CPU on to cover that path).
+TRANSPOSED_ROWS = {"cuda"}
+
+
+def _rows_source(scores: torch.Tensor) -> tuple[torch.Tensor, int]:
+    """What the row half-steps read. On CUDA a (B, N, M) transposed copy, so that the threads of a warp,
+    one row each, read consecutive addresses (reading rows of the scores directly, every load of a warp
+    touches 32 cache lines); on CPU (one thread per block) the scores themselves, read along rows."""
+    if scores.device.type in TRANSPOSED_ROWS:
+        return scores.transpose(1, 2).contiguous(), 1
+    return scores, 0
+
+
 def _views(scores, alpha, row_mask, col_mask, counts):
-    return [runtime.wp_array(scores), runtime.wp_array(alpha.reshape(1)), runtime.wp_array(row_mask),
-            runtime.wp_array(col_mask), runtime.wp_array(counts)]
+    rows_src, transposed = _rows_source(scores)
+    return [runtime.wp_array(scores), runtime.wp_array(rows_src), transposed, runtime.wp_array(alpha.reshape(1)),
+            runtime.wp_array(row_mask), runtime.wp_array(col_mask), runtime.wp_array(counts)]
 
 
 def forward_duals(scores: torch.Tensor, alpha: torch.Tensor, num_iters: int, row_mask: torch.Tensor,
@@ -64,9 +78,12 @@ def backward(scores, alpha, num_iters, row_mask, col_mask, counts, U, V, grad_ou
     grad_out = grad_out.contiguous()
     GU = torch.empty((b, num_iters, m + 1), dtype=scores.dtype, device=device)
     GV = torch.empty((b, num_iters, n + 1), dtype=scores.dtype, device=device)
-    common = _views(scores, alpha, row_mask, col_mask, counts) + [num_iters, runtime.wp_array(U),
-                                                                   runtime.wp_array(V), runtime.wp_array(grad_out)]
-    _launch_tiled(k.sinkhorn_backward_duals, b, common + [runtime.wp_array(GU), runtime.wp_array(GV)], device)
+    tail = [num_iters, runtime.wp_array(U), runtime.wp_array(V), runtime.wp_array(grad_out)]
+    _launch_tiled(k.sinkhorn_backward_duals, b,
+                  _views(scores, alpha, row_mask, col_mask, counts) + tail
+                  + [runtime.wp_array(GU), runtime.wp_array(GV)], device)
+    common = [runtime.wp_array(scores), runtime.wp_array(alpha.reshape(1)), runtime.wp_array(row_mask),
+              runtime.wp_array(col_mask), runtime.wp_array(counts)] + tail
     grad_scores = torch.empty_like(scores)
     dust = torch.empty((b, m + n + 1), dtype=scores.dtype, device=device)
     runtime.launch(k.sinkhorn_backward_scores, (b, m + 1, n + 1),

@@ -51,6 +51,39 @@ def lse_push(x: Any, mx: Any, s: Any):
 
 
 @wp.func
+def lse_line(z: wp.array3d(dtype=Any), b: int, fixed: int, count: int, along_first: int,
+             dual: wp.array3d(dtype=Any), slot: int, mx: Any, s: Any):
+    """Running log-sum-exp (mx, s) extended by z[b, k, fixed] (``along_first``) or z[b, fixed, k],
+    plus dual[b, slot, k], for k < count. Two independent chains (even/odd k) give the GPU more
+    instruction-level parallelism; ``mx`` must be finite on entry."""
+    mx2 = mx
+    s2 = s - s
+    last = count - 1
+    if along_first != 0:
+        for k in range(0, last, 2):
+            mx, s = lse_push(z[b, k, fixed] + dual[b, slot, k], mx, s)
+            mx2, s2 = lse_push(z[b, k + 1, fixed] + dual[b, slot, k + 1], mx2, s2)
+        if count % 2 == 1:
+            mx, s = lse_push(z[b, last, fixed] + dual[b, slot, last], mx, s)
+    else:
+        for k in range(0, last, 2):
+            mx, s = lse_push(z[b, fixed, k] + dual[b, slot, k], mx, s)
+            mx2, s2 = lse_push(z[b, fixed, k + 1] + dual[b, slot, k + 1], mx2, s2)
+        if count % 2 == 1:
+            mx, s = lse_push(z[b, fixed, last] + dual[b, slot, last], mx, s)
+    top = wp.max(mx, mx2)
+    return top, s * wp.exp(mx - top) + s2 * wp.exp(mx2 - top)
+
+
+@wp.func
+def lse_dustbin(a: Any, count: int, dual: wp.array3d(dtype=Any), b: int, slot: int, mx: Any, s: Any):
+    """Running log-sum-exp extended by a + dual[b, slot, k] for k < count (the dustbin row/column)."""
+    for k in range(count):
+        mx, s = lse_push(a + dual[b, slot, k], mx, s)
+    return mx, s
+
+
+@wp.func
 def log_mu(i: int, rows: int, valid: bool, m: int, n: int, zero: Any):
     """Log row marginal: -log(m + n) for a valid row, log(n) - log(m + n) for the dustbin row (i == rows)."""
     if not valid:
@@ -71,6 +104,8 @@ def row_valid(mask: wp.array2d(dtype=wp.bool), b: int, i: int, rows: int):
 @wp.kernel
 def sinkhorn_forward(
     scores: wp.array3d(dtype=Any),
+    rows_src: wp.array3d(dtype=Any),
+    rows_transposed: int,
     alpha: wp.array(dtype=Any),
     row_mask: wp.array2d(dtype=wp.bool),
     col_mask: wp.array2d(dtype=wp.bool),
@@ -81,7 +116,11 @@ def sinkhorn_forward(
     V: wp.array3d(dtype=Any),
     out: wp.array3d(dtype=Any),
 ):
-    """U (B, S, M+1) holds u_t in slot (t-1)*store_all; V (B, S+1, N+1) holds v_t in slot t*store_all."""
+    """U (B, S, M+1) holds u_t in slot (t-1)*store_all; V (B, S+1, N+1) holds v_t in slot t*store_all.
+
+    The row half-step reads ``rows_src``: the scores transposed to (B, N, M) when ``rows_transposed``
+    (CUDA: a thread per row then reads consecutive addresses across the warp), else the scores themselves.
+    """
     b, lane = wp.tid()
     bd = wp.block_dim()
     M = scores.shape[1]
@@ -92,6 +131,7 @@ def sinkhorn_forward(
     n = counts[b, 1]
     a = alpha[0]
     zero = a - a
+    one = zero + type(zero)(1.0)
     neg_inf = zero - type(zero)(wp.inf)
     fill = zero + type(zero)(FILL)
     if m == 0 or n == 0:
@@ -108,37 +148,33 @@ def sinkhorn_forward(
 
     for t in range(num_iters):
         su = t * store_all
-        sv = t * store_all
         sv1 = (t + 1) * store_all
-        # u_t = log mu - LSE_j(Z_ij + v_{t-1, j})
+        # u_t = log mu - LSE_j(Z_ij + v_{t-1, j}); invalid columns have v = -inf
         for i in range(lane, R, bd):
-            valid = row_valid(row_mask, b, i, M)
             u = neg_inf
-            if valid:
-                mx = a + V[b, sv, N]
-                s = zero + type(zero)(1.0)
+            if row_valid(row_mask, b, i, M):
+                mx = a + V[b, su, N]  # dustbin column: finite seed
+                s = one
                 if i < M:
-                    for j in range(N):
-                        mx, s = lse_push(scores[b, i, j] + V[b, sv, j], mx, s)
+                    if rows_transposed != 0:
+                        mx, s = lse_line(rows_src, b, i, N, 1, V, su, mx, s)
+                    else:
+                        mx, s = lse_line(rows_src, b, i, N, 0, V, su, mx, s)
                 else:
-                    for j in range(N):
-                        mx, s = lse_push(a + V[b, sv, j], mx, s)
+                    mx, s = lse_dustbin(a, N, V, b, su, mx, s)
                 u = log_mu(i, M, True, m, n, zero) - (mx + wp.log(s))
             U[b, su, i] = u
         block_barrier()
-        # v_t = log nu - LSE_i(Z_ij + u_t, i)
+        # v_t = log nu - LSE_i(Z_ij + u_t, i); invalid rows have u = -inf
         for j in range(lane, C, bd):
-            valid = row_valid(col_mask, b, j, N)
             v = neg_inf
-            if valid:
-                mx = a + U[b, su, M]
-                s = zero + type(zero)(1.0)
+            if row_valid(col_mask, b, j, N):
+                mx = a + U[b, su, M]  # dustbin row: finite seed
+                s = one
                 if j < N:
-                    for i in range(M):
-                        mx, s = lse_push(scores[b, i, j] + U[b, su, i], mx, s)
+                    mx, s = lse_line(scores, b, j, M, 1, U, su, mx, s)
                 else:
-                    for i in range(M):
-                        mx, s = lse_push(a + U[b, su, i], mx, s)
+                    mx, s = lse_dustbin(a, M, U, b, su, mx, s)
                 v = log_mu(j, N, True, n, m, zero) - (mx + wp.log(s))
             V[b, sv1, j] = v
         block_barrier()
@@ -159,16 +195,32 @@ def sinkhorn_forward(
 
 
 @wp.func
-def marg_or_zero(i: int, rows: int, valid: bool, m: int, n: int, zero: Any):
-    # In the backward an invalid row's log marginal is taken as 0 so exp(Z + (-inf) - 0) = 0, not NaN.
-    if valid:
-        return log_mu(i, rows, True, m, n, zero)
-    return zero
+def weighted_line(z: wp.array3d(dtype=Any), b: int, fixed: int, count: int, along_first: int,
+                  w: wp.array3d(dtype=Any), d: wp.array3d(dtype=Any), slot_w: int, slot_d: int,
+                  shift: Any, acc: Any):
+    """acc + sum_k w[b, slot_w, k] * exp(z_k + d[b, slot_d, k] + shift), z_k as in :func:`lse_line`."""
+    if along_first != 0:
+        for k in range(count):
+            acc += w[b, slot_w, k] * wp.exp(z[b, k, fixed] + d[b, slot_d, k] + shift)
+    else:
+        for k in range(count):
+            acc += w[b, slot_w, k] * wp.exp(z[b, fixed, k] + d[b, slot_d, k] + shift)
+    return acc
+
+
+@wp.func
+def weighted_dustbin(a: Any, count: int, w: wp.array3d(dtype=Any), d: wp.array3d(dtype=Any), b: int,
+                     slot_w: int, slot_d: int, shift: Any, acc: Any):
+    for k in range(count):
+        acc += w[b, slot_w, k] * wp.exp(a + d[b, slot_d, k] + shift)
+    return acc
 
 
 @wp.kernel
 def sinkhorn_backward_duals(
     scores: wp.array3d(dtype=Any),
+    rows_src: wp.array3d(dtype=Any),
+    rows_transposed: int,
     alpha: wp.array(dtype=Any),
     row_mask: wp.array2d(dtype=wp.bool),
     col_mask: wp.array2d(dtype=wp.bool),
@@ -180,7 +232,11 @@ def sinkhorn_backward_duals(
     GU: wp.array3d(dtype=Any),
     GV: wp.array3d(dtype=Any),
 ):
-    """GU (B, T, M+1): adjoint of u_t in slot t-1; GV (B, T, N+1): adjoint of v_t in slot t-1 (t = 1..T)."""
+    """GU (B, T, M+1): adjoint of u_t in slot t-1; GV (B, T, N+1): adjoint of v_t in slot t-1 (t = 1..T).
+
+    Invalid rows/columns have dual -inf and adjoint 0, so the softmax weights exp(Z + u + v - log marginal)
+    vanish for them with the valid rows'/columns' marginal used throughout (no mask test in inner loops).
+    """
     b, lane = wp.tid()
     bd = wp.block_dim()
     M = scores.shape[1]
@@ -193,6 +249,9 @@ def sinkhorn_backward_duals(
     zero = a - a
     if m == 0 or n == 0:
         return
+    lt = wp.log(type(zero)(m + n))
+    lmu_dust = wp.log(type(zero)(n)) - lt
+    lnu_dust = wp.log(type(zero)(m)) - lt
     T = num_iters
     # gv_T = column sums of G over valid rows
     for j in range(lane, C, bd):
@@ -204,7 +263,7 @@ def sinkhorn_backward_duals(
         GV[b, T - 1, j] = g
     block_barrier()
     for k in range(T):
-        t = T - k  # iteration being reversed (1-based); u_t is in slot t-1, v_t in V slot t
+        t = T - k  # iteration being reversed (1-based); u_t is in U slot t-1, v_t in V slot t
         # gu_t = [t == T] rowsum(G) - sum_j gv_t,j Q_t(ij),  Q_t = exp(Z + u_t + v_t - log nu)
         for i in range(lane, R, bd):
             g = zero
@@ -214,14 +273,15 @@ def sinkhorn_backward_duals(
                     for j in range(C):
                         if row_valid(col_mask, b, j, N):
                             g += grad_out[b, i, j]
-                acc = zero
-                for j in range(C):
-                    gv = GV[b, t - 1, j]
-                    z = a
-                    if i < M and j < N:
-                        z = scores[b, i, j]
-                    lnu = marg_or_zero(j, N, row_valid(col_mask, b, j, N), n, m, zero)
-                    acc += gv * wp.exp(z + ui + V[b, t, j] - lnu)
+                # the dustbin column
+                acc = GV[b, t - 1, N] * wp.exp(a + ui + V[b, t, N] - lnu_dust)
+                if i < M:
+                    if rows_transposed != 0:
+                        acc = weighted_line(rows_src, b, i, N, 1, GV, V, t - 1, t, ui + lt, acc)
+                    else:
+                        acc = weighted_line(rows_src, b, i, N, 0, GV, V, t - 1, t, ui + lt, acc)
+                else:
+                    acc = weighted_dustbin(a, N, GV, V, b, t - 1, t, ui + lt, acc)
                 g -= acc
             GU[b, t - 1, i] = g
         block_barrier()
@@ -231,13 +291,12 @@ def sinkhorn_backward_duals(
                 g = zero
                 if row_valid(col_mask, b, j, N):
                     vj = V[b, t - 1, j]
-                    for i in range(R):
-                        gu = GU[b, t - 1, i]
-                        z = a
-                        if i < M and j < N:
-                            z = scores[b, i, j]
-                        lmu = marg_or_zero(i, M, row_valid(row_mask, b, i, M), m, n, zero)
-                        g -= gu * wp.exp(z + vj + U[b, t - 1, i] - lmu)
+                    acc = GU[b, t - 1, M] * wp.exp(a + vj + U[b, t - 1, M] - lmu_dust)
+                    if j < N:
+                        acc = weighted_line(scores, b, j, M, 1, GU, U, t - 1, t - 1, vj + lt, acc)
+                    else:
+                        acc = weighted_dustbin(a, M, GU, U, b, t - 1, t - 1, vj + lt, acc)
+                    g = zero - acc
                 GV[b, t - 2, j] = g
             block_barrier()
 
@@ -294,8 +353,8 @@ def sinkhorn_backward_scores(
 for _t in (wp.float32, wp.float64):
     _a3 = wp.array3d(dtype=_t)
     _a1 = wp.array(dtype=_t)
-    wp.overload(sinkhorn_forward, {"scores": _a3, "alpha": _a1, "U": _a3, "V": _a3, "out": _a3})
-    wp.overload(sinkhorn_backward_duals, {"scores": _a3, "alpha": _a1, "U": _a3, "V": _a3, "grad_out": _a3,
+    wp.overload(sinkhorn_forward, {"scores": _a3, "rows_src": _a3, "alpha": _a1, "U": _a3, "V": _a3, "out": _a3})
+    wp.overload(sinkhorn_backward_duals, {"scores": _a3, "rows_src": _a3, "alpha": _a1, "U": _a3, "V": _a3, "grad_out": _a3,
                                           "GU": _a3, "GV": _a3})
     wp.overload(sinkhorn_backward_scores, {"scores": _a3, "alpha": _a1, "U": _a3, "V": _a3, "grad_out": _a3,
                                            "GU": _a3, "GV": _a3, "grad_scores": _a3,

@@ -88,6 +88,28 @@ def test_parity_float32_forward_and_grads(shape):
     assert torch.isfinite(gs2).all()
 
 
+def test_transposed_row_source_path(monkeypatch):
+    """The CUDA layout (rows read from a transposed copy) run on CPU gives the same results bit for bit."""
+    from miretr_fast.bindings import sinkhorn as bind
+
+    g = torch.Generator().manual_seed(12)
+    scores = torch.randn((3, 9, 14), generator=g, dtype=torch.float64)
+    rm, cm = random_masks(3, 9, 14, g)
+    grad = torch.randn((3, 10, 15), generator=g, dtype=torch.float64)
+    res = []
+    for layout in (set(), {"cpu"}):
+        monkeypatch.setattr(bind, "TRANSPOSED_ROWS", layout)
+        s = scores.clone().requires_grad_()
+        a = torch.tensor(0.4, dtype=torch.float64, requires_grad=True)
+        out = ops.log_sinkhorn(s, a, 12, rm, cm, backend="warp")
+        torch.autograd.backward(out, grad * (out > FILL / 2))
+        res.append((out.detach(), s.grad, a.grad))
+    want = ops.log_sinkhorn(scores, 0.4, 12, rm, cm, backend="torch")
+    torch.testing.assert_close(res[1][0], want, rtol=1e-12, atol=1e-12)
+    for x, y in zip(res[0], res[1]):
+        torch.testing.assert_close(y, x, rtol=1e-13, atol=1e-13)
+
+
 def test_gradcheck_float64_warp():
     g = torch.Generator().manual_seed(3)
     scores = torch.randn((2, 3, 4), generator=g, dtype=torch.float64, requires_grad=True)
