@@ -1,0 +1,147 @@
+"""Scene protocols: poses, labels and points agree; copies do not interpenetrate; deterministic by seed."""
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from miretr_fast.bindings.raycast import RayMesh
+from miretr_fast.data.config import DataConfig
+from miretr_fast.data.geometry import nearest, transform
+from miretr_fast.data.parts import sample_surface
+from miretr_fast.data.scene import Scene
+from miretr_fast.data.scene_bin import make_bin_scene
+from miretr_fast.data.scene_complete import make_complete_scene
+
+CFG = DataConfig()
+SMALL_BIN = replace(CFG, image_size=(200, 150), bin_interior=(0.16, 0.12))
+
+
+@pytest.fixture(scope="module")
+def complete():
+    return make_complete_scene("train", 3, CFG, num_instances=5, family="hex_nut")
+
+
+@pytest.fixture(scope="module")
+def bin_scene():
+    return make_bin_scene("train", 7, SMALL_BIN, num_instances=10, family="l_bracket")
+
+
+def test_complete_model_lands_on_its_instance(complete):
+    v = CFG.voxel_size
+    assert complete.num_instances == 5 and set(np.unique(complete.labels)) == set(range(5))
+    for k, pose in enumerate(complete.poses):
+        own = complete.points[complete.labels == k]
+        d, _ = nearest(transform(pose, complete.model_points.astype(np.float64)), own)
+        assert d.mean() < v and d.max() < 2 * v  # one-sided chamfer below the sampling resolution
+
+
+def test_complete_labels_agree_with_poses_and_copies_are_apart(complete):
+    for k, pose in enumerate(complete.poses):
+        mesh = RayMesh(transform(pose, complete.mesh_vertices), complete.mesh_faces)
+        dist, _ = mesh.closest(complete.points)
+        own = complete.labels == k
+        assert float(dist[own].max()) < CFG.voxel_size
+        assert float(dist[~own].min()) > CFG.voxel_size  # other instances' points are far from copy k
+    radius = np.linalg.norm(complete.mesh_vertices, axis=1).max()
+    c = complete.poses[:, :3, 3]
+    d = np.linalg.norm(c[:, None] - c[None], axis=-1) + np.eye(len(c)) * 1e9
+    assert d.min() >= 2 * radius  # bounding spheres disjoint: no intersection possible
+
+
+def test_bin_visible_parts_land_on_the_model(bin_scene):
+    v = SMALL_BIN.voxel_size
+    assert set(np.unique(bin_scene.labels)) <= set(range(-1, 10))
+    assert (bin_scene.labels == -1).any() and (bin_scene.labels >= 0).any()
+    seen = 0
+    for k, pose in enumerate(bin_scene.poses):
+        own = bin_scene.points[bin_scene.labels == k].astype(np.float64)
+        if len(own) == 0:
+            assert bin_scene.visibility[k] == 0
+            continue
+        seen += 1
+        back = transform(np.linalg.inv(pose), own)
+        d, _ = nearest(back, bin_scene.model_points)
+        assert d.mean() < v  # visible-part chamfer, scene -> model
+        assert 0 < bin_scene.visibility[k] <= 1
+    assert seen >= 3
+
+
+def test_bin_labels_agree_with_poses(bin_scene):
+    tol = SMALL_BIN.voxel_size + 4 * SMALL_BIN.depth_noise
+    for k, pose in enumerate(bin_scene.poses):
+        own = bin_scene.labels == k
+        if own.any():
+            dist, _ = RayMesh(transform(pose, bin_scene.mesh_vertices), bin_scene.mesh_faces).closest(bin_scene.points[own])
+            assert float(dist.max()) < tol
+    bg = bin_scene.points[bin_scene.labels == -1]
+    ax, ay = SMALL_BIN.bin_interior[0] / 2, SMALL_BIN.bin_interior[1] / 2
+    on_floor = np.abs(bg[:, 2]) < tol
+    on_wall = (np.abs(bg[:, 0]) > ax - tol) | (np.abs(bg[:, 1]) > ay - tol)
+    assert (on_floor | on_wall).all()
+
+
+def test_bin_copies_do_not_interpenetrate(bin_scene):
+    rng = np.random.default_rng(0)
+    verts = [transform(p, bin_scene.mesh_vertices) for p in bin_scene.poses]
+    for i in range(len(verts)):
+        others_v = np.concatenate([v for j, v in enumerate(verts) if j != i])
+        others_f = np.concatenate([bin_scene.mesh_faces + len(bin_scene.mesh_vertices) * n for n in range(len(verts) - 1)])
+        pts = sample_surface(verts[i], bin_scene.mesh_faces, 3000, rng)
+        _, inside = RayMesh(others_v, others_f, winding_number=True).closest(pts)
+        assert not bool(inside.any()), f"copy {i} penetrates another copy"
+        assert pts[:, 2].min() > 0  # above the floor
+        assert np.abs(pts[:, 0]).max() < SMALL_BIN.bin_interior[0] / 2  # inside the walls
+        assert np.abs(pts[:, 1]).max() < SMALL_BIN.bin_interior[1] / 2
+
+
+def _same(a: Scene, b: Scene):
+    np.testing.assert_array_equal(a.points, b.points)
+    np.testing.assert_array_equal(a.labels, b.labels)
+    np.testing.assert_array_equal(a.poses, b.poses)
+    np.testing.assert_array_equal(a.model_points, b.model_points)
+
+
+def test_same_seed_same_scene_and_other_seed_differs(bin_scene, complete):
+    _same(bin_scene, make_bin_scene("train", 7, SMALL_BIN, num_instances=10, family="l_bracket"))
+    _same(complete, make_complete_scene("train", 3, CFG, num_instances=5, family="hex_nut"))
+    other = make_complete_scene("train", 4, CFG, num_instances=5, family="hex_nut")
+    assert not np.array_equal(other.poses, complete.poses)
+
+
+def test_default_draws_respect_protocol_ranges():
+    c = make_complete_scene("val", 11, replace(CFG, diameter_range=(0.03, 0.04)))
+    assert 4 <= c.num_instances <= 16 and c.split == "val"
+    from miretr_fast.data.parts import SPLITS
+
+    assert c.family in SPLITS["val"]
+
+
+def test_npz_round_trip(tmp_path, bin_scene):
+    path = tmp_path / "s.npz"
+    bin_scene.save(path)
+    back = Scene.load(path)
+    _same(bin_scene, back)
+    assert back.symmetric == bin_scene.symmetric and back.family == bin_scene.family
+    assert back.diameter == bin_scene.diameter and back.protocol == "bin"
+    np.save(tmp_path / "x.npy", np.zeros(3))
+    np.savez(tmp_path / "bad.npz", a=np.zeros(2))
+    with pytest.raises(ValueError, match="not a scene"):
+        Scene.load(tmp_path / "bad.npz")
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError, match="split"):
+        make_bin_scene("everything", 0, SMALL_BIN)
+    with pytest.raises(ValueError, match="seed"):
+        make_complete_scene("train", -1)
+    with pytest.raises(ValueError, match="num_instances"):
+        make_complete_scene("train", 0, num_instances=0)
+
+
+@pytest.mark.cuda
+def test_bin_scene_same_on_cpu_and_cuda():
+    cpu = make_bin_scene("test", 2, SMALL_BIN, device="cpu", num_instances=12)
+    gpu = make_bin_scene("test", 2, SMALL_BIN, device="cuda", num_instances=12)
+    np.testing.assert_array_equal(cpu.labels, gpu.labels)
+    np.testing.assert_allclose(cpu.points, gpu.points, atol=1e-6)
+    np.testing.assert_array_equal(cpu.poses, gpu.poses)
