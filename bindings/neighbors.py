@@ -244,3 +244,47 @@ def knn(q_points, s_points, kk: int, q_lengths, s_lengths):
         dist[:, :width].copy_(d_body)
         index[:, :width].copy_(i_body)
     return dist, index
+
+
+def _radius_on_grid(grid: CellGrid, q_points, q_lengths, ns: int, radius: float, neighbor_limit: int):
+    device, nq = q_points.device, q_points.shape[0]
+    out = torch.full((nq, neighbor_limit), ns, dtype=torch.int64, device=device)
+    if nq == 0 or ns == 0:
+        return out
+    kernel = k.radius_select_kernel(neighbor_limit, _scalar(q_points.dtype))
+    vec, qargs = _query_args(q_points.contiguous(), q_lengths)
+    r2 = _scalar(q_points.dtype)(radius * radius)
+    runtime.launch(kernel, nq, qargs + grid.args(vec) + [r2, neighbor_limit, wp.int64(ns), runtime.wp_array(out)],
+                   device)
+    return out
+
+
+def pyramid_neighbors(points: list, lengths: list, radii: list, limits: list):
+    """Conv, pooling and upsampling neighbours of a pyramid, one grid per stage.
+
+    Stage l's grid (supports = stage l, cells >= r_l) serves its conv neighbours (radius r_l), the pooling
+    neighbours of stage l + 1 (radius r_l) and, as r_l = 2 r_{l-1}, the upsampling neighbours of stage l - 1.
+    """
+    stages = len(points)
+    if any(lim > k.CAPACITIES[-1] for lim in limits):
+        return _pyramid_generic(points, lengths, radii, limits)
+    grids = [radius_grid(p.contiguous(), n, r) if p.shape[0] > 0 else None for p, n, r in zip(points, lengths, radii)]
+    conv, pool, up = [], [], []
+    for s in range(stages):
+        ns = points[s].shape[0]
+        conv.append(_radius_on_grid(grids[s], points[s], lengths[s], ns, radii[s], limits[s]))
+        if s + 1 < stages:
+            pool.append(_radius_on_grid(grids[s], points[s + 1], lengths[s + 1], ns, radii[s], limits[s]))
+            ns1 = points[s + 1].shape[0]
+            up.append(_radius_on_grid(grids[s + 1], points[s], lengths[s], ns1, 2 * radii[s], limits[s]))
+    return conv, pool, up
+
+
+def _pyramid_generic(points, lengths, radii, limits):
+    stages = len(points)
+    conv = [radius_search(points[s], points[s], lengths[s], lengths[s], radii[s], limits[s]) for s in range(stages)]
+    pool = [radius_search(points[s + 1], points[s], lengths[s + 1], lengths[s], radii[s], limits[s])
+            for s in range(stages - 1)]
+    up = [radius_search(points[s], points[s + 1], lengths[s], lengths[s + 1], 2 * radii[s], limits[s])
+          for s in range(stages - 1)]
+    return conv, pool, up

@@ -7,6 +7,9 @@ from ._dispatch import BACKENDS, BackendError, get_backend, set_backend, use_bac
 from .attention import masked_local_attention
 from .geodesic import geodesic_distances
 from .grid_subsample import grid_subsample
+from .neighbors import knn, radius_count, radius_search  # noqa: I001
+from .partition import point_to_node_partition
+from .pyramid import Pyramid, calibrate_neighbor_limits, precompute_pyramid
 from .kpconv import kpconv, max_pool, nearest_upsample
 from .procrustes import weighted_procrustes
 from .sinkhorn import log_sinkhorn
@@ -18,6 +21,8 @@ __all__ = [
     "set_backend",
     "use_backend",
     "grid_subsample",
+    "radius_search", "radius_count", "knn", "point_to_node_partition",
+    "Pyramid", "precompute_pyramid", "calibrate_neighbor_limits",
     "masked_local_attention",
     "geodesic_distances",
     "kpconv",

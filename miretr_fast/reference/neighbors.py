@@ -93,3 +93,14 @@ def radius_count(q_points, s_points, q_lengths, s_lengths, radius: float) -> tor
                 c1 = min(q1, c0 + step)
                 counts[c0:c1] = (sq_dists(q_points[c0:c1], s_points[s0:s1]) < r2).sum(1)
         return counts
+
+
+def pyramid_neighbors(points: list, lengths: list, radii: list, limits: list):
+    """Conv, pooling and upsampling neighbours of a pyramid (see :func:`miretr_fast.ops.precompute_pyramid`)."""
+    stages = len(points)
+    conv = [radius_search(points[s], points[s], lengths[s], lengths[s], radii[s], limits[s]) for s in range(stages)]
+    pool = [radius_search(points[s + 1], points[s], lengths[s + 1], lengths[s], radii[s], limits[s])
+            for s in range(stages - 1)]
+    up = [radius_search(points[s], points[s + 1], lengths[s], lengths[s + 1], 2 * radii[s], limits[s])
+          for s in range(stages - 1)]
+    return conv, pool, up
