@@ -1,0 +1,45 @@
+"""Superpoint matching (paper section 4.1 "Superpoint matching"; released-code-notes section 5).
+
+Features are L2-normalised; the score of a pair is ``exp(-|f_i - f_j|^2)``, which for unit vectors equals
+``exp(2 f_i . f_j - 2)``: it is computed from one (N, M) matrix product, never from an (N, M, C) broadcast
+of feature differences. The top ``num_correspondences`` pairs over all N x M pairs are kept (global top-k,
+no dual normalisation, no mutual check: the authors' ``CoarseMatching``).
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+
+def superpoint_scores(ref_feats: torch.Tensor, src_feats: torch.Tensor) -> torch.Tensor:
+    """(N, C), (M, C) -> (N, M) ``exp(-|f_i - f_j|^2)`` of the L2-normalised features, in [exp(-4), 1]."""
+    ref = F.normalize(ref_feats, p=2, dim=1)
+    src = F.normalize(src_feats, p=2, dim=1)
+    sq = (2.0 - 2.0 * (ref @ src.t())).clamp_min(0.0)
+    return torch.exp(-sq)
+
+
+@torch.no_grad()
+def superpoint_matching(ref_feats: torch.Tensor, src_feats: torch.Tensor, num_correspondences: int,
+                        ref_masks: torch.Tensor | None = None, src_masks: torch.Tensor | None = None):
+    """Global top-``num_correspondences`` superpoint pairs.
+
+    Args:
+        ref_feats (N, C), src_feats (M, C): superpoint features (normalised here).
+        num_correspondences: N_c (128 in the paper); fewer are returned when fewer valid pairs exist.
+        ref_masks (N,), src_masks (M,): optional bool, False = superpoint excluded (e.g. an empty patch).
+
+    Returns:
+        ``(ref_idx (P,) int64, src_idx (P,) int64, scores (P,))``, best first.
+    """
+    scores = superpoint_scores(ref_feats, src_feats)
+    if ref_masks is not None:
+        scores = scores.masked_fill(~ref_masks[:, None], -1.0)
+    if src_masks is not None:
+        scores = scores.masked_fill(~src_masks[None, :], -1.0)
+    k = min(int(num_correspondences), scores.numel())
+    top, flat = scores.flatten().topk(k)
+    keep = top >= 0
+    top, flat = top[keep], flat[keep]
+    m = scores.shape[1]
+    return flat // m, flat % m, top

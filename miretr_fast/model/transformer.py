@@ -1,0 +1,168 @@
+"""Instance-aware geometric transformer (paper section 4.1 and appendix; released-code-notes section 4).
+
+``num_modules`` (N_t = 3) modules of
+
+1. **Geometric encoding block**: self-attention of each superpoint over its k nearest superpoints of the same
+   cloud (self included), ``score = q_i . (k_j + r_ij W^R) / sqrt(D)`` with the geometric structure embedding
+   ``r_ij``, via :func:`miretr_fast.ops.masked_local_attention`. On the scene (ref) side the current instance
+   mask removes neighbours of other instances; the model (src) side is never masked.
+2. **Cross-attention block**: dense global attention without masks; ref is updated first, then src attends to
+   the *updated* ref (the authors' order).
+3. **Instance masking block** (scene only): an RPE self-attention layer over the scene kNN whose relative term
+   is the distance embedding plus the geodesic embedding, ``rde_ij + g_ij`` (the authors'
+   ``cross_position_embeddings``; its output ``y`` is not written back into the features), then the
+   head shared by all masking blocks: ``u_ij = sigmoid(MLP([y'_j - y'_i ; g_ij]))`` with ``y' = LN(W y)`` and
+   ``MLP = Linear(2d, d)-LN-ReLU-Linear(d, 1)``. The new mask keeps ``u_ij >= threshold``; a row with every
+   valid neighbour masked is unmasked; the mask is detached and used by all later blocks.
+
+Every attention layer is post-LayerNorm: ``x = LN(x + Dropout(W_o Attn(x)))``, then the feed-forward
+``x = LN(x + Dropout(W_2 ReLU(W_1 x)))`` (d -> 2d -> d). 4 heads, dropout 0.1, d = 256.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from miretr_fast import ops
+
+from .config import TransformerConfig
+
+
+class FeedForward(nn.Module):
+    def __init__(self, d: int, ffn_dim: int, dropout: float):
+        super().__init__()
+        self.expand = nn.Linear(d, ffn_dim)
+        self.squeeze = nn.Linear(ffn_dim, d)
+        self.dropout = nn.Dropout(dropout)
+        self.norm = nn.LayerNorm(d)
+
+    def forward(self, x):
+        return self.norm(x + self.dropout(self.squeeze(F.relu(self.expand(x)))))
+
+
+class LocalRPEAttention(nn.Module):
+    """Self-attention over a kNN graph with a relative embedding added to the keys, post-LN, no FFN.
+
+    Forward: ``(x (N, d), neighbor_idx (N, k) padded with N, embedding (N, k, d), mask (N, k) bool or None)
+    -> (N, d)``.
+    """
+
+    def __init__(self, d: int, num_heads: int, dropout: float):
+        super().__init__()
+        if d % num_heads:
+            raise ValueError(f"hidden_dim={d} must be divisible by num_heads={num_heads}")
+        self.h, self.dh = num_heads, d // num_heads
+        self.proj_q, self.proj_k, self.proj_v = nn.Linear(d, d), nn.Linear(d, d), nn.Linear(d, d)
+        self.proj_p = nn.Linear(d, d)
+        self.linear = nn.Linear(d, d)
+        self.dropout = nn.Dropout(dropout)
+        self.norm = nn.LayerNorm(d)
+
+    def forward(self, x, neighbor_idx, embedding, mask=None):
+        n, k = neighbor_idx.shape
+        q = self.proj_q(x).view(n, self.h, self.dh)
+        kk = self.proj_k(x).view(n, self.h, self.dh)
+        v = self.proj_v(x).view(n, self.h, self.dh)
+        rel = self.proj_p(embedding).view(n, k, self.h, self.dh)
+        # the ops take float32/float64 only: under autocast the projections may come back in half precision
+        dt = embedding.dtype
+        out = ops.masked_local_attention(q.to(dt), kk.to(dt), v.to(dt), neighbor_idx, rel=rel.to(dt), mask=mask)
+        return self.norm(x + self.dropout(self.linear(out.reshape(n, -1))))
+
+
+class CrossAttention(nn.Module):
+    """Dense multi-head attention of ``x`` (N, d) over ``memory`` (M, d), post-LN, no FFN."""
+
+    def __init__(self, d: int, num_heads: int, dropout: float):
+        super().__init__()
+        self.h, self.dh = num_heads, d // num_heads
+        self.proj_q, self.proj_k, self.proj_v = nn.Linear(d, d), nn.Linear(d, d), nn.Linear(d, d)
+        self.linear = nn.Linear(d, d)
+        self.dropout = nn.Dropout(dropout)
+        self.norm = nn.LayerNorm(d)
+
+    def forward(self, x, memory):
+        n, m = x.shape[0], memory.shape[0]
+        q = self.proj_q(x).view(n, self.h, self.dh).transpose(0, 1)
+        k = self.proj_k(memory).view(m, self.h, self.dh).transpose(0, 1)
+        v = self.proj_v(memory).view(m, self.h, self.dh).transpose(0, 1)
+        out = F.scaled_dot_product_attention(q, k, v)  # (H, N, D); softmax(q k^T / sqrt(D)) v
+        return self.norm(x + self.dropout(self.linear(out.transpose(0, 1).reshape(n, -1))))
+
+
+class MaskHead(nn.Module):
+    """Shared instance-mask head: ``logit_ij = MLP([y'_j - y'_i ; g_ij])`` with ``y' = LN(W y)``."""
+
+    def __init__(self, d: int):
+        super().__init__()
+        self.out_proj = nn.Sequential(nn.Linear(d, d), nn.LayerNorm(d))
+        self.mlp = nn.Sequential(nn.Linear(2 * d, d), nn.LayerNorm(d), nn.ReLU(), nn.Linear(d, 1))
+
+    def forward(self, y, neighbor_idx, geo_embedding):
+        y = self.out_proj(y)
+        y_pad = torch.cat([y, y.new_zeros(1, y.shape[1])], 0)  # padded slots gather zeros (ignored later)
+        diff = y_pad[neighbor_idx] - y[:, None, :]
+        return self.mlp(torch.cat([diff, geo_embedding], dim=-1)).squeeze(-1)
+
+
+def masks_from_logits(logits: torch.Tensor, valid: torch.Tensor, threshold: float) -> torch.Tensor:
+    """(N, k) attend-mask from mask logits: ``sigmoid(logit) >= threshold`` on valid slots; rows with every
+    valid slot masked are unmasked. Detached, bool."""
+    keep = (torch.sigmoid(logits.detach()) >= threshold) & valid
+    empty = ~keep.any(dim=1, keepdim=True)
+    return torch.where(empty, valid, keep)
+
+
+class InstanceAwareGeometricTransformer(nn.Module):
+    """in_proj -> N_t x [geometric encoding, cross-attention, instance masking] -> out_proj.
+
+    Forward (one scene/model pair):
+        ref_feats (N, in_dim), src_feats (M, in_dim): stage-3 backbone features (ref = scene, src = model);
+        ref_knn (N, k), src_knn (M, k): kNN of each cloud's superpoints, padded with N / M;
+        ref_embedding (N, k, d), src_embedding (M, k, d): geometric structure embeddings over those pairs;
+        mask_embedding (N, k, d): relative term of the masking blocks' attention (rde + g);
+        geo_embedding (N, k, d): geodesic distance embedding g of the scene pairs (mask head input).
+    Returns a dict: ``ref_feats`` (N, out_dim), ``src_feats`` (M, out_dim), ``mask_logits`` (list of N_t
+    (N, k) tensors, differentiable), ``masks`` (list of N_t (N, k) bool, detached, the attend-masks produced by
+    each masking block; ``masks[-1]`` is the final instance mask).
+    """
+
+    def __init__(self, cfg: TransformerConfig):
+        super().__init__()
+        d, h, p = cfg.hidden_dim, cfg.num_heads, cfg.dropout
+        self.threshold = cfg.mask_threshold
+        self.in_proj = nn.Linear(cfg.input_dim, d)
+        self.out_proj = nn.Linear(d, cfg.output_dim)
+        self.self_attn = nn.ModuleList([LocalRPEAttention(d, h, p) for _ in range(cfg.num_modules)])
+        self.self_ffn = nn.ModuleList([FeedForward(d, cfg.ffn_dim, p) for _ in range(cfg.num_modules)])
+        self.cross_attn = nn.ModuleList([CrossAttention(d, h, p) for _ in range(cfg.num_modules)])
+        self.cross_ffn = nn.ModuleList([FeedForward(d, cfg.ffn_dim, p) for _ in range(cfg.num_modules)])
+        self.mask_attn = nn.ModuleList([LocalRPEAttention(d, h, p) for _ in range(cfg.num_modules)])
+        self.mask_ffn = nn.ModuleList([FeedForward(d, cfg.ffn_dim, p) for _ in range(cfg.num_modules)])
+        self.mask_head = MaskHead(d)
+
+    def forward(self, ref_feats, src_feats, ref_knn, src_knn, ref_embedding, src_embedding, mask_embedding,
+                geo_embedding):
+        n, m = ref_feats.shape[0], src_feats.shape[0]
+        ref_valid = ref_knn < n
+        ref = self.in_proj(ref_feats)
+        src = self.in_proj(src_feats)
+        mask = None  # M_(0): all zeros, i.e. attend to every valid neighbour
+        mask_logits, masks = [], []
+        for t in range(len(self.self_attn)):
+            # geometric encoding (shared weights for both clouds, mask on the scene side only)
+            ref = self.self_ffn[t](self.self_attn[t](ref, ref_knn, ref_embedding, mask))
+            src = self.self_ffn[t](self.self_attn[t](src, src_knn, src_embedding, None))
+            # cross-attention: ref first, then src attends to the updated ref
+            ref = self.cross_ffn[t](self.cross_attn[t](ref, src))
+            src = self.cross_ffn[t](self.cross_attn[t](src, ref))
+            # instance masking (scene only); y is not written back into ref
+            y = self.mask_ffn[t](self.mask_attn[t](ref, ref_knn, mask_embedding, mask))
+            logits = self.mask_head(y, ref_knn, geo_embedding).float()
+            logits = logits.masked_fill(~ref_valid, 0.0)
+            mask = masks_from_logits(logits, ref_valid, self.threshold)
+            mask_logits.append(logits)
+            masks.append(mask)
+        return {"ref_feats": self.out_proj(ref), "src_feats": self.out_proj(src),
+                "mask_logits": mask_logits, "masks": masks}
