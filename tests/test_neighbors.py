@@ -1,0 +1,197 @@
+"""radius_search / knn / radius_count: parity torch vs Warp, scipy cKDTree oracle, adversarial cases, bad input."""
+import numpy as np
+import pytest
+import torch
+from scipy.spatial import cKDTree
+
+from helpers import random_stacked_points
+from miretr_fast import ops
+
+
+def _scipy_radius(q, s, ql, sl, r, limit):
+    """Independent oracle: per cloud cKDTree in float64, sorted by (distance, index), truncated."""
+    ns = s.shape[0]
+    out = np.full((q.shape[0], limit), ns, dtype=np.int64)
+    qo, so = np.concatenate([[0], np.cumsum(ql)]), np.concatenate([[0], np.cumsum(sl)])
+    for b in range(len(ql)):
+        if sl[b] == 0:
+            continue
+        sp = s[so[b]:so[b + 1]].astype(np.float64)
+        tree = cKDTree(sp)
+        for i in range(qo[b], qo[b + 1]):
+            cand = np.array(tree.query_ball_point(q[i].astype(np.float64), r), dtype=np.int64)
+            d = ((sp[cand] - q[i]) ** 2).sum(1) if len(cand) else np.zeros(0)
+            keep = np.lexsort((cand, d))[:limit]
+            out[i, : len(keep)] = cand[keep] + so[b]
+    return out
+
+
+def _scipy_knn(q, s, ql, sl, k):
+    ns = s.shape[0]
+    idx = np.full((q.shape[0], k), ns, dtype=np.int64)
+    dist = np.full((q.shape[0], k), np.inf)
+    qo, so = np.concatenate([[0], np.cumsum(ql)]), np.concatenate([[0], np.cumsum(sl)])
+    for b in range(len(ql)):
+        m = int(sl[b])
+        if m == 0 or ql[b] == 0:
+            continue
+        kk = min(k, m)
+        d, i = cKDTree(s[so[b]:so[b + 1]].astype(np.float64)).query(q[qo[b]:qo[b + 1]].astype(np.float64), k=kk)
+        d, i = d.reshape(-1, kk), i.reshape(-1, kk)
+        idx[qo[b]:qo[b + 1], :kk] = i + so[b]
+        dist[qo[b]:qo[b + 1], :kk] = d**2
+    return dist, idx
+
+
+def _both_radius(q, s, ql, sl, r, limit):
+    a = ops.radius_search(q, s, ql, sl, r, limit, backend="torch")
+    b = ops.radius_search(q, s, ql, sl, r, limit, backend="warp")
+    assert a.dtype == torch.int64 and a.shape == (q.shape[0], limit)
+    assert torch.equal(a, b)
+    return a
+
+
+def _both_knn(q, s, k, ql=None, sl=None):
+    da, ia = ops.knn(q, s, k, ql, sl, backend="torch")
+    db, ib = ops.knn(q, s, k, ql, sl, backend="warp")
+    assert torch.equal(ia, ib)
+    assert torch.equal(da, db)  # same arithmetic, FMA off: bitwise equal
+    return da, ia
+
+
+def test_radius_parity_and_scipy_oracle():
+    q, ql = random_stacked_points([300, 0, 500])
+    s, sl = random_stacked_points([400, 100, 600])
+    got = _both_radius(q, s, ql, sl, 0.15, 16)
+    want = _scipy_radius(q.numpy(), s.numpy(), ql.numpy(), sl.numpy(), 0.15, 16)
+    assert np.array_equal(got.numpy(), want)
+    # the cap keeps the closest ones: some rows are full, and they hold the 16 nearest of a larger set
+    counts = ops.radius_count(q, s, ql, sl, 0.15, backend="warp")
+    assert torch.equal(counts, ops.radius_count(q, s, ql, sl, 0.15, backend="torch"))
+    assert int(counts.max()) > 16 and torch.equal((got < s.shape[0]).sum(1), counts.clamp(max=16))
+
+
+def test_knn_parity_and_scipy_oracle():
+    q, ql = random_stacked_points([300, 200])
+    s, sl = random_stacked_points([500, 10])  # second cloud smaller than k: padded
+    d, i = _both_knn(q, s, 16, ql, sl)
+    wd, wi = _scipy_knn(q.numpy(), s.numpy(), ql.numpy(), sl.numpy(), 16)
+    assert np.array_equal(i.numpy(), wi)
+    assert np.allclose(d.numpy(), wd, rtol=1e-5, atol=1e-7)
+    assert torch.isinf(d[300:, 10:]).all() and (i[300:, 10:] == s.shape[0]).all()
+
+
+def test_duplicates_ties_by_smaller_index():
+    base = torch.rand(40, 3)
+    s = torch.cat([base, base, base])  # every point three times
+    d, i = _both_knn(base, s, 5)
+    assert torch.equal(i[:, :3], torch.arange(40)[:, None] + torch.tensor([0, 40, 80]))
+    assert (d[:, :3] == 0).all()
+    r = _both_radius(base, s, [40], [120], 0.3, 16)
+    assert torch.equal(r[:, :3], i[:, :3])
+
+
+def test_all_points_in_one_cell_and_identical_points():
+    s = torch.rand(300, 3) * 1e-4
+    _both_radius(s, s, [300], [300], 1.0, 16)
+    _both_knn(s, s, 16)
+    same = torch.zeros(50, 3)
+    d, i = _both_knn(same, same, 8)
+    assert torch.equal(i, torch.arange(8).expand(50, 8)) and (d == 0).all()
+
+
+def test_far_off_coordinates_and_clustered_extent():
+    # two tight clusters 1e5 apart in the same cloud: huge empty extent, the grid must stay sparse
+    a = torch.rand(200, 3) * 0.05
+    s = torch.cat([a, a + 1e5]).to(torch.float32)
+    got = _both_radius(s, s, [400], [400], 0.01, 16)
+    assert ((got < 200) | (got == 400))[:200].all() and ((got >= 200))[200:].all()
+    _both_knn(s, s, 16)
+    # the far cluster is quantised by float32 (ulp 0.008 at 1e5): float64 scipy orders its ties differently
+    want = _scipy_knn(s.numpy(), s.numpy(), np.array([400]), np.array([400]), 16)[1]
+    assert np.array_equal(ops.knn(s, s, 16, backend="warp")[1][:200].numpy(), want[:200])
+
+
+def test_queries_outside_support_box():
+    s = torch.rand(200, 3)
+    q = torch.cat([torch.rand(50, 3) * 3 - 1, torch.full((5, 3), 50.0)])
+    _both_radius(q, s, [55], [200], 0.2, 16)
+    d, i = _both_knn(q, s, 4)
+    assert np.array_equal(i.numpy(), _scipy_knn(q.numpy(), s.numpy(), np.array([55]), np.array([200]), 4)[1])
+
+
+def test_radius_smaller_than_every_distance_and_empty():
+    s = torch.rand(100, 3)
+    q = s + 0.5
+    r = _both_radius(q, s, [100], [100], 1e-6, 16)
+    assert (r == 100).all()
+    assert ops.radius_search(q[:0], s, [0], [100], 0.1, 16, backend="warp").shape == (0, 16)
+    e = ops.radius_search(q, s[:0], [100], [0], 0.1, 4, backend="warp")
+    assert (e == 0).all() and e.shape == (100, 4)
+    d, i = ops.knn(q, s[:0], 3, backend="warp")
+    assert torch.isinf(d).all() and (i == 0).all()
+
+
+def test_float64_radius_parity():
+    q, ql = random_stacked_points([200, 100], dtype=torch.float64)
+    got = _both_radius(q, q, ql, ql, 0.2, 16)
+    assert (got[:, 0] == torch.arange(300)).all()  # self first at distance 0
+
+
+def test_knn_sq_dists_gradcheck():
+    q = torch.rand(12, 3, dtype=torch.float64, requires_grad=True)
+    s = torch.rand(20, 3, dtype=torch.float64, requires_grad=True)
+    d, _ = ops.knn(q, s, 4, backend="torch")
+    assert d.requires_grad
+    torch.autograd.gradcheck(lambda a, b: ops.knn(a, b, 4, backend="torch")[0], (q, s))
+
+
+def test_knn_grad_matches_explicit_formula_warp():
+    q = torch.rand(30, 3, requires_grad=True)
+    s = torch.rand(50, 3)
+    d, i = ops.knn(q, s, 3, backend="warp")
+    d.sum().backward()
+    want = (2 * (q[:, None, :] - s[i])).sum(1)
+    assert torch.allclose(q.grad, want.detach(), atol=1e-6)
+
+
+@pytest.mark.parametrize("backend", ["torch", "warp"])
+def test_bad_input(backend):
+    p = torch.rand(10, 3)
+    with pytest.raises(TypeError, match="q_points"):
+        ops.radius_search(p.long(), p, [10], [10], 0.1, 4, backend=backend)
+    with pytest.raises(ValueError, match="s_points"):
+        ops.radius_search(p, p[:, :2], [10], [10], 0.1, 4, backend=backend)
+    with pytest.raises(ValueError, match="radius"):
+        ops.radius_search(p, p, [10], [10], 0.0, 4, backend=backend)
+    with pytest.raises(ValueError, match="neighbor_limit"):
+        ops.radius_search(p, p, [10], [10], 0.1, 0, backend=backend)
+    with pytest.raises(ValueError, match="q_lengths"):
+        ops.radius_search(p, p, [4, 5], [10], 0.1, 4, backend=backend)
+    with pytest.raises(ValueError, match="one entry per cloud"):
+        ops.radius_search(p, p, [5, 5], [10], 0.1, 4, backend=backend)
+    with pytest.raises(ValueError, match="NaN"):
+        ops.knn(torch.full((2, 3), float("nan")), p, 2, backend=backend)
+    with pytest.raises(ValueError, match="k must be"):
+        ops.knn(p, p, 0, backend=backend)
+    with pytest.raises(TypeError, match="dtype"):
+        ops.knn(p, p.double(), 2, backend=backend)
+    with pytest.raises(ValueError, match="together"):
+        ops.knn(p, p, 2, q_lengths=[10], backend=backend)
+    with pytest.raises(ValueError, match="backend"):
+        ops.knn(p, p, 2, backend="numpy")
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("limit", [16, 32, 64])
+def test_cuda_parity(limit):
+    g = torch.Generator().manual_seed(limit)
+    q = torch.rand(20000, 3, generator=g)
+    s = torch.cat([torch.rand(15000, 3, generator=g), torch.rand(5000, 3, generator=g) * 1e-3 + 1e4])
+    ql, sl = torch.tensor([12000, 8000]), torch.tensor([15000, 5000])
+    want_r = ops.radius_search(q, s, ql, sl, 0.05, limit, backend="torch")
+    got_r = ops.radius_search(q.cuda(), s.cuda(), ql.cuda(), sl.cuda(), 0.05, limit, backend="warp")
+    assert torch.equal(got_r.cpu(), want_r)
+    want_d, want_i = ops.knn(q, s, limit, ql, sl, backend="torch")
+    got_d, got_i = ops.knn(q.cuda(), s.cuda(), limit, ql.cuda(), sl.cuda(), backend="warp")
+    assert torch.equal(got_i.cpu(), want_i) and torch.equal(got_d.cpu(), want_d)
