@@ -1,0 +1,247 @@
+"""Training loop for MIRETR: Adam + ExponentialLR (the paper's schedule), gradient clipping, seeds, optional
+bf16 autocast on CUDA, a text progress bar, checkpoints with resume, per-epoch validation, JSONL metrics, and
+DistributedDataParallel when launched by ``torchrun`` (NCCL on CUDA, gloo on CPU).
+
+Validation reports the loss terms on the validation split (MR/MP/MF need the inference pipeline of issue 7,
+which this module does not assume; pass ``val_metrics_fn`` to add them).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import sys
+import time
+from pathlib import Path
+from typing import Callable, Iterable
+
+import numpy as np
+import torch
+import torch.distributed as dist
+
+from miretr_fast.model import MIRETR, MIRETRConfig, MIRETRLoss
+
+LOSS_KEYS = ("loss", "circle", "nll", "mask_bce", "mask_dice")
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def init_distributed(device: torch.device | None = None) -> tuple[int, int]:
+    """Initialise torch.distributed from torchrun's environment (``WORLD_SIZE`` > 1); returns (rank, world).
+    Backend: NCCL for CUDA devices, gloo otherwise. A no-op (0, 1) outside torchrun."""
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return 0, 1
+    backend = "nccl" if device is not None and device.type == "cuda" else "gloo"
+    dist.init_process_group(backend=backend)
+    return dist.get_rank(), dist.get_world_size()
+
+
+def _move(batch, device):
+    if torch.is_tensor(batch):
+        return batch.to(device)
+    if isinstance(batch, dict):
+        return {k: _move(v, device) for k, v in batch.items()}
+    if isinstance(batch, (list, tuple)):
+        return type(batch)(_move(v, device) for v in batch)
+    if hasattr(batch, "to") and hasattr(batch, "points"):  # ops.Pyramid
+        return batch.to(device)
+    return batch
+
+
+class ProgressBar:
+    """One-line text progress bar: ``[###...] step/total  loss terms  it/s``."""
+
+    def __init__(self, total: int, prefix: str, stream=sys.stderr, enabled: bool = True, width: int = 24):
+        self.total, self.prefix, self.stream, self.enabled, self.width = total, prefix, stream, enabled, width
+        self.t0 = time.perf_counter()
+
+    def update(self, step: int, terms: dict) -> None:
+        if not self.enabled:
+            return
+        frac = step / max(self.total, 1)
+        bar = "#" * int(frac * self.width) + "." * (self.width - int(frac * self.width))
+        rate = step / max(time.perf_counter() - self.t0, 1e-9)
+        txt = " ".join(f"{k}={v:.3f}" for k, v in terms.items())
+        self.stream.write(f"\r{self.prefix} [{bar}] {step}/{self.total} {txt} {rate:.2f} it/s")
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+class Trainer:
+    """Trains ``MIRETR(config)`` on batches of one scene/model pair (the collate's output, batch size 1).
+
+    Args:
+        config: the model config (``config.train`` holds the optimisation settings).
+        train_data: an iterable of batches (e.g. a ``DataLoader``); re-iterated every epoch.
+        val_data: optional iterable of validation batches.
+        out_dir: where ``metrics.jsonl``, ``last.pt`` and ``best.pt`` go (rank 0 only).
+        device: torch device; backend: op backend name ("torch" / "warp") or None for the current default.
+        val_metrics_fn: optional ``fn(model, batch) -> dict`` of extra validation numbers (e.g. MR/MP/MF).
+        progress: show the progress bar (rank 0).
+    """
+
+    def __init__(self, config: MIRETRConfig, train_data: Iterable, val_data: Iterable | None = None,
+                 out_dir: str | os.PathLike | None = None, device: str | torch.device = "cpu",
+                 backend: str | None = None, val_metrics_fn: Callable | None = None, progress: bool = True,
+                 model: MIRETR | None = None):
+        self.config, self.tc = config, config.train
+        self.device = torch.device(device)
+        self.backend = backend
+        self.rank, self.world = init_distributed(self.device)
+        seed_everything(self.tc.seed + self.rank)
+        self.model = (model if model is not None else MIRETR(config)).to(self.device)
+        self.net = self.model
+        if self.world > 1:
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            self.net = torch.nn.parallel.DistributedDataParallel(self.model, device_ids=ids,
+                                                                 find_unused_parameters=True)
+        self.loss_fn = MIRETRLoss(config.loss)
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.tc.lr, weight_decay=self.tc.weight_decay)
+        self.scheduler = torch.optim.lr_scheduler.ExponentialLR(self.optimizer, gamma=self.tc.lr_gamma)
+        self.train_data, self.val_data, self.val_metrics_fn = train_data, val_data, val_metrics_fn
+        self.out_dir = Path(out_dir) if out_dir is not None else None
+        if self.out_dir is not None and self.rank == 0:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.epoch, self.step, self.best = 0, 0, math.inf
+        self.progress = progress and self.rank == 0
+        self.amp = bool(self.tc.amp) and self.device.type == "cuda"
+
+    # ------------------------------------------------------------------ logging / checkpoints
+    def log(self, record: dict) -> None:
+        if self.out_dir is None or self.rank != 0:
+            return
+        with open(self.out_dir / "metrics.jsonl", "a") as f:
+            f.write(json.dumps(record) + "\n")
+
+    def state_dict(self) -> dict:
+        return {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+                "scheduler": self.scheduler.state_dict(), "epoch": self.epoch, "step": self.step,
+                "best": self.best, "config": self.config.to_dict()}
+
+    def save_checkpoint(self, path) -> None:
+        if self.rank == 0:
+            path = Path(path)
+            tmp = path.with_suffix(path.suffix + ".tmp")
+            torch.save(self.state_dict(), tmp)
+            os.replace(tmp, path)
+
+    def load_checkpoint(self, path) -> None:
+        ckpt = torch.load(path, map_location=self.device, weights_only=False)
+        self.model.load_state_dict(ckpt["model"])
+        self.optimizer.load_state_dict(ckpt["optimizer"])
+        self.scheduler.load_state_dict(ckpt["scheduler"])
+        self.epoch, self.step, self.best = int(ckpt["epoch"]), int(ckpt["step"]), float(ckpt.get("best", math.inf))
+
+    # ------------------------------------------------------------------ steps
+    def _forward(self, batch) -> dict:
+        import miretr_fast
+
+        batch = _move(batch, self.device)
+        with miretr_fast.use_backend(self.backend or miretr_fast.get_backend()):
+            with torch.autocast("cuda", dtype=torch.bfloat16, enabled=self.amp):
+                out = self.net(batch)
+            return self.loss_fn(out)
+
+    def train_step(self, batch) -> dict:
+        """One optimisation step; returns the loss terms as floats (``skipped`` True on a non-finite loss)."""
+        self.net.train()
+        terms = self._forward(batch)
+        loss = terms["loss"]
+        finite = torch.isfinite(loss.detach())
+        if self.world > 1:  # all ranks skip together so DDP stays in step
+            flag = finite.float().to(self.device)
+            dist.all_reduce(flag, op=dist.ReduceOp.MIN)
+            finite = flag > 0
+        self.optimizer.zero_grad(set_to_none=True)
+        if bool(finite):
+            loss.backward()
+            if self.tc.max_grad_norm:
+                torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.tc.max_grad_norm)
+            self.optimizer.step()
+        self.step += 1
+        out = {k: float(terms[k].detach()) for k in LOSS_KEYS}
+        out["skipped"] = not bool(finite)
+        return out
+
+    @torch.no_grad()
+    def validate(self) -> dict:
+        """Mean loss terms over the validation data (all ranks reduced), plus ``val_metrics_fn`` means."""
+        self.net.eval()
+        sums: dict[str, float] = {}
+        count = 0
+        for batch in self.val_data or []:
+            terms = {k: float(v) for k, v in self._forward(batch).items() if k in LOSS_KEYS}
+            if self.val_metrics_fn is not None:
+                terms.update(self.val_metrics_fn(self.model, _move(batch, self.device)))
+            for k, v in terms.items():
+                sums[k] = sums.get(k, 0.0) + v
+            count += 1
+        keys = sorted(sums)
+        vec = torch.tensor([sums[k] for k in keys] + [count], dtype=torch.float64)
+        if self.world > 1:
+            vec = vec.to(self.device)
+            dist.all_reduce(vec)
+            vec = vec.cpu()
+        n = max(float(vec[-1]), 1.0)
+        return {f"val_{k}": float(vec[i]) / n for i, k in enumerate(keys)}
+
+    def fit(self, epochs: int | None = None, steps_per_epoch: int | None = None, log_every: int = 10) -> dict:
+        """Train up to ``epochs`` (default ``config.train.epochs``) epochs, resuming at ``self.epoch``;
+        validates, logs and checkpoints (``last.pt``, ``best.pt`` by validation loss) after each epoch."""
+        epochs = self.tc.epochs if epochs is None else int(epochs)
+        steps_per_epoch = steps_per_epoch or self.tc.steps_per_epoch
+        summary: dict = {}
+        while self.epoch < epochs:
+            sampler = getattr(self.train_data, "sampler", None)
+            if hasattr(sampler, "set_epoch"):
+                sampler.set_epoch(self.epoch)
+            try:
+                total = steps_per_epoch or len(self.train_data)
+            except TypeError:
+                total = steps_per_epoch or 0
+            bar = ProgressBar(total, f"epoch {self.epoch + 1}/{epochs}", enabled=self.progress)
+            means: dict[str, float] = {}
+            n = 0
+            t0 = time.perf_counter()
+            for i, batch in enumerate(self.train_data):
+                if steps_per_epoch and i >= steps_per_epoch:
+                    break
+                terms = self.train_step(batch)
+                n += 1
+                for k in LOSS_KEYS:
+                    means[k] = means.get(k, 0.0) + (terms[k] - means.get(k, 0.0)) / n
+                bar.update(n, {k: means[k] for k in LOSS_KEYS})
+                if self.step % log_every == 0:
+                    self.log({"kind": "train", "epoch": self.epoch, "step": self.step,
+                              "lr": self.optimizer.param_groups[0]["lr"], **terms})
+            bar.close()
+            elapsed = time.perf_counter() - t0
+            self.scheduler.step()
+            self.epoch += 1
+            summary = {"kind": "epoch", "epoch": self.epoch, "step": self.step, "steps": n,
+                       "steps_per_s": n / max(elapsed, 1e-9), **{f"train_{k}": v for k, v in means.items()}}
+            if self.val_data is not None:
+                summary.update(self.validate())
+            self.log(summary)
+            if self.rank == 0 and self.progress:
+                print(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in summary.items()),
+                      file=sys.stderr)
+            if self.out_dir is not None:
+                score = summary.get("val_loss", summary.get("train_loss", math.inf))
+                if score < self.best:
+                    self.best = score
+                    self.save_checkpoint(self.out_dir / "best.pt")
+                self.save_checkpoint(self.out_dir / "last.pt")
+        return summary
