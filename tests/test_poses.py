@@ -1,0 +1,297 @@
+"""Pose kernels: transform_points, count_inliers, pairwise_add / add_metric (ADD, ADD-S), refine_poses."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from miretr_fast import ops
+
+BACKENDS = ["torch", "warp"]
+
+
+def _poses(c, seed=0, dtype=torch.float64):
+    rot = torch.tensor(Rotation.random(c, random_state=seed).as_matrix(), dtype=dtype)
+    trans = torch.randn(c, 3, generator=torch.Generator().manual_seed(seed), dtype=torch.float64).to(dtype)
+    return rot, trans
+
+
+def _np_posed(rot, trans, pts):
+    return np.einsum("cij,pj->cpi", rot.double().numpy(), pts.double().numpy()) + trans.double().numpy()[:, None]
+
+
+# ---------------------------------------------------------------- transform_points
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("dtype,tol", [(torch.float32, 1e-5), (torch.float64, 1e-12)])
+def test_transform_points_shared_and_per_pose(backend, dtype, tol):
+    rot, trans = _poses(5, 1, dtype)
+    pts = torch.randn(37, 3, dtype=dtype)
+    out = ops.transform_points(rot, trans, pts, backend=backend)
+    assert out.shape == (5, 37, 3) and out.dtype == dtype
+    np.testing.assert_allclose(out.double().numpy(), _np_posed(rot, trans, pts), atol=tol)
+    per = torch.randn(5, 37, 3, dtype=dtype)
+    out = ops.transform_points(rot, trans, per, backend=backend)
+    want = np.einsum("cij,cpj->cpi", rot.double().numpy(), per.double().numpy()) + trans.double().numpy()[:, None]
+    np.testing.assert_allclose(out.double().numpy(), want, atol=tol)
+
+
+@pytest.mark.parametrize("shared", [True, False])
+def test_transform_points_gradcheck_warp(shared):
+    rot, trans = _poses(3, 2)
+    pts = torch.randn(6, 3, dtype=torch.float64) if shared else torch.randn(3, 6, 3, dtype=torch.float64)
+    args = [x.clone().requires_grad_() for x in (rot, trans, pts)]
+    assert torch.autograd.gradcheck(lambda r, t, p: ops.transform_points(r, t, p, backend="warp"), args)
+
+
+def test_transform_points_bad_input():
+    rot, trans = _poses(2, 3)
+    with pytest.raises(ValueError, match="t must have shape"):
+        ops.transform_points(rot, trans[:1], torch.zeros(4, 3, dtype=torch.float64))
+    with pytest.raises(ValueError, match="points must have shape"):
+        ops.transform_points(rot, trans, torch.zeros(3, 4, 3, dtype=torch.float64))
+    with pytest.raises(TypeError, match="points must have dtype"):
+        ops.transform_points(rot, trans, torch.zeros(4, 3))
+    with pytest.raises(ValueError, match="R must have shape"):
+        ops.transform_points(rot[:, :2], trans, torch.zeros(4, 3, dtype=torch.float64))
+
+
+# ---------------------------------------------------------------- count_inliers
+
+def _inlier_case(c=40, p=5000, dtype=torch.float32, seed=4):
+    rot, trans = _poses(c, seed, torch.float64)
+    g = torch.Generator().manual_seed(seed)
+    src = torch.randn(p, 3, generator=g, dtype=torch.float64)
+    # every correspondence is an inlier of one of the poses, up to noise
+    owner = torch.randint(0, c, (p,), generator=g)
+    ref = (rot[owner] @ src[:, :, None])[:, :, 0] + trans[owner]
+    ref += 0.05 * torch.randn(p, 3, generator=g, dtype=torch.float64)
+    return rot.to(dtype), trans.to(dtype), src.to(dtype), ref.to(dtype)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_count_inliers_parity_and_numpy(dtype):
+    tau = 0.1
+    rot, trans, src, ref = _inlier_case(dtype=dtype)
+    res = np.linalg.norm(_np_posed(rot, trans, src) - ref.double().numpy()[None], axis=-1)
+    want = res < tau
+    safe = np.abs(res - tau) > 1e-4  # away from the threshold both precisions must agree exactly
+    outs = {}
+    for b in BACKENDS:
+        counts, mask = ops.count_inliers(rot, trans, src, ref, tau, return_mask=True, backend=b)
+        assert counts.dtype == torch.int64 and mask.dtype == torch.bool and mask.shape == (40, 5000)
+        assert torch.equal(counts, mask.sum(1))
+        assert np.array_equal(mask.numpy()[safe], want[safe])
+        assert torch.equal(ops.count_inliers(rot, trans, src, ref, tau, backend=b), counts)
+        outs[b] = (counts, mask)
+    assert torch.equal(outs["torch"][1], outs["warp"][1])
+    assert outs["warp"][0].sum() > 1000  # the case really has inliers
+
+
+def test_count_inliers_multiple_chunks_and_empty():
+    # more correspondences than one block's chunk, and zero correspondences
+    rot, trans, src, ref = _inlier_case(c=3, p=9000, seed=6)
+    a = ops.count_inliers(rot, trans, src, ref, 0.2, backend="torch")
+    b = ops.count_inliers(rot, trans, src, ref, 0.2, backend="warp")
+    assert torch.equal(a, b) and a.sum() > 0
+    empty = torch.zeros(0, 3)
+    counts, mask = ops.count_inliers(rot, trans, empty, empty, 0.2, return_mask=True, backend="warp")
+    assert counts.tolist() == [0, 0, 0] and mask.shape == (3, 0)
+
+
+def test_count_inliers_bad_input():
+    rot, trans, src, ref = _inlier_case(c=2, p=10)
+    with pytest.raises(ValueError, match="tau must be"):
+        ops.count_inliers(rot, trans, src, ref, 0.0)
+    with pytest.raises(ValueError, match="ref must have shape"):
+        ops.count_inliers(rot, trans, src, ref[:5], 0.1)
+    with pytest.raises(TypeError, match="return_mask must be a bool"):
+        ops.count_inliers(rot, trans, src, ref, 0.1, return_mask=1)
+    with pytest.raises(TypeError, match="src must have dtype"):
+        ops.count_inliers(rot, trans, src.double(), ref.double(), 0.1)
+
+
+# ---------------------------------------------------------------- ADD / ADD-S
+
+def _np_add(ra, ta, rb, tb, pts, symmetric):
+    pa, pb = _np_posed(ra, ta, pts), _np_posed(rb, tb, pts)
+    if not symmetric:
+        return np.linalg.norm(pa - pb, axis=-1).mean(-1)
+    return np.array([cKDTree(b).query(a)[0].mean() for a, b in zip(pa, pb)])
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("symmetric", [False, True])
+@pytest.mark.parametrize("dtype,tol", [(torch.float32, 1e-5), (torch.float64, 1e-12)])
+def test_pairwise_add_matches_numpy(backend, symmetric, dtype, tol):
+    c = 9
+    rot, trans = _poses(c, 7, dtype)
+    pts = torch.randn(150, 3, dtype=torch.float64).to(dtype)
+    out = ops.pairwise_add(rot, trans, pts, symmetric=symmetric, backend=backend)
+    assert out.shape == (c, c) and out.dtype == dtype
+    a_idx, b_idx = np.meshgrid(np.arange(c), np.arange(c), indexing="ij")
+    want = _np_add(rot[a_idx.ravel()], trans[a_idx.ravel()], rot[b_idx.ravel()], trans[b_idx.ravel()], pts,
+                   symmetric).reshape(c, c)
+    np.testing.assert_allclose(out.double().numpy(), want, atol=tol, rtol=tol)
+    assert out.diagonal().abs().max() <= tol
+    if not symmetric:
+        torch.testing.assert_close(out, out.T, atol=tol, rtol=0)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("symmetric", [False, True])
+def test_add_metric_matches_numpy(backend, symmetric):
+    r_gt, t_gt = _poses(12, 8)
+    noise = torch.tensor(Rotation.from_rotvec(0.1 * np.random.default_rng(0).normal(size=(12, 3))).as_matrix())
+    r_est, t_est = noise @ r_gt, t_gt + 0.05
+    pts = torch.randn(200, 3, dtype=torch.float64)
+    out = ops.add_metric(r_est, t_est, r_gt, t_gt, pts, symmetric=symmetric, backend=backend)
+    want = _np_add(r_gt, t_gt, r_est, t_est, pts, symmetric)
+    np.testing.assert_allclose(out.numpy(), want, atol=1e-12)
+    assert (out > 0).all()
+
+
+def test_add_s_is_zero_for_a_symmetry_of_the_model():
+    # a cube's corners are mapped onto themselves by a 90 degree turn: ADD-S 0, ADD > 0
+    corners = torch.tensor([[x, y, z] for x in (-1.0, 1.0) for y in (-1.0, 1.0) for z in (-1.0, 1.0)],
+                           dtype=torch.float64)
+    turn = torch.tensor(Rotation.from_rotvec([0.0, 0.0, np.pi / 2]).as_matrix())[None]
+    eye, zero = torch.eye(3, dtype=torch.float64)[None], torch.zeros(1, 3, dtype=torch.float64)
+    for b in BACKENDS:
+        assert float(ops.add_metric(turn, zero, eye, zero, corners, symmetric=True, backend=b)[0]) < 1e-7
+        assert float(ops.add_metric(turn, zero, eye, zero, corners, backend=b)[0]) > 1.0
+
+
+def test_add_bad_input():
+    rot, trans = _poses(3, 9)
+    pts = torch.randn(10, 3, dtype=torch.float64)
+    with pytest.raises(ValueError, match="R must hold rotation"):
+        ops.pairwise_add(rot * 2, trans, pts)
+    with pytest.raises(ValueError, match="model_points must hold at least one"):
+        ops.pairwise_add(rot, trans, pts[:0])
+    with pytest.raises(TypeError, match="symmetric must be a bool"):
+        ops.pairwise_add(rot, trans, pts, symmetric="yes")
+    with pytest.raises(ValueError, match="R_gt must have shape"):
+        ops.add_metric(rot, trans, rot[:2], trans[:2], pts)
+    with pytest.raises(ValueError, match="R_est must hold rotation"):
+        ops.add_metric(-rot, trans, rot, trans, pts)
+
+
+# ---------------------------------------------------------------- refine_poses
+
+def _refine_case(dtype=torch.float64, seed=10):
+    g = torch.Generator().manual_seed(seed)
+    lengths = torch.randint(30, 120, (24,), generator=g)
+    lengths[3], lengths[4] = 0, 2  # an empty candidate and one too small to refit
+    c, n = lengths.numel(), int(lengths.sum())
+    rot, trans = _poses(c, seed)
+    src = torch.randn(n, 3, generator=g, dtype=torch.float64)
+    cid = torch.repeat_interleave(torch.arange(c), lengths)
+    ref = (rot[cid] @ src[:, :, None])[:, :, 0] + trans[cid] + 0.01 * torch.randn(n, 3, generator=g, dtype=torch.float64)
+    ref[::3] += 3 * torch.randn(ref[::3].shape, generator=g, dtype=torch.float64)  # a third are outliers
+    w = torch.rand(n, generator=g, dtype=torch.float64) + 0.05
+    kick = torch.tensor(Rotation.from_rotvec(0.02 * torch.randn(c, 3, generator=g).numpy()).as_matrix())
+    r0, t0 = kick @ rot, trans + 0.02 * torch.randn(c, 3, generator=g, dtype=torch.float64)
+    return [x.to(dtype) for x in (r0, t0, src, ref, w)] + [lengths, rot, trans, cid]
+
+
+def _np_refine(r, t, src, ref, w, lengths, tau, iters, min_inliers=3):
+    """Independent float64 loop: per candidate, refit on inliers with np.linalg.svd."""
+    r, t, src, ref, w = (x.double().numpy().copy() for x in (r, t, src, ref, w))
+    counts, start = [], 0
+    for c, n in enumerate(lengths.tolist()):
+        x, y, ww = src[start:start + n], ref[start:start + n], w[start:start + n]
+        start += n
+        for _ in range(iters):
+            inl = np.linalg.norm(x @ r[c].T + t[c] - y, axis=1) < tau
+            wi = ww * inl
+            if (wi > 0).sum() < min_inliers:
+                continue
+            xm, ym = (wi[:, None] * x).sum(0) / wi.sum(), (wi[:, None] * y).sum(0) / wi.sum()
+            u, _, vh = np.linalg.svd(((y - ym) * wi[:, None]).T @ (x - xm))
+            r[c] = u @ np.diag([1, 1, np.sign(np.linalg.det(u @ vh))]) @ vh
+            t[c] = ym - r[c] @ xm
+        counts.append(int((np.linalg.norm(x @ r[c].T + t[c] - y, axis=1) < tau).sum()))
+    return r, t, np.array(counts)
+
+
+@pytest.mark.parametrize("dtype,tol", [(torch.float32, 1e-5), (torch.float64, 1e-10)])
+def test_refine_poses_parity_and_numpy(dtype, tol):
+    r0, t0, src, ref, w, lengths, rot, trans, _ = _refine_case(dtype)
+    r_np, t_np, c_np = _np_refine(r0, t0, src, ref, w, lengths, 0.1, 5)
+    for b in BACKENDS:
+        r, t, counts = ops.refine_poses(r0, t0, src, ref, w, lengths, 0.1, num_iters=5, backend=b)
+        assert counts.dtype == torch.int64 and r.dtype == dtype
+        np.testing.assert_allclose(r.double().numpy(), r_np, atol=tol)
+        np.testing.assert_allclose(t.double().numpy(), t_np, atol=10 * tol)
+        assert counts.tolist() == c_np.tolist()
+    # the refits find the true poses (except the two candidates that cannot be refit) and the inliers
+    ok = torch.ones(lengths.numel(), dtype=torch.bool)
+    ok[3:5] = False
+    assert (r[ok].double() - rot[ok]).abs().max() < 1e-2
+    assert torch.equal(r[3:5], r0[3:5]) and torch.equal(t[3:5], t0[3:5])
+    assert (counts[ok] >= (lengths[ok] * 2) // 3 - 1).all()
+
+
+def test_refine_zero_iterations_counts_initial_inliers():
+    r0, t0, src, ref, w, lengths, _, _, cid = _refine_case()
+    r, t, counts = ops.refine_poses(r0, t0, src, ref, w, lengths, 0.1, num_iters=0, backend="warp")
+    assert torch.equal(r, r0) and torch.equal(t, t0)
+    want = torch.zeros(lengths.numel(), dtype=torch.int64).index_add(
+        0, cid, (((r0[cid] @ src[:, :, None])[:, :, 0] + t0[cid] - ref).norm(dim=1) < 0.1).long())
+    assert torch.equal(counts, want)
+
+
+def test_refine_padded_form_and_bad_input():
+    r0, t0, src, ref, w, _, _, _, _ = _refine_case()
+    n = 6 * 40
+    pad = [x[:n].reshape(6, 40, *x.shape[1:]) for x in (src, ref, w)]
+    a = ops.refine_poses(r0[:6], t0[:6], *pad, None, 0.1, backend="warp")
+    b = ops.refine_poses(r0[:6], t0[:6], src[:n], ref[:n], w[:n], torch.full((6,), 40), 0.1, backend="torch")
+    for x, y in zip(a, b):
+        torch.testing.assert_close(x, y, atol=1e-10, rtol=0)
+    with pytest.raises(ValueError, match="one pose per candidate"):
+        ops.refine_poses(r0[:5], t0[:5], *pad, None, 0.1)
+    with pytest.raises(ValueError, match="num_iters must be >= 0"):
+        ops.refine_poses(r0[:6], t0[:6], *pad, None, 0.1, num_iters=-1)
+    with pytest.raises(ValueError, match="tau must be"):
+        ops.refine_poses(r0[:6], t0[:6], *pad, None, -1.0)
+    with pytest.raises(ValueError, match="weights must be non-negative"):
+        ops.refine_poses(r0[:6], t0[:6], pad[0], pad[1], -pad[2], None, 0.1)
+
+
+# ---------------------------------------------------------------- CUDA
+
+@pytest.mark.cuda
+def test_cuda_pose_kernels_match_reference():
+    rot, trans, src, ref = _inlier_case(c=300, p=20000, seed=12)
+    a = ops.count_inliers(rot, trans, src, ref, 0.1, return_mask=True, backend="torch")
+    b = ops.count_inliers(rot.cuda(), trans.cuda(), src.cuda(), ref.cuda(), 0.1, return_mask=True, backend="warp")
+    res = np.linalg.norm(_np_posed(rot, trans, src) - ref.double().numpy()[None], axis=-1)
+    safe = torch.from_numpy(np.abs(res - 0.1) > 1e-4)
+    assert torch.equal(a[1][safe], b[1].cpu()[safe])
+    assert (a[0] - b[0].cpu()).abs().max() <= int((~safe).sum())
+    out = ops.transform_points(rot.cuda(), trans.cuda(), src[:500].cuda(), backend="warp")
+    torch.testing.assert_close(out.cpu(), ops.transform_points(rot, trans, src[:500], backend="torch"))
+    pts = src[:300]
+    for sym in (False, True):
+        want = ops.pairwise_add(rot[:64], trans[:64], pts, symmetric=sym, backend="torch")
+        got = ops.pairwise_add(rot[:64].cuda(), trans[:64].cuda(), pts.cuda(), symmetric=sym, backend="warp")
+        torch.testing.assert_close(got.cpu(), want, atol=2e-5, rtol=1e-5)
+        want = ops.add_metric(rot, trans, rot.flip(0), trans.flip(0), pts, symmetric=sym, backend="torch")
+        got = ops.add_metric(*(x.cuda() for x in (rot, trans, rot.flip(0), trans.flip(0), pts)), symmetric=sym,
+                             backend="warp")
+        torch.testing.assert_close(got.cpu(), want, atol=2e-5, rtol=1e-5)
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("dtype,tol", [(torch.float32, 1e-5), (torch.float64, 1e-10)])
+def test_cuda_refine_matches_numpy(dtype, tol):
+    r0, t0, src, ref, w, lengths, _, _, _ = _refine_case(dtype, seed=14)
+    r_np, t_np, c_np = _np_refine(r0, t0, src, ref, w, lengths, 0.1, 5)
+    r, t, counts = ops.refine_poses(*(x.cuda() for x in (r0, t0, src, ref, w, lengths)), 0.1, backend="warp")
+    np.testing.assert_allclose(r.cpu().double().numpy(), r_np, atol=tol)
+    np.testing.assert_allclose(t.cpu().double().numpy(), t_np, atol=10 * tol)
+    assert counts.cpu().tolist() == c_np.tolist()
