@@ -163,9 +163,9 @@ def _synthetic(name: str, num_neighbors: int, epochs: int) -> MIRETRConfig:
 
 def _tiny() -> MIRETRConfig:
     cfg = _synthetic("tiny", num_neighbors=8, epochs=1)
-    cfg.backbone = BackboneConfig(init_dim=16, output_dim=32, group_norm=4)
-    cfg.transformer = dataclasses.replace(cfg.transformer, input_dim=16 * 16, hidden_dim=32, output_dim=32,
-                                          num_heads=4, ffn_dim=64, num_modules=2)
+    cfg.backbone = BackboneConfig(init_dim=8, output_dim=16, group_norm=2)
+    cfg.transformer = dataclasses.replace(cfg.transformer, input_dim=16 * 8, hidden_dim=16, output_dim=16,
+                                          num_heads=2, ffn_dim=32, num_modules=2)
     cfg.matching = dataclasses.replace(cfg.matching, num_correspondences=16, patch_size=16,
                                        max_candidate_points=32, sinkhorn_iters=10)
     cfg.loss = dataclasses.replace(cfg.loss, num_gt_correspondences=16)
