@@ -48,16 +48,16 @@ def _group_voxels(points: torch.Tensor, lengths: torch.Tensor, voxel_size: float
     """Sort points by (cloud, voxel); returns (order, starts, cloud, number of voxels)."""
     device, n, b = points.device, points.shape[0], lengths.numel()
     vec = runtime.vec3_dtype(points.dtype)
-    pts = runtime.wp_array(points, vec)
+    pts = runtime.typed(points, vec)
     cloud = torch.empty(n, dtype=torch.int32, device=device)
-    wp_offsets = runtime.wp_array(offsets(lengths))
+    wp_offsets = offsets(lengths)
     lo = torch.full((b, 3), math.inf, dtype=torch.float64, device=device)
     hi = torch.full((b, 3), -math.inf, dtype=torch.float64, device=device)
     chunk = 4096 if device.type == "cpu" else 128
     runtime.launch(
         k.cloud_bounds, (n + chunk - 1) // chunk,
-        [pts, wp_offsets, b, chunk, runtime.wp_array(cloud), runtime.wp_array(lo),
-         runtime.wp_array(hi)],
+        [pts, wp_offsets, b, chunk, cloud, lo,
+         hi],
         device,
     )
     bounds = torch.cat([lo, hi, lengths.to(torch.float64)[:, None]], 1).cpu().tolist()
@@ -68,12 +68,12 @@ def _group_voxels(points: torch.Tensor, lengths: torch.Tensor, voxel_size: float
     total = sum(sizes)
 
     origin_t = torch.tensor(origin, dtype=torch.float64).to(device)
-    wcloud = runtime.wp_array(cloud)
+    wcloud = cloud
     v = wp.float64(voxel_size)
     keys = torch.empty(2 * n, dtype=torch.int64, device=device)
     order = torch.empty(2 * n, dtype=torch.int32, device=device)
     flags = torch.empty(n, dtype=torch.int32, device=device)
-    wflags = runtime.wp_array(flags)
+    wflags = flags
     with runtime.torch_stream(device):
         if total < _KEY_SPACE_LIMIT:
             base = [0]
@@ -83,38 +83,38 @@ def _group_voxels(points: torch.Tensor, lengths: torch.Tensor, voxel_size: float
             base_t = torch.tensor(base, dtype=torch.int64).to(device)
             runtime.launch(
                 k.packed_keys, n,
-                [pts, wcloud, runtime.wp_array(origin_t, wp.vec3d), v, runtime.wp_array(dims_t, wp.vec3l),
-                 runtime.wp_array(base_t), runtime.wp_array(keys), runtime.wp_array(order)],
+                [pts, wcloud, runtime.typed(origin_t, wp.vec3d), v, runtime.typed(dims_t, wp.vec3l),
+                 base_t, keys, order],
                 device,
             )
             _sort_pairs(keys, order, n, total - 1)
-            runtime.launch(k.key_run_starts, n, [runtime.wp_array(keys[:n]), wflags], device)
+            runtime.launch(k.key_run_starts, n, [keys[:n], wflags], device)
         else:
             # Key space too large for one 64-bit key: stable LSD passes over x, y, z, then the cloud.
             index = torch.empty((n, 3), dtype=torch.int64, device=device)
-            windex = runtime.wp_array(index)
+            windex = index
             runtime.launch(
                 k.voxel_index, n,
-                [pts, wcloud, runtime.wp_array(origin_t, wp.vec3d), v, windex, runtime.wp_array(order)], device,
+                [pts, wcloud, runtime.typed(origin_t, wp.vec3d), v, windex, order], device,
             )
             for component in range(4):
                 top = b - 1 if component == 3 else max(d[component] for d in dims) - 1
                 runtime.launch(
                     k.gather_component, n,
-                    [windex, wcloud, component, runtime.wp_array(order[:n]), runtime.wp_array(keys)], device,
+                    [windex, wcloud, component, order[:n], keys], device,
                 )
                 _sort_pairs(keys, order, n, top)
-            runtime.launch(k.index_run_starts, n, [runtime.wp_array(order[:n]), windex, wcloud, wflags], device)
+            runtime.launch(k.index_run_starts, n, [order[:n], windex, wcloud, wflags], device)
         order = order[:n]
         voxel_id = torch.empty(n, dtype=torch.int32, device=device)
-        wp.utils.array_scan(wflags, runtime.wp_array(voxel_id), inclusive=True)
+        wp.utils.array_scan(runtime.wp_array(flags), runtime.wp_array(voxel_id), inclusive=True)
     m = int(voxel_id[-1])
     starts = torch.empty(m + 1, dtype=torch.int32, device=device)
     starts[m] = n
-    runtime.launch(k.voxel_starts, n, [wflags, runtime.wp_array(voxel_id), runtime.wp_array(starts)], device)
+    runtime.launch(k.voxel_starts, n, [wflags, voxel_id, starts], device)
     out_lengths = torch.empty(b, dtype=torch.int64, device=device)
     runtime.launch(
-        k.voxels_per_cloud, b, [wp_offsets, runtime.wp_array(voxel_id), runtime.wp_array(out_lengths)], device
+        k.voxels_per_cloud, b, [wp_offsets, voxel_id, out_lengths], device
     )
     return order, starts, out_lengths, m
 
@@ -131,8 +131,8 @@ def _forward(points: torch.Tensor, lengths: torch.Tensor, voxel_size: float, nee
     inverse = torch.empty(n if need_inverse else 0, dtype=torch.int32, device=device)
     runtime.launch(
         k.voxel_barycenters, m,
-        [runtime.wp_array(points, vec), runtime.wp_array(order), runtime.wp_array(starts), int(need_inverse),
-         runtime.wp_array(out, vec), runtime.wp_array(counts), runtime.wp_array(inverse)],
+        [runtime.typed(points, vec), order, starts, int(need_inverse),
+         runtime.typed(out, vec), counts, inverse],
         device,
     )
     return out, out_lengths, inverse, counts
@@ -156,8 +156,8 @@ class GridSubsampleFunction(torch.autograd.Function):
         vec = runtime.vec3_dtype(grad_out.dtype)
         runtime.launch(
             k.barycenter_grad, inverse.numel(),
-            [runtime.wp_array(grad_out, vec), runtime.wp_array(inverse), runtime.wp_array(counts),
-             runtime.wp_array(grad_points, vec)],
+            [runtime.typed(grad_out, vec), inverse, counts,
+             runtime.typed(grad_points, vec)],
             grad_out.device,
         )
         return grad_points, None, None

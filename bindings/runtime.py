@@ -117,10 +117,57 @@ def wp_array(t: torch.Tensor, dtype=None) -> wp.array:
     return wp.from_torch(t, dtype=dtype, requires_grad=False)
 
 
+class Typed:
+    """A torch tensor to be passed to a kernel as a Warp array of ``dtype`` (e.g. ``wp.vec3f`` for (N, 3))."""
+
+    __slots__ = ("tensor", "dtype")
+
+    def __init__(self, tensor: torch.Tensor, dtype):
+        self.tensor = tensor
+        self.dtype = dtype
+
+
+def typed(tensor: torch.Tensor, dtype) -> Typed:
+    return Typed(tensor, dtype)
+
+
+_overloads: dict[tuple, object] = {}
+
+
+def _as_typed(x) -> Typed | None:
+    if isinstance(x, Typed):
+        return x if x.tensor.is_contiguous() else Typed(x.tensor.contiguous(), x.dtype)
+    if isinstance(x, torch.Tensor):
+        return Typed(x if x.is_contiguous() else x.contiguous(), _WP_DTYPES[x.dtype])
+    return None
+
+
 def launch(kernel, dim: int | Sequence[int], inputs: Sequence, device: torch.device, block_dim: int = 256) -> None:
-    """Launch ``kernel`` over ``dim`` threads on ``device``, on torch's current CUDA stream."""
+    """Launch ``kernel`` over ``dim`` threads on ``device``, on torch's current CUDA stream.
+
+    ``inputs`` may hold torch tensors (viewed with their scalar dtype), :class:`Typed` tensors (viewed as
+    vectors etc.), ``wp.array`` objects and plain scalars. Tensors are passed as zero-copy array
+    descriptors (``return_ctype``), several times cheaper to make than ``wp.array`` objects; a generic
+    kernel's overload is resolved once per signature and cached.
+    """
     if (isinstance(dim, int) and dim == 0) or (not isinstance(dim, int) and 0 in tuple(dim)):
         return
+    staged = [_as_typed(x) for x in inputs]
+    if any(s is not None for s in staged):
+        sig = (kernel,) + tuple(
+            (s.dtype, s.tensor.dim()) if s is not None else type(x) for s, x in zip(staged, inputs)
+        )
+        target = _overloads.get(sig)
+        if target is None:
+            target = kernel
+            if kernel.is_generic:  # resolve once with full array objects, then cache the overload
+                full = [wp.from_torch(s.tensor, dtype=s.dtype, requires_grad=False) if s is not None else x
+                        for s, x in zip(staged, inputs)]
+                target = kernel._add_normalized_overload(kernel.infer_argument_types(full))
+            _overloads[sig] = target
+        kernel = target
+        inputs = [wp.from_torch(s.tensor, dtype=s.dtype, requires_grad=False, return_ctype=True) if s is not None
+                  else x for s, x in zip(staged, inputs)]
     wp.launch(
         kernel,
         dim=dim,
