@@ -1,0 +1,109 @@
+"""Training: a step lowers the loss on a fixed batch, checkpoint round trip and resume, JSONL metrics, and a
+two-process DistributedDataParallel smoke test on gloo (CPU)."""
+from __future__ import annotations
+
+import json
+import os
+import socket
+
+import pytest
+import torch
+import torch.multiprocessing as mp
+
+from miretr_fast.model import MIRETRLoss, get_config
+from miretr_fast.train import Trainer
+from test_model import make_batch
+
+
+def _cfg(lr=1e-3):
+    cfg = get_config("tiny")
+    cfg.train.lr = lr
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def batch():
+    return make_batch(get_config("tiny"), seed=5)
+
+
+def _eval_loss(model, batch):
+    model.eval()
+    with torch.no_grad():
+        out = model(batch, generator=torch.Generator().manual_seed(0))
+        return float(MIRETRLoss(model.config.loss)(out)["loss"])
+
+
+def test_training_steps_lower_the_loss(batch):
+    torch.manual_seed(0)
+    trainer = Trainer(_cfg(), [batch], progress=False)
+    before = _eval_loss(trainer.model, batch)
+    for _ in range(3):
+        terms = trainer.train_step(batch)
+        assert not terms["skipped"] and all(v == v for k, v in terms.items() if k != "skipped")
+    after = _eval_loss(trainer.model, batch)
+    assert after < before, (before, after)
+    assert trainer.step == 3
+
+
+def test_checkpoint_round_trip_and_resume(batch, tmp_path):
+    cfg = _cfg()
+    cfg.train.epochs = 1
+    trainer = Trainer(cfg, [batch], val_data=[batch], out_dir=tmp_path, progress=False)
+    summary = trainer.fit(epochs=1, log_every=1)
+    assert {"train_loss", "val_loss", "val_circle", "val_nll", "val_mask_bce", "val_mask_dice"} <= summary.keys()
+    assert (tmp_path / "last.pt").exists() and (tmp_path / "best.pt").exists()
+    records = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [r["kind"] for r in records] == ["train", "epoch"] and records[0]["step"] == 1
+    lr_after_epoch = trainer.optimizer.param_groups[0]["lr"]
+    assert lr_after_epoch == pytest.approx(cfg.train.lr * cfg.train.lr_gamma)
+
+    torch.manual_seed(123)  # a different initialisation, overwritten by the checkpoint
+    other = Trainer(_cfg(), [batch], out_dir=tmp_path / "resumed", progress=False)
+    other.load_checkpoint(tmp_path / "last.pt")
+    assert (other.epoch, other.step) == (1, 1)
+    a, b = trainer.model.state_dict(), other.model.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert other.optimizer.param_groups[0]["lr"] == pytest.approx(lr_after_epoch)
+    sa, sb = trainer.optimizer.state_dict()["state"], other.optimizer.state_dict()["state"]
+    assert sa.keys() == sb.keys() and all(torch.equal(sa[k]["exp_avg"], sb[k]["exp_avg"]) for k in sa)
+    ckpt = torch.load(tmp_path / "last.pt", weights_only=False)
+    assert ckpt["config"]["name"] == "tiny" and ckpt["scheduler"]["last_epoch"] == 1
+    other.fit(epochs=2)  # resumes at epoch 1 and runs one more
+    assert (other.epoch, other.step) == (2, 2)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _ddp_worker(rank: int, world: int, port: int, out_dir: str) -> None:
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world),
+                      LOCAL_RANK=str(rank))
+    torch.set_num_threads(1)
+    import torch.distributed as dist
+
+    cfg = get_config("tiny")
+    torch.manual_seed(0)  # DDP broadcasts rank 0's weights anyway
+    batches = [make_batch(cfg, seed=10 + rank)]  # each rank its own scene
+    trainer = Trainer(cfg, batches, val_data=batches, out_dir=out_dir, progress=False)
+    assert trainer.world == world and dist.get_backend() == "gloo"
+    init = {k: v.clone() for k, v in trainer.model.state_dict().items()}
+    trainer.fit(epochs=2)
+    torch.save({"params": trainer.model.state_dict(), "init": init}, os.path.join(out_dir, f"rank{rank}.pt"))
+    dist.destroy_process_group()
+
+
+def test_ddp_two_processes_gloo(tmp_path):
+    port = _free_port()
+    mp.spawn(_ddp_worker, args=(2, port, str(tmp_path)), nprocs=2, join=True)
+    r0 = torch.load(tmp_path / "rank0.pt", weights_only=False)
+    r1 = torch.load(tmp_path / "rank1.pt", weights_only=False)
+    p0, p1 = r0["params"], r1["params"]
+    assert all(torch.equal(p0[k], p1[k]) for k in p0), "ranks diverged"
+    changed = [k for k in p0 if p0[k].is_floating_point() and not torch.equal(p0[k], r0["init"][k])]
+    assert changed, "no parameter was updated"
+    records = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    epochs = [r for r in records if r["kind"] == "epoch"]
+    assert len(epochs) == 2 and all("val_loss" in r for r in epochs)  # rank 0 logs only
