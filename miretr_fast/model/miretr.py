@@ -16,6 +16,17 @@ authors' batch size 1):
 
 Every geometric op goes through :mod:`miretr_fast.ops`, so ``miretr_fast.use_backend("warp")`` swaps them all.
 
+Deviations from the authors' code (see also :mod:`miretr_fast.model.losses`):
+
+- point-to-node partition: the corrected GeoTransformer variant (each node lists the nearest of its own
+  members) instead of the authors' "bug" variant (nearest K overall, then non-members dropped);
+- geodesic distances: exact hop-bounded shortest paths inside each superpoint's kNN ball
+  (:func:`miretr_fast.ops.geodesic_distances`), not the first-found BFS path over dense N x N maps; the
+  search graph is the same kNN graph as the attention (the authors build a separate one with k - 1);
+- the kNN-distance masks the authors compute but never use are not computed;
+- candidate points are sampled with torch's RNG (``generator``), not Python's ``random.sample``;
+- dense cross-attention uses ``torch.nn.functional.scaled_dot_product_attention`` (the same math).
+
 Batch format (a dict; ``batch["pyramid"]`` may instead hold an object or dict with the same lists):
 ``points``, ``lengths``, ``neighbors``, ``subsampling``, ``upsampling`` -- lists over the 4 stages as
 :func:`miretr_fast.ops.precompute_pyramid` returns them, with 2 clouds per stage (scene, then model);
