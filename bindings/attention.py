@@ -71,16 +71,17 @@ class MaskedLocalAttentionFunction(torch.autograd.Function):
              scale, runtime.wp_array(scores)],
             device,
         )
-        out = torch.empty((n, h, d), dtype=dtype, device=device)
         lse = torch.empty((n, h), dtype=dtype, device=device)
-        weights = torch.empty((n, h, kk), dtype=dtype, device=device) if return_weights else scores
+        runtime.launch(kern.row_softmax, (n, h), [runtime.wp_array(scores), runtime.wp_array(keep),
+                                                  runtime.wp_array(lse)], device)
+        weights = scores  # normalised in place
+        out = torch.empty((n, h, d), dtype=dtype, device=device)
         runtime.launch(
-            kern.softmax_weighted_sum, (n, h, d),
-            [runtime.wp_array(scores), runtime.wp_array(v_t), runtime.wp_array(neighbor_idx), runtime.wp_array(keep),
-             int(return_weights), runtime.wp_array(out), runtime.wp_array(lse), runtime.wp_array(weights)],
+            kern.weighted_sum, (n, h, d),
+            [runtime.wp_array(weights), runtime.wp_array(v_t), runtime.wp_array(neighbor_idx), runtime.wp_array(keep),
+             runtime.wp_array(out)],
             device,
         )
-        del scores
         ctx.save_for_backward(q, k, v, neighbor_idx, rel, bias, keep, lse, out, weights if return_weights else None)
         ctx.return_weights = return_weights
         if return_weights:

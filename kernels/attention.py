@@ -3,15 +3,16 @@
 Launched by :mod:`miretr_fast.bindings.attention`. Shapes: queries q (N, H, D); keys/values k, v (M, H, D);
 neighbour lists nbr (N, K) int64 padded with M; optional rel (N, K, H, D), bias (N, K, H).
 
-Forward (two launches after ``row_keep``):
+Forward (four launches, all gathers; nothing of size (N, K, H, D) is written):
 
 1. ``row_keep``: per query row, which neighbours take part (valid and kept by the mask; a row whose valid
    neighbours are all masked falls back to all its valid neighbours);
 2. ``attention_scores``: one thread per (query, neighbour, head) gathers k[j] (+ rel) on the fly and writes the
    score (N, H, K), the only intermediate of the forward: gathered keys/values are never materialised;
-3. ``softmax_weighted_sum``: one thread per (query, head, channel); the D threads of a (query, head) read the
-   same K scores (a broadcast from cache), so reads of v[j, h, :] and writes of out are coalesced. Lane d == 0
-   stores the row's logsumexp, the only statistic the backward keeps.
+3. ``row_softmax``: one thread per (query, head) turns its K scores into weights in place (max-subtracted
+   exponentials) and stores the row's logsumexp, the only statistic the backward keeps;
+4. ``weighted_sum``: one thread per (query, head, channel); the D threads of a (query, head) read the same K
+   weights (a broadcast from cache), so reads of v[j, h, :] and writes of out are coalesced.
 
 Backward (three launches): ``attention_backward_rows`` recomputes each probability from q, k, rel, bias and the
 logsumexp, and forms dS = P * (dP - delta) with delta = sum(dout * out) (+ the weights' own gradient term);
@@ -103,19 +104,15 @@ def attention_scores(
 
 
 @wp.kernel
-def softmax_weighted_sum(
+def row_softmax(
     scores: wp.array3d(dtype=Any),
-    v: wp.array3d(dtype=Any),
-    nbr: wp.array2d(dtype=wp.int64),
     keep: wp.array2d(dtype=wp.int32),
-    want_weights: int,
-    out: wp.array3d(dtype=Any),
     lse: wp.array2d(dtype=Any),
-    weights: wp.array3d(dtype=Any),
 ):
-    """out[i, h, d] = sum_c softmax(scores[i, h])_c v[nbr[i, c], h, d]. Launch dim (N, H, D)."""
-    i, h, d = wp.tid()
-    kk = nbr.shape[1]
+    """In place: scores[i, h] -> softmax weights over the kept slots (0 elsewhere); lse[i, h] = logsumexp
+    (0 for a row without kept slots, whose weights are all 0). Launch dim (N, H)."""
+    i, h = wp.tid()
+    kk = keep.shape[1]
     zero = scores.dtype(0.0)
     mx = zero
     found = int(0)
@@ -125,30 +122,38 @@ def softmax_weighted_sum(
             if found == 0 or s > mx:
                 mx = s
             found = 1
-    if found == 0:
-        out[i, h, d] = zero
-        if d == 0:
-            lse[i, h] = zero
-        if want_weights != 0:
-            for c in range(d, kk, v.shape[2]):
-                weights[i, h, c] = zero
-        return
     total = zero
-    acc = zero
     for c in range(kk):
+        e = zero
         if keep[i, c] != 0:
             e = wp.exp(scores[i, h, c] - mx)
-            total += e
-            acc += e * v[int(nbr[i, c]), h, d]
-    out[i, h, d] = acc / total
-    if d == 0:
-        lse[i, h] = mx + wp.log(total)
-    if want_weights != 0:
-        for c in range(d, kk, v.shape[2]):
-            w = zero
-            if keep[i, c] != 0:
-                w = wp.exp(scores[i, h, c] - mx) / total
-            weights[i, h, c] = w
+        scores[i, h, c] = e
+        total += e
+    if found == 0:
+        lse[i, h] = zero
+        return
+    inv = scores.dtype(1.0) / total
+    for c in range(kk):
+        scores[i, h, c] = scores[i, h, c] * inv
+    lse[i, h] = mx + wp.log(total)
+
+
+@wp.kernel
+def weighted_sum(
+    weights: wp.array3d(dtype=Any),
+    v: wp.array3d(dtype=Any),
+    nbr: wp.array2d(dtype=wp.int64),
+    keep: wp.array2d(dtype=wp.int32),
+    out: wp.array3d(dtype=Any),
+):
+    """out[i, h, d] = sum_c weights[i, h, c] v[nbr[i, c], h, d]; the D threads of a (query, head) share the
+    weight reads and read v rows coalesced. Launch dim (N, H, D)."""
+    i, h, d = wp.tid()
+    acc = weights.dtype(0.0)
+    for c in range(nbr.shape[1]):
+        if keep[i, c] != 0:
+            acc += weights[i, h, c] * v[int(nbr[i, c]), h, d]
+    out[i, h, d] = acc
 
 
 @wp.kernel
@@ -259,7 +264,8 @@ def _overloads():
     for t in (wp.float32, wp.float64):
         a2, a3, a4 = wp.array2d(dtype=t), wp.array3d(dtype=t), wp.array4d(dtype=t)
         wp.overload(attention_scores, {"q": a3, "k": a3, "rel": a4, "bias": a3, "scale": t, "scores": a3})
-        wp.overload(softmax_weighted_sum, {"scores": a3, "v": a3, "out": a3, "lse": a2, "weights": a3})
+        wp.overload(row_softmax, {"scores": a3, "lse": a2})
+        wp.overload(weighted_sum, {"weights": a3, "v": a3, "out": a3})
         wp.overload(attention_backward_rows, {
             "q": a3, "k": a3, "v": a3, "rel": a4, "bias": a3, "lse": a2, "out": a3, "grad_out": a3,
             "grad_weights": a3, "weights_delta": a2, "scale": t, "prob": a3, "dscore": a3, "grad_rel": a4,
