@@ -36,12 +36,6 @@ def set_bit(adj: wp.array3d(dtype=wp.int64), i: int, a: int, b: int):
     adj[i, a, w] = adj[i, a, w] | (wp.int64(1) << wp.int64(b - w * 64))
 
 
-@wp.func
-def has_bit(adj: wp.array3d(dtype=wp.int64), i: int, a: int, b: int):
-    w = b // 64
-    return ((adj[i, a, w] >> wp.int64(b - w * 64)) & wp.int64(1)) != wp.int64(0)
-
-
 @wp.kernel
 def local_geodesics(
     points: wp.array(dtype=Any),
@@ -111,14 +105,20 @@ def local_geodesics(
             gb = ids[i, b]
             if gb < wp.int64(n):
                 pb = points[int(gb)]
-                for a in range(nodes):
-                    if has_bit(adj, i, b, a):
-                        da = dist[i, cur, a]
-                        if da < inf:
-                            cand = da + wp.length(points[int(ids[i, a])] - pb)
-                            if cand < best:
-                                best = cand
-                                changed = 1
+                for w in range(words):
+                    bits = adj[i, b, w]
+                    a = w * 64
+                    # walk the set bits only; the mask after the shift makes it logical for bit 63
+                    while bits != wp.int64(0):
+                        if (bits & wp.int64(1)) != wp.int64(0):
+                            da = dist[i, cur, a]
+                            if da < inf:
+                                cand = da + wp.length(points[int(ids[i, a])] - pb)
+                                if cand < best:
+                                    best = cand
+                                    changed = 1
+                        bits = (bits >> wp.int64(1)) & wp.int64(0x7FFFFFFFFFFFFFFF)
+                        a += 1
             dist[i, nxt, b] = best
         cur = nxt
         if changed == 0:

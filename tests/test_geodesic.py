@@ -27,13 +27,14 @@ def knn_stacked(points, lengths, k):
 def local_graph(points, nbr, i, max_edge):
     """Dense float64 weight matrix of point i's local graph (node 0 = i), built from the documented rule."""
     n, kk = nbr.shape
-    ids = [i] + list(nbr[i])
+    ids = [int(x) for x in [i] + list(nbr[i])]
+    rows = {g: set(nbr[g].tolist()) for g in ids if g < n}
     w = np.zeros((kk + 1, kk + 1))
     for a, ga in enumerate(ids):
         for b, gb in enumerate(ids):
             if ga >= n or gb >= n or ga == gb:
                 continue
-            if gb in nbr[ga] or ga in nbr[gb]:
+            if gb in rows[ga] or ga in rows[gb]:
                 length = np.linalg.norm(points[ga] - points[gb])
                 if length <= max_edge:
                     w[a, b] = length
@@ -127,6 +128,17 @@ def test_parity_torch_warp(dtype):
     tol = 1e-5 if dtype == torch.float32 else 1e-12
     torch.testing.assert_close(b[torch.isfinite(a)], a[torch.isfinite(a)], rtol=tol, atol=tol)
     assert torch.isinf(a[-3:, 3:]).all()  # padding slots of the 3-point cloud
+
+
+def test_more_than_64_local_nodes():
+    """k + 1 > 64: the Warp adjacency bitmask spans two words (bit 63 included)."""
+    pts, nbr = scene([70], 66, seed=4)
+    want = oracle(pts, nbr, 0.3)
+    assert np.isfinite(want[:, 63:]).any()
+    for backend in ("torch", "warp"):
+        got = ops.geodesic_distances(pts, [70], nbr, 0.3, 64, backend=backend).numpy()
+        assert np.array_equal(np.isinf(got), np.isinf(want))
+        np.testing.assert_allclose(got[np.isfinite(want)], want[np.isfinite(want)], rtol=1e-12)
 
 
 def test_duplicate_and_empty():
