@@ -149,10 +149,14 @@ def test_backends_agree_outputs_and_gradients(tiny, batch):
     for key in terms_t:
         torch.testing.assert_close(terms_w[key], terms_t[key], rtol=1e-4, atol=1e-4, msg=key)
     assert grads_t.keys() == grads_w.keys() and len(grads_t) > 0
+    # relative to each tensor's largest gradient, with a floor at 1e-5 of the largest gradient overall: some
+    # gradients are zero in exact arithmetic (key biases, under the softmax's shift invariance) and are pure
+    # float32 rounding noise (~1e-9) in both backends
+    floor = 1e-5 * max(float(g.abs().max()) for g in grads_t.values())
     for key in grads_t:
-        scale = grads_t[key].abs().max().clamp_min(1e-6)
-        err = (grads_w[key] - grads_t[key]).abs().max() / scale
-        assert err < 2e-3, (key, float(err))
+        scale = max(float(grads_t[key].abs().max()), floor)
+        err = float((grads_w[key] - grads_t[key]).abs().max()) / scale
+        assert err < 2e-3, (key, err)
 
 
 def test_superpoint_matching_is_global_topk():
