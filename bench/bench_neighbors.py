@@ -1,0 +1,120 @@
+"""radius_search and knn at 10k / 100k / 1M points, limit / k = 16, 32, 64: torch reference vs Warp, with
+scipy cKDTree (workers=1, CPU) and pykeops (CUDA, if importable) as peers. 1M cases are CUDA-only; the
+torch reference (brute force) runs up to 100k points."""
+import numpy as np
+import pytest
+import torch
+
+from bench.harness import QUICK, device_params, measure
+from miretr_fast import ops
+
+SIZES = [10_000, 100_000] if QUICK else [10_000, 100_000, 1_000_000]
+LIMITS = [16, 32, 64]
+VOXEL = 0.02
+
+
+def cloud_pair(n: int, device: str):
+    """Scene + model in one stacked batch: points on thin sphere shells, 2 points per VOXEL^2 of surface, so a
+    2.5 VOXEL ball holds ~40 neighbours (KPConv stage-0 density; the 16/32 caps bind, 64 mostly not)."""
+    g = torch.Generator().manual_seed(n)
+    parts, lengths = [], [n - n // 4, n // 4]
+    for m in lengths:
+        d = torch.randn((m, 3), generator=g)
+        shell = 1.0 + torch.rand((m, 1), generator=g) * 0.01
+        radius = (m * VOXEL**2 / (2 * 4 * np.pi)) ** 0.5
+        parts.append(d / d.norm(dim=1, keepdim=True) * shell * radius)
+    return torch.cat(parts).to(device), torch.tensor(lengths, device=device)
+
+
+def _params(cpu_max: int):
+    out = []
+    for n in SIZES:
+        for dev in device_params(cpu_ok=n <= cpu_max):
+            out.append(pytest.param(n, dev, id=f"{n}-{dev}"))
+    return out
+
+
+def _scipy_radius(pts, lengths, r, limit):
+    p = pts.cpu().numpy()
+    from scipy.spatial import cKDTree
+
+    o = 0
+    for m in lengths.tolist():
+        c = p[o:o + m]
+        cKDTree(c).query(c, k=limit, distance_upper_bound=r, workers=1)
+        o += m
+
+
+def _scipy_knn(pts, lengths, k):
+    from scipy.spatial import cKDTree
+
+    p = pts.cpu().numpy()
+    o = 0
+    for m in lengths.tolist():
+        c = p[o:o + m]
+        cKDTree(c).query(c, k=k, workers=1)
+        o += m
+
+
+def _pykeops_knn(pts, lengths, k):
+    from pykeops.torch import LazyTensor
+
+    o = 0
+    for m in lengths.tolist():
+        c = pts[o:o + m].contiguous()
+        d = ((LazyTensor(c[:, None, :]) - LazyTensor(c[None, :, :])) ** 2).sum(-1)
+        d.argKmin(k, dim=1)
+        o += m
+
+
+def _has_pykeops() -> bool:
+    try:
+        import pykeops  # noqa: F401
+
+        return True
+    except Exception:  # noqa: BLE001
+        return False
+
+
+BACKENDS = ["torch", "warp", "scipy", "pykeops"]
+
+
+@pytest.mark.parametrize("limit", LIMITS)
+@pytest.mark.parametrize("n,device", _params(100_000))
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_radius_search(benchmark, backend, n, device, limit):
+    if backend == "torch" and n > 100_000:
+        pytest.skip("brute-force reference beyond 100k points")
+    if backend == "scipy" and device != "cpu" or backend == "pykeops":
+        pytest.skip("scipy is the CPU peer; pykeops has no capped radius search")
+    if backend == "torch" and device == "cpu" and n > 10_000:
+        pytest.skip("CPU brute force at 100k takes minutes")
+    pts, lengths = cloud_pair(n, device)
+    r = 2.5 * VOXEL
+    if backend == "scipy":
+        fn = lambda: _scipy_radius(pts, lengths, r, limit)  # noqa: E731
+    else:
+        fn = lambda: ops.radius_search(pts, pts, lengths, lengths, r, limit, backend=backend)  # noqa: E731
+    measure(benchmark, fn, op="radius_search", case=f"N={n:,} limit={limit}", backend=backend, device=device)
+
+
+@pytest.mark.parametrize("k", LIMITS)
+@pytest.mark.parametrize("n,device", _params(100_000))
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_knn(benchmark, backend, n, device, k):
+    if backend == "torch" and n > 100_000:
+        pytest.skip("brute-force reference beyond 100k points")
+    if backend == "scipy" and device != "cpu":
+        pytest.skip("scipy is the CPU peer")
+    if backend == "pykeops" and (device != "cuda" or not _has_pykeops()):
+        pytest.skip("pykeops is the CUDA peer (needs `import pykeops`)")
+    if backend == "torch" and device == "cpu" and n > 10_000:
+        pytest.skip("CPU brute force at 100k takes minutes")
+    pts, lengths = cloud_pair(n, device)
+    if backend == "scipy":
+        fn = lambda: _scipy_knn(pts, lengths, k)  # noqa: E731
+    elif backend == "pykeops":
+        fn = lambda: _pykeops_knn(pts, lengths, k)  # noqa: E731
+    else:
+        fn = lambda: ops.knn(pts, pts, k, lengths, lengths, backend=backend)  # noqa: E731
+    measure(benchmark, fn, op="knn", case=f"N={n:,} k={k}", backend=backend, device=device)
