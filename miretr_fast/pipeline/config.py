@@ -1,0 +1,47 @@
+"""Inference settings of the registration pipeline (paper sections 4.2-4.3; released-code-notes section 5).
+
+Lengths are metres. Defaults follow the authors' ROBI values expressed in voxels of the model config
+(``v = MIRETRConfig.voxel_size``): acceptance radius r_m = 3 v, NMS threshold tau_s = 0.3 (ADD / diameter),
+pruning tau_3 = 0.1 (of the best instance's model-point inliers), >= 30 correspondences and > 30 inliers per
+candidate, mutual top-3 point matching with confidence > 0.05.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+
+@dataclass
+class PipelineConfig:
+    """Every constant of the inference pipeline; :meth:`for_model` derives one from a model config."""
+
+    acceptance_radius: float = 0.006  # r_m: inlier radius of correspondences and of model-point pruning (3 v)
+    topk: int = 3  # mutual top-k of the point matching
+    confidence: float = 0.05  # exp(log assignment) threshold of a point correspondence
+    min_correspondences: int = 30  # a candidate needs at least this many point correspondences
+    min_inliers: int = 30  # a candidate's pose must keep more than this many inliers
+    refine_iters: int = 5  # inlier refits of each candidate (the authors: 1 + 4)
+    cluster_refine_iters: int = 4  # inlier refits of each merged cluster
+    nms_threshold: float = 0.3  # tau_s: poses closer than tau_s * diameter (ADD) are one instance
+    prune_factor: float = 0.1  # tau_3: keep instances with > tau_3 * max model-point inliers
+    max_scene_points: int = 15000  # scene points the pruning counts against (randomly subsampled above this)
+    mask_threshold: float = 0.5  # predicted instance-mask threshold at test time
+    seed: int = 0  # candidate point sampling and scene subsampling
+
+    def replace(self, **kw) -> "PipelineConfig":
+        return dataclasses.replace(self, **kw)
+
+    @classmethod
+    def for_model(cls, model_config, **overrides) -> "PipelineConfig":
+        """The defaults scaled to ``model_config`` (its voxel size, candidate size, inference mask threshold).
+
+        The candidate thresholds (30 correspondences / inliers for 256-point candidates) shrink in proportion
+        for configs with smaller candidates (the ``tiny`` test config: 32 points -> 4)."""
+        v = float(model_config.voxel_size)
+        mc = model_config.matching
+        scale = min(1.0, mc.max_candidate_points / 256.0)
+        n = max(3, int(round(30 * scale)))
+        kw = dict(acceptance_radius=3.0 * v, min_correspondences=n, min_inliers=n,
+                  mask_threshold=float(mc.inference_mask_threshold))
+        kw.update(overrides)
+        return cls(**kw)

@@ -1,0 +1,75 @@
+"""Point matching inside the instance candidates (paper section 4.2; released-code-notes section 5).
+
+Scores ``<f_ref, f_src> / sqrt(C)`` of the candidates' fine features, the optimal-transport layer of the model
+(:func:`miretr_fast.ops.log_sinkhorn`, learnable dustbin), then mutual top-k on ``exp(log assignment)`` with a
+confidence threshold -- all candidates in one batch.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from .candidates import Candidates, pad_gather
+
+
+def candidate_scores(ref_feats: torch.Tensor, src_feats: torch.Tensor, cand: Candidates) -> torch.Tensor:
+    """(P, A, B) ``<f_ref, f_src> / sqrt(C)`` of the candidates' points (padding slots give 0)."""
+    rf = pad_gather(ref_feats, cand.ref_idx)
+    sf = pad_gather(src_feats, cand.src_idx)
+    return torch.einsum("pac,pbc->pab", rf, sf).float() / math.sqrt(rf.shape[-1])
+
+
+def optimal_transport(ot_layer, scores: torch.Tensor, cand: Candidates) -> torch.Tensor:
+    """(P, A+1, B+1) log assignment of the model's OT layer (``MIRETR.optimal_transport``) with the masks."""
+    return ot_layer(scores, cand.ref_masks, cand.src_masks)
+
+
+def mutual_topk(log_assignment: torch.Tensor, ref_masks: torch.Tensor, src_masks: torch.Tensor, k: int = 3,
+                threshold: float = 0.05) -> torch.Tensor:
+    """(P, A, B) bool: entry (a, b) of a candidate is among the top-k of its row AND of its column of
+    ``exp(log_assignment)`` (dustbins dropped), is above ``threshold``, and both slots are valid."""
+    if k < 1:
+        raise ValueError(f"k must be >= 1, got {k}")
+    p, a1, b1 = log_assignment.shape
+    a, b = a1 - 1, b1 - 1
+    valid = ref_masks[:, :, None] & src_masks[:, None, :]
+    s = torch.where(valid, log_assignment[:, :a, :b].exp(), torch.zeros((), device=log_assignment.device))
+    if a == 0 or b == 0:
+        return valid
+    row = torch.zeros_like(valid).scatter_(2, s.topk(min(k, b), dim=2).indices, True)
+    col = torch.zeros_like(valid).scatter_(1, s.topk(min(k, a), dim=1).indices, True)
+    return row & col & (s > threshold) & valid
+
+
+@dataclass
+class PointCorrespondences:
+    """Q point correspondences, stacked candidate by candidate (``lengths`` (P,) per candidate).
+
+    ``candidate`` (Q,), ``ref_index`` (Q,) / ``src_index`` (Q,) stage-1 point indices, ``ref`` (Q, 3) scene
+    points, ``src`` (Q, 3) model points, ``scores`` (Q,) matching confidences."""
+
+    candidate: torch.Tensor
+    ref_index: torch.Tensor
+    src_index: torch.Tensor
+    ref: torch.Tensor
+    src: torch.Tensor
+    scores: torch.Tensor
+    lengths: torch.Tensor
+
+    @property
+    def keys(self) -> torch.Tensor:
+        """(Q,) int64 id of each (scene point, model point) pair, for de-duplication when merging."""
+        return self.ref_index * (int(self.src_index.max()) + 1 if self.src_index.numel() else 1) + self.src_index
+
+
+def point_correspondences(log_assignment: torch.Tensor, cand: Candidates, ref_points: torch.Tensor,
+                          src_points: torch.Tensor, k: int = 3, threshold: float = 0.05) -> PointCorrespondences:
+    """The mutual top-k correspondences of every candidate, in candidate order."""
+    sel = mutual_topk(log_assignment, cand.ref_masks, cand.src_masks, k, threshold)
+    c, a, b = sel.nonzero(as_tuple=True)  # row-major: sorted by candidate
+    ri, si = cand.ref_idx[c, a], cand.src_idx[c, b]
+    scores = log_assignment[c, a, b].exp()
+    lengths = torch.bincount(c, minlength=len(cand)) if len(cand) else c.new_zeros(0)
+    return PointCorrespondences(c, ri, si, ref_points[ri], src_points[si], scores, lengths)

@@ -1,0 +1,227 @@
+"""Candidate selection: per-candidate poses, filters, global vote, NMS, merge and refit, pruning
+(paper section 4.3; released-code-notes section 5, ``fast_compute_all_transforms``).
+
+Every candidate is handled in one batched op call (``weighted_procrustes``, ``refine_poses``,
+``count_inliers``, ``pairwise_add``, ``transform_points``, ``knn`` of :mod:`miretr_fast.ops`); the only Python
+loop is the greedy NMS over the (C, C) ADD matrix, which is sequential by definition (C <= N_c = 128).
+
+Steps (r_m = ``acceptance_radius``):
+1. keep candidates with >= ``min_correspondences`` correspondences;
+2. weighted Procrustes per candidate, then inliers (residual < r_m) over its own correspondences; keep those
+   with > ``min_inliers``;
+3. ``refine_iters`` inlier-weighted refits (:func:`ops.refine_poses`); keep those with > ``min_inliers``;
+4. global vote: inliers of every pose over the union of the surviving correspondences; sort by it (the
+   inlier ratio over the global correspondences);
+5. NMS: greedily take the best remaining pose; every remaining pose within ADD < ``nms_threshold`` *
+   diameter joins its cluster, whose correspondences are merged (duplicates removed);
+6. refit each cluster from its leader's pose: ``cluster_refine_iters`` + 1 inlier refits over the merged
+   correspondences (the authors refit from a plain Procrustes of the merged set, and skip it when there is
+   one cluster; starting from the leader keeps a merged outlier from dragging the first fit);
+7. pruning: model-point inliers (posed model points with a scene point within r_m; the scene subsampled to
+   ``max_scene_points``); keep instances with > ``prune_factor`` * max.
+If no candidate passes step 1, one pose is fitted to all correspondences (Procrustes + ``refine_iters``
+refits), as the authors do, and then pruned like the others.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from miretr_fast import ops
+
+from .config import PipelineConfig
+
+
+@dataclass
+class Instances:
+    """K registered instances, best first (by model-point inliers).
+
+    ``R`` (K, 3, 3), ``t`` (K, 3): model -> scene; ``inliers`` (K,) int64 model points with a scene point within
+    r_m; ``scores`` (K,) = inliers / model points; ``votes`` (K,) int64 global-vote inliers of the cluster
+    leader; ``corr_src`` / ``corr_ref`` (Q, 3) and ``corr_instance`` (Q,): the merged correspondences of the
+    kept instances; ``num_candidates`` dict of how many candidates survived each step.
+    """
+
+    R: torch.Tensor
+    t: torch.Tensor
+    inliers: torch.Tensor
+    scores: torch.Tensor
+    votes: torch.Tensor
+    corr_src: torch.Tensor
+    corr_ref: torch.Tensor
+    corr_instance: torch.Tensor
+    num_candidates: dict
+
+    def __len__(self) -> int:
+        return int(self.R.shape[0])
+
+    @property
+    def poses(self) -> torch.Tensor:
+        """(K, 4, 4) homogeneous poses."""
+        T = torch.eye(4, dtype=self.R.dtype, device=self.R.device).repeat(len(self), 1, 1)
+        T[:, :3, :3] = self.R
+        T[:, :3, 3] = self.t
+        return T
+
+
+def _segments(lengths: torch.Tensor) -> torch.Tensor:
+    return torch.repeat_interleave(torch.arange(lengths.numel(), device=lengths.device), lengths)
+
+
+def _keep_segments(keep: torch.Tensor, lengths: torch.Tensor, *arrays):
+    """Drop the segments where ``keep`` is False from stacked arrays."""
+    sel = keep[_segments(lengths)]
+    return (lengths[keep],) + tuple(a[sel] for a in arrays)
+
+
+def greedy_nms(dist: np.ndarray, threshold: float) -> np.ndarray:
+    """Cluster index of each pose, for poses already sorted best first: pose i, if unassigned, leads a new
+    cluster and takes every unassigned pose j with ``dist[i, j] < threshold``."""
+    c = dist.shape[0]
+    cluster = np.full(c, -1, dtype=np.int64)
+    k = 0
+    for i in range(c):
+        if cluster[i] >= 0:
+            continue
+        take = (cluster < 0) & (dist[i] < threshold)
+        take[i] = True
+        cluster[take] = k
+        k += 1
+    return cluster
+
+
+def model_point_inliers(R, t, model_points, scene_points, radius: float, backend=None) -> torch.Tensor:
+    """(K,) int64: posed model points whose nearest scene point is closer than ``radius`` (``Cal_Inliers``)."""
+    k, m = R.shape[0], model_points.shape[0]
+    if k == 0 or scene_points.shape[0] == 0:
+        return torch.zeros(k, dtype=torch.int64, device=R.device)
+    moved = ops.transform_points(R, t, model_points, backend=backend).reshape(-1, 3)
+    d2, _ = ops.knn(moved, scene_points, 1, backend=backend)
+    return (d2[:, 0] < radius * radius).reshape(k, m).sum(1)
+
+
+def _empty(dtype, device, counts) -> Instances:
+    z3 = torch.zeros((0, 3), dtype=dtype, device=device)
+    zi = torch.zeros(0, dtype=torch.int64, device=device)
+    return Instances(torch.zeros((0, 3, 3), dtype=dtype, device=device), z3, zi, torch.zeros(0, dtype=dtype,
+                     device=device), zi, z3, z3.clone(), zi.clone(), counts)
+
+
+def select_instances(src: torch.Tensor, ref: torch.Tensor, weights: torch.Tensor, lengths: torch.Tensor,
+                     model_points: torch.Tensor, scene_points: torch.Tensor, diameter: float,
+                     config: PipelineConfig = PipelineConfig(), keys: torch.Tensor | None = None,
+                     backend: str | None = None) -> Instances:
+    """Poses of the instances from per-candidate correspondences (steps in the module docstring).
+
+    Args:
+        src (Q, 3) model points, ref (Q, 3) scene points, weights (Q,) >= 0 (matching confidences), stacked
+            candidate by candidate with ``lengths`` (C,).
+        model_points (M, 3): the model cloud for NMS (ADD) and pruning; scene_points (S, 3): for pruning.
+        diameter: the model's diameter (ADD is divided by it).
+        keys: optional (Q,) int64 id of each correspondence's (scene point, model point) pair; equal keys are
+            merged once. Default: no de-duplication.
+        backend: op backend (None = current default).
+    """
+    cfg, tau = config, float(config.acceptance_radius)
+    dtype, device = src.dtype, src.device
+    if keys is None:
+        keys = torch.arange(src.shape[0], device=device)
+    if not diameter > 0:
+        raise ValueError(f"diameter must be > 0, got {diameter}")
+    counts = {"candidates": int(lengths.numel())}
+    gen = torch.Generator().manual_seed(int(cfg.seed))
+    if scene_points.shape[0] > cfg.max_scene_points:
+        pick = torch.randperm(scene_points.shape[0], generator=gen)[: cfg.max_scene_points].to(device)
+        scene_points = scene_points[pick]
+
+    # 1. enough correspondences
+    keep = lengths >= cfg.min_correspondences
+    counts["enough_correspondences"] = int(keep.sum())
+    if counts["enough_correspondences"] == 0:
+        if src.shape[0] < 3:
+            return _empty(dtype, device, counts)
+        one = torch.tensor([src.shape[0]], device=device)
+        R, t = ops.weighted_procrustes(src, ref, weights, one, backend=backend)
+        R, t, _ = ops.refine_poses(R, t, src, ref, weights, one, tau, cfg.refine_iters, backend=backend)
+        inl = model_point_inliers(R, t, model_points, scene_points, tau, backend)
+        counts["fallback"] = 1
+        if int(inl[0]) == 0:
+            return _empty(dtype, device, counts)
+        return Instances(R, t, inl, inl.to(dtype) / model_points.shape[0],
+                         ops.count_inliers(R, t, src, ref, tau, backend=backend), src, ref,
+                         torch.zeros(src.shape[0], dtype=torch.int64, device=device), counts)
+    lengths, src, ref, weights, keys = _keep_segments(keep, lengths, src, ref, weights, keys)
+
+    # 2. Procrustes, inlier filter
+    R, t = ops.weighted_procrustes(src, ref, weights, lengths, backend=backend)
+    R, t, n_in = ops.refine_poses(R, t, src, ref, weights, lengths, tau, 0, backend=backend)
+    keep = n_in > cfg.min_inliers
+    counts["inliers_fit"] = int(keep.sum())
+    if not bool(keep.any()):
+        return _empty(dtype, device, counts)
+    R, t = R[keep], t[keep]
+    lengths, src, ref, weights, keys = _keep_segments(keep, lengths, src, ref, weights, keys)
+
+    # 3. refinement, inlier filter
+    R, t, n_in = ops.refine_poses(R, t, src, ref, weights, lengths, tau, cfg.refine_iters, backend=backend)
+    keep = n_in > cfg.min_inliers
+    counts["inliers_refined"] = int(keep.sum())
+    if not bool(keep.any()):
+        return _empty(dtype, device, counts)
+    R, t = R[keep], t[keep]
+    lengths, src, ref, weights, keys = _keep_segments(keep, lengths, src, ref, weights, keys)
+    seg = _segments(lengths)
+
+    # 4. global vote over the union of the surviving correspondences
+    uniq, first = _unique_first(keys)
+    votes = ops.count_inliers(R, t, src[first], ref[first], tau, backend=backend)
+    order = torch.sort(-votes, stable=True).indices
+    R, t, votes = R[order], t[order], votes[order]
+    rank = torch.empty_like(order)
+    rank[order] = torch.arange(order.numel(), device=device)
+
+    # 5. NMS by ADD / diameter
+    dist = ops.pairwise_add(R, t, model_points, backend=backend) / float(diameter)
+    cluster = torch.from_numpy(greedy_nms(dist.cpu().numpy(), cfg.nms_threshold)).to(device)
+    num_clusters = int(cluster.max()) + 1
+    counts["clusters"] = num_clusters
+    leader = torch.zeros(num_clusters, dtype=torch.int64, device=device)
+    leader.scatter_reduce_(0, cluster, torch.arange(cluster.numel(), device=device), "amin", include_self=False)
+
+    # merge: the correspondences of each cluster, de-duplicated, stacked cluster by cluster
+    corr_cluster = cluster[rank[seg]]
+    width = int(keys.max()) + 1 if keys.numel() else 1
+    merged_key = corr_cluster * width + keys
+    _, first = _unique_first(merged_key)  # sorted by merged key -> grouped by cluster
+    m_src, m_ref, m_w, m_cluster = src[first], ref[first], weights[first], corr_cluster[first]
+    m_len = torch.bincount(m_cluster, minlength=num_clusters)
+
+    # 6. refit each cluster from its leader
+    R, t, _ = ops.refine_poses(R[leader], t[leader], m_src, m_ref, m_w, m_len, tau, cfg.cluster_refine_iters + 1,
+                               backend=backend)
+    votes = votes[leader]
+
+    # 7. pruning by model-point inliers
+    inl = model_point_inliers(R, t, model_points, scene_points, tau, backend)
+    keep = inl > cfg.prune_factor * inl.max()
+    counts["kept"] = int(keep.sum())
+    R, t, inl, votes = R[keep], t[keep], inl[keep], votes[keep]
+    new_id = torch.cumsum(keep.long(), 0) - 1
+    corr_keep = keep[m_cluster]
+    order = torch.sort(-inl, stable=True).indices
+    R, t, inl, votes = R[order], t[order], inl[order], votes[order]
+    rank = torch.empty_like(order)
+    rank[order] = torch.arange(order.numel(), device=device)
+    return Instances(R, t, inl, inl.to(dtype) / model_points.shape[0], votes, m_src[corr_keep], m_ref[corr_keep],
+                     rank[new_id[m_cluster[corr_keep]]], counts)
+
+
+def _unique_first(keys: torch.Tensor):
+    """Sorted unique keys and the index of one occurrence (the first in ``keys`` order) of each."""
+    uniq, inverse = torch.unique(keys, sorted=True, return_inverse=True)
+    pos = torch.arange(keys.numel(), device=keys.device)
+    first = torch.full((uniq.numel(),), keys.numel(), dtype=torch.int64, device=keys.device)
+    first.scatter_reduce_(0, inverse, pos, "amin", include_self=True)
+    return uniq, first

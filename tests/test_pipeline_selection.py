@@ -1,0 +1,159 @@
+"""Candidate selection on hand-made correspondences: known poses come back exactly once, duplicates are merged,
+weak instances are pruned, junk candidates are filtered, and the torch and warp backends agree."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from miretr_fast.metrics import rre, rte
+from miretr_fast.pipeline.config import PipelineConfig
+from miretr_fast.pipeline.selection import greedy_nms, model_point_inliers, select_instances
+
+
+def _rot(g):
+    q = torch.randn(4, generator=g, dtype=torch.float64)
+    w, x, y, z = q / q.norm()
+    return torch.tensor([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                         [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                         [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def _box(n, g):
+    sides = torch.tensor([0.05, 0.03, 0.02], dtype=torch.float64)
+    p = (torch.rand(n, 3, generator=g, dtype=torch.float64) - 0.5) * sides
+    f = torch.randint(0, 3, (n,), generator=g)
+    p[torch.arange(n), f] = torch.where(torch.rand(n, generator=g) < 0.5, -0.5, 0.5).double() * sides[f]
+    return p
+
+
+CFG = PipelineConfig(acceptance_radius=0.006, min_correspondences=30, min_inliers=30)
+
+
+def make_case(seed=0, instances=3, copies=3, weak=False):
+    """Instances of a box far apart; ``copies`` candidates per instance (40 noisy correspondences + 8
+    wrong pairs on the same instance each), one junk candidate, and with ``weak`` a 4th instance the
+    correspondences hallucinate: the scene does not show it."""
+    g = torch.Generator().manual_seed(seed)
+    model = _box(400, g)
+    poses = []
+    for i in range(instances + int(weak)):
+        T = torch.eye(4, dtype=torch.float64)
+        T[:3, :3] = _rot(g)
+        T[:3, 3] = torch.tensor([0.15 * i, 0.02 * (i % 2), 0.0], dtype=torch.float64)
+        poses.append(T)
+    poses = torch.stack(poses)
+    scene = [model @ T[:3, :3].T + T[:3, 3] for T in poses]
+    if weak:
+        scene[-1] = scene[-1][:0]
+    scene = torch.cat(scene + [torch.rand(300, 3, generator=g, dtype=torch.float64) * 0.5 - 0.1])
+    src, ref, lengths = [], [], []
+    for T in poses:
+        for _ in range(copies):
+            pick = torch.randperm(400, generator=g)[:40]
+            s = model[pick]
+            r = s @ T[:3, :3].T + T[:3, 3] + 0.0005 * torch.randn(40, 3, generator=g, dtype=torch.float64)
+            out_s = model[torch.randperm(400, generator=g)[:8]]
+            out_r = model[torch.randperm(400, generator=g)[:8]] @ T[:3, :3].T + T[:3, 3]  # wrong pairs
+            src += [s, out_s]
+            ref += [r, out_r]
+            lengths.append(48)
+    src.append(model[torch.randperm(400, generator=g)[:35]])  # junk: random pairs
+    ref.append(scene[torch.randperm(scene.shape[0], generator=g)[:35]])
+    lengths.append(35)
+    src, ref = torch.cat(src).float(), torch.cat(ref).float()
+    w = torch.rand(src.shape[0], generator=g).float() * 0.5 + 0.5
+    diameter = float(torch.cdist(model, model).max())
+    return src, ref, w, torch.tensor(lengths), model.float(), scene.float(), diameter, poses
+
+
+def _match(inst, poses):
+    """(K_est, K_gt) bool: RRE < 1 deg and RTE < 1.5 mm."""
+    r = rre(inst.R[:, None].double().numpy(), poses[None, :, :3, :3].numpy())
+    t = rte(inst.t[:, None].double().numpy(), poses[None, :, :3, 3].numpy())
+    return (r < 1.0) & (t < 0.0015)
+
+
+@pytest.mark.parametrize("backend", ["torch", "warp"])
+def test_known_poses_come_back_exactly_once(backend):
+    src, ref, w, lengths, model, scene, diam, poses = make_case()
+    inst = select_instances(src, ref, w, lengths, model, scene, diam, CFG, backend=backend)
+    m = _match(inst, poses)
+    assert len(inst) == 3, inst.num_candidates
+    assert (m.sum(0) == 1).all() and (m.sum(1) == 1).all()
+    assert inst.num_candidates["candidates"] == 10 and inst.num_candidates["clusters"] == 3
+    assert inst.num_candidates["inliers_refined"] == 9  # the junk candidate is dropped
+    assert (inst.inliers[:-1] >= inst.inliers[1:]).all()  # best first
+    assert torch.allclose(inst.scores, inst.inliers.float() / model.shape[0])
+    assert inst.poses.shape == (3, 4, 4)
+
+
+def test_duplicates_are_merged_without_repeats():
+    src, ref, w, lengths, model, scene, diam, poses = make_case(seed=1, instances=2, copies=4)
+    keys = torch.arange(src.shape[0])
+    # candidate 1 repeats candidate 0 exactly: its correspondences must be merged once
+    n0 = int(lengths[0])
+    src = torch.cat([src[:n0], src[:n0], src[n0:]])
+    ref = torch.cat([ref[:n0], ref[:n0], ref[n0:]])
+    w = torch.cat([w[:n0], w[:n0], w[n0:]])
+    keys = torch.cat([keys[:n0], keys[:n0], keys[n0:]])
+    lengths = torch.cat([lengths[:1], lengths])
+    inst = select_instances(src, ref, w, lengths, model, scene, diam, CFG, keys=keys, backend="torch")
+    assert len(inst) == 2 and inst.num_candidates["clusters"] == 2
+    assert (_match(inst, poses).sum(0) == 1).all()
+    pairs = torch.cat([inst.corr_src, inst.corr_ref], 1)
+    assert torch.unique(pairs, dim=0).shape[0] == pairs.shape[0]
+    # every kept correspondence belongs to one of the instances; 5 candidates of ~48 pairs per instance
+    assert sorted(inst.corr_instance.unique().tolist()) == [0, 1]
+    assert (torch.bincount(inst.corr_instance) <= 4 * 48).all()
+
+
+def test_pruning_drops_instances_with_few_model_inliers():
+    src, ref, w, lengths, model, scene, diam, poses = make_case(seed=2, weak=True)
+    inst = select_instances(src, ref, w, lengths, model, scene, diam, CFG, backend="torch")
+    assert inst.num_candidates["clusters"] == 4 and len(inst) == 3
+    m = _match(inst, poses)
+    assert m[:, 3].sum() == 0 and (m[:, :3].sum(0) == 1).all()
+    loose = select_instances(src, ref, w, lengths, model, scene, diam, CFG.replace(prune_factor=-1.0),
+                             backend="torch")
+    assert len(loose) == 4 and (_match(loose, poses).sum(0) == 1).all()
+
+
+def test_no_candidate_falls_back_to_one_global_fit():
+    src, ref, w, lengths, model, scene, diam, poses = make_case(seed=3, instances=1, copies=1)
+    n = int(lengths[0])
+    inst = select_instances(src[:n], ref[:n], w[:n], lengths[:1], model, scene, diam,
+                            CFG.replace(min_correspondences=100), backend="torch")
+    assert inst.num_candidates.get("fallback") == 1 and len(inst) == 1
+    assert _match(inst, poses).all()
+
+
+def test_nothing_survives_gives_empty():
+    src, ref, w, lengths, model, scene, diam, poses = make_case(seed=4, instances=1, copies=1)
+    inst = select_instances(src, ref, w, lengths, model, scene, diam, CFG.replace(min_inliers=1000),
+                            backend="torch")
+    assert len(inst) == 0 and inst.poses.shape == (0, 4, 4) and inst.corr_src.shape == (0, 3)
+
+
+def test_greedy_nms_by_hand():
+    d = np.array([[0, .1, .5, .2], [.1, 0, .25, .6], [.5, .25, 0, .9], [.2, .6, .9, 0]])
+    assert greedy_nms(d, 0.3).tolist() == [0, 0, 1, 0]
+    assert greedy_nms(d, 0.05).tolist() == [0, 1, 2, 3]
+    assert greedy_nms(np.zeros((0, 0)), 0.3).tolist() == []
+
+
+def test_model_point_inliers_by_hand():
+    model = torch.tensor([[0.0, 0, 0], [0.01, 0, 0], [0.02, 0, 0]])
+    scene = torch.tensor([[1.0, 0, 0], [1.011, 0, 0], [5.0, 5, 5]])
+    R = torch.eye(3).repeat(2, 1, 1)
+    t = torch.tensor([[1.0, 0, 0], [0.0, 0, 0]])
+    assert model_point_inliers(R, t, model, scene, 0.003, backend="torch").tolist() == [2, 0]
+
+
+def test_backends_agree_on_final_poses():
+    src, ref, w, lengths, model, scene, diam, poses = make_case(seed=5)
+    a = select_instances(src, ref, w, lengths, model, scene, diam, CFG, backend="torch")
+    b = select_instances(src, ref, w, lengths, model, scene, diam, CFG, backend="warp")
+    assert len(a) == len(b) == 3
+    assert torch.equal(a.inliers, b.inliers)
+    assert torch.allclose(a.R, b.R, atol=1e-4) and torch.allclose(a.t, b.t, atol=1e-5)
