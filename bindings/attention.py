@@ -98,11 +98,12 @@ class MaskedLocalAttentionFunction(torch.autograd.Function):
         need = ctx.needs_input_grad
         grad_out = grad_out.contiguous() if grad_out is not None else torch.zeros_like(out)
         has_gw = ctx.return_weights and grad_weights is not None
+        delta = (grad_out * out).sum(-1)  # (N, H): sum_c P_c dP_c = dout . out
         if has_gw:
             grad_weights = grad_weights.contiguous()
-            weights_delta = (weights * grad_weights).sum(-1)  # the weights' share of sum_c P_c dP_c
+            delta = delta + (weights * grad_weights).sum(-1)  # the weights' own gradient term
         else:
-            grad_weights, weights_delta = _dummy(q, 3), _dummy(q, 2)
+            grad_weights = _dummy(q, 3)
         want_rel = rel is not None and need[4]
         want_bias = bias is not None and need[5]
         rel_t = rel if rel is not None else _dummy(q, 4)
@@ -117,8 +118,7 @@ class MaskedLocalAttentionFunction(torch.autograd.Function):
             kern.attention_backward_rows, (n, kk, h),
             [runtime.wp_array(q), runtime.wp_array(k_t), runtime.wp_array(v_t), runtime.wp_array(rel_t),
              runtime.wp_array(bias_t), runtime.wp_array(neighbor_idx), runtime.wp_array(keep), runtime.wp_array(lse),
-             runtime.wp_array(out), runtime.wp_array(grad_out), runtime.wp_array(grad_weights),
-             runtime.wp_array(weights_delta), int(rel is not None), int(bias is not None), int(has_gw),
+             runtime.wp_array(grad_out), runtime.wp_array(grad_weights), runtime.wp_array(delta), int(rel is not None), int(bias is not None), int(has_gw),
              int(want_rel), int(want_bias), scale, runtime.wp_array(prob), runtime.wp_array(dscore),
              runtime.wp_array(grad_rel), runtime.wp_array(grad_bias)],
             device,

@@ -15,7 +15,8 @@ Forward (four launches, all gathers; nothing of size (N, K, H, D) is written):
    weights (a broadcast from cache), so reads of v[j, h, :] and writes of out are coalesced.
 
 Backward (three launches): ``attention_backward_rows`` recomputes each probability from q, k, rel, bias and the
-logsumexp, and forms dS = P * (dP - delta) with delta = sum(dout * out) (+ the weights' own gradient term);
+logsumexp, and forms dS = P * (dP - delta) with delta[i, h] = sum(dout * out) (+ sum(weights * dweights) when
+the weights are used), computed once per row by the binding;
 ``attention_grad_q`` gathers dq; ``attention_grad_kv`` gives dk, dv by walking a key -> (query, slot) list
 sorted by key (built by a stable sort in the binding), so the scatter into keys is a deterministic gather with
 no float atomics.
@@ -166,10 +167,9 @@ def attention_backward_rows(
     nbr: wp.array2d(dtype=wp.int64),
     keep: wp.array2d(dtype=wp.int32),
     lse: wp.array2d(dtype=Any),
-    out: wp.array3d(dtype=Any),
     grad_out: wp.array3d(dtype=Any),
     grad_weights: wp.array3d(dtype=Any),
-    weights_delta: wp.array2d(dtype=Any),
+    delta: wp.array2d(dtype=Any),
     has_rel: int,
     has_bias: int,
     has_grad_weights: int,
@@ -190,15 +190,11 @@ def attention_backward_rows(
         j = int(nbr[i, c])
         p = wp.exp(score(q, k, rel, bias, i, c, h, j, has_rel, has_bias, scale) - lse[i, h])
         dp = zero
-        delta = zero
         for d in range(q.shape[2]):
-            g = grad_out[i, h, d]
-            dp += g * v[j, h, d]
-            delta += g * out[i, h, d]
+            dp += grad_out[i, h, d] * v[j, h, d]
         if has_grad_weights != 0:
             dp += grad_weights[i, h, c]
-            delta += weights_delta[i, h]
-        ds = p * (dp - delta)
+        ds = p * (dp - delta[i, h])
     prob[i, h, c] = p
     dscore[i, h, c] = ds
     if want_grad_rel != 0:
@@ -267,8 +263,8 @@ def _overloads():
         wp.overload(row_softmax, {"scores": a3, "lse": a2})
         wp.overload(weighted_sum, {"weights": a3, "v": a3, "out": a3})
         wp.overload(attention_backward_rows, {
-            "q": a3, "k": a3, "v": a3, "rel": a4, "bias": a3, "lse": a2, "out": a3, "grad_out": a3,
-            "grad_weights": a3, "weights_delta": a2, "scale": t, "prob": a3, "dscore": a3, "grad_rel": a4,
+            "q": a3, "k": a3, "v": a3, "rel": a4, "bias": a3, "lse": a2, "grad_out": a3,
+            "grad_weights": a3, "delta": a2, "scale": t, "prob": a3, "dscore": a3, "grad_rel": a4,
             "grad_bias": a3,
         })
         wp.overload(attention_grad_q, {"k": a3, "rel": a4, "dscore": a3, "scale": t, "grad_q": a3})
