@@ -28,6 +28,8 @@ def _warp_cuda() -> bool:
 
 
 DEVICES = ["cpu"] + (["cuda"] if _warp_cuda() else [])
+if os.environ.get("MIRETR_BENCH_DEVICES"):  # e.g. "cuda" on the GPU machine: skip the host-CPU cases
+    DEVICES = [d for d in DEVICES if d in os.environ["MIRETR_BENCH_DEVICES"].split(",")]
 QUICK = os.environ.get("MIRETR_BENCH_QUICK") == "1"
 
 

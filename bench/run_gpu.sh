@@ -8,6 +8,7 @@ set -uo pipefail
 OUT=${OUT:-/tmp/miretr-gpu-out}
 mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1
+export MIRETR_BENCH_DEVICES=${MIRETR_BENCH_DEVICES:-cuda}
 python3 -m pip install -q --no-deps --no-build-isolation -e . >"$OUT/install.log" 2>&1 || { cat "$OUT/install.log"; exit 1; }
 if ls .whl/keopscore* >/dev/null 2>&1; then
   python3 -m pip install -q --no-deps --no-build-isolation .whl/pybind11* .whl/keopscore* .whl/pykeops* >>"$OUT/install.log" 2>&1 \
