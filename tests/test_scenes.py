@@ -9,7 +9,7 @@ from miretr_fast.data.config import DataConfig
 from miretr_fast.data.geometry import nearest, transform
 from miretr_fast.data.parts import sample_surface
 from miretr_fast.data.scene import Scene
-from miretr_fast.data.scene_bin import make_bin_scene
+from miretr_fast.data.scene_bin import bin_meshes, camera_rays, make_bin_scene, render_depth
 from miretr_fast.data.scene_complete import make_complete_scene
 
 CFG = DataConfig()
@@ -78,6 +78,45 @@ def test_bin_labels_agree_with_poses(bin_scene):
     on_floor = np.abs(bg[:, 2]) < tol
     on_wall = (np.abs(bg[:, 0]) > ax - tol) | (np.abs(bg[:, 1]) > ay - tol)
     assert (on_floor | on_wall).all()
+
+
+def test_bin_floor_is_seen_wherever_the_camera_sees_it(bin_scene):
+    """Floor points exist exactly where a camera ray reaches the floor unoccluded: no empty ring around parts.
+
+    A top-down picture of the cloud shows floor-free bands next to high parts; they are the perspective shadows
+    (radially outward of each part, width r * h / (H - h)), not dropped points."""
+    v = SMALL_BIN.voxel_size
+    origin = bin_scene.camera[:3, 3]
+    _, _, dirs = camera_rays(SMALL_BIN, np.random.default_rng(0))  # directions do not depend on the jitter
+    t_floor = -origin[2] / dirs[:, 2]
+    floor_xy = (origin + dirs * t_floor[:, None])[:, :2]
+    ax, ay = SMALL_BIN.bin_interior[0] / 2 - 2 * v, SMALL_BIN.bin_interior[1] / 2 - 2 * v
+    inner = (np.abs(floor_xy[:, 0]) < ax) & (np.abs(floor_xy[:, 1]) < ay)
+    # occluders: the posed copies and the walls (not the floor slab)
+    pieces = [(transform(p, bin_scene.mesh_vertices), bin_scene.mesh_faces) for p in bin_scene.poses]
+    pieces += bin_meshes(SMALL_BIN)[1:]
+    offsets = np.cumsum([0] + [len(pv) for pv, _ in pieces[:-1]])
+    verts = np.concatenate([pv for pv, _ in pieces])
+    faces = np.concatenate([pf + o for (_, pf), o in zip(pieces, offsets)])
+    face, t = render_depth(verts, faces, origin, dirs)
+    visible = inner & ~((face >= 0) & (t < t_floor - 1e-6))
+    pts = bin_scene.points.astype(np.float64)
+    floor = pts[(bin_scene.labels == -1) & (np.abs(pts[:, 2]) < v)]
+    floor = floor[(np.abs(floor[:, 0]) < ax) & (np.abs(floor[:, 1]) < ay)]
+    flat = lambda xy: np.c_[xy, np.zeros(len(xy))]  # noqa: E731
+    # every unoccluded floor ray left a floor point in its voxel (barycenter within one voxel diagonal) ...
+    d, _ = nearest(flat(floor_xy[visible]), flat(floor[:, :2]))
+    assert d.max() < 1.5 * v
+    # ... including right next to the parts (within 1 cm of a copy's footprint) ...
+    rng = np.random.default_rng(0)
+    footprint = np.concatenate([transform(p, sample_surface(bin_scene.mesh_vertices, bin_scene.mesh_faces, 4000, rng))
+                                for p in bin_scene.poses])[:, :2]
+    near, _ = nearest(flat(floor_xy[inner]), flat(footprint))
+    close = (near > 1e-3) & (near < 1e-2)
+    assert visible[inner][close].sum() > 100 and visible[inner][close].mean() > 0.5
+    # ... and floor points appear only where the floor is seen
+    d, _ = nearest(flat(floor[:, :2]), flat(floor_xy[visible]))
+    assert d.max() < 1.5 * v
 
 
 def test_bin_copies_do_not_interpenetrate(bin_scene):
