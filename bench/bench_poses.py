@@ -1,0 +1,68 @@
+"""Pose kernels: inlier counting of C poses over 4,096 shared correspondences (with the mask), the ADD / ADD-S
+matrix of 256 poses, and refinement x5 of C candidates of 30-256 correspondences; torch reference vs Warp.
+
+Beside inlier counting and ADD, ``extra_info["bandwidth_bound_ms"]`` is the time the bytes that must move
+(inputs read once, outputs written once) take at H100 HBM3 bandwidth (3.35 TB/s).
+"""
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from bench.bench_procrustes import HBM_BYTES_PER_S, SIZES, candidates
+from bench.harness import device_params, measure
+from miretr_fast import ops
+
+SHARED = 4096
+MODEL_POINTS = 2048
+ADD_S_POINTS = 512
+
+
+def poses(c: int, device: str, dtype=torch.float32):
+    rot = torch.tensor(Rotation.random(c, random_state=c).as_matrix(), dtype=dtype)
+    trans = torch.randn(c, 3, generator=torch.Generator().manual_seed(c), dtype=dtype)
+    return rot.to(device), trans.to(device)
+
+
+def _bound_ms(nbytes: int) -> float:
+    return nbytes / HBM_BYTES_PER_S * 1e3
+
+
+def _params(sizes):
+    return [(b, c, d) for c in sizes for d in device_params(cpu_ok=c <= 10_000) for b in ("torch", "warp")]
+
+
+@pytest.mark.parametrize("backend,c,device", _params(SIZES))
+def test_count_inliers(benchmark, backend, c, device):
+    rot, trans = poses(c, device)
+    g = torch.Generator().manual_seed(1)
+    src = torch.randn(SHARED, 3, generator=g).to(device)
+    ref = (src + 0.05 * torch.randn(SHARED, 3, generator=g).to(device))
+    nbytes = c * (9 + 3) * 4 + 2 * SHARED * 12 + c * 8 + c * SHARED  # poses, correspondences, counts, bool mask
+    measure(benchmark, lambda: ops.count_inliers(rot, trans, src, ref, 0.1, return_mask=True, backend=backend),
+            op="count_inliers (+mask)", case=f"C={c:,} P={SHARED:,}", backend=backend, device=device,
+            bandwidth_bound_ms=_bound_ms(nbytes))
+
+
+def _add_params():
+    # ADD-S is O(C^2 P^2): CUDA only (on CPU it would take minutes per call)
+    return [(b, d, s) for s in (False, True) for d in device_params(cpu_ok=not s) for b in ("torch", "warp")]
+
+
+@pytest.mark.parametrize("backend,device,symmetric", _add_params())
+def test_pairwise_add(benchmark, backend, device, symmetric):
+    c, p = 256, ADD_S_POINTS if symmetric else MODEL_POINTS
+    rot, trans = poses(c, device)
+    pts = torch.randn(p, 3, generator=torch.Generator().manual_seed(2)).to(device)
+    nbytes = c * (9 + 3) * 4 + p * 12 + c * c * 4
+    measure(benchmark, lambda: ops.pairwise_add(rot, trans, pts, symmetric=symmetric, backend=backend),
+            op="pairwise_add (ADD-S)" if symmetric else "pairwise_add (ADD)", case=f"C=256 P={p:,}",
+            backend=backend, device=device, bandwidth_bound_ms=_bound_ms(nbytes))
+
+
+@pytest.mark.parametrize("backend,c,device", _params(SIZES))
+def test_refine_poses(benchmark, backend, c, device):
+    src, ref, w, lengths = candidates(c, device)
+    rot0, t0 = ops.weighted_procrustes(src, ref, w, lengths, backend="warp" if device == "cuda" else "torch")
+    measure(benchmark, lambda: ops.refine_poses(rot0, t0, src, ref, w, lengths, 0.05, 5, backend=backend),
+            op="refine_poses x5", case=f"C={c:,}", backend=backend, device=device,
+            bandwidth_bound_ms=_bound_ms(src.shape[0] * 28))
