@@ -130,6 +130,18 @@ def select_instances(src: torch.Tensor, ref: torch.Tensor, weights: torch.Tensor
         keys = torch.arange(src.shape[0], device=device)
     if not diameter > 0:
         raise ValueError(f"diameter must be > 0, got {diameter}")
+    # work in units of the diameter: every step is scale-equivariant, and float32 Procrustes on centimetre
+    # coordinates (cross-covariances ~1e-5) loses orthogonality on the warp backend (an absolute epsilon)
+    scale = 1.0 / float(diameter)
+    src, ref, model_points, scene_points = src * scale, ref * scale, model_points * scale, scene_points * scale
+    tau, diameter = tau * scale, 1.0
+    inst = _select(src, ref, weights, lengths, model_points, scene_points, diameter, cfg, tau, keys, backend)
+    inst.t, inst.corr_src, inst.corr_ref = inst.t / scale, inst.corr_src / scale, inst.corr_ref / scale
+    return inst
+
+
+def _select(src, ref, weights, lengths, model_points, scene_points, diameter, cfg, tau, keys, backend):
+    dtype, device = src.dtype, src.device
     counts = {"candidates": int(lengths.numel())}
     gen = torch.Generator().manual_seed(int(cfg.seed))
     if scene_points.shape[0] > cfg.max_scene_points:

@@ -1,0 +1,245 @@
+"""Register every instance of a model cloud in a scene cloud with a MIRETR model, end to end.
+
+``register(model, model_points, scene_points)`` -> :class:`Registration` (poses model -> scene, scores,
+inlier counts, per-stage timings). Stages: ``pyramid`` (voxel grid + KPConv neighbour pyramid),
+``backbone`` (KPConv-FPN), ``transformer`` (rest of the forward: partition, kNN, geodesics, embeddings,
+transformer, superpoint matching), ``candidates``, ``ot`` (scores, Sinkhorn, mutual top-k), ``selection``.
+
+:func:`attach` (run on import of :mod:`miretr_fast.pipeline`) adds it as ``MIRETR.register(model_points,
+scene_points, **kw)``. :func:`load_model` builds a model from shipped or given weights.
+"""
+from __future__ import annotations
+
+import time
+import warnings
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+import miretr_fast
+from miretr_fast import ops
+from miretr_fast.model import MIRETR, MIRETRConfig, get_config
+
+from .candidates import instance_candidates, predicted_masks
+from .config import PipelineConfig
+from .matching import candidate_scores, optimal_transport, point_correspondences
+from .selection import Instances, select_instances
+
+WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
+STAGES = ("pyramid", "backbone", "transformer", "candidates", "ot", "selection")
+DEFAULT_NEIGHBOR_LIMITS = (40, 40, 40, 40)  # DataConfig.neighbor_limits, what the models are trained with
+
+
+class UntrainedModelWarning(UserWarning):
+    """The model has random weights: its registrations are not meaningful."""
+
+
+def untrained_message(config_name: str) -> str:
+    return f"no trained weights for config {config_name}: results are from an untrained model"
+
+
+# ---------------------------------------------------------------------------------------------- weights
+def save_weights(model: MIRETR, path) -> None:
+    """Write ``{"config": dict, "state_dict": fp16}`` (the format of ``miretr_fast/weights/<config>.pt``)."""
+    sd = {k: (v.half() if v.is_floating_point() else v).cpu() for k, v in model.state_dict().items()}
+    torch.save({"config": model.config.to_dict(), "state_dict": sd}, Path(path))
+
+
+def shipped_weights(config_name: str) -> Path | None:
+    """``miretr_fast/weights/<config>.pt`` if the package holds it."""
+    p = WEIGHTS_DIR / f"{config_name}.pt"
+    return p if p.is_file() else None
+
+
+def load_model(config: str | MIRETRConfig = "bin", weights=None, device="cpu", seed: int = 0,
+               warn: bool = True) -> tuple[MIRETR, dict]:
+    """A MIRETR model in eval mode on ``device`` and ``info`` (``trained``, ``weights``, ``message``).
+
+    ``weights``: a path to a ``.pt`` file (this package's format, or a ``miretr-fast train`` checkpoint with
+    ``model`` and ``config``); None = the shipped ``miretr_fast/weights/<config>.pt`` when present. Without
+    weights the model is randomly initialised with ``seed`` and a :class:`UntrainedModelWarning` is issued
+    (``warn``)."""
+    cfg = get_config(config) if isinstance(config, str) else config
+    path = Path(weights) if weights is not None else shipped_weights(cfg.name)
+    state = None
+    if path is not None:
+        if not path.is_file():
+            raise FileNotFoundError(f"weights file {path} does not exist")
+        try:
+            ckpt = torch.load(path, map_location="cpu", weights_only=False)
+        except Exception as e:  # noqa: BLE001 - any unpickling failure is a bad file for the user
+            raise ValueError(f"{path}: not a weights file ({type(e).__name__}: {e})") from None
+        if not isinstance(ckpt, dict) or not ({"state_dict", "model"} & set(ckpt)):
+            raise ValueError(f"{path}: expected a dict with 'state_dict' (or a training checkpoint with 'model')")
+        if isinstance(ckpt.get("config"), dict):
+            cfg = MIRETRConfig.from_dict(ckpt["config"])
+        state = ckpt.get("state_dict", ckpt.get("model"))
+    torch.manual_seed(int(seed))
+    model = MIRETR(cfg)
+    if state is not None:
+        model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state.items()})
+    model = model.to(device).eval()
+    info = {"trained": state is not None, "weights": str(path) if state is not None else None,
+            "config": cfg.name, "message": None if state is not None else untrained_message(cfg.name)}
+    if state is None and warn:
+        warnings.warn(info["message"], UntrainedModelWarning, stacklevel=2)
+    return model, info
+
+
+def best_device() -> torch.device:
+    """CUDA when torch and Warp both see it, else CPU."""
+    if torch.cuda.is_available():
+        try:
+            from miretr_fast.bindings import runtime
+
+            if runtime.cuda_available():
+                return torch.device("cuda")
+        except Exception:  # noqa: BLE001 - no usable Warp CUDA: fall back to the CPU
+            pass
+    return torch.device("cpu")
+
+
+# ---------------------------------------------------------------------------------------------- timing
+class StageTimer:
+    """Wall-clock seconds per stage, synchronising CUDA at the boundaries."""
+
+    def __init__(self, device: torch.device):
+        self.device, self.times = torch.device(device), {}
+
+    def now(self) -> float:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        return time.perf_counter()
+
+    @contextmanager
+    def stage(self, name: str):
+        t = self.now()
+        yield
+        self.times[name] = self.times.get(name, 0.0) + self.now() - t
+
+
+@dataclass
+class Registration:
+    """The instances found: ``poses`` (K, 4, 4) float64 CPU model -> scene, best first; ``scores`` (K,) =
+    model-point inlier fraction; ``inliers`` (K,) model points with a scene point within r_m; ``votes`` (K,)
+    global-vote inliers; ``timings`` seconds per stage (:data:`STAGES`); ``instances`` the device-side
+    :class:`Instances`; ``outputs`` (with ``return_outputs``) the model outputs and predicted masks."""
+
+    poses: torch.Tensor
+    scores: torch.Tensor
+    inliers: torch.Tensor
+    votes: torch.Tensor
+    timings: dict
+    instances: Instances
+    outputs: dict | None = field(default=None, repr=False)
+
+    def __len__(self) -> int:
+        return int(self.poses.shape[0])
+
+    def to_dict(self) -> dict:
+        return {"instances": [{"pose": p.tolist(), "score": float(s), "inliers": int(i), "votes": int(v)}
+                              for p, s, i, v in zip(self.poses, self.scores, self.inliers, self.votes)],
+                "timings": dict(self.timings), "candidates": dict(self.instances.num_candidates)}
+
+
+def _cloud(x, name: str, device) -> torch.Tensor:
+    t = torch.as_tensor(x)
+    if t.dim() != 2 or t.shape[1] != 3:
+        raise ValueError(f"{name} must be an (N, 3) array of points, got shape {tuple(t.shape)}")
+    if t.shape[0] == 0:
+        raise ValueError(f"{name} is empty")
+    if not t.is_floating_point():
+        raise TypeError(f"{name} must hold floating-point coordinates, got {t.dtype}")
+    t = t.to(device=device, dtype=torch.float32)
+    if not bool(torch.isfinite(t).all()):
+        raise ValueError(f"{name} contains NaN or infinite coordinates")
+    return t
+
+
+def cloud_diameter(points: torch.Tensor, max_points: int = 4096) -> float:
+    """Largest distance between two points (on an evenly strided subset above ``max_points``)."""
+    p = points[:: max(1, points.shape[0] // max_points)].double()
+    return float(torch.cdist(p, p).max())
+
+
+@torch.no_grad()
+def register(model: MIRETR, model_points, scene_points, config: PipelineConfig | None = None, device=None,
+             backend: str | None = None, voxelize: bool = True, diameter: float | None = None,
+             neighbor_limits=DEFAULT_NEIGHBOR_LIMITS, return_outputs: bool = False) -> Registration:
+    """Register every instance of ``model_points`` (M, 3) in ``scene_points`` (N, 3) (metres, the model
+    config's units).
+
+    Args:
+        model: a :class:`~miretr_fast.model.MIRETR` (put in eval mode here).
+        config: pipeline settings (default: :meth:`PipelineConfig.for_model` of the model's config).
+        device: where everything runs (default: the model's device); backend: op backend (None = current).
+        voxelize: grid-subsample both clouds at the config voxel first (off for clouds that already are, like
+            the synthetic scenes, so the pyramid equals the training collate's).
+        diameter: the model's diameter for NMS (default: that of ``model_points``).
+        neighbor_limits: KPConv neighbour limits per stage (the training data's by default).
+    """
+    mcfg = model.config
+    cfg = config or PipelineConfig.for_model(mcfg)
+    device = torch.device(device) if device is not None else next(model.parameters()).device
+    model.eval()
+    src0 = _cloud(model_points, "model_points", device)
+    ref0 = _cloud(scene_points, "scene_points", device)
+    timer = StageTimer(device)
+    v = float(mcfg.voxel_size)
+    backend = backend or miretr_fast.get_backend()
+    with miretr_fast.use_backend(backend):
+        with timer.stage("pyramid"):
+            pts = torch.cat([ref0, src0])
+            lens = torch.tensor([ref0.shape[0], src0.shape[0]], device=device)
+            if voxelize:
+                pts, lens = ops.grid_subsample(pts, lens, v)
+            pyr = ops.precompute_pyramid(pts, lens, mcfg.backbone.num_stages, v, mcfg.backbone.radius_factor * v,
+                                         list(neighbor_limits))
+        if diameter is None:
+            diameter = cloud_diameter(pts[int(lens[0]):])
+
+        marks = {}
+        pre = model.backbone.register_forward_pre_hook(lambda *a: marks.__setitem__("b0", timer.now()))
+        post = model.backbone.register_forward_hook(lambda *a: marks.__setitem__("b1", timer.now()))
+        try:
+            t0 = timer.now()
+            out = model({"pyramid": pyr})
+            t1 = timer.now()
+        finally:
+            pre.remove()
+            post.remove()
+        timer.times["backbone"] = marks["b1"] - marks["b0"]
+        timer.times["transformer"] = (t1 - t0) - timer.times["backbone"]
+
+        with timer.stage("candidates"):
+            masks = predicted_masks(out, cfg.mask_threshold)
+            cand = instance_candidates(out, out["corr_ref"], out["corr_src"], masks,
+                                       mcfg.matching.max_candidate_points, cfg.seed)
+        with timer.stage("ot"):
+            scores = candidate_scores(out["ref_feats"], out["src_feats"], cand)
+            log_assignment = optimal_transport(model.optimal_transport, scores, cand)
+            corr = point_correspondences(log_assignment, cand, out["ref_points"], out["src_points"], cfg.topk,
+                                         cfg.confidence)
+        with timer.stage("selection"):
+            keys = corr.ref_index * out["src_points"].shape[0] + corr.src_index
+            inst = select_instances(corr.src, corr.ref, corr.scores.to(corr.src.dtype), corr.lengths,
+                                    out["src_points"], out["ref_points"], diameter, cfg, keys=keys)
+    outputs = None
+    if return_outputs:
+        outputs = {"model": out, "masks": masks, "candidates": cand, "correspondences": corr, "pyramid": pyr,
+                   "diameter": diameter}
+    return Registration(inst.poses.double().cpu(), inst.scores.cpu(), inst.inliers.cpu(), inst.votes.cpu(),
+                        {s: timer.times.get(s, 0.0) for s in STAGES}, inst, outputs)
+
+
+def _register_method(self: MIRETR, model_points, scene_points, **kwargs) -> Registration:
+    """``MIRETR.register(model_points, scene_points, **kw)``: :func:`miretr_fast.pipeline.register.register`."""
+    return register(self, model_points, scene_points, **kwargs)
+
+
+def attach() -> None:
+    """Add :func:`register` as the method ``MIRETR.register`` (idempotent; keeps one the model defines)."""
+    if getattr(MIRETR, "register", None) in (None, _register_method):
+        MIRETR.register = _register_method
