@@ -3,6 +3,7 @@ gradients, superpoint matching and instance candidates."""
 from __future__ import annotations
 
 import copy
+import dataclasses
 
 import pytest
 import torch
@@ -132,31 +133,72 @@ def _run(model, batch, backend):
     return out, terms, grads
 
 
-def test_backends_agree_outputs_and_gradients(tiny, batch):
+def _as_dtype(batch: dict, dtype: torch.dtype) -> dict:
+    """``batch`` with the pyramid points and the GT transforms in ``dtype`` (indices and lengths unchanged)."""
+    pyr = dataclasses.replace(batch["pyramid"], points=[p.to(dtype) for p in batch["pyramid"].points])
+    return {"pyramid": pyr, "transforms": batch["transforms"].to(dtype)}
+
+
+def _parity_runs(cfg, batch, dtype):
     torch.manual_seed(0)
-    model = MIRETR(tiny).eval()  # no dropout: both runs see the same function
+    model = MIRETR(cfg).eval().to(dtype)  # no dropout: both runs see the same function
     with torch.no_grad():  # keep the predicted masks far from the threshold so both backends pick the same ones
         model.transformer.mask_head.mlp[-1].bias.fill_(4.0)
-    out_t, terms_t, grads_t = _run(model, batch, "torch")
-    out_w, terms_w, grads_w = _run(model, batch, "warp")
-    for mt, mw in zip(out_t["masks"], out_w["masks"]):
+    batch = _as_dtype(batch, dtype)
+    run_t, run_w = _run(model, batch, "torch"), _run(model, batch, "warp")
+    out_t, _, grads_t = run_t
+    assert grads_t.keys() == run_w[2].keys() and len(grads_t) > 0
+    assert out_t["candidates"]["log_assignment"].dtype == dtype and out_t["ref_node_feats"].dtype == dtype
+    assert all(g.dtype == dtype for g in grads_t.values())
+    for mt, mw in zip(out_t["masks"], run_w[0]["masks"]):
         assert torch.equal(mt, mw)
-    assert torch.equal(out_t["corr_ref"], out_w["corr_ref"]) and torch.equal(out_t["corr_src"], out_w["corr_src"])
+    assert torch.equal(out_t["corr_ref"], run_w[0]["corr_ref"])
+    assert torch.equal(out_t["corr_src"], run_w[0]["corr_src"])
+    return run_t, run_w
+
+
+def _grad_errors(grads_t, grads_w, floor: float) -> dict:
+    """Per parameter: max |warp - torch| over max(that tensor's largest |torch gradient|, ``floor`` x the largest
+    gradient of the model). The floor is for gradients that are zero in exact arithmetic (key and position biases,
+    under the softmax's shift invariance), where both backends hold only rounding noise."""
+    top = max(float(g.abs().max()) for g in grads_t.values())
+    return {k: float((grads_w[k] - grads_t[k]).abs().max()) / max(float(grads_t[k].abs().max()), floor * top)
+            for k in grads_t}
+
+
+def test_backends_agree_outputs_and_gradients_float64(tiny, batch):
+    # float64: rounding is ~1e-16, so real bugs stand far above it. Measured over 3 (model seed, batch seed)
+    # pairs: outputs agree to ~2e-15 relative, gradients of real size to ~3e-14, and the rounding noise on the
+    # exact-zero gradients is <= 8e-18 of the largest gradient, i.e. <= 8e-9 against the 1e-9 floor
+    (out_t, terms_t, grads_t), (out_w, terms_w, grads_w) = _parity_runs(tiny, batch, torch.float64)
+    for key in ("ref_node_feats", "src_node_feats", "ref_feats", "src_feats", "geodesic"):
+        torch.testing.assert_close(out_w[key], out_t[key], rtol=1e-8, atol=1e-10, msg=key)
+    torch.testing.assert_close(out_w["candidates"]["log_assignment"], out_t["candidates"]["log_assignment"],
+                               rtol=1e-8, atol=1e-10)
+    for key in terms_t:
+        torch.testing.assert_close(terms_w[key], terms_t[key], rtol=1e-8, atol=1e-10, msg=key)
+    errors = _grad_errors(grads_t, grads_w, floor=1e-9)
+    worst = max(errors, key=errors.get)
+    assert errors[worst] < 1e-7, (worst, errors[worst])
+
+
+def test_backends_agree_outputs_and_gradients(tiny, batch):
+    (out_t, terms_t, grads_t), (out_w, terms_w, grads_w) = _parity_runs(tiny, batch, torch.float32)
     for key in ("ref_node_feats", "src_node_feats", "ref_feats", "src_feats", "geodesic"):
         torch.testing.assert_close(out_w[key], out_t[key], rtol=1e-4, atol=1e-4, msg=key)
     torch.testing.assert_close(out_w["candidates"]["log_assignment"], out_t["candidates"]["log_assignment"],
                                rtol=1e-3, atol=1e-3)
     for key in terms_t:
         torch.testing.assert_close(terms_w[key], terms_t[key], rtol=1e-4, atol=1e-4, msg=key)
-    assert grads_t.keys() == grads_w.keys() and len(grads_t) > 0
-    # relative to each tensor's largest gradient, with a floor at 1e-5 of the largest gradient overall: some
-    # gradients are zero in exact arithmetic (key biases, under the softmax's shift invariance) and are pure
-    # float32 rounding noise (~1e-9) in both backends
-    floor = 1e-5 * max(float(g.abs().max()) for g in grads_t.values())
-    for key in grads_t:
-        scale = max(float(grads_t[key].abs().max()), floor)
-        err = float((grads_w[key] - grads_t[key]).abs().max()) / scale
-        assert err < 2e-3, (key, err)
+    # float32 gradients through the whole network (the float64 test above is the exact one). Measured over 10
+    # (model seed, batch seed) pairs: gradients of real size agree to <= 6.1e-5 relative; gradients that are zero
+    # in exact arithmetic carry noise of ~5.6e-9 of the largest gradient (measured; ~2.5e-8 in the reported
+    # failure: torch's multi-threaded CPU reductions are not even run-to-run identical), which against the former
+    # 1e-5 floor read as up to 2.5e-3 and failed a 2e-3 bound at random. Against a 1e-3 floor that noise is <= 2.5e-5, so the worst measured
+    # error is 6.1e-5 and the 5e-4 bound leaves an 8x margin.
+    errors = _grad_errors(grads_t, grads_w, floor=1e-3)
+    worst = max(errors, key=errors.get)
+    assert errors[worst] < 5e-4, (worst, errors[worst])
 
 
 def test_superpoint_matching_is_global_topk():

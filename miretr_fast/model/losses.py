@@ -122,12 +122,13 @@ def build_targets(ref_nodes, src_nodes, ref_points, src_points, ref_patches, src
         sp = apply_transform(src_pad[src_idx[c[:, 2]]], transforms[c[:, 1]])
         rm, sm = ref_msk[c[:, 0]], src_msk[c[:, 2]]
         close = (_sq_dist(rp, sp) < r2) & rm[:, :, None] & sm[:, None, :]
-        ref_ratio = close.any(2).sum(1) / rm.sum(1).clamp_min(1)
-        src_ratio = close.any(1).sum(1) / sm.sum(1).clamp_min(1)
+        dt = ref_nodes.dtype  # integer / integer would give the default dtype (float32)
+        ref_ratio = close.any(2).sum(1).to(dt) / rm.sum(1).clamp_min(1).to(dt)
+        src_ratio = close.any(1).sum(1).to(dt) / sm.sum(1).clamp_min(1).to(dt)
         overlaps.append((ref_ratio + src_ratio) / 2)
     overlaps = torch.cat(overlaps) if overlaps else ref_nodes.new_zeros(0)
     keep = overlaps > cfg.min_overlap
-    cand, overlaps = cand[keep], overlaps[keep].to(ref_nodes.dtype)
+    cand, overlaps = cand[keep], overlaps[keep]
     # duplicate (ref, src) pairs from different instances: keep the larger overlap
     if cand.shape[0]:
         key = cand[:, 0] * m + cand[:, 2]

@@ -183,7 +183,8 @@ class MIRETR(nn.Module):
         rf = torch.cat([out["ref_feats"], out["ref_feats"].new_zeros(1, out["ref_feats"].shape[1])])[ref_idx]
         sf = torch.cat([out["src_feats"], out["src_feats"].new_zeros(1, out["src_feats"].shape[1])])[src_idx]
         scores = torch.einsum("pac,pbc->pab", rf, sf) / math.sqrt(rf.shape[-1])
-        log_assignment = self.optimal_transport(scores.float(), ref_masks, src_masks)
+        # the working dtype of the points (float32/float64), up from autocast's half precision
+        log_assignment = self.optimal_transport(scores.to(out["ref_points"].dtype), ref_masks, src_masks)
         return {"ref_idx": ref_idx, "ref_masks": ref_masks, "src_idx": src_idx, "src_masks": src_masks,
                 "log_assignment": log_assignment}
 
@@ -224,7 +225,7 @@ class MIRETR(nn.Module):
         t = self.transformer(feats_s3[:n], feats_s3[n:], ref_knn, src_knn, ref_emb, src_emb, ref_rde + geo_emb,
                              geo_emb)
         out = {
-            "ref_node_feats": t["ref_feats"].float(), "src_node_feats": t["src_feats"].float(),
+            "ref_node_feats": t["ref_feats"].to(nodes.dtype), "src_node_feats": t["src_feats"].to(nodes.dtype),
             "ref_nodes": ref_nodes, "src_nodes": src_nodes, "ref_points": ref_points, "src_points": src_points,
             "ref_feats": feats_s1[:nr], "src_feats": feats_s1[nr:],
             "ref_knn": ref_knn, "src_knn": src_knn, "ref_patches": ref_patches, "src_patches": src_patches,

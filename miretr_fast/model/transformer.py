@@ -159,7 +159,7 @@ class InstanceAwareGeometricTransformer(nn.Module):
             src = self.cross_ffn[t](self.cross_attn[t](src, ref))
             # instance masking (scene only); y is not written back into ref
             y = self.mask_ffn[t](self.mask_attn[t](ref, ref_knn, mask_embedding, mask))
-            logits = self.mask_head(y, ref_knn, geo_embedding).float()
+            logits = self.mask_head(y, ref_knn, geo_embedding).to(geo_embedding.dtype)  # up from autocast's half
             logits = logits.masked_fill(~ref_valid, 0.0)
             mask = masks_from_logits(logits, ref_valid, self.threshold)
             mask_logits.append(logits)
