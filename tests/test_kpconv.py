@@ -54,7 +54,9 @@ def run(backend, q, sp, idx, f, kp, w, sigma, grad_seed=1):
     f = f.clone().requires_grad_(True)
     w = w.clone().requires_grad_(True)
     out = ops.kpconv(q, sp, idx, f, kp, w, sigma, backend=backend)
-    g = torch.randn(out.shape, generator=torch.Generator().manual_seed(grad_seed), dtype=out.dtype).to(out.device)
+    # drawn in float64 whatever out's dtype, so float32 and float64 runs see the same upstream gradient
+    g = torch.randn(out.shape, generator=torch.Generator().manual_seed(grad_seed), dtype=torch.float64)
+    g = g.to(dtype=out.dtype, device=out.device)
     gf, gw = torch.autograd.grad(out, (f, w), g) if out.numel() else (torch.zeros_like(f), torch.zeros_like(w))
     return out.detach(), gf, gw
 
