@@ -1,5 +1,6 @@
 """Scene protocols: poses, labels and points agree; copies do not interpenetrate; deterministic by seed."""
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -177,10 +178,26 @@ def test_bad_arguments():
         make_complete_scene("train", 0, num_instances=0)
 
 
+# The CPU scene of this seed, recorded once (float64 points). The CPU test below regenerates it on every run, so
+# the recording cannot go stale silently; the CUDA test compares against it because the GPU machine's Warp
+# build has no CPU compiler.
+CPU_RECORDING = Path(__file__).parent / "data" / "bin_scene_test_seed2_cpu.npz"
+
+
+def _small_bin_scene(device):
+    return make_bin_scene("test", 2, SMALL_BIN, device=device, num_instances=12)
+
+
+def _assert_same_scene(scene, recording):
+    np.testing.assert_array_equal(scene.labels, recording["labels"])
+    np.testing.assert_allclose(scene.points, recording["points"], atol=1e-6)
+    np.testing.assert_array_equal(scene.poses, recording["poses"])
+
+
+def test_bin_scene_cpu_matches_recording():
+    _assert_same_scene(_small_bin_scene("cpu"), np.load(CPU_RECORDING))
+
+
 @pytest.mark.cuda
 def test_bin_scene_same_on_cpu_and_cuda():
-    cpu = make_bin_scene("test", 2, SMALL_BIN, device="cpu", num_instances=12)
-    gpu = make_bin_scene("test", 2, SMALL_BIN, device="cuda", num_instances=12)
-    np.testing.assert_array_equal(cpu.labels, gpu.labels)
-    np.testing.assert_allclose(cpu.points, gpu.points, atol=1e-6)
-    np.testing.assert_array_equal(cpu.poses, gpu.poses)
+    _assert_same_scene(_small_bin_scene("cuda"), np.load(CPU_RECORDING))
