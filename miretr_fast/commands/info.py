@@ -32,6 +32,10 @@ def run(args: argparse.Namespace) -> int:
         devices = ["cpu"] + (["cuda:0"] if runtime.cuda_available() else [])
         for device in devices:
             t = time.perf_counter()
-            names = runtime.precompile(device)
+            try:
+                names = runtime.precompile(device)
+            except Exception as e:  # noqa: BLE001 - e.g. a Warp build without its CPU compiler
+                print(f"could not precompile for {device}: {type(e).__name__}: {e}")
+                continue
             print(f"precompiled {len(names)} kernel modules for {device} in {time.perf_counter() - t:.1f} s")
     return 0
