@@ -18,7 +18,11 @@ def _fmt_ms(seconds: float) -> str:
 def rows(paths: list[str]) -> list[dict]:
     out = []
     for path in paths:
-        data = json.load(open(path))
+        try:
+            data = json.load(open(path))
+        except (OSError, json.JSONDecodeError):
+            print(f"skipping {path}: not a pytest-benchmark JSON (run cut short?)", file=sys.stderr)
+            continue
         machine = data.get("machine_info", {})
         for b in data["benchmarks"]:
             info = b.get("extra_info", {})

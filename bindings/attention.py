@@ -33,8 +33,8 @@ def keep_flags(neighbor_idx: torch.Tensor, num_keys: int, mask: torch.Tensor | N
     mask_t = mask.contiguous() if mask is not None else torch.ones((1, 1), dtype=torch.bool, device=keep.device)
     runtime.launch(
         kern.row_keep, n,
-        [runtime.wp_array(neighbor_idx), runtime.wp_array(mask_t), int(mask is not None), num_keys,
-         runtime.wp_array(keep)],
+        [neighbor_idx, mask_t, int(mask is not None), num_keys,
+         keep],
         keep.device,
     )
     return keep
@@ -66,20 +66,20 @@ class MaskedLocalAttentionFunction(torch.autograd.Function):
         scores = torch.empty((n, h, kk), dtype=dtype, device=device)
         runtime.launch(
             kern.attention_scores, (n, kk, h),
-            [runtime.wp_array(q), runtime.wp_array(k_t), runtime.wp_array(rel_t), runtime.wp_array(bias_t),
-             runtime.wp_array(neighbor_idx), runtime.wp_array(keep), int(rel is not None), int(bias is not None),
-             scale, runtime.wp_array(scores)],
+            [q, k_t, rel_t, bias_t,
+             neighbor_idx, keep, int(rel is not None), int(bias is not None),
+             scale, scores],
             device,
         )
         lse = torch.empty((n, h), dtype=dtype, device=device)
-        runtime.launch(kern.row_softmax, (n, h), [runtime.wp_array(scores), runtime.wp_array(keep),
-                                                  runtime.wp_array(lse)], device)
+        runtime.launch(kern.row_softmax, (n, h), [scores, keep,
+                                                  lse], device)
         weights = scores  # normalised in place
         out = torch.empty((n, h, d), dtype=dtype, device=device)
         runtime.launch(
             kern.weighted_sum, (n, h, d),
-            [runtime.wp_array(weights), runtime.wp_array(v_t), runtime.wp_array(neighbor_idx), runtime.wp_array(keep),
-             runtime.wp_array(out)],
+            [weights, v_t, neighbor_idx, keep,
+             out],
             device,
         )
         ctx.save_for_backward(q, k, v, neighbor_idx, rel, bias, keep, lse, out, weights if return_weights else None)
@@ -116,11 +116,11 @@ class MaskedLocalAttentionFunction(torch.autograd.Function):
         grad_bias = torch.empty((n, kk, h), dtype=dtype, device=device) if want_bias else _dummy(q, 3)
         runtime.launch(
             kern.attention_backward_rows, (n, kk, h),
-            [runtime.wp_array(q), runtime.wp_array(k_t), runtime.wp_array(v_t), runtime.wp_array(rel_t),
-             runtime.wp_array(bias_t), runtime.wp_array(neighbor_idx), runtime.wp_array(keep), runtime.wp_array(lse),
-             runtime.wp_array(grad_out), runtime.wp_array(grad_weights), runtime.wp_array(delta), int(rel is not None), int(bias is not None), int(has_gw),
-             int(want_rel), int(want_bias), scale, runtime.wp_array(prob), runtime.wp_array(dscore),
-             runtime.wp_array(grad_rel), runtime.wp_array(grad_bias)],
+            [q, k_t, v_t, rel_t,
+             bias_t, neighbor_idx, keep, lse,
+             grad_out, grad_weights, delta, int(rel is not None), int(bias is not None), int(has_gw),
+             int(want_rel), int(want_bias), scale, prob, dscore,
+             grad_rel, grad_bias],
             device,
         )
         grad_q = grad_k = grad_v = None
@@ -128,9 +128,9 @@ class MaskedLocalAttentionFunction(torch.autograd.Function):
             grad_q = torch.empty((n, h, d), dtype=dtype, device=device)
             runtime.launch(
                 kern.attention_grad_q, (n, h, d),
-                [runtime.wp_array(k_t), runtime.wp_array(rel_t), runtime.wp_array(neighbor_idx),
-                 runtime.wp_array(keep), runtime.wp_array(dscore), int(rel is not None), scale,
-                 runtime.wp_array(grad_q)],
+                [k_t, rel_t, neighbor_idx,
+                 keep, dscore, int(rel is not None), scale,
+                 grad_q],
                 device,
             )
         if need[1] or need[2]:
@@ -139,9 +139,9 @@ class MaskedLocalAttentionFunction(torch.autograd.Function):
             grad_v = torch.empty((m, h, d), dtype=dtype, device=device)
             runtime.launch(
                 kern.attention_grad_kv, (m, h, d),
-                [runtime.wp_array(q), runtime.wp_array(grad_out), runtime.wp_array(prob), runtime.wp_array(dscore),
-                 runtime.wp_array(starts), runtime.wp_array(slots), kk, scale, runtime.wp_array(grad_k),
-                 runtime.wp_array(grad_v)],
+                [q, grad_out, prob, dscore,
+                 starts, slots, kk, scale, grad_k,
+                 grad_v],
                 device,
             )
         return (grad_q, grad_k if need[1] else None, grad_v if need[2] else None, None,

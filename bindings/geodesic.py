@@ -30,9 +30,9 @@ def geodesic_distances(points, lengths, neighbor_idx, max_edge, max_steps):
     edge = wp.float64(max_edge) if dtype == torch.float64 else wp.float32(max_edge)
     runtime.launch(
         kern.local_geodesics, n,
-        [runtime.wp_array(points, runtime.vec3_dtype(dtype)), runtime.wp_array(neighbor_idx), edge,
-         min(int(max_steps), kk), runtime.wp_array(ids), runtime.wp_array(order), runtime.wp_array(adj),
-         runtime.wp_array(dist), runtime.wp_array(out)],
+        [runtime.typed(points, runtime.vec3_dtype(dtype)), neighbor_idx, edge,
+         min(int(max_steps), kk), ids, order, adj,
+         dist, out],
         device,
     )
     return out

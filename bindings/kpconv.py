@@ -43,7 +43,7 @@ def _neighbor_scale(neighbor_idx: torch.Tensor, features: torch.Tensor) -> torch
     scale = torch.empty(m, dtype=features.dtype, device=features.device)
     runtime.launch(
         k.neighbor_scale, m,
-        [runtime.wp_array(neighbor_idx), runtime.wp_array(positive), s, runtime.wp_array(scale)],
+        [neighbor_idx, positive, s, scale],
         features.device,
     )
     return scale
@@ -56,9 +56,9 @@ def _aggregate(q_points, s_points, neighbor_idx, features, kernel_points, sigma,
     agg = torch.empty((m, kk, c), dtype=features.dtype, device=features.device)
     runtime.launch(
         k.aggregate, (m, kk, _blocks(c)),
-        [runtime.wp_array(q_points, vec), runtime.wp_array(s_points, vec), runtime.wp_array(neighbor_idx),
-         runtime.wp_array(features), runtime.wp_array(kernel_points, vec), _scalar(1.0 / sigma, features.dtype),
-         runtime.wp_array(scale), runtime.wp_array(agg)],
+        [runtime.typed(q_points, vec), runtime.typed(s_points, vec), neighbor_idx,
+         features, runtime.typed(kernel_points, vec), _scalar(1.0 / sigma, features.dtype),
+         scale, agg],
         features.device,
     )
     return agg
@@ -80,10 +80,10 @@ def _features_grad(q_points, s_points, neighbor_idx, kernel_points, sigma, scale
     offsets, slots = _transpose_neighbors(neighbor_idx, s)
     runtime.launch(
         k.scatter_features_grad, (s, _blocks(c)),
-        [runtime.wp_array(q_points, vec), runtime.wp_array(s_points, vec), runtime.wp_array(offsets),
-         runtime.wp_array(slots), neighbor_idx.shape[1], runtime.wp_array(kernel_points, vec),
-         _scalar(1.0 / sigma, grad_agg.dtype), runtime.wp_array(scale), runtime.wp_array(grad_agg),
-         runtime.wp_array(grad)],
+        [runtime.typed(q_points, vec), runtime.typed(s_points, vec), offsets,
+         slots, neighbor_idx.shape[1], runtime.typed(kernel_points, vec),
+         _scalar(1.0 / sigma, grad_agg.dtype), scale, grad_agg,
+         grad],
         grad_agg.device,
     )
     return grad

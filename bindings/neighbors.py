@@ -59,8 +59,8 @@ def _bounds(points: torch.Tensor, cloud: torch.Tensor, b: int):
     maxs = torch.full((b, 3), -math.inf, dtype=torch.float64, device=device)
     vec = runtime.vec3_dtype(points.dtype)
     runtime.launch(g.cloud_bounds, points.shape[0],
-                   [runtime.wp_array(points, vec), runtime.wp_array(cloud), runtime.wp_array(mins),
-                    runtime.wp_array(maxs)], device)
+                   [runtime.typed(points, vec), cloud, mins,
+                    maxs], device)
     both = torch.cat([mins, maxs], 1).cpu()
     return both[:, :3], both[:, 3:]
 
@@ -108,19 +108,19 @@ def _build(points: torch.Tensor, cloud: torch.Tensor, origin, cell, dims, base, 
     wpts = runtime.wp_array(points, vec)
     with runtime.torch_stream(device):
         runtime.launch(g.cell_keys_kernel, n,
-                       [wpts, runtime.wp_array(cloud), runtime.wp_array(origin), runtime.wp_array(cell),
-                        runtime.wp_array(dims), runtime.wp_array(base), runtime.wp_array(keys),
-                        runtime.wp_array(order)], device)
+                       [wpts, cloud, origin, cell,
+                        dims, base, keys,
+                        order], device)
         wp.utils.radix_sort_pairs(runtime.wp_array(keys), runtime.wp_array(order), n, 0,
                                   max(1, (max(total, 2) - 1).bit_length()))
         skeys = keys[:n]
-        runtime.launch(g.mark_cell_starts, n, [runtime.wp_array(skeys), runtime.wp_array(flags)], device)
+        runtime.launch(g.mark_cell_starts, n, [skeys, flags], device)
         wp.utils.array_scan(runtime.wp_array(flags), runtime.wp_array(cell_id), inclusive=True)
         runtime.launch(g.scatter_cells, n,
-                       [runtime.wp_array(skeys), runtime.wp_array(flags), runtime.wp_array(cell_id),
-                        runtime.wp_array(cell_keys), runtime.wp_array(cell_start)], device)
+                       [skeys, flags, cell_id,
+                        cell_keys, cell_start], device)
         sorder = order[:n]
-        runtime.launch(g.gather_sorted, n, [wpts, runtime.wp_array(sorder), runtime.wp_array(sorted_points, vec)],
+        runtime.launch(g.gather_sorted, n, [wpts, sorder, runtime.typed(sorted_points, vec)],
                        device)
     occupied = torch.zeros(b, dtype=torch.int64, device=device)
     occupied.index_add_(0, cloud[sorder.long()].long(), flags.long())
@@ -193,7 +193,7 @@ def radius_count(q_points, s_points, q_lengths, s_lengths, radius: float) -> tor
     vec, qargs = _query_args(q_points, q_lengths)
     gargs = grid.args(vec)
     r2 = _scalar(q_points.dtype)(radius * radius)
-    runtime.launch(k.radius_count, nq, qargs + [gargs[0]] + gargs[2:] + [r2, runtime.wp_array(counts)], device)
+    runtime.launch(k.radius_count, nq, qargs + [gargs[0]] + gargs[2:] + [r2, counts], device)
     return counts
 
 
@@ -215,7 +215,7 @@ def radius_search(q_points, s_points, q_lengths, s_lengths, radius: float, neigh
     r2 = _scalar(q_points.dtype)(radius * radius)
     view = out[:, :limit] if limit < neighbor_limit else out
     body = torch.empty((nq, limit), dtype=torch.int64, device=device) if limit < neighbor_limit else out
-    runtime.launch(kernel, nq, qargs + grid.args(vec) + [r2, limit, wp.int64(ns), runtime.wp_array(body)], device)
+    runtime.launch(kernel, nq, qargs + grid.args(vec) + [r2, limit, wp.int64(ns), body], device)
     if body is not out:
         view.copy_(body)
     return out
@@ -238,8 +238,8 @@ def knn(q_points, s_points, kk: int, q_lengths, s_lengths):
     vec, qargs = _query_args(q_points, q_lengths)
     d_body = dist if width == kk else torch.empty((nq, width), dtype=q_points.dtype, device=device)
     i_body = index if width == kk else torch.empty((nq, width), dtype=torch.int64, device=device)
-    runtime.launch(kernel, nq, qargs + grid.args(vec) + [width, wp.int64(ns), runtime.wp_array(d_body),
-                                                          runtime.wp_array(i_body)], device)
+    runtime.launch(kernel, nq, qargs + grid.args(vec) + [width, wp.int64(ns), d_body,
+                                                          i_body], device)
     if width != kk:
         dist[:, :width].copy_(d_body)
         index[:, :width].copy_(i_body)
@@ -254,7 +254,7 @@ def _radius_on_grid(grid: CellGrid, q_points, q_lengths, ns: int, radius: float,
     kernel = k.radius_select_kernel(neighbor_limit, _scalar(q_points.dtype))
     vec, qargs = _query_args(q_points.contiguous(), q_lengths)
     r2 = _scalar(q_points.dtype)(radius * radius)
-    runtime.launch(kernel, nq, qargs + grid.args(vec) + [r2, neighbor_limit, wp.int64(ns), runtime.wp_array(out)],
+    runtime.launch(kernel, nq, qargs + grid.args(vec) + [r2, neighbor_limit, wp.int64(ns), out],
                    device)
     return out
 

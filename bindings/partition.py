@@ -46,6 +46,6 @@ def point_to_node_partition(points, nodes, k: int, point_lengths, node_lengths, 
         wp.utils.radix_sort_pairs(runtime.wp_array(node_keys), runtime.wp_array(order), n, 0,
                                   max(1, m.bit_length()))
     runtime.launch(kp.node_runs, m,
-                   [runtime.wp_array(node_keys[:n]), runtime.wp_array(order[:n]), k, wp.int64(n),
-                    runtime.wp_array(node_masks), runtime.wp_array(knn_index), runtime.wp_array(knn_masks)], device)
+                   [node_keys[:n], order[:n], k, wp.int64(n),
+                    node_masks, knn_index, knn_masks], device)
     return point_to_node, node_masks, knn_index, knn_masks

@@ -39,8 +39,8 @@ class RayMesh:
         d = torch.as_tensor(np.asarray(directions, dtype=np.float32)).to(self.device).contiguous()
         face = torch.empty(d.shape[0], dtype=torch.int32, device=self.device)
         o = wp.vec3f(*[float(x) for x in np.asarray(origin, dtype=np.float32)])
-        runtime.launch(k.cast_rays, d.shape[0], [self.mesh.id, o, runtime.wp_array(d, wp.vec3f), float(max_t),
-                                                 runtime.wp_array(face)], self.device)
+        runtime.launch(k.cast_rays, d.shape[0], [self.mesh.id, o, runtime.typed(d, wp.vec3f), float(max_t),
+                                                 face], self.device)
         return face.to(torch.int64)
 
     def closest(self, points, max_dist: float = 1.0e3) -> tuple[torch.Tensor, torch.Tensor]:
@@ -48,6 +48,6 @@ class RayMesh:
         p = torch.as_tensor(np.asarray(points, dtype=np.float32)).to(self.device).contiguous()
         dist = torch.empty(p.shape[0], dtype=torch.float32, device=self.device)
         inside = torch.empty(p.shape[0], dtype=torch.int32, device=self.device)
-        runtime.launch(k.closest_points, p.shape[0], [self.mesh.id, runtime.wp_array(p, wp.vec3f), float(max_dist),
-                                                       runtime.wp_array(dist), runtime.wp_array(inside)], self.device)
+        runtime.launch(k.closest_points, p.shape[0], [self.mesh.id, runtime.typed(p, wp.vec3f), float(max_dist),
+                                                       dist, inside], self.device)
         return dist, inside.bool()

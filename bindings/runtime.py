@@ -142,6 +142,13 @@ def _as_typed(x) -> Typed | None:
     return None
 
 
+def _signature_of(x):
+    """Overload-relevant type of a non-tensor argument: Warp arrays by dtype and dims, scalars by type."""
+    if isinstance(x, wp.array):
+        return (wp.array, x.dtype, x.ndim)
+    return type(x)
+
+
 def launch(kernel, dim: int | Sequence[int], inputs: Sequence, device: torch.device, block_dim: int = 256) -> None:
     """Launch ``kernel`` over ``dim`` threads on ``device``, on torch's current CUDA stream.
 
@@ -155,7 +162,7 @@ def launch(kernel, dim: int | Sequence[int], inputs: Sequence, device: torch.dev
     staged = [_as_typed(x) for x in inputs]
     if any(s is not None for s in staged):
         sig = (kernel,) + tuple(
-            (s.dtype, s.tensor.dim()) if s is not None else type(x) for s, x in zip(staged, inputs)
+            (s.dtype, s.tensor.dim()) if s is not None else _signature_of(x) for s, x in zip(staged, inputs)
         )
         target = _overloads.get(sig)
         if target is None:

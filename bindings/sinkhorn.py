@@ -87,8 +87,8 @@ def backward(scores, alpha, num_iters, row_mask, col_mask, counts, U, V, grad_ou
     grad_scores = torch.empty_like(scores)
     dust = torch.empty((b, m + n + 1), dtype=scores.dtype, device=device)
     runtime.launch(k.sinkhorn_backward_scores, (b, m + 1, n + 1),
-                   common + [runtime.wp_array(GU), runtime.wp_array(GV), runtime.wp_array(grad_scores),
-                             runtime.wp_array(dust)], device,
+                   common + [GU, GV, grad_scores,
+                             dust], device,
                    block_dim=_block_dim(device))  # same block size as the tiled kernels: one module build
     return grad_scores, dust.sum()
 
