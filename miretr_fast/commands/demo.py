@@ -6,6 +6,8 @@ import argparse
 import sys
 import time
 
+CPU_CORRESPONDENCES = 32
+
 
 def register(sub) -> None:
     p = sub.add_parser("demo", help="register a generated bin scene of an unseen part family and draw it")
@@ -16,7 +18,11 @@ def register(sub) -> None:
                                                   "default: drawn by the seed)")
     p.add_argument("--instances", type=int, default=8, help="copies of the part in the bin (default 8)")
     p.add_argument("--device", default=None, help="cpu or cuda (default: cuda if available)")
-    p.add_argument("--backend", choices=["torch", "warp"], default="warp", help="op backend (default warp)")
+    p.add_argument("--backend", choices=["auto", "torch", "warp"], default="auto",
+                   help="op backend (default auto: warp, except the selection's pose ops on the CPU: torch)")
+    p.add_argument("--correspondences", type=int, default=None,
+                   help="N_c superpoint correspondences = candidates (default: the config's 128 on CUDA, "
+                        f"{CPU_CORRESPONDENCES} on the CPU to finish within 2 minutes)")
     p.add_argument("--out", default="miretr_demo.png", help="picture (default ./miretr_demo.png)")
     p.add_argument("--json", default=None, help="also write the results as JSON")
     p.set_defaults(func=run)
@@ -61,7 +67,12 @@ def run(args: argparse.Namespace) -> int:
     if not info["trained"]:
         print(f"warning: {info['message']}", file=sys.stderr)
 
-    res = register_points(model, scene.model_points, scene.points, PipelineConfig.for_model(model.config),
+    n_c = args.correspondences or (CPU_CORRESPONDENCES if device.type == "cpu" else None)
+    pcfg = PipelineConfig.for_model(model.config, num_correspondences=n_c)
+    print(f"{n_c or model.config.matching.num_correspondences} superpoint correspondences (candidates)"
+          + (f"; the paper uses {model.config.matching.num_correspondences}: --correspondences "
+             f"{model.config.matching.num_correspondences}" if n_c else ""))
+    res = register_points(model, scene.model_points, scene.points, pcfg,
                           device=device, backend=args.backend, voxelize=False, diameter=scene.diameter)
     poses = res.poses.numpy()
     match = metrics.registration_matches(poses, scene.poses, scene.model_points, bool(scene.symmetric),

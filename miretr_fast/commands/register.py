@@ -13,7 +13,8 @@ def register(sub) -> None:
     p.add_argument("--config", default="bin", help="model config (bin, complete; robi, scan2cad, tiny)")
     p.add_argument("--weights", default=None, help="weights .pt (default: the shipped weights of --config)")
     p.add_argument("--device", default=None, help="cpu or cuda (default: cuda if available)")
-    p.add_argument("--backend", choices=["torch", "warp"], default="warp", help="op backend (default warp)")
+    p.add_argument("--backend", choices=["auto", "torch", "warp"], default="auto",
+                   help="op backend (default auto: warp, except the selection's pose ops on the CPU: torch)")
     p.add_argument("--scale", type=float, default=1.0, help="multiply both clouds by this to get metres "
                                                             "(e.g. 0.001 for millimetres); poses are written "
                                                             "in the input units")

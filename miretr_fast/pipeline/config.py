@@ -27,6 +27,7 @@ class PipelineConfig:
     max_scene_points: int = 15000  # scene points the pruning counts against (randomly subsampled above this)
     mask_threshold: float = 0.5  # predicted instance-mask threshold at test time
     seed: int = 0  # candidate point sampling and scene subsampling
+    num_correspondences: int | None = None  # N_c superpoint correspondences (None: the model config's, 128)
 
     def replace(self, **kw) -> "PipelineConfig":
         return dataclasses.replace(self, **kw)

@@ -20,7 +20,7 @@ import torch
 
 import miretr_fast
 from miretr_fast import ops
-from miretr_fast.model import MIRETR, MIRETRConfig, get_config
+from miretr_fast.model import MIRETR, MIRETRConfig, get_config, superpoint_matching
 
 from .candidates import instance_candidates, predicted_masks
 from .config import PipelineConfig
@@ -164,6 +164,32 @@ def cloud_diameter(points: torch.Tensor, max_points: int = 4096) -> float:
     return float(torch.cdist(p, p).max())
 
 
+BACKEND_STAGES = ("pyramid", "model", "ot", "selection")
+
+
+def stage_backends(backend, device) -> dict:
+    """Backend per stage group (``pyramid``, ``model`` = backbone + transformer, ``ot``, ``selection``).
+
+    ``backend``: a name for every stage, a dict of names (missing stages: the current default), None (the
+    current default everywhere), or ``"auto"``: warp everywhere on CUDA; on the CPU warp except the selection,
+    whose pose ops run on the torch reference (small batched 3x3 work: compiling their Warp kernels from a
+    cold cache costs more than they ever save on one CPU thread)."""
+    device = torch.device(device)
+    if backend == "auto":
+        return {s: ("torch" if s == "selection" and device.type == "cpu" else "warp") for s in BACKEND_STAGES}
+    if backend is None or isinstance(backend, str):
+        name = backend or miretr_fast.get_backend()
+        if name not in miretr_fast.BACKENDS:
+            raise ValueError(f"unknown backend {name!r}; expected 'auto' or one of {list(miretr_fast.BACKENDS)}")
+        return {s: name for s in BACKEND_STAGES}
+    if isinstance(backend, dict):
+        unknown = set(backend) - set(BACKEND_STAGES)
+        if unknown:
+            raise ValueError(f"unknown backend stages {sorted(unknown)}; expected {BACKEND_STAGES}")
+        return {s: backend.get(s) or miretr_fast.get_backend() for s in BACKEND_STAGES}
+    raise TypeError(f"backend must be None, a name, 'auto' or a dict, got {type(backend).__name__}")
+
+
 @torch.no_grad()
 def register(model: MIRETR, model_points, scene_points, config: PipelineConfig | None = None, device=None,
              backend: str | None = None, voxelize: bool = True, diameter: float | None = None,
@@ -174,7 +200,8 @@ def register(model: MIRETR, model_points, scene_points, config: PipelineConfig |
     Args:
         model: a :class:`~miretr_fast.model.MIRETR` (put in eval mode here).
         config: pipeline settings (default: :meth:`PipelineConfig.for_model` of the model's config).
-        device: where everything runs (default: the model's device); backend: op backend (None = current).
+        device: where everything runs (default: the model's device).
+        backend: op backend: a name, ``"auto"`` or a dict per stage group (:func:`stage_backends`).
         voxelize: grid-subsample both clouds at the config voxel first (off for clouds that already are, like
             the synthetic scenes, so the pyramid equals the training collate's).
         diameter: the model's diameter for NMS (default: that of ``model_points``).
@@ -188,8 +215,8 @@ def register(model: MIRETR, model_points, scene_points, config: PipelineConfig |
     ref0 = _cloud(scene_points, "scene_points", device)
     timer = StageTimer(device)
     v = float(mcfg.voxel_size)
-    backend = backend or miretr_fast.get_backend()
-    with miretr_fast.use_backend(backend):
+    be = stage_backends(backend, device)
+    with miretr_fast.use_backend(be["pyramid"]):
         with timer.stage("pyramid"):
             pts = torch.cat([ref0, src0])
             lens = torch.tensor([ref0.shape[0], src0.shape[0]], device=device)
@@ -197,9 +224,10 @@ def register(model: MIRETR, model_points, scene_points, config: PipelineConfig |
                 pts, lens = ops.grid_subsample(pts, lens, v)
             pyr = ops.precompute_pyramid(pts, lens, mcfg.backbone.num_stages, v, mcfg.backbone.radius_factor * v,
                                          list(neighbor_limits))
-        if diameter is None:
-            diameter = cloud_diameter(pts[int(lens[0]):])
+    if diameter is None:
+        diameter = cloud_diameter(pts[int(lens[0]):])
 
+    with miretr_fast.use_backend(be["model"]):
         marks = {}
         pre = model.backbone.register_forward_pre_hook(lambda *a: marks.__setitem__("b0", timer.now()))
         post = model.backbone.register_forward_hook(lambda *a: marks.__setitem__("b1", timer.now()))
@@ -213,15 +241,22 @@ def register(model: MIRETR, model_points, scene_points, config: PipelineConfig |
         timer.times["backbone"] = marks["b1"] - marks["b0"]
         timer.times["transformer"] = (t1 - t0) - timer.times["backbone"]
 
+    with miretr_fast.use_backend(be["ot"]):
         with timer.stage("candidates"):
             masks = predicted_masks(out, cfg.mask_threshold)
-            cand = instance_candidates(out, out["corr_ref"], out["corr_src"], masks,
+            ref_anchor, src_anchor = out["corr_ref"], out["corr_src"]
+            if cfg.num_correspondences is not None:
+                ref_anchor, src_anchor, _ = superpoint_matching(
+                    out["ref_node_feats"], out["src_node_feats"], int(cfg.num_correspondences),
+                    out["ref_node_masks"], out["src_node_masks"])
+            cand = instance_candidates(out, ref_anchor, src_anchor, masks,
                                        mcfg.matching.max_candidate_points, cfg.seed)
         with timer.stage("ot"):
             scores = candidate_scores(out["ref_feats"], out["src_feats"], cand)
             log_assignment = optimal_transport(model.optimal_transport, scores, cand)
             corr = point_correspondences(log_assignment, cand, out["ref_points"], out["src_points"], cfg.topk,
                                          cfg.confidence)
+    with miretr_fast.use_backend(be["selection"]):
         with timer.stage("selection"):
             keys = corr.ref_index * out["src_points"].shape[0] + corr.src_index
             inst = select_instances(corr.src, corr.ref, corr.scores.to(corr.src.dtype), corr.lengths,
