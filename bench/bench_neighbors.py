@@ -8,7 +8,7 @@ import torch
 from bench.harness import QUICK, device_params, measure
 from miretr_fast import ops
 
-SIZES = [10_000, 100_000] if QUICK else [10_000, 100_000, 1_000_000]
+SIZES = [10_000, 100_000] if QUICK else [10_000, 50_000, 100_000, 1_000_000]
 LIMITS = [16, 32, 64]
 VOXEL = 0.02
 
@@ -110,6 +110,8 @@ def test_knn(benchmark, backend, n, device, k):
         pytest.skip("pykeops is the CUDA peer (needs `import pykeops`)")
     if backend == "torch" and device == "cpu" and n > 10_000:
         pytest.skip("CPU brute force at 100k takes minutes")
+    if backend == "pykeops" and n >= 1_000_000 and k != 32:
+        pytest.skip("pykeops at 1M points takes seconds per call: k = 32 only (the issue's comparison point)")
     pts, lengths = cloud_pair(n, device)
     if backend == "scipy":
         fn = lambda: _scipy_knn(pts, lengths, k)  # noqa: E731
@@ -117,4 +119,5 @@ def test_knn(benchmark, backend, n, device, k):
         fn = lambda: _pykeops_knn(pts, lengths, k)  # noqa: E731
     else:
         fn = lambda: ops.knn(pts, pts, k, lengths, lengths, backend=backend)  # noqa: E731
-    measure(benchmark, fn, op="knn", case=f"N={n:,} k={k}", backend=backend, device=device)
+    measure(benchmark, fn, op="knn", case=f"N={n:,} k={k}", backend=backend, device=device,
+            rounds=3 if backend == "pykeops" and n >= 1_000_000 else None)
