@@ -1,0 +1,161 @@
+"""End-to-end MIRETR registration of a bin scene, stage by stage: pyramid, backbone, transformer (rest of the
+forward), candidates, OT (scores + Sinkhorn + mutual top-k), selection; torch reference vs Warp, CPU and CUDA,
+with peak memory. Plus the whole ``register`` call.
+
+pytest-benchmark cases (``pytest bench/bench_pipeline.py --benchmark-json bench.json``), one per stage and
+backend: each stage runs on inputs that the previous stages produced once (with warp), so only that stage is
+timed. ``python -m bench.bench_pipeline [--device cuda] [--config bin]`` prints the per-stage table of one
+``register`` call per backend instead (the numbers for bench/RESULTS.md; they name the device).
+
+The model is randomly initialised (fixed seed) until trained weights ship: the stage costs do not depend on
+the weights, except the selection's, which depends on how many candidates survive.
+"""
+from __future__ import annotations
+
+import functools
+
+import pytest
+import torch
+
+import miretr_fast
+from bench.harness import DEVICES, QUICK, measure
+from miretr_fast import ops
+from miretr_fast.pipeline import PipelineConfig, instance_candidates, load_model, predicted_masks
+from miretr_fast.pipeline.matching import candidate_scores, optimal_transport, point_correspondences
+from miretr_fast.pipeline.register import DEFAULT_NEIGHBOR_LIMITS, register
+from miretr_fast.pipeline.selection import select_instances
+
+CONFIG = "tiny" if QUICK else "bin"
+CASE = "bin scene (test split, seed 0, 8 instances), config " + CONFIG
+
+
+@functools.lru_cache(maxsize=None)
+def _scene():
+    from miretr_fast.data.dataset import make_scene
+
+    return make_scene("bin", "test", 0, num_instances=8)
+
+
+@functools.lru_cache(maxsize=None)
+def _state(device: str):
+    """Model, clouds, and every stage's inputs, computed once with warp."""
+    s = _scene()
+    model, _ = load_model(CONFIG, device=device, warn=False)
+    cfg = PipelineConfig.for_model(model.config)
+    ref = torch.from_numpy(s.points).to(device)
+    src = torch.from_numpy(s.model_points).to(device)
+    pts, lens = torch.cat([ref, src]), torch.tensor([len(ref), len(src)], device=device)
+    v = model.config.voxel_size
+    pyr_fn = lambda: ops.precompute_pyramid(pts, lens, 4, v, 2.5 * v, list(DEFAULT_NEIGHBOR_LIMITS))  # noqa: E731
+    with miretr_fast.use_backend("warp"), torch.no_grad():
+        pyr = pyr_fn()
+        feats0 = pyr.points[0].new_ones((pyr.points[0].shape[0], 1))
+        out = model({"pyramid": pyr})
+        masks = predicted_masks(out, cfg.mask_threshold)
+        cand = instance_candidates(out, out["corr_ref"], out["corr_src"], masks,
+                                   model.config.matching.max_candidate_points, cfg.seed)
+        scores = candidate_scores(out["ref_feats"], out["src_feats"], cand)
+        la = optimal_transport(model.optimal_transport, scores, cand)
+        corr = point_correspondences(la, cand, out["ref_points"], out["src_points"], cfg.topk, cfg.confidence)
+    return dict(model=model, cfg=cfg, pyr_fn=pyr_fn, pyr=pyr, feats0=feats0, out=out, masks=masks, cand=cand,
+                corr=corr, src=src, ref=ref, diameter=float(s.diameter))
+
+
+def _stage_fn(stage: str, st: dict):
+    m, cfg, out = st["model"], st["cfg"], st["out"]
+    if stage == "pyramid":
+        return st["pyr_fn"]
+    if stage == "backbone":
+        return lambda: m.backbone(st["feats0"], m_pyr(st["pyr"]))
+    if stage == "forward":  # backbone + transformer
+        return lambda: m({"pyramid": st["pyr"]})
+    if stage == "candidates":
+        return lambda: instance_candidates(out, out["corr_ref"], out["corr_src"], st["masks"],
+                                           m.config.matching.max_candidate_points, cfg.seed)
+    if stage == "ot":
+        def ot():
+            sc = candidate_scores(out["ref_feats"], out["src_feats"], st["cand"])
+            la = optimal_transport(m.optimal_transport, sc, st["cand"])
+            return point_correspondences(la, st["cand"], out["ref_points"], out["src_points"], cfg.topk,
+                                         cfg.confidence)
+        return ot
+    if stage == "selection":
+        c = st["corr"]
+        keys = c.ref_index * out["src_points"].shape[0] + c.src_index
+        return lambda: select_instances(c.src, c.ref, c.scores, c.lengths, out["src_points"], out["ref_points"],
+                                        st["diameter"], cfg, keys=keys)
+    if stage == "register":
+        return lambda: register(m, st["src"], st["ref"], cfg, backend=None, voxelize=False,
+                                diameter=st["diameter"])
+    raise ValueError(stage)
+
+
+def m_pyr(pyr):
+    from miretr_fast.model.miretr import pyramid_fields
+
+    return pyramid_fields({"pyramid": pyr})
+
+
+STAGES = ["pyramid", "backbone", "forward", "candidates", "ot", "selection", "register"]
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("backend", ["torch", "warp"])
+@pytest.mark.parametrize("stage", STAGES)
+def test_pipeline_stage(benchmark, stage, backend, device):
+    if device == "cpu" and backend == "torch" and stage in ("pyramid", "register"):
+        pytest.skip("the CPU brute-force torch pyramid of a 22k-point scene takes minutes")
+    if device == "cpu" and not QUICK and stage in ("forward", "register", "ot"):
+        pytest.skip("minutes per round on the CPU at the bin config: run with MIRETR_BENCH_QUICK=1 or on CUDA")
+    st = _state(device)
+    fn = _stage_fn(stage, st)
+
+    def run():
+        with miretr_fast.use_backend(backend), torch.no_grad():
+            return fn()
+
+    measure(benchmark, run, op="pipeline", case=f"{stage}: {CASE}", backend=backend, device=device,
+            rounds=3 if device == "cpu" else None)
+
+
+def main(argv=None) -> int:
+    import argparse
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--device", default="cuda" if "cuda" in DEVICES else "cpu")
+    p.add_argument("--config", default="bin")
+    p.add_argument("--backends", default="torch,warp")
+    p.add_argument("--repeats", type=int, default=3)
+    args = p.parse_args(argv)
+    global CONFIG
+    CONFIG = args.config
+    s = _scene()
+    model, _ = load_model(args.config, device=args.device, warn=False)
+    cfg = PipelineConfig.for_model(model.config)
+    ref = torch.from_numpy(s.points).to(args.device)
+    src = torch.from_numpy(s.model_points).to(args.device)
+    name = torch.cuda.get_device_name() if args.device.startswith("cuda") else "CPU"
+    print(f"| {CASE.replace(CONFIG, args.config)} on {name} | " + " | ".join(
+        ["pyramid", "backbone", "transformer", "candidates", "ot", "selection", "total", "peak MiB"]) + " |")
+    print("|---" * 10 + "|")
+    for be in args.backends.split(","):
+        best = None
+        for _ in range(max(1, args.repeats)):
+            if args.device.startswith("cuda"):
+                torch.cuda.synchronize()
+                torch.cuda.reset_peak_memory_stats()
+            r = register(model, src, ref, cfg, device=args.device, backend=be, voxelize=False,
+                         diameter=float(s.diameter))
+            total = sum(r.timings.values())
+            if best is None or total < best[0]:
+                best = (total, dict(r.timings))
+        peak = torch.cuda.max_memory_allocated() / 2**20 if args.device.startswith("cuda") else float("nan")
+        t = best[1]
+        print(f"| {be} | " + " | ".join(f"{t[k] * 1000:.1f} ms" for k in
+                                        ("pyramid", "backbone", "transformer", "candidates", "ot", "selection"))
+              + f" | {best[0] * 1000:.1f} ms | {peak:.0f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
