@@ -135,7 +135,8 @@ def main(argv=None) -> int:
     ref = torch.from_numpy(s.points).to(args.device)
     src = torch.from_numpy(s.model_points).to(args.device)
     name = torch.cuda.get_device_name() if args.device.startswith("cuda") else "CPU"
-    print(f"| {CASE.replace(CONFIG, args.config)} on {name} | " + " | ".join(
+    case = f"bin scene (test split, seed 0, 8 instances), config {args.config}"
+    print(f"| {case} on {name} | " + " | ".join(
         ["pyramid", "backbone", "transformer", "candidates", "ot", "selection", "total", "peak MiB"]) + " |")
     print("|---" * 10 + "|")
     for be in args.backends.split(","):
