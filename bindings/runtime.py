@@ -132,6 +132,7 @@ def typed(tensor: torch.Tensor, dtype) -> Typed:
 
 
 _overloads: dict[tuple, object] = {}
+_launches: dict[tuple, object] = {}
 
 
 def _as_typed(x) -> Typed | None:
@@ -175,14 +176,26 @@ def launch(kernel, dim: int | Sequence[int], inputs: Sequence, device: torch.dev
         kernel = target
         inputs = [wp.from_torch(s.tensor, dtype=s.dtype, requires_grad=False, return_ctype=True) if s is not None
                   else x for s, x in zip(staged, inputs)]
-    wp.launch(
-        kernel,
-        dim=dim,
-        inputs=list(inputs),
-        device=warp_device(device),
-        stream=_stream_for(device),
-        block_dim=block_dim,
-    )
+    elif kernel.is_generic:
+        kernel = kernel._add_normalized_overload(kernel.infer_argument_types(list(inputs)))
+    stream = _stream_for(device)
+    wdevice = warp_device(device)
+    key = (kernel, wdevice.alias, block_dim)
+    cmd = _launches.get(key)
+    if cmd is not None and kernel.module.execs.get((wdevice.context, cmd.block_dim)) is not cmd.module_exec:
+        cmd = None  # the module was rebuilt (e.g. a new overload was added): record again
+    if cmd is None:
+        # Record the launch once per (kernel overload, device, block size); later calls only swap dims and
+        # parameters, skipping wp.launch's per-call overload, module and argument-count checks.
+        cmd = wp.launch(kernel, dim=dim, inputs=list(inputs), device=wdevice, stream=stream, block_dim=block_dim,
+                        record_cmd=True)
+        cmd.fwd_args = None  # keep no references to this call's arrays
+        _launches[key] = cmd
+    else:
+        cmd.set_dim(dim)
+        for i, value in enumerate(inputs):
+            cmd.set_param_at_index(i, value)
+    cmd.launch(stream=stream)
 
 
 def vec3_dtype(dtype: torch.dtype):
