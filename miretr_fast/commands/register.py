@@ -31,7 +31,6 @@ def format_pose(T) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    import numpy as np
     import torch
 
     from miretr_fast.model import get_config
