@@ -133,6 +133,8 @@ def typed(tensor: torch.Tensor, dtype) -> Typed:
 
 _overloads: dict[tuple, object] = {}
 _launches: dict[tuple, object] = {}
+# MIRETR_FAST_LAUNCH_CACHE=0 launches through plain wp.launch every time (for debugging and comparison).
+_LAUNCH_CACHE = os.environ.get("MIRETR_FAST_LAUNCH_CACHE", "1") != "0"
 
 
 def _as_typed(x) -> Typed | None:
@@ -180,6 +182,9 @@ def launch(kernel, dim: int | Sequence[int], inputs: Sequence, device: torch.dev
         kernel = kernel._add_normalized_overload(kernel.infer_argument_types(list(inputs)))
     stream = _stream_for(device)
     wdevice = warp_device(device)
+    if not _LAUNCH_CACHE:
+        wp.launch(kernel, dim=dim, inputs=list(inputs), device=wdevice, stream=stream, block_dim=block_dim)
+        return
     key = (kernel, wdevice.alias, block_dim)
     cmd = _launches.get(key)
     if cmd is not None and kernel.module.execs.get((wdevice.context, cmd.block_dim)) is not cmd.module_exec:
