@@ -35,7 +35,17 @@ def rotation_from_covariance(m: Any):
     tr(P) I - sym(P), P = R^T m, whose eigenvalues are s_i + s_j), skipped where that Hessian is near singular
     (the rotation is then not unique anyway).
     """
-    u, s, v = wp.svd3(m)
+    # wp.svd3's Jacobi rotations use absolute thresholds: run it on m scaled to unit magnitude (the polar
+    # factor is scale-invariant) so tiny covariances (cm-sized parts, small weights) stay accurate in fp32
+    big = wp.abs(m[0, 0])
+    for i in range(3):
+        for j in range(3):
+            big = wp.max(big, wp.abs(m[i, j]))
+    unit = big * type(big)(0.0) + type(big)(1.0)
+    if big > type(big)(0.0):
+        unit = unit / big
+    u, s, v = wp.svd3(m * unit)
+    s = s / unit
     one = s[0] * type(s[0])(0.0) + type(s[0])(1.0)
     eye = wp.identity(n=3, dtype=type(s[0]))
     r = u * wp.transpose(v)

@@ -287,3 +287,18 @@ def test_cuda_grads_match_cpu():
     got = torch.autograd.grad((r * gr.cuda()).sum() + (t * gt.cuda()).sum(), dev)
     for a, b in zip(want, got):
         assert (a - b.cpu()).abs().max() < 1e-9 * max(1.0, float(a.abs().max()))
+
+
+@pytest.mark.parametrize("backend", ["torch", "warp"])
+@pytest.mark.parametrize("scale,weight", [(1e-3, 1.0), (5e-3, 1e-3), (2e-2, 5e-2)])
+def test_float32_tiny_covariances_give_rotations(backend, scale, weight):
+    """mm- to cm-sized, noisy correspondences with small weights: covariance entries ~1e-9..1e-6. wp.svd3 has
+    absolute thresholds, so the Warp kernel normalises the covariance first; R must stay a rotation."""
+    g = torch.Generator().manual_seed(3)
+    src = torch.randn((200, 10, 3), generator=g) * scale
+    ref = src + torch.randn((200, 10, 3), generator=g) * scale * 0.5
+    w = torch.rand((200, 10), generator=g) * weight
+    r, _ = ops.weighted_procrustes(src, ref, w, backend=backend)
+    eye = torch.eye(3).expand_as(r)
+    assert float((r.transpose(1, 2) @ r - eye).abs().max()) < 5e-6
+    assert bool((torch.linalg.det(r) > 0.999).all())
