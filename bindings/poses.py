@@ -11,7 +11,7 @@ import warp as wp
 from miretr_fast.kernels import poses as k
 from . import runtime
 from .batching import offsets as segment_offsets
-from .procrustes import lanes_for, mat33_array, vec3_array
+from .procrustes import lanes_for, mat33_array, scalar_array, vec3_array
 
 # Threads per block on CUDA for the strided per-block loops, and correspondences per inlier-counting block.
 INLIER_LANES = 256
@@ -20,7 +20,7 @@ DISTANCE_LANES = 64
 REFINE_LANES = 32
 
 
-m3, v3, a = mat33_array, vec3_array, runtime.wp_array
+m3, v3, a = mat33_array, vec3_array, scalar_array
 
 
 def _scalar(x: float, dtype: torch.dtype):

@@ -24,16 +24,21 @@ def lanes_for(device: torch.device, cuda_lanes: int = CUDA_LANES) -> int:
 
 
 def mat33_array(t: torch.Tensor):
-    """Zero-copy Warp mat33 view of an (N, 3, 3) float32/float64 tensor."""
-    return runtime.wp_array(t, wp.mat33d if t.dtype == torch.float64 else wp.mat33f)
+    """Kernel argument: an (N, 3, 3) float32/float64 tensor viewed as Warp mat33 (zero copy, via runtime.launch)."""
+    return runtime.typed(t, wp.mat33d if t.dtype == torch.float64 else wp.mat33f)
 
 
 def vec3_array(t: torch.Tensor):
-    """Zero-copy Warp vec3 view of an (N, 3) float32/float64 tensor."""
-    return runtime.wp_array(t, runtime.vec3_dtype(t.dtype))
+    """Kernel argument: an (N, 3) float32/float64 tensor viewed as Warp vec3 (zero copy, via runtime.launch)."""
+    return runtime.typed(t, runtime.vec3_dtype(t.dtype))
 
 
-m3, v3, a = mat33_array, vec3_array, runtime.wp_array
+def scalar_array(t: torch.Tensor) -> torch.Tensor:
+    """Kernel argument: a tensor with its own scalar dtype (runtime.launch views it without copying)."""
+    return t
+
+
+m3, v3, a = mat33_array, vec3_array, scalar_array
 
 
 class WeightedProcrustesFunction(torch.autograd.Function):
