@@ -1,24 +1,33 @@
 #!/usr/bin/env bash
-# One call on the GPU machine: install, precompile the CUDA kernels, run the CUDA tests and the benchmarks,
-# write everything under $OUT (cuda-tests.log, bench.json, RESULTS.md, info.txt).
-#   bash bench/run_gpu.sh [-k EXPR]     (EXPR selects benchmarks, pytest -k syntax)
-#   TESTS="tests/test_a.py ..." BENCH="bench/bench_a.py ..." bash bench/run_gpu.sh   (subsets)
-# Warp must be importable (on the GPU machine: `source .device/pN/install.sh` first).
+# One call on the GPU machine: install, run the CUDA tests, profile per-call overhead, then the benchmarks,
+# one JSON per benchmark file, each under its own time limit, so a cut-short run still returns what finished.
+#   bash bench/run_gpu.sh                                   # everything, default limits
+#   BENCHES="grid_subsample:30 procrustes:60" bash bench/run_gpu.sh
+#   TESTS="tests/test_a.py" bash bench/run_gpu.sh           # subset of CUDA tests
+# Warp must be importable (on the GPU machine: `source .device/pN/install.sh` first). Results land in $OUT:
+# info.txt (versions, device, overhead profile), cuda-tests.log, b_<name>.json; render them with
+#   python -m bench.report OUT/b_*.json
 set -uo pipefail
 OUT=${OUT:-/tmp/miretr-gpu-out}
 mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1
 export MIRETR_BENCH_DEVICES=${MIRETR_BENCH_DEVICES:-cuda}
-python3 -m pip install -q --no-deps --no-build-isolation -e . >"$OUT/install.log" 2>&1 || { cat "$OUT/install.log"; exit 1; }
+python3 -m pip install -q --no-deps --no-build-isolation -e . >"$OUT/info.txt" 2>&1 || { cat "$OUT/info.txt"; exit 1; }
 if ls .whl/keopscore* >/dev/null 2>&1; then
-  python3 -m pip install -q --no-deps --no-build-isolation .whl/pybind11* .whl/keopscore* .whl/pykeops* >>"$OUT/install.log" 2>&1 \
-    && echo "pykeops installed" || echo "pykeops install failed (see install.log)"
+  python3 -m pip install -q --no-deps --no-build-isolation .whl/pybind11* .whl/keopscore* .whl/pykeops* >>"$OUT/info.txt" 2>&1 \
+    && echo "pykeops installed" >>"$OUT/info.txt"
 fi
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/info.txt"
-( time python3 -m miretr_fast.cli info --warmup ) 2>&1 | tee -a "$OUT/info.txt"
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader >>"$OUT/info.txt"
+python3 -m miretr_fast.cli info >>"$OUT/info.txt" 2>&1
 echo "== CUDA tests"
-python3 -m pytest -q -m cuda ${TESTS:-tests} -p no:cacheprovider --continue-on-collection-errors -rfE 2>&1 | tee "$OUT/cuda-tests.log" | tail -25
+timeout "${TEST_LIMIT:-150}" python3 -m pytest -q -m cuda ${TESTS:-tests} -p no:cacheprovider --continue-on-collection-errors -rfE \
+  >"$OUT/cuda-tests.log" 2>&1
+tail -8 "$OUT/cuda-tests.log"
+echo "== overhead profile" | tee -a "$OUT/info.txt"
+timeout 40 python3 -m bench.profile_overhead cuda >>"$OUT/info.txt" 2>&1
 echo "== benchmarks"
-python3 -m pytest ${BENCH:-bench} -o python_files='bench_*.py' -p no:cacheprovider -q --benchmark-json="$OUT/bench.json" \
-  --benchmark-columns=median,min "$@" 2>&1 | tail -40 | tee "$OUT/bench.log"
-python3 -m bench.report "$OUT/bench.json" > "$OUT/RESULTS.md" && echo "wrote $OUT/RESULTS.md"
+for item in ${BENCHES:-grid_subsample:40 procrustes:50 pyramid:30 data:40 neighbors:90 poses:50 kpconv:60 sinkhorn:60 attention:90 geodesic:30}; do
+  name=${item%%:*}; limit=${item##*:}
+  timeout "$limit" python3 -m pytest "bench/bench_$name.py" -o python_files='bench_*.py' -p no:cacheprovider -q \
+    --benchmark-json="$OUT/b_$name.json" ${BENCH_K:+-k "$BENCH_K"} 2>&1 | tail -1 | sed "s/^/$name: /"
+done
