@@ -27,7 +27,10 @@ echo "== overhead profile" | tee -a "$OUT/info.txt"
 timeout 40 python3 -m bench.profile_overhead cuda >>"$OUT/info.txt" 2>&1
 echo "== benchmarks"
 for item in ${BENCHES:-grid_subsample:40 procrustes:50 pyramid:30 data:40 neighbors:90 poses:50 kpconv:60 sinkhorn:60 attention:90 geodesic:30}; do
-  name=${item%%:*}; limit=${item##*:}
-  timeout "$limit" python3 -m pytest "bench/bench_$name.py" -o python_files='bench_*.py' -p no:cacheprovider -q \
-    --benchmark-json="$OUT/b_$name.json" ${BENCH_K:+-k "$BENCH_K"} 2>&1 | tail -1 | sed "s/^/$name: /"
+  # item = FILE[.TEST][%KEXPR]:SECONDS, e.g. neighbors.test_knn%32:60
+  spec=${item%:*}; limit=${item##*:}; kexpr=""
+  [[ $spec == *%* ]] && { kexpr=${spec#*%}; spec=${spec%%\%*}; }
+  file=${spec%%.*}; test=""; [[ $spec == *.* ]] && test="::${spec#*.}"
+  timeout "$limit" python3 -m pytest "bench/bench_$file.py$test" -o python_files='bench_*.py' -p no:cacheprovider -q \
+    --benchmark-json="$OUT/b_${spec//./_}.json" ${kexpr:+-k "$kexpr"} 2>&1 | tail -1 | sed "s/^/$spec: /"
 done
