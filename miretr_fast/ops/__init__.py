@@ -11,6 +11,7 @@ from .neighbors import knn, radius_count, radius_search  # noqa: I001
 from .partition import point_to_node_partition
 from .pyramid import Pyramid, calibrate_neighbor_limits, precompute_pyramid
 from .kpconv import kpconv, max_pool, nearest_upsample
+from .poses import add_metric, count_inliers, pairwise_add, refine_poses, transform_points
 from .procrustes import weighted_procrustes
 from .sinkhorn import log_sinkhorn
 
@@ -29,5 +30,10 @@ __all__ = [
     "max_pool",
     "nearest_upsample",
     "weighted_procrustes",
+    "transform_points",
+    "count_inliers",
+    "pairwise_add",
+    "refine_poses",
+    "add_metric",
     "log_sinkhorn",
 ]
