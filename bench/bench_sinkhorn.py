@@ -1,10 +1,14 @@
 """log_sinkhorn: torch reference vs Warp, B = 16/128/512 matrices of (S+1) x (S+1), S = 64/128/256, 100
-iterations, forward and forward+backward, with peak memory. CPU runs only the small cases."""
+iterations, forward and forward+backward, with peak memory. CPU runs only the small cases. On CUDA the
+previous (serial, a thread per row/column) Warp kernels run too, as backend ``warp-serial``, for A/B."""
+import contextlib
+
 import pytest
 import torch
 
 from bench.harness import QUICK, device_params, measure
 from miretr_fast import ops
+from miretr_fast.bindings import sinkhorn as bind
 
 ITERS = 100
 CASES = [(16, 64, True), (16, 128, True), (16, 256, False), (128, 64, False), (128, 128, False),
@@ -31,35 +35,47 @@ def _params():
     out = []
     for b, s, cpu_ok in CASES:
         for device in device_params(cpu_ok):
-            out.append(pytest.param(b, s, device, id=f"B{b}-S{s}-{device}"))
+            for backend in ("torch", "warp") + (("warp-serial",) if device == "cuda" else ()):
+                out.append(pytest.param(backend, b, s, device, id=f"{backend}-B{b}-S{s}-{device}"))
     return out
 
 
-@pytest.mark.parametrize("b, s, device", _params())
-@pytest.mark.parametrize("backend", ["torch", "warp"])
+@contextlib.contextmanager
+def kernel_family(backend: str):
+    """``warp-serial``: the warp backend with the serial kernels (bindings.sinkhorn.SLICED off)."""
+    old = bind.SLICED
+    bind.SLICED = backend != "warp-serial"
+    try:
+        yield "warp" if backend == "warp-serial" else backend
+    finally:
+        bind.SLICED = old
+
+
+@pytest.mark.parametrize("backend, b, s, device", _params())
 def test_log_sinkhorn_forward(benchmark, backend, b, s, device):
     scores, alpha, rm, cm, _ = inputs(b, s, device, grad=False)
 
-    def fn():
-        with torch.no_grad():
-            return ops.log_sinkhorn(scores, alpha, ITERS, rm, cm, backend=backend)
+    with kernel_family(backend) as op_backend:
+        def fn():
+            with torch.no_grad():
+                return ops.log_sinkhorn(scores, alpha, ITERS, rm, cm, backend=op_backend)
 
-    measure(benchmark, fn, op="log_sinkhorn", case=f"fwd B={b} {s + 1}x{s + 1} it={ITERS}",
-            backend=backend, device=device)
+        measure(benchmark, fn, op="log_sinkhorn", case=f"fwd B={b} {s + 1}x{s + 1} it={ITERS}",
+                backend=backend, device=device)
 
 
-@pytest.mark.parametrize("b, s, device", _params())
-@pytest.mark.parametrize("backend", ["torch", "warp"])
+@pytest.mark.parametrize("backend, b, s, device", _params())
 def test_log_sinkhorn_forward_backward(benchmark, backend, b, s, device):
     scores, alpha, rm, cm, weight = inputs(b, s, device, grad=True)
     valid = None
 
-    def fn():
-        nonlocal valid
-        out = ops.log_sinkhorn(scores, alpha, ITERS, rm, cm, backend=backend)
-        if valid is None:
-            valid = out.detach() > -1e4
-        return torch.autograd.grad((out * weight * valid).sum(), [scores, alpha])
+    with kernel_family(backend) as op_backend:
+        def fn():
+            nonlocal valid
+            out = ops.log_sinkhorn(scores, alpha, ITERS, rm, cm, backend=op_backend)
+            if valid is None:
+                valid = out.detach() > -1e4
+            return torch.autograd.grad((out * weight * valid).sum(), [scores, alpha])
 
-    measure(benchmark, fn, op="log_sinkhorn", case=f"fwd+bwd B={b} {s + 1}x{s + 1} it={ITERS}",
-            backend=backend, device=device)
+        measure(benchmark, fn, op="log_sinkhorn", case=f"fwd+bwd B={b} {s + 1}x{s + 1} it={ITERS}",
+                backend=backend, device=device)

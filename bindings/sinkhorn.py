@@ -1,5 +1,8 @@
 """``log_sinkhorn`` on Warp: one fused forward launch, and a two-launch exact backward from stored duals.
 
+``SLICED`` (module flag, default on) selects the sliced kernels (several threads per row/column, 1024
+threads per matrix on CUDA); off, the serial ones (a thread per row/column, 288 threads per matrix).
+
 Inputs are validated by :func:`miretr_fast.ops.log_sinkhorn` (masks given, alpha a 0-d tensor of the
 scores' dtype on their device). Buffers are torch tensors viewed by Warp without copies, on torch's current
 stream; no host synchronisation.
@@ -17,8 +20,25 @@ from miretr_fast.kernels import sinkhorn as k
 from . import runtime
 
 
+# Kernel family: the sliced kernels (a group of threads per row/column, 1024 threads per matrix on CUDA) or
+# the serial ones (a thread per row/column, 288 threads per matrix). Module flag, for A/B runs and fallback.
+SLICED = True
+# Threads per block on CPU. Warp runs CPU blocks on one thread unless ``wp.config.enable_cpu_blocks`` is set
+# (cooperative fibers, then up to 1024); tests set both to run the CUDA block structure on CPU.
+CPU_BLOCK_DIM = 1
+
+
 def _block_dim(device: torch.device) -> int:
-    return k.BLOCK_DIM if device.type == "cuda" else 1
+    if device.type != "cuda":
+        return CPU_BLOCK_DIM
+    return k.SLICED_BLOCK_DIM if SLICED else k.BLOCK_DIM
+
+
+def _kernels():
+    """(forward, backward over the duals) of the selected family."""
+    if SLICED:
+        return k.sinkhorn_forward_sliced, k.sinkhorn_backward_duals_sliced
+    return k.sinkhorn_forward, k.sinkhorn_backward_duals
 
 
 def _launch_tiled(kernel, batch: int, inputs: list, device: torch.device) -> None:
@@ -63,7 +83,7 @@ def forward_duals(scores: torch.Tensor, alpha: torch.Tensor, num_iters: int, row
     U = torch.empty((b, slots, m + 1), dtype=scores.dtype, device=device)
     V = torch.empty((b, slots + 1 if store_all else 1, n + 1), dtype=scores.dtype, device=device)
     out = torch.empty((b, m + 1, n + 1), dtype=scores.dtype, device=device)
-    _launch_tiled(k.sinkhorn_forward, b,
+    _launch_tiled(_kernels()[0], b,
                   _views(scores, alpha, row_mask, col_mask, counts)
                   + [num_iters, int(store_all), runtime.wp_array(U), runtime.wp_array(V),
                      runtime.wp_array(out)], device)
@@ -79,7 +99,7 @@ def backward(scores, alpha, num_iters, row_mask, col_mask, counts, U, V, grad_ou
     GU = torch.empty((b, num_iters, m + 1), dtype=scores.dtype, device=device)
     GV = torch.empty((b, num_iters, n + 1), dtype=scores.dtype, device=device)
     tail = [num_iters, runtime.wp_array(U), runtime.wp_array(V), runtime.wp_array(grad_out)]
-    _launch_tiled(k.sinkhorn_backward_duals, b,
+    _launch_tiled(_kernels()[1], b,
                   _views(scores, alpha, row_mask, col_mask, counts) + tail
                   + [runtime.wp_array(GU), runtime.wp_array(GV)], device)
     common = [runtime.wp_array(scores), runtime.wp_array(alpha.reshape(1)), runtime.wp_array(row_mask),

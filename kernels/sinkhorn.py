@@ -4,6 +4,15 @@ Layout for one problem b with M + 1 rows and N + 1 columns (row M and column N a
 alpha): ``scores`` (B, M, N) is read directly, the dustbin is never materialised. ``counts[b] = (m, n)``
 are the numbers of valid rows and columns; a matrix is active when both are > 0.
 
+Two kernel families compute the same thing (``bindings.sinkhorn.SLICED`` picks one):
+
+* sliced (default; :func:`sinkhorn_forward_sliced`, :func:`sinkhorn_backward_duals_sliced`; 1024 threads per
+  matrix on CUDA): each row's/column's reduction is split over K = block_dim // lines threads (strided
+  slices of the line; 3 per line at 257 x 257, 15 at 65 x 65), whose partial (max, sum) or sums meet in a
+  shared scratch and are merged by the line's first thread after a barrier. ~86 instead of 257 dependent
+  steps per thread and half-step, 27 of 32 warps busy, coalesced loads.
+* serial (below): a thread per row/column (288 threads per matrix); kept as fallback and for A/B timing.
+
 * :func:`sinkhorn_forward` (``wp.launch_tiled``, one thread block per matrix): every iteration in one launch.
   A thread owns rows (then columns) in a block-stride loop and reduces them sequentially with a one-pass
   max-shifted log-sum-exp, so no cross-thread reduction is needed; a block barrier separates the u and v
@@ -32,7 +41,8 @@ import warp as wp
 wp.set_module_options({"enable_backward": False})
 
 FILL = wp.constant(-1.0e12)  # value of padded entries; equals miretr_fast.reference.sinkhorn.FILL
-BLOCK_DIM = 288  # 9 warps: one row/column per thread for the 257 x 257 problems of MIRETR
+BLOCK_DIM = 288  # serial kernels: 9 warps, one row/column per thread for the 257 x 257 problems of MIRETR
+SLICED_BLOCK_DIM = 1024  # sliced kernels (CUDA default): threads per matrix, also their shared scratch size
 
 
 @wp.func
@@ -301,7 +311,7 @@ def sinkhorn_backward_duals(
             block_barrier()
 
 
-@wp.kernel
+@wp.kernel(launch_bounds=SLICED_BLOCK_DIM)  # launched with the block size of the duals kernels
 def sinkhorn_backward_scores(
     scores: wp.array3d(dtype=Any),
     alpha: wp.array(dtype=Any),
@@ -350,12 +360,348 @@ def sinkhorn_backward_scores(
         dust[b, M + 1 + j] = g
 
 
+# ---------------------------------------------------------------------------------------------------------
+# Sliced kernels (the CUDA default): every line's reduction is split over a group of threads.
+# ---------------------------------------------------------------------------------------------------------
+
+@wp.func
+def lse_merge(mx: Any, s: Any, mx2: Any, s2: Any):
+    """Merge two running log-sum-exps; both maxima finite."""
+    top = wp.max(mx, mx2)
+    return top, s * wp.exp(mx - top) + s2 * wp.exp(mx2 - top)
+
+
+@wp.func
+def slice_lse(z: wp.array3d(dtype=Any), b: int, fixed: int, start: int, step: int, count: int, along_first: int,
+              dust: int, a: Any, dual: wp.array3d(dtype=Any), slot: int, seed: Any):
+    """Partial log-sum-exp (mx, s) of the entries k = start, start + step, ... < count of one line: value
+    z[b, k, fixed] (``along_first``) or z[b, fixed, k] (or ``a`` when ``dust``) plus dual[b, slot, k].
+    Starts from (seed, 0): ``seed`` must be finite so -inf entries (invalid lines, dual -inf) add exactly 0.
+    Two independent chains for instruction-level parallelism."""
+    mx = seed
+    s = seed - seed
+    mx2 = seed
+    s2 = s
+    step2 = step + step
+    if dust != 0:
+        for k in range(start, count, step2):
+            mx, s = lse_push(a + dual[b, slot, k], mx, s)
+            k1 = k + step
+            if k1 < count:
+                mx2, s2 = lse_push(a + dual[b, slot, k1], mx2, s2)
+    elif along_first != 0:
+        for k in range(start, count, step2):
+            mx, s = lse_push(z[b, k, fixed] + dual[b, slot, k], mx, s)
+            k1 = k + step
+            if k1 < count:
+                mx2, s2 = lse_push(z[b, k1, fixed] + dual[b, slot, k1], mx2, s2)
+    else:
+        for k in range(start, count, step2):
+            mx, s = lse_push(z[b, fixed, k] + dual[b, slot, k], mx, s)
+            k1 = k + step
+            if k1 < count:
+                mx2, s2 = lse_push(z[b, fixed, k1] + dual[b, slot, k1], mx2, s2)
+    return lse_merge(mx, s, mx2, s2)
+
+
+@wp.func
+def slice_wsum(z: wp.array3d(dtype=Any), b: int, fixed: int, start: int, step: int, count: int, along_first: int,
+               dust: int, a: Any, w: wp.array3d(dtype=Any), d: wp.array3d(dtype=Any), slot_w: int, slot_d: int,
+               shift: Any):
+    """Partial sum over k = start, start + step, ... < count of w[b, slot_w, k] * exp(z_k + d[b, slot_d, k] +
+    shift), z_k as in :func:`slice_lse`. Two independent chains."""
+    acc = shift - shift
+    acc2 = acc
+    step2 = step + step
+    if dust != 0:
+        for k in range(start, count, step2):
+            acc += w[b, slot_w, k] * wp.exp(a + d[b, slot_d, k] + shift)
+            k1 = k + step
+            if k1 < count:
+                acc2 += w[b, slot_w, k1] * wp.exp(a + d[b, slot_d, k1] + shift)
+    elif along_first != 0:
+        for k in range(start, count, step2):
+            acc += w[b, slot_w, k] * wp.exp(z[b, k, fixed] + d[b, slot_d, k] + shift)
+            k1 = k + step
+            if k1 < count:
+                acc2 += w[b, slot_w, k1] * wp.exp(z[b, k1, fixed] + d[b, slot_d, k1] + shift)
+    else:
+        for k in range(start, count, step2):
+            acc += w[b, slot_w, k] * wp.exp(z[b, fixed, k] + d[b, slot_d, k] + shift)
+            k1 = k + step
+            if k1 < count:
+                acc2 += w[b, slot_w, k1] * wp.exp(z[b, fixed, k1] + d[b, slot_d, k1] + shift)
+    return acc + acc2
+
+
+@wp.func
+def slices_per_line(bd: int, lines: int):
+    """Threads per line K: as many as fit with every line of the pass handled at once (1 if lines > bd)."""
+    return wp.max(1, bd // lines)
+
+
+@wp.func
+def slice_stride(bd: int, lines: int, k: int):
+    """Lane stride G between a line's slices: bd // K, rounded down to whole warps when that still covers
+    every line (slices then start warp-aligned, so a warp reads one slice of consecutive lines)."""
+    g = bd // k
+    g32 = (g // 32) * 32
+    if g32 >= lines:
+        return g32
+    return g
+
+
+@wp.kernel(launch_bounds=SLICED_BLOCK_DIM)
+def sinkhorn_forward_sliced(
+    scores: wp.array3d(dtype=Any),
+    rows_src: wp.array3d(dtype=Any),
+    rows_transposed: int,
+    alpha: wp.array(dtype=Any),
+    row_mask: wp.array2d(dtype=wp.bool),
+    col_mask: wp.array2d(dtype=wp.bool),
+    counts: wp.array2d(dtype=wp.int32),
+    num_iters: int,
+    store_all: int,
+    U: wp.array3d(dtype=Any),
+    V: wp.array3d(dtype=Any),
+    out: wp.array3d(dtype=Any),
+):
+    """Same contract as :func:`sinkhorn_forward` (block_dim <= SLICED_BLOCK_DIM).
+
+    A half-step over L lines (R rows or C columns) of length n splits each line into K = max(1, bd // L)
+    strided slices: thread ``lane`` takes slice lane // G of line lane % G (G = bd // K >= L when L <= bd,
+    else the lines go in chunks of G). Consecutive lanes of a warp take consecutive lines at the same
+    position, so the loads are coalesced (rows: the transposed copy; columns: the scores) and the dual read
+    is a broadcast. Each thread keeps a partial (max, sum) seeded with the line's dustbin entry (finite),
+    writes it to a shared scratch, and after a barrier the slice-0 thread of each line merges the K partials
+    and writes the dual. Every shared write (``scratch[.] = x``) is followed by a block barrier in Warp, so
+    all of them sit in block-uniform control flow; ``bar[0] = 0`` is a bare barrier.
+    """
+    b, lane = wp.tid()
+    bd = wp.block_dim()
+    M = scores.shape[1]
+    N = scores.shape[2]
+    R = M + 1
+    C = N + 1
+    m = counts[b, 0]
+    n = counts[b, 1]
+    a = alpha[0]
+    zero = a - a
+    one = zero + type(zero)(1.0)
+    neg_inf = zero - type(zero)(wp.inf)
+    fill = zero + type(zero)(FILL)
+    if m == 0 or n == 0:
+        for e in range(lane, R * C, bd):
+            out[b, e // C, e % C] = fill
+        return
+    scratch = wp.tile_zeros(shape=(2, SLICED_BLOCK_DIM), dtype=alpha.dtype, storage="shared")
+    bar = wp.tile_zeros(shape=(1,), dtype=wp.int32, storage="shared")
+
+    rk = slices_per_line(bd, R)
+    rg = slice_stride(bd, R, rk)
+    rq = lane // rg
+    rr = lane % rg
+    ck = slices_per_line(bd, C)
+    cg = slice_stride(bd, C, ck)
+    cq = lane // cg
+    cr = lane % cg
+
+    for j in range(lane, C, bd):
+        if row_valid(col_mask, b, j, N):
+            V[b, 0, j] = zero
+        else:
+            V[b, 0, j] = neg_inf
+    bar[0] = 0
+
+    for t in range(num_iters):
+        su = t * store_all
+        sv1 = (t + 1) * store_all
+        # u_t = log mu - LSE_j(Z_ij + v_{t-1, j}); invalid columns have v = -inf
+        seed = a + V[b, su, N]  # the dustbin column's entry, finite
+        for r0 in range(0, R, rg):
+            i = r0 + rr
+            pm = seed
+            ps = zero
+            if rq < rk and i < R:
+                if row_valid(row_mask, b, i, M):
+                    if i < M:
+                        pm, ps = slice_lse(rows_src, b, i, rq, rk, N, rows_transposed, 0, a, V, su, seed)
+                    else:
+                        pm, ps = slice_lse(rows_src, b, i, rq, rk, N, 0, 1, a, V, su, seed)
+            scratch[0, lane] = pm
+            scratch[1, lane] = ps
+            if rq == 0 and i < R:
+                u = neg_inf
+                if row_valid(row_mask, b, i, M):
+                    mx = seed
+                    s = one
+                    for q in range(rk):
+                        mx, s = lse_merge(mx, s, scratch[0, q * rg + rr], scratch[1, q * rg + rr])
+                    u = log_mu(i, M, True, m, n, zero) - (mx + wp.log(s))
+                U[b, su, i] = u
+            bar[0] = 0
+        # v_t = log nu - LSE_i(Z_ij + u_t, i); invalid rows have u = -inf
+        seed = a + U[b, su, M]  # the dustbin row's entry, finite
+        for c0 in range(0, C, cg):
+            j = c0 + cr
+            pm = seed
+            ps = zero
+            if cq < ck and j < C:
+                if row_valid(col_mask, b, j, N):
+                    if j < N:
+                        pm, ps = slice_lse(scores, b, j, cq, ck, M, 1, 0, a, U, su, seed)
+                    else:
+                        pm, ps = slice_lse(scores, b, j, cq, ck, M, 1, 1, a, U, su, seed)
+            scratch[0, lane] = pm
+            scratch[1, lane] = ps
+            if cq == 0 and j < C:
+                v = neg_inf
+                if row_valid(col_mask, b, j, N):
+                    mx = seed
+                    s = one
+                    for q in range(ck):
+                        mx, s = lse_merge(mx, s, scratch[0, q * cg + cr], scratch[1, q * cg + cr])
+                    v = log_mu(j, N, True, n, m, zero) - (mx + wp.log(s))
+                V[b, sv1, j] = v
+            bar[0] = 0
+
+    su = (num_iters - 1) * store_all
+    sv = num_iters * store_all
+    lt = wp.log(type(zero)(m + n))
+    for e in range(lane, R * C, bd):
+        i = e // C
+        j = e % C
+        r = fill
+        if row_valid(row_mask, b, i, M) and row_valid(col_mask, b, j, N):
+            z = a
+            if i < M and j < N:
+                z = scores[b, i, j]
+            r = z + U[b, su, i] + V[b, sv, j] + lt
+        out[b, i, j] = r
+
+
+@wp.kernel(launch_bounds=SLICED_BLOCK_DIM)
+def sinkhorn_backward_duals_sliced(
+    scores: wp.array3d(dtype=Any),
+    rows_src: wp.array3d(dtype=Any),
+    rows_transposed: int,
+    alpha: wp.array(dtype=Any),
+    row_mask: wp.array2d(dtype=wp.bool),
+    col_mask: wp.array2d(dtype=wp.bool),
+    counts: wp.array2d(dtype=wp.int32),
+    num_iters: int,
+    U: wp.array3d(dtype=Any),
+    V: wp.array3d(dtype=Any),
+    grad_out: wp.array3d(dtype=Any),
+    GU: wp.array3d(dtype=Any),
+    GV: wp.array3d(dtype=Any),
+):
+    """Same contract as :func:`sinkhorn_backward_duals`, with the line sums split into slices as in
+    :func:`sinkhorn_forward_sliced` (partial sums merged by the slice-0 thread of each line)."""
+    b, lane = wp.tid()
+    bd = wp.block_dim()
+    M = scores.shape[1]
+    N = scores.shape[2]
+    R = M + 1
+    C = N + 1
+    m = counts[b, 0]
+    n = counts[b, 1]
+    a = alpha[0]
+    zero = a - a
+    if m == 0 or n == 0:
+        return
+    scratch = wp.tile_zeros(shape=(1, SLICED_BLOCK_DIM), dtype=alpha.dtype, storage="shared")
+    bar = wp.tile_zeros(shape=(1,), dtype=wp.int32, storage="shared")
+    lt = wp.log(type(zero)(m + n))
+    lmu_dust = wp.log(type(zero)(n)) - lt
+    lnu_dust = wp.log(type(zero)(m)) - lt
+    T = num_iters
+    rk = slices_per_line(bd, R)
+    rg = slice_stride(bd, R, rk)
+    rq = lane // rg
+    rr = lane % rg
+    ck = slices_per_line(bd, C)
+    cg = slice_stride(bd, C, ck)
+    cq = lane // cg
+    cr = lane % cg
+
+    # gv_T = column sums of G over valid rows; GU[T-1] first holds the row sums of G over valid columns
+    for j in range(lane, C, bd):
+        g = zero
+        if row_valid(col_mask, b, j, N):
+            for i in range(R):
+                if row_valid(row_mask, b, i, M):
+                    g += grad_out[b, i, j]
+        GV[b, T - 1, j] = g
+    for i in range(lane, R, bd):
+        g = zero
+        if row_valid(row_mask, b, i, M):
+            for j in range(C):
+                if row_valid(col_mask, b, j, N):
+                    g += grad_out[b, i, j]
+        GU[b, T - 1, i] = g
+    bar[0] = 0
+    for k in range(T):
+        t = T - k  # iteration being reversed (1-based); u_t is in U slot t-1, v_t in V slot t
+        # gu_t = [t == T] rowsum(G) - sum_j gv_t,j Q_t(ij),  Q_t = exp(Z + u_t + v_t - log nu)
+        for r0 in range(0, R, rg):
+            i = r0 + rr
+            p = zero
+            if rq < rk and i < R:
+                if row_valid(row_mask, b, i, M):
+                    shift = U[b, t - 1, i] + lt
+                    if i < M:
+                        p = slice_wsum(rows_src, b, i, rq, rk, N, rows_transposed, 0, a, GV, V, t - 1, t, shift)
+                    else:
+                        p = slice_wsum(rows_src, b, i, rq, rk, N, 0, 1, a, GV, V, t - 1, t, shift)
+            scratch[0, lane] = p
+            if rq == 0 and i < R:
+                g = zero
+                if row_valid(row_mask, b, i, M):
+                    ui = U[b, t - 1, i]
+                    acc = GV[b, t - 1, N] * wp.exp(a + ui + V[b, t, N] - lnu_dust)  # the dustbin column
+                    for q in range(rk):
+                        acc += scratch[0, q * rg + rr]
+                    if t == T:
+                        g = GU[b, T - 1, i]
+                    g -= acc
+                GU[b, t - 1, i] = g
+            bar[0] = 0
+        if t > 1:
+            # gv_{t-1} = -sum_i gu_t,i P_t(ij),  P_t = exp(Z + v_{t-1} + u_t - log mu)
+            for c0 in range(0, C, cg):
+                j = c0 + cr
+                p = zero
+                if cq < ck and j < C:
+                    if row_valid(col_mask, b, j, N):
+                        shift = V[b, t - 1, j] + lt
+                        if j < N:
+                            p = slice_wsum(scores, b, j, cq, ck, M, 1, 0, a, GU, U, t - 1, t - 1, shift)
+                        else:
+                            p = slice_wsum(scores, b, j, cq, ck, M, 1, 1, a, GU, U, t - 1, t - 1, shift)
+                scratch[0, lane] = p
+                if cq == 0 and j < C:
+                    g = zero
+                    if row_valid(col_mask, b, j, N):
+                        vj = V[b, t - 1, j]
+                        acc = GU[b, t - 1, M] * wp.exp(a + vj + U[b, t - 1, M] - lmu_dust)  # the dustbin row
+                        for q in range(ck):
+                            acc += scratch[0, q * cg + cr]
+                        g = zero - acc
+                    GV[b, t - 2, j] = g
+                bar[0] = 0
+
+
 for _t in (wp.float32, wp.float64):
     _a3 = wp.array3d(dtype=_t)
     _a1 = wp.array(dtype=_t)
     wp.overload(sinkhorn_forward, {"scores": _a3, "rows_src": _a3, "alpha": _a1, "U": _a3, "V": _a3, "out": _a3})
     wp.overload(sinkhorn_backward_duals, {"scores": _a3, "rows_src": _a3, "alpha": _a1, "U": _a3, "V": _a3, "grad_out": _a3,
                                           "GU": _a3, "GV": _a3})
+    wp.overload(sinkhorn_forward_sliced, {"scores": _a3, "rows_src": _a3, "alpha": _a1, "U": _a3, "V": _a3,
+                                          "out": _a3})
+    wp.overload(sinkhorn_backward_duals_sliced, {"scores": _a3, "rows_src": _a3, "alpha": _a1, "U": _a3, "V": _a3,
+                                                 "grad_out": _a3, "GU": _a3, "GV": _a3})
     wp.overload(sinkhorn_backward_scores, {"scores": _a3, "alpha": _a1, "U": _a3, "V": _a3, "grad_out": _a3,
                                            "GU": _a3, "GV": _a3, "grad_scores": _a3,
                                            "dust": wp.array2d(dtype=_t)})

@@ -110,6 +110,66 @@ def test_transposed_row_source_path(monkeypatch):
         torch.testing.assert_close(y, x, rtol=1e-13, atol=1e-13)
 
 
+def _warp_run(scores, alpha, iters, rm, cm, grad):
+    s = scores.clone().requires_grad_()
+    a = torch.tensor(alpha, dtype=scores.dtype, requires_grad=True)
+    out = ops.log_sinkhorn(s, a, iters, rm, cm, backend="warp")
+    torch.autograd.backward(out, grad * (out > FILL / 2))
+    return out.detach(), s.grad, a.grad
+
+
+def test_sliced_kernels_match_serial_kernels(monkeypatch):
+    """The two kernel families (bindings.sinkhorn.SLICED) agree on CPU, forward and gradients."""
+    from miretr_fast.bindings import sinkhorn as bind
+
+    g = torch.Generator().manual_seed(13)
+    scores = torch.randn((4, 11, 7), generator=g, dtype=torch.float64) * 3
+    rm, cm = random_masks(4, 11, 7, g)
+    rm[1] = False
+    grad = torch.randn((4, 12, 8), generator=g, dtype=torch.float64)
+    res = []
+    for sliced in (True, False):
+        monkeypatch.setattr(bind, "SLICED", sliced)
+        res.append(_warp_run(scores, 0.3, 9, rm, cm, grad))
+    for x, y in zip(*res):
+        torch.testing.assert_close(x, y, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("sliced", [True, False])
+def test_cooperative_blocks_on_cpu(monkeypatch, sliced):
+    """The CUDA block structure on CPU: Warp's cooperative CPU blocks (fibers, real barriers and shared
+    scratch) with 40 threads per matrix and the transposed row source. Shapes cover several threads per
+    line with idle lanes (13 rows -> 3 slices of 13 lanes, 15 columns -> 2 slices) and lines in chunks
+    (46 rows > 40 threads)."""
+    import warp as wp
+
+    from miretr_fast.bindings import runtime
+    from miretr_fast.bindings import sinkhorn as bind
+
+    runtime.ensure_init()
+    if not hasattr(wp.config, "enable_cpu_blocks"):
+        pytest.skip("this Warp has no cooperative CPU blocks")
+    monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
+    monkeypatch.setattr(bind, "CPU_BLOCK_DIM", 40)
+    monkeypatch.setattr(bind, "TRANSPOSED_ROWS", {"cpu"})
+    monkeypatch.setattr(bind, "SLICED", sliced)
+    for shape in ((3, 12, 14), (2, 45, 20)):
+        g = torch.Generator().manual_seed(shape[1])
+        scores = torch.randn(shape, generator=g, dtype=torch.float64) * 2
+        rm, cm = random_masks(*shape, g, p=0.8)
+        rm[0, :3] = True
+        if shape[0] > 2:
+            cm[2] = False  # a fully padded matrix among real ones
+        grad = torch.randn((shape[0], shape[1] + 1, shape[2] + 1), generator=g, dtype=torch.float64)
+        got = _warp_run(scores, 0.6, 7, rm, cm, grad)
+        s = scores.clone().requires_grad_()
+        a = torch.tensor(0.6, dtype=torch.float64, requires_grad=True)
+        out = ops.log_sinkhorn(s, a, 7, rm, cm, backend="torch")
+        torch.autograd.backward(out, grad * (out > FILL / 2))
+        for x, y in zip(got, (out.detach(), s.grad, a.grad)):
+            torch.testing.assert_close(x, y, rtol=1e-11, atol=1e-11)
+
+
 def test_gradcheck_float64_warp():
     g = torch.Generator().manual_seed(3)
     scores = torch.randn((2, 3, 4), generator=g, dtype=torch.float64, requires_grad=True)
@@ -305,9 +365,15 @@ def test_bad_input(kwargs, err, match):
 
 
 @pytest.mark.cuda
-@pytest.mark.parametrize("shape", [(3, 20, 17), (16, 256, 256), (4, 300, 290), (2, 1, 1)])
-def test_cuda_parity(shape):
-    """Warp on CUDA (multi-thread blocks, real barriers) against the torch reference, fp32 and fp64."""
+@pytest.mark.parametrize("sliced", [True, False], ids=["sliced", "serial"])
+@pytest.mark.parametrize("shape", [(3, 20, 17), (16, 256, 256), (4, 300, 290), (2, 1, 1), (3, 1100, 40),
+                                   (2, 64, 64), (2, 128, 128)])
+def test_cuda_parity(shape, sliced, monkeypatch):
+    """Warp on CUDA (multi-thread blocks, real barriers) against the torch reference, fp32 and fp64, for
+    both kernel families (the sliced one is the default; 1100 rows > 1024 threads run in chunks)."""
+    from miretr_fast.bindings import sinkhorn as bind
+
+    monkeypatch.setattr(bind, "SLICED", sliced)
     g = torch.Generator().manual_seed(11)
     for dtype, tol in ((torch.float32, 2e-4), (torch.float64, 1e-9)):
         scores = (torch.randn(shape, generator=g, dtype=dtype) * 3).cuda()
