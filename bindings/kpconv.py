@@ -1,19 +1,40 @@
-"""``kpconv`` on Warp: a fused aggregation kernel, a cuBLAS matmul, and a sort-based deterministic backward.
+"""``kpconv`` on Warp: a fused aggregation kernel, cuBLAS matmuls, and a sort-based deterministic backward,
+all processed in chunks of queries so that no (M, K, C_in) tensor ever exists.
 
 Inputs are validated by :func:`miretr_fast.ops.kpconv`. All buffers are torch tensors viewed by Warp without
 copies, and all work runs on torch's current stream; there is no host synchronisation.
 
-Forward: ``agg (M, K, C_in) = scale * sum_j h * f_j`` (kernel ``aggregate``), then
-``out = agg.view(M, K * C_in) @ weights.view(K * C_in, C_out)``.
+Chunking: queries are split into ``n = ceil(M * K * C_in * itemsize / CHUNK_BYTES)`` equal contiguous chunks
+(``CHUNK_BYTES`` is a module-level knob, 4 MiB by default: a 4 MiB float32 chunk is ~262k aggregation
+threads, about one full wave on an H100, and small enough for the stage-3 shape). One (rows, K, C_in)
+buffer is allocated per call and reused by every chunk.
 
-Memory choice: ``agg`` (M, K, C_in) is the one intermediate kept for the backward (it is needed for
-``d weights = agg^T @ d out``; recomputing it would double the aggregation cost to save M * K * C_in values).
-Influences are recomputed from coordinates in the backward, never stored.
+Forward, per chunk: ``agg = scale * sum_j h * f_j`` (kernel ``aggregate``) into the buffer, then
+``out[chunk] = agg.view(rows, K * C_in) @ weights.view(K * C_in, C_out)`` written in place. Saved for the
+backward: the inputs, the (M,) neighbour scale and the chunk buffer (<= CHUNK_BYTES), which still holds
+the last chunk's aggregate; influences are always recomputed from coordinates.
 
-Backward: ``d agg = d out @ weights^T`` (matmul), then ``d features`` by the kernel
-``scatter_features_grad`` over a transposed neighbour list: the flat slots ``i * H + j`` stably sorted by
-support index, with per-support offsets from ``searchsorted``. Each gradient element is summed by one thread
-in a fixed order, so the result is deterministic (no float atomics).
+Backward: the transposed neighbour list (per support, the queries naming it, ascending) comes from a stable
+int32 radix sort of (support, query) pairs with per-support offsets from ``searchsorted``. Then, per chunk
+in a fixed order (last chunk first): recompute ``agg`` into the buffer (not for the last chunk, whose
+aggregate is still there, unless a previous backward of the same graph overwrote it),
+``d weights += agg^T @ d out[chunk]`` (in-place addmm), overwrite the buffer with
+``d agg = d out[chunk] @ weights^T``, and let ``scatter_features_grad`` add the
+chunk's contribution to ``d features`` (each support thread binary-searches its segment for the chunk's
+queries). Every gradient element is summed by one thread per launch in a fixed order: deterministic, no
+float atomics. Chunked and unchunked results agree to rounding (sums are grouped differently).
+
+Peak memory of forward + backward above what exists before the call (float32, n_e = M * H slots):
+``out`` 4 M C_out + ``scale`` 4 M + ``d features`` 4 S C_in + ``d weights`` 4 K C_in C_out (the floor:
+output and gradients) plus the chunk buffer (<= CHUNK_BYTES, from the forward to the end of the backward)
+plus the larger of the sort phase (keys and values, double-buffered: 16 n_e) and the chunk phase (sorted
+queries 8 n_e, offsets 8 (S + 1)). Warp's radix sort also takes a small cub scratch buffer outside torch.
+At the bench shapes this gives (MiB, fwd+bwd; floor; torch reference measured on an H100):
+stage 0 1->64: 28.5 (floor 7.9, ref 506); stage 0 32->32: 30.5 (7.8, ref 636); stage 1 64->64: 12.5
+(4.3, ref 227); stage 2 128->128: 7.4 (3.0, ref 91); stage 3 256->256: 8.6 (4.8, ref 40.3). The sort
+dominates stage 0 (18.4 MiB), ``d weights`` stage 3. These numbers come from tracking torch allocations on
+CPU; the same tracker reproduces the reference's H100 figures to 1 MiB. The previous design kept the whole
+(M, K, C_in) aggregate for the backward and materialised (M, K, C_in) ``d agg`` plus an int64 sort.
 
 ``max_pool`` and ``nearest_upsample`` are pure gathers for which torch is already bandwidth-bound; this
 backend runs the reference implementations for them.
@@ -27,6 +48,27 @@ from miretr_fast.kernels import kpconv as k
 from miretr_fast.reference.kpconv import max_pool, nearest_upsample  # noqa: F401  (re-exported, see above)
 from . import runtime
 
+#: Size in bytes of the per-chunk (rows, K, C_in) buffer the queries are processed in (see module docstring).
+CHUNK_BYTES = 4 << 20
+
+
+_WP_SCALARS = {torch.float32: wp.float32, torch.float64: wp.float64, torch.int32: wp.int32, torch.int64: wp.int64}
+
+
+def _borrowed(t: torch.Tensor):
+    """A non-owning Warp view of the contiguous tensor ``t``, for buffers this binding allocates.
+
+    ``runtime.launch`` caches one recorded launch per kernel, and a ``wp.from_torch`` descriptor in it keeps
+    its tensor alive until that kernel's next launch (in this call or a later one): the forward's chunk
+    buffer would live on through the backward, and a backward's sort buffers and gradients past the call.
+    A view made from the bare pointer holds no reference, so every buffer dies with its last torch use;
+    this is safe because all work is ordered on torch's current stream, which torch's allocator respects.
+    """
+    if t.numel() == 0:
+        return t
+    return wp.array(ptr=t.data_ptr(), dtype=_WP_SCALARS[t.dtype], shape=tuple(t.shape), copy=False,
+                    device=runtime.warp_device(t.device))
+
 
 def _scalar(x: float, dtype: torch.dtype):
     return wp.float64(x) if dtype == torch.float64 else wp.float32(x)
@@ -34,6 +76,20 @@ def _scalar(x: float, dtype: torch.dtype):
 
 def _blocks(channels: int) -> int:
     return (channels + k.CHANNEL_BLOCK - 1) // k.CHANNEL_BLOCK
+
+
+def _chunk_rows(m: int, kk: int, c: int, dtype: torch.dtype) -> int:
+    """Rows per chunk: ``m`` split evenly into the fewest chunks whose buffer fits ``CHUNK_BYTES``."""
+    if m == 0:
+        return 0
+    total = m * kk * c * torch.empty((), dtype=dtype).element_size()
+    chunks = min(m, max(1, -(-total // max(1, int(CHUNK_BYTES)))))
+    return -(-m // chunks)
+
+
+def _chunks(m: int, rows: int):
+    for q0 in range(0, m, max(rows, 1)):
+        yield q0, min(m, q0 + rows)
 
 
 def _neighbor_scale(neighbor_idx: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
@@ -49,44 +105,47 @@ def _neighbor_scale(neighbor_idx: torch.Tensor, features: torch.Tensor) -> torch
     return scale
 
 
-def _aggregate(q_points, s_points, neighbor_idx, features, kernel_points, sigma, scale) -> torch.Tensor:
-    m, c = q_points.shape[0], features.shape[1]
-    kk = kernel_points.shape[0]
-    vec = runtime.vec3_dtype(features.dtype)
-    agg = torch.empty((m, kk, c), dtype=features.dtype, device=features.device)
+class _Geometry:
+    """The typed coordinate views and scalars every kernel launch of one call shares."""
+
+    def __init__(self, q_points, s_points, neighbor_idx, kernel_points, sigma, dtype):
+        vec = runtime.vec3_dtype(dtype)
+        self.q = runtime.typed(q_points, vec)
+        self.s = runtime.typed(s_points, vec)
+        self.kp = runtime.typed(kernel_points, vec)
+        self.idx = neighbor_idx
+        self.inv_sigma = _scalar(1.0 / sigma, dtype)
+
+
+def _aggregate_chunk(geo: _Geometry, features, scale, q0: int, q1: int, buf) -> None:
+    """buf[:q1 - q0] (rows, K, C_in) <- the aggregate of queries ``q0 .. q1`` (``buf`` borrowed, see above)."""
+    kk, c = buf.shape[1], buf.shape[2]
     runtime.launch(
-        k.aggregate, (m, kk, _blocks(c)),
-        [runtime.typed(q_points, vec), runtime.typed(s_points, vec), neighbor_idx,
-         features, runtime.typed(kernel_points, vec), _scalar(1.0 / sigma, features.dtype),
-         scale, agg],
+        k.aggregate, (q1 - q0, kk, _blocks(c)),
+        [geo.q, geo.s, geo.idx, features, geo.kp, geo.inv_sigma, scale, q0, buf],
         features.device,
     )
-    return agg
 
 
 def _transpose_neighbors(neighbor_idx: torch.Tensor, num_supports: int):
-    """Flat slots ``i * H + j`` grouped by support (stable, so in increasing slot order) and (S + 1) offsets."""
-    flat = neighbor_idx.reshape(-1)
-    keys, slots = torch.sort(flat, stable=True)
-    bounds = torch.arange(num_supports + 1, dtype=torch.int64, device=flat.device)
-    offsets = torch.searchsorted(keys, bounds)
-    return offsets, slots
+    """(S + 1) int64 offsets and (>= M * H) int32 query indices grouped by support, ascending within a group.
 
-
-def _features_grad(q_points, s_points, neighbor_idx, kernel_points, sigma, scale, grad_agg) -> torch.Tensor:
-    s, c = s_points.shape[0], grad_agg.shape[2]
-    vec = runtime.vec3_dtype(grad_agg.dtype)
-    grad = torch.empty((s, c), dtype=grad_agg.dtype, device=grad_agg.device)
-    offsets, slots = _transpose_neighbors(neighbor_idx, s)
-    runtime.launch(
-        k.scatter_features_grad, (s, _blocks(c)),
-        [runtime.typed(q_points, vec), runtime.typed(s_points, vec), offsets,
-         slots, neighbor_idx.shape[1], runtime.typed(kernel_points, vec),
-         _scalar(1.0 / sigma, grad_agg.dtype), scale, grad_agg,
-         grad],
-        grad_agg.device,
-    )
-    return grad
+    A stable radix sort of the (support, query) pairs of all slots (padding key S sorts last); the keys'
+    double buffer is dropped before returning, the values' (8 bytes per slot) is kept.
+    """
+    m, h = neighbor_idx.shape
+    n = m * h
+    device = neighbor_idx.device
+    keys = torch.empty(2 * n, dtype=torch.int32, device=device)
+    queries = torch.empty(2 * n, dtype=torch.int32, device=device)
+    wp_keys, wp_queries = _borrowed(keys), _borrowed(queries)
+    runtime.launch(k.transpose_entries, (m, h), [neighbor_idx, wp_keys, wp_queries], device)
+    if n:
+        with runtime.torch_stream(device):
+            wp.utils.radix_sort_pairs(wp_keys, wp_queries, n, 0, max(1, int(num_supports).bit_length()))
+    bounds = torch.arange(num_supports + 1, dtype=torch.int32, device=device)
+    offsets = torch.searchsorted(keys[:n], bounds)
+    return offsets, queries
 
 
 class KPConvFunction(torch.autograd.Function):
@@ -96,26 +155,67 @@ class KPConvFunction(torch.autograd.Function):
     def forward(ctx, q_points, s_points, neighbor_idx, features, kernel_points, weights, sigma: float):
         kk, c_in, c_out = weights.shape
         m = q_points.shape[0]
-        scale = _neighbor_scale(neighbor_idx, features)
-        agg = _aggregate(q_points, s_points, neighbor_idx, features.detach(), kernel_points, sigma, scale)
-        out = agg.view(m, kk * c_in) @ weights.detach().reshape(kk * c_in, c_out)
+        feats = features.detach()
+        scale = _neighbor_scale(neighbor_idx, feats)
+        geo = _Geometry(q_points, s_points, neighbor_idx, kernel_points, sigma, feats.dtype)
+        w2 = weights.detach().reshape(kk * c_in, c_out)
+        out = torch.empty((m, c_out), dtype=feats.dtype, device=feats.device)
+        rows = _chunk_rows(m, kk, c_in, feats.dtype)
+        buf = torch.empty((rows, kk, c_in), dtype=feats.dtype, device=feats.device)
+        wp_buf = _borrowed(buf)
+        for q0, q1 in _chunks(m, rows):
+            _aggregate_chunk(geo, feats, scale, q0, q1, wp_buf)
+            torch.mm(buf[: q1 - q0].view(q1 - q0, kk * c_in), w2, out=out[q0:q1])
         ctx.sigma = sigma
-        ctx.save_for_backward(q_points, s_points, neighbor_idx, kernel_points, weights, scale, agg)
+        # scratch owned by this node, not a saved tensor (the backward overwrites it, which would trip the
+        # version check); it holds the last chunk's aggregate until a backward overwrites it
+        ctx.buf = buf
+        ctx.last_chunk_in_buffer = True
+        ctx.save_for_backward(q_points, s_points, neighbor_idx, features, kernel_points, weights, scale)
         return out
 
     @staticmethod
     def backward(ctx, grad_out):
-        q_points, s_points, neighbor_idx, kernel_points, weights, scale, agg = ctx.saved_tensors
+        q_points, s_points, neighbor_idx, features, kernel_points, weights, scale = ctx.saved_tensors
+        buf = ctx.buf
         kk, c_in, c_out = weights.shape
-        m = q_points.shape[0]
+        m, s = q_points.shape[0], s_points.shape[0]
         grad_out = grad_out.contiguous()
+        feats = features.detach()
+        dtype, device = feats.dtype, feats.device
+        need_f, need_w = ctx.needs_input_grad[3], ctx.needs_input_grad[5]
+        geo = _Geometry(q_points, s_points, neighbor_idx, kernel_points, ctx.sigma, dtype)
+        w2 = weights.detach().reshape(kk * c_in, c_out)
         grad_features = grad_weights = None
-        if ctx.needs_input_grad[5]:
-            grad_weights = (agg.view(m, kk * c_in).t() @ grad_out).view(kk, c_in, c_out)
-        if ctx.needs_input_grad[3]:
-            grad_agg = (grad_out @ weights.reshape(kk * c_in, c_out).t()).view(m, kk, c_in)
-            grad_features = _features_grad(q_points, s_points, neighbor_idx, kernel_points, ctx.sigma, scale,
-                                           grad_agg)
+        if need_f:
+            grad_features = torch.zeros((s, c_in), dtype=dtype, device=device)
+            wp_grad_features = _borrowed(grad_features)
+            offsets, queries = _transpose_neighbors(neighbor_idx, s)  # before the chunk buffer: lower peak
+            wp_queries = _borrowed(queries)
+        if need_w:
+            grad_weights = torch.zeros((kk, c_in, c_out), dtype=dtype, device=device)
+            gw2 = grad_weights.view(kk * c_in, c_out)
+        rows = buf.shape[0]
+        wp_buf = _borrowed(buf)
+        # last chunk first: its aggregate is still in the forward's buffer (unless a backward already ran)
+        reuse = ctx.last_chunk_in_buffer
+        ctx.last_chunk_in_buffer = False
+        for q0, q1 in reversed(list(_chunks(m, rows))):
+            flat = buf[: q1 - q0].view(q1 - q0, kk * c_in)
+            g = grad_out[q0:q1]
+            if need_w:
+                if not reuse:
+                    _aggregate_chunk(geo, feats, scale, q0, q1, wp_buf)
+                gw2.addmm_(flat.t(), g)
+            reuse = False
+            if need_f:
+                torch.mm(g, w2.t(), out=flat)
+                runtime.launch(
+                    k.scatter_features_grad, (s, _blocks(c_in)),
+                    [geo.q, geo.s, offsets, wp_queries, q0, q1, geo.kp, geo.inv_sigma, scale, wp_buf,
+                     wp_grad_features],
+                    device,
+                )
         return None, None, None, grad_features, None, grad_weights, None
 
 

@@ -7,14 +7,19 @@ channels. The influence of support s on kernel point k of query i is
 
 * ``neighbor_scale``: one thread per query, ``scale[i] = 1 / max(1, #valid neighbours with positive feature
   row sum)`` (the row-sum flags come from torch so both backends agree on them exactly).
-* ``aggregate``: one thread per (query, kernel point, block of 4 channels) writes
-  ``agg[i, k, c] = scale[i] * sum_j h(i, j, k) * f[idx[i, j], c]``. Channel blocks are the fastest launch
-  dimension, so a warp reads contiguous feature rows and writes contiguous output. A block of 4 channels
+* ``aggregate``: one thread per (query of a chunk ``[query_start, query_start + rows)``, kernel point,
+  block of 4 channels) writes ``agg[i - query_start, k, c] = scale[i] * sum_j h(i, j, k) * f[idx[i, j], c]``.
+  Channel blocks are the fastest launch dimension, so a warp reads contiguous feature rows and writes
+  contiguous output. A block of 4 channels
   shares each influence, cutting the redundant distance computations by 4.
-* ``scatter_features_grad``: the adjoint. One thread per (support, block of 4 channels) walks the support's
-  entries of the transposed neighbour list (flat slots ``i * H + j`` grouped by support, built by a stable
-  sort in the binding) and sums ``h * scale[i] * grad_agg[i, k, c]`` over its queries and kernel points.
-  Every output element is written by one thread in a fixed order: deterministic, no float atomics.
+* ``transpose_entries``: one thread per slot ``(i, j)`` writes the sort keys (int32 support index, S for
+  padding) and values (int32 query index) that the binding stably radix-sorts into the transposed neighbour
+  list: per support, its referencing queries in increasing order (a query listed once per slot naming it).
+* ``scatter_features_grad``: the adjoint, for one chunk of queries. One thread per (support, block of 4
+  channels) binary-searches its segment of the transposed list for the chunk's first query, walks the
+  entries of queries ``< query_end`` and ADDS ``sum h * scale[i] * grad_agg[i - query_start, k, c]`` over
+  them and the kernel points to ``grad_features``. Within a launch each output element is owned by one
+  thread, and chunks are launched in a fixed order on one stream: deterministic, no float atomics.
 """
 from typing import Any
 
@@ -49,9 +54,11 @@ def aggregate(
     kernel_points: wp.array(dtype=Any),
     inv_sigma: Any,
     scale: wp.array(dtype=Any),
+    query_start: int,
     agg: wp.array3d(dtype=Any),
 ):
-    i, k, b = wp.tid()
+    r, k, b = wp.tid()
+    i = query_start + r
     num_supports = s_points.shape[0]
     channels = features.shape[1]
     c0 = b * 4
@@ -77,13 +84,25 @@ def aggregate(
                 if c0 + 3 < channels:
                     a3 += h * features[s, c0 + 3]
     w = scale[i]
-    agg[i, k, c0] = a0 * w
+    agg[r, k, c0] = a0 * w
     if c0 + 1 < channels:
-        agg[i, k, c0 + 1] = a1 * w
+        agg[r, k, c0 + 1] = a1 * w
     if c0 + 2 < channels:
-        agg[i, k, c0 + 2] = a2 * w
+        agg[r, k, c0 + 2] = a2 * w
     if c0 + 3 < channels:
-        agg[i, k, c0 + 3] = a3 * w
+        agg[r, k, c0 + 3] = a3 * w
+
+
+@wp.kernel
+def transpose_entries(
+    neighbor_idx: wp.array2d(dtype=wp.int64),
+    keys: wp.array(dtype=wp.int32),
+    queries: wp.array(dtype=wp.int32),
+):
+    i, j = wp.tid()
+    e = i * neighbor_idx.shape[1] + j
+    keys[e] = wp.int32(neighbor_idx[i, j])
+    queries[e] = wp.int32(i)
 
 
 @wp.kernel
@@ -91,8 +110,9 @@ def scatter_features_grad(
     q_points: wp.array(dtype=Any),
     s_points: wp.array(dtype=Any),
     offsets: wp.array(dtype=wp.int64),
-    slots: wp.array(dtype=wp.int64),
-    num_slots_per_query: int,
+    queries: wp.array(dtype=wp.int32),
+    query_start: int,
+    query_end: int,
     kernel_points: wp.array(dtype=Any),
     inv_sigma: Any,
     scale: wp.array(dtype=Any),
@@ -100,6 +120,20 @@ def scatter_features_grad(
     grad_features: wp.array2d(dtype=Any),
 ):
     s, b = wp.tid()
+    lo = int(offsets[s])
+    hi = int(offsets[s + 1])
+    if lo == hi:
+        return
+    if int(queries[lo]) >= query_end or int(queries[hi - 1]) < query_start:
+        return
+    # first entry of the segment (queries ascending) whose query is >= query_start
+    top = int(offsets[s + 1])
+    while lo < top:
+        mid = (lo + top) // 2
+        if int(queries[mid]) < query_start:
+            lo = mid + 1
+        else:
+            top = mid
     channels = grad_features.shape[1]
     c0 = b * 4
     p = s_points[s]
@@ -109,28 +143,33 @@ def scatter_features_grad(
     a1 = zero
     a2 = zero
     a3 = zero
-    for e in range(int(offsets[s]), int(offsets[s + 1])):
-        i = int(slots[e]) // num_slots_per_query
+    while lo < hi:
+        i = int(queries[lo])
+        if i >= query_end:
+            break
+        r = i - query_start
         rel = p - q_points[i]
         w = scale[i]
         for k in range(kernel_points.shape[0]):
             h = one - wp.length(rel - kernel_points[k]) * inv_sigma
             if h > zero:
                 hw = h * w
-                a0 += hw * grad_agg[i, k, c0]
+                a0 += hw * grad_agg[r, k, c0]
                 if c0 + 1 < channels:
-                    a1 += hw * grad_agg[i, k, c0 + 1]
+                    a1 += hw * grad_agg[r, k, c0 + 1]
                 if c0 + 2 < channels:
-                    a2 += hw * grad_agg[i, k, c0 + 2]
+                    a2 += hw * grad_agg[r, k, c0 + 2]
                 if c0 + 3 < channels:
-                    a3 += hw * grad_agg[i, k, c0 + 3]
-    grad_features[s, c0] = a0
+                    a3 += hw * grad_agg[r, k, c0 + 3]
+        lo += 1
+    # read-modify-write, not ``+=`` (which Warp compiles to an atomic): one thread owns each element
+    grad_features[s, c0] = grad_features[s, c0] + a0
     if c0 + 1 < channels:
-        grad_features[s, c0 + 1] = a1
+        grad_features[s, c0 + 1] = grad_features[s, c0 + 1] + a1
     if c0 + 2 < channels:
-        grad_features[s, c0 + 2] = a2
+        grad_features[s, c0 + 2] = grad_features[s, c0 + 2] + a2
     if c0 + 3 < channels:
-        grad_features[s, c0 + 3] = a3
+        grad_features[s, c0 + 3] = grad_features[s, c0 + 3] + a3
 
 
 for _scalar, _vec in ((wp.float32, wp.vec3f), (wp.float64, wp.vec3d)):

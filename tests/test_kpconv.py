@@ -164,6 +164,72 @@ def test_warp_backward_is_deterministic():
         assert torch.equal(x, y)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_warp_chunked_matches_unchunked_and_is_deterministic(monkeypatch, dtype):
+    """Tiny chunks (1 query; 7 queries, the last chunk short) agree with one chunk and with the reference."""
+    from miretr_fast.bindings import kpconv as binding
+
+    q, sp, _, f, kp, w, sigma = make_case(m=60, s=25, h=10, c_in=6, c_out=5, dtype=dtype, seed=14)
+    idx = torch.randint(0, sp.shape[0] + 1, (60, 10), generator=torch.Generator().manual_seed(15))
+    idx[5] = sp.shape[0]  # an all-padding query
+    idx[6, :4] = 3  # a support named several times by one query
+    case = (q, sp, idx, f, kp, w, sigma)
+    ref = run("torch", *case)
+    monkeypatch.setattr(binding, "CHUNK_BYTES", 1 << 40)
+    assert binding._chunk_rows(60, 15, 6, dtype) == 60
+    whole = run("warp", *case)
+    row_bytes = 15 * 6 * torch.empty((), dtype=dtype).element_size()
+    tol = 1e-5 if dtype == torch.float32 else 1e-12
+    for chunk_bytes, rows in ((1, 1), (7 * row_bytes, 7)):
+        monkeypatch.setattr(binding, "CHUNK_BYTES", chunk_bytes)
+        assert binding._chunk_rows(60, 15, 6, dtype) == rows
+        got = run("warp", *case)
+        again = run("warp", *case)
+        for a, b, r, x in zip(got, whole, ref, again):
+            assert float(r.abs().max()) > 0
+            assert_rel_close(a, b, rel=tol)
+            assert_rel_close(a, r, rel=max(tol, 1e-10))
+            assert torch.equal(a, x)
+        # one gradient at a time takes the other branches of the backward
+        fr, wr = f.clone().requires_grad_(True), w.clone().requires_grad_(True)
+        (gf,) = torch.autograd.grad(ops.kpconv(q, sp, idx, fr, kp, w, sigma, backend="warp").sum(), fr)
+        (gw,) = torch.autograd.grad(ops.kpconv(q, sp, idx, f, kp, wr, sigma, backend="warp").sum(), wr)
+        (gf_ref,) = torch.autograd.grad(ops.kpconv(q, sp, idx, fr, kp, w, sigma, backend="torch").sum(), fr)
+        (gw_ref,) = torch.autograd.grad(ops.kpconv(q, sp, idx, f, kp, wr, sigma, backend="torch").sum(), wr)
+        assert_rel_close(gf, gf_ref, rel=max(tol, 1e-10))
+        assert_rel_close(gw, gw_ref, rel=max(tol, 1e-10))
+
+
+@pytest.mark.parametrize("chunk_bytes", [1, 1 << 40])
+def test_warp_second_backward_through_one_graph(monkeypatch, chunk_bytes):
+    """The backward reuses the forward's buffer (last chunk's aggregate) once; a second backward recomputes."""
+    from miretr_fast.bindings import kpconv as binding
+
+    monkeypatch.setattr(binding, "CHUNK_BYTES", chunk_bytes)
+    q, sp, idx, f, kp, w, sigma = make_case(m=30, s=25, h=10, seed=16)
+    f.requires_grad_(True)
+    w.requires_grad_(True)
+    out = ops.kpconv(q, sp, idx, f, kp, w, sigma, backend="warp")
+    g = torch.randn(out.shape, generator=torch.Generator().manual_seed(17), dtype=torch.float64).float()
+    first = torch.autograd.grad(out, (f, w), g, retain_graph=True)
+    second = torch.autograd.grad(out, (f, w), g)
+    ref = run("torch", q, sp, idx, f.detach(), kp, w.detach(), sigma, grad_seed=17)  # same upstream gradient
+    for a, b, r in zip(first, second, ref[1:]):
+        assert torch.equal(a, b)
+        assert_rel_close(a, r)
+
+
+def test_gradcheck_float64_one_query_chunks(monkeypatch):
+    from miretr_fast.bindings import kpconv as binding
+
+    monkeypatch.setattr(binding, "CHUNK_BYTES", 1)
+    q, sp, idx, f, kp, w, sigma = make_case(m=8, s=10, h=6, k=4, c_in=5, c_out=3, dtype=torch.float64, seed=2)
+    f.requires_grad_(True)
+    w.requires_grad_(True)
+    fn = lambda f_, w_: ops.kpconv(q, sp, idx, f_, kp, w_, sigma, backend="warp")  # noqa: E731
+    assert torch.autograd.gradcheck(fn, (f, w), eps=1e-6, atol=1e-8)
+
+
 def test_no_gradient_to_coordinates():
     q, sp, idx, f, kp, w, sigma = make_case(m=5, s=6, h=4, seed=11)
     q.requires_grad_(True)
