@@ -133,8 +133,10 @@ def typed(tensor: torch.Tensor, dtype) -> Typed:
 
 _overloads: dict[tuple, object] = {}
 _launches: dict[tuple, object] = {}
-# MIRETR_FAST_LAUNCH_CACHE=0 launches through plain wp.launch every time (for debugging and comparison).
-_LAUNCH_CACHE = os.environ.get("MIRETR_FAST_LAUNCH_CACHE", "1") != "0"
+# MIRETR_FAST_LAUNCH_CACHE=1 records each launch once and replays it (Warp's Launch objects), which cuts
+# wp.launch's per-call checks. Opt-in until it has run on CUDA: the CUDA runs so far used plain wp.launch, and
+# a replayed launch keeps its last arguments' packed descriptors (not the tensors) between calls.
+_LAUNCH_CACHE = os.environ.get("MIRETR_FAST_LAUNCH_CACHE", "0") == "1"
 
 
 def _as_typed(x) -> Typed | None:
