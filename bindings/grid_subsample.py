@@ -81,8 +81,10 @@ def _group_voxels(points: torch.Tensor, lengths: torch.Tensor, voxel_size: float
                 base.append(base[-1] + s)
             dims_t = torch.tensor(dims, dtype=torch.int64).to(device)
             base_t = torch.tensor(base, dtype=torch.int64).to(device)
+            if total < (1 << 31):
+                keys = torch.empty(2 * n, dtype=torch.int32, device=device)
             runtime.launch(
-                k.packed_keys, n,
+                k.packed_keys32 if keys.dtype == torch.int32 else k.packed_keys, n,
                 [pts, wcloud, runtime.typed(origin_t, wp.vec3d), v, runtime.typed(dims_t, wp.vec3l),
                  base_t, keys, order],
                 device,
@@ -131,7 +133,7 @@ def _forward(points: torch.Tensor, lengths: torch.Tensor, voxel_size: float, nee
     inverse = torch.empty(n if need_inverse else 0, dtype=torch.int32, device=device)
     runtime.launch(
         k.voxel_barycenters, m,
-        [runtime.typed(points, vec), order, starts, int(need_inverse),
+        [runtime.typed(points.index_select(0, order), vec), order, starts, int(need_inverse),
          runtime.typed(out, vec), counts, inverse],
         device,
     )

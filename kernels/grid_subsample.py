@@ -104,6 +104,30 @@ def packed_keys(
 
 
 @wp.kernel
+def packed_keys32(
+    points: wp.array(dtype=Any),
+    cloud: wp.array(dtype=wp.int32),
+    origin: wp.array(dtype=wp.vec3d),
+    voxel: wp.float64,
+    dims: wp.array(dtype=wp.vec3l),
+    base: wp.array(dtype=wp.int64),
+    keys: wp.array(dtype=wp.int32),
+    order: wp.array(dtype=wp.int32),
+):
+    """``packed_keys`` for key spaces below 2^31: 32-bit keys halve the radix sort's traffic."""
+    i = wp.tid()
+    c = cloud[i]
+    p = points[i]
+    o = origin[c]
+    ix = voxel_coord(wp.float64(p[0]), o[0], voxel)
+    iy = voxel_coord(wp.float64(p[1]), o[1], voxel)
+    iz = voxel_coord(wp.float64(p[2]), o[2], voxel)
+    dim = dims[c]
+    keys[i] = wp.int32(base[c] + ix + dim[0] * (iy + dim[1] * iz))
+    order[i] = i
+
+
+@wp.kernel
 def voxel_index(
     points: wp.array(dtype=Any),
     cloud: wp.array(dtype=wp.int32),
@@ -139,7 +163,7 @@ def gather_component(
 
 
 @wp.kernel
-def key_run_starts(keys: wp.array(dtype=wp.int64), flags: wp.array(dtype=wp.int32)):
+def key_run_starts(keys: wp.array(dtype=Any), flags: wp.array(dtype=wp.int32)):
     j = wp.tid()
     if j == 0 or keys[j] != keys[j - 1]:
         flags[j] = 1
@@ -189,11 +213,10 @@ def voxel_barycenters(
     end = starts[v + 1]
     s = wp.vec3d()
     for j in range(begin, end):
-        i = order[j]
-        p = points[i]
+        p = points[j]  # points arrive gathered in sorted order: each voxel reads a contiguous run
         s += wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
         if need_inverse != 0:
-            inverse[i] = v
+            inverse[order[j]] = v
     s = s / wp.float64(end - begin)
     q = out[v]
     for d in range(3):
@@ -231,10 +254,14 @@ def barycenter_grad(
     grad_points[i] = g / type(g[0])(counts[v])
 
 
+for _key in (wp.int32, wp.int64):
+    wp.overload(key_run_starts, {"keys": wp.array(dtype=_key)})
+
 for _vec in (wp.vec3f, wp.vec3d):
     _pts = wp.array(dtype=_vec)
     wp.overload(cloud_bounds, {"points": _pts})
     wp.overload(packed_keys, {"points": _pts})
+    wp.overload(packed_keys32, {"points": _pts})
     wp.overload(voxel_index, {"points": _pts})
     wp.overload(voxel_barycenters, {"points": _pts, "out": _pts})
     wp.overload(barycenter_grad, {"grad_out": _pts, "grad_points": _pts})
