@@ -1,6 +1,8 @@
 """Stacked-batch helpers for the bindings."""
 from __future__ import annotations
 
+import math
+
 import torch
 
 from miretr_fast.kernels import batching as k
@@ -21,3 +23,28 @@ def cloud_ids(lengths: torch.Tensor, total: int) -> torch.Tensor:
         k.cloud_ids, total, [runtime.wp_array(offsets(lengths)), lengths.numel(), runtime.wp_array(out)], lengths.device
     )
     return out
+
+
+def cloud_ids_and_bounds(points: torch.Tensor, lengths: torch.Tensor, offs: torch.Tensor | None = None):
+    """Cloud id of every point and each cloud's bounding box, in one chunked pass.
+
+    Returns ``cloud`` (N,) int32 and ``lo``, ``hi`` (B, 3) float64 on the device (+inf / -inf for empty
+    clouds).
+    """
+    device, n, b = points.device, points.shape[0], lengths.numel()
+    cloud = torch.empty(n, dtype=torch.int32, device=device)
+    lo = torch.full((b, 3), math.inf, dtype=torch.float64, device=device)
+    hi = torch.full((b, 3), -math.inf, dtype=torch.float64, device=device)
+    chunk = 4096 if device.type == "cpu" else 128  # CPU: few long loops; CUDA: enough threads, few atomics
+    runtime.launch(
+        k.cloud_ids_and_bounds, (n + chunk - 1) // chunk,
+        [runtime.typed(points, runtime.vec3_dtype(points.dtype)), offsets(lengths) if offs is None else offs, b,
+         chunk, cloud, lo, hi],
+        device,
+    )
+    return cloud, lo, hi
+
+
+def run_starts(keys: torch.Tensor, flags: torch.Tensor) -> None:
+    """flags[j] = 1 (int32) where a run of equal keys starts in the sorted ``keys``, else 0."""
+    runtime.launch(k.run_starts, keys.numel(), [keys, flags], keys.device)

@@ -14,7 +14,7 @@ import warp as wp
 
 from miretr_fast.kernels import grid_subsample as k
 from . import runtime
-from .batching import offsets
+from .batching import cloud_ids_and_bounds, offsets, run_starts
 
 _KEY_SPACE_LIMIT = 1 << 62
 
@@ -49,17 +49,8 @@ def _group_voxels(points: torch.Tensor, lengths: torch.Tensor, voxel_size: float
     device, n, b = points.device, points.shape[0], lengths.numel()
     vec = runtime.vec3_dtype(points.dtype)
     pts = runtime.typed(points, vec)
-    cloud = torch.empty(n, dtype=torch.int32, device=device)
     wp_offsets = offsets(lengths)
-    lo = torch.full((b, 3), math.inf, dtype=torch.float64, device=device)
-    hi = torch.full((b, 3), -math.inf, dtype=torch.float64, device=device)
-    chunk = 4096 if device.type == "cpu" else 128
-    runtime.launch(
-        k.cloud_bounds, (n + chunk - 1) // chunk,
-        [pts, wp_offsets, b, chunk, cloud, lo,
-         hi],
-        device,
-    )
+    cloud, lo, hi = cloud_ids_and_bounds(points, lengths, wp_offsets)
     bounds = torch.cat([lo, hi, lengths.to(torch.float64)[:, None]], 1).cpu().tolist()
     lo_h = torch.tensor([r[0:3] for r in bounds], dtype=torch.float64)
     hi_h = torch.tensor([r[3:6] for r in bounds], dtype=torch.float64)
@@ -90,7 +81,7 @@ def _group_voxels(points: torch.Tensor, lengths: torch.Tensor, voxel_size: float
                 device,
             )
             _sort_pairs(keys, order, n, total - 1)
-            runtime.launch(k.key_run_starts, n, [keys[:n], wflags], device)
+            run_starts(keys[:n], wflags)
         else:
             # Key space too large for one 64-bit key: stable LSD passes over x, y, z, then the cloud.
             index = torch.empty((n, 3), dtype=torch.int64, device=device)

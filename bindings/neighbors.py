@@ -23,7 +23,7 @@ import warp as wp
 from miretr_fast.kernels import cell_grid as g
 from miretr_fast.kernels import neighbors as k
 from . import runtime
-from .batching import cloud_ids
+from .batching import cloud_ids, cloud_ids_and_bounds, run_starts
 
 _KEY_BITS = 62
 _MAX_AXIS = 1 << 20  # cell coordinates stay int32
@@ -53,16 +53,11 @@ class CellGrid:
         ]
 
 
-def _bounds(points: torch.Tensor, cloud: torch.Tensor, b: int):
-    device = points.device
-    mins = torch.full((b, 3), math.inf, dtype=torch.float64, device=device)
-    maxs = torch.full((b, 3), -math.inf, dtype=torch.float64, device=device)
-    vec = runtime.vec3_dtype(points.dtype)
-    runtime.launch(g.cloud_bounds, points.shape[0],
-                   [runtime.typed(points, vec), cloud, mins,
-                    maxs], device)
+def _bounds(points: torch.Tensor, lengths: torch.Tensor):
+    """Cloud id per point and per-cloud bounds (host copies of the (B, 3) corners)."""
+    cloud, mins, maxs = cloud_ids_and_bounds(points, lengths)
     both = torch.cat([mins, maxs], 1).cpu()
-    return both[:, :3], both[:, 3:]
+    return cloud, both[:, :3], both[:, 3:]
 
 
 def _axis_cap(b: int) -> int:
@@ -114,7 +109,7 @@ def _build(points: torch.Tensor, cloud: torch.Tensor, origin, cell, dims, base, 
         wp.utils.radix_sort_pairs(runtime.wp_array(keys), runtime.wp_array(order), n, 0,
                                   max(1, (max(total, 2) - 1).bit_length()))
         skeys = keys[:n]
-        runtime.launch(g.mark_cell_starts, n, [skeys, flags], device)
+        run_starts(skeys, flags)
         wp.utils.array_scan(runtime.wp_array(flags), runtime.wp_array(cell_id), inclusive=True)
         runtime.launch(g.scatter_cells, n,
                        [skeys, flags, cell_id,
@@ -130,9 +125,8 @@ def _build(points: torch.Tensor, cloud: torch.Tensor, origin, cell, dims, base, 
 
 def radius_grid(s_points: torch.Tensor, s_lengths: torch.Tensor, radius: float) -> CellGrid:
     """Grid for radius queries: cells at least ``radius`` wide."""
-    cloud = cloud_ids(s_lengths, s_points.shape[0])
     b = s_lengths.numel()
-    mins, maxs = _bounds(s_points, cloud, b)
+    cloud, mins, maxs = _bounds(s_points, s_lengths)
     counts = s_lengths.tolist()
     layout = _layout(mins, maxs, counts, [radius * (1.0 + 1e-4)] * b)
     return _build(s_points, cloud, *layout)
@@ -140,9 +134,8 @@ def radius_grid(s_points: torch.Tensor, s_lengths: torch.Tensor, radius: float) 
 
 def knn_grid(s_points: torch.Tensor, s_lengths: torch.Tensor, kk: int) -> CellGrid:
     """Grid for kNN queries: about max(2, k / 2) points per occupied cell (see the module docstring)."""
-    cloud = cloud_ids(s_lengths, s_points.shape[0])
     b = s_lengths.numel()
-    mins, maxs = _bounds(s_points, cloud, b)
+    cloud, mins, maxs = _bounds(s_points, s_lengths)
     counts = s_lengths.tolist()
     cells = []
     for c in range(b):

@@ -8,8 +8,8 @@ Only occupied cells are stored: ``cell_keys`` (sorted, unique) and ``cell_start`
 each cell, ``cell_start[num_cells] = N``), so empty space costs no memory; a query finds a run of cells
 along x (contiguous keys) with two binary searches.
 
-Pipeline (launched by :mod:`miretr_fast.bindings.neighbors`): ``cloud_bounds`` -> host picks cell sizes ->
-``cell_keys_kernel`` -> radix sort -> ``mark_cell_starts`` + inclusive scan -> ``scatter_cells`` +
+Pipeline (launched by :mod:`miretr_fast.bindings.neighbors`): ``batching.cloud_ids_and_bounds`` -> host picks cell sizes ->
+``cell_keys_kernel`` -> radix sort -> ``batching.run_starts`` + inclusive scan -> ``scatter_cells`` +
 ``gather_sorted``.
 """
 from typing import Any
@@ -17,22 +17,6 @@ from typing import Any
 import warp as wp
 
 wp.set_module_options({"enable_backward": False, "fuse_fp": False})
-
-
-@wp.kernel
-def cloud_bounds(
-    points: wp.array(dtype=Any),
-    cloud: wp.array(dtype=wp.int32),
-    mins: wp.array2d(dtype=wp.float64),
-    maxs: wp.array2d(dtype=wp.float64),
-):
-    """Per-cloud bounding box (min/max are order independent, so the atomics are deterministic)."""
-    i = wp.tid()
-    p = points[i]
-    c = cloud[i]
-    for d in range(3):
-        wp.atomic_min(mins, c, d, wp.float64(p[d]))
-        wp.atomic_max(maxs, c, d, wp.float64(p[d]))
 
 
 @wp.func
@@ -105,15 +89,6 @@ def cell_keys_kernel(
 
 
 @wp.kernel
-def mark_cell_starts(keys: wp.array(dtype=wp.int64), flags: wp.array(dtype=wp.int32)):
-    j = wp.tid()
-    if j == 0 or keys[j] != keys[j - 1]:
-        flags[j] = 1
-    else:
-        flags[j] = 0
-
-
-@wp.kernel
 def scatter_cells(
     keys: wp.array(dtype=wp.int64),
     flags: wp.array(dtype=wp.int32),
@@ -139,6 +114,5 @@ def gather_sorted(points: wp.array(dtype=Any), order: wp.array(dtype=wp.int32), 
 
 for _vec in (wp.vec3f, wp.vec3d):
     _pts = wp.array(dtype=_vec)
-    wp.overload(cloud_bounds, {"points": _pts})
     wp.overload(cell_keys_kernel, {"points": _pts})
     wp.overload(gather_sorted, {"points": _pts, "sorted_points": _pts})

@@ -2,14 +2,13 @@
 
 Pipeline (launched by :mod:`miretr_fast.bindings.grid_subsample`):
 
-1. ``cloud_bounds``: each thread scans a contiguous chunk of points, writes their cloud ids and folds the
-   chunk's per-cloud min/max corner into the (B, 3) bounds with one atomic per chunk and cloud (min/max are
-   exact, so the result is deterministic). The host then derives the grid origin and the voxel extent of
-   every cloud: floor((p - origin) / v) is monotone in p, so the largest index is that of the max corner.
+1. ``batching.cloud_ids_and_bounds``: cloud ids and per-cloud bounds in one chunked pass. The host derives the
+   grid origin and the voxel extent of every cloud: floor((p - origin) / v) is monotone in p, so the largest
+   index is that of the max corner.
 2. ``packed_keys``: one 64-bit key per point, ``base[cloud] + ix + nx * (iy + ny * iz)``, which orders by
    (cloud, z, y, x). When the batch's key space does not fit in 62 bits the binding falls back to
    ``voxel_index`` + stable radix passes per axis and then the cloud (``gather_component``).
-3. a radix sort of (key, point index) pairs limited to the key space's bit length; ``key_run_starts`` (or
+3. a radix sort of (key, point index) pairs limited to the key space's bit length; ``batching.run_starts`` (or
    ``index_run_starts`` for the fallback) flags the first point of every voxel; an inclusive scan numbers
    the voxels; ``voxel_starts`` records where each voxel's run begins.
 4. ``voxel_barycenters``: each voxel sums its run in float64 (no float atomics: deterministic) and, when a
@@ -23,56 +22,6 @@ from typing import Any
 import warp as wp
 
 INDEX_LIMIT = 4.0e18  # the largest voxel index per axis; keeps every int64 conversion and product safe
-
-
-@wp.kernel
-def cloud_bounds(
-    points: wp.array(dtype=Any),
-    offsets: wp.array(dtype=wp.int64),
-    num_clouds: int,
-    chunk: int,
-    cloud: wp.array(dtype=wp.int32),
-    lo: wp.array2d(dtype=wp.float64),
-    hi: wp.array2d(dtype=wp.float64),
-):
-    t = wp.tid()
-    n = wp.int64(points.shape[0])
-    begin = wp.int64(t) * wp.int64(chunk)
-    end = wp.min(begin + wp.int64(chunk), n)
-    # cloud of the chunk's first point: binary search over the offsets
-    a = int(0)
-    b = num_clouds - 1
-    while a < b:
-        mid = (a + b + 1) // 2
-        if offsets[mid] <= begin:
-            a = mid
-        else:
-            b = mid - 1
-    c = a
-    next_start = offsets[c + 1]
-    big = wp.float64(1.0e308)
-    mn = wp.vec3d(big, big, big)
-    mx = wp.vec3d(-big, -big, -big)
-    i = begin
-    while i < end:
-        while i >= next_start:  # crossing into the next (possibly empty) cloud: flush
-            for d in range(3):
-                wp.atomic_min(lo, c, d, mn[d])
-                wp.atomic_max(hi, c, d, mx[d])
-            mn = wp.vec3d(big, big, big)
-            mx = wp.vec3d(-big, -big, -big)
-            c += 1
-            next_start = offsets[c + 1]
-        p = points[int(i)]
-        q = wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
-        mn = wp.min(mn, q)
-        mx = wp.max(mx, q)
-        cloud[int(i)] = c
-        i += wp.int64(1)
-    if begin < end:
-        for d in range(3):
-            wp.atomic_min(lo, c, d, mn[d])
-            wp.atomic_max(hi, c, d, mx[d])
 
 
 @wp.func
@@ -163,15 +112,6 @@ def gather_component(
 
 
 @wp.kernel
-def key_run_starts(keys: wp.array(dtype=Any), flags: wp.array(dtype=wp.int32)):
-    j = wp.tid()
-    if j == 0 or keys[j] != keys[j - 1]:
-        flags[j] = 1
-    else:
-        flags[j] = 0
-
-
-@wp.kernel
 def index_run_starts(
     order: wp.array(dtype=wp.int32),
     index: wp.array2d(dtype=wp.int64),
@@ -254,12 +194,8 @@ def barycenter_grad(
     grad_points[i] = g / type(g[0])(counts[v])
 
 
-for _key in (wp.int32, wp.int64):
-    wp.overload(key_run_starts, {"keys": wp.array(dtype=_key)})
-
 for _vec in (wp.vec3f, wp.vec3d):
     _pts = wp.array(dtype=_vec)
-    wp.overload(cloud_bounds, {"points": _pts})
     wp.overload(packed_keys, {"points": _pts})
     wp.overload(packed_keys32, {"points": _pts})
     wp.overload(voxel_index, {"points": _pts})
