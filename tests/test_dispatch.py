@@ -78,3 +78,10 @@ def test_no_top_level_kernels_or_bindings_module(tmp_path):
     )
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["miretr_fast.kernels", "miretr_fast.bindings", "None", "None"]
+
+
+def test_backend_available_reports_devices():
+    assert ops.backend_available("torch", "cpu") and ops.backend_available("warp", "cpu")
+    assert not ops.backend_available("warp", "meta")
+    with pytest.raises(ValueError, match="backend"):
+        ops.backend_available("numpy", "cpu")

@@ -3,7 +3,7 @@
 Model and pipeline code calls these functions only, never a kernel directly, so switching the backend
 (:func:`set_backend`, :func:`use_backend`, or per call ``backend=``) swaps every kernel at once.
 """
-from ._dispatch import BACKENDS, BackendError, get_backend, set_backend, use_backend
+from ._dispatch import BACKENDS, BackendError, backend_available, get_backend, set_backend, use_backend
 from .attention import masked_local_attention
 from .geodesic import geodesic_distances
 from .grid_subsample import grid_subsample
@@ -18,6 +18,7 @@ from .sinkhorn import log_sinkhorn
 __all__ = [
     "BACKENDS",
     "BackendError",
+    "backend_available",
     "get_backend",
     "set_backend",
     "use_backend",

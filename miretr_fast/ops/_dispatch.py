@@ -81,3 +81,14 @@ def implementation(backend: str, module: str, function: str) -> Callable:
 def dispatch(backend: str | None, device: torch.device, module: str, function: str) -> Callable:
     """Resolve the backend for ``device`` and return its implementation of ``module.function``."""
     return implementation(resolve_backend(backend, device), module, function)
+
+
+def backend_available(name: str, device: torch.device | str) -> bool:
+    """Whether backend ``name`` can run on ``device`` here (e.g. ``backend_available("warp", "cuda")``).
+    An unknown backend name is still a :class:`BackendError`."""
+    name = _check_name(name)
+    try:
+        resolve_backend(name, torch.device(device))
+    except (BackendError, ImportError, RuntimeError):
+        return False
+    return True

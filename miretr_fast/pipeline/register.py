@@ -90,14 +90,8 @@ def load_model(config: str | MIRETRConfig = "bin", weights=None, device="cpu", s
 
 def best_device() -> torch.device:
     """CUDA when torch and Warp both see it, else CPU."""
-    if torch.cuda.is_available():
-        try:
-            from miretr_fast.bindings import runtime
-
-            if runtime.cuda_available():
-                return torch.device("cuda")
-        except Exception:  # noqa: BLE001 - no usable Warp CUDA: fall back to the CPU
-            pass
+    if torch.cuda.is_available() and ops.backend_available("warp", "cuda"):
+        return torch.device("cuda")
     return torch.device("cpu")
 
 
