@@ -31,7 +31,8 @@ def float_tensor(x: object, name: str, shape: tuple[int | None, ...], finite: bo
         raise ValueError(f"{name} is on the meta device, which holds no data; no backend can run on it")
     if finite and x.numel() > 0:
         lo, hi = torch.aminmax(x.detach())  # one pass; NaN propagates into both
-        if not (math.isfinite(float(lo)) and math.isfinite(float(hi))):
+        lo, hi = torch.stack([lo, hi]).tolist()  # one device-to-host read
+        if not (math.isfinite(lo) and math.isfinite(hi)):
             raise ValueError(f"{name} contains NaN or inf")
     return x
 
@@ -74,13 +75,12 @@ def lengths(x: object, name: str, total: int, device: torch.device) -> torch.Ten
         raise TypeError(f"{name} must be an integer tensor, got {x.dtype}")
     if x.dim() != 1:
         raise ValueError(f"{name} must be 1-D (one size per cloud), got shape {tuple(x.shape)}")
-    x = x.to(device=device, dtype=torch.int64)
-    if x.numel() > 0 and bool((x < 0).any()):
-        raise ValueError(f"{name} must be non-negative, got {x.tolist() if x.numel() < 20 else 'negative entries'}")
-    s = int(x.sum()) if x.numel() else 0
-    if s != total:
-        raise ValueError(f"{name} must sum to {total} (the number of stacked points), got {s}")
-    return x
+    values = x.tolist()  # B is small: check on the host, one device-to-host read at most
+    if any(v < 0 for v in values):
+        raise ValueError(f"{name} must be non-negative, got {values if len(values) < 20 else 'negative entries'}")
+    if sum(values) != total:
+        raise ValueError(f"{name} must sum to {total} (the number of stacked points), got {sum(values)}")
+    return x.to(device=device, dtype=torch.int64)
 
 
 def positive_float(x: object, name: str) -> float:
