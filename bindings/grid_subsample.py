@@ -75,7 +75,7 @@ def _group_voxels(points: torch.Tensor, lengths: torch.Tensor, voxel_size: float
             if total < (1 << 31):
                 keys = torch.empty(2 * n, dtype=torch.int32, device=device)
             runtime.launch(
-                k.packed_keys32 if keys.dtype == torch.int32 else k.packed_keys, n,
+                k.packed_keys, n,
                 [pts, wcloud, runtime.typed(origin_t, wp.vec3d), v, runtime.typed(dims_t, wp.vec3l),
                  base_t, keys, order],
                 device,

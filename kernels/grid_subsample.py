@@ -37,9 +37,10 @@ def packed_keys(
     voxel: wp.float64,
     dims: wp.array(dtype=wp.vec3l),
     base: wp.array(dtype=wp.int64),
-    keys: wp.array(dtype=wp.int64),
+    keys: wp.array(dtype=Any),
     order: wp.array(dtype=wp.int32),
 ):
+    """int64 keys, or int32 when the binding knows the key space is below 2^31 (half the sort traffic)."""
     i = wp.tid()
     c = cloud[i]
     p = points[i]
@@ -48,31 +49,7 @@ def packed_keys(
     iy = voxel_coord(wp.float64(p[1]), o[1], voxel)
     iz = voxel_coord(wp.float64(p[2]), o[2], voxel)
     dim = dims[c]
-    keys[i] = base[c] + ix + dim[0] * (iy + dim[1] * iz)
-    order[i] = i
-
-
-@wp.kernel
-def packed_keys32(
-    points: wp.array(dtype=Any),
-    cloud: wp.array(dtype=wp.int32),
-    origin: wp.array(dtype=wp.vec3d),
-    voxel: wp.float64,
-    dims: wp.array(dtype=wp.vec3l),
-    base: wp.array(dtype=wp.int64),
-    keys: wp.array(dtype=wp.int32),
-    order: wp.array(dtype=wp.int32),
-):
-    """``packed_keys`` for key spaces below 2^31: 32-bit keys halve the radix sort's traffic."""
-    i = wp.tid()
-    c = cloud[i]
-    p = points[i]
-    o = origin[c]
-    ix = voxel_coord(wp.float64(p[0]), o[0], voxel)
-    iy = voxel_coord(wp.float64(p[1]), o[1], voxel)
-    iz = voxel_coord(wp.float64(p[2]), o[2], voxel)
-    dim = dims[c]
-    keys[i] = wp.int32(base[c] + ix + dim[0] * (iy + dim[1] * iz))
+    keys[i] = type(keys[i])(base[c] + ix + dim[0] * (iy + dim[1] * iz))
     order[i] = i
 
 
@@ -196,8 +173,8 @@ def barycenter_grad(
 
 for _vec in (wp.vec3f, wp.vec3d):
     _pts = wp.array(dtype=_vec)
-    wp.overload(packed_keys, {"points": _pts})
-    wp.overload(packed_keys32, {"points": _pts})
+    for _key in (wp.int32, wp.int64):
+        wp.overload(packed_keys, {"points": _pts, "keys": wp.array(dtype=_key)})
     wp.overload(voxel_index, {"points": _pts})
     wp.overload(voxel_barycenters, {"points": _pts, "out": _pts})
     wp.overload(barycenter_grad, {"grad_out": _pts, "grad_points": _pts})
