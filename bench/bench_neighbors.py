@@ -76,7 +76,7 @@ def _has_pykeops() -> bool:
         return False
 
 
-BACKENDS = ["torch", "warp", "scipy", "pykeops"]
+BACKENDS = ["torch", "warp", "scipy", "pykeops", "hashgrid"]
 
 
 @pytest.mark.parametrize("limit", LIMITS)
@@ -87,12 +87,19 @@ def test_radius_search(benchmark, backend, n, device, limit):
         pytest.skip("brute-force reference beyond 100k points")
     if backend == "scipy" and device != "cpu" or backend == "pykeops":
         pytest.skip("scipy is the CPU peer; pykeops has no capped radius search")
+    if backend == "hashgrid" and device != "cuda":
+        pytest.skip("the plain wp.HashGrid kernel is the CUDA peer")
     if backend == "torch" and device == "cpu" and n > 10_000:
         pytest.skip("CPU brute force at 100k takes minutes")
     pts, lengths = cloud_pair(n, device)
     r = 2.5 * VOXEL
     if backend == "scipy":
         fn = lambda: _scipy_radius(pts, lengths, r, limit)  # noqa: E731
+    elif backend == "hashgrid":
+        from bench.peer_hashgrid import HashGridRadius
+
+        peer, host_lengths = HashGridRadius(pts.device), lengths.tolist()
+        fn = lambda: peer(pts, host_lengths, r, limit)  # noqa: E731
     else:
         fn = lambda: ops.radius_search(pts, pts, lengths, lengths, r, limit, backend=backend)  # noqa: E731
     measure(benchmark, fn, op="radius_search", case=f"N={n:,} limit={limit}", backend=backend, device=device)
@@ -106,6 +113,8 @@ def test_knn(benchmark, backend, n, device, k):
         pytest.skip("brute-force reference beyond 100k points")
     if backend == "scipy" and device != "cpu":
         pytest.skip("scipy is the CPU peer")
+    if backend == "hashgrid":
+        pytest.skip("the HashGrid peer is for the capped radius search")
     if backend == "pykeops" and (device != "cuda" or not _has_pykeops()):
         pytest.skip("pykeops is the CUDA peer (needs `import pykeops`)")
     if backend == "torch" and device == "cpu" and n > 10_000:

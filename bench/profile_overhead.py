@@ -31,6 +31,12 @@ def cases(device: str):
     yield "radius_search", lambda: ops.radius_search(pts, pts, lengths, lengths, 0.05, 32, backend="warp")
     yield "weighted_procrustes", lambda: ops.weighted_procrustes(src, src + 1, w, backend="warp")
     yield "log_sinkhorn", lambda: ops.log_sinkhorn(scores, 1.0, 10, backend="warp")
+    yield "knn", lambda: ops.knn(pts, pts, 16, lengths, lengths, backend="warp")
+    yield "count_inliers", lambda: ops.count_inliers(torch.eye(3, device=device).expand(100, 3, 3),
+                                                     torch.zeros(100, 3, device=device), pts, pts, 0.01,
+                                                     backend="warp")
+    yield "precompute_pyramid", lambda: ops.precompute_pyramid(pts, lengths, 4, 0.01, 0.025, [32, 32, 32, 32],
+                                                               backend="warp")
 
 
 @wp.kernel
@@ -72,9 +78,9 @@ def main(device: str) -> None:
             fn()
         prof.disable()
         s = io.StringIO()
-        pstats.Stats(prof, stream=s).sort_stats("tottime").print_stats(14)
+        pstats.Stats(prof, stream=s).sort_stats("tottime").print_stats(22)
         print(f"\n===== {name}: {per_call:.3f} ms per call on {device}")
-        print("\n".join(s.getvalue().splitlines()[6:24]))
+        print("\n".join(s.getvalue().splitlines()[6:32]))
 
 
 if __name__ == "__main__":

@@ -5,11 +5,13 @@
 #   BENCHES="grid_subsample:30 procrustes:60" bash bench/run_gpu.sh
 #   TESTS="tests/test_a.py" bash bench/run_gpu.sh           # subset of CUDA tests
 # Warp must be importable (on the GPU machine: `source .device/pN/install.sh` first). Results land in $OUT:
-# info.txt (versions, device, overhead profile), cuda-tests.log, b_<name>.json; render them with
-#   python -m bench.report OUT/b_*.json
+# info.txt (versions, device, overhead profile), cuda-tests.log and benches.tgz (b_<name>.json, re-packed after
+# every benchmark so a run cut short still returns what finished; the GPU machine returns at most 8 files).
+# Render with: mkdir r && tar xzf OUT/benches.tgz -C r && python -m bench.report r/b_*.json
 set -uo pipefail
 OUT=${OUT:-/tmp/miretr-gpu-out}
 mkdir -p "$OUT"
+RES=$(mktemp -d)
 export PYTHONUNBUFFERED=1
 export MIRETR_BENCH_DEVICES=${MIRETR_BENCH_DEVICES:-cuda}
 python3 -m pip install -q --no-deps --no-build-isolation -e . >"$OUT/info.txt" 2>&1 || { cat "$OUT/info.txt"; exit 1; }
@@ -31,6 +33,8 @@ for item in ${BENCHES:-grid_subsample:40 procrustes:50 pyramid:30 data:40 neighb
   spec=${item%:*}; limit=${item##*:}; kexpr=""
   [[ $spec == *%* ]] && { kexpr=${spec#*%}; spec=${spec%%\%*}; }
   file=${spec%%.*}; test=""; [[ $spec == *.* ]] && test="::${spec#*.}"
+  name="${spec//./_}${kexpr:+_${kexpr//[^A-Za-z0-9]/_}}"
   timeout "$limit" python3 -m pytest "bench/bench_$file.py$test" -o python_files='bench_*.py' -p no:cacheprovider -q \
-    --benchmark-json="$OUT/b_${spec//./_}.json" ${kexpr:+-k "$kexpr"} 2>&1 | tail -1 | sed "s/^/$spec: /"
+    --benchmark-json="$RES/b_$name.json" ${kexpr:+-k "$kexpr"} 2>&1 | tail -1 | sed "s/^/$spec: /"
+  tar czf "$OUT/benches.tgz" -C "$RES" .
 done

@@ -42,22 +42,22 @@ class CellGrid:
     cell_keys: torch.Tensor  # (Ns,) int64, first num_cells sorted unique
     cell_start: torch.Tensor  # (Ns + 1,) int32
     num_cells: torch.Tensor  # (1,) int32
-    occupied: torch.Tensor  # (B,) int64 occupied cells per cloud
+    occupied: torch.Tensor | None  # (B,) int64 occupied cells per cloud (only built for kNN grids)
+    cloud: torch.Tensor  # (Ns,) int32 cloud of every support, in input order (reused as query cloud ids)
 
     def args(self, vec) -> list:
+        # tensors, not wp.array objects: runtime.launch passes them as cheap zero-copy descriptors
         return [
-            runtime.wp_array(self.sorted_points, vec), runtime.wp_array(self.sorted_index),
-            runtime.wp_array(self.origin), runtime.wp_array(self.cell), runtime.wp_array(self.dims),
-            runtime.wp_array(self.base), runtime.wp_array(self.cell_keys), runtime.wp_array(self.cell_start),
-            runtime.wp_array(self.num_cells),
+            runtime.typed(self.sorted_points, vec), self.sorted_index, self.origin, self.cell, self.dims,
+            self.base, self.cell_keys, self.cell_start, self.num_cells,
         ]
 
 
 def _bounds(points: torch.Tensor, lengths: torch.Tensor):
-    """Cloud id per point and per-cloud bounds (host copies of the (B, 3) corners)."""
+    """Cloud id per point, host copies of the per-cloud (B, 3) corners and the cloud sizes (one device read)."""
     cloud, mins, maxs = cloud_ids_and_bounds(points, lengths)
-    both = torch.cat([mins, maxs], 1).cpu()
-    return cloud, both[:, :3], both[:, 3:]
+    host = torch.cat([mins, maxs, lengths.to(torch.float64)[:, None]], 1).cpu()
+    return cloud, host[:, :3], host[:, 3:6], [int(c) for c in host[:, 6].tolist()]
 
 
 def _axis_cap(b: int) -> int:
@@ -89,9 +89,18 @@ def _layout(mins: torch.Tensor, maxs: torch.Tensor, counts: list[int], cells: li
     return origin, cell, dims, base, total
 
 
-def _build(points: torch.Tensor, cloud: torch.Tensor, origin, cell, dims, base, total: int) -> CellGrid:
+def _to_device(origin, cell, dims, base, device):
+    """The host layout on ``device`` in two copies (one float64, one int64 buffer), as contiguous views."""
+    b = cell.shape[0]
+    floats = torch.cat([origin.reshape(-1), cell]).to(device)
+    ints = torch.cat([dims.reshape(-1), base]).to(device)
+    return floats[:3 * b].view(b, 3), floats[3 * b:], ints[:3 * b].view(b, 3), ints[3 * b:]
+
+
+def _build(points: torch.Tensor, cloud: torch.Tensor, origin, cell, dims, base, total: int,
+           count_occupied: bool = False) -> CellGrid:
     device, n, b = points.device, points.shape[0], dims.shape[0]
-    origin, cell, dims, base = (t.to(device) for t in (origin, cell, dims, base))
+    origin, cell, dims, base = _to_device(origin, cell, dims, base, device)
     vec = runtime.vec3_dtype(points.dtype)
     keys = torch.empty(2 * n, dtype=torch.int64, device=device)
     order = torch.empty(2 * n, dtype=torch.int32, device=device)
@@ -100,7 +109,7 @@ def _build(points: torch.Tensor, cloud: torch.Tensor, origin, cell, dims, base, 
     cell_keys = torch.empty(n, dtype=torch.int64, device=device)
     cell_start = torch.empty(n + 1, dtype=torch.int32, device=device)
     sorted_points = torch.empty((n, 3), dtype=points.dtype, device=device)
-    wpts = runtime.wp_array(points, vec)
+    wpts = runtime.typed(points, vec)
     with runtime.torch_stream(device):
         runtime.launch(g.cell_keys_kernel, n,
                        [wpts, cloud, origin, cell,
@@ -117,17 +126,18 @@ def _build(points: torch.Tensor, cloud: torch.Tensor, origin, cell, dims, base, 
         sorder = order[:n]
         runtime.launch(g.gather_sorted, n, [wpts, sorder, runtime.typed(sorted_points, vec)],
                        device)
-    occupied = torch.zeros(b, dtype=torch.int64, device=device)
-    occupied.index_add_(0, cloud[sorder.long()].long(), flags.long())
+    occupied = None
+    if count_occupied:
+        occupied = torch.zeros(b, dtype=torch.int64, device=device)
+        occupied.index_add_(0, cloud[sorder.long()].long(), flags.long())
     return CellGrid(sorted_points, sorder, origin, cell, dims, base, cell_keys, cell_start, cell_id[n - 1:],
-                    occupied)
+                    occupied, cloud)
 
 
 def radius_grid(s_points: torch.Tensor, s_lengths: torch.Tensor, radius: float) -> CellGrid:
     """Grid for radius queries: cells at least ``radius`` wide."""
     b = s_lengths.numel()
-    cloud, mins, maxs = _bounds(s_points, s_lengths)
-    counts = s_lengths.tolist()
+    cloud, mins, maxs, counts = _bounds(s_points, s_lengths)
     layout = _layout(mins, maxs, counts, [radius * (1.0 + 1e-4)] * b)
     return _build(s_points, cloud, *layout)
 
@@ -135,8 +145,7 @@ def radius_grid(s_points: torch.Tensor, s_lengths: torch.Tensor, radius: float) 
 def knn_grid(s_points: torch.Tensor, s_lengths: torch.Tensor, kk: int) -> CellGrid:
     """Grid for kNN queries: about max(2, k / 2) points per occupied cell (see the module docstring)."""
     b = s_lengths.numel()
-    cloud, mins, maxs = _bounds(s_points, s_lengths)
-    counts = s_lengths.tolist()
+    cloud, mins, maxs, counts = _bounds(s_points, s_lengths)
     cells = []
     for c in range(b):
         if counts[c] == 0:
@@ -150,7 +159,7 @@ def knn_grid(s_points: torch.Tensor, s_lengths: torch.Tensor, kk: int) -> CellGr
         vol = math.prod(max(e, emax * 1e-3) for e in ext)
         cells.append((vol * min(kk, counts[c]) / counts[c]) ** (1.0 / 3.0))
     layout = _layout(mins, maxs, counts, cells)
-    grid = _build(s_points, cloud, *layout)
+    grid = _build(s_points, cloud, *layout, count_occupied=True)
     occupied = grid.occupied.cpu().tolist()
     target = max(2.0, kk / 2.0)
     refined, changed = [], False
@@ -162,13 +171,13 @@ def knn_grid(s_points: torch.Tensor, s_lengths: torch.Tensor, kk: int) -> CellGr
         refined.append(h)
     if not changed:
         return grid
-    return _build(s_points, cloud, *_layout(mins, maxs, counts, refined))
+    return _build(s_points, cloud, *_layout(mins, maxs, counts, refined), count_occupied=True)
 
 
 def _query_args(q_points: torch.Tensor, q_lengths: torch.Tensor):
     vec = runtime.vec3_dtype(q_points.dtype)
     q_cloud = cloud_ids(q_lengths, q_points.shape[0])
-    return vec, [runtime.wp_array(q_points, vec), runtime.wp_array(q_cloud)]
+    return vec, [runtime.typed(q_points, vec), q_cloud]
 
 
 def _scalar(dtype: torch.dtype):
@@ -193,9 +202,8 @@ def radius_count(q_points, s_points, q_lengths, s_lengths, radius: float) -> tor
 def radius_search(q_points, s_points, q_lengths, s_lengths, radius: float, neighbor_limit: int) -> torch.Tensor:
     """Warp implementation of :func:`miretr_fast.ops.radius_search` (validated inputs)."""
     device, nq, ns = q_points.device, q_points.shape[0], s_points.shape[0]
-    out = torch.full((nq, neighbor_limit), ns, dtype=torch.int64, device=device)
     if nq == 0 or ns == 0:
-        return out
+        return torch.full((nq, neighbor_limit), ns, dtype=torch.int64, device=device)
     q_points, s_points = q_points.contiguous(), s_points.contiguous()
     limit = neighbor_limit
     if limit > k.CAPACITIES[-1]:
@@ -206,11 +214,15 @@ def radius_search(q_points, s_points, q_lengths, s_lengths, radius: float, neigh
     grid = radius_grid(s_points, s_lengths, radius)
     vec, qargs = _query_args(q_points, q_lengths)
     r2 = _scalar(q_points.dtype)(radius * radius)
-    view = out[:, :limit] if limit < neighbor_limit else out
-    body = torch.empty((nq, limit), dtype=torch.int64, device=device) if limit < neighbor_limit else out
+    # the kernel writes every entry of its (nq, limit) body, padding included
+    if limit < neighbor_limit:
+        out = torch.full((nq, neighbor_limit), ns, dtype=torch.int64, device=device)
+        body = torch.empty((nq, limit), dtype=torch.int64, device=device)
+    else:
+        out = body = torch.empty((nq, limit), dtype=torch.int64, device=device)
     runtime.launch(kernel, nq, qargs + grid.args(vec) + [r2, limit, wp.int64(ns), body], device)
     if body is not out:
-        view.copy_(body)
+        out[:, :limit].copy_(body)
     return out
 
 
@@ -239,13 +251,15 @@ def knn(q_points, s_points, kk: int, q_lengths, s_lengths):
     return dist, index
 
 
-def _radius_on_grid(grid: CellGrid, q_points, q_lengths, ns: int, radius: float, neighbor_limit: int):
+def _radius_on_grid(grid: CellGrid, q_points, q_cloud, ns: int, radius: float, neighbor_limit: int):
+    """Capped radius search of ``q_points`` (cloud ids ``q_cloud``, (Nq,) int32) in a built grid."""
     device, nq = q_points.device, q_points.shape[0]
-    out = torch.full((nq, neighbor_limit), ns, dtype=torch.int64, device=device)
     if nq == 0 or ns == 0:
-        return out
+        return torch.full((nq, neighbor_limit), ns, dtype=torch.int64, device=device)
+    out = torch.empty((nq, neighbor_limit), dtype=torch.int64, device=device)  # the kernel pads
     kernel = k.radius_select_kernel(neighbor_limit, _scalar(q_points.dtype))
-    vec, qargs = _query_args(q_points.contiguous(), q_lengths)
+    vec = runtime.vec3_dtype(q_points.dtype)
+    qargs = [runtime.typed(q_points.contiguous(), vec), q_cloud]
     r2 = _scalar(q_points.dtype)(radius * radius)
     runtime.launch(kernel, nq, qargs + grid.args(vec) + [r2, neighbor_limit, wp.int64(ns), out],
                    device)
@@ -262,14 +276,16 @@ def pyramid_neighbors(points: list, lengths: list, radii: list, limits: list):
     if any(lim > k.CAPACITIES[-1] for lim in limits):
         return _pyramid_generic(points, lengths, radii, limits)
     grids = [radius_grid(p.contiguous(), n, r) if p.shape[0] > 0 else None for p, n, r in zip(points, lengths, radii)]
+    # every query cloud is some stage's support cloud: its grid already holds the cloud id of each point
+    clouds = [g.cloud if g is not None else None for g in grids]
     conv, pool, up = [], [], []
     for s in range(stages):
         ns = points[s].shape[0]
-        conv.append(_radius_on_grid(grids[s], points[s], lengths[s], ns, radii[s], limits[s]))
+        conv.append(_radius_on_grid(grids[s], points[s], clouds[s], ns, radii[s], limits[s]))
         if s + 1 < stages:
-            pool.append(_radius_on_grid(grids[s], points[s + 1], lengths[s + 1], ns, radii[s], limits[s]))
+            pool.append(_radius_on_grid(grids[s], points[s + 1], clouds[s + 1], ns, radii[s], limits[s]))
             ns1 = points[s + 1].shape[0]
-            up.append(_radius_on_grid(grids[s + 1], points[s], lengths[s], ns1, 2 * radii[s], limits[s]))
+            up.append(_radius_on_grid(grids[s + 1], points[s], clouds[s], ns1, 2 * radii[s], limits[s]))
     return conv, pool, up
 
 
