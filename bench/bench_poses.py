@@ -2,13 +2,16 @@
 matrix of 256 poses, and refinement x5 of C candidates of 30-256 correspondences; torch reference vs Warp.
 
 Beside inlier counting and ADD, ``extra_info["bandwidth_bound_ms"]`` is the time the bytes that must move
-(inputs read once, outputs written once) take at H100 HBM3 bandwidth (3.35 TB/s).
+(inputs read once, outputs written once) take at H100 HBM3 bandwidth (3.35 TB/s), and
+``extra_info["roofline_bound_ms"]`` = max(bytes / 3.35 TB/s, flops / 67 TFLOP/s fp32) also counts the arithmetic
+(for ADD / ADD-S the C^2 P (P) point evaluations dominate). On CUDA the previous Warp kernels run as
+"warp-legacy" beside the new ones.
 """
 import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from bench.bench_procrustes import HBM_BYTES_PER_S, SIZES, candidates
+from bench.bench_procrustes import HBM_BYTES_PER_S, SIZES, backend_call, candidates, roofline_ms
 from bench.harness import device_params, measure
 from miretr_fast import ops
 
@@ -27,8 +30,12 @@ def _bound_ms(nbytes: int) -> float:
     return nbytes / HBM_BYTES_PER_S * 1e3
 
 
+def _backends(device):
+    return ("torch", "warp", "warp-legacy") if device == "cuda" else ("torch", "warp")
+
+
 def _params(sizes):
-    return [(b, c, d) for c in sizes for d in device_params(cpu_ok=c <= 10_000) for b in ("torch", "warp")]
+    return [(b, c, d) for c in sizes for d in device_params(cpu_ok=c <= 10_000) for b in _backends(d)]
 
 
 @pytest.mark.parametrize("backend,c,device", _params(SIZES))
@@ -38,14 +45,16 @@ def test_count_inliers(benchmark, backend, c, device):
     src = torch.randn(SHARED, 3, generator=g).to(device)
     ref = (src + 0.05 * torch.randn(SHARED, 3, generator=g).to(device))
     nbytes = c * (9 + 3) * 4 + 2 * SHARED * 12 + c * 8 + c * SHARED  # poses, correspondences, counts, bool mask
-    measure(benchmark, lambda: ops.count_inliers(rot, trans, src, ref, 0.1, return_mask=True, backend=backend),
+    flops = c * SHARED * 24  # R x + t - y (18), squared norm (5), compare
+    measure(benchmark, backend_call(backend, lambda b: ops.count_inliers(rot, trans, src, ref, 0.1, return_mask=True,
+                                                                          backend=b)),
             op="count_inliers (+mask)", case=f"C={c:,} P={SHARED:,}", backend=backend, device=device,
-            bandwidth_bound_ms=_bound_ms(nbytes))
+            bandwidth_bound_ms=_bound_ms(nbytes), roofline_bound_ms=roofline_ms(nbytes, flops))
 
 
 def _add_params():
     # ADD-S is O(C^2 P^2): CUDA only (on CPU it would take minutes per call)
-    return [(b, d, s) for s in (False, True) for d in device_params(cpu_ok=not s) for b in ("torch", "warp")]
+    return [(b, d, s) for s in (False, True) for d in device_params(cpu_ok=not s) for b in _backends(d)]
 
 
 @pytest.mark.parametrize("backend,device,symmetric", _add_params())
@@ -54,15 +63,23 @@ def test_pairwise_add(benchmark, backend, device, symmetric):
     rot, trans = poses(c, device)
     pts = torch.randn(p, 3, generator=torch.Generator().manual_seed(2)).to(device)
     nbytes = c * (9 + 3) * 4 + p * 12 + c * c * 4
-    measure(benchmark, lambda: ops.pairwise_add(rot, trans, pts, symmetric=symmetric, backend=backend),
+    # ADD: per pair and point |dR p + dt| (15 flops + sqrt ~ 20); ADD-S: per pair, point and model point a
+    # squared distance + min (~9), plus the P transforms per pair (~20)
+    flops = c * c * p * 20 if not symmetric else c * c * (p * p * 9 + p * 20)
+    measure(benchmark, backend_call(backend, lambda b: ops.pairwise_add(rot, trans, pts, symmetric=symmetric,
+                                                                         backend=b)),
             op="pairwise_add (ADD-S)" if symmetric else "pairwise_add (ADD)", case=f"C=256 P={p:,}",
-            backend=backend, device=device, bandwidth_bound_ms=_bound_ms(nbytes))
+            backend=backend, device=device, bandwidth_bound_ms=_bound_ms(nbytes),
+            roofline_bound_ms=roofline_ms(nbytes, flops))
 
 
 @pytest.mark.parametrize("backend,c,device", _params(SIZES))
 def test_refine_poses(benchmark, backend, c, device):
     src, ref, w, lengths = candidates(c, device)
     rot0, t0 = ops.weighted_procrustes(src, ref, w, lengths, backend="warp" if device == "cuda" else "torch")
-    measure(benchmark, lambda: ops.refine_poses(rot0, t0, src, ref, w, lengths, 0.05, 5, backend=backend),
+    nbytes = src.shape[0] * 28
+    flops = 5 * (src.shape[0] * 60 + c * 2000) + src.shape[0] * 24  # 5 x (inlier test + moments, SVD), final count
+    measure(benchmark, backend_call(backend, lambda b: ops.refine_poses(rot0, t0, src, ref, w, lengths, 0.05, 5,
+                                                                         backend=b)),
             op="refine_poses x5", case=f"C={c:,}", backend=backend, device=device,
-            bandwidth_bound_ms=_bound_ms(src.shape[0] * 28))
+            bandwidth_bound_ms=_bound_ms(nbytes), roofline_bound_ms=roofline_ms(nbytes, flops))

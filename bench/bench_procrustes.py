@@ -1,6 +1,8 @@
 """weighted_procrustes: 1k / 10k / 100k candidates of 30-256 correspondences, torch reference (batched
 torch.linalg.svd) vs Warp, with a numpy loop (np.linalg.svd per candidate) as a peer at 1k; forward and
 forward + backward."""
+import contextlib
+
 import numpy as np
 import pytest
 import torch
@@ -10,6 +12,35 @@ from miretr_fast import ops
 
 SIZES = [1_000, 10_000] if QUICK else [1_000, 10_000, 100_000]
 HBM_BYTES_PER_S = 3.35e12  # H100 SXM HBM3
+FP32_FLOPS_PER_S = 67e12  # H100 SXM fp32 (non-tensor)
+
+
+def roofline_ms(nbytes: float, flops: float) -> float:
+    """max(bytes / HBM bandwidth, flops / fp32 peak), in ms."""
+    return max(nbytes / HBM_BYTES_PER_S, flops / FP32_FLOPS_PER_S) * 1e3
+
+
+@contextlib.contextmanager
+def legacy(on: bool):
+    """Run the Warp bindings' previous kernels (backend label "warp-legacy") inside the block."""
+    from miretr_fast.bindings import poses as bpo, procrustes as bpr  # noqa: PLC0415
+
+    old = (bpr.LEGACY, bpo.LEGACY)
+    bpr.LEGACY = bpo.LEGACY = on
+    try:
+        yield
+    finally:
+        bpr.LEGACY, bpo.LEGACY = old
+
+
+def backend_call(backend: str, fn):
+    """``fn(backend_name)`` wrapped so "warp-legacy" runs the legacy Warp kernels."""
+    if backend == "warp-legacy":
+        def call():
+            with legacy(True):
+                return fn("warp")
+        return call
+    return lambda: fn(backend)
 
 
 def candidates(c: int, device: str, dtype=torch.float32):
@@ -41,14 +72,18 @@ def _params():
     out = []
     for c in SIZES:
         for dev in device_params(cpu_ok=c <= 10_000):
-            for b in ["torch", "warp"] + (["numpy"] if c == 1_000 and dev == "cpu" else []):
+            legacy_b = ["warp-legacy"] if dev == "cuda" else []
+            for b in ["torch", "warp"] + legacy_b + (["numpy"] if c == 1_000 and dev == "cpu" else []):
                 out.append((b, c, dev))
     return out
 
 
-def _extra(src):
+def _extra(src, c: int):
     moved = src.shape[0] * 28  # src, ref (12 B each) and weights (4 B) read once; outputs are negligible
-    return {"bandwidth_bound_ms": moved / HBM_BYTES_PER_S * 1e3}
+    # ~40 flops per correspondence (shifted one-pass 4x4 moments), ~2,000 per candidate SVD + polish
+    flops = src.shape[0] * 40 + c * 2000
+    return {"bandwidth_bound_ms": moved / HBM_BYTES_PER_S * 1e3, "roofline_bound_ms": roofline_ms(moved, flops)}
+
 
 
 @pytest.mark.parametrize("backend,c,device", _params())
@@ -57,22 +92,25 @@ def test_weighted_procrustes(benchmark, backend, c, device):
     if backend == "numpy":
         fn = lambda: numpy_loop(src, ref, w, lengths)  # noqa: E731
     else:
-        fn = lambda: ops.weighted_procrustes(src, ref, w, lengths, backend=backend)  # noqa: E731
+        fn = backend_call(backend, lambda b: ops.weighted_procrustes(src, ref, w, lengths, backend=b))
     measure(benchmark, fn, op="weighted_procrustes", case=f"C={c:,}", backend=backend, device=device,
-            **_extra(src))
+            **_extra(src, c))
 
 
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("c", SIZES[:2])
-@pytest.mark.parametrize("backend", ["torch", "warp"])
+@pytest.mark.parametrize("backend", ["torch", "warp", "warp-legacy"])
 def test_weighted_procrustes_backward(benchmark, backend, c, device):
+    if backend == "warp-legacy" and device != "cuda":
+        pytest.skip("legacy kernels are compared on CUDA only")
     src, ref, w, lengths = candidates(c, device)
     src.requires_grad_()
     ref.requires_grad_()
     w.requires_grad_()
 
-    def fn():
-        r, t = ops.weighted_procrustes(src, ref, w, lengths, backend=backend)
+    def run(b):
+        r, t = ops.weighted_procrustes(src, ref, w, lengths, backend=b)
         torch.autograd.grad(r.sum() + t.sum(), (src, ref, w))
 
+    fn = backend_call(backend, run)
     measure(benchmark, fn, op="weighted_procrustes fwd+bwd", case=f"C={c:,}", backend=backend, device=device)

@@ -11,11 +11,18 @@ import warp as wp
 from miretr_fast.kernels import poses as k
 from . import runtime
 from .batching import offsets as segment_offsets
+from . import procrustes as _procrustes
 from .procrustes import lanes_for, mat33_array, scalar_array, vec3_array
 
+# Module switch: True runs the previous kernels (bench label "warp-legacy"); validation then happens in ops.
+LEGACY = False
 # Threads per block on CUDA for the strided per-block loops, and correspondences per inlier-counting block.
 INLIER_LANES = 256
 INLIER_CHUNK = 4096
+# Register-blocked counting: correspondence quads per block chunk (one chunk = all of P up to 64k points, so
+# counts are plain stores; beyond that, one integer atomic per pose and chunk).
+BLOCKED_LANES = 256
+BLOCKED_CHUNK_QUADS = 16384
 DISTANCE_LANES = 64
 REFINE_LANES = 32
 
@@ -60,8 +67,7 @@ def transform_points(rot, trans, points):
     return TransformPointsFunction.apply(rot.contiguous(), trans.contiguous(), points.contiguous())
 
 
-def count_inliers(rot, trans, src, ref, tau: float, return_mask: bool = False):
-    """(C,) int64 inlier counts (residual^2 < tau^2) over shared correspondences, optionally the (C, P) mask."""
+def _count_legacy(rot, trans, src, ref, tau: float, return_mask: bool = False):
     device, c, p = src.device, rot.shape[0], src.shape[0]
     counts = torch.zeros(c, dtype=torch.int64, device=device)
     mask = torch.empty((c, p) if return_mask else (1,), dtype=torch.bool, device=device)
@@ -76,6 +82,138 @@ def count_inliers(rot, trans, src, ref, tau: float, return_mask: bool = False):
             device, block_dim=lanes,
         )
     return (counts, mask) if return_mask else counts
+
+
+_placeholders: dict = {}
+
+
+def _placeholder(device: torch.device, dtype: torch.dtype) -> torch.Tensor:
+    key = (device, dtype)
+    t = _placeholders.get(key)
+    if t is None:
+        t = _placeholders[key] = torch.zeros(4, dtype=dtype, device=device)
+    return t
+
+
+def _count_blocked(rot, trans, src, ref, tau: float, return_mask: bool, check: bool):
+    device, c, p = src.device, rot.shape[0], src.shape[0]
+    if c == 0 or p == 0:
+        if check:
+            checks = Checks(device, src.dtype)
+            checks.poses(rot, trans, "R", "t", rotation=False)
+            checks.points(src, "src")
+            checks.points(ref, "ref")
+            checks.raise_if_bad()
+        counts = torch.zeros(c, dtype=torch.int64, device=device)
+        return (counts, torch.zeros((c, p), dtype=torch.bool, device=device)) if return_mask else counts
+    quads = -(-p // 4)
+    lanes = lanes_for(device, BLOCKED_LANES)
+    chunk_quads = BLOCKED_CHUNK_QUADS if device.type == "cuda" else quads
+    chunks = -(-quads // chunk_quads)
+    counts = (torch.zeros if chunks > 1 else torch.empty)(c, dtype=torch.int64, device=device)
+    packed = return_mask and p % 4 == 0
+    if return_mask:
+        mask = torch.empty((c, p), dtype=torch.bool, device=device)
+        words = mask.view(torch.int32).view(-1) if packed else _placeholder(device, torch.int32)
+        bytes_ = _placeholder(device, torch.bool) if packed else mask.view(-1)
+    else:
+        mask = None
+        words, bytes_ = _placeholder(device, torch.int32), _placeholder(device, torch.bool)
+    flags = torch.zeros(8, dtype=torch.int32, device=device) if check else _placeholder(device, torch.int32)
+    runtime.launch(
+        k.count_inliers_blocked, (-(-c // 4) * chunks, lanes),
+        [m3(rot.detach()), v3(trans.detach()), v3(src.detach()), v3(ref.detach()), _scalar(tau * tau, src.dtype),
+         c, p, chunk_quads, chunks, int(return_mask), int(packed), int(check), words, bytes_, counts, flags],
+        device, block_dim=lanes,
+    )
+    if check:
+        values = flags.tolist()  # the call's one device-to-host read
+        for slot, name in enumerate(("R", "t", "src", "ref")):
+            if values[slot]:
+                raise ValueError(f"{name} contains NaN or inf")
+    return (counts, mask) if return_mask else counts
+
+
+def count_inliers(rot, trans, src, ref, tau: float, return_mask: bool = False):
+    """(C,) int64 inlier counts (residual^2 < tau^2) over shared correspondences, optionally the (C, P) mask."""
+    if LEGACY:
+        return _count_legacy(rot, trans, src, ref, tau, return_mask)
+    return _count_blocked(rot, trans, src, ref, tau, return_mask, check=False)
+
+
+def count_inliers_unchecked(rot, trans, src, ref, tau: float, return_mask: bool = False):
+    """As :func:`count_inliers`, with the finiteness checks of R, t, src, ref fused into the kernel (one
+    device-to-host read); the public op calls this after its data-free checks."""
+    if LEGACY:
+        checks = Checks(src.device, src.dtype)
+        checks.poses(rot, trans, "R", "t", rotation=False)
+        checks.points(src, "src")
+        checks.points(ref, "ref")
+        checks.raise_if_bad()
+        return _count_legacy(rot, trans, src, ref, tau, return_mask)
+    return _count_blocked(rot, trans, src, ref, tau, return_mask, check=True)
+
+
+count_inliers.unchecked = count_inliers_unchecked
+
+
+class Checks:
+    """Device-side input validation with ONE device-to-host read: every check launches a small kernel that
+    sets a flag slot; :meth:`raise_if_bad` reads all slots at once and raises the first failure's ValueError
+    (slots in registration order, the order the host checks had)."""
+
+    def __init__(self, device: torch.device, dtype: torch.dtype, correspondences: bool = False):
+        self.device, self.dtype = device, dtype
+        self.flags = torch.zeros(32, dtype=torch.int32, device=device)
+        self.err = torch.zeros(1, dtype=dtype, device=device)
+        self.messages: list = []  # (slot, message or callable)
+        self.next = 0
+        self.corr = None
+
+    def _slots(self, n: int) -> int:
+        slot = self.next
+        self.next += n
+        return slot
+
+    def correspondences(self, src, ref, weights, lengths, stride: int) -> None:
+        slot = self._slots(8)
+        assert slot == 0, "correspondence checks come first (the kernel's fixed flag slots 0..7)"
+        cum, stride = _procrustes.segments(lengths, stride, self.device)
+        c = lengths.numel() if lengths is not None else (src.shape[0] // stride if stride > 0 else 0)
+        n = max(src.shape[0], c)
+        if n > 0:
+            runtime.launch(_procrustes.k.check_correspondences, n,
+                           [v3(src), v3(ref), a(weights), cum, stride, c, self.flags], self.device)
+        self.corr = (src.shape[0], lengths)
+
+    def poses(self, rot, trans, rot_name: str, trans_name: str, rotation: bool) -> None:
+        slot = self._slots(3)
+        if rot.shape[0] > 0:
+            from miretr_fast.ops.poses import ROTATION_TOL  # noqa: PLC0415
+
+            runtime.launch(k.validate_poses, rot.shape[0],
+                           [m3(rot.detach()), v3(trans.detach()), int(rotation), _scalar(ROTATION_TOL, self.dtype),
+                            slot, self.flags, a(self.err)], self.device)
+        self.messages += [(slot, f"{rot_name} contains NaN or inf"), (slot + 1, f"{trans_name} contains NaN or inf")]
+        self.messages.append((slot + 2, lambda: f"{rot_name} must hold rotation matrices (R^T R = I, det R = +1), "
+                                                f"max |R^T R - I| = {float(self.err):.3g}"))
+
+    def points(self, pts, name: str) -> None:
+        slot = self._slots(1)
+        if pts.shape[0] > 0:
+            runtime.launch(k.validate_points, pts.shape[0], [v3(pts.detach().reshape(-1, 3)), slot, self.flags],
+                           self.device)
+        self.messages.append((slot, f"{name} contains NaN or inf"))
+
+    def raise_if_bad(self) -> None:
+        values = self.flags.tolist()
+        if not any(values):
+            return
+        if self.corr is not None and any(values[:8]):
+            _procrustes.raise_flags(self.flags[:8], *self.corr)
+        for slot, message in sorted(self.messages, key=lambda m: m[0]):
+            if values[slot]:
+                raise ValueError(message() if callable(message) else message)
 
 
 def _distance(rot_a, trans_a, rot_b, trans_b, points, symmetric: bool, pairwise: bool):
@@ -117,3 +255,45 @@ def refine_poses(rot, trans, src, ref, weights, lengths, tau: float, num_iters: 
         device, block_dim=lanes,
     )
     return rot_out, trans_out, counts
+
+
+def _transform_unchecked(rot, trans, points):
+    checks = Checks(points.device, points.dtype)
+    checks.poses(rot, trans, "R", "t", rotation=False)
+    checks.points(points, "points")
+    checks.raise_if_bad()
+    return transform_points(rot, trans, points)
+
+
+def _pairwise_unchecked(rot, trans, model_points, symmetric: bool = False):
+    checks = Checks(rot.device, rot.dtype)
+    checks.poses(rot, trans, "R", "t", rotation=True)
+    checks.points(model_points, "model_points")
+    checks.raise_if_bad()
+    return pairwise_add(rot, trans, model_points, symmetric)
+
+
+def _add_metric_unchecked(rot_est, trans_est, rot_gt, trans_gt, model_points, symmetric: bool = False):
+    checks = Checks(rot_est.device, rot_est.dtype)
+    checks.poses(rot_est, trans_est, "R_est", "t_est", rotation=True)
+    checks.poses(rot_gt, trans_gt, "R_gt", "t_gt", rotation=True)
+    checks.points(model_points, "model_points")
+    checks.raise_if_bad()
+    return add_metric(rot_est, trans_est, rot_gt, trans_gt, model_points, symmetric)
+
+
+def _refine_unchecked(rot, trans, src, ref, weights, lengths, stride: int, tau: float, num_iters: int = 5,
+                      min_inliers: int = 3):
+    checks = Checks(src.device, src.dtype)
+    checks.correspondences(src, ref, weights, lengths, stride)
+    checks.poses(rot, trans, "R", "t", rotation=False)
+    checks.raise_if_bad()
+    if lengths is None:
+        lengths = torch.full((rot.shape[0],), stride, dtype=torch.int64, device=src.device)
+    return refine_poses(rot, trans, src, ref, weights, lengths, tau, num_iters, min_inliers)
+
+
+transform_points.unchecked = _transform_unchecked
+pairwise_add.unchecked = _pairwise_unchecked
+add_metric.unchecked = _add_metric_unchecked
+refine_poses.unchecked = _refine_unchecked

@@ -187,6 +187,188 @@ def refine_poses(
         counts[c] = wp.int64(total)
 
 
+# ------------------------------------------------------------------------------------------------------------
+# Register-blocked inlier counting (the default; ``count_inliers`` above is the legacy kernel).
+#
+# ``dim = (pose_groups * chunks, lanes)``, ``block_dim = lanes``: a block holds 4 poses in registers and its
+# lanes stride over quads of 4 consecutive correspondences of one chunk; each loaded correspondence is reused
+# for the 4 poses (1.5 loads per pose-point pair instead of 6) and each pose's 4 mask bytes are written as ONE
+# 32-bit word (``mask_words``, a uint32 view of the bool mask; lanes write consecutive words: 128 B per warp
+# store) when P % 4 == 0, else byte by byte. Per block, one tile_sum of the 4 counts (vec4i) and one integer
+# atomic per pose (a plain store when one chunk covers all correspondences).
+# ``check`` fuses validation: non-finite R / t / src / ref set flags[0..3].
+
+@wp.func
+def quad_inliers(r: Any, t: Any, x0: Any, x1: Any, x2: Any, x3: Any, y0: Any, y1: Any, y2: Any, y3: Any,
+                 tau_sq: Any, nvalid: int):
+    """(mask word, count) of 4 correspondences under one pose: byte i of the word is 1 where point i is an
+    inlier (little-endian, as the bool mask bytes lie in memory); points i >= nvalid count as outliers."""
+    word = int(0)
+    cnt = int(0)
+    d = r * x0 + t - y0
+    if wp.dot(d, d) < tau_sq:
+        word = word | 1
+        cnt += 1
+    d = r * x1 + t - y1
+    if wp.dot(d, d) < tau_sq and nvalid > 1:
+        word = word | 256
+        cnt += 1
+    d = r * x2 + t - y2
+    if wp.dot(d, d) < tau_sq and nvalid > 2:
+        word = word | 65536
+        cnt += 1
+    d = r * x3 + t - y3
+    if wp.dot(d, d) < tau_sq and nvalid > 3:
+        word = word | 16777216
+        cnt += 1
+    return word, cnt
+
+
+@wp.func
+def store_quad(word: int, c: int, quad: int, nvalid: int, num_points: int, packed: int,
+               mask_words: wp.array(dtype=wp.int32), mask_bytes: wp.array(dtype=wp.bool)):
+    if packed != 0:
+        mask_words[c * (num_points // 4) + quad] = word
+    else:
+        base = c * num_points + quad * 4
+        for i in range(4):
+            if i < nvalid:
+                mask_bytes[base + i] = ((word >> (8 * i)) & 1) != 0
+
+
+@wp.kernel
+def count_inliers_blocked(
+    rot: wp.array(dtype=Any),
+    trans: wp.array(dtype=Any),
+    src: wp.array(dtype=Any),
+    ref: wp.array(dtype=Any),
+    tau_sq: Any,
+    num_poses: int,
+    num_points: int,
+    chunk_quads: int,
+    num_chunks: int,
+    write_mask: int,
+    packed: int,
+    check: int,
+    mask_words: wp.array(dtype=wp.int32),
+    mask_bytes: wp.array(dtype=wp.bool),
+    counts: wp.array(dtype=wp.int64),
+    flags: wp.array(dtype=wp.int32),
+):
+    block, lane = wp.tid()
+    lanes = wp.block_dim()
+    g = block // num_chunks
+    chunk = block - g * num_chunks
+    c0 = 4 * g
+    last = num_poses - 1
+    ca = wp.min(c0, last)
+    cb = wp.min(c0 + 1, last)
+    cc = wp.min(c0 + 2, last)
+    cd = wp.min(c0 + 3, last)
+    ra = rot[ca]
+    rb = rot[cb]
+    rc = rot[cc]
+    rd = rot[cd]
+    ta = trans[ca]
+    tb = trans[cb]
+    tc = trans[cc]
+    td = trans[cd]
+    if check != 0 and lane == 0 and chunk == 0:
+        if not (wp.isfinite(ra) and wp.isfinite(rb) and wp.isfinite(rc) and wp.isfinite(rd)):
+            flags[0] = 1
+        if not (wp.isfinite(ta) and wp.isfinite(tb) and wp.isfinite(tc) and wp.isfinite(td)):
+            flags[1] = 1
+    num_quads = (num_points + 3) // 4
+    q_begin = chunk * chunk_quads
+    q_end = wp.min(q_begin + chunk_quads, num_quads)
+    na = int(0)
+    nb = int(0)
+    nc = int(0)
+    nd = int(0)
+    for q in range(q_begin + lane, q_end, lanes):
+        p = 4 * q
+        nvalid = wp.min(num_points - p, 4)
+        p1 = wp.min(p + 1, num_points - 1)
+        p2 = wp.min(p + 2, num_points - 1)
+        p3 = wp.min(p + 3, num_points - 1)
+        x0 = src[p]
+        x1 = src[p1]
+        x2 = src[p2]
+        x3 = src[p3]
+        y0 = ref[p]
+        y1 = ref[p1]
+        y2 = ref[p2]
+        y3 = ref[p3]
+        if check != 0 and g == 0:
+            if not (wp.isfinite(x0) and wp.isfinite(x1) and wp.isfinite(x2) and wp.isfinite(x3)):
+                flags[2] = 1
+            if not (wp.isfinite(y0) and wp.isfinite(y1) and wp.isfinite(y2) and wp.isfinite(y3)):
+                flags[3] = 1
+        word, n = quad_inliers(ra, ta, x0, x1, x2, x3, y0, y1, y2, y3, tau_sq, nvalid)
+        na += n
+        if write_mask != 0:
+            store_quad(word, c0, q, nvalid, num_points, packed, mask_words, mask_bytes)
+        word, n = quad_inliers(rb, tb, x0, x1, x2, x3, y0, y1, y2, y3, tau_sq, nvalid)
+        nb += n
+        if write_mask != 0 and c0 + 1 <= last:
+            store_quad(word, c0 + 1, q, nvalid, num_points, packed, mask_words, mask_bytes)
+        word, n = quad_inliers(rc, tc, x0, x1, x2, x3, y0, y1, y2, y3, tau_sq, nvalid)
+        nc += n
+        if write_mask != 0 and c0 + 2 <= last:
+            store_quad(word, c0 + 2, q, nvalid, num_points, packed, mask_words, mask_bytes)
+        word, n = quad_inliers(rd, td, x0, x1, x2, x3, y0, y1, y2, y3, tau_sq, nvalid)
+        nd += n
+        if write_mask != 0 and c0 + 3 <= last:
+            store_quad(word, c0 + 3, q, nvalid, num_points, packed, mask_words, mask_bytes)
+    tot = wp.tile_sum(wp.tile(wp.vec4i(na, nb, nc, nd), preserve_type=True))[0]
+    if lane == 0:
+        for i in range(4):
+            c = c0 + i
+            if c <= last:
+                if num_chunks == 1:
+                    counts[c] = wp.int64(tot[i])
+                elif tot[i] > 0:
+                    wp.atomic_add(counts, c, wp.int64(tot[i]))
+
+
+@wp.kernel
+def validate_poses(
+    rot: wp.array(dtype=Any),
+    trans: wp.array(dtype=Any),
+    check_rotation: int,
+    tol: Any,
+    slot: int,
+    flags: wp.array(dtype=wp.int32),
+    err: wp.array(dtype=Any),
+):
+    """Thread per pose: non-finite R -> flags[slot], non-finite t -> flags[slot + 1], with ``check_rotation``
+    |R^T R - I|_max > tol or det R <= 0 -> flags[slot + 2]; err[0] = max |R^T R - I| (an atomic max:
+    order-independent, so deterministic)."""
+    c = wp.tid()
+    r = rot[c]
+    if not wp.isfinite(r):
+        flags[slot] = 1
+    if not wp.isfinite(trans[c]):
+        flags[slot + 1] = 1
+    if check_rotation != 0:
+        e = wp.transpose(r) * r - wp.identity(n=3, dtype=type(tol))
+        m = wp.abs(e[0, 0])
+        for i in range(3):
+            for j in range(3):
+                m = wp.max(m, wp.abs(e[i, j]))
+        if not (m <= tol) or not (wp.determinant(r) > type(tol)(0.0)):
+            flags[slot + 2] = 1
+        if m > type(tol)(0.0) or not (m <= tol):
+            wp.atomic_max(err, 0, m)
+
+
+@wp.kernel
+def validate_points(points: wp.array(dtype=Any), slot: int, flags: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    if not wp.isfinite(points[i]):
+        flags[slot] = 1
+
+
 for _s, _v, _m in ((wp.float32, wp.vec3f, wp.mat33f), (wp.float64, wp.vec3d, wp.mat33d)):
     _va, _ma, _sa = wp.array(dtype=_v), wp.array(dtype=_m), wp.array(dtype=_s)
     wp.overload(transform_points, {"rot": _ma, "trans": _va, "points": _va, "out": _va})
@@ -200,3 +382,6 @@ for _s, _v, _m in ((wp.float32, wp.vec3f, wp.mat33f), (wp.float64, wp.vec3d, wp.
         {"rot_in": _ma, "trans_in": _va, "src": _va, "ref": _va, "weights": _sa, "tau_sq": _s, "rot_out": _ma,
          "trans_out": _va},
     )
+    wp.overload(count_inliers_blocked, {"rot": _ma, "trans": _va, "src": _va, "ref": _va, "tau_sq": _s})
+    wp.overload(validate_poses, {"rot": _ma, "trans": _va, "tol": _s, "err": _sa})
+    wp.overload(validate_points, {"points": _va})

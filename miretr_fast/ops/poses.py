@@ -9,15 +9,15 @@ import torch
 
 from . import _validate as check
 from ._dispatch import dispatch
-from .procrustes import correspondences
+from .procrustes import correspondences, correspondences_deferred
 
 # ADD/ADD-S use |T_a p - T_b q| = |R_b^T (T_a p - t_b) - q|, which needs rotations: R^T R = I to this tolerance.
 ROTATION_TOL = 1e-3
 
 
-def _poses(rot: object, trans: object, rot_name: str = "R", trans_name: str = "t"):
-    rot = check.float_tensor(rot, rot_name, (None, 3, 3))
-    trans = check.float_tensor(trans, trans_name, (rot.shape[0], 3))
+def _poses(rot: object, trans: object, rot_name: str = "R", trans_name: str = "t", finite: bool = True):
+    rot = check.float_tensor(rot, rot_name, (None, 3, 3), finite=finite)
+    trans = check.float_tensor(trans, trans_name, (rot.shape[0], 3), finite=finite)
     check.same_dtype(rot.dtype, **{trans_name: trans})
     check.same_device(rot.device, **{trans_name: trans})
     return rot, trans
@@ -28,17 +28,25 @@ def _rotations(rot: torch.Tensor, name: str) -> None:
         return
     eye = torch.eye(3, dtype=rot.dtype, device=rot.device)
     err = (rot.transpose(1, 2) @ rot - eye).abs().amax()
-    if not bool(err <= ROTATION_TOL) or not bool((torch.det(rot) > 0).all()):
+    det = (rot[:, 0] * torch.linalg.cross(rot[:, 1], rot[:, 2], dim=-1)).sum(-1).amin()  # no batched LU
+    err_h, det_h = torch.stack([err, det]).tolist()  # one device-to-host read
+    if not err_h <= ROTATION_TOL or not det_h > 0:
+        err = err_h
         raise ValueError(f"{name} must hold rotation matrices (R^T R = I, det R = +1), max |R^T R - I| = {float(err):.3g}")
 
 
-def _model_points(points: object, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
-    points = check.float_tensor(points, "model_points", (None, 3))
+def _model_points(points: object, dtype: torch.dtype, device: torch.device, finite: bool = True) -> torch.Tensor:
+    points = check.float_tensor(points, "model_points", (None, 3), finite=finite)
     check.same_dtype(dtype, model_points=points)
     check.same_device(device, model_points=points)
     if points.shape[0] == 0:
         raise ValueError("model_points must hold at least one point")
     return points
+
+
+def _finite(**tensors: torch.Tensor) -> None:
+    for name, x in tensors.items():
+        check.float_tensor(x, name, tuple(x.shape))
 
 
 def _flag(x: object, name: str) -> bool:
@@ -56,13 +64,17 @@ def transform_points(R: torch.Tensor, t: torch.Tensor, points: torch.Tensor, *, 
     Returns:
         (C, P, 3). Differentiable in R, t and points.
     """
-    R, t = _poses(R, t)
+    R, t = _poses(R, t, finite=False)
     points = check.tensor(points, "points")
     shape = (None, 3) if points.dim() == 2 else (R.shape[0], None, 3)
-    points = check.float_tensor(points, "points", shape)
+    points = check.float_tensor(points, "points", shape, finite=False)
     check.same_dtype(R.dtype, points=points)
     check.same_device(R.device, points=points)
-    return dispatch(backend, R.device, "poses", "transform_points")(R, t, points)
+    impl = dispatch(backend, R.device, "poses", "transform_points")
+    if hasattr(impl, "unchecked"):
+        return impl.unchecked(R, t, points)  # the backend checks finiteness on the device, one host read
+    _finite(R=R, t=t, points=points)
+    return impl(R, t, points)
 
 
 def count_inliers(R, t, src, ref, tau, return_mask: bool = False, *, backend: str | None = None):
@@ -76,14 +88,18 @@ def count_inliers(R, t, src, ref, tau, return_mask: bool = False, *, backend: st
     Returns:
         (C,) int64 counts [, (C, P) bool mask]. Not differentiable.
     """
-    R, t = _poses(R, t)
-    src = check.points(src, "src")
-    ref = check.float_tensor(ref, "ref", tuple(src.shape))
+    R, t = _poses(R, t, finite=False)
+    src = check.float_tensor(src, "src", (None, 3), finite=False)
+    ref = check.float_tensor(ref, "ref", tuple(src.shape), finite=False)
     check.same_dtype(R.dtype, src=src, ref=ref)
     check.same_device(R.device, src=src, ref=ref)
     tau = check.positive_float(tau, "tau")
     return_mask = _flag(return_mask, "return_mask")
-    return dispatch(backend, R.device, "poses", "count_inliers")(R, t, src, ref, tau, return_mask)
+    impl = dispatch(backend, R.device, "poses", "count_inliers")
+    if hasattr(impl, "unchecked"):
+        return impl.unchecked(R, t, src, ref, tau, return_mask)  # finiteness checked inside the kernel
+    _finite(R=R, t=t, src=src, ref=ref)
+    return impl(R, t, src, ref, tau, return_mask)
 
 
 def pairwise_add(R, t, model_points, symmetric: bool = False, *, backend: str | None = None):
@@ -98,11 +114,16 @@ def pairwise_add(R, t, model_points, symmetric: bool = False, *, backend: str | 
     Returns:
         (C, C) in that dtype. Not differentiable.
     """
-    R, t = _poses(R, t)
-    _rotations(R, "R")
-    points = _model_points(model_points, R.dtype, R.device)
+    R, t = _poses(R, t, finite=False)
+    points = _model_points(model_points, R.dtype, R.device, finite=False)
     symmetric = _flag(symmetric, "symmetric")
-    return dispatch(backend, R.device, "poses", "pairwise_add")(R, t, points, symmetric)
+    impl = dispatch(backend, R.device, "poses", "pairwise_add")
+    if hasattr(impl, "unchecked"):
+        return impl.unchecked(R, t, points, symmetric)  # data checks on the device, one host read
+    _finite(R=R, t=t)
+    _rotations(R, "R")
+    _finite(model_points=points)
+    return impl(R, t, points, symmetric)
 
 
 def add_metric(R_est, t_est, R_gt, t_gt, model_points, symmetric: bool = False, *, backend: str | None = None):
@@ -113,16 +134,21 @@ def add_metric(R_est, t_est, R_gt, t_gt, model_points, symmetric: bool = False, 
     Returns:
         (C,) in the input dtype. Not differentiable.
     """
-    R_est, t_est = _poses(R_est, t_est, "R_est", "t_est")
-    R_gt, t_gt = _poses(R_gt, t_gt, "R_gt", "t_gt")
+    R_est, t_est = _poses(R_est, t_est, "R_est", "t_est", finite=False)
+    R_gt, t_gt = _poses(R_gt, t_gt, "R_gt", "t_gt", finite=False)
     check.check_shape(R_gt, "R_gt", tuple(R_est.shape))
     check.same_dtype(R_est.dtype, R_gt=R_gt)
     check.same_device(R_est.device, R_gt=R_gt)
+    points = _model_points(model_points, R_est.dtype, R_est.device, finite=False)
+    symmetric = _flag(symmetric, "symmetric")
+    impl = dispatch(backend, R_est.device, "poses", "add_metric")
+    if hasattr(impl, "unchecked"):
+        return impl.unchecked(R_est, t_est, R_gt, t_gt, points, symmetric)  # data checks on the device
+    _finite(R_est=R_est, t_est=t_est, R_gt=R_gt, t_gt=t_gt)
     _rotations(R_est, "R_est")
     _rotations(R_gt, "R_gt")
-    points = _model_points(model_points, R_est.dtype, R_est.device)
-    symmetric = _flag(symmetric, "symmetric")
-    return dispatch(backend, R_est.device, "poses", "add_metric")(R_est, t_est, R_gt, t_gt, points, symmetric)
+    _finite(model_points=points)
+    return impl(R_est, t_est, R_gt, t_gt, points, symmetric)
 
 
 def refine_poses(
@@ -147,10 +173,11 @@ def refine_poses(
         R (C, 3, 3), t (C, 3) and inlier_counts (C,) int64 of the returned poses (points of the segment with
         residual < tau, whatever their weight). Not differentiable.
     """
-    src, ref, weights, lengths = correspondences(src, ref, weights, lengths)
-    R, t = _poses(R, t)
-    if R.shape[0] != lengths.numel():
-        raise ValueError(f"R must have one pose per candidate ({lengths.numel()}), got {R.shape[0]}")
+    src, ref, weights, lengths, stride = correspondences_deferred(src, ref, weights, lengths)
+    R, t = _poses(R, t, finite=False)
+    num = lengths.numel() if lengths is not None else (src.shape[0] // stride if stride > 0 else 0)
+    if R.shape[0] != num:
+        raise ValueError(f"R must have one pose per candidate ({num}), got {R.shape[0]}")
     check.same_dtype(src.dtype, R=R, t=t)
     check.same_device(src.device, R=R, t=t)
     tau = check.positive_float(tau, "tau")
@@ -160,4 +187,11 @@ def refine_poses(
         raise ValueError(f"num_iters must be >= 0, got {num_iters}")
     min_inliers = check.positive_int(min_inliers, "min_inliers")
     impl = dispatch(backend, src.device, "poses", "refine_poses")
+    if hasattr(impl, "unchecked"):  # data checks on the device, one host read
+        return impl.unchecked(R, t, src, ref, weights, lengths, stride, tau, num_iters, min_inliers)
+    if lengths is None:  # padded form: back to the shape correspondences() expects
+        c = R.shape[0]
+        src, ref, weights = src.view(c, stride, 3), ref.view(c, stride, 3), weights.view(c, stride)
+    src, ref, weights, lengths = correspondences(src, ref, weights, lengths)
+    _finite(R=R, t=t)
     return impl(R, t, src, ref, weights, lengths, tau, num_iters, min_inliers)
