@@ -1,6 +1,7 @@
 """log_sinkhorn: torch reference vs Warp, B = 16/128/512 matrices of (S+1) x (S+1), S = 64/128/256, 100
-iterations, forward and forward+backward, with peak memory. CPU runs only the small cases. On CUDA the
-previous (serial, a thread per row/column) Warp kernels run too, as backend ``warp-serial``, for A/B."""
+iterations, forward and forward+backward, with peak memory. CPU runs only the small cases. ``warp`` is the
+default ("lines": a warp per row/column) kernel family; on CUDA the previous ones run too, as backends
+``warp-sliced`` (the former default) and ``warp-serial`` (a thread per row/column), for A/B."""
 import contextlib
 
 import pytest
@@ -35,20 +36,21 @@ def _params():
     out = []
     for b, s, cpu_ok in CASES:
         for device in device_params(cpu_ok):
-            for backend in ("torch", "warp") + (("warp-serial",) if device == "cuda" else ()):
+            for backend in ("torch", "warp") + (("warp-sliced", "warp-serial") if device == "cuda" else ()):
                 out.append(pytest.param(backend, b, s, device, id=f"{backend}-B{b}-S{s}-{device}"))
     return out
 
 
 @contextlib.contextmanager
 def kernel_family(backend: str):
-    """``warp-serial``: the warp backend with the serial kernels (bindings.sinkhorn.SLICED off)."""
-    old = bind.SLICED
-    bind.SLICED = backend != "warp-serial"
+    """``warp-sliced`` / ``warp-serial``: the warp backend with that kernel family (bindings.sinkhorn.FAMILY)."""
+    old = bind.FAMILY
+    if backend.startswith("warp-"):
+        bind.FAMILY = backend[len("warp-"):]
     try:
-        yield "warp" if backend == "warp-serial" else backend
+        yield "warp" if backend.startswith("warp") else backend
     finally:
-        bind.SLICED = old
+        bind.FAMILY = old
 
 
 @pytest.mark.parametrize("backend, b, s, device", _params())

@@ -1,7 +1,9 @@
 """``log_sinkhorn`` on Warp: one fused forward launch, and a two-launch exact backward from stored duals.
 
-``SLICED`` (module flag, default on) selects the sliced kernels (several threads per row/column, 1024
-threads per matrix on CUDA); off, the serial ones (a thread per row/column, 288 threads per matrix).
+``FAMILY`` (module flag) selects the kernels: ``"lines"`` (default: a warp per row/column, warp shuffles, two
+block barriers per iteration, 512 threads per matrix on CUDA), or the previous ones, ``"sliced"`` (several
+threads per row/column merged through shared memory, 1024 threads per matrix) and ``"serial"`` (a thread per
+row/column, 288 threads per matrix). ``SLICED`` picks between the latter two when FAMILY is ``"legacy"``.
 
 Inputs are validated by :func:`miretr_fast.ops.log_sinkhorn` (masks given, alpha a 0-d tensor of the
 scores' dtype on their device). Buffers are torch tensors viewed by Warp without copies, on torch's current
@@ -23,20 +25,38 @@ from . import runtime
 # Kernel family: the sliced kernels (a group of threads per row/column, 1024 threads per matrix on CUDA) or
 # the serial ones (a thread per row/column, 288 threads per matrix). Module flag, for A/B runs and fallback.
 SLICED = True
+# "lines" (default), "sliced", "serial", or "legacy" (the pre-"lines" selection by SLICED).
+FAMILY = "lines"
 # Threads per block on CPU. Warp runs CPU blocks on one thread unless ``wp.config.enable_cpu_blocks`` is set
 # (cooperative fibers, then up to 1024); tests set both to run the CUDA block structure on CPU.
 CPU_BLOCK_DIM = 1
 
 
+def _family() -> str:
+    if FAMILY == "legacy":
+        return "sliced" if SLICED else "serial"
+    if FAMILY not in ("lines", "sliced", "serial"):
+        raise ValueError(f"bindings.sinkhorn.FAMILY must be 'lines', 'sliced', 'serial' or 'legacy', not {FAMILY!r}")
+    return FAMILY
+
+
 def _block_dim(device: torch.device) -> int:
     if device.type != "cuda":
         return CPU_BLOCK_DIM
-    return k.SLICED_BLOCK_DIM if SLICED else k.BLOCK_DIM
+    return {"lines": k.LINE_BLOCK_DIM, "sliced": k.SLICED_BLOCK_DIM, "serial": k.BLOCK_DIM}[_family()]
+
+
+def _warp_width(device: torch.device) -> int:
+    """Lanes per line of the "lines" kernels: a CUDA warp, or 1 on CPU (no shuffles there)."""
+    return 32 if device.type == "cuda" else 1
 
 
 def _kernels():
     """(forward, backward over the duals) of the selected family."""
-    if SLICED:
+    fam = _family()
+    if fam == "lines":
+        return k.sinkhorn_forward_lines, k.sinkhorn_backward_duals_lines
+    if fam == "sliced":
         return k.sinkhorn_forward_sliced, k.sinkhorn_backward_duals_sliced
     return k.sinkhorn_forward, k.sinkhorn_backward_duals
 
@@ -65,8 +85,17 @@ def _rows_source(scores: torch.Tensor) -> tuple[torch.Tensor, int]:
     return scores, 0
 
 
+def _width_arg(device: torch.device) -> list:
+    return [_warp_width(device)] if _family() == "lines" else []
+
+
 def _views(scores, alpha, row_mask, col_mask, counts):
     rows_src, transposed = _rows_source(scores)
+    if _family() == "lines":
+        # the lines kernels read rows from the scores and columns from the transposed copy when there is one
+        return [runtime.wp_array(scores), runtime.wp_array(rows_src), 1 - transposed,
+                runtime.wp_array(alpha.reshape(1)), runtime.wp_array(row_mask), runtime.wp_array(col_mask),
+                runtime.wp_array(counts)]
     return [runtime.wp_array(scores), runtime.wp_array(rows_src), transposed, runtime.wp_array(alpha.reshape(1)),
             runtime.wp_array(row_mask), runtime.wp_array(col_mask), runtime.wp_array(counts)]
 
@@ -85,7 +114,7 @@ def forward_duals(scores: torch.Tensor, alpha: torch.Tensor, num_iters: int, row
     out = torch.empty((b, m + 1, n + 1), dtype=scores.dtype, device=device)
     _launch_tiled(_kernels()[0], b,
                   _views(scores, alpha, row_mask, col_mask, counts)
-                  + [num_iters, int(store_all), runtime.wp_array(U), runtime.wp_array(V),
+                  + [num_iters, int(store_all)] + _width_arg(device) + [runtime.wp_array(U), runtime.wp_array(V),
                      runtime.wp_array(out)], device)
     return out, U, V, counts
 
@@ -100,7 +129,7 @@ def backward(scores, alpha, num_iters, row_mask, col_mask, counts, U, V, grad_ou
     GV = torch.empty((b, num_iters, n + 1), dtype=scores.dtype, device=device)
     tail = [num_iters, runtime.wp_array(U), runtime.wp_array(V), runtime.wp_array(grad_out)]
     _launch_tiled(_kernels()[1], b,
-                  _views(scores, alpha, row_mask, col_mask, counts) + tail
+                  _views(scores, alpha, row_mask, col_mask, counts) + [num_iters] + _width_arg(device) + tail[1:]
                   + [runtime.wp_array(GU), runtime.wp_array(GV)], device)
     common = [runtime.wp_array(scores), runtime.wp_array(alpha.reshape(1)), runtime.wp_array(row_mask),
               runtime.wp_array(col_mask), runtime.wp_array(counts)] + tail

@@ -45,6 +45,15 @@ BLOCK_DIM = 288  # serial kernels: 9 warps, one row/column per thread for the 25
 SLICED_BLOCK_DIM = 1024  # sliced kernels (CUDA default): threads per matrix, also their shared scratch size
 
 
+@wp.func_native("""
+WP_TILE_SYNC();
+""")
+def sync_block():
+    """A real block barrier (``__syncthreads`` on CUDA, the fiber barrier of cooperative CPU blocks, else a
+    no-op). Block-uniform control flow only."""
+    ...
+
+
 @wp.func
 def block_barrier():
     # Warp has no bare __syncthreads builtin; a multi-warp tile reduction synchronises the whole block
@@ -511,7 +520,7 @@ def sinkhorn_forward_sliced(
             V[b, 0, j] = zero
         else:
             V[b, 0, j] = neg_inf
-    bar[0] = 0
+    sync_block()  # bar[0] = 0 is no barrier in Warp 1.19
 
     for t in range(num_iters):
         su = t * store_all
@@ -530,6 +539,7 @@ def sinkhorn_forward_sliced(
                         pm, ps = slice_lse(rows_src, b, i, rq, rk, N, 0, 1, a, V, su, seed)
             scratch[0, lane] = pm
             scratch[1, lane] = ps
+            sync_block()
             if rq == 0 and i < R:
                 u = neg_inf
                 if row_valid(row_mask, b, i, M):
@@ -539,7 +549,7 @@ def sinkhorn_forward_sliced(
                         mx, s = lse_merge(mx, s, scratch[0, q * rg + rr], scratch[1, q * rg + rr])
                     u = log_mu(i, M, True, m, n, zero) - (mx + wp.log(s))
                 U[b, su, i] = u
-            bar[0] = 0
+            sync_block()  # bar[0] = 0 is no barrier in Warp 1.19
         # v_t = log nu - LSE_i(Z_ij + u_t, i); invalid rows have u = -inf
         seed = a + U[b, su, M]  # the dustbin row's entry, finite
         for c0 in range(0, C, cg):
@@ -554,6 +564,7 @@ def sinkhorn_forward_sliced(
                         pm, ps = slice_lse(scores, b, j, cq, ck, M, 1, 1, a, U, su, seed)
             scratch[0, lane] = pm
             scratch[1, lane] = ps
+            sync_block()
             if cq == 0 and j < C:
                 v = neg_inf
                 if row_valid(col_mask, b, j, N):
@@ -563,7 +574,7 @@ def sinkhorn_forward_sliced(
                         mx, s = lse_merge(mx, s, scratch[0, q * cg + cr], scratch[1, q * cg + cr])
                     v = log_mu(j, N, True, n, m, zero) - (mx + wp.log(s))
                 V[b, sv1, j] = v
-            bar[0] = 0
+            sync_block()  # bar[0] = 0 is no barrier in Warp 1.19
 
     su = (num_iters - 1) * store_all
     sv = num_iters * store_all
@@ -640,7 +651,7 @@ def sinkhorn_backward_duals_sliced(
                 if row_valid(col_mask, b, j, N):
                     g += grad_out[b, i, j]
         GU[b, T - 1, i] = g
-    bar[0] = 0
+    sync_block()  # bar[0] = 0 is no barrier in Warp 1.19
     for k in range(T):
         t = T - k  # iteration being reversed (1-based); u_t is in U slot t-1, v_t in V slot t
         # gu_t = [t == T] rowsum(G) - sum_j gv_t,j Q_t(ij),  Q_t = exp(Z + u_t + v_t - log nu)
@@ -655,6 +666,7 @@ def sinkhorn_backward_duals_sliced(
                     else:
                         p = slice_wsum(rows_src, b, i, rq, rk, N, 0, 1, a, GV, V, t - 1, t, shift)
             scratch[0, lane] = p
+            sync_block()
             if rq == 0 and i < R:
                 g = zero
                 if row_valid(row_mask, b, i, M):
@@ -666,7 +678,7 @@ def sinkhorn_backward_duals_sliced(
                         g = GU[b, T - 1, i]
                     g -= acc
                 GU[b, t - 1, i] = g
-            bar[0] = 0
+            sync_block()  # bar[0] = 0 is no barrier in Warp 1.19
         if t > 1:
             # gv_{t-1} = -sum_i gu_t,i P_t(ij),  P_t = exp(Z + v_{t-1} + u_t - log mu)
             for c0 in range(0, C, cg):
@@ -680,6 +692,7 @@ def sinkhorn_backward_duals_sliced(
                         else:
                             p = slice_wsum(scores, b, j, cq, ck, M, 1, 1, a, GU, U, t - 1, t - 1, shift)
                 scratch[0, lane] = p
+                sync_block()
                 if cq == 0 and j < C:
                     g = zero
                     if row_valid(col_mask, b, j, N):
@@ -689,7 +702,7 @@ def sinkhorn_backward_duals_sliced(
                             acc += scratch[0, q * cg + cr]
                         g = zero - acc
                     GV[b, t - 2, j] = g
-                bar[0] = 0
+                sync_block()  # bar[0] = 0 is no barrier in Warp 1.19
 
 
 for _t in (wp.float32, wp.float64):
@@ -705,3 +718,331 @@ for _t in (wp.float32, wp.float64):
     wp.overload(sinkhorn_backward_scores, {"scores": _a3, "alpha": _a1, "U": _a3, "V": _a3, "grad_out": _a3,
                                            "GU": _a3, "GV": _a3, "grad_scores": _a3,
                                            "dust": wp.array2d(dtype=_t)})
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Line kernels (the CUDA default, ``bindings.sinkhorn.FAMILY = "lines"``): a warp per row/column.
+# ---------------------------------------------------------------------------------------------------------
+#
+# Every half-step is a set of independent line reductions; a line (row or column, length ``count``) goes
+# to one warp of W lanes (W = 32 on CUDA, 1 on CPU). Lane ``sub`` reads the entries k = sub + q W, q < LINE_Q,
+# per chunk of W * LINE_Q entries: LINE_Q independent coalesced loads in flight per lane (one 256-entry line
+# is one chunk at W = 32), a lane-local max-shifted sum over them (one rescale exp per chunk), then a
+# butterfly over the warp's lanes (``__shfl_xor_sync``, no shared memory, no barrier) whose result every
+# lane holds bit-identically (merges are commutative). Rows are read from the scores, columns from the
+# transposed copy (both contiguous along the line). Only two block barriers per iteration (after the row
+# and after the column half-step), real ``__syncthreads`` (``WP_TILE_SYNC``) through a native snippet.
+
+LINE_Q = wp.constant(8)  # entries per lane and chunk (line_lse spells out 8)
+LINE_BLOCK_DIM = 512  # threads per matrix on CUDA (32 warps)
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+return __shfl_xor_sync(0xffffffffu, x, m);
+#else
+return x;
+#endif
+""")
+def shfl_xor_f32(x: wp.float32, m: int) -> wp.float32: ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+return __shfl_xor_sync(0xffffffffu, x, m);
+#else
+return x;
+#endif
+""")
+def shfl_xor_f64(x: wp.float64, m: int) -> wp.float64: ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+if (W > 1) __syncwarp();
+#endif
+""")
+def sync_warp_lanes(W: int): ...
+
+
+@wp.func
+def shfl_xor(x: wp.float32, m: int):
+    return shfl_xor_f32(x, m)
+
+
+@wp.func
+def shfl_xor(x: wp.float64, m: int):  # noqa: F811 (overload)
+    return shfl_xor_f64(x, m)
+
+
+@wp.func
+def line_value(src: wp.array3d(dtype=Any), b: int, line: int, k: int, count: int, along_first: int, dust: int,
+               a: Any, dual: wp.array3d(dtype=Any), slot: int):
+    """Entry k of the line plus its dual (-inf past the end): src[b, line, k] (or src[b, k, line] when
+    ``along_first``, or ``a`` when ``dust``) + dual[b, slot, k]."""
+    x = a - a - type(a)(wp.inf)
+    if k < count:
+        if dust != 0:
+            x = a + dual[b, slot, k]
+        elif along_first != 0:
+            x = src[b, k, line] + dual[b, slot, k]
+        else:
+            x = src[b, line, k] + dual[b, slot, k]
+    return x
+
+
+@wp.func
+def line_lse(src: wp.array3d(dtype=Any), b: int, line: int, count: int, along_first: int, dust: int, a: Any,
+             dual: wp.array3d(dtype=Any), slot: int, seed: Any, sub: int, W: int):
+    """Log-sum-exp (mx, s) of the line's entries plus duals and of ``seed`` (the line's entry in the dustbin
+    column/row, finite; counted once, by lane 0). Every lane starts from max ``seed``, so its running max is
+    finite and -inf entries add exactly 0. Warp-uniform."""
+    mx = seed
+    s = seed - seed
+    if sub == 0:
+        s = s + type(seed)(1.0)
+    step = W * LINE_Q
+    for k0 in range(sub, count, step):
+        x0 = line_value(src, b, line, k0, count, along_first, dust, a, dual, slot)
+        x1 = line_value(src, b, line, k0 + W, count, along_first, dust, a, dual, slot)
+        x2 = line_value(src, b, line, k0 + 2 * W, count, along_first, dust, a, dual, slot)
+        x3 = line_value(src, b, line, k0 + 3 * W, count, along_first, dust, a, dual, slot)
+        x4 = line_value(src, b, line, k0 + 4 * W, count, along_first, dust, a, dual, slot)
+        x5 = line_value(src, b, line, k0 + 5 * W, count, along_first, dust, a, dual, slot)
+        x6 = line_value(src, b, line, k0 + 6 * W, count, along_first, dust, a, dual, slot)
+        x7 = line_value(src, b, line, k0 + 7 * W, count, along_first, dust, a, dual, slot)
+        top = wp.max(wp.max(wp.max(x0, x1), wp.max(x2, x3)), wp.max(wp.max(x4, x5), wp.max(x6, x7)))
+        top = wp.max(top, mx)
+        e = (wp.exp(x0 - top) + wp.exp(x1 - top)) + (wp.exp(x2 - top) + wp.exp(x3 - top))
+        e += (wp.exp(x4 - top) + wp.exp(x5 - top)) + (wp.exp(x6 - top) + wp.exp(x7 - top))
+        s = s * wp.exp(mx - top) + e
+        mx = top
+    off = W // 2
+    while off > 0:
+        omx = shfl_xor(mx, off)
+        os = shfl_xor(s, off)
+        top = wp.max(mx, omx)
+        s = s * wp.exp(mx - top) + os * wp.exp(omx - top)
+        mx = top
+        off = off // 2
+    return mx, s
+
+
+@wp.func
+def line_wsum(src: wp.array3d(dtype=Any), b: int, line: int, count: int, along_first: int, dust: int, a: Any,
+              w: wp.array3d(dtype=Any), slot_w: int, d: wp.array3d(dtype=Any), slot_d: int, shift: Any,
+              sub: int, W: int):
+    """sum_k w[b, slot_w, k] * exp(z_k + d[b, slot_d, k] + shift) over the line (z_k as in
+    :func:`line_value`), reduced over the warp; every lane gets the same value. Warp-uniform."""
+    acc = shift - shift
+    step = W * LINE_Q
+    for k0 in range(sub, count, step):
+        p = acc - acc
+        for q in range(LINE_Q):
+            k = k0 + q * W
+            if k < count:
+                p += w[b, slot_w, k] * wp.exp(line_value(src, b, line, k, count, along_first, dust, a, d, slot_d)
+                                              + shift)
+        acc += p
+    off = W // 2
+    while off > 0:
+        acc = acc + shfl_xor(acc, off)
+        off = off // 2
+    return acc
+
+
+@wp.kernel(launch_bounds=LINE_BLOCK_DIM)
+def sinkhorn_forward_lines(
+    scores: wp.array3d(dtype=Any),
+    cols_src: wp.array3d(dtype=Any),
+    cols_along_first: int,
+    alpha: wp.array(dtype=Any),
+    row_mask: wp.array2d(dtype=wp.bool),
+    col_mask: wp.array2d(dtype=wp.bool),
+    counts: wp.array2d(dtype=wp.int32),
+    num_iters: int,
+    store_all: int,
+    W: int,
+    U: wp.array3d(dtype=Any),
+    V: wp.array3d(dtype=Any),
+    out: wp.array3d(dtype=Any),
+):
+    """Same contract as :func:`sinkhorn_forward`; a warp of W lanes per line (block_dim a multiple of W).
+
+    ``cols_src`` is what the column half-step reads: the (B, N, M) transposed scores (``cols_along_first``
+    0, CUDA) or the scores themselves (1)."""
+    b, lane = wp.tid()
+    bd = wp.block_dim()
+    nw = bd // W
+    warp = lane // W
+    sub = lane % W
+    M = scores.shape[1]
+    N = scores.shape[2]
+    R = M + 1
+    C = N + 1
+    m = counts[b, 0]
+    n = counts[b, 1]
+    a = alpha[0]
+    zero = a - a
+    neg_inf = zero - type(zero)(wp.inf)
+    fill = zero + type(zero)(FILL)
+    if m == 0 or n == 0:
+        for e in range(lane, R * C, bd):
+            out[b, e // C, e % C] = fill
+        return
+    lt = wp.log(type(zero)(m + n))
+    lmu_dust = wp.log(type(zero)(n)) - lt
+    lnu_dust = wp.log(type(zero)(m)) - lt
+
+    for j in range(lane, C, bd):
+        if row_valid(col_mask, b, j, N):
+            V[b, 0, j] = zero
+        else:
+            V[b, 0, j] = neg_inf
+    sync_block()
+
+    for t in range(num_iters):
+        su = t * store_all
+        sv1 = (t + 1) * store_all
+        # u_t = log mu - LSE_j(Z_ij + v_{t-1, j}); invalid columns have v = -inf
+        seed = a + V[b, su, N]  # the dustbin column's entry, finite
+        for i in range(warp, R, nw):
+            if row_valid(row_mask, b, i, M):
+                dust = 0
+                lmu = zero - lt
+                if i == M:
+                    dust = 1
+                    lmu = lmu_dust
+                mx, s = line_lse(scores, b, i, N, 0, dust, a, V, su, seed, sub, W)
+                if sub == 0:
+                    U[b, su, i] = lmu - (mx + wp.log(s))
+            elif sub == 0:
+                U[b, su, i] = neg_inf
+        sync_block()
+        # v_t = log nu - LSE_i(Z_ij + u_t, i); invalid rows have u = -inf
+        seed = a + U[b, su, M]  # the dustbin row's entry, finite
+        for j in range(warp, C, nw):
+            if row_valid(col_mask, b, j, N):
+                dust = 0
+                lnu = zero - lt
+                if j == N:
+                    dust = 1
+                    lnu = lnu_dust
+                mx, s = line_lse(cols_src, b, j, M, cols_along_first, dust, a, U, su, seed, sub, W)
+                if sub == 0:
+                    V[b, sv1, j] = lnu - (mx + wp.log(s))
+            elif sub == 0:
+                V[b, sv1, j] = neg_inf
+        sync_block()
+
+    su = (num_iters - 1) * store_all
+    sv = num_iters * store_all
+    for e in range(lane, R * C, bd):
+        i = e // C
+        j = e % C
+        r = fill
+        if row_valid(row_mask, b, i, M) and row_valid(col_mask, b, j, N):
+            z = a
+            if i < M and j < N:
+                z = scores[b, i, j]
+            r = z + U[b, su, i] + V[b, sv, j] + lt
+        out[b, i, j] = r
+
+
+@wp.kernel(launch_bounds=LINE_BLOCK_DIM)
+def sinkhorn_backward_duals_lines(
+    scores: wp.array3d(dtype=Any),
+    cols_src: wp.array3d(dtype=Any),
+    cols_along_first: int,
+    alpha: wp.array(dtype=Any),
+    row_mask: wp.array2d(dtype=wp.bool),
+    col_mask: wp.array2d(dtype=wp.bool),
+    counts: wp.array2d(dtype=wp.int32),
+    num_iters: int,
+    W: int,
+    U: wp.array3d(dtype=Any),
+    V: wp.array3d(dtype=Any),
+    grad_out: wp.array3d(dtype=Any),
+    GU: wp.array3d(dtype=Any),
+    GV: wp.array3d(dtype=Any),
+):
+    """Same contract as :func:`sinkhorn_backward_duals`, a warp per line as in :func:`sinkhorn_forward_lines`."""
+    b, lane = wp.tid()
+    bd = wp.block_dim()
+    nw = bd // W
+    warp = lane // W
+    sub = lane % W
+    M = scores.shape[1]
+    N = scores.shape[2]
+    R = M + 1
+    C = N + 1
+    m = counts[b, 0]
+    n = counts[b, 1]
+    a = alpha[0]
+    zero = a - a
+    if m == 0 or n == 0:
+        return
+    lt = wp.log(type(zero)(m + n))
+    lmu_dust = wp.log(type(zero)(n)) - lt
+    lnu_dust = wp.log(type(zero)(m)) - lt
+    T = num_iters
+    # gv_T = column sums of G over valid rows; GU[T-1] first holds the row sums of G over valid columns
+    for j in range(lane, C, bd):
+        g = zero
+        if row_valid(col_mask, b, j, N):
+            for i in range(R):
+                if row_valid(row_mask, b, i, M):
+                    g += grad_out[b, i, j]
+        GV[b, T - 1, j] = g
+    for i in range(lane, R, bd):
+        g = zero
+        if row_valid(row_mask, b, i, M):
+            for j in range(C):
+                if row_valid(col_mask, b, j, N):
+                    g += grad_out[b, i, j]
+        GU[b, T - 1, i] = g
+    sync_block()
+    for k in range(T):
+        t = T - k  # iteration being reversed (1-based); u_t is in U slot t-1, v_t in V slot t
+        # gu_t = [t == T] rowsum(G) - sum_j gv_t,j Q_t(ij),  Q_t = exp(Z + u_t + v_t - log nu)
+        for i in range(warp, R, nw):
+            g = zero
+            if row_valid(row_mask, b, i, M):
+                ui = U[b, t - 1, i]
+                dust = 0
+                if i == M:
+                    dust = 1
+                acc = line_wsum(scores, b, i, N, 0, dust, a, GV, t - 1, V, t, ui + lt, sub, W)
+                acc += GV[b, t - 1, N] * wp.exp(a + ui + V[b, t, N] - lnu_dust)  # the dustbin column
+                if t == T:
+                    g = GU[b, T - 1, i]
+                g -= acc
+            sync_warp_lanes(W)  # every lane has read GU[b, T - 1, i] before lane 0 overwrites it
+            if sub == 0:
+                GU[b, t - 1, i] = g
+        sync_block()
+        if t > 1:
+            # gv_{t-1} = -sum_i gu_t,i P_t(ij),  P_t = exp(Z + v_{t-1} + u_t - log mu)
+            for j in range(warp, C, nw):
+                g = zero
+                if row_valid(col_mask, b, j, N):
+                    vj = V[b, t - 1, j]
+                    dust = 0
+                    if j == N:
+                        dust = 1
+                    acc = line_wsum(cols_src, b, j, M, cols_along_first, dust, a, GU, t - 1, U, t - 1, vj + lt,
+                                    sub, W)
+                    acc += GU[b, t - 1, M] * wp.exp(a + vj + U[b, t - 1, M] - lmu_dust)  # the dustbin row
+                    g = zero - acc
+                if sub == 0:
+                    GV[b, t - 2, j] = g
+            sync_block()
+
+
+for _t in (wp.float32, wp.float64):
+    _a3 = wp.array3d(dtype=_t)
+    _a1 = wp.array(dtype=_t)
+    wp.overload(sinkhorn_forward_lines, {"scores": _a3, "cols_src": _a3, "alpha": _a1, "U": _a3, "V": _a3,
+                                         "out": _a3})
+    wp.overload(sinkhorn_backward_duals_lines, {"scores": _a3, "cols_src": _a3, "alpha": _a1, "U": _a3, "V": _a3,
+                                                "grad_out": _a3, "GU": _a3, "GV": _a3})

@@ -118,25 +118,35 @@ def _warp_run(scores, alpha, iters, rm, cm, grad):
     return out.detach(), s.grad, a.grad
 
 
-def test_sliced_kernels_match_serial_kernels(monkeypatch):
-    """The two kernel families (bindings.sinkhorn.SLICED) agree on CPU, forward and gradients."""
+@pytest.mark.parametrize("layout", [set(), {"cpu"}], ids=["direct", "transposed"])
+def test_kernel_families_agree(monkeypatch, layout):
+    """The kernel families (bindings.sinkhorn.FAMILY: lines = default, sliced, serial) agree on CPU,
+    forward and gradients, with a fully padded matrix among real ones."""
     from miretr_fast.bindings import sinkhorn as bind
 
+    monkeypatch.setattr(bind, "TRANSPOSED_ROWS", layout)
     g = torch.Generator().manual_seed(13)
     scores = torch.randn((4, 11, 7), generator=g, dtype=torch.float64) * 3
     rm, cm = random_masks(4, 11, 7, g)
     rm[1] = False
     grad = torch.randn((4, 12, 8), generator=g, dtype=torch.float64)
     res = []
-    for sliced in (True, False):
-        monkeypatch.setattr(bind, "SLICED", sliced)
+    for fam in ("lines", "sliced", "serial"):
+        monkeypatch.setattr(bind, "FAMILY", fam)
         res.append(_warp_run(scores, 0.3, 9, rm, cm, grad))
-    for x, y in zip(*res):
-        torch.testing.assert_close(x, y, rtol=1e-12, atol=1e-12)
+    for other in res[1:]:
+        for x, y in zip(res[0], other):
+            torch.testing.assert_close(x, y, rtol=1e-12, atol=1e-12)
 
 
-@pytest.mark.parametrize("sliced", [True, False])
-def test_cooperative_blocks_on_cpu(monkeypatch, sliced):
+def test_default_family_is_lines():
+    from miretr_fast.bindings import sinkhorn as bind
+
+    assert bind.FAMILY == "lines" and bind._kernels()[0] is ksink.sinkhorn_forward_lines
+
+
+@pytest.mark.parametrize("family", ["lines", "sliced", "serial"])
+def test_cooperative_blocks_on_cpu(monkeypatch, family):
     """The CUDA block structure on CPU: Warp's cooperative CPU blocks (fibers, real barriers and shared
     scratch) with 40 threads per matrix and the transposed row source. Shapes cover several threads per
     line with idle lanes (13 rows -> 3 slices of 13 lanes, 15 columns -> 2 slices) and lines in chunks
@@ -152,7 +162,7 @@ def test_cooperative_blocks_on_cpu(monkeypatch, sliced):
     monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
     monkeypatch.setattr(bind, "CPU_BLOCK_DIM", 40)
     monkeypatch.setattr(bind, "TRANSPOSED_ROWS", {"cpu"})
-    monkeypatch.setattr(bind, "SLICED", sliced)
+    monkeypatch.setattr(bind, "FAMILY", family)
     for shape in ((3, 12, 14), (2, 45, 20)):
         g = torch.Generator().manual_seed(shape[1])
         scores = torch.randn(shape, generator=g, dtype=torch.float64) * 2
@@ -365,15 +375,16 @@ def test_bad_input(kwargs, err, match):
 
 
 @pytest.mark.cuda
-@pytest.mark.parametrize("sliced", [True, False], ids=["sliced", "serial"])
+@pytest.mark.parametrize("family", ["lines", "sliced", "serial"])
 @pytest.mark.parametrize("shape", [(3, 20, 17), (16, 256, 256), (4, 300, 290), (2, 1, 1), (3, 1100, 40),
                                    (2, 64, 64), (2, 128, 128)])
-def test_cuda_parity(shape, sliced, monkeypatch):
+def test_cuda_parity(shape, family, monkeypatch):
     """Warp on CUDA (multi-thread blocks, real barriers) against the torch reference, fp32 and fp64, for
-    both kernel families (the sliced one is the default; 1100 rows > 1024 threads run in chunks)."""
+    every kernel family (lines = the default: a warp per line, lines longer than 256 in several chunks;
+    sliced: 1100 rows > 1024 threads run in chunks; serial)."""
     from miretr_fast.bindings import sinkhorn as bind
 
-    monkeypatch.setattr(bind, "SLICED", sliced)
+    monkeypatch.setattr(bind, "FAMILY", family)
     g = torch.Generator().manual_seed(11)
     for dtype, tol in ((torch.float32, 2e-4), (torch.float64, 1e-9)):
         scores = (torch.randn(shape, generator=g, dtype=dtype) * 3).cuda()
