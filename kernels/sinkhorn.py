@@ -4,9 +4,12 @@ Layout for one problem b with M + 1 rows and N + 1 columns (row M and column N a
 alpha): ``scores`` (B, M, N) is read directly, the dustbin is never materialised. ``counts[b] = (m, n)``
 are the numbers of valid rows and columns; a matrix is active when both are > 0.
 
-Two kernel families compute the same thing (``bindings.sinkhorn.SLICED`` picks one):
+Three kernel families compute the same thing (``bindings.sinkhorn.FAMILY`` picks one):
 
-* sliced (default; :func:`sinkhorn_forward_sliced`, :func:`sinkhorn_backward_duals_sliced`; 1024 threads per
+* lines (default; :func:`sinkhorn_forward_lines`, :func:`sinkhorn_backward_duals_lines`; 512 threads per
+  matrix on CUDA, see the section at the end): a warp per row/column, warp-shuffle reductions, two block
+  barriers per iteration. Rows are read from the scores, columns from a transposed copy.
+* sliced (the previous default; :func:`sinkhorn_forward_sliced`, :func:`sinkhorn_backward_duals_sliced`; 1024 threads per
   matrix on CUDA): each row's/column's reduction is split over K = block_dim // lines threads (strided
   slices of the line; 3 per line at 257 x 257, 15 at 65 x 65), whose partial (max, sum) or sums meet in a
   shared scratch and are merged by the line's first thread after a barrier. ~86 instead of 257 dependent
