@@ -1,4 +1,8 @@
-"""Scene generation speed (one scene per call = scenes/s is 1 / time), CPU and CUDA ray casting."""
+"""Scene generation speed (one scene per call = scenes/s is 1 / time), CPU and CUDA.
+
+Bin scenes ray-cast their depth image on the device (the pile is built on the host either way). Complete
+scenes never use the device: on a CUDA run they are still measured, as the case "complete (host only)", so
+the report shows what a data loader on that machine pays for them."""
 import itertools
 
 import pytest
@@ -12,7 +16,6 @@ _seeds = itertools.count()
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("protocol", ["bin", "complete"])
 def test_make_scene(benchmark, protocol, device):
-    if protocol == "complete" and device != "cpu":
-        pytest.skip("the complete protocol does not use the device")
+    case = protocol if protocol == "bin" or device == "cpu" else f"{protocol} (host only)"
     measure(benchmark, lambda: make_scene(protocol, "train", next(_seeds), device=device),
-            op="make_scene", case=protocol, backend="warp", device=device, rounds=5)
+            op="make_scene", case=case, backend="warp", device=device, rounds=5)

@@ -1,4 +1,8 @@
 """Scene protocols: poses, labels and points agree; copies do not interpenetrate; deterministic by seed."""
+import os
+import platform
+import subprocess
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -182,6 +186,14 @@ def test_bad_arguments():
 # the recording cannot go stale silently; the CUDA test compares against it because the GPU machine's Warp
 # build has no CPU compiler.
 CPU_RECORDING = Path(__file__).parent / "data" / "bin_scene_test_seed2_cpu.npz"
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def record_cpu_scene(path=CPU_RECORDING) -> None:
+    """Regenerate the recording: ``python -c "from tests.test_scenes import record_cpu_scene; record_cpu_scene()"``."""
+    s = _small_bin_scene("cpu")
+    np.savez_compressed(path, points=s.points.astype(np.float64), labels=s.labels, poses=s.poses,
+                        visibility=s.visibility)
 
 
 def _small_bin_scene(device):
@@ -189,15 +201,65 @@ def _small_bin_scene(device):
 
 
 def _assert_same_scene(scene, recording):
-    np.testing.assert_array_equal(scene.labels, recording["labels"])
-    np.testing.assert_allclose(scene.points, recording["points"], atol=1e-6)
-    np.testing.assert_array_equal(scene.poses, recording["poses"])
+    """The same pile and, up to rare pixels, the same rendering.
+
+    Poses: the pile is built on the host with host-independent arithmetic (bit-identical for the same part
+    mesh); the part meshes themselves use numpy's sin/cos, which differ in the last bits between CPUs, hence
+    the 1e-9 tolerance (another pile differs by millimetres). Points: a ray grazing a triangle edge may report
+    the other surface on another device (float32 BVH traversal), so up to 0.1 % of the voxels may differ; the
+    rest must be the same voxels with the same labels, to 1e-5 m."""
+    np.testing.assert_allclose(scene.poses, recording["poses"], rtol=0, atol=1e-9)
+    ref_pts, ref_lab = recording["points"].astype(np.float64), recording["labels"]
+    n = len(ref_pts)
+    assert abs(len(scene.points) - n) <= max(2, n // 1000)
+    for a_pts, a_lab, b_pts, b_lab in ((ref_pts, ref_lab, scene.points, scene.labels),
+                                       (scene.points, scene.labels, ref_pts, ref_lab)):
+        d, idx = nearest(a_pts, b_pts)
+        same = (d < 1e-5) & (b_lab[idx] == a_lab)
+        assert same.mean() >= 0.999, f"{(~same).sum()} of {len(same)} points differ"
+    np.testing.assert_allclose(scene.visibility, recording["visibility"], rtol=0, atol=0.01)
 
 
 def test_bin_scene_cpu_matches_recording():
-    _assert_same_scene(_small_bin_scene("cpu"), np.load(CPU_RECORDING))
+    scene = _small_bin_scene("cpu")
+    recording = np.load(CPU_RECORDING)
+    _assert_same_scene(scene, recording)
+    # on the CPU the recording is reproduced exactly (same rays, same machine code path)
+    np.testing.assert_array_equal(scene.labels, recording["labels"])
 
 
 @pytest.mark.cuda
 def test_bin_scene_same_on_cpu_and_cuda():
     _assert_same_scene(_small_bin_scene("cuda"), np.load(CPU_RECORDING))
+
+
+_STACK_SCRIPT = """
+import sys
+import numpy as np
+from miretr_fast.data.parts import Part
+from miretr_fast.data.scene_bin import stack_parts
+from tests.test_scenes import SMALL_BIN
+z = np.load(sys.argv[1])
+part = Part("x", z["v"], z["f"], False, 0.05)
+np.save(sys.argv[2], stack_parts(part, 20, SMALL_BIN, np.random.default_rng(5)))
+"""
+
+
+@pytest.mark.skipif(platform.machine().lower() not in ("x86_64", "amd64"), reason="x86 code-path switches")
+def test_stacking_is_bit_identical_across_cpu_code_paths(tmp_path):
+    """The pile does not depend on which SIMD / BLAS kernels the host CPU selects: rerun the stacking in a child
+    process with numpy's AVX-512 loops off and OpenBLAS forced to its Haswell kernels, compare bit for bit."""
+    from miretr_fast.data.parts import make_part
+    from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+
+    part = make_part("l_bracket", np.random.default_rng(1), SMALL_BIN.diameter_range)
+    np.savez(tmp_path / "part.npz", v=part.vertices, f=part.faces)
+    from miretr_fast.data.scene_bin import stack_parts
+
+    here = stack_parts(part, 20, SMALL_BIN, np.random.default_rng(5))
+    off = [f for f in __cpu_dispatch__ if __cpu_features__.get(f) and f not in ("X86_V3", "AVX2", "FMA3")]
+    env = dict(os.environ, OPENBLAS_CORETYPE="Haswell", NPY_DISABLE_CPU_FEATURES=" ".join(off))
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
+    subprocess.run([sys.executable, "-c", _STACK_SCRIPT, str(tmp_path / "part.npz"), str(tmp_path / "p.npy")],
+                   cwd=ROOT, env=env, check=True, capture_output=True)
+    np.testing.assert_array_equal(np.load(tmp_path / "p.npy"), here)

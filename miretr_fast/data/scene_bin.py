@@ -1,23 +1,31 @@
 """Bin protocol: 5-30 copies stacked in a tote and seen by a depth camera above it (Warp ray casting).
 
-1. Settling (:func:`stack_parts`): copies are dropped one by one at random xy inside the bin onto a height
+1. Settling (:func:`stack_parts`, on the host, before and independent of any device work): copies are dropped one by one at random xy inside the bin onto a height
    field of the pile (max z per cell, dilated by one cell). A copy rests where its lowest point per cell
    clears the pile plus a small gap, so copies never interpenetrate (a conservative "simple stacking").
    Most copies lie on their flattest side (smallest principal axis up, tilted up to 20 degrees), the rest
-   take any orientation.
+   take any orientation. Every number of the pile (orientations, drop positions, cell indices, drop heights)
+   comes from basic IEEE float64 operations in a fixed order (no BLAS/LAPACK, no SIMD transcendentals:
+   see :mod:`.geometry`), so the discrete choices (which cells a copy covers, the max over the pile) and the
+   poses are bit-identical on every machine; the random draws never depend on computed results.
 2. Rendering (:func:`render_depth`): one Warp BVH over the posed copies, the floor and four walls; one ray
    per pixel of a pinhole camera looking straight down. The kernel returns only the hit face; hit points are
    recomputed in float64 on the host from that face, and depth noise is drawn with numpy from the scene
-   seed, so CPU and CUDA give the same scene.
+   seed (before the cast), so CPU and CUDA give the same scene. The only device-dependent step is which face a
+   ray grazing a triangle edge reports (float32 rounding differs between CPU and CUDA builds): a pixel right at
+   a silhouette can land on the other surface, so two devices agree on the points up to such rare pixels.
 3. Hits are voxelized per instance (labels: copy index, -1 for floor and walls) on a grid whose layers are
    centred on the floor plane.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .config import DataConfig
-from .geometry import axis_angle, make_pose, nearest, random_rotation, rotation_between, transform, voxel_downsample
+from .geometry import (axis_angle, make_pose, matmul3, nearest, random_rotation, rotate_columns, rotation_between,
+                       sincos, symmetric_eig3, transform_exact, voxel_downsample)
 from .parts import Part, random_part, sample_surface
 from .sampling import sample_cloud, scene_rng
 from .scene import Scene
@@ -57,21 +65,31 @@ def _dilate(h: np.ndarray) -> np.ndarray:
     return out
 
 
-def _orientation(samples: np.ndarray, config: DataConfig, rng: np.random.Generator) -> np.ndarray:
+def _flattest_axis(cols: tuple[np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
+    """Smallest-variance axis (3,) of the points with these x, y, z columns (host-independent: pairwise sums of
+    elementwise products and a Jacobi eigensolver instead of BLAS and LAPACK)."""
+    n = len(cols[0])
+    centred = [c - float(np.sum(c)) / n for c in cols]
+    cov = [[float(np.sum(centred[i] * centred[j])) for j in range(3)] for i in range(3)]
+    return symmetric_eig3(cov)[1][:, 0]
+
+
+def _orientation(flat_axis: np.ndarray, config: DataConfig, rng: np.random.Generator) -> np.ndarray:
     if rng.random() >= config.flat_probability:
         return random_rotation(rng)
-    centred = samples - samples.mean(0)
-    _, vecs = np.linalg.eigh(centred.T @ centred)
-    up = vecs[:, 0] * (1 if rng.random() < 0.5 else -1)  # smallest-variance axis: the flattest side down
+    up = flat_axis * (1 if rng.random() < 0.5 else -1)  # smallest-variance axis: the flattest side down
     r = rotation_between(up, np.array([0.0, 0.0, 1.0]))
     yaw = axis_angle(np.array([0.0, 0.0, 1.0]), rng.uniform(0, 2 * np.pi))
-    tilt_axis = np.array([np.cos(a := rng.uniform(0, 2 * np.pi)), np.sin(a), 0.0])
-    tilt = axis_angle(tilt_axis, np.deg2rad(rng.uniform(0, 20)))
-    return tilt @ yaw @ r
+    s, c = sincos(rng.uniform(0, 2 * np.pi))
+    tilt = axis_angle(np.array([c, s, 0.0]), rng.uniform(0, 20) * (math.pi / 180.0))
+    return matmul3(matmul3(tilt, yaw), r)
 
 
 def stack_parts(part: Part, k: int, config: DataConfig, rng: np.random.Generator) -> np.ndarray:
-    """Poses (k, 4, 4) of k copies settled in the bin without interpenetration."""
+    """Poses (k, 4, 4) of k copies settled in the bin without interpenetration.
+
+    Bit-identical on every machine for the same inputs and generator state: no device, BLAS or LAPACK
+    call, and no transcendental outside :func:`.geometry.sincos` (see the module docstring)."""
     c = config.stack_cell
     lx, ly = config.bin_interior
     nx, ny = int(np.ceil(lx / c)), int(np.ceil(ly / c))
@@ -79,21 +97,24 @@ def stack_parts(part: Part, k: int, config: DataConfig, rng: np.random.Generator
     # stacking samples: dense enough (< one cell apart) that per-cell extremes bound the surface
     n = int(min(200_000, max(2000, np.ceil(part.area / (0.5 * c) ** 2))))
     samples = np.concatenate([sample_surface(part.vertices, part.faces, n, rng), part.vertices])
+    cols = tuple(np.ascontiguousarray(samples[:, i]) for i in range(3))
+    flat_axis = _flattest_axis(cols)
     poses = []
     margin = 0.5 * c
     for _ in range(k):
-        rot = _orientation(samples, config, rng)
-        p = samples @ rot.T
-        lo, hi = p.min(0), p.max(0)
+        rot = _orientation(flat_axis, config, rng)
+        px, py, pz = rotate_columns(cols, rot)
+        lo = [float(px.min()), float(py.min())]
+        hi = [float(px.max()), float(py.max())]
         ox = rng.uniform(-lx / 2 - lo[0] + margin, lx / 2 - hi[0] - margin) if hi[0] - lo[0] < lx - 2 * margin else -0.5 * (lo[0] + hi[0])
         oy = rng.uniform(-ly / 2 - lo[1] + margin, ly / 2 - hi[1] - margin) if hi[1] - lo[1] < ly - 2 * margin else -0.5 * (lo[1] + hi[1])
-        ix = np.clip(np.floor((p[:, 0] + ox + lx / 2) / c).astype(np.int64), 0, nx - 1)
-        iy = np.clip(np.floor((p[:, 1] + oy + ly / 2) / c).astype(np.int64), 0, ny - 1)
+        ix = np.clip(np.floor((px + ox + lx / 2) / c).astype(np.int64), 0, nx - 1)
+        iy = np.clip(np.floor((py + oy + ly / 2) / c).astype(np.int64), 0, ny - 1)
         cell = ix * ny + iy
         zmin = np.full(nx * ny, np.inf)
         zmax = np.full(nx * ny, -np.inf)
-        np.minimum.at(zmin, cell, p[:, 2])
-        np.maximum.at(zmax, cell, p[:, 2])
+        np.minimum.at(zmin, cell, pz)
+        np.maximum.at(zmax, cell, pz)
         used = np.isfinite(zmin)
         oz = float(np.max(_dilate(height).reshape(-1)[used] - zmin[used])) + config.stack_gap
         flat = height.reshape(-1)
@@ -133,7 +154,8 @@ def render_depth(vertices: np.ndarray, faces: np.ndarray, origin: np.ndarray, di
     hit = face >= 0
     tri = vertices[faces[face[hit]]]
     n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    t[hit] = np.einsum("ij,ij->i", n, tri[:, 0] - origin) / np.einsum("ij,ij->i", n, directions[hit])
+    w, d = tri[:, 0] - origin, directions[hit]
+    t[hit] = ((n[:, 0] * w[:, 0] + n[:, 1] * w[:, 1]) + n[:, 2] * w[:, 2]) / ((n[:, 0] * d[:, 0] + n[:, 1] * d[:, 1]) + n[:, 2] * d[:, 2])
     return face, t
 
 
@@ -158,7 +180,7 @@ def make_bin_scene(split: str, seed: int, config: DataConfig = DataConfig(), dev
 
     verts, faces, owner = [], [], []
     offset = 0
-    pieces = [(transform(p, part.vertices), part.faces, i) for i, p in enumerate(poses)]
+    pieces = [(transform_exact(p, part.vertices), part.faces, i) for i, p in enumerate(poses)]
     pieces += [(v, f, -1) for v, f in bin_meshes(config)]
     for v, f, lab in pieces:
         verts.append(v)
@@ -183,8 +205,13 @@ def make_bin_scene(split: str, seed: int, config: DataConfig = DataConfig(), dev
     for i in range(k):
         own = points[labels == i]
         if len(own):
-            d, _ = nearest(transform(poses[i], model), own)
-            visibility[i] = float((d < config.voxel_size).mean())
+            posed = transform_exact(poses[i], model)
+            # a model point outside the instance's box grown by one voxel has no own point within a voxel:
+            # only the rest needs the brute-force distance (same result, far fewer pairs)
+            near = np.all((posed > own.min(0) - config.voxel_size) & (posed < own.max(0) + config.voxel_size), 1)
+            if near.any():
+                d, _ = nearest(posed[near], own)
+                visibility[i] = float((d < config.voxel_size).sum() / len(posed))
     return Scene(points=points.astype(np.float32), labels=labels, model_points=model.astype(np.float32),
                  poses=poses, visibility=visibility, symmetric=part.symmetric, diameter=part.diameter,
                  family=part.family, protocol="bin", split=split, seed=int(seed), mesh_vertices=part.vertices,
