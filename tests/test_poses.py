@@ -295,3 +295,58 @@ def test_cuda_refine_matches_numpy(dtype, tol):
     np.testing.assert_allclose(r.cpu().double().numpy(), r_np, atol=tol)
     np.testing.assert_allclose(t.cpu().double().numpy(), t_np, atol=10 * tol)
     assert counts.cpu().tolist() == c_np.tolist()
+
+
+@pytest.mark.parametrize("p", [1, 3, 4093, 4096])
+def test_count_inliers_mask_packed_and_byte_paths(p):
+    # P % 4 == 0: 32-bit packed mask stores; otherwise byte stores (and a partial last quad)
+    rot, trans, src, ref = _inlier_case(c=7, p=p, seed=21)
+    a = ops.count_inliers(rot, trans, src, ref, 0.3, return_mask=True, backend="torch")
+    b = ops.count_inliers(rot, trans, src, ref, 0.3, return_mask=True, backend="warp")
+    assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+    assert torch.equal(ops.count_inliers(rot, trans, src, ref, 0.3, backend="warp"), a[0])
+
+
+def test_pose_ops_non_finite_raise_on_warp():
+    rot, trans, src, ref = _inlier_case(c=3, p=40)
+    bad = src.clone()
+    bad[3, 1] = float("nan")
+    with pytest.raises(ValueError, match="src contains NaN"):
+        ops.count_inliers(rot, trans, bad, ref, 0.1, backend="warp")
+    with pytest.raises(ValueError, match="t contains NaN"):
+        ops.count_inliers(rot, trans * float("nan"), src, ref, 0.1, backend="warp")
+    with pytest.raises(ValueError, match="model_points contains NaN"):
+        ops.pairwise_add(rot, trans, bad, backend="warp")
+    with pytest.raises(ValueError, match="points contains NaN"):
+        ops.transform_points(rot, trans, bad, backend="warp")
+    with pytest.raises(ValueError, match="R contains NaN"):
+        ops.refine_poses(rot[:1] * float("nan"), trans[:1], src, ref, torch.ones(40), torch.tensor([40]), 0.1,
+                         backend="warp")
+
+
+def _with_legacy(fn):
+    from miretr_fast.bindings import poses as bpo
+
+    old = bpo.LEGACY
+    bpo.LEGACY = True
+    try:
+        return fn()
+    finally:
+        bpo.LEGACY = old
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("p", [4096, 70001])
+def test_cuda_count_inliers_blocked_matches_legacy(p):
+    # 4096: packed mask words, one chunk (plain count stores); 70001: byte stores, several chunks (atomics),
+    # 1001 poses: a partial last group of 4
+    rot, trans, src, ref = (x.cuda() for x in _inlier_case(c=1001, p=p, seed=25))
+    new = ops.count_inliers(rot, trans, src, ref, 0.1, return_mask=True, backend="warp")
+    old = _with_legacy(lambda: ops.count_inliers(rot, trans, src, ref, 0.1, return_mask=True, backend="warp"))
+    assert torch.equal(new[0], old[0]) and torch.equal(new[1], old[1])
+    assert torch.equal(new[0], new[1].sum(1))
+    assert torch.equal(ops.count_inliers(rot, trans, src, ref, 0.1, backend="warp"), new[0])
+    bad = src.clone()
+    bad[-1, 0] = float("inf")
+    with pytest.raises(ValueError, match="src contains NaN"):
+        ops.count_inliers(rot, trans, bad, ref, 0.1, backend="warp")

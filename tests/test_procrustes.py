@@ -302,3 +302,106 @@ def test_float32_tiny_covariances_give_rotations(backend, scale, weight):
     eye = torch.eye(3).expand_as(r)
     assert float((r.transpose(1, 2) @ r - eye).abs().max()) < 5e-6
     assert bool((torch.linalg.det(r) > 0.999).all())
+
+
+@pytest.mark.parametrize(
+    "lengths,match",
+    [(torch.tensor([10, 10, 5]), "lengths must sum to 30"), (torch.tensor([40, -10]), "non-negative"),
+     (torch.tensor([10, 25, -5]), "non-negative")],
+)
+def test_bad_lengths_tensor_checked_in_kernel(lengths, match):
+    # the warp path checks lengths on the device (no host copy of (C,) lengths); bad lengths must raise,
+    # never read out of bounds
+    s, w = torch.randn(30, 3), torch.rand(30)
+    with pytest.raises(ValueError, match=match):
+        ops.weighted_procrustes(s, s, w, lengths, backend="warp")
+
+
+def test_non_finite_weights_and_ref_raise_on_warp():
+    s, w, lengths = torch.randn(30, 3), torch.rand(30), torch.tensor([30])
+    with pytest.raises(ValueError, match="weights contains NaN"):
+        ops.weighted_procrustes(s, s, w * float("inf"), lengths, backend="warp")
+    bad = s.clone()
+    bad[7, 2] = float("nan")
+    with pytest.raises(ValueError, match="ref contains NaN"):
+        ops.weighted_procrustes(s, bad, w, lengths, backend="warp")
+
+
+def _legacy_vs_new(device, dtype, padded):
+    from miretr_fast.bindings import procrustes as bp
+
+    if padded:
+        src, ref, w, lengths, _, _ = _segments([64] * 300, noise=0.02, seed=37)
+        args = (src.view(300, 64, 3), ref.view(300, 64, 3), w.view(300, 64), None)
+    else:
+        lengths = torch.randint(3, 257, (1000,), generator=torch.Generator().manual_seed(3))
+        lengths[::97] = 0  # empty candidates (invalid); 1-2 points would leave the rotation undetermined
+        src, ref, w, lengths, _, _ = _segments(lengths, noise=0.02, seed=37)
+        args = (src, ref, w, lengths)
+    args = [x.to(device=device, dtype=dtype if x.is_floating_point() else None) if x is not None else None
+            for x in args]
+    new = ops.weighted_procrustes(*args, return_valid=True, backend="warp")
+    old_flag = bp.LEGACY
+    bp.LEGACY = True
+    try:
+        old = ops.weighted_procrustes(*args, return_valid=True, backend="warp")
+    finally:
+        bp.LEGACY = old_flag
+    return new, old
+
+
+@pytest.mark.parametrize("padded", [False, True])
+def test_grouped_kernel_matches_legacy_cpu(padded):
+    (r1, t1, v1), (r2, t2, v2) = _legacy_vs_new("cpu", torch.float64, padded)
+    assert torch.equal(v1, v2)
+    assert (r1 - r2).abs().max() < 1e-10 and (t1 - t2).abs().max() < 1e-9
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("padded", [False, True])
+@pytest.mark.parametrize("dtype,tol", [(torch.float32, 2e-5), (torch.float64, 1e-10)])
+def test_cuda_grouped_kernel_matches_legacy(padded, dtype, tol):
+    # the grouped kernel (32 candidates per warp, one-pass shifted moments, per-lane SVD) vs the legacy one
+    (r1, t1, v1), (r2, t2, v2) = _legacy_vs_new("cuda", dtype, padded)
+    assert torch.equal(v1, v2)
+    assert (r1 - r2).abs().max() < tol and (t1 - t2).abs().max() < 10 * tol
+    _assert_proper(r1.cpu(), 1e-5)
+
+
+@pytest.mark.cuda
+def test_cuda_fused_validation_and_degenerate():
+    s = torch.randn(300, 3, device="cuda")
+    w = torch.rand(300, device="cuda")
+    with pytest.raises(ValueError, match="lengths must sum"):
+        ops.weighted_procrustes(s, s, w, torch.tensor([100, 100], device="cuda"), backend="warp")
+    with pytest.raises(ValueError, match="non-negative"):
+        ops.weighted_procrustes(s, s, w, torch.tensor([400, -100], device="cuda"), backend="warp")
+    with pytest.raises(ValueError, match="weights must be non-negative"):
+        ops.weighted_procrustes(s, s, -w, torch.tensor([300], device="cuda"), backend="warp")
+    bad = s.clone()
+    bad[5, 0] = float("inf")
+    with pytest.raises(ValueError, match="src contains NaN"):
+        ops.weighted_procrustes(bad, s, w, torch.tensor([300], device="cuda"), backend="warp")
+    # 33 candidates (one more than a group), some empty or all-zero weight
+    lengths = torch.tensor([0, 5, 0] + [9] * 30, device="cuda")
+    w2 = w[: int(lengths.sum())].clone()
+    w2[:5] = 0
+    src = s[: int(lengths.sum())]
+    r, t, v = ops.weighted_procrustes(src, src + 1, w2, lengths, return_valid=True, backend="warp")
+    assert v.tolist() == [False, False, False] + [True] * 30
+    assert torch.equal(r[:3].cpu(), torch.eye(3).expand(3, 3, 3)) and torch.equal(t[:3].cpu(), torch.zeros(3, 3))
+    assert torch.isfinite(r).all() and torch.isfinite(t).all()
+
+
+@pytest.mark.cuda
+def test_cuda_grads_padded_form():
+    (src, ref, w), _ = _grad_inputs(seed=41, lengths=(40, 40, 40, 40))
+    pads = [x.detach().view(4, 40, *x.shape[1:]) for x in (src, ref, w)]
+    cpu = [p.clone().requires_grad_() for p in pads]
+    r, t = ops.weighted_procrustes(*cpu, backend="torch")
+    want = torch.autograd.grad(r.sum() + t.sum(), cpu)
+    dev = [p.cuda().requires_grad_() for p in pads]
+    r, t = ops.weighted_procrustes(*dev, backend="warp")
+    got = torch.autograd.grad(r.sum() + t.sum(), dev)
+    for a, b in zip(want, got):
+        assert (a - b.cpu()).abs().max() < 1e-9 * max(1.0, float(a.abs().max()))
