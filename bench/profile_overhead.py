@@ -63,15 +63,20 @@ def main(device: str) -> None:
             torch.cuda.synchronize()
         print(f"{label:<40} {(time.perf_counter() - t) / 200 * 1e6:8.1f} us")
     for name, fn in cases(device):
-        fn()
-        if device == "cuda":
-            torch.cuda.synchronize()
-        t = time.perf_counter()
-        for _ in range(50):
+        times = {}
+        for replay in (False, True, False, True):  # launch replay off / on, interleaved
+            runtime._LAUNCH_CACHE = replay
             fn()
-        if device == "cuda":
-            torch.cuda.synchronize()
-        per_call = (time.perf_counter() - t) / 50 * 1e3
+            if device == "cuda":
+                torch.cuda.synchronize()
+            t = time.perf_counter()
+            for _ in range(50):
+                fn()
+            if device == "cuda":
+                torch.cuda.synchronize()
+            times.setdefault(replay, []).append((time.perf_counter() - t) / 50 * 1e3)
+        per_call = min(times[True])
+        print(f"\n{name}: launch replay off {min(times[False]):.3f} ms, on {per_call:.3f} ms per call")
         prof = cProfile.Profile()
         prof.enable()
         for _ in range(50):

@@ -26,7 +26,7 @@ timeout "${TEST_LIMIT:-150}" python3 -m pytest -q -m cuda ${TESTS:-tests} -p no:
   >"$OUT/cuda-tests.log" 2>&1
 tail -8 "$OUT/cuda-tests.log"
 echo "== overhead profile" | tee -a "$OUT/info.txt"
-timeout 40 python3 -m bench.profile_overhead cuda >>"$OUT/info.txt" 2>&1
+timeout 60 python3 -m bench.profile_overhead cuda >>"$OUT/info.txt" 2>&1
 echo "== benchmarks"
 for item in ${BENCHES:-grid_subsample:40 procrustes:50 pyramid:30 data:40 neighbors:90 poses:50 kpconv:60 sinkhorn:60 attention:90 geodesic:30}; do
   # item = FILE[.TEST][%KEXPR]:SECONDS, e.g. neighbors.test_knn%32:60

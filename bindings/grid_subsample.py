@@ -24,17 +24,18 @@ def _sort_pairs(keys: torch.Tensor, order: torch.Tensor, count: int, largest_key
     wp.utils.radix_sort_pairs(runtime.wp_array(keys), runtime.wp_array(order), count, 0, max(1, largest_key.bit_length()))
 
 
-def _grid_geometry(lo: torch.Tensor, hi: torch.Tensor, lengths: list[int], voxel_size: float):
-    """Per-cloud origin (B, 3) float64 and voxel counts per axis, computed on the host exactly as the
-    reference does: origin = floor(min / v) * v, dims = floor((max - origin) / v) + 1."""
+def _grid_geometry(lo: list, hi: list, lengths: list[int], voxel_size: float):
+    """Per-cloud origin (B, 3) float64 and voxel counts per axis from the host bounds (lists of Python
+    floats), exactly as the reference computes them: origin = floor(min / v) * v, dims = floor((max -
+    origin) / v) + 1."""
     origin, dims = [], []
     for b, n in enumerate(lengths):
         if n == 0:
             origin.append([0.0, 0.0, 0.0])
             dims.append([0, 0, 0])
             continue
-        o = [math.floor(lo[b, d] / voxel_size) * voxel_size for d in range(3)]
-        top = [math.floor((hi[b, d] - o[d]) / voxel_size) for d in range(3)]
+        o = [math.floor(lo[b][d] / voxel_size) * voxel_size for d in range(3)]
+        top = [math.floor((hi[b][d] - o[d]) / voxel_size) for d in range(3)]
         if max(top) > k.INDEX_LIMIT:
             raise ValueError(
                 f"voxel_size={voxel_size} is too small for the extent of the clouds (more than 4e18 voxels per axis)"
@@ -51,17 +52,17 @@ def _group_voxels(points: torch.Tensor, lengths: torch.Tensor, voxel_size: float
     pts = runtime.typed(points, vec)
     wp_offsets = offsets(lengths)
     cloud, lo, hi = cloud_ids_and_bounds(points, lengths, wp_offsets)
-    bounds = torch.cat([lo, hi, lengths.to(torch.float64)[:, None]], 1).cpu().tolist()
-    lo_h = torch.tensor([r[0:3] for r in bounds], dtype=torch.float64)
-    hi_h = torch.tensor([r[3:6] for r in bounds], dtype=torch.float64)
-    origin, dims = _grid_geometry(lo_h, hi_h, [int(r[6]) for r in bounds], voxel_size)
+    bounds = torch.cat([lo, hi, lengths.to(torch.float64)[:, None]], 1).tolist()  # one device read
+    origin, dims = _grid_geometry([r[0:3] for r in bounds], [r[3:6] for r in bounds], [int(r[6]) for r in bounds],
+                                  voxel_size)
     sizes = [dx * dy * dz for dx, dy, dz in dims]  # Python ints: exact, no overflow
     total = sum(sizes)
 
     origin_t = torch.tensor(origin, dtype=torch.float64).to(device)
     wcloud = cloud
     v = wp.float64(voxel_size)
-    keys = torch.empty(2 * n, dtype=torch.int64, device=device)
+    small_keys = total < (1 << 31)
+    keys = torch.empty(2 * n, dtype=torch.int32 if small_keys else torch.int64, device=device)
     order = torch.empty(2 * n, dtype=torch.int32, device=device)
     flags = torch.empty(n, dtype=torch.int32, device=device)
     wflags = flags
@@ -70,10 +71,8 @@ def _group_voxels(points: torch.Tensor, lengths: torch.Tensor, voxel_size: float
             base = [0]
             for s in sizes[:-1]:
                 base.append(base[-1] + s)
-            dims_t = torch.tensor(dims, dtype=torch.int64).to(device)
-            base_t = torch.tensor(base, dtype=torch.int64).to(device)
-            if total < (1 << 31):
-                keys = torch.empty(2 * n, dtype=torch.int32, device=device)
+            ints = torch.tensor([x for d in dims for x in d] + base, dtype=torch.int64).to(device)  # one copy
+            dims_t, base_t = ints[:3 * b].view(b, 3), ints[3 * b:]
             runtime.launch(
                 k.packed_keys, n,
                 [pts, wcloud, runtime.typed(origin_t, wp.vec3d), v, runtime.typed(dims_t, wp.vec3l),

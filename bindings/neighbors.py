@@ -54,39 +54,40 @@ class CellGrid:
 
 
 def _bounds(points: torch.Tensor, lengths: torch.Tensor):
-    """Cloud id per point, host copies of the per-cloud (B, 3) corners and the cloud sizes (one device read)."""
+    """Cloud id per point, and as Python lists (one device read): per-cloud min and max corners, sizes."""
     cloud, mins, maxs = cloud_ids_and_bounds(points, lengths)
-    host = torch.cat([mins, maxs, lengths.to(torch.float64)[:, None]], 1).cpu()
-    return cloud, host[:, :3], host[:, 3:6], [int(c) for c in host[:, 6].tolist()]
+    rows = torch.cat([mins, maxs, lengths.to(torch.float64)[:, None]], 1).tolist()
+    return cloud, [r[0:3] for r in rows], [r[3:6] for r in rows], [int(r[6]) for r in rows]
 
 
 def _axis_cap(b: int) -> int:
     return max(2, min(_MAX_AXIS, int((2.0**_KEY_BITS / max(b, 1)) ** (1.0 / 3.0)) - 1))
 
 
-def _layout(mins: torch.Tensor, maxs: torch.Tensor, counts: list[int], cells: list[float]):
-    """Host-side grid layout per cloud: origin, cell size (enlarged to the axis cap), dims, key base."""
+def _layout(mins: list, maxs: list, counts: list[int], cells: list[float]):
+    """Host-side grid layout per cloud (plain Python: no per-element tensor ops): origin, cell size (enlarged
+    to the axis cap), dims, key base, as float64 / int64 CPU tensors, and the total key count."""
     b = len(counts)
     cap = _axis_cap(b)
-    origin = torch.zeros((b, 3), dtype=torch.float64)
-    cell = torch.ones(b, dtype=torch.float64)
-    dims = torch.zeros((b, 3), dtype=torch.int64)
-    base = torch.zeros(b, dtype=torch.int64)
+    origin, cell, dims, base = [], [], [], []
     total = 0
     for c in range(b):
-        base[c] = total
+        base.append(total)
         if counts[c] == 0:
+            origin.append([0.0, 0.0, 0.0])
+            cell.append(1.0)
+            dims.append([0, 0, 0])
             continue
-        ext = (maxs[c] - mins[c]).tolist()
+        ext = [hi - lo for hi, lo in zip(maxs[c], mins[c])]
         h = max(cells[c], max(ext) / (cap - 1), 1e-300)
         # the same float64 expression as the kernels' cell_coord for the largest coordinate
-        d = [int(math.floor(e / h)) + 1 for e in ext]
-        d = [min(max(x, 1), cap) for x in d]
-        origin[c] = mins[c]
-        cell[c] = h
-        dims[c] = torch.tensor(d)
+        d = [min(max(int(math.floor(e / h)) + 1, 1), cap) for e in ext]
+        origin.append(list(mins[c]))
+        cell.append(h)
+        dims.append(d)
         total += d[0] * d[1] * d[2]
-    return origin, cell, dims, base, total
+    return (torch.tensor(origin, dtype=torch.float64), torch.tensor(cell, dtype=torch.float64),
+            torch.tensor(dims, dtype=torch.int64), torch.tensor(base, dtype=torch.int64), total)
 
 
 def _to_device(origin, cell, dims, base, device):
@@ -151,7 +152,7 @@ def knn_grid(s_points: torch.Tensor, s_lengths: torch.Tensor, kk: int) -> CellGr
         if counts[c] == 0:
             cells.append(1.0)
             continue
-        ext = (maxs[c] - mins[c]).tolist()
+        ext = [hi - lo for hi, lo in zip(maxs[c], mins[c])]
         emax = max(ext)
         if emax == 0.0:
             cells.append(1.0)  # all points coincide: one cell
@@ -163,8 +164,9 @@ def knn_grid(s_points: torch.Tensor, s_lengths: torch.Tensor, kk: int) -> CellGr
     occupied = grid.occupied.cpu().tolist()
     target = max(2.0, kk / 2.0)
     refined, changed = [], False
+    host_cells = layout[1].tolist()
     for c in range(b):
-        h = float(layout[1][c])
+        h = host_cells[c]
         if counts[c] > 0 and occupied[c] > 0 and counts[c] / occupied[c] > 2.0 * target:
             h *= max(0.125, math.sqrt(target * occupied[c] / counts[c]))  # bounded: rings stay few
             changed = True

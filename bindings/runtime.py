@@ -15,6 +15,7 @@
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import importlib
 import os
 import pkgutil
@@ -26,6 +27,7 @@ import warp as wp
 from miretr_fast.ops._dispatch import BackendError
 
 _initialized = False
+_array_t = wp.types.array_t if hasattr(wp.types, 'array_t') else wp._src.types.array_t
 _streams: dict[tuple[int, int], wp.Stream] = {}
 
 _WP_DTYPES = {
@@ -133,18 +135,53 @@ def typed(tensor: torch.Tensor, dtype) -> Typed:
 
 _overloads: dict[tuple, object] = {}
 _launches: dict[tuple, object] = {}
-# MIRETR_FAST_LAUNCH_CACHE=1 records each launch once and replays it (Warp's Launch objects), which cuts
-# wp.launch's per-call checks. Opt-in until it has run on CUDA: the CUDA runs so far used plain wp.launch, and
-# a replayed launch keeps its last arguments' packed descriptors (not the tensors) between calls.
-_LAUNCH_CACHE = os.environ.get("MIRETR_FAST_LAUNCH_CACHE", "0") == "1"
+# Launch replay (default on; MIRETR_FAST_LAUNCH_CACHE=0 turns it off): each kernel overload's launch is
+# recorded once per (device, block size) as a Warp Launch object and later calls only swap the launch size and
+# the packed parameters, skipping wp.launch's per-call overload, module and argument checks. Tensors become
+# array descriptors built directly from data_ptr / shape / strides (no wp.array objects).
+_LAUNCH_CACHE = os.environ.get("MIRETR_FAST_LAUNCH_CACHE", "1") != "0"
+_dtype_info: dict[object, tuple[int, int, tuple]] = {}
 
 
-def _as_typed(x) -> Typed | None:
-    if isinstance(x, Typed):
-        return x if x.tensor.is_contiguous() else Typed(x.tensor.contiguous(), x.dtype)
-    if isinstance(x, torch.Tensor):
-        return Typed(x if x.is_contiguous() else x.contiguous(), _WP_DTYPES[x.dtype])
-    return None
+def _info(dtype) -> tuple[int, int, tuple]:
+    """(scalar byte size, number of trailing tensor dims the Warp dtype consumes, their sizes)."""
+    info = _dtype_info.get(dtype)
+    if info is None:
+        inner = tuple(getattr(dtype, "_shape_", ()))
+        info = (ctypes.sizeof(dtype._type_), len(inner), inner)
+        _dtype_info[dtype] = info
+    return info
+
+
+_descriptors: dict[tuple, object] = {}
+
+
+def descriptor(t: torch.Tensor, dtype) -> "wp.types.array_t":
+    """Zero-copy Warp array descriptor of ``t`` viewed as ``dtype`` (a scalar or vector/matrix Warp type whose
+    trailing dims must match ``t``'s trailing, contiguous dims).
+
+    Descriptors are memoised by (address, shape, strides, dtype): torch's caching allocator hands the same
+    addresses back call after call, and a descriptor is a pure function of that key (it owns no memory)."""
+    shape, strides = t.shape, t.stride()
+    key = (t.data_ptr(), shape, strides, dtype)
+    d = _descriptors.get(key)
+    if d is not None:
+        return d
+    size, ninner, inner = _info(dtype)
+    if ninner:
+        if tuple(shape[-ninner:]) != inner:
+            raise ValueError(f"tensor of shape {tuple(shape)} cannot be viewed as {dtype.__name__} arrays")
+        shape, strides = shape[:-ninner] or (1,), strides[:-ninner] or (1,)
+    d = _array_t()
+    d.data = t.data_ptr()
+    d.ndim = len(shape)
+    for i, (n, st) in enumerate(zip(shape, strides)):
+        d.shape[i] = n
+        d.strides[i] = st * size
+    if len(_descriptors) > 8192:
+        _descriptors.clear()
+    _descriptors[key] = d
+    return d
 
 
 def _signature_of(x):
@@ -154,54 +191,83 @@ def _signature_of(x):
     return type(x)
 
 
+def _resolve(kernel, sig: tuple, staged: list, inputs: Sequence):
+    """The concrete overload of ``kernel`` for the argument signature ``sig`` (cached)."""
+    target = _overloads.get(sig)
+    if target is None:
+        target = kernel
+        if kernel.is_generic:  # resolve once with full array objects
+            full = [wp.from_torch(s[0], dtype=s[1], requires_grad=False) if s is not None else x
+                    for s, x in zip(staged, inputs)]
+            target = kernel._add_normalized_overload(kernel.infer_argument_types(full))
+        _overloads[sig] = target
+    return target
+
+
+_devices: dict[torch.device, wp.Device] = {}
+
+
+def _warp_device_cached(device: torch.device) -> wp.Device:
+    wdevice = _devices.get(device)
+    if wdevice is None:
+        wdevice = warp_device(device)
+        if device.type != "cuda" or device.index is not None:  # "cuda" alone follows the current device
+            _devices[device] = wdevice
+    return wdevice
+
+
 def launch(kernel, dim: int | Sequence[int], inputs: Sequence, device: torch.device, block_dim: int = 256) -> None:
     """Launch ``kernel`` over ``dim`` threads on ``device``, on torch's current CUDA stream.
 
     ``inputs`` may hold torch tensors (viewed with their scalar dtype), :class:`Typed` tensors (viewed as
-    vectors etc.), ``wp.array`` objects and plain scalars. Tensors are passed as zero-copy array
-    descriptors (``return_ctype``), several times cheaper to make than ``wp.array`` objects; a generic
-    kernel's overload is resolved once per signature and cached.
+    vectors etc.), ``wp.array`` objects and plain scalars. Tensors are passed as zero-copy array descriptors
+    (non-contiguous ones are copied first); a generic kernel's overload is resolved once per signature; with
+    launch replay (the default) the recorded launch of that overload is reused.
     """
     if (isinstance(dim, int) and dim == 0) or (not isinstance(dim, int) and 0 in tuple(dim)):
         return
-    staged = [_as_typed(x) for x in inputs]
-    if any(s is not None for s in staged):
-        sig = (kernel,) + tuple(
-            (s.dtype, s.tensor.dim()) if s is not None else _signature_of(x) for s, x in zip(staged, inputs)
-        )
-        target = _overloads.get(sig)
-        if target is None:
-            target = kernel
-            if kernel.is_generic:  # resolve once with full array objects, then cache the overload
-                full = [wp.from_torch(s.tensor, dtype=s.dtype, requires_grad=False) if s is not None else x
-                        for s, x in zip(staged, inputs)]
-                target = kernel._add_normalized_overload(kernel.infer_argument_types(full))
-            _overloads[sig] = target
-        kernel = target
-        inputs = [wp.from_torch(s.tensor, dtype=s.dtype, requires_grad=False, return_ctype=True) if s is not None
-                  else x for s, x in zip(staged, inputs)]
-    elif kernel.is_generic:
-        kernel = kernel._add_normalized_overload(kernel.infer_argument_types(list(inputs)))
+    sig = [kernel]
+    staged: list = []
+    packed: list = []
+    for x in inputs:
+        if type(x) is Typed:
+            t, dt = x.tensor, x.dtype
+        elif isinstance(x, torch.Tensor):
+            t, dt = x, _WP_DTYPES[x.dtype]
+        else:
+            sig.append(_signature_of(x))
+            staged.append(None)
+            packed.append(x)
+            continue
+        if not t.is_contiguous():
+            t = t.contiguous()
+        sig.append((dt, t.dim()))
+        staged.append((t, dt))
+        packed.append(descriptor(t, dt))
+    sig = tuple(sig)
+    kernel = _resolve(kernel, sig, staged, inputs)
     stream = _stream_for(device)
-    wdevice = warp_device(device)
+    wdevice = _warp_device_cached(device)
     if not _LAUNCH_CACHE:
-        wp.launch(kernel, dim=dim, inputs=list(inputs), device=wdevice, stream=stream, block_dim=block_dim)
+        wp.launch(kernel, dim=dim, inputs=packed, device=wdevice, stream=stream, block_dim=block_dim)
         return
     key = (kernel, wdevice.alias, block_dim)
     cmd = _launches.get(key)
     if cmd is not None and kernel.module.execs.get((wdevice.context, cmd.block_dim)) is not cmd.module_exec:
         cmd = None  # the module was rebuilt (e.g. a new overload was added): record again
     if cmd is None:
-        # Record the launch once per (kernel overload, device, block size); later calls only swap dims and
-        # parameters, skipping wp.launch's per-call overload, module and argument-count checks.
-        cmd = wp.launch(kernel, dim=dim, inputs=list(inputs), device=wdevice, stream=stream, block_dim=block_dim,
+        cmd = wp.launch(kernel, dim=dim, inputs=packed, device=wdevice, stream=stream, block_dim=block_dim,
                         record_cmd=True)
-        cmd.fwd_args = None  # keep no references to this call's arrays
+        cmd.fwd_args = None  # keep no references to this call's arguments
         _launches[key] = cmd
     else:
         cmd.set_dim(dim)
-        for i, value in enumerate(inputs):
-            cmd.set_param_at_index(i, value)
+        for i, value in enumerate(packed):
+            if type(value) is _array_t:
+                cmd.set_param_at_index_from_ctype(i, value)
+            else:
+                cmd.set_param_at_index(i, value)
+        cmd.fwd_args = None
     cmd.launch(stream=stream)
 
 
