@@ -29,6 +29,8 @@ def register(sub) -> None:
     p.add_argument("--workers", type=int, default=0, help="DataLoader workers")
     p.add_argument("--log-every", type=int, default=10, help="training steps between JSONL records")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-val-metrics", action="store_true",
+                   help="validate on the loss terms only (skip the MR/MP/MF registration of each val scene)")
     p.set_defaults(func=run)
 
 
@@ -42,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
     from miretr_fast.data.config import DataConfig
     from miretr_fast.data.dataset import SyntheticSceneDataset
     from miretr_fast.model import get_config
-    from miretr_fast.train import Trainer, init_distributed
+    from miretr_fast.train import RegistrationValidation, Trainer, init_distributed
 
     cfg = get_config(args.config)
     protocol = args.protocol or (args.config if args.config in ("bin", "complete") else "bin")
@@ -62,19 +64,23 @@ def run(args: argparse.Namespace) -> int:
     data_cfg = DataConfig()
     if abs(data_cfg.voxel_size - cfg.voxel_size) > 1e-12:
         raise ValueError(f"config {args.config!r} has voxel_size {cfg.voxel_size}, the data {data_cfg.voxel_size}")
+    # Without workers, scenes are ray cast and collated (pyramid + ground truth) on the training device; worker
+    # processes stay on the CPU with the torch backend (no CUDA or Warp state in forked workers).
+    data_device = "cpu" if args.workers else str(device)
     train_ds = SyntheticSceneDataset(protocol, "train", args.train_scenes, base_seed=cfg.train.seed * 1000,
-                                     config=data_cfg, cache_dir=args.cache_dir)
+                                     config=data_cfg, device=data_device, cache_dir=args.cache_dir)
     val_ds = SyntheticSceneDataset(protocol, "val", args.val_scenes, base_seed=10_000_000, config=data_cfg,
-                                   cache_dir=args.cache_dir)
-    collate = Collate(data_cfg, device="cpu", backend="torch" if args.workers else None)
+                                   device=data_device, cache_dir=args.cache_dir)
+    collate = Collate(data_cfg, device=data_device, backend="torch" if args.workers else None)
     sampler = DistributedSampler(train_ds, world, rank, shuffle=True, seed=cfg.train.seed) if world > 1 else None
     val_sampler = DistributedSampler(val_ds, world, rank, shuffle=False) if world > 1 else None
     train_dl = DataLoader(train_ds, batch_size=1, shuffle=sampler is None, sampler=sampler, collate_fn=collate,
                           num_workers=args.workers)
     val_dl = DataLoader(val_ds, batch_size=1, shuffle=False, sampler=val_sampler, collate_fn=collate,
                         num_workers=args.workers) if args.val_scenes > 0 else None
+    val_fn = None if args.no_val_metrics else RegistrationValidation(data_cfg, backend=args.backend)
     trainer = Trainer(cfg, train_dl, val_dl, out_dir=args.out, device=device, backend=args.backend,
-                      progress=not args.no_progress)
+                      val_metrics_fn=val_fn, progress=not args.no_progress)
     if args.resume:
         trainer.load_checkpoint(args.resume)
         if rank == 0:

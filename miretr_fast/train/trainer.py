@@ -2,8 +2,9 @@
 bf16 autocast on CUDA, a text progress bar, checkpoints with resume, per-epoch validation, JSONL metrics, and
 DistributedDataParallel when launched by ``torchrun`` (NCCL on CUDA, gloo on CPU).
 
-Validation reports the loss terms on the validation split (MR/MP/MF need the inference pipeline of issue 7,
-which this module does not assume; pass ``val_metrics_fn`` to add them).
+Validation reports the loss terms on the validation split, plus whatever ``val_metrics_fn`` returns (``miretr-fast
+train`` passes :class:`~miretr_fast.train.validation.RegistrationValidation`: MP / MR of the inference pipeline,
+and ``val_MF`` from their means).
 """
 from __future__ import annotations
 
@@ -21,6 +22,7 @@ import torch
 import torch.distributed as dist
 
 from miretr_fast.model import MIRETR, MIRETRConfig, MIRETRLoss
+from .validation import add_f1
 
 LOSS_KEYS = ("loss", "circle", "nll", "mask_bce", "mask_dice")
 
@@ -195,7 +197,7 @@ class Trainer:
             dist.all_reduce(vec)
             vec = vec.cpu()
         n = max(float(vec[-1]), 1.0)
-        return {f"val_{k}": float(vec[i]) / n for i, k in enumerate(keys)}
+        return add_f1({f"val_{k}": float(vec[i]) / n for i, k in enumerate(keys)})
 
     def fit(self, epochs: int | None = None, steps_per_epoch: int | None = None, log_every: int = 10) -> dict:
         """Train up to ``epochs`` (default ``config.train.epochs``) epochs, resuming at ``self.epoch``;
