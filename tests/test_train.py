@@ -107,3 +107,11 @@ def test_ddp_two_processes_gloo(tmp_path):
     records = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     epochs = [r for r in records if r["kind"] == "epoch"]
     assert len(epochs) == 2 and all("val_loss" in r for r in epochs)  # rank 0 logs only
+
+
+def test_time_limit_stops_before_new_epochs(batch, tmp_path):
+    cfg = _cfg()
+    trainer = Trainer(cfg, [batch, batch], out_dir=tmp_path, progress=False)
+    assert trainer.fit(epochs=3, time_limit=0.0) == {} and trainer.step == 0 and trainer.epoch == 0
+    summary = trainer.fit(epochs=1, time_limit=3600.0)
+    assert trainer.epoch == 1 and summary["steps"] == 2 and (tmp_path / "last.pt").exists()

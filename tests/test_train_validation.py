@@ -82,3 +82,20 @@ def test_train_command_logs_registration_metrics(tmp_path):
     assert {"val_MP", "val_MR", "val_MF", "val_loss"} <= epoch.keys()
     assert epoch["val_MF"] == pytest.approx(metrics.f1(epoch["val_MP"], epoch["val_MR"]))
     assert (tmp_path / "last.pt").exists()
+
+
+def test_train_command_init_weights_and_time_limit(tmp_path, capsys):
+    from miretr_fast.cli import main
+    from miretr_fast.model import MIRETR, get_config
+    from miretr_fast.pipeline import save_weights
+
+    torch.manual_seed(3)
+    start = MIRETR(get_config("tiny"))
+    save_weights(start, tmp_path / "init.pt")
+    args = ["train", "--config", "tiny", "--protocol", "complete", "--epochs", "1", "--steps-per-epoch", "1",
+            "--train-scenes", "1", "--val-scenes", "0", "--no-progress", "--out", str(tmp_path / "a")]
+    assert main(args + ["--init-weights", str(tmp_path / "init.pt"), "--time-limit", "0"]) == 0
+    assert "initialised from" in capsys.readouterr().out
+    assert not (tmp_path / "a" / "last.pt").exists()  # a zero time limit trains nothing
+    assert main(args + ["--init-weights", str(tmp_path / "init.pt"), "--resume", str(tmp_path / "init.pt")]) != 0
+    assert "exclusive" in capsys.readouterr().err

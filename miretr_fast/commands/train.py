@@ -29,6 +29,10 @@ def register(sub) -> None:
     p.add_argument("--workers", type=int, default=0, help="DataLoader workers")
     p.add_argument("--log-every", type=int, default=10, help="training steps between JSONL records")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--init-weights", default=None,
+                   help="start from these model weights (a weights .pt as shipped, or a checkpoint); fresh optimizer")
+    p.add_argument("--time-limit", type=float, default=None,
+                   help="minutes of training for this run: stops early with a validated checkpoint (resume later)")
     p.add_argument("--no-val-metrics", action="store_true",
                    help="validate on the loss terms only (skip the MR/MP/MF registration of each val scene)")
     p.set_defaults(func=run)
@@ -81,11 +85,21 @@ def run(args: argparse.Namespace) -> int:
     val_fn = None if args.no_val_metrics else RegistrationValidation(data_cfg, backend=args.backend)
     trainer = Trainer(cfg, train_dl, val_dl, out_dir=args.out, device=device, backend=args.backend,
                       val_metrics_fn=val_fn, progress=not args.no_progress)
+    if args.init_weights and args.resume:
+        raise ValueError("--init-weights and --resume are exclusive (a checkpoint already holds the weights)")
+    if args.init_weights:
+        from miretr_fast.pipeline.register import load_model
+
+        init, _ = load_model(cfg, args.init_weights, device, warn=False)
+        trainer.model.load_state_dict(init.state_dict())
+        if rank == 0:
+            print(f"initialised from {args.init_weights}")
     if args.resume:
         trainer.load_checkpoint(args.resume)
         if rank == 0:
             print(f"resumed from {args.resume} at epoch {trainer.epoch}, step {trainer.step}")
-    trainer.fit(args.epochs, args.steps_per_epoch, log_every=args.log_every)
+    trainer.fit(args.epochs, args.steps_per_epoch, log_every=args.log_every,
+                time_limit=args.time_limit * 60.0 if args.time_limit is not None else None)
     if world > 1:
         torch.distributed.destroy_process_group()
     return 0

@@ -199,13 +199,19 @@ class Trainer:
         n = max(float(vec[-1]), 1.0)
         return add_f1({f"val_{k}": float(vec[i]) / n for i, k in enumerate(keys)})
 
-    def fit(self, epochs: int | None = None, steps_per_epoch: int | None = None, log_every: int = 10) -> dict:
+    def fit(self, epochs: int | None = None, steps_per_epoch: int | None = None, log_every: int = 10,
+            time_limit: float | None = None) -> dict:
         """Train up to ``epochs`` (default ``config.train.epochs``) epochs, resuming at ``self.epoch``;
-        validates, logs and checkpoints (``last.pt``, ``best.pt`` by validation loss) after each epoch."""
+        validates, logs and checkpoints (``last.pt``, ``best.pt`` by validation loss) after each epoch.
+
+        ``time_limit`` (seconds of wall time for this call): no new epoch starts once it has passed, and a running
+        epoch ends early (then validates and checkpoints as usual), so a job with a hard deadline keeps its work.
+        """
         epochs = self.tc.epochs if epochs is None else int(epochs)
         steps_per_epoch = steps_per_epoch or self.tc.steps_per_epoch
+        deadline = time.perf_counter() + time_limit if time_limit is not None else math.inf
         summary: dict = {}
-        while self.epoch < epochs:
+        while self.epoch < epochs and time.perf_counter() < deadline:
             sampler = getattr(self.train_data, "sampler", None)
             if hasattr(sampler, "set_epoch"):
                 sampler.set_epoch(self.epoch)
@@ -218,7 +224,7 @@ class Trainer:
             n = 0
             t0 = time.perf_counter()
             for i, batch in enumerate(self.train_data):
-                if steps_per_epoch and i >= steps_per_epoch:
+                if steps_per_epoch and i >= steps_per_epoch or time.perf_counter() >= deadline:
                     break
                 terms = self.train_step(batch)
                 n += 1

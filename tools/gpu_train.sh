@@ -1,0 +1,49 @@
+#!/usr/bin/env bash
+# One GPU-machine call of MIRETR training that survives the call's hard time limit and the file limits of the
+# way back (at most 8 files of 16 MiB): trains CONFIG for MINUTES (stopping with a validated checkpoint),
+# then writes to $OUT the fp16 weights split into 15 MiB parts, metrics.jsonl and a log.
+#
+#   CONFIG=complete MINUTES=8 bash tools/gpu_train.sh              # from scratch
+#   CONFIG=complete INIT=runs/complete/weights.pt bash tools/gpu_train.sh   # continue from earlier weights
+#
+# Join the parts here with `cat OUT/weights.pt.part-* > miretr_fast/weights/<config>.pt` (the shipped format of
+# miretr_fast.pipeline.save_weights). Extra train flags go in TRAIN_ARGS. Warp must be importable (on the GPU
+# machine: `source .device/pN/install.sh` first). Scenes are generated, ray cast and collated on the GPU
+# (--workers 0): the GPU machine's Warp has no CPU compiler.
+set -uo pipefail
+OUT=${OUT:-/tmp/miretr-train-out}
+CONFIG=${CONFIG:-complete}
+MINUTES=${MINUTES:-8}
+RUN=/tmp/miretr-train/$CONFIG
+mkdir -p "$OUT" "$RUN"
+export PYTHONUNBUFFERED=1
+[ -n "${SKIP_INSTALL:-}" ] || python3 -m pip install -q --no-deps --no-build-isolation -e . >"$OUT/train.log" 2>&1 || { cat "$OUT/train.log"; exit 1; }
+nvidia-smi --query-gpu=name --format=csv,noheader >>"$OUT/train.log" 2>&1
+init=()
+[ -n "${INIT:-}" ] && init=(--init-weights "$INIT")
+python3 -m miretr_fast.cli train --config "$CONFIG" --device "${DEVICE:-cuda}" --backend warp --workers 0 --no-progress \
+  --time-limit "$MINUTES" --steps-per-epoch "${STEPS_PER_EPOCH:-250}" --val-scenes "${VAL_SCENES:-6}" \
+  --train-scenes "${TRAIN_SCENES:-100000}" --epochs "${EPOCHS:-1000}" --out "$RUN" "${init[@]}" ${TRAIN_ARGS:-} \
+  >>"$OUT/train.log" 2>&1
+echo "train exit $?" >>"$OUT/train.log"
+cp "$RUN/metrics.jsonl" "$OUT/" 2>/dev/null
+python3 - "$RUN" "$CONFIG" <<'PY' >>"$OUT/train.log" 2>&1
+import sys
+from pathlib import Path
+
+import torch
+
+from miretr_fast.model import MIRETR, MIRETRConfig
+from miretr_fast.pipeline import save_weights
+
+run, config = Path(sys.argv[1]), sys.argv[2]
+ckpt = run / "best.pt" if (run / "best.pt").exists() else run / "last.pt"
+state = torch.load(ckpt, map_location="cpu", weights_only=False)
+model = MIRETR(MIRETRConfig.from_dict(state["config"]))
+model.load_state_dict(state["model"])
+save_weights(model, run / "weights.pt")
+print(f"exported {ckpt} (epoch {state['epoch']}, step {state['step']}) -> {run / 'weights.pt'}")
+PY
+[ -f "$RUN/weights.pt" ] && split -b 15M -d "$RUN/weights.pt" "$OUT/weights.pt.part-"
+ls -la "$OUT" >>"$OUT/train.log"
+tail -5 "$OUT/train.log"
