@@ -102,7 +102,8 @@ def test_radius_search(benchmark, backend, n, device, limit):
         fn = lambda: peer(pts, host_lengths, r, limit)  # noqa: E731
     else:
         fn = lambda: ops.radius_search(pts, pts, lengths, lengths, r, limit, backend=backend)  # noqa: E731
-    measure(benchmark, fn, op="radius_search", case=f"N={n:,} limit={limit}", backend=backend, device=device)
+    measure(benchmark, fn, op="radius_search", case=f"N={n:,} limit={limit}", backend=backend, device=device,
+            rounds=3 if backend == "torch" and n >= 50_000 else None)  # brute force: seconds per call
 
 
 @pytest.mark.parametrize("k", LIMITS)
@@ -129,4 +130,4 @@ def test_knn(benchmark, backend, n, device, k):
     else:
         fn = lambda: ops.knn(pts, pts, k, lengths, lengths, backend=backend)  # noqa: E731
     measure(benchmark, fn, op="knn", case=f"N={n:,} k={k}", backend=backend, device=device,
-            rounds=3 if backend == "pykeops" and n >= 1_000_000 else None)
+            rounds=3 if (backend == "pykeops" and n >= 1_000_000) or (backend == "torch" and n >= 50_000) else None)
