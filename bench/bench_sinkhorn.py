@@ -1,7 +1,8 @@
 """log_sinkhorn: torch reference vs Warp, B = 16/128/512 matrices of (S+1) x (S+1), S = 64/128/256, 100
 iterations, forward and forward+backward, with peak memory. CPU runs only the small cases. ``warp`` is the
-default ("lines": a warp per row/column) kernel family; on CUDA the previous ones run too, as backends
-``warp-sliced`` (the former default) and ``warp-serial`` (a thread per row/column), for A/B."""
+default ("auto": sliced forward, serial backward up to 129 x 129) kernel selection; on CUDA every family of
+``bindings.sinkhorn.FAMILIES`` runs too, as backend ``warp-<family>``, for A/B (bench/sweep_sinkhorn.py
+prints them all as one table)."""
 import contextlib
 
 import pytest
@@ -36,14 +37,14 @@ def _params():
     out = []
     for b, s, cpu_ok in CASES:
         for device in device_params(cpu_ok):
-            for backend in ("torch", "warp") + (("warp-sliced", "warp-serial") if device == "cuda" else ()):
+            for backend in ("torch", "warp") + (tuple(f"warp-{f}" for f in bind.FAMILIES) if device == "cuda" else ()):
                 out.append(pytest.param(backend, b, s, device, id=f"{backend}-B{b}-S{s}-{device}"))
     return out
 
 
 @contextlib.contextmanager
 def kernel_family(backend: str):
-    """``warp-sliced`` / ``warp-serial``: the warp backend with that kernel family (bindings.sinkhorn.FAMILY)."""
+    """``warp-<family>``: the warp backend with that kernel family (bindings.sinkhorn.FAMILY)."""
     old = bind.FAMILY
     if backend.startswith("warp-"):
         bind.FAMILY = backend[len("warp-"):]

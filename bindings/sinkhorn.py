@@ -1,9 +1,12 @@
 """``log_sinkhorn`` on Warp: one fused forward launch, and a two-launch exact backward from stored duals.
 
-``FAMILY`` (module flag) selects the kernels: ``"lines"`` (default: a warp per row/column, warp shuffles, two
-block barriers per iteration, 512 threads per matrix on CUDA), or the previous ones, ``"sliced"`` (several
-threads per row/column merged through shared memory, 1024 threads per matrix) and ``"serial"`` (a thread per
-row/column, 288 threads per matrix). ``SLICED`` picks between the latter two when FAMILY is ``"legacy"``.
+``FAMILY`` (module flag) selects the kernels: ``"auto"`` (default: the sliced forward, the serial backward up
+to 129 x 129 and the sliced one above; the H100 numbers behind it are at FAMILY below) or one family of
+``FAMILIES``: ``"lines"`` (a warp per row/column), ``"sliced"`` / ``"sliced512"`` (several threads per
+row/column merged through shared memory, 1024 / 512 threads), ``"serial"`` (a thread per row/column, 288
+threads), ``"shift"`` / ``"shift512"`` / ``"shift-smem"`` / ``"shift-smem512"`` (the sliced layout with a
+max-free shifted inner loop, optionally fp32 rows staged in shared memory; sliced backward).
+``SLICED`` picks between sliced and serial when FAMILY is ``"legacy"``.
 
 Inputs are validated by :func:`miretr_fast.ops.log_sinkhorn` (masks given, alpha a 0-d tensor of the
 scores' dtype on their device). Buffers are torch tensors viewed by Warp without copies, on torch's current
@@ -22,28 +25,50 @@ from miretr_fast.kernels import sinkhorn as k
 from . import runtime
 
 
-# Kernel family: the sliced kernels (a group of threads per row/column, 1024 threads per matrix on CUDA) or
-# the serial ones (a thread per row/column, 288 threads per matrix). Module flag, for A/B runs and fallback.
-SLICED = True
-# "lines" (default), "sliced", "serial", or "legacy" (the pre-"lines" selection by SLICED).
-FAMILY = "lines"
+# Kernel family (module flag, for A/B runs and fallback); see FAMILIES. "auto" (default) picks by size, from the
+# H100 run (B = 128, 100 iterations, ms): forward: sliced everywhere (65: 1.44 vs serial 1.60, lines 1.85;
+# 129: 2.37 vs 2.74/3.37; 257: 10.0 vs 22.6/14.4); forward+backward: serial best up to 129 x 129 (65: 2.54 vs
+# sliced 3.00, lines 3.61; 129: 4.64 vs 5.64/7.43), sliced above (257: 22.6 vs 31.8/31.8). Since the serial
+# forward is the slower one, "auto" runs the sliced forward always (so the no-grad and grad forwards stay bit
+# identical) and the serial backward up to 129 x 129 (all families share the stored-duals contract); that mix
+# itself is not measured yet (estimate at 65: 1.44 + (2.54 - 1.60) = 2.38 ms).
+FAMILY = "auto"
+SLICED = True  # for FAMILY = "legacy" (the pre-"lines" selection): sliced if True, else serial
+AUTO_SERIAL_MAX_LINE = 129  # "auto": serial backward kernels when max(M, N) + 1 <= this
+# family -> (forward kernel name, backward-duals kernel name, CUDA threads per matrix, fp32 staging floats).
+# The shift families reuse the sliced backward (same U/V contract).
+FAMILIES = {
+    "lines": ("sinkhorn_forward_lines", "sinkhorn_backward_duals_lines", k.LINE_BLOCK_DIM, 0),
+    "sliced": ("sinkhorn_forward_sliced", "sinkhorn_backward_duals_sliced", k.SLICED_BLOCK_DIM, 0),
+    "sliced512": ("sinkhorn_forward_sliced", "sinkhorn_backward_duals_sliced", 512, 0),
+    "serial": ("sinkhorn_forward", "sinkhorn_backward_duals", k.BLOCK_DIM, 0),
+    "shift": ("sinkhorn_forward_shift", "sinkhorn_backward_duals_sliced", k.SLICED_BLOCK_DIM, 0),
+    "shift512": ("sinkhorn_forward_shift", "sinkhorn_backward_duals_sliced", 512, 0),
+    "shift-smem": ("sinkhorn_forward_shift", "sinkhorn_backward_duals_sliced", k.SLICED_BLOCK_DIM,
+                   int(k.SHIFT_STAGE_FLOATS)),
+    "shift-smem512": ("sinkhorn_forward_shift", "sinkhorn_backward_duals_sliced", 512, int(k.SHIFT_STAGE_FLOATS)),
+}
 # Threads per block on CPU. Warp runs CPU blocks on one thread unless ``wp.config.enable_cpu_blocks`` is set
 # (cooperative fibers, then up to 1024); tests set both to run the CUDA block structure on CPU.
 CPU_BLOCK_DIM = 1
 
 
-def _family() -> str:
+def _family(backward: bool = False, m: int = 0, n: int = 0) -> str:
+    """The concrete family for the forward (or, ``backward``, the backward) of a problem of m x n scores."""
     if FAMILY == "legacy":
         return "sliced" if SLICED else "serial"
-    if FAMILY not in ("lines", "sliced", "serial"):
-        raise ValueError(f"bindings.sinkhorn.FAMILY must be 'lines', 'sliced', 'serial' or 'legacy', not {FAMILY!r}")
+    if FAMILY == "auto":
+        return "serial" if backward and max(m, n) + 1 <= AUTO_SERIAL_MAX_LINE else "sliced"
+    if FAMILY not in FAMILIES:
+        raise ValueError(f"bindings.sinkhorn.FAMILY must be 'auto', 'legacy' or one of {sorted(FAMILIES)}, "
+                         f"not {FAMILY!r}")
     return FAMILY
 
 
-def _block_dim(device: torch.device) -> int:
+def _block_dim(device: torch.device, fam: str) -> int:
     if device.type != "cuda":
         return CPU_BLOCK_DIM
-    return {"lines": k.LINE_BLOCK_DIM, "sliced": k.SLICED_BLOCK_DIM, "serial": k.BLOCK_DIM}[_family()]
+    return FAMILIES[fam][2]
 
 
 def _warp_width(device: torch.device) -> int:
@@ -51,19 +76,15 @@ def _warp_width(device: torch.device) -> int:
     return 32 if device.type == "cuda" else 1
 
 
-def _kernels():
-    """(forward, backward over the duals) of the selected family."""
-    fam = _family()
-    if fam == "lines":
-        return k.sinkhorn_forward_lines, k.sinkhorn_backward_duals_lines
-    if fam == "sliced":
-        return k.sinkhorn_forward_sliced, k.sinkhorn_backward_duals_sliced
-    return k.sinkhorn_forward, k.sinkhorn_backward_duals
+def _kernels(fam: str | None = None):
+    """(forward, backward over the duals) of the family (default: the selected one at the largest size)."""
+    fwd, bwd, _, _ = FAMILIES[fam or _family()]
+    return getattr(k, fwd), getattr(k, bwd)
 
 
-def _launch_tiled(kernel, batch: int, inputs: list, device: torch.device) -> None:
+def _launch_tiled(kernel, batch: int, inputs: list, device: torch.device, fam: str) -> None:
     """One thread block per matrix (what ``wp.launch_tiled`` does), on torch's current stream."""
-    bd = _block_dim(device)
+    bd = _block_dim(device, fam)
     runtime.launch(kernel, (batch, bd), inputs, device, block_dim=bd)
 
 
@@ -85,13 +106,28 @@ def _rows_source(scores: torch.Tensor) -> tuple[torch.Tensor, int]:
     return scores, 0
 
 
-def _width_arg(device: torch.device) -> list:
-    return [_warp_width(device)] if _family() == "lines" else []
+def _width_arg(device: torch.device, fam: str) -> list:
+    return [_warp_width(device)] if fam == "lines" else []
 
 
-def _views(scores, alpha, row_mask, col_mask, counts):
+def _stage_arg(scores: torch.Tensor, fam: str) -> list:
+    """The shift kernels' staging budget: fp32 on CUDA only (the shared tile is float32)."""
+    if not fam.startswith("shift"):
+        return []
+    ok = scores.dtype == torch.float32 and (scores.device.type == "cuda" or STAGE_ON_CPU)
+    budget = FAMILIES[fam][3] if STAGE_FLOATS is None or FAMILIES[fam][3] == 0 else STAGE_FLOATS
+    return [budget if ok else 0]
+
+
+# Tests switch this on to run the staged path of "shift-smem" on CPU, and shrink the staging budget
+# (STAGE_FLOATS, floats, <= kernels.sinkhorn.SHIFT_STAGE_FLOATS) to cover partly staged matrices.
+STAGE_ON_CPU = False
+STAGE_FLOATS = None
+
+
+def _views(scores, alpha, row_mask, col_mask, counts, fam):
     rows_src, transposed = _rows_source(scores)
-    if _family() == "lines":
+    if fam == "lines":
         # the lines kernels read rows from the scores and columns from the transposed copy when there is one
         return [runtime.wp_array(scores), runtime.wp_array(rows_src), 1 - transposed,
                 runtime.wp_array(alpha.reshape(1)), runtime.wp_array(row_mask), runtime.wp_array(col_mask),
@@ -109,13 +145,14 @@ def forward_duals(scores: torch.Tensor, alpha: torch.Tensor, num_iters: int, row
     device = scores.device
     slots = num_iters if store_all else 1
     counts = _counts(row_mask, col_mask)
+    fam = _family(False, m, n)
     U = torch.empty((b, slots, m + 1), dtype=scores.dtype, device=device)
     V = torch.empty((b, slots + 1 if store_all else 1, n + 1), dtype=scores.dtype, device=device)
     out = torch.empty((b, m + 1, n + 1), dtype=scores.dtype, device=device)
-    _launch_tiled(_kernels()[0], b,
-                  _views(scores, alpha, row_mask, col_mask, counts)
-                  + [num_iters, int(store_all)] + _width_arg(device) + [runtime.wp_array(U), runtime.wp_array(V),
-                     runtime.wp_array(out)], device)
+    _launch_tiled(_kernels(fam)[0], b,
+                  _views(scores, alpha, row_mask, col_mask, counts, fam)
+                  + [num_iters, int(store_all)] + _width_arg(device, fam) + _stage_arg(scores, fam)
+                  + [runtime.wp_array(U), runtime.wp_array(V), runtime.wp_array(out)], device, fam)
     return out, U, V, counts
 
 
@@ -125,12 +162,13 @@ def backward(scores, alpha, num_iters, row_mask, col_mask, counts, U, V, grad_ou
     b, m, n = scores.shape
     device = scores.device
     grad_out = grad_out.contiguous()
+    fam = _family(True, m, n)
     GU = torch.empty((b, num_iters, m + 1), dtype=scores.dtype, device=device)
     GV = torch.empty((b, num_iters, n + 1), dtype=scores.dtype, device=device)
     tail = [num_iters, runtime.wp_array(U), runtime.wp_array(V), runtime.wp_array(grad_out)]
-    _launch_tiled(_kernels()[1], b,
-                  _views(scores, alpha, row_mask, col_mask, counts) + [num_iters] + _width_arg(device) + tail[1:]
-                  + [runtime.wp_array(GU), runtime.wp_array(GV)], device)
+    _launch_tiled(_kernels(fam)[1], b,
+                  _views(scores, alpha, row_mask, col_mask, counts, fam) + [num_iters] + _width_arg(device, fam)
+                  + tail[1:] + [runtime.wp_array(GU), runtime.wp_array(GV)], device, fam)
     common = [runtime.wp_array(scores), runtime.wp_array(alpha.reshape(1)), runtime.wp_array(row_mask),
               runtime.wp_array(col_mask), runtime.wp_array(counts)] + tail
     grad_scores = torch.empty_like(scores)
@@ -138,7 +176,7 @@ def backward(scores, alpha, num_iters, row_mask, col_mask, counts, U, V, grad_ou
     runtime.launch(k.sinkhorn_backward_scores, (b, m + 1, n + 1),
                    common + [GU, GV, grad_scores,
                              dust], device,
-                   block_dim=_block_dim(device))  # same block size as the tiled kernels: one module build
+                   block_dim=_block_dim(device, fam))  # same block size as the tiled kernels: one module build
     return grad_scores, dust.sum()
 
 

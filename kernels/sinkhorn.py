@@ -4,12 +4,17 @@ Layout for one problem b with M + 1 rows and N + 1 columns (row M and column N a
 alpha): ``scores`` (B, M, N) is read directly, the dustbin is never materialised. ``counts[b] = (m, n)``
 are the numbers of valid rows and columns; a matrix is active when both are > 0.
 
-Three kernel families compute the same thing (``bindings.sinkhorn.FAMILY`` picks one):
+Several kernel families compute the same thing (``bindings.sinkhorn.FAMILY`` picks one; default "auto" =
+sliced forward, serial backward up to 129 x 129 else sliced, from the H100 table in the bindings; the
+"shift" families are candidates for the next GPU sweep, bench/sweep_sinkhorn.py):
 
-* lines (default; :func:`sinkhorn_forward_lines`, :func:`sinkhorn_backward_duals_lines`; 512 threads per
+* shift / shift512 / shift-smem / shift-smem512 (section at the end): the sliced layout with a max-free
+  inner loop (shift = the line's previous LSE, ex2.approx, exact per-line fallback), 1024 or 512 threads,
+  optionally the first fp32 rows staged in shared memory; their backward is the sliced one.
+* lines (:func:`sinkhorn_forward_lines`, :func:`sinkhorn_backward_duals_lines`; 512 threads per
   matrix on CUDA, see the section at the end): a warp per row/column, warp-shuffle reductions, two block
   barriers per iteration. Rows are read from the scores, columns from a transposed copy.
-* sliced (the previous default; :func:`sinkhorn_forward_sliced`, :func:`sinkhorn_backward_duals_sliced`; 1024 threads per
+* sliced (the forward of "auto"; also "sliced512"; :func:`sinkhorn_forward_sliced`, :func:`sinkhorn_backward_duals_sliced`; 1024 threads per
   matrix on CUDA): each row's/column's reduction is split over K = block_dim // lines threads (strided
   slices of the line; 3 per line at 257 x 257, 15 at 65 x 65), whose partial (max, sum) or sums meet in a
   shared scratch and are merged by the line's first thread after a barrier. ~86 instead of 257 dependent
@@ -1049,3 +1054,274 @@ for _t in (wp.float32, wp.float64):
                                          "out": _a3})
     wp.overload(sinkhorn_backward_duals_lines, {"scores": _a3, "cols_src": _a3, "alpha": _a1, "U": _a3, "V": _a3,
                                                 "grad_out": _a3, "GU": _a3, "GV": _a3})
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Shift kernels (``bindings.sinkhorn.FAMILY`` = "shift", "shift512", "shift-smem"): the sliced thread layout
+# with a max-free inner loop.
+# ---------------------------------------------------------------------------------------------------------
+#
+# The running maximum of a log-sum-exp only keeps the sum in range; any finite shift c with the sum in range
+# gives the same value up to rounding. Line i's previous log-sum-exp, c_i = log mu_i - u_i^{t-1} (read back
+# from the stored dual; a guess log(n + 1) for the first row pass, log nu_j - v_j^0 = log nu_j for the first
+# column pass), is such a shift once the duals move by less than ~27 per iteration. The inner loop is then
+# ``s += exp2((z + dual) * log2(e) - c * log2(e))``: one FFMA, one MUFU.EX2 (``ex2.approx.ftz`` for fp32 on
+# CUDA, rel. error ~2^-22; exact exp2 on CPU and for fp64) and one FADD per entry, no compare, no branch, no
+# rescale; slice partials are merged by plain addition (one shared write and two barriers per chunk instead
+# of two writes and four barriers). The merging thread checks the sum: inside [2^-40, 2^40] no term can
+# overflow and flushed terms are below 2^-76 of it; otherwise (the first iterations of extreme inputs) it
+# recomputes its line exactly with the running-maximum LSE of the serial kernels, alone. Deterministic.
+#
+# "shift-smem" also stages the first rows of the fp32 scores in shared memory (a float32 tile of
+# SHIFT_STAGE_FLOATS, row stride N | 1 so that row and column reads are both bank-conflict free: 211 of
+# 256 rows at 257 x 257, all of them up to 227 x 227); the other rows are read from L1/L2 as before.
+
+SHIFT_STAGE_FLOATS = wp.constant(53 * 1024)  # 212 KB
+SHIFT_TILE_FLOATS = wp.constant(53 * 1024 + 1)  # + a spare slot for idle lanes; of fp32 staging (+ 4/8 KB scratch < 227 KB on H100/H200)
+SHIFT_LO = wp.constant(9.094947017729282e-13)  # 2^-40
+SHIFT_HI = wp.constant(1099511627776.0)  # 2^40
+LOG2E = wp.constant(1.4426950408889634)
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+float y;
+asm("ex2.approx.ftz.f32 %0, %1;" : "=f"(y) : "f"(x));
+return y;
+#else
+return exp2f(x);
+#endif
+""")
+def ex2_f32(x: wp.float32) -> wp.float32: ...
+
+
+@wp.func_native("""
+return exp2(x);
+""")
+def ex2_f64(x: wp.float64) -> wp.float64: ...
+
+
+@wp.func
+def ex2(x: wp.float32):
+    return ex2_f32(x)
+
+
+@wp.func
+def ex2(x: wp.float64):  # noqa: F811 (overload)
+    return ex2_f64(x)
+
+
+@wp.func
+def shift_entry(z: wp.array3d(dtype=Any), zs: Any, ns: int, staged: int, b: int, line: int, k: int, row_pass: int,
+                along_first: int, dust: int, a: Any, dual: wp.array3d(dtype=Any), slot: int, c2: Any):
+    """exp2((z_k + dual_k) log2 e - c2) for entry k of the line: the staged copy zs[row * ns + col] when
+    ``staged``, else z[b, k, line] (``along_first``) or z[b, line, k], or ``a`` when ``dust``."""
+    x = a
+    if dust == 0:
+        if staged != 0:
+            if row_pass != 0:
+                x = type(a)(zs[line * ns + k])
+            else:
+                x = type(a)(zs[k * ns + line])
+        elif along_first != 0:
+            x = z[b, k, line]
+        else:
+            x = z[b, line, k]
+    return ex2((x + dual[b, slot, k]) * type(a)(LOG2E) - c2)
+
+
+@wp.func
+def shift_slice(z: wp.array3d(dtype=Any), zs: Any, ns: int, srows: int, b: int, line: int, start: int, step: int,
+                count: int, row_pass: int, along_first: int, dust: int, a: Any, dual: wp.array3d(dtype=Any),
+                slot: int, c2: Any):
+    """Partial sum over k = start, start + step, ... < count of the line's shifted exponentials; staged
+    entries (row < srows) come from shared memory. Two independent accumulators."""
+    acc = c2 - c2
+    acc2 = acc
+    step2 = step + step
+    for k in range(start, count, step2):
+        st = 0
+        if dust == 0:
+            if row_pass != 0:
+                if line < srows:
+                    st = 1
+            elif k < srows:
+                st = 1
+        acc += shift_entry(z, zs, ns, st, b, line, k, row_pass, along_first, dust, a, dual, slot, c2)
+        k1 = k + step
+        if k1 < count:
+            st1 = st
+            if row_pass == 0 and dust == 0:
+                st1 = 0
+                if k1 < srows:
+                    st1 = 1
+            acc2 += shift_entry(z, zs, ns, st1, b, line, k1, row_pass, along_first, dust, a, dual, slot, c2)
+    return acc + acc2
+
+
+@wp.kernel(launch_bounds=SLICED_BLOCK_DIM)
+def sinkhorn_forward_shift(
+    scores: wp.array3d(dtype=Any),
+    rows_src: wp.array3d(dtype=Any),
+    rows_transposed: int,
+    alpha: wp.array(dtype=Any),
+    row_mask: wp.array2d(dtype=wp.bool),
+    col_mask: wp.array2d(dtype=wp.bool),
+    counts: wp.array2d(dtype=wp.int32),
+    num_iters: int,
+    store_all: int,
+    stage_floats: int,
+    U: wp.array3d(dtype=Any),
+    V: wp.array3d(dtype=Any),
+    out: wp.array3d(dtype=Any),
+):
+    """Same contract as :func:`sinkhorn_forward` and thread layout as :func:`sinkhorn_forward_sliced`;
+    ``stage_floats`` (<= SHIFT_STAGE_FLOATS, 0: none) is how much of the shared tile the staged rows of the
+    scores may use (fp32 only: the tile is float32)."""
+    b, lane = wp.tid()
+    bd = wp.block_dim()
+    M = scores.shape[1]
+    N = scores.shape[2]
+    R = M + 1
+    C = N + 1
+    m = counts[b, 0]
+    n = counts[b, 1]
+    a = alpha[0]
+    zero = a - a
+    one = zero + type(zero)(1.0)
+    neg_inf = zero - type(zero)(wp.inf)
+    fill = zero + type(zero)(FILL)
+    l2e = type(zero)(LOG2E)
+    if m == 0 or n == 0:
+        for e in range(lane, R * C, bd):
+            out[b, e // C, e % C] = fill
+        return
+    scratch = wp.tile_zeros(shape=(1, SLICED_BLOCK_DIM), dtype=alpha.dtype, storage="shared")
+    zs = wp.tile_zeros(shape=(SHIFT_TILE_FLOATS,), dtype=wp.float32, storage="shared")
+    lt = wp.log(type(zero)(m + n))
+
+    # stage rows 0 .. srows - 1 of the scores (row stride ns = N | 1); block-uniform loop, one barrier per
+    # bd entries (each tile write is one); out-of-range lanes write the spare last slot
+    ns = N + 1 - N % 2
+    srows = wp.min(M, stage_floats // ns)
+    total = srows * ns
+    for e0 in range(0, total, bd):
+        e = e0 + lane
+        dst = SHIFT_STAGE_FLOATS
+        val = float(0.0)
+        if e < total:
+            i = e // ns
+            j = e % ns
+            if j < N:
+                dst = e
+                val = float(scores[b, i, j])
+        zs[dst] = val
+
+    rk = slices_per_line(bd, R)
+    rg = slice_stride(bd, R, rk)
+    rq = lane // rg
+    rr = lane % rg
+    ck = slices_per_line(bd, C)
+    cg = slice_stride(bd, C, ck)
+    cq = lane // cg
+    cr = lane % cg
+
+    for j in range(lane, C, bd):
+        if row_valid(col_mask, b, j, N):
+            V[b, 0, j] = zero
+        else:
+            V[b, 0, j] = neg_inf
+    sync_block()
+
+    for t in range(num_iters):
+        su = t * store_all
+        su_prev = (t - 1) * store_all
+        sv = t * store_all
+        sv1 = (t + 1) * store_all
+        # u_t = log mu - LSE_j(Z_ij + v_{t-1, j}); invalid columns have v = -inf
+        for r0 in range(0, R, rg):
+            i = r0 + rr
+            p = zero
+            c = zero
+            if i < R:
+                if row_valid(row_mask, b, i, M):
+                    if t == 0:
+                        c = wp.log(type(zero)(n + 1))
+                    else:
+                        c = log_mu(i, M, True, m, n, zero) - U[b, su_prev, i]
+                    if rq < rk:
+                        if i < M:
+                            p = shift_slice(rows_src, zs, ns, srows, b, i, rq, rk, N, 1, rows_transposed, 0, a, V,
+                                            su, c * l2e)
+                        else:
+                            p = shift_slice(rows_src, zs, ns, 0, b, i, rq, rk, N, 1, 0, 1, a, V, su, c * l2e)
+            scratch[0, lane] = p  # (a barrier)
+            if rq == 0 and i < R:
+                u = neg_inf
+                if row_valid(row_mask, b, i, M):
+                    s = ex2((a + V[b, su, N]) * l2e - c * l2e)  # the dustbin column
+                    for q in range(rk):
+                        s += scratch[0, q * rg + rr]
+                    lse = c + wp.log(s)
+                    if not (s >= type(zero)(SHIFT_LO) and s <= type(zero)(SHIFT_HI)):
+                        mx = a + V[b, su, N]
+                        s = one
+                        if i < M:
+                            mx, s = lse_line(scores, b, i, N, 0, V, su, mx, s)
+                        else:
+                            mx, s = lse_dustbin(a, N, V, b, su, mx, s)
+                        lse = mx + wp.log(s)
+                    u = log_mu(i, M, True, m, n, zero) - lse
+                U[b, su, i] = u
+            sync_block()
+        # v_t = log nu - LSE_i(Z_ij + u_t, i); invalid rows have u = -inf
+        for c0 in range(0, C, cg):
+            j = c0 + cr
+            p = zero
+            c = zero
+            if j < C:
+                if row_valid(col_mask, b, j, N):
+                    c = log_mu(j, N, True, n, m, zero) - V[b, sv, j]
+                    if cq < ck:
+                        if j < N:
+                            p = shift_slice(scores, zs, ns, srows, b, j, cq, ck, M, 0, 1, 0, a, U, su, c * l2e)
+                        else:
+                            p = shift_slice(scores, zs, ns, 0, b, j, cq, ck, M, 0, 1, 1, a, U, su, c * l2e)
+            scratch[0, lane] = p  # (a barrier)
+            if cq == 0 and j < C:
+                v = neg_inf
+                if row_valid(col_mask, b, j, N):
+                    s = ex2((a + U[b, su, M]) * l2e - c * l2e)  # the dustbin row
+                    for q in range(ck):
+                        s += scratch[0, q * cg + cr]
+                    lse = c + wp.log(s)
+                    if not (s >= type(zero)(SHIFT_LO) and s <= type(zero)(SHIFT_HI)):
+                        mx = a + U[b, su, M]
+                        s = one
+                        if j < N:
+                            mx, s = lse_line(scores, b, j, M, 1, U, su, mx, s)
+                        else:
+                            mx, s = lse_dustbin(a, M, U, b, su, mx, s)
+                        lse = mx + wp.log(s)
+                    v = log_mu(j, N, True, n, m, zero) - lse
+                V[b, sv1, j] = v
+            sync_block()
+
+    su = (num_iters - 1) * store_all
+    sv = num_iters * store_all
+    for e in range(lane, R * C, bd):
+        i = e // C
+        j = e % C
+        r = fill
+        if row_valid(row_mask, b, i, M) and row_valid(col_mask, b, j, N):
+            z = a
+            if i < M and j < N:
+                z = scores[b, i, j]
+            r = z + U[b, su, i] + V[b, sv, j] + lt
+        out[b, i, j] = r
+
+
+for _t in (wp.float32, wp.float64):
+    _a3 = wp.array3d(dtype=_t)
+    wp.overload(sinkhorn_forward_shift, {"scores": _a3, "rows_src": _a3, "alpha": wp.array(dtype=_t), "U": _a3,
+                                         "V": _a3, "out": _a3})

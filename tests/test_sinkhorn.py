@@ -51,6 +51,9 @@ def both(scores, alpha, iters, rm=None, cm=None):
     return [ops.log_sinkhorn(scores, alpha, iters, rm, cm, backend=be) for be in ("torch", "warp")]
 
 
+ALL_FAMILIES = ["lines", "sliced", "sliced512", "serial", "shift", "shift512", "shift-smem", "shift-smem512"]
+
+
 def test_fill_constant_agrees():
     assert float(ksink.FILL) == FILL and FILL <= -1e4
 
@@ -131,7 +134,7 @@ def test_kernel_families_agree(monkeypatch, layout):
     rm[1] = False
     grad = torch.randn((4, 12, 8), generator=g, dtype=torch.float64)
     res = []
-    for fam in ("lines", "sliced", "serial"):
+    for fam in ALL_FAMILIES:
         monkeypatch.setattr(bind, "FAMILY", fam)
         res.append(_warp_run(scores, 0.3, 9, rm, cm, grad))
     for other in res[1:]:
@@ -139,13 +142,36 @@ def test_kernel_families_agree(monkeypatch, layout):
             torch.testing.assert_close(x, y, rtol=1e-12, atol=1e-12)
 
 
-def test_default_family_is_lines():
+def test_default_family_is_auto():
+    """Default: sliced forward; serial backward up to 129 x 129, sliced above (the H100 table in the bindings)."""
     from miretr_fast.bindings import sinkhorn as bind
 
-    assert bind.FAMILY == "lines" and bind._kernels()[0] is ksink.sinkhorn_forward_lines
+    assert bind.FAMILY == "auto" and bind._kernels()[0] is ksink.sinkhorn_forward_sliced
+    assert bind._family(False, 64, 64) == "sliced" and bind._family(False, 256, 256) == "sliced"  # forward
+    assert bind._family(True, 64, 64) == "serial" and bind._family(True, 128, 128) == "serial"
+    assert bind._family(True, 256, 256) == "sliced" and bind._family(True, 129, 20) == "sliced"
 
 
-@pytest.mark.parametrize("family", ["lines", "sliced", "serial"])
+def test_shift_fallback_and_staging(monkeypatch):
+    """shift kernels: extreme scores (the shifted sum leaves its window, exact per-line fallback), fully padded
+    matrices and partly staged fp32 rows (budget shrunk to 5 of 23 rows) against the torch reference."""
+    from miretr_fast.bindings import sinkhorn as bind
+
+    monkeypatch.setattr(bind, "STAGE_ON_CPU", True)
+    monkeypatch.setattr(bind, "STAGE_FLOATS", 5 * 17)
+    g = torch.Generator().manual_seed(21)
+    for scale, tol in ((1.0, 1e-5), (1e3, 2e-3)):
+        scores = (torch.rand((3, 23, 16), generator=g) * 2 - 1) * 3 * scale
+        rm, cm = random_masks(3, 23, 16, g, p=0.8)
+        rm[2] = False
+        want = ops.log_sinkhorn(scores, 0.5, 25, rm, cm, backend="torch")
+        for fam in ("shift", "shift-smem", "shift512"):
+            monkeypatch.setattr(bind, "FAMILY", fam)
+            got = ops.log_sinkhorn(scores, 0.5, 25, rm, cm, backend="warp")
+            torch.testing.assert_close(got, want, rtol=1e-5, atol=tol)
+
+
+@pytest.mark.parametrize("family", ALL_FAMILIES)
 def test_cooperative_blocks_on_cpu(monkeypatch, family):
     """The CUDA block structure on CPU: Warp's cooperative CPU blocks (fibers, real barriers and shared
     scratch) with 40 threads per matrix and the transposed row source. Shapes cover several threads per
@@ -163,6 +189,8 @@ def test_cooperative_blocks_on_cpu(monkeypatch, family):
     monkeypatch.setattr(bind, "CPU_BLOCK_DIM", 40)
     monkeypatch.setattr(bind, "TRANSPOSED_ROWS", {"cpu"})
     monkeypatch.setattr(bind, "FAMILY", family)
+    monkeypatch.setattr(bind, "STAGE_ON_CPU", True)
+    monkeypatch.setattr(bind, "STAGE_FLOATS", 7 * 15)  # shift-smem: rows 0..6 staged (fp32 case below)
     for shape in ((3, 12, 14), (2, 45, 20)):
         g = torch.Generator().manual_seed(shape[1])
         scores = torch.randn(shape, generator=g, dtype=torch.float64) * 2
@@ -178,6 +206,10 @@ def test_cooperative_blocks_on_cpu(monkeypatch, family):
         torch.autograd.backward(out, grad * (out > FILL / 2))
         for x, y in zip(got, (out.detach(), s.grad, a.grad)):
             torch.testing.assert_close(x, y, rtol=1e-11, atol=1e-11)
+        s32 = scores.float()
+        got32 = ops.log_sinkhorn(s32, 0.6, 7, rm, cm, backend="warp")
+        torch.testing.assert_close(got32, ops.log_sinkhorn(s32, 0.6, 7, rm, cm, backend="torch"),
+                                   rtol=1e-5, atol=1e-5)
 
 
 def test_gradcheck_float64_warp():
@@ -375,7 +407,7 @@ def test_bad_input(kwargs, err, match):
 
 
 @pytest.mark.cuda
-@pytest.mark.parametrize("family", ["lines", "sliced", "serial"])
+@pytest.mark.parametrize("family", ALL_FAMILIES)
 @pytest.mark.parametrize("shape", [(3, 20, 17), (16, 256, 256), (4, 300, 290), (2, 1, 1), (3, 1100, 40),
                                    (2, 64, 64), (2, 128, 128)])
 def test_cuda_parity(shape, family, monkeypatch):
