@@ -64,14 +64,12 @@ def _axis_cap(b: int) -> int:
     return max(2, min(_MAX_AXIS, int((2.0**_KEY_BITS / max(b, 1)) ** (1.0 / 3.0)) - 1))
 
 
-def _layout(mins: list, maxs: list, counts: list[int], cells: list[float]):
-    """Host-side grid layout per cloud (plain Python: no per-element tensor ops): origin, cell size (enlarged
-    to the axis cap), dims, key base, as float64 / int64 CPU tensors, and the total key count."""
-    b = len(counts)
-    cap = _axis_cap(b)
+def _layout_lists(mins: list, maxs: list, counts: list[int], cells: list[float], cap: int):
+    """Host-side grid layout per cloud in plain Python: origin, cell size (enlarged to the axis cap), dims,
+    key base (lists) and the total key count."""
     origin, cell, dims, base = [], [], [], []
     total = 0
-    for c in range(b):
+    for c in range(len(counts)):
         base.append(total)
         if counts[c] == 0:
             origin.append([0.0, 0.0, 0.0])
@@ -86,6 +84,12 @@ def _layout(mins: list, maxs: list, counts: list[int], cells: list[float]):
         cell.append(h)
         dims.append(d)
         total += d[0] * d[1] * d[2]
+    return origin, cell, dims, base, total
+
+
+def _layout(mins: list, maxs: list, counts: list[int], cells: list[float]):
+    """:func:`_layout_lists` with the axis cap of ``len(counts)`` clouds, as float64 / int64 CPU tensors."""
+    origin, cell, dims, base, total = _layout_lists(mins, maxs, counts, cells, _axis_cap(len(counts)))
     return (torch.tensor(origin, dtype=torch.float64), torch.tensor(cell, dtype=torch.float64),
             torch.tensor(dims, dtype=torch.int64), torch.tensor(base, dtype=torch.int64), total)
 

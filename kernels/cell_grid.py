@@ -116,3 +116,92 @@ for _vec in (wp.vec3f, wp.vec3d):
     _pts = wp.array(dtype=_vec)
     wp.overload(cell_keys_kernel, {"points": _pts})
     wp.overload(gather_sorted, {"points": _pts, "sorted_points": _pts})
+
+
+# ---- one grid over every stage of a pyramid (bindings/pyramid.py) ----
+# Grid clouds are (stage, cloud) pairs g = stage * B + cloud. The host layout sits in one flat int64 upload
+# ``lay`` with its float64 view ``lay_f``: lay_f[3g + d] = origin, lay_f[o_cell + g] = cell size,
+# lay[o_dims + 3g + d] = dims, lay[o_base + g] = key base, lay[o_stage + s] = first stacked point of stage s.
+
+
+@wp.func
+def flat_key(g: int, ix: int, iy: int, iz: int, lay: wp.array(dtype=wp.int64), o_dims: int, o_base: int):
+    return lay[o_base + g] + wp.int64(ix) + lay[o_dims + 3 * g] * (wp.int64(iy) + lay[o_dims + 3 * g + 1] * wp.int64(iz))
+
+
+@wp.func
+def flat_cell_run(
+    g: int,
+    x0: int,
+    x1: int,
+    iy: int,
+    iz: int,
+    lay: wp.array(dtype=wp.int64),
+    o_dims: int,
+    o_base: int,
+    cell_keys: wp.array(dtype=wp.int64),
+    cell_start: wp.array(dtype=wp.int32),
+    num_cells: int,
+):
+    """:func:`cell_run` with the flat layout."""
+    a = lower_bound(cell_keys, num_cells, flat_key(g, x0, iy, iz, lay, o_dims, o_base))
+    b = lower_bound(cell_keys, num_cells, flat_key(g, x1, iy, iz, lay, o_dims, o_base) + wp.int64(1))
+    return wp.vec2i(cell_start[a], cell_start[b])
+
+
+@wp.kernel
+def multi_cell_keys(
+    points: wp.array(dtype=Any),
+    cloud: wp.array(dtype=wp.int32),
+    lay: wp.array(dtype=wp.int64),
+    lay_f: wp.array(dtype=wp.float64),
+    num_stages: int,
+    num_clouds: int,
+    o_cell: int,
+    o_dims: int,
+    o_base: int,
+    o_stage: int,
+    keys: wp.array(dtype=wp.int64),
+    order: wp.array(dtype=wp.int32),
+):
+    """cell_keys_kernel over the stacked points of all stages (cloud ids stage-local)."""
+    i = wp.tid()
+    s = int(0)
+    while s < num_stages - 1 and lay[o_stage + s + 1] <= wp.int64(i):
+        s += 1
+    g = s * num_clouds + int(cloud[i])
+    p = points[i]
+    h = lay_f[o_cell + g]
+    ix = cell_coord(wp.float64(p[0]), lay_f[3 * g], h, lay[o_dims + 3 * g])
+    iy = cell_coord(wp.float64(p[1]), lay_f[3 * g + 1], h, lay[o_dims + 3 * g + 1])
+    iz = cell_coord(wp.float64(p[2]), lay_f[3 * g + 2], h, lay[o_dims + 3 * g + 2])
+    keys[i] = flat_key(g, ix, iy, iz, lay, o_dims, o_base)
+    order[i] = i
+
+
+@wp.kernel
+def scatter_gather_cells(
+    keys: wp.array(dtype=wp.int64),
+    flags: wp.array(dtype=wp.int32),
+    cell_id: wp.array(dtype=wp.int32),
+    order: wp.array(dtype=wp.int32),
+    points: wp.array(dtype=Any),
+    n: int,
+    cell_keys: wp.array(dtype=wp.int64),
+    cell_start: wp.array(dtype=wp.int32),
+    sorted_points: wp.array(dtype=Any),
+):
+    """scatter_cells + gather_sorted in one launch (``n`` sorted points; keys/order may be longer)."""
+    j = wp.tid()
+    if flags[j] == 1:
+        cell_keys[cell_id[j] - 1] = keys[j]
+        cell_start[cell_id[j] - 1] = j
+    if j == n - 1:
+        cell_start[cell_id[j]] = n
+    sorted_points[j] = points[order[j]]
+
+
+for _vec in (wp.vec3f, wp.vec3d):
+    _pts = wp.array(dtype=_vec)
+    wp.overload(multi_cell_keys, {"points": _pts})
+    wp.overload(scatter_gather_cells, {"points": _pts, "sorted_points": _pts})

@@ -178,3 +178,140 @@ for _vec in (wp.vec3f, wp.vec3d):
     wp.overload(voxel_index, {"points": _pts})
     wp.overload(voxel_barycenters, {"points": _pts, "out": _pts})
     wp.overload(barycenter_grad, {"grad_out": _pts, "grad_points": _pts})
+
+
+# ---- fused pyramid stage (bindings/pyramid.py): same arithmetic as packed_keys / voxel_starts /
+# voxels_per_cloud / voxel_barycenters, fewer launches, host layout in one flat upload ``lay`` (int64, with
+# its float64 view ``lay_f``): lay_f[3c + d] = origin of cloud c, lay[3B + 3c + d] = dims, lay[6B + c] = base.
+
+
+@wp.kernel
+def stage_keys(
+    points: wp.array(dtype=Any),
+    cloud: wp.array(dtype=wp.int32),
+    lay: wp.array(dtype=wp.int64),
+    lay_f: wp.array(dtype=wp.float64),
+    num_clouds: int,
+    voxel: wp.float64,
+    keys: wp.array(dtype=Any),
+    order: wp.array(dtype=wp.int32),
+):
+    i = wp.tid()
+    c = int(cloud[i])
+    p = points[i]
+    ix = voxel_coord(wp.float64(p[0]), lay_f[3 * c], voxel)
+    iy = voxel_coord(wp.float64(p[1]), lay_f[3 * c + 1], voxel)
+    iz = voxel_coord(wp.float64(p[2]), lay_f[3 * c + 2], voxel)
+    d0 = lay[3 * num_clouds + 3 * c]
+    d1 = lay[3 * num_clouds + 3 * c + 1]
+    keys[i] = type(keys[i])(lay[6 * num_clouds + c] + ix + d0 * (iy + d1 * iz))
+    order[i] = i
+
+
+@wp.kernel
+def stage_finish(
+    flags: wp.array(dtype=wp.int32),
+    voxel_id: wp.array(dtype=wp.int32),
+    order: wp.array(dtype=wp.int32),
+    points: wp.array(dtype=Any),
+    lengths: wp.array(dtype=wp.int64),
+    num_clouds: int,
+    n: int,
+    starts: wp.array(dtype=wp.int32),
+    gathered: wp.array(dtype=Any),
+    out_lengths: wp.array(dtype=wp.int64),
+    stats: wp.array(dtype=wp.float64),
+    soff: int,
+):
+    """voxel_starts + the sentinel starts[m] = n + the sorted gather of the points + voxels_per_cloud, and the
+    next stage's sizes into its stats block (``stats[soff + 6B:]``: per-cloud sizes, then the total m)."""
+    j = wp.tid()
+    if j < n:
+        if flags[j] == 1:
+            starts[voxel_id[j] - 1] = j
+        gathered[j] = points[order[j]]
+        if j == n - 1:
+            starts[voxel_id[j]] = n
+            stats[soff + 7 * num_clouds] = wp.float64(voxel_id[j])
+    if j < num_clouds:
+        first = wp.int64(0)
+        for b in range(j):
+            first += lengths[b]
+        last = first + lengths[j]
+        count = wp.int64(0)
+        if last > first:
+            before = int(0)
+            if first > wp.int64(0):
+                before = voxel_id[int(first) - 1]
+            count = wp.int64(voxel_id[int(last) - 1] - before)
+        out_lengths[j] = count
+        stats[soff + 6 * num_clouds + j] = wp.float64(count)
+
+
+@wp.kernel
+def stage_barycenters(
+    gathered: wp.array(dtype=Any),
+    order: wp.array(dtype=wp.int32),
+    starts: wp.array(dtype=wp.int32),
+    voxel_id: wp.array(dtype=wp.int32),
+    n: int,
+    cloud: wp.array(dtype=wp.int32),
+    num_clouds: int,
+    chunk: int,
+    out: wp.array(dtype=Any),
+    out_cloud: wp.array(dtype=wp.int32),
+    stats: wp.array(dtype=wp.float64),
+    soff: int,
+):
+    """voxel_barycenters over ``chunk`` consecutive voxels per thread (launched for an upper bound of voxels:
+    the count m = voxel_id[n - 1] is read on the device), plus the cloud id of every output point and the
+    next stage's bounds (lo and -hi, atomic_min into +inf-filled ``stats[soff:]``, one atomic per chunk
+    and cloud as in ``batching.stage_bounds``)."""
+    t = wp.tid()
+    m = voxel_id[n - 1]
+    begin = t * chunk
+    end = wp.min(begin + chunk, m)
+    big = wp.float64(1.0e308)
+    mn = wp.vec3d(big, big, big)
+    mx = wp.vec3d(-big, -big, -big)
+    seen = int(0)
+    c = int(-1)
+    for v in range(begin, end):
+        first = starts[v]
+        last = starts[v + 1]
+        s = wp.vec3d()
+        for j in range(first, last):
+            p = gathered[j]
+            s += wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
+        s = s / wp.float64(last - first)
+        q = out[v]
+        for d in range(3):
+            q[d] = type(q[0])(s[d])
+        out[v] = q
+        cv = int(cloud[order[first]])
+        out_cloud[v] = cv
+        if cv != c:
+            if seen > 0:
+                for d in range(3):
+                    wp.atomic_min(stats, soff + 3 * c + d, mn[d])
+                    wp.atomic_min(stats, soff + 3 * num_clouds + 3 * c + d, -mx[d])
+            mn = wp.vec3d(big, big, big)
+            mx = wp.vec3d(-big, -big, -big)
+            seen = 0
+            c = cv
+        qd = wp.vec3d(wp.float64(q[0]), wp.float64(q[1]), wp.float64(q[2]))
+        mn = wp.min(mn, qd)
+        mx = wp.max(mx, qd)
+        seen += 1
+    if seen > 0:
+        for d in range(3):
+            wp.atomic_min(stats, soff + 3 * c + d, mn[d])
+            wp.atomic_min(stats, soff + 3 * num_clouds + 3 * c + d, -mx[d])
+
+
+for _vec in (wp.vec3f, wp.vec3d):
+    _pts = wp.array(dtype=_vec)
+    for _key in (wp.int32, wp.int64):
+        wp.overload(stage_keys, {"points": _pts, "keys": wp.array(dtype=_key)})
+    wp.overload(stage_finish, {"points": _pts, "gathered": _pts})
+    wp.overload(stage_barycenters, {"gathered": _pts, "out": _pts})

@@ -16,7 +16,7 @@ from typing import Any
 
 import warp as wp
 
-from .cell_grid import cell_coord, cell_run
+from .cell_grid import cell_coord, cell_run, flat_cell_run
 
 wp.set_module_options({"enable_backward": False, "fuse_fp": False})
 
@@ -257,12 +257,107 @@ def _make_knn(cap: int, scalar):
     return knn_select
 
 
+def _make_multi(cap: int, scalar):
+    """Capped radius search of several query sets against one multi-stage grid (see
+    :mod:`miretr_fast.kernels.cell_grid`, flat layout) in one launch: the pyramid's conv, pooling and
+    upsampling queries of every stage. Set ``s`` is row ``lay[o_sets + 8 s:]`` = (first stacked query point,
+    query count, grid stage, limit, pad value, flat output offset, first thread, unused) and radius^2
+    ``lay_f[o_r2 + s]``. The selection per query is that of ``radius_select``; indices are stage-local."""
+    vec3 = wp.types.vector(3, scalar)
+    dvec = wp.types.vector(length=cap, dtype=scalar)
+    ivec = wp.types.vector(length=cap, dtype=wp.int32)
+
+    @wp.kernel(module="unique", module_options=_OPTIONS)
+    def multi_radius_select(
+        q_points: wp.array(dtype=vec3),
+        q_cloud: wp.array(dtype=wp.int32),
+        sorted_points: wp.array(dtype=vec3),
+        sorted_index: wp.array(dtype=wp.int32),
+        lay: wp.array(dtype=wp.int64),
+        lay_f: wp.array(dtype=wp.float64),
+        num_clouds: int,
+        o_cell: int,
+        o_r2: int,
+        o_dims: int,
+        o_base: int,
+        o_stage: int,
+        o_sets: int,
+        num_sets: int,
+        cell_id: wp.array(dtype=wp.int32),
+        n_sorted: int,
+        cell_keys: wp.array(dtype=wp.int64),
+        cell_start: wp.array(dtype=wp.int32),
+        out: wp.array(dtype=wp.int64),
+    ):
+        t = wp.tid()
+        s = int(0)
+        while s < num_sets - 1 and lay[o_sets + 8 * (s + 1) + 6] <= wp.int64(t):
+            s += 1
+        row = o_sets + 8 * s
+        local = wp.int64(t) - lay[row + 6]
+        qi = int(lay[row] + local)
+        gs = int(lay[row + 2])
+        limit = int(lay[row + 3])
+        pad = lay[row + 4]
+        dst = lay[row + 5] + local * wp.int64(limit)
+        r2 = scalar(lay_f[o_r2 + s])
+        shift = int(lay[o_stage + gs])
+        q = q_points[qi]
+        c = gs * num_clouds + int(q_cloud[qi])
+        ncell = cell_id[n_sorted - 1]
+        dd = dvec()
+        ii = ivec()
+        cnt = int(0)
+        nx = lay[o_dims + 3 * c]
+        if nx > wp.int64(0):
+            ny = lay[o_dims + 3 * c + 1]
+            nz = lay[o_dims + 3 * c + 2]
+            h = lay_f[o_cell + c]
+            cx = cell_coord(wp.float64(q[0]), lay_f[3 * c], h, nx)
+            cy = cell_coord(wp.float64(q[1]), lay_f[3 * c + 1], h, ny)
+            cz = cell_coord(wp.float64(q[2]), lay_f[3 * c + 2], h, nz)
+            x0 = wp.max(cx - 1, 0)
+            x1 = wp.min(cx + 1, int(nx) - 1)
+            for iz in range(wp.max(cz - 1, 0), wp.min(cz + 1, int(nz) - 1) + 1):
+                for iy in range(wp.max(cy - 1, 0), wp.min(cy + 1, int(ny) - 1) + 1):
+                    run = flat_cell_run(c, x0, x1, iy, iz, lay, o_dims, o_base, cell_keys, cell_start, ncell)
+                    for j in range(run[0], run[1]):
+                        d2 = sq_dist(q, sorted_points[j])
+                        if d2 < r2:
+                            idx = sorted_index[j] - shift
+                            last = wp.max(cnt - 1, 0)
+                            better = d2 < dd[last] or (d2 == dd[last] and idx < ii[last])
+                            if cnt < limit or better:
+                                p = wp.min(cnt, limit - 1)
+                                while p > 0:
+                                    pd = dd[p - 1]
+                                    pi = ii[p - 1]
+                                    if pd > d2 or (pd == d2 and pi > idx):
+                                        dd[p] = pd
+                                        ii[p] = pi
+                                        p -= 1
+                                    else:
+                                        break
+                                dd[p] = d2
+                                ii[p] = idx
+                                cnt = wp.min(cnt + 1, limit)
+        for p in range(limit):
+            if p < cnt:
+                out[int(dst + wp.int64(p))] = wp.int64(ii[p])
+            else:
+                out[int(dst + wp.int64(p))] = pad
+
+    return multi_radius_select
+
+
 _RADIUS: dict = {}
 _KNN: dict = {}
+_MULTI: dict = {}
 for _cap in CAPACITIES:
     for _s in (wp.float32, wp.float64):
         _RADIUS[(_cap, _s)] = _make_radius(_cap, _s)
         _KNN[(_cap, _s)] = _make_knn(_cap, _s)
+        _MULTI[(_cap, _s)] = _make_multi(_cap, _s)
 
 
 def capacity(limit: int) -> int:
@@ -279,3 +374,7 @@ def radius_select_kernel(limit: int, scalar):
 
 def knn_select_kernel(k: int, scalar):
     return _KNN[(capacity(k), scalar)]
+
+
+def multi_radius_select_kernel(limit: int, scalar):
+    return _MULTI[(capacity(limit), scalar)]

@@ -85,3 +85,24 @@ def test_cuda_pyramid_parity():
     for field in ("lengths", "neighbors", "subsampling", "upsampling"):
         for a, b in zip(getattr(t, field), getattr(w, field)):
             assert torch.equal(a, b.cpu())
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_fused_warp_pyramid_matches_composed(dtype):
+    """bindings.pyramid's fused path (one read per stage, one grid for all stages, one query launch) equals
+    the composed grid_subsample + pyramid_neighbors path bit for bit, empty clouds and odd sizes included."""
+    from miretr_fast.bindings import pyramid as bp
+    from miretr_fast.bindings import runtime
+
+    runtime.ensure_init()
+    g = torch.Generator().manual_seed(1)
+    for lens, stages, limits in (([300, 0, 200], 3, [20, 10, 40]), ([400, 1, 250, 3], 5, [16, 17, 33, 8, 64]),
+                                 ([700], 1, [5])):
+        n = sum(lens)
+        pts = (torch.rand(n, 3, generator=g, dtype=torch.float64) * 0.5 + 7.0).to(dtype)
+        radii = [0.025 * 2**s for s in range(stages)]
+        fused = bp._fused(pts, torch.tensor(lens), stages, 0.01, radii, limits)
+        composed = bp._composed(pts, torch.tensor(lens), stages, 0.01, radii, limits)
+        for a, b in zip(fused, composed):
+            assert len(a) == len(b)
+            assert all(x.dtype == y.dtype and torch.equal(x, y) for x, y in zip(a, b))

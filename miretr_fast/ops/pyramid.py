@@ -80,8 +80,8 @@ def precompute_pyramid(
     Args:
         points: (N, 3) float32/float64; lengths: (B,) cloud sizes.
         num_stages: int >= 1; voxel_size, radius: floats > 0; neighbor_limits: num_stages ints >= 1.
-        backend: ``"torch"``, ``"warp"`` or ``None`` (the Warp path builds one cell grid per stage and reuses
-            it for that stage's conv, pooling and the finer stage's upsampling queries).
+        backend: ``"torch"``, ``"warp"`` or ``None`` (the Warp path, :mod:`miretr_fast.bindings.pyramid`, reads
+            each stage's bounds once, builds one cell grid over all stages and runs every query in one launch).
     """
     points = check.points(points, "points")
     lengths = check.lengths(lengths, "lengths", points.shape[0], points.device)
@@ -89,10 +89,9 @@ def precompute_pyramid(
     voxel_size = check.positive_float(voxel_size, "voxel_size")
     radius = check.positive_float(radius, "radius")
     limits = _limits(neighbor_limits, num_stages)
-    impl = dispatch(backend, points.device, "neighbors", "pyramid_neighbors")
-    pts, lens = _stage_points(points, lengths, num_stages, voxel_size, backend)
+    impl = dispatch(backend, points.device, "pyramid", "pyramid")
     radii = [radius * 2**s for s in range(num_stages)]
-    conv, pool, up = impl(pts, lens, radii, limits)
+    pts, lens, conv, pool, up = impl(points, lengths, num_stages, voxel_size, radii, limits)
     return Pyramid(pts, lens, conv, pool, up)
 
 
