@@ -141,21 +141,18 @@ def _fused(points, lengths, num_stages, voxel_size, radii, limits):
         lay, lay_f = _upload([x for o in origin for x in o], [x for d in dims for x in d] + base, device)
         p = runtime.typed(pts[s], vec)
         keys = torch.empty(2 * n, dtype=torch.int32 if total < (1 << 31) else torch.int64, device=device)
-        order = torch.empty(2 * n, dtype=torch.int32, device=device)
+        # int32 work buffers in one allocation (order first: the sort's buffer stays at the block's start)
+        order, flags, ids, starts, out_cloud = torch.empty(6 * n + 1, dtype=torch.int32, device=device).split(
+            (2 * n, n, n, n + 1, n))
         runtime.launch(kg.stage_keys, n, [p, clouds[s], lay, lay_f, b, wp.float64(v), keys, order], device)
         _sort(keys, order, n, total - 1)
-        flags = torch.empty(n, dtype=torch.int32, device=device)
-        ids = torch.empty(n, dtype=torch.int32, device=device)
         runtime.launch(kb.run_starts, n, [keys, flags], device)
         _scan(flags, ids)
-        starts = torch.empty(n + 1, dtype=torch.int32, device=device)
-        gathered = torch.empty((n, 3), dtype=dtype, device=device)
+        gathered, out = torch.empty((2 * n, 3), dtype=dtype, device=device).split(n)  # out: upper bound
         out_lengths = torch.empty(b, dtype=torch.int64, device=device)
         runtime.launch(kg.stage_finish, max(n, b),
                        [flags, ids, order, p, lens[s], b, n, starts, runtime.typed(gathered, vec), out_lengths,
                         stats, (s + 1) * width], device)
-        out = torch.empty((n, 3), dtype=dtype, device=device)  # upper bound: sliced after the next read
-        out_cloud = torch.empty(n, dtype=torch.int32, device=device)
         runtime.launch(kg.stage_barycenters, (n + vchunk - 1) // vchunk,
                        [runtime.typed(gathered, vec), order, starts, ids, n, clouds[s], b, vchunk,
                         runtime.typed(out, vec), out_cloud, stats, (s + 1) * width], device)
@@ -204,16 +201,14 @@ def _neighbors(pts, clouds, sizes, bounds, b, radii, limits):
     scloud = torch.cat(clouds) if stages > 1 else clouds[0]
     p = runtime.typed(spts, vec)
     keys = torch.empty(2 * total_n, dtype=torch.int64, device=device)
-    order = torch.empty(2 * total_n, dtype=torch.int32, device=device)
+    order, flags, ids, cell_start = torch.empty(5 * total_n + 1, dtype=torch.int32, device=device).split(
+        (2 * total_n, total_n, total_n, total_n + 1))
     runtime.launch(kc.multi_cell_keys, total_n,
                    [p, scloud, lay, lay_f, stages, b, o_cell, o_dims, o_base, o_stage, keys, order], device)
     _sort(keys, order, total_n, max(total, 2) - 1)
-    flags = torch.empty(total_n, dtype=torch.int32, device=device)
-    ids = torch.empty(total_n, dtype=torch.int32, device=device)
     runtime.launch(kb.run_starts, total_n, [keys, flags], device)
     _scan(flags, ids)
     cell_keys = torch.empty(total_n, dtype=torch.int64, device=device)
-    cell_start = torch.empty(total_n + 1, dtype=torch.int32, device=device)
     sorted_points = torch.empty((total_n, 3), dtype=dtype, device=device)
     runtime.launch(kc.scatter_gather_cells, total_n,
                    [keys, flags, ids, order, p, total_n, cell_keys, cell_start, runtime.typed(sorted_points, vec)],
@@ -223,5 +218,5 @@ def _neighbors(pts, clouds, sizes, bounds, b, radii, limits):
     runtime.launch(kernel, thread,
                    [p, scloud, runtime.typed(sorted_points, vec), order, lay, lay_f, b, o_cell, o_r2, o_dims, o_base,
                     o_stage, o_sets, len(sets), ids, total_n, cell_keys, cell_start, out], device)
-    views = [out[o:o + nq * lim].view(nq, lim) for o, nq, lim in shapes]
+    views = [v.view(nq, lim) for v, (_, nq, lim) in zip(out.split([nq * lim for _, nq, lim in shapes]), shapes)]
     return views[:stages], views[stages:2 * stages - 1], views[2 * stages - 1:]

@@ -4,7 +4,7 @@ and each read a sync that drains the queue, so these counts (not the CPU time) s
 The bounds sit at what the fused path (bindings/pyramid.py) achieves, so a regression fails.
 
 Before the fused path (composed grid_subsample + pyramid_neighbors): 48 launches, 7 sorts, 7 scans, 238 aten
-ops, 12 host reads (9 .tolist() + 3 scalar reads) for the 2-cloud, 4-stage case below.
+ops, 12 host reads (9 .tolist() + 3 scalar reads) for the 2-cloud, 4-stage case below; fused: 17, 4, 4, 64, 6.
 """
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ from miretr_fast import ops
 MAX_LAUNCHES = 17
 MAX_SORTS = 4
 MAX_SCANS = 4
-MAX_ATEN = 90
+MAX_ATEN = 68
 MAX_HOST_READS = 6  # 2 in the input validation + 1 per stage
 
 
