@@ -45,14 +45,35 @@ def _grid_geometry(lo: list, hi: list, lengths: list[int], voxel_size: float):
     return origin, dims
 
 
+def _cpu_cloud_bounds(points: torch.Tensor, lengths: torch.Tensor):
+    """CPU: (N,) int32 cloud ids and per-cloud ``[min xyz, max xyz, size]`` rows as Python floats
+    (+inf / -inf corners for empty clouds), as :func:`cloud_ids_and_bounds` computes them."""
+    sizes = lengths.tolist()
+    cloud = torch.repeat_interleave(torch.arange(len(sizes), dtype=torch.int32), lengths)
+    rows, start = [], 0
+    for size in sizes:
+        if size == 0:
+            rows.append([math.inf] * 3 + [-math.inf] * 3 + [0.0])
+            continue
+        lo, hi = torch.aminmax(points[start:start + size], dim=0)
+        rows.append(lo.double().tolist() + hi.double().tolist() + [float(size)])
+        start += size
+    return cloud, rows
+
+
 def _group_voxels(points: torch.Tensor, lengths: torch.Tensor, voxel_size: float):
     """Sort points by (cloud, voxel); returns (order, starts, cloud, number of voxels)."""
     device, n, b = points.device, points.shape[0], lengths.numel()
     vec = runtime.vec3_dtype(points.dtype)
     pts = runtime.typed(points, vec)
     wp_offsets = offsets(lengths)
-    cloud, lo, hi = cloud_ids_and_bounds(points, lengths, wp_offsets)
-    bounds = torch.cat([lo, hi, lengths.to(torch.float64)[:, None]], 1).tolist()  # one device read
+    if device.type == "cpu":
+        # Warp's CPU backend runs one thread: the per-cloud min/max reductions go to torch's threaded ones
+        # (exact either way: a min/max of float32 values widened to float64 is the same number)
+        cloud, bounds = _cpu_cloud_bounds(points, lengths)
+    else:
+        cloud, lo, hi = cloud_ids_and_bounds(points, lengths, wp_offsets)
+        bounds = torch.cat([lo, hi, lengths.to(torch.float64)[:, None]], 1).tolist()  # one device read
     origin, dims = _grid_geometry([r[0:3] for r in bounds], [r[3:6] for r in bounds], [int(r[6]) for r in bounds],
                                   voxel_size)
     sizes = [dx * dy * dz for dx, dy, dz in dims]  # Python ints: exact, no overflow
@@ -80,7 +101,11 @@ def _group_voxels(points: torch.Tensor, lengths: torch.Tensor, voxel_size: float
                 device,
             )
             _sort_pairs(keys, order, n, total - 1)
-            run_starts(keys[:n], wflags)
+            if device.type == "cpu":  # threaded torch comparison instead of a one-thread kernel
+                flags[0] = 1
+                torch.ne(keys[1:n], keys[:n - 1], out=flags[1:])
+            else:
+                run_starts(keys[:n], wflags)
         else:
             # Key space too large for one 64-bit key: stable LSD passes over x, y, z, then the cloud.
             index = torch.empty((n, 3), dtype=torch.int64, device=device)
