@@ -4,6 +4,7 @@
 #   bash bench/run_gpu.sh                                   # everything, default limits
 #   BENCHES="grid_subsample:30 procrustes:60" bash bench/run_gpu.sh
 #   TESTS="tests/test_a.py" bash bench/run_gpu.sh           # subset of CUDA tests
+#   SWEEP=1 BENCHES="pyramid:25" bash bench/run_gpu.sh       # also the one-table sweep of all Sinkhorn kernels
 # Warp must be importable (on the GPU machine: `source .device/pN/install.sh` first). Results land in $OUT:
 # info.txt (versions, device, overhead profile), cuda-tests.log and benches.tgz (b_<name>.json, re-packed after
 # every benchmark so a run cut short still returns what finished; the GPU machine returns at most 8 files).
@@ -27,8 +28,13 @@ timeout "${TEST_LIMIT:-150}" python3 -m pytest -q -m cuda ${TESTS:-tests} -p no:
 tail -8 "$OUT/cuda-tests.log"
 echo "== overhead profile" | tee -a "$OUT/info.txt"
 timeout 60 python3 -m bench.profile_overhead cuda >>"$OUT/info.txt" 2>&1
+if [ -n "${SWEEP:-}" ]; then  # every Sinkhorn kernel family side by side (bench/sweep_sinkhorn.py)
+  echo "== sinkhorn sweep"
+  timeout "${SWEEP_LIMIT:-120}" python3 -m bench.sweep_sinkhorn >"$OUT/sinkhorn-sweep.md" 2>&1
+  tail -20 "$OUT/sinkhorn-sweep.md"
+fi
 echo "== benchmarks"
-for item in ${BENCHES:-grid_subsample:40 procrustes:50 pyramid:30 data:40 neighbors:90 poses:50 kpconv:60 sinkhorn:60 attention:90 geodesic:30}; do
+for item in ${BENCHES:-sinkhorn%B128:60 procrustes:60 poses:60 pyramid:25 neighbors.test_radius_search%100000:60 neighbors.test_knn%32:90 grid_subsample:30 data:30 train:60 kpconv:40 attention:90 geodesic:30 pipeline:90}; do
   # item = FILE[.TEST][%KEXPR]:SECONDS, e.g. neighbors.test_knn%32:60
   spec=${item%:*}; limit=${item##*:}; kexpr=""
   [[ $spec == *%* ]] && { kexpr=${spec#*%}; spec=${spec%%\%*}; }
