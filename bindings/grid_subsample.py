@@ -14,14 +14,9 @@ import warp as wp
 
 from miretr_fast.kernels import grid_subsample as k
 from . import runtime
-from .batching import cloud_ids_and_bounds, offsets, run_starts
+from .batching import cloud_ids_and_bounds, inclusive_scan, offsets, run_starts, sort_pairs
 
 _KEY_SPACE_LIMIT = 1 << 62
-
-
-def _sort_pairs(keys: torch.Tensor, order: torch.Tensor, count: int, largest_key: int) -> None:
-    """Stable radix sort of keys[:count] with order[:count] (both 2 * count long), only the bits in use."""
-    wp.utils.radix_sort_pairs(runtime.wp_array(keys), runtime.wp_array(order), count, 0, max(1, largest_key.bit_length()))
 
 
 def _grid_geometry(lo: list, hi: list, lengths: list[int], voxel_size: float):
@@ -100,7 +95,7 @@ def _group_voxels(points: torch.Tensor, lengths: torch.Tensor, voxel_size: float
                  base_t, keys, order],
                 device,
             )
-            _sort_pairs(keys, order, n, total - 1)
+            sort_pairs(keys, order, n, total - 1)
             if device.type == "cpu":  # threaded torch comparison instead of a one-thread kernel
                 flags[0] = 1
                 torch.ne(keys[1:n], keys[:n - 1], out=flags[1:])
@@ -120,11 +115,11 @@ def _group_voxels(points: torch.Tensor, lengths: torch.Tensor, voxel_size: float
                     k.gather_component, n,
                     [windex, wcloud, component, order[:n], keys], device,
                 )
-                _sort_pairs(keys, order, n, top)
+                sort_pairs(keys, order, n, top)
             runtime.launch(k.index_run_starts, n, [order[:n], windex, wcloud, wflags], device)
         order = order[:n]
         voxel_id = torch.empty(n, dtype=torch.int32, device=device)
-        wp.utils.array_scan(runtime.wp_array(flags), runtime.wp_array(voxel_id), inclusive=True)
+        inclusive_scan(flags, voxel_id)
     m = int(voxel_id[-1])
     starts = torch.empty(m + 1, dtype=torch.int32, device=device)
     starts[m] = n

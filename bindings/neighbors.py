@@ -23,7 +23,7 @@ import warp as wp
 from miretr_fast.kernels import cell_grid as g
 from miretr_fast.kernels import neighbors as k
 from . import runtime
-from .batching import cloud_ids, cloud_ids_and_bounds, run_starts
+from .batching import cloud_ids, cloud_ids_and_bounds, inclusive_scan, run_starts, sort_pairs
 
 _KEY_BITS = 62
 _MAX_AXIS = 1 << 20  # cell coordinates stay int32
@@ -120,11 +120,10 @@ def _build(points: torch.Tensor, cloud: torch.Tensor, origin, cell, dims, base, 
                        [wpts, cloud, origin, cell,
                         dims, base, keys,
                         order], device)
-        wp.utils.radix_sort_pairs(runtime.wp_array(keys), runtime.wp_array(order), n, 0,
-                                  max(1, (max(total, 2) - 1).bit_length()))
+        sort_pairs(keys, order, n, max(total, 2) - 1)
         skeys = keys[:n]
         run_starts(skeys, flags)
-        wp.utils.array_scan(runtime.wp_array(flags), runtime.wp_array(cell_id), inclusive=True)
+        inclusive_scan(flags, cell_id)
         runtime.launch(g.scatter_cells, n,
                        [skeys, flags, cell_id,
                         cell_keys, cell_start], device)

@@ -12,6 +12,7 @@ import warp as wp
 
 from miretr_fast.kernels import partition as kp
 from . import neighbors, runtime
+from .batching import sort_pairs
 
 
 def point_to_node_partition(points, nodes, k: int, point_lengths, node_lengths, authors_variant: bool):
@@ -41,10 +42,9 @@ def point_to_node_partition(points, nodes, k: int, point_lengths, node_lengths, 
     order[:n] = torch.arange(n, dtype=torch.int32, device=device)
     node_keys = torch.empty(2 * n, dtype=torch.int32, device=device)
     with runtime.torch_stream(device):
-        wp.utils.radix_sort_pairs(runtime.wp_array(keys), runtime.wp_array(order), n)
+        sort_pairs(keys, order, n)
         node_keys[:n] = point_to_node.to(torch.int32)[order[:n].long()]
-        wp.utils.radix_sort_pairs(runtime.wp_array(node_keys), runtime.wp_array(order), n, 0,
-                                  max(1, m.bit_length()))
+        sort_pairs(node_keys, order, n, m)
     runtime.launch(kp.node_runs, m,
                    [node_keys[:n], order[:n], k, wp.int64(n),
                     node_masks, knn_index, knn_masks], device)

@@ -38,35 +38,7 @@ from miretr_fast.kernels import neighbors as kn
 from . import grid_subsample as gs
 from . import neighbors as nb
 from . import runtime
-
-_wrapped: dict[tuple, wp.array] = {}
-
-
-def _wp(t: torch.Tensor, dtype) -> wp.array:
-    """A non-owning 1-D Warp array over contiguous ``t`` for the Warp utilities (sort, scan), memoised by
-    address like :func:`runtime.descriptor` (it keeps no reference to ``t``)."""
-    key = (t.data_ptr(), t.numel(), dtype, t.device)
-    a = _wrapped.get(key)
-    if a is None:
-        if len(_wrapped) > 1024:
-            _wrapped.clear()
-        a = wp.array(ptr=t.data_ptr(), dtype=dtype, shape=(t.numel(),), device=runtime.warp_device(t.device),
-                     copy=False)
-        _wrapped[key] = a
-    return a
-
-
-def _sort(keys: torch.Tensor, order: torch.Tensor, count: int, largest_key: int) -> None:
-    key_t = wp.int32 if keys.dtype == torch.int32 else wp.int64
-    with runtime.torch_stream(keys.device):
-        wp.utils.radix_sort_pairs(_wp(keys, key_t), _wp(order, wp.int32), count, 0,
-                                  max(1, largest_key.bit_length()))
-
-
-def _scan(flags: torch.Tensor, ids: torch.Tensor) -> None:
-    with runtime.torch_stream(flags.device):
-        wp.utils.array_scan(_wp(flags, wp.int32), _wp(ids, wp.int32), inclusive=True)
-
+from .batching import inclusive_scan, sort_pairs
 
 def _upload(floats: list, ints: list, device: torch.device):
     """One int64 device tensor [bits of floats | ints] and its float64 view (one host-to-device copy)."""
@@ -145,9 +117,9 @@ def _fused(points, lengths, num_stages, voxel_size, radii, limits):
         order, flags, ids, starts, out_cloud = torch.empty(6 * n + 1, dtype=torch.int32, device=device).split(
             (2 * n, n, n, n + 1, n))
         runtime.launch(kg.stage_keys, n, [p, clouds[s], lay, lay_f, b, wp.float64(v), keys, order], device)
-        _sort(keys, order, n, total - 1)
+        sort_pairs(keys, order, n, total - 1)
         runtime.launch(kb.run_starts, n, [keys, flags], device)
-        _scan(flags, ids)
+        inclusive_scan(flags, ids)
         gathered, out = torch.empty((2 * n, 3), dtype=dtype, device=device).split(n)  # out: upper bound
         out_lengths = torch.empty(b, dtype=torch.int64, device=device)
         runtime.launch(kg.stage_finish, max(n, b),
@@ -205,9 +177,9 @@ def _neighbors(pts, clouds, sizes, bounds, b, radii, limits):
         (2 * total_n, total_n, total_n, total_n + 1))
     runtime.launch(kc.multi_cell_keys, total_n,
                    [p, scloud, lay, lay_f, stages, b, o_cell, o_dims, o_base, o_stage, keys, order], device)
-    _sort(keys, order, total_n, max(total, 2) - 1)
+    sort_pairs(keys, order, total_n, max(total, 2) - 1)
     runtime.launch(kb.run_starts, total_n, [keys, flags], device)
-    _scan(flags, ids)
+    inclusive_scan(flags, ids)
     cell_keys = torch.empty(total_n, dtype=torch.int64, device=device)
     sorted_points = torch.empty((total_n, 3), dtype=dtype, device=device)
     runtime.launch(kc.scatter_gather_cells, total_n,
