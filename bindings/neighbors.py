@@ -22,6 +22,8 @@ import warp as wp
 
 from miretr_fast.kernels import cell_grid as g
 from miretr_fast.kernels import neighbors as k
+from miretr_fast.reference.neighbors import pyramid_neighbors as reference_pyramid_neighbors
+
 from . import runtime
 from .batching import cloud_ids, cloud_ids_and_bounds, inclusive_scan, run_starts, sort_pairs
 
@@ -295,10 +297,4 @@ def pyramid_neighbors(points: list, lengths: list, radii: list, limits: list):
 
 
 def _pyramid_generic(points, lengths, radii, limits):
-    stages = len(points)
-    conv = [radius_search(points[s], points[s], lengths[s], lengths[s], radii[s], limits[s]) for s in range(stages)]
-    pool = [radius_search(points[s + 1], points[s], lengths[s + 1], lengths[s], radii[s], limits[s])
-            for s in range(stages - 1)]
-    up = [radius_search(points[s], points[s + 1], lengths[s], lengths[s + 1], 2 * radii[s], limits[s])
-          for s in range(stages - 1)]
-    return conv, pool, up
+    return reference_pyramid_neighbors(points, lengths, radii, limits, search=radius_search)

@@ -37,6 +37,8 @@ from miretr_fast.kernels import grid_subsample as kg
 from miretr_fast.kernels import neighbors as kn
 from . import grid_subsample as gs
 from . import neighbors as nb
+from miretr_fast.reference.pyramid import compose
+
 from . import runtime
 from .batching import inclusive_scan, sort_pairs
 
@@ -52,14 +54,8 @@ class _Fallback(Exception):
 
 
 def _composed(points, lengths, num_stages, voxel_size, radii, limits):
-    """Today's composition: grid_subsample per stage, then pyramid_neighbors."""
-    pts, lens = [points], [lengths]
-    for s in range(num_stages - 1):
-        p, n = gs.grid_subsample(pts[-1], lens[-1], 2.0 * voxel_size * 2**s)
-        pts.append(p)
-        lens.append(n)
-    conv, pool, up = nb.pyramid_neighbors(pts, lens, radii, limits)
-    return pts, lens, conv, pool, up
+    """The composition of the standalone Warp ops: grid_subsample per stage, then pyramid_neighbors."""
+    return compose(gs.grid_subsample, nb.pyramid_neighbors, points, lengths, num_stages, voxel_size, radii, limits)
 
 
 def pyramid(points: torch.Tensor, lengths: torch.Tensor, num_stages: int, voxel_size: float, radii: list,

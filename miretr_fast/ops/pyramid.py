@@ -9,6 +9,7 @@ import torch
 
 from . import _validate as check
 from ._dispatch import dispatch
+from ..reference.pyramid import stage_points
 from .neighbors import radius_count
 
 
@@ -50,12 +51,7 @@ def _stage_points(points, lengths, num_stages, voxel_size, backend):
     """Stage clouds of validated ``points`` / ``lengths``. The coarser stages subsample the previous stage's
     output directly through the backend (no re-validation: that data is this function's own output)."""
     subsample = dispatch(backend, points.device, "grid_subsample", "grid_subsample")
-    pts, lens = [points], [lengths]
-    for s in range(num_stages - 1):
-        p, n = subsample(pts[-1], lens[-1], 2.0 * voxel_size * 2**s)
-        pts.append(p)
-        lens.append(n)
-    return pts, lens
+    return stage_points(subsample, points, lengths, num_stages, voxel_size)
 
 
 def precompute_pyramid(

@@ -95,12 +95,14 @@ def radius_count(q_points, s_points, q_lengths, s_lengths, radius: float) -> tor
         return counts
 
 
-def pyramid_neighbors(points: list, lengths: list, radii: list, limits: list):
-    """Conv, pooling and upsampling neighbours of a pyramid (see :func:`miretr_fast.ops.precompute_pyramid`)."""
+def pyramid_neighbors(points: list, lengths: list, radii: list, limits: list, search=None):
+    """Conv, pooling and upsampling neighbours of a pyramid (see :func:`miretr_fast.ops.precompute_pyramid`)
+    through ``search`` (a ``radius_search`` implementation; default this module's)."""
+    find = search or radius_search
     stages = len(points)
-    conv = [radius_search(points[s], points[s], lengths[s], lengths[s], radii[s], limits[s]) for s in range(stages)]
-    pool = [radius_search(points[s + 1], points[s], lengths[s + 1], lengths[s], radii[s], limits[s])
+    conv = [find(points[s], points[s], lengths[s], lengths[s], radii[s], limits[s]) for s in range(stages)]
+    pool = [find(points[s + 1], points[s], lengths[s + 1], lengths[s], radii[s], limits[s])
             for s in range(stages - 1)]
-    up = [radius_search(points[s], points[s + 1], lengths[s], lengths[s + 1], 2 * radii[s], limits[s])
+    up = [find(points[s], points[s + 1], lengths[s], lengths[s + 1], 2 * radii[s], limits[s])
           for s in range(stages - 1)]
     return conv, pool, up
