@@ -17,6 +17,7 @@ import time
 import torch
 
 from bench.bench_sinkhorn import inputs
+from bench.harness import peak_memory_mb
 from miretr_fast import ops
 from miretr_fast.bindings import sinkhorn as bind
 
@@ -31,15 +32,6 @@ def _time(fn, reps: int) -> float:
         torch.cuda.synchronize()
         ts.append((time.perf_counter() - t0) * 1e3)
     return statistics.median(ts)
-
-
-def _peak(fn) -> float:
-    torch.cuda.synchronize()
-    torch.cuda.reset_peak_memory_stats()
-    base = torch.cuda.memory_allocated()
-    fn()
-    torch.cuda.synchronize()
-    return (torch.cuda.max_memory_allocated() - base) / 2**20
 
 
 def main() -> None:
@@ -75,7 +67,7 @@ def main() -> None:
                     return torch.autograd.grad((out * weight * valid).sum(), [s_req, a_req])
 
                 err = float((fwd() - ref)[valid].abs().max())
-                rows[fam][s] = (_time(fwd, args.reps), _time(fwd_bwd, max(3, args.reps // 2)), _peak(fwd_bwd), err)
+                rows[fam][s] = (_time(fwd, args.reps), _time(fwd_bwd, max(3, args.reps // 2)), peak_memory_mb(fwd_bwd, "cuda"), err)
             except Exception as exc:  # noqa: BLE001 - report and go on: one run must give the whole table
                 rows[fam][s] = exc
                 print(f"{fam} S={s}: {type(exc).__name__}: {exc}")

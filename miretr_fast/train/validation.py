@@ -35,22 +35,18 @@ class RegistrationValidation:
         pyr = batch["pyramid"]
         points, lengths = pyr.points[0], pyr.lengths[0].tolist()
         cfg = PipelineConfig.for_model(model.config, num_correspondences=self.num_correspondences)
-        precision, recall, offset = [], [], 0
+        meter = metrics.RegistrationMeter(self.data_config.rte_threshold)
+        offset = 0
         for b, (poses, model_points) in enumerate(zip(batch["poses"], batch["model_points"])):
             scene = points[offset:offset + lengths[2 * b]]
             offset += lengths[2 * b] + lengths[2 * b + 1]
             diameter = float(batch["diameter"][b])
             res = register(model, model_points, scene, cfg, backend=self.backend, voxelize=False,
                            diameter=diameter)
-            m = metrics.registration_matches(res.poses.numpy(), poses.detach().cpu().double().numpy(),
-                                             model_points.detach().cpu().double().numpy(),
-                                             bool(batch["symmetric"][b]), diameter,
-                                             self.data_config.rte_threshold)
-            p, r = metrics.precision_recall(m)
-            precision.append(p)
-            recall.append(r)
-        n = max(len(precision), 1)
-        return {"MP": sum(precision) / n, "MR": sum(recall) / n}
+            meter.update(res.poses.numpy(), poses.detach().cpu().double().numpy(),
+                         model_points.detach().cpu().double().numpy(), bool(batch["symmetric"][b]), diameter)
+        summary = meter.summary()
+        return {"MP": summary["MP"], "MR": summary["MR"]}
 
 
 def add_f1(summary: dict, prefix: str = "val_") -> dict:
