@@ -267,7 +267,6 @@ def launch(kernel, dim: int | Sequence[int], inputs: Sequence, device: torch.dev
                 cmd.set_param_at_index_from_ctype(i, value)
             else:
                 cmd.set_param_at_index(i, value)
-        cmd.fwd_args = None
     cmd.launch(stream=stream)
 
 
