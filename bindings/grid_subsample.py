@@ -3,7 +3,8 @@
 Inputs are already validated by :func:`miretr_fast.ops.grid_subsample`. All buffers are torch tensors viewed
 by Warp without copies; everything runs on torch's current stream. Two small device-to-host reads happen per
 call: the per-cloud bounds (B x 6 floats, to choose the key packing) and the number of occupied voxels (to
-size the output).
+size the output). On the CPU, where Warp runs a launch as one host loop, serial per-cloud kernels replace the
+GPU's flag / scan / gather passes (:func:`_cpu_forward`).
 """
 from __future__ import annotations
 
@@ -17,6 +18,10 @@ from . import runtime
 from .batching import cloud_ids_and_bounds, inclusive_scan, offsets, run_starts, sort_pairs
 
 _KEY_SPACE_LIMIT = 1 << 62
+# CPU: a key space of at most this many cells per point (and at most _DENSE_MAX_CELLS) is accumulated densely
+# (28 bytes a cell) instead of sorted
+_DENSE_CELLS_PER_POINT = 8
+_DENSE_MAX_CELLS = 1 << 24
 
 
 def _grid_geometry(lo: list, hi: list, lengths: list[int], voxel_size: float):
@@ -40,35 +45,14 @@ def _grid_geometry(lo: list, hi: list, lengths: list[int], voxel_size: float):
     return origin, dims
 
 
-def _cpu_cloud_bounds(points: torch.Tensor, lengths: torch.Tensor):
-    """CPU: (N,) int32 cloud ids and per-cloud ``[min xyz, max xyz, size]`` rows as Python floats
-    (+inf / -inf corners for empty clouds), as :func:`cloud_ids_and_bounds` computes them."""
-    sizes = lengths.tolist()
-    cloud = torch.repeat_interleave(torch.arange(len(sizes), dtype=torch.int32), lengths)
-    rows, start = [], 0
-    for size in sizes:
-        if size == 0:
-            rows.append([math.inf] * 3 + [-math.inf] * 3 + [0.0])
-            continue
-        lo, hi = torch.aminmax(points[start:start + size], dim=0)
-        rows.append(lo.double().tolist() + hi.double().tolist() + [float(size)])
-        start += size
-    return cloud, rows
-
-
 def _group_voxels(points: torch.Tensor, lengths: torch.Tensor, voxel_size: float):
     """Sort points by (cloud, voxel); returns (order, starts, cloud, number of voxels)."""
     device, n, b = points.device, points.shape[0], lengths.numel()
     vec = runtime.vec3_dtype(points.dtype)
     pts = runtime.typed(points, vec)
     wp_offsets = offsets(lengths)
-    if device.type == "cpu":
-        # Warp's CPU backend runs one thread: the per-cloud min/max reductions go to torch's threaded ones
-        # (exact either way: a min/max of float32 values widened to float64 is the same number)
-        cloud, bounds = _cpu_cloud_bounds(points, lengths)
-    else:
-        cloud, lo, hi = cloud_ids_and_bounds(points, lengths, wp_offsets)
-        bounds = torch.cat([lo, hi, lengths.to(torch.float64)[:, None]], 1).tolist()  # one device read
+    cloud, lo, hi = cloud_ids_and_bounds(points, lengths, wp_offsets)
+    bounds = torch.cat([lo, hi, lengths.to(torch.float64)[:, None]], 1).tolist()  # one device read
     origin, dims = _grid_geometry([r[0:3] for r in bounds], [r[3:6] for r in bounds], [int(r[6]) for r in bounds],
                                   voxel_size)
     sizes = [dx * dy * dz for dx, dy, dz in dims]  # Python ints: exact, no overflow
@@ -96,11 +80,7 @@ def _group_voxels(points: torch.Tensor, lengths: torch.Tensor, voxel_size: float
                 device,
             )
             sort_pairs(keys, order, n, total - 1)
-            if device.type == "cpu":  # threaded torch comparison instead of a one-thread kernel
-                flags[0] = 1
-                torch.ne(keys[1:n], keys[:n - 1], out=flags[1:])
-            else:
-                run_starts(keys[:n], wflags)
+            run_starts(keys[:n], wflags)
         else:
             # Key space too large for one 64-bit key: stable LSD passes over x, y, z, then the cloud.
             index = torch.empty((n, 3), dtype=torch.int64, device=device)
@@ -131,11 +111,81 @@ def _group_voxels(points: torch.Tensor, lengths: torch.Tensor, voxel_size: float
     return order, starts, out_lengths, m
 
 
+def _cpu_forward(points: torch.Tensor, lengths: torch.Tensor, voxel_size: float, need_inverse: bool):
+    """The CPU path (kernels ``cpu_*``): per-cloud serial bounds; then, for a key space of at most
+    ``_DENSE_CELLS_PER_POINT`` cells per point, dense per-cell sums in input order and one sweep over the
+    cells, otherwise per-cloud keys, one sort and one sweep over the sorted runs. Same arithmetic and output
+    as the generic path. Returns None when the batch's key space needs the multi-pass fallback."""
+    device, n, b = points.device, points.shape[0], lengths.numel()
+    vec = runtime.vec3_dtype(points.dtype)
+    pts = runtime.typed(points, vec)
+    offs = offsets(lengths)
+    bounds = torch.empty((b, 6), dtype=torch.float64)
+    runtime.launch(k.cpu_cloud_bounds, b, [pts, offs, bounds], device)
+    rows = bounds.tolist()
+    origin, dims = _grid_geometry([r[0:3] for r in rows], [r[3:6] for r in rows], lengths.tolist(), voxel_size)
+    sizes = [dx * dy * dz for dx, dy, dz in dims]
+    total = sum(sizes)
+    if total >= _KEY_SPACE_LIMIT:
+        return None
+    base = [0]
+    for size in sizes[:-1]:
+        base.append(base[-1] + size)
+    origin_t = runtime.typed(torch.tensor(origin, dtype=torch.float64), wp.vec3d)
+    dims_t = runtime.typed(torch.tensor(dims, dtype=torch.int64), wp.vec3l)
+    base_t = torch.tensor(base, dtype=torch.int64)
+    out = torch.empty((n, 3), dtype=points.dtype)  # m <= n voxels; trimmed below
+    counts = torch.empty(n, dtype=torch.int32)
+    inverse = torch.empty(n if need_inverse else 0, dtype=torch.int32)
+    out_lengths = torch.empty(b, dtype=torch.int64)
+    num_voxels = torch.empty(1, dtype=torch.int32)
+    if total <= min(_DENSE_CELLS_PER_POINT * n, _DENSE_MAX_CELLS):
+        cell_sum = torch.zeros((total, 3), dtype=torch.float64)
+        cell_count = torch.zeros(total, dtype=torch.int32)
+        keys = torch.empty(n if need_inverse else 0, dtype=torch.int32)
+        runtime.launch(
+            k.cpu_dense_accumulate, b,
+            [pts, offs, origin_t, wp.float64(voxel_size), dims_t, base_t, int(need_inverse),
+             runtime.typed(cell_sum, wp.vec3d), cell_count, keys],
+            device,
+        )
+        runtime.launch(
+            k.cpu_dense_compact, 1,
+            [runtime.typed(cell_sum, wp.vec3d), cell_count, base_t, b, total, runtime.typed(out, vec), counts,
+             out_lengths, num_voxels],
+            device,
+        )
+        if need_inverse:
+            runtime.launch(k.cpu_dense_inverse, 1, [keys, cell_count, n, inverse], device)
+        m = int(num_voxels[0])
+        return out[:m], out_lengths, inverse, counts[:m]
+    keys = torch.empty(2 * n, dtype=torch.int32 if total < (1 << 31) else torch.int64)
+    order = torch.empty(2 * n, dtype=torch.int32)
+    runtime.launch(
+        k.cpu_cloud_keys, b,
+        [pts, offs, origin_t, wp.float64(voxel_size), dims_t, base_t, keys, order],
+        device,
+    )
+    sort_pairs(keys, order, n, total - 1)
+    runtime.launch(
+        k.cpu_voxel_runs, 1,
+        [pts, keys, order, offs, b, int(need_inverse), runtime.typed(out, vec), counts, inverse, out_lengths,
+         num_voxels],
+        device,
+    )
+    m = int(num_voxels[0])
+    return out[:m], out_lengths, inverse, counts[:m]
+
+
 def _forward(points: torch.Tensor, lengths: torch.Tensor, voxel_size: float, need_inverse: bool):
     device, n, b = points.device, points.shape[0], lengths.numel()
     if n == 0:
         return (points.new_zeros((0, 3)), torch.zeros(b, dtype=torch.int64, device=device),
                 torch.zeros(0, dtype=torch.int32, device=device), torch.zeros(0, dtype=torch.int32, device=device))
+    if device.type == "cpu":
+        result = _cpu_forward(points, lengths, voxel_size, need_inverse)
+        if result is not None:
+            return result
     order, starts, out_lengths, m = _group_voxels(points, lengths, voxel_size)
     vec = runtime.vec3_dtype(points.dtype)
     out = torch.empty((m, 3), dtype=points.dtype, device=device)

@@ -15,6 +15,10 @@ Pipeline (launched by :mod:`miretr_fast.bindings.grid_subsample`):
    gradient is needed, records per input point its voxel; ``voxels_per_cloud`` gives the output lengths.
 5. ``barycenter_grad``: d points[i] = d out[voxel(i)] / count(voxel(i)).
 
+On the CPU the binding uses the serial ``cpu_*`` kernels instead (same arithmetic): per-cloud bounds, then
+dense per-cell sums (``cpu_dense_*``) for a small key space or per-cloud keys, a sort and one sweep over the
+sorted runs (``cpu_voxel_runs``).
+
 Voxel indices use the same float64 operation sequence as the torch reference, so both agree bit for bit.
 """
 from typing import Any
@@ -171,12 +175,191 @@ def barycenter_grad(
     grad_points[i] = g / type(g[0])(counts[v])
 
 
+# ---- CPU path: Warp runs a CPU launch as one host thread looping over the thread indices, so on the CPU one
+# serial loop per cloud (or over the whole sorted batch) does the work of the flag / scan / start passes above
+# in a single sweep, without their per-thread dispatch and intermediate arrays.
+
+
+@wp.kernel
+def cpu_cloud_bounds(
+    points: wp.array(dtype=Any),
+    offsets: wp.array(dtype=wp.int64),
+    bounds: wp.array2d(dtype=wp.float64),
+):
+    """Thread c: bounds[c] = [min xyz, max xyz] of cloud c widened to float64 (+inf / -inf when empty)."""
+    c = wp.tid()
+    big = wp.float64(1.0e308) * wp.float64(10.0)  # +inf
+    lo = wp.vec3d(big, big, big)
+    hi = wp.vec3d(-big, -big, -big)
+    for i in range(int(offsets[c]), int(offsets[c + 1])):
+        p = points[i]
+        q = wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
+        lo = wp.min(lo, q)
+        hi = wp.max(hi, q)
+    for d in range(3):
+        bounds[c, d] = lo[d]
+        bounds[c, 3 + d] = hi[d]
+
+
+@wp.kernel
+def cpu_cloud_keys(
+    points: wp.array(dtype=Any),
+    offsets: wp.array(dtype=wp.int64),
+    origin: wp.array(dtype=wp.vec3d),
+    voxel: wp.float64,
+    dims: wp.array(dtype=wp.vec3l),
+    base: wp.array(dtype=wp.int64),
+    keys: wp.array(dtype=Any),
+    order: wp.array(dtype=wp.int32),
+):
+    """Thread c: packed_keys for every point of cloud c."""
+    c = wp.tid()
+    o = origin[c]
+    dim = dims[c]
+    b = base[c]
+    for i in range(int(offsets[c]), int(offsets[c + 1])):
+        p = points[i]
+        ix = voxel_coord(wp.float64(p[0]), o[0], voxel)
+        iy = voxel_coord(wp.float64(p[1]), o[1], voxel)
+        iz = voxel_coord(wp.float64(p[2]), o[2], voxel)
+        keys[i] = type(keys[i])(b + ix + dim[0] * (iy + dim[1] * iz))
+        order[i] = i
+
+
+@wp.kernel
+def cpu_voxel_runs(
+    points: wp.array(dtype=Any),
+    keys: wp.array(dtype=Any),
+    order: wp.array(dtype=wp.int32),
+    offsets: wp.array(dtype=wp.int64),
+    num_clouds: int,
+    need_inverse: int,
+    out: wp.array(dtype=Any),
+    counts: wp.array(dtype=wp.int32),
+    inverse: wp.array(dtype=wp.int32),
+    out_lengths: wp.array(dtype=wp.int64),
+    num_voxels: wp.array(dtype=wp.int32),
+):
+    """One thread: walks the sorted keys once; every run of equal keys is a voxel whose float64 sum is taken in
+    sorted order (the arithmetic of voxel_barycenters). Sorted positions [offsets[b], offsets[b+1]) hold cloud
+    b, which gives the voxels per cloud; num_voxels[0] = m."""
+    n = int(offsets[num_clouds])
+    m = int(0)
+    j = int(0)
+    for c in range(num_clouds):
+        first_voxel = m
+        end_cloud = int(offsets[c + 1])
+        while j < end_cloud:
+            key = keys[j]
+            s = wp.vec3d()
+            run = int(0)
+            while j < end_cloud and keys[j] == key:
+                i = order[j]
+                p = points[i]
+                s += wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
+                if need_inverse != 0:
+                    inverse[i] = m
+                run += 1
+                j += 1
+            s = s / wp.float64(run)
+            q = out[m]
+            for d in range(3):
+                q[d] = type(q[0])(s[d])
+            out[m] = q
+            counts[m] = run
+            m += 1
+        out_lengths[c] = wp.int64(m - first_voxel)
+    num_voxels[0] = m
+
+
+# Dense variant for a key space of a few cells per point: no sort. Each point adds itself to its cell in input
+# order, which is the order a stable sort leaves within a voxel, so the float64 sums are the same numbers.
+
+
+@wp.kernel
+def cpu_dense_accumulate(
+    points: wp.array(dtype=Any),
+    offsets: wp.array(dtype=wp.int64),
+    origin: wp.array(dtype=wp.vec3d),
+    voxel: wp.float64,
+    dims: wp.array(dtype=wp.vec3l),
+    base: wp.array(dtype=wp.int64),
+    need_inverse: int,
+    cell_sum: wp.array(dtype=wp.vec3d),
+    cell_count: wp.array(dtype=wp.int32),
+    keys: wp.array(dtype=wp.int32),
+):
+    """Thread c: every point of cloud c adds itself to its cell's sum and count (zero-filled arrays of the
+    batch's key space); its cell key is kept when the inverse map is needed."""
+    c = wp.tid()
+    o = origin[c]
+    dim = dims[c]
+    b = base[c]
+    for i in range(int(offsets[c]), int(offsets[c + 1])):
+        p = points[i]
+        q = wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
+        key = int(b + voxel_coord(q[0], o[0], voxel) + dim[0] * (voxel_coord(q[1], o[1], voxel)
+                                                                 + dim[1] * voxel_coord(q[2], o[2], voxel)))
+        cell_sum[key] = cell_sum[key] + q
+        cell_count[key] = cell_count[key] + 1
+        if need_inverse != 0:
+            keys[i] = key
+
+
+@wp.kernel
+def cpu_dense_compact(
+    cell_sum: wp.array(dtype=wp.vec3d),
+    cell_count: wp.array(dtype=wp.int32),
+    base: wp.array(dtype=wp.int64),
+    num_clouds: int,
+    total: int,
+    out: wp.array(dtype=Any),
+    counts: wp.array(dtype=wp.int32),
+    out_lengths: wp.array(dtype=wp.int64),
+    num_voxels: wp.array(dtype=wp.int32),
+):
+    """One thread: the occupied cells in key order become the voxels; an occupied cell's count is replaced by
+    its voxel index (for ``cpu_dense_inverse``). Cloud c owns keys [base[c], base[c + 1])."""
+    m = int(0)
+    for c in range(num_clouds):
+        first_voxel = m
+        end = total
+        if c + 1 < num_clouds:
+            end = int(base[c + 1])
+        for key in range(int(base[c]), end):
+            run = cell_count[key]
+            if run > 0:
+                s = cell_sum[key] / wp.float64(run)
+                q = out[m]
+                for d in range(3):
+                    q[d] = type(q[0])(s[d])
+                out[m] = q
+                counts[m] = run
+                cell_count[key] = m
+                m += 1
+        out_lengths[c] = wp.int64(m - first_voxel)
+    num_voxels[0] = m
+
+
+@wp.kernel
+def cpu_dense_inverse(keys: wp.array(dtype=wp.int32), cell_voxel: wp.array(dtype=wp.int32), n: int,
+                      inverse: wp.array(dtype=wp.int32)):
+    for i in range(n):
+        inverse[i] = cell_voxel[keys[i]]
+
+
 for _vec in (wp.vec3f, wp.vec3d):
     _pts = wp.array(dtype=_vec)
     for _key in (wp.int32, wp.int64):
         wp.overload(packed_keys, {"points": _pts, "keys": wp.array(dtype=_key)})
     wp.overload(voxel_index, {"points": _pts})
     wp.overload(voxel_barycenters, {"points": _pts, "out": _pts})
+    wp.overload(cpu_cloud_bounds, {"points": _pts})
+    wp.overload(cpu_dense_accumulate, {"points": _pts})
+    wp.overload(cpu_dense_compact, {"out": _pts})
+    for _key in (wp.int32, wp.int64):
+        wp.overload(cpu_cloud_keys, {"points": _pts, "keys": wp.array(dtype=_key)})
+        wp.overload(cpu_voxel_runs, {"points": _pts, "keys": wp.array(dtype=_key), "out": _pts})
     wp.overload(barycenter_grad, {"grad_out": _pts, "grad_points": _pts})
 
 

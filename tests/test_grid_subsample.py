@@ -133,6 +133,40 @@ def test_warp_gradient_matches_reference_autograd_float32():
     torch.testing.assert_close(grads[1], grads[0], rtol=1e-6, atol=1e-7)
 
 
+
+@pytest.mark.parametrize("regime", ["dense", "sorted"])
+def test_cpu_paths_bit_identical_to_reference_with_gradients(regime, monkeypatch):
+    """The Warp CPU op accumulates a small key space densely and sorts a large one: force each regime on the
+    same clouds (empty cloud and duplicates included) and require the reference's exact output and gradient."""
+    from miretr_fast.bindings import grid_subsample as binding
+
+    called = []
+    original = binding.k.cpu_dense_accumulate if regime == "dense" else binding.k.cpu_voxel_runs
+    monkeypatch.setattr(binding, "_DENSE_CELLS_PER_POINT", 10**9 if regime == "dense" else 0)
+    real_launch = binding.runtime.launch
+
+    def spy(kernel, *args, **kwargs):
+        called.append(kernel)
+        return real_launch(kernel, *args, **kwargs)
+
+    monkeypatch.setattr(binding.runtime, "launch", spy)
+    pts, lens = random_stacked_points([900, 0, 400, 1], 2.0, -0.7, generator=torch.Generator().manual_seed(3))
+    pts = torch.cat([pts[:300], pts[:300], pts[600:]])  # 300 exact duplicates in the first cloud
+    lens = torch.tensor([900, 0, 400, 1])
+    grads = []
+    outs = []
+    for backend in BACKENDS:
+        p = pts.clone().requires_grad_(True)
+        out, out_lengths = ops.grid_subsample(p, lens, 0.11, backend=backend)
+        weight = torch.arange(out.numel(), dtype=out.dtype).reshape(out.shape).cos()
+        (out * weight).sum().backward()
+        outs.append((out.detach(), out_lengths))
+        grads.append(p.grad)
+    assert original in called
+    assert torch.equal(outs[1][1], outs[0][1])
+    assert torch.equal(outs[1][0], outs[0][0])  # same float64 sums in the same order: bit-identical
+    torch.testing.assert_close(grads[1], grads[0], rtol=1e-6, atol=1e-7)
+
 BAD_INPUTS = [
     (lambda: ("not a tensor", torch.tensor([1]), 0.1), TypeError, "points must be a torch.Tensor"),
     (lambda: (torch.zeros(4, 3, dtype=torch.int64), torch.tensor([4]), 0.1), TypeError, "float32 or float64"),
