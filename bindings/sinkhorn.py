@@ -1,7 +1,8 @@
 """``log_sinkhorn`` on Warp: one fused forward launch, and a two-launch exact backward from stored duals.
 
-``FAMILY`` (module flag) selects the kernels: ``"auto"`` (default: the sliced forward, the serial backward up
-to 129 x 129 and the sliced one above; the H100 numbers behind it are at FAMILY below) or one family of
+``FAMILY`` (module flag) selects the kernels: ``"auto"`` (default: up to 129 x 129 the sliced forward and the
+serial backward, above the shift-smem forward and the sliced backward; the H100 numbers behind it are at
+FAMILY below) or one family of
 ``FAMILIES``: ``"lines"`` (a warp per row/column), ``"sliced"`` / ``"sliced512"`` (several threads per
 row/column merged through shared memory, 1024 / 512 threads), ``"serial"`` (a thread per row/column, 288
 threads), ``"shift"`` / ``"shift512"`` / ``"shift-smem"`` / ``"shift-smem512"`` (the sliced layout with a
@@ -26,15 +27,16 @@ from . import runtime
 
 
 # Kernel family (module flag, for A/B runs and fallback); see FAMILIES. "auto" (default) picks by size, from the
-# H100 run (B = 128, 100 iterations, ms): forward: sliced everywhere (65: 1.44 vs serial 1.60, lines 1.85;
-# 129: 2.37 vs 2.74/3.37; 257: 10.0 vs 22.6/14.4); forward+backward: serial best up to 129 x 129 (65: 2.54 vs
-# sliced 3.00, lines 3.61; 129: 4.64 vs 5.64/7.43), sliced above (257: 22.6 vs 31.8/31.8). Since the serial
-# forward is the slower one, "auto" runs the sliced forward always (so the no-grad and grad forwards stay bit
-# identical) and the serial backward up to 129 x 129 (all families share the stored-duals contract); that mix
-# itself is not measured yet (estimate at 65: 1.44 + (2.54 - 1.60) = 2.38 ms).
+# H100 sweep of run 4 (bench/results/h100-run4/sinkhorn-sweep.md; B = 128, 100 iterations, fp32, median ms):
+# forward: sliced up to 129 (65: 1.61 vs serial 1.80, shift-smem 1.86; 129: 2.57 vs 2.92 / 2.87), shift-smem
+# above (257: 7.94 vs sliced 10.31, shift 11.68, lines 14.67); forward+backward: sliced forward + serial
+# backward up to 129 x 129 (65: 3.71 vs sliced 3.90; 129: 4.93 vs 6.20), shift-smem forward + sliced backward
+# above (257: 20.77 vs sliced 23.15). One forward family per size, so the no-grad and grad forwards of a
+# problem are bit identical; every family shares the stored-duals contract of the backward. The 512-thread
+# variants win by <= 7% at 65 / 129 but would add a third module build (block sizes 288 and 1024 are in use).
 FAMILY = "auto"
 SLICED = True  # for FAMILY = "legacy" (the pre-"lines" selection): sliced if True, else serial
-AUTO_SERIAL_MAX_LINE = 129  # "auto": serial backward kernels when max(M, N) + 1 <= this
+AUTO_SERIAL_MAX_LINE = 129  # "auto": sliced forward + serial backward when max(M, N) + 1 <= this, else shift-smem
 # family -> (forward kernel name, backward-duals kernel name, CUDA threads per matrix, fp32 staging floats).
 # The shift families reuse the sliced backward (same U/V contract).
 FAMILIES = {
@@ -58,7 +60,9 @@ def _family(backward: bool = False, m: int = 0, n: int = 0) -> str:
     if FAMILY == "legacy":
         return "sliced" if SLICED else "serial"
     if FAMILY == "auto":
-        return "serial" if backward and max(m, n) + 1 <= AUTO_SERIAL_MAX_LINE else "sliced"
+        if max(m, n) + 1 <= AUTO_SERIAL_MAX_LINE:
+            return "serial" if backward else "sliced"
+        return "sliced" if backward else "shift-smem"
     if FAMILY not in FAMILIES:
         raise ValueError(f"bindings.sinkhorn.FAMILY must be 'auto', 'legacy' or one of {sorted(FAMILIES)}, "
                          f"not {FAMILY!r}")

@@ -143,11 +143,12 @@ def test_kernel_families_agree(monkeypatch, layout):
 
 
 def test_default_family_is_auto():
-    """Default: sliced forward; serial backward up to 129 x 129, sliced above (the H100 table in the bindings)."""
+    """Default: up to 129 x 129 sliced forward + serial backward, above shift-smem forward + sliced backward."""
     from miretr_fast.bindings import sinkhorn as bind
 
     assert bind.FAMILY == "auto" and bind._kernels()[0] is ksink.sinkhorn_forward_sliced
-    assert bind._family(False, 64, 64) == "sliced" and bind._family(False, 256, 256) == "sliced"  # forward
+    assert bind._family(False, 64, 64) == "sliced" and bind._family(False, 128, 128) == "sliced"  # forward
+    assert bind._family(False, 256, 256) == "shift-smem" and bind._family(False, 129, 20) == "shift-smem"
     assert bind._family(True, 64, 64) == "serial" and bind._family(True, 128, 128) == "serial"
     assert bind._family(True, 256, 256) == "sliced" and bind._family(True, 129, 20) == "sliced"
 
