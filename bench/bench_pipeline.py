@@ -30,16 +30,17 @@ CASE = "bin scene (test split, seed 0, 8 instances), config " + CONFIG
 
 
 @functools.lru_cache(maxsize=None)
-def _scene():
+def _scene(device: str):
+    """The bin scene, ray-cast on the benchmark's device type (a CUDA-only Warp build has no CPU kernels)."""
     from miretr_fast.data.dataset import make_scene
 
-    return make_scene("bin", "test", 0, num_instances=8)
+    return make_scene("bin", "test", 0, num_instances=8, device="cuda" if device.startswith("cuda") else "cpu")
 
 
 @functools.lru_cache(maxsize=None)
 def _state(device: str):
     """Model, clouds, and every stage's inputs, computed once with warp."""
-    s = _scene()
+    s = _scene(device)
     model, _ = load_model(CONFIG, device=device, warn=False)
     cfg = PipelineConfig.for_model(model.config)
     ref = torch.from_numpy(s.points).to(device)
@@ -129,7 +130,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     global CONFIG
     CONFIG = args.config
-    s = _scene()
+    s = _scene(args.device)
     model, _ = load_model(args.config, device=args.device, warn=False)
     cfg = PipelineConfig.for_model(model.config)
     ref = torch.from_numpy(s.points).to(args.device)
