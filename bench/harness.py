@@ -90,8 +90,12 @@ def peak_memory_mb(fn: Callable[[], object], device: str) -> float | None:
 def measure(benchmark, fn: Callable[[], object], *, op: str, case: str, backend: str, device: str,
             rounds: int | None = None, **extra) -> None:
     """Warm up, record peak memory, then time ``fn`` (synchronised) with pytest-benchmark."""
+    import time
+
+    start = time.perf_counter()
     fn()
     sync(device)
+    first = time.perf_counter() - start
     mem = peak_memory_mb(fn, device)
 
     def timed():
@@ -102,7 +106,8 @@ def measure(benchmark, fn: Callable[[], object], *, op: str, case: str, backend:
     if device == "cuda":
         benchmark.extra_info["device_name"] = torch.cuda.get_device_name()
     if rounds is None:
-        rounds = 3 if QUICK else (5 if device == "cpu" else 20)
+        # CPU: about a second of rounds (5 to 30; this 2-core VM's speed drifts, medians of 5 were noisy)
+        rounds = 3 if QUICK else (min(30, max(5, int(1.0 / max(first, 1e-6)))) if device == "cpu" else 20)
     benchmark.pedantic(timed, rounds=rounds, iterations=1, warmup_rounds=1 if device == "cuda" else 0)
 
 
