@@ -217,6 +217,25 @@ class Checks:
 
 
 def _distance(rot_a, trans_a, rot_b, trans_b, points, symmetric: bool, pairwise: bool):
+    if LEGACY:
+        return _distance_legacy(rot_a, trans_a, rot_b, trans_b, points, symmetric, pairwise)
+    c, p = rot_a.shape[0], points.shape[0]
+    n = c * c if pairwise else c
+    device = points.device
+    out = torch.empty(n, dtype=points.dtype, device=device)
+    poses = [m3(rot_a.detach()), v3(trans_a.detach()), m3(rot_b.detach()), v3(trans_b.detach()),
+             v3(points.detach()), int(pairwise), c]
+    if not symmetric:
+        runtime.launch(k.pose_add, n, poses + [a(out)], device)
+    else:
+        groups = -(-p // int(k.ADDS_POINTS_PER_THREAD))
+        partial = torch.empty((n, groups), dtype=points.dtype, device=device)  # (C^2, P / 16): 8 MB at 256 x 512
+        runtime.launch(k.pose_add_s, (n, groups), poses + [groups, a(partial)], device)
+        runtime.launch(k.mean_rows, n, [a(partial), p, a(out)], device)
+    return out.view(c, c) if pairwise else out
+
+
+def _distance_legacy(rot_a, trans_a, rot_b, trans_b, points, symmetric: bool, pairwise: bool):
     c = rot_a.shape[0]
     n = c * c if pairwise else c
     out = torch.empty(n, dtype=points.dtype, device=points.device)

@@ -4,7 +4,10 @@
 * ``count_inliers``: blocks of ``lanes`` threads, each block one (pose, chunk of the shared correspondences);
   lanes stride over the chunk (coalesced, the correspondences stay in L2 across poses), a block reduction
   counts, and one integer atomic per block adds the chunk's count (integer atomics: deterministic).
-* ``pose_distance``: ADD / ADD-S between two poses on a model cloud, one block per pair; lanes stride over the
+* ``pose_add`` (ADD: a thread per pose pair) and ``pose_add_s`` + ``mean_rows`` (ADD-S: a thread per pose pair and
+  16 model points, then a fixed-order mean per pair): every thread of a warp reads the same model point at
+  once (a broadcast load). ADD-S works in pose b's model frame: ``|T_a p - T_b q| = |R_b^T (T_a p - t_b) - q|``.
+* ``pose_distance`` (``bindings.poses.LEGACY``): the previous ADD / ADD-S, one block per pair; lanes stride over the
   model points, the block reduction (fixed order, deterministic) gives the mean. ADD-S uses
   ``|T_a p - T_b q| = |R_b^T (T_a p - t_b) - q|`` (R_b a rotation), so its O(P^2) inner loop is a plain
   nearest-point search in the model frame; every lane reads the same q at once (a broadcast load).
@@ -114,6 +117,114 @@ def pose_distance(
     total = wp.tile_sum(wp.tile(acc))[0]
     if lane == 0:
         out[k] = total / type(ta[0])(n)
+
+
+@wp.func
+def pair_of(k: int, pairwise: int, num_poses: int):
+    """(a, b) of output k: all pairs a * num_poses + b of one pose set, else the paired poses k, k."""
+    if pairwise != 0:
+        a = k // num_poses
+        return a, k - a * num_poses
+    return k, k
+
+
+@wp.kernel
+def pose_add(
+    rot_a: wp.array(dtype=Any),
+    trans_a: wp.array(dtype=Any),
+    rot_b: wp.array(dtype=Any),
+    trans_b: wp.array(dtype=Any),
+    points: wp.array(dtype=Any),
+    pairwise: int,
+    num_poses: int,
+    out: wp.array(dtype=Any),
+):
+    """ADD, one thread per output: mean over the model points of |(R_a - R_b) p + (t_a - t_b)|. All threads read
+    the same point at once (one broadcast load per warp); four running sums hide the sqrt latency and are
+    added in a fixed order (deterministic)."""
+    k = wp.tid()
+    a, b = pair_of(k, pairwise, num_poses)
+    dr = rot_a[a] - rot_b[b]
+    dt = trans_a[a] - trans_b[b]
+    n = points.shape[0]
+    s0 = type(dt[0])(0.0)
+    s1 = s0
+    s2 = s0
+    s3 = s0
+    n4 = n - n % 4
+    for p in range(0, n4, 4):
+        s0 += wp.length(dr * points[p] + dt)
+        s1 += wp.length(dr * points[p + 1] + dt)
+        s2 += wp.length(dr * points[p + 2] + dt)
+        s3 += wp.length(dr * points[p + 3] + dt)
+    for p in range(n4, n):
+        s0 += wp.length(dr * points[p] + dt)
+    out[k] = ((s0 + s1) + (s2 + s3)) / type(dt[0])(n)
+
+
+ADDS_POINTS_PER_THREAD = wp.constant(16)  # in four register-blocked passes of 4
+
+
+@wp.kernel
+def pose_add_s(
+    rot_a: wp.array(dtype=Any),
+    trans_a: wp.array(dtype=Any),
+    rot_b: wp.array(dtype=Any),
+    trans_b: wp.array(dtype=Any),
+    points: wp.array(dtype=Any),
+    pairwise: int,
+    num_poses: int,
+    groups: int,
+    partial: wp.array2d(dtype=Any),
+):
+    """ADD-S, part 1: thread (k, g) takes model points 16g .. 16g + 15 of output k, poses them into pose b's
+    model frame (y = R_b^T (R_a p + t_a - t_b)) and finds each one's nearest model point, four points per pass
+    so that every (broadcast) load of a model point serves four distance tests; partial[k, g] = the sum of
+    those 16 nearest distances, in point order."""
+    k, g = wp.tid()
+    a, b = pair_of(k, pairwise, num_poses)
+    rbt = wp.transpose(rot_b[b])
+    m = rbt * rot_a[a]
+    u = rbt * (trans_a[a] - trans_b[b])
+    n = points.shape[0]
+    last = n - 1
+    total = type(u[0])(0.0)
+    for sub in range(4):
+        p0 = g * ADDS_POINTS_PER_THREAD + 4 * sub
+        if p0 < n:
+            y0 = m * points[p0] + u
+            y1 = m * points[wp.min(p0 + 1, last)] + u
+            y2 = m * points[wp.min(p0 + 2, last)] + u
+            y3 = m * points[wp.min(p0 + 3, last)] + u
+            q = points[0]
+            b0 = wp.length_sq(y0 - q)
+            b1 = wp.length_sq(y1 - q)
+            b2 = wp.length_sq(y2 - q)
+            b3 = wp.length_sq(y3 - q)
+            for j in range(1, n):
+                q = points[j]
+                b0 = wp.min(b0, wp.length_sq(y0 - q))
+                b1 = wp.min(b1, wp.length_sq(y1 - q))
+                b2 = wp.min(b2, wp.length_sq(y2 - q))
+                b3 = wp.min(b3, wp.length_sq(y3 - q))
+            total += wp.sqrt(b0)
+            if p0 + 1 < n:
+                total += wp.sqrt(b1)
+            if p0 + 2 < n:
+                total += wp.sqrt(b2)
+            if p0 + 3 < n:
+                total += wp.sqrt(b3)
+    partial[k, g] = total
+
+
+@wp.kernel
+def mean_rows(values: wp.array2d(dtype=Any), count: int, out: wp.array(dtype=Any)):
+    """ADD-S, part 2: out[k] = (sum of row k, in index order: deterministic) / count."""
+    k = wp.tid()
+    s = values[k, 0]
+    for j in range(1, values.shape[1]):
+        s += values[k, j]
+    out[k] = s / type(s)(count)
 
 
 @wp.kernel
@@ -377,6 +488,10 @@ for _s, _v, _m in ((wp.float32, wp.vec3f, wp.mat33f), (wp.float64, wp.vec3d, wp.
         pose_distance,
         {"rot_a": _ma, "trans_a": _va, "rot_b": _ma, "trans_b": _va, "points": _va, "out": _sa},
     )
+    wp.overload(pose_add, {"rot_a": _ma, "trans_a": _va, "rot_b": _ma, "trans_b": _va, "points": _va, "out": _sa})
+    wp.overload(pose_add_s, {"rot_a": _ma, "trans_a": _va, "rot_b": _ma, "trans_b": _va, "points": _va,
+                             "partial": wp.array2d(dtype=_s)})
+    wp.overload(mean_rows, {"values": wp.array2d(dtype=_s), "out": _sa})
     wp.overload(
         refine_poses,
         {"rot_in": _ma, "trans_in": _va, "src": _va, "ref": _va, "weights": _sa, "tau_sq": _s, "rot_out": _ma,
