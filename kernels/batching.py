@@ -4,6 +4,8 @@ from typing import Any
 
 import warp as wp
 
+wp.set_module_options({"enable_backward": False})  # gradients are the bindings' torch autograd Functions
+
 
 @wp.kernel
 def cloud_ids(offsets: wp.array(dtype=wp.int64), num_clouds: int, out: wp.array(dtype=wp.int32)):

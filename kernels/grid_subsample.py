@@ -25,6 +25,8 @@ from typing import Any
 
 import warp as wp
 
+wp.set_module_options({"enable_backward": False})  # gradients are the bindings' torch autograd Functions
+
 INDEX_LIMIT = 4.0e18  # the largest voxel index per axis; keeps every int64 conversion and product safe
 
 

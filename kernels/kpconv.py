@@ -25,6 +25,8 @@ from typing import Any
 
 import warp as wp
 
+wp.set_module_options({"enable_backward": False})  # gradients are the bindings' torch autograd Functions
+
 CHANNEL_BLOCK = 4
 
 

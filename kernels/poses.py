@@ -22,6 +22,8 @@ import warp as wp
 
 from miretr_fast.kernels.procrustes import rotation_from_covariance
 
+wp.set_module_options({"enable_backward": False})  # gradients are the bindings' torch autograd Functions
+
 
 @wp.kernel
 def transform_points(

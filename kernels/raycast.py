@@ -6,6 +6,8 @@ face in float64 on the host, so rendered points do not depend on the device's fl
 """
 import warp as wp
 
+wp.set_module_options({"enable_backward": False})  # gradients are the bindings' torch autograd Functions
+
 
 @wp.kernel
 def cast_rays(

@@ -128,7 +128,7 @@ def _np_add(ra, ta, rb, tb, pts, symmetric):
 def test_pairwise_add_matches_numpy(backend, symmetric, dtype, tol):
     c = 9
     rot, trans = _poses(c, 7, dtype)
-    pts = torch.randn(150, 3, dtype=torch.float64).to(dtype)
+    pts = torch.randn(150, 3, generator=torch.Generator().manual_seed(11), dtype=torch.float64).to(dtype)
     out = ops.pairwise_add(rot, trans, pts, symmetric=symmetric, backend=backend)
     assert out.shape == (c, c) and out.dtype == dtype
     a_idx, b_idx = np.meshgrid(np.arange(c), np.arange(c), indexing="ij")

@@ -61,8 +61,14 @@ def main(argv: list[str] | None = None) -> int:
                 failures += 1
                 note = None
                 break
-            spills = [ln for ln in r.stderr.splitlines() if "spill" in ln and " 0 bytes spill stores" not in ln]
-            note = f"assembled, {len(spills)} kernel(s) spill registers"
+            spills, current = [], "?"
+            for ln in r.stderr.splitlines():
+                found = re.search(r"Function properties for (\S+)", ln)
+                if found:
+                    current = found.group(1)
+                elif "spill" in ln and " 0 bytes spill stores" not in ln:
+                    spills.append(f"{current}: {ln.strip()}")
+            note = f"assembled, {len(spills)} kernel(s) spill registers" + "".join(f"\n      {x}" for x in spills)
         if note:
             print(f"ok    {name}: {note}")
     shutil.rmtree(out_dir, ignore_errors=True)
