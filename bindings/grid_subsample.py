@@ -45,6 +45,15 @@ def _grid_geometry(lo: list, hi: list, lengths: list[int], voxel_size: float):
     return origin, dims
 
 
+def _key_layout(dims: list) -> tuple[int, list[int]]:
+    """The batch's key space (Python ints: exact, no overflow) and each cloud's first key."""
+    sizes = [dx * dy * dz for dx, dy, dz in dims]
+    base = [0]
+    for size in sizes[:-1]:
+        base.append(base[-1] + size)
+    return sum(sizes), base
+
+
 def _group_voxels(points: torch.Tensor, lengths: torch.Tensor, voxel_size: float):
     """Sort points by (cloud, voxel); returns (order, starts, cloud, number of voxels)."""
     device, n, b = points.device, points.shape[0], lengths.numel()
@@ -55,8 +64,7 @@ def _group_voxels(points: torch.Tensor, lengths: torch.Tensor, voxel_size: float
     bounds = torch.cat([lo, hi, lengths.to(torch.float64)[:, None]], 1).tolist()  # one device read
     origin, dims = _grid_geometry([r[0:3] for r in bounds], [r[3:6] for r in bounds], [int(r[6]) for r in bounds],
                                   voxel_size)
-    sizes = [dx * dy * dz for dx, dy, dz in dims]  # Python ints: exact, no overflow
-    total = sum(sizes)
+    total, base = _key_layout(dims)
 
     origin_t = torch.tensor(origin, dtype=torch.float64).to(device)
     wcloud = cloud
@@ -68,9 +76,6 @@ def _group_voxels(points: torch.Tensor, lengths: torch.Tensor, voxel_size: float
     wflags = flags
     with runtime.torch_stream(device):
         if total < _KEY_SPACE_LIMIT:
-            base = [0]
-            for s in sizes[:-1]:
-                base.append(base[-1] + s)
             ints = torch.tensor([x for d in dims for x in d] + base, dtype=torch.int64).to(device)  # one copy
             dims_t, base_t = ints[:3 * b].view(b, 3), ints[3 * b:]
             runtime.launch(
@@ -124,13 +129,9 @@ def _cpu_forward(points: torch.Tensor, lengths: torch.Tensor, voxel_size: float,
     runtime.launch(k.cpu_cloud_bounds, b, [pts, offs, bounds], device)
     rows = bounds.tolist()
     origin, dims = _grid_geometry([r[0:3] for r in rows], [r[3:6] for r in rows], lengths.tolist(), voxel_size)
-    sizes = [dx * dy * dz for dx, dy, dz in dims]
-    total = sum(sizes)
+    total, base = _key_layout(dims)
     if total >= _KEY_SPACE_LIMIT:
         return None
-    base = [0]
-    for size in sizes[:-1]:
-        base.append(base[-1] + size)
     origin_t = runtime.typed(torch.tensor(origin, dtype=torch.float64), wp.vec3d)
     dims_t = runtime.typed(torch.tensor(dims, dtype=torch.int64), wp.vec3l)
     base_t = torch.tensor(base, dtype=torch.int64)

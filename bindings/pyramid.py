@@ -99,13 +99,9 @@ def _fused(points, lengths, num_stages, voxel_size, radii, limits):
             break
         v = 2.0 * voxel_size * 2**s
         origin, dims = gs._grid_geometry(lo, hi, counts, v)
-        vol = [dx * dy * dz for dx, dy, dz in dims]
-        total = sum(vol)
+        total, base = gs._key_layout(dims)
         if total >= gs._KEY_SPACE_LIMIT:
             raise _Fallback
-        base = [0]
-        for x in vol[:-1]:
-            base.append(base[-1] + x)
         lay, lay_f = _upload([x for o in origin for x in o], [x for d in dims for x in d] + base, device)
         p = runtime.typed(pts[s], vec)
         keys = torch.empty(2 * n, dtype=torch.int32 if total < (1 << 31) else torch.int64, device=device)

@@ -35,6 +35,31 @@ def voxel_coord(x: wp.float64, origin: wp.float64, v: wp.float64):
     return wp.int64(wp.floor((x - origin) / v))
 
 
+@wp.func
+def widen(p: Any):
+    """A float32 / float64 point as float64."""
+    return wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
+
+
+@wp.func
+def packed_key(q: wp.vec3d, o: wp.vec3d, voxel: wp.float64, nx: wp.int64, ny: wp.int64, base: wp.int64):
+    """base + ix + nx * (iy + ny * iz): orders by (cloud, z, y, x)."""
+    ix = voxel_coord(q[0], o[0], voxel)
+    iy = voxel_coord(q[1], o[1], voxel)
+    iz = voxel_coord(q[2], o[2], voxel)
+    return base + ix + nx * (iy + ny * iz)
+
+
+@wp.func
+def barycenter(s: wp.vec3d, count: int, like: Any):
+    """The float64 sum ``s`` of ``count`` points divided by the count, in the point type of ``like``."""
+    mean = s / wp.float64(count)
+    q = like
+    for d in range(3):
+        q[d] = type(q[0])(mean[d])
+    return q
+
+
 @wp.kernel
 def packed_keys(
     points: wp.array(dtype=Any),
@@ -49,13 +74,8 @@ def packed_keys(
     """int64 keys, or int32 when the binding knows the key space is below 2^31 (half the sort traffic)."""
     i = wp.tid()
     c = cloud[i]
-    p = points[i]
-    o = origin[c]
-    ix = voxel_coord(wp.float64(p[0]), o[0], voxel)
-    iy = voxel_coord(wp.float64(p[1]), o[1], voxel)
-    iz = voxel_coord(wp.float64(p[2]), o[2], voxel)
     dim = dims[c]
-    keys[i] = type(keys[i])(base[c] + ix + dim[0] * (iy + dim[1] * iz))
+    keys[i] = type(keys[i])(packed_key(widen(points[i]), origin[c], voxel, dim[0], dim[1], base[c]))
     order[i] = i
 
 
@@ -136,15 +156,10 @@ def voxel_barycenters(
     end = starts[v + 1]
     s = wp.vec3d()
     for j in range(begin, end):
-        p = points[j]  # points arrive gathered in sorted order: each voxel reads a contiguous run
-        s += wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
+        s += widen(points[j])  # points arrive gathered in sorted order: each voxel reads a contiguous run
         if need_inverse != 0:
             inverse[order[j]] = v
-    s = s / wp.float64(end - begin)
-    q = out[v]
-    for d in range(3):
-        q[d] = type(q[0])(s[d])
-    out[v] = q
+    out[v] = barycenter(s, end - begin, out[v])
     counts[v] = end - begin
 
 
@@ -194,8 +209,7 @@ def cpu_cloud_bounds(
     lo = wp.vec3d(big, big, big)
     hi = wp.vec3d(-big, -big, -big)
     for i in range(int(offsets[c]), int(offsets[c + 1])):
-        p = points[i]
-        q = wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
+        q = widen(points[i])
         lo = wp.min(lo, q)
         hi = wp.max(hi, q)
     for d in range(3):
@@ -220,11 +234,7 @@ def cpu_cloud_keys(
     dim = dims[c]
     b = base[c]
     for i in range(int(offsets[c]), int(offsets[c + 1])):
-        p = points[i]
-        ix = voxel_coord(wp.float64(p[0]), o[0], voxel)
-        iy = voxel_coord(wp.float64(p[1]), o[1], voxel)
-        iz = voxel_coord(wp.float64(p[2]), o[2], voxel)
-        keys[i] = type(keys[i])(b + ix + dim[0] * (iy + dim[1] * iz))
+        keys[i] = type(keys[i])(packed_key(widen(points[i]), o, voxel, dim[0], dim[1], b))
         order[i] = i
 
 
@@ -257,17 +267,12 @@ def cpu_voxel_runs(
             run = int(0)
             while j < end_cloud and keys[j] == key:
                 i = order[j]
-                p = points[i]
-                s += wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
+                s += widen(points[i])
                 if need_inverse != 0:
                     inverse[i] = m
                 run += 1
                 j += 1
-            s = s / wp.float64(run)
-            q = out[m]
-            for d in range(3):
-                q[d] = type(q[0])(s[d])
-            out[m] = q
+            out[m] = barycenter(s, run, out[m])
             counts[m] = run
             m += 1
         out_lengths[c] = wp.int64(m - first_voxel)
@@ -298,10 +303,8 @@ def cpu_dense_accumulate(
     dim = dims[c]
     b = base[c]
     for i in range(int(offsets[c]), int(offsets[c + 1])):
-        p = points[i]
-        q = wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
-        key = int(b + voxel_coord(q[0], o[0], voxel) + dim[0] * (voxel_coord(q[1], o[1], voxel)
-                                                                 + dim[1] * voxel_coord(q[2], o[2], voxel)))
+        q = widen(points[i])
+        key = int(packed_key(q, o, voxel, dim[0], dim[1], b))
         cell_sum[key] = cell_sum[key] + q
         cell_count[key] = cell_count[key] + 1
         if need_inverse != 0:
@@ -331,11 +334,7 @@ def cpu_dense_compact(
         for key in range(int(base[c]), end):
             run = cell_count[key]
             if run > 0:
-                s = cell_sum[key] / wp.float64(run)
-                q = out[m]
-                for d in range(3):
-                    q[d] = type(q[0])(s[d])
-                out[m] = q
+                out[m] = barycenter(cell_sum[key], run, out[m])
                 counts[m] = run
                 cell_count[key] = m
                 m += 1
@@ -383,13 +382,10 @@ def stage_keys(
 ):
     i = wp.tid()
     c = int(cloud[i])
-    p = points[i]
-    ix = voxel_coord(wp.float64(p[0]), lay_f[3 * c], voxel)
-    iy = voxel_coord(wp.float64(p[1]), lay_f[3 * c + 1], voxel)
-    iz = voxel_coord(wp.float64(p[2]), lay_f[3 * c + 2], voxel)
-    d0 = lay[3 * num_clouds + 3 * c]
-    d1 = lay[3 * num_clouds + 3 * c + 1]
-    keys[i] = type(keys[i])(lay[6 * num_clouds + c] + ix + d0 * (iy + d1 * iz))
+    o = wp.vec3d(lay_f[3 * c], lay_f[3 * c + 1], lay_f[3 * c + 2])
+    key = packed_key(widen(points[i]), o, voxel, lay[3 * num_clouds + 3 * c], lay[3 * num_clouds + 3 * c + 1],
+                     lay[6 * num_clouds + c])
+    keys[i] = type(keys[i])(key)
     order[i] = i
 
 
@@ -466,12 +462,8 @@ def stage_barycenters(
         last = starts[v + 1]
         s = wp.vec3d()
         for j in range(first, last):
-            p = gathered[j]
-            s += wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
-        s = s / wp.float64(last - first)
-        q = out[v]
-        for d in range(3):
-            q[d] = type(q[0])(s[d])
+            s += widen(gathered[j])
+        q = barycenter(s, last - first, out[v])
         out[v] = q
         cv = int(cloud[order[first]])
         out_cloud[v] = cv
@@ -484,7 +476,7 @@ def stage_barycenters(
             mx = wp.vec3d(-big, -big, -big)
             seen = 0
             c = cv
-        qd = wp.vec3d(wp.float64(q[0]), wp.float64(q[1]), wp.float64(q[2]))
+        qd = widen(q)
         mn = wp.min(mn, qd)
         mx = wp.max(mx, qd)
         seen += 1
