@@ -76,6 +76,15 @@ def count_inliers(
         wp.atomic_add(counts, c, wp.int64(total))
 
 
+@wp.func
+def pair_of(k: int, pairwise: int, num_poses: int):
+    """(a, b) of output k: all pairs a * num_poses + b of one pose set, else the paired poses k, k."""
+    if pairwise != 0:
+        a = k // num_poses
+        return a, k - a * num_poses
+    return k, k
+
+
 @wp.kernel
 def pose_distance(
     rot_a: wp.array(dtype=Any),
@@ -92,11 +101,7 @@ def pose_distance(
     ``pairwise`` k = a * num_poses + b over all pairs of one pose set, else a = b = k (paired sets)."""
     k, lane = wp.tid()
     lanes = wp.block_dim()
-    a = k
-    b = k
-    if pairwise != 0:
-        a = k // num_poses
-        b = k - a * num_poses
+    a, b = pair_of(k, pairwise, num_poses)
     ra = rot_a[a]
     ta = trans_a[a]
     rb = rot_b[b]
@@ -119,15 +124,6 @@ def pose_distance(
     total = wp.tile_sum(wp.tile(acc))[0]
     if lane == 0:
         out[k] = total / type(ta[0])(n)
-
-
-@wp.func
-def pair_of(k: int, pairwise: int, num_poses: int):
-    """(a, b) of output k: all pairs a * num_poses + b of one pose set, else the paired poses k, k."""
-    if pairwise != 0:
-        a = k // num_poses
-        return a, k - a * num_poses
-    return k, k
 
 
 @wp.kernel
