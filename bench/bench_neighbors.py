@@ -77,6 +77,7 @@ def _has_pykeops() -> bool:
 
 
 BACKENDS = ["torch", "warp", "scipy", "pykeops", "hashgrid"]
+KNN_BACKENDS = ["torch", "warp", "scipy", "pykeops"]  # the HashGrid peer is for the capped radius search
 
 
 @pytest.mark.parametrize("limit", LIMITS)
@@ -108,14 +109,12 @@ def test_radius_search(benchmark, backend, n, device, limit):
 
 @pytest.mark.parametrize("k", LIMITS)
 @pytest.mark.parametrize("n,device", _params(100_000))
-@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("backend", KNN_BACKENDS)
 def test_knn(benchmark, backend, n, device, k):
     if backend == "torch" and n > 100_000:
         pytest.skip("brute-force reference beyond 100k points")
     if backend == "scipy" and device != "cpu":
         pytest.skip("scipy is the CPU peer")
-    if backend == "hashgrid":
-        pytest.skip("the HashGrid peer is for the capped radius search")
     if backend == "pykeops" and (device != "cuda" or not _has_pykeops()):
         pytest.skip("pykeops is the CUDA peer (needs `import pykeops`)")
     if backend == "torch" and device == "cpu" and n > 10_000:
