@@ -62,6 +62,8 @@ def run(args: argparse.Namespace) -> int:
         device = torch.device(f"cuda:{local}" if torch.cuda.is_available() else "cpu")
     else:
         device = torch.device(args.device)
+    if device.type == "cuda" and device.index is None:  # "cuda" means this process's GPU (LOCAL_RANK under torchrun)
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
     if device.type == "cuda":
         torch.cuda.set_device(device)
     rank, world = init_distributed(device)
