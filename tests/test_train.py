@@ -115,3 +115,40 @@ def test_time_limit_stops_before_new_epochs(batch, tmp_path):
     assert trainer.fit(epochs=3, time_limit=0.0) == {} and trainer.step == 0 and trainer.epoch == 0
     summary = trainer.fit(epochs=1, time_limit=3600.0)
     assert trainer.epoch == 1 and summary["steps"] == 2 and (tmp_path / "last.pt").exists()
+
+
+def test_selection_score_prefers_mf_then_loss():
+    from miretr_fast.train.trainer import selection_score
+
+    assert selection_score({"val_loss": 5.0, "val_MF": 0.4}) < selection_score({"val_loss": 4.0, "val_MF": 0.2})
+    assert selection_score({"val_loss": 4.0, "val_MF": 0.2}) < selection_score({"val_loss": 5.0, "val_MF": 0.2})
+    assert selection_score({"val_loss": 3.0}) == (0.0, 3.0)
+    assert selection_score({"train_loss": 2.0}) == (0.0, 2.0)
+    assert selection_score({"val_loss": 3.0, "val_MF": float("nan")}) == (0.0, 3.0)
+
+
+def test_best_checkpoint_follows_validation_mf(batch, tmp_path):
+    """best.pt is the epoch with the highest validation MF even when a later epoch has a lower loss; a resume
+    from a checkpoint of the old loss-only criterion accepts the next score."""
+    scores = iter([0.5, 0.1])  # MR = MP, so MF is the same number
+
+    def fake_metrics(model, b):
+        x = next(scores)
+        return {"MR": x, "MP": x}
+
+    trainer = Trainer(_cfg(), [batch], val_data=[batch], out_dir=tmp_path, progress=False,
+                      val_metrics_fn=fake_metrics)
+    summaries = []
+    for _ in range(2):
+        summaries.append(trainer.fit(epochs=trainer.epoch + 1, log_every=100))
+    best = torch.load(tmp_path / "best.pt", weights_only=False)
+    assert best["epoch"] == 1 and best["best"][0] == pytest.approx(-summaries[0]["val_MF"])
+    assert summaries[0]["val_MF"] > summaries[1]["val_MF"]
+    assert summaries[1]["val_loss"] < summaries[0]["val_loss"]  # so the loss alone would have picked epoch 2
+
+    legacy = torch.load(tmp_path / "last.pt", weights_only=False)
+    legacy["best"] = 0.001  # a plain loss, as checkpoints before the MF criterion stored it
+    torch.save(legacy, tmp_path / "legacy.pt")
+    other = Trainer(_cfg(), [batch], out_dir=tmp_path / "resumed", progress=False)
+    other.load_checkpoint(tmp_path / "legacy.pt")
+    assert other.best == (float("inf"), 0.001)

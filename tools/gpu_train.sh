@@ -21,13 +21,20 @@ export PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name --format=csv,noheader >>"$OUT/train.log" 2>&1
 init=()
 [ -n "${INIT:-}" ] && init=(--init-weights "$INIT")
+# metrics.jsonl reaches $OUT every 15 s, so a call cut short still returns the curves so far
+( while sleep 15; do cp "$RUN/metrics.jsonl" "$OUT/" 2>/dev/null; done ) &
+copier=$!
+# a hard stop GRACE seconds after the time limit (a slow last validation must not eat the export below)
+timeout --signal=INT --kill-after=20 "$(python3 -c "print(int(${MINUTES} * 60 + ${GRACE:-75}))")" \
 python3 -m miretr_fast.cli train --config "$CONFIG" --device "${DEVICE:-cuda}" --backend warp --workers 0 --no-progress \
   --time-limit "$MINUTES" --steps-per-epoch "${STEPS_PER_EPOCH:-250}" --val-scenes "${VAL_SCENES:-6}" \
   --train-scenes "${TRAIN_SCENES:-100000}" --epochs "${EPOCHS:-1000}" --out "$RUN" "${init[@]}" ${TRAIN_ARGS:-} \
   >>"$OUT/train.log" 2>&1
 echo "train exit $?" >>"$OUT/train.log"
+kill "$copier" 2>/dev/null
 cp "$RUN/metrics.jsonl" "$OUT/" 2>/dev/null
 python3 - "$RUN" "$CONFIG" <<'PY' >>"$OUT/train.log" 2>&1
+import os
 import sys
 from pathlib import Path
 
@@ -37,7 +44,9 @@ from miretr_fast.model import MIRETR, MIRETRConfig
 from miretr_fast.pipeline import save_weights
 
 run, config = Path(sys.argv[1]), sys.argv[2]
-ckpt = run / "best.pt" if (run / "best.pt").exists() else run / "last.pt"
+# best.pt: the highest validation MF so far (Trainer.selection_score); EXPORT=last picks the newest epoch
+choice = os.environ.get("EXPORT", "best")
+ckpt = run / "best.pt" if choice == "best" and (run / "best.pt").exists() else run / "last.pt"
 state = torch.load(ckpt, map_location="cpu", weights_only=False)
 model = MIRETR(MIRETRConfig.from_dict(state["config"]))
 model.load_state_dict(state["model"])

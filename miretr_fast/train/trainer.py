@@ -81,6 +81,15 @@ class ProgressBar:
             self.stream.flush()
 
 
+def selection_score(summary: dict) -> tuple[float, float]:
+    """The key ``best.pt`` minimises: (-val_MF, val_loss); without registration metrics (0, val_loss), without
+    validation (0, train_loss). MF is what the weights are for; with a few validation scenes it ties often, and
+    the loss then decides."""
+    loss = summary.get("val_loss", summary.get("train_loss", math.inf))
+    mf = summary.get("val_MF")
+    return (-float(mf) if mf is not None and math.isfinite(mf) else 0.0, float(loss))
+
+
 class Trainer:
     """Trains ``MIRETR(config)`` on batches of one scene/model pair (the collate's output, batch size 1).
 
@@ -116,7 +125,7 @@ class Trainer:
         self.out_dir = Path(out_dir) if out_dir is not None else None
         if self.out_dir is not None and self.rank == 0:
             self.out_dir.mkdir(parents=True, exist_ok=True)
-        self.epoch, self.step, self.best = 0, 0, math.inf
+        self.epoch, self.step, self.best = 0, 0, (math.inf, math.inf)
         self.progress = progress and self.rank == 0
         self.amp = bool(self.tc.amp) and self.device.type == "cuda"
 
@@ -144,7 +153,10 @@ class Trainer:
         self.model.load_state_dict(ckpt["model"])
         self.optimizer.load_state_dict(ckpt["optimizer"])
         self.scheduler.load_state_dict(ckpt["scheduler"])
-        self.epoch, self.step, self.best = int(ckpt["epoch"]), int(ckpt["step"]), float(ckpt.get("best", math.inf))
+        self.epoch, self.step = int(ckpt["epoch"]), int(ckpt["step"])
+        best = ckpt.get("best", math.inf)
+        # checkpoints before the MF criterion hold a plain validation loss: any new score replaces it
+        self.best = tuple(best) if isinstance(best, (tuple, list)) else (math.inf, float(best))
 
     # ------------------------------------------------------------------ steps
     def _forward(self, batch) -> dict:
@@ -202,7 +214,8 @@ class Trainer:
     def fit(self, epochs: int | None = None, steps_per_epoch: int | None = None, log_every: int = 10,
             time_limit: float | None = None) -> dict:
         """Train up to ``epochs`` (default ``config.train.epochs``) epochs, resuming at ``self.epoch``;
-        validates, logs and checkpoints (``last.pt``, ``best.pt`` by validation loss) after each epoch.
+        validates, logs and checkpoints after each epoch: ``last.pt``, and ``best.pt`` by :func:`selection_score`
+        (the highest validation MF, ties broken by the lower validation loss).
 
         ``time_limit`` (seconds of wall time for this call): no new epoch starts once it has passed, and a running
         epoch ends early (then validates and checkpoints as usual), so a job with a hard deadline keeps its work.
@@ -239,15 +252,17 @@ class Trainer:
             self.scheduler.step()
             self.epoch += 1
             summary = {"kind": "epoch", "epoch": self.epoch, "step": self.step, "steps": n,
-                       "steps_per_s": n / max(elapsed, 1e-9), **{f"train_{k}": v for k, v in means.items()}}
+                       "steps_per_s": n / max(elapsed, 1e-9), "train_seconds": elapsed, **{f"train_{k}": v for k, v in means.items()}}
             if self.val_data is not None:
+                t_val = time.perf_counter()
                 summary.update(self.validate())
+                summary["val_seconds"] = time.perf_counter() - t_val
             self.log(summary)
             if self.rank == 0 and self.progress:
                 print(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in summary.items()),
                       file=sys.stderr)
             if self.out_dir is not None:
-                score = summary.get("val_loss", summary.get("train_loss", math.inf))
+                score = selection_score(summary)
                 if score < self.best:
                     self.best = score
                     self.save_checkpoint(self.out_dir / "best.pt")
