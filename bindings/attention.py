@@ -45,7 +45,10 @@ def key_slot_lists(neighbor_idx: torch.Tensor, num_keys: int) -> tuple[torch.Ten
     ``slots[starts[j]:starts[j + 1]]``, in increasing order (padding slots sort last and are not listed)."""
     flat = neighbor_idx.reshape(-1)
     slots = torch.sort(flat, stable=True).indices
-    counts = torch.bincount(flat, minlength=num_keys + 1)[:num_keys]
+    # scatter_add, not bincount: on CUDA bincount reads the input's maximum back to the host
+    counts = torch.zeros(num_keys + 1, dtype=torch.int64, device=flat.device)
+    counts.scatter_add_(0, flat, torch.ones_like(flat))
+    counts = counts[:num_keys]
     starts = torch.zeros(num_keys + 1, dtype=torch.int64, device=flat.device)
     torch.cumsum(counts, 0, out=starts[1:])
     return starts, slots

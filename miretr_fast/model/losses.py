@@ -128,7 +128,8 @@ def build_targets(ref_nodes, src_nodes, ref_points, src_points, ref_patches, src
         overlaps.append((ref_ratio + src_ratio) / 2)
     overlaps = torch.cat(overlaps) if overlaps else ref_nodes.new_zeros(0)
     keep = overlaps > cfg.min_overlap
-    cand, overlaps = cand[keep], overlaps[keep]
+    kept = keep.nonzero().squeeze(1)  # one host read for both tensors
+    cand, overlaps = cand[kept], overlaps[kept]
     # duplicate (ref, src) pairs from different instances: keep the larger overlap
     if cand.shape[0]:
         key = cand[:, 0] * m + cand[:, 2]
@@ -192,16 +193,14 @@ def circle_loss(ref_feats, src_feats, targets: Targets, cfg: LossConfig) -> torc
     ln = s * (cfg.negative_margin - dists) * neg_w
     row = F.softplus(torch.logsumexp(lp, 1) + torch.logsumexp(ln, 1)) / s
     col = F.softplus(torch.logsumexp(lp, 0) + torch.logsumexp(ln, 0)) / s
-    row_ok = pos.any(1) & neg.any(1)
-    col_ok = pos.any(0) & neg.any(0)
-    terms = []
-    if row_ok.any():
-        terms.append(row[row_ok].mean())
-    if col_ok.any():
-        terms.append(col[col_ok].mean())
-    if not terms:
-        return dists.sum() * 0.0
-    return sum(terms) / len(terms)
+    # masked means without a host read: a direction counts when it has an anchor with a positive and a negative
+    row_ok = (pos.any(1) & neg.any(1)).to(dists.dtype)
+    col_ok = (pos.any(0) & neg.any(0)).to(dists.dtype)
+    n_row, n_col = row_ok.sum(), col_ok.sum()
+    row_mean = (row * row_ok).sum() / n_row.clamp_min(1.0)
+    col_mean = (col * col_ok).sum() / n_col.clamp_min(1.0)
+    has_row, has_col = (n_row > 0).to(dists.dtype), (n_col > 0).to(dists.dtype)
+    return (row_mean * has_row + col_mean * has_col) / (has_row + has_col).clamp_min(1.0)
 
 
 @torch.no_grad()
@@ -221,9 +220,8 @@ def point_match_labels(ref_points, src_points, ref_masks, src_masks, transforms,
 
 def nll_loss(log_assignment: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
     """Negative mean log-assignment at the labels (the authors' fine loss); zero if there is no label."""
-    if not labels.any():
-        return log_assignment.sum() * 0.0
-    return -log_assignment[labels].mean()
+    picked = torch.where(labels, log_assignment, torch.zeros_like(log_assignment))  # no host read
+    return -picked.sum() / labels.sum().clamp_min(1).to(log_assignment.dtype)
 
 
 def mask_loss(mask_logits: list[torch.Tensor], gt_masks: torch.Tensor, valid: torch.Tensor,

@@ -39,7 +39,7 @@ def superpoint_matching(ref_feats: torch.Tensor, src_feats: torch.Tensor, num_co
         scores = scores.masked_fill(~src_masks[None, :], -1.0)
     k = min(int(num_correspondences), scores.numel())
     top, flat = scores.flatten().topk(k)
-    keep = top >= 0
-    top, flat = top[keep], flat[keep]
+    kept = int((top >= 0).sum())  # topk is sorted: the kept scores are a prefix (one host read)
+    top, flat = top[:kept], flat[:kept]
     m = scores.shape[1]
     return flat // m, flat % m, top

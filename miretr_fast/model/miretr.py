@@ -85,7 +85,8 @@ def batch_transforms(batch):
 def _split_pair(lengths: torch.Tensor, name: str) -> tuple[int, int]:
     if lengths.numel() != 2:
         raise ValueError(f"{name} must hold 2 clouds (scene, model), got {lengths.numel()}")
-    return int(lengths[0]), int(lengths[1])
+    a, b = lengths.tolist()  # one device-to-host read
+    return int(a), int(b)
 
 
 def _localise(idx: torch.Tensor, valid: torch.Tensor, offset: int, pad: int) -> torch.Tensor:
@@ -190,6 +191,12 @@ class MIRETR(nn.Module):
 
     # ------------------------------------------------------------------ forward
     def forward(self, batch: dict, generator: torch.Generator | None = None) -> dict:
+        # every op input below comes from the pyramid (checked when it was built) or from this model, so the
+        # ops skip their value checks, each a host synchronisation on CUDA (ops.trusted_inputs)
+        with ops.trusted_inputs():
+            return self._forward(batch, generator)
+
+    def _forward(self, batch: dict, generator: torch.Generator | None) -> dict:
         cfg, tc = self.config, self.config.transformer
         pyr = pyramid_fields(batch)
         pts, lens = pyr["points"], pyr["lengths"]

@@ -18,6 +18,7 @@ import math
 
 import torch
 from torch import nn
+from ..ops import _validate as check
 
 
 def sinusoidal_embedding(x: torch.Tensor, dim: int) -> torch.Tensor:
@@ -39,7 +40,7 @@ def _check_pairs(points: torch.Tensor, neighbor_idx: torch.Tensor) -> None:
                          f"{getattr(neighbor_idx, 'shape', type(neighbor_idx))}")
     if neighbor_idx.dtype not in (torch.int32, torch.int64):
         raise TypeError(f"neighbor_idx must be an integer tensor, got {neighbor_idx.dtype}")
-    if neighbor_idx.numel() and (int(neighbor_idx.min()) < 0 or int(neighbor_idx.max()) > points.shape[0]):
+    if neighbor_idx.numel() and check.values_checked() and (int(neighbor_idx.min()) < 0 or int(neighbor_idx.max()) > points.shape[0]):
         raise ValueError(f"neighbor_idx values must lie in [0, {points.shape[0]}] ({points.shape[0]} = padding)")
 
 

@@ -4,6 +4,7 @@ Model and pipeline code calls these functions only, never a kernel directly, so 
 (:func:`set_backend`, :func:`use_backend`, or per call ``backend=``) swaps every kernel at once.
 """
 from ._dispatch import BACKENDS, BackendError, backend_available, get_backend, set_backend, use_backend
+from ._validate import trusted_inputs
 from .attention import masked_local_attention
 from .geodesic import geodesic_distances
 from .grid_subsample import grid_subsample
@@ -22,6 +23,7 @@ __all__ = [
     "get_backend",
     "set_backend",
     "use_backend",
+    "trusted_inputs",
     "grid_subsample",
     "radius_search", "radius_count", "knn", "point_to_node_partition",
     "Pyramid", "precompute_pyramid", "calibrate_neighbor_limits",

@@ -3,16 +3,45 @@
 Every check raises ``TypeError`` (wrong Python/tensor type or dtype) or ``ValueError`` (wrong shape, value or
 device) whose message names the argument and what was expected. Ops validate before dispatching, so both
 backends see the same, already-checked inputs.
+
+The checks of tensor *values* (finite coordinates, index ranges, the values of ``lengths``, cross-cloud
+neighbours) read the device: on CUDA each one is a host synchronisation. Inside :func:`trusted_inputs` they are
+skipped (type, dtype, shape and device checks still run); the model and the pipeline use it for the tensors
+they make themselves, after the user's inputs were checked once.
 """
 from __future__ import annotations
 
+import contextlib
 import math
+import threading
 from numbers import Integral, Real
 
 import torch
 
 FLOAT_DTYPES = (torch.float32, torch.float64)
 INT_DTYPES = (torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)
+
+
+_state = threading.local()
+
+
+def values_checked() -> bool:
+    """False inside :func:`trusted_inputs` (on this thread)."""
+    return not getattr(_state, "trusted", False)
+
+
+@contextlib.contextmanager
+def trusted_inputs():
+    """Skip the value checks that read tensor data (each a device-to-host synchronisation on CUDA) in the ops
+    called on this thread inside the block. For code whose op inputs come from this library (the model's
+    forward, the pipeline after it validated the user's clouds): a wrong value there would be a library bug,
+    not user input. Nested use is fine; the previous state comes back on exit."""
+    previous = getattr(_state, "trusted", False)
+    _state.trusted = True
+    try:
+        yield
+    finally:
+        _state.trusted = previous
 
 
 def tensor(x: object, name: str) -> torch.Tensor:
@@ -29,7 +58,7 @@ def float_tensor(x: object, name: str, shape: tuple[int | None, ...], finite: bo
     check_shape(x, name, shape)
     if x.device.type == "meta":
         raise ValueError(f"{name} is on the meta device, which holds no data; no backend can run on it")
-    if finite and x.numel() > 0:
+    if finite and x.numel() > 0 and values_checked():
         lo, hi = torch.aminmax(x.detach())  # one pass; NaN propagates into both
         lo, hi = torch.stack([lo, hi]).tolist()  # one device-to-host read
         if not (math.isfinite(lo) and math.isfinite(hi)):
@@ -75,6 +104,8 @@ def lengths(x: object, name: str, total: int, device: torch.device) -> torch.Ten
         raise TypeError(f"{name} must be an integer tensor, got {x.dtype}")
     if x.dim() != 1:
         raise ValueError(f"{name} must be 1-D (one size per cloud), got shape {tuple(x.shape)}")
+    if not values_checked():
+        return x.to(device=device, dtype=torch.int64)
     values = x.tolist()  # B is small: check on the host, one device-to-host read at most
     if any(v < 0 for v in values):
         raise ValueError(f"{name} must be non-negative, got {values if len(values) < 20 else 'negative entries'}")
@@ -114,8 +145,8 @@ def index_tensor(x: object, name: str, shape: tuple[int | None, ...], upper: int
     if x.dtype not in INT_DTYPES:
         raise TypeError(f"{name} must be an integer tensor, got {x.dtype}")
     check_shape(x, name, shape)
-    if x.numel() > 0:
-        lo, hi = int(x.min()), int(x.max())
+    if x.numel() > 0 and values_checked():
+        lo, hi = torch.stack(torch.aminmax(x)).tolist()  # one device-to-host read
         if lo < 0 or hi > upper:
             raise ValueError(f"{name} values must lie in [0, {upper}] ({upper} = padding), got range [{lo}, {hi}]")
     return x.to(torch.int64)

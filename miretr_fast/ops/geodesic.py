@@ -54,7 +54,7 @@ def geodesic_distances(
     neighbor_idx = check.index_tensor(neighbor_idx, "neighbor_idx", (n, neighbor_idx.shape[1]), n)
     max_edge = check.positive_float(max_edge, "max_edge")
     max_steps = check.positive_int(max_steps, "max_steps")
-    if neighbor_idx.numel() > 0:
+    if neighbor_idx.numel() > 0 and check.values_checked():
         cloud = torch.repeat_interleave(torch.arange(lengths.numel(), device=points.device), lengths)
         cloud_pad = torch.cat([cloud, cloud.new_full((1,), -1)])
         other = (cloud_pad[neighbor_idx] != cloud[:, None]) & (neighbor_idx < n)

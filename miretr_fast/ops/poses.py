@@ -24,7 +24,7 @@ def _poses(rot: object, trans: object, rot_name: str = "R", trans_name: str = "t
 
 
 def _rotations(rot: torch.Tensor, name: str) -> None:
-    if rot.shape[0] == 0:
+    if rot.shape[0] == 0 or not check.values_checked():
         return
     eye = torch.eye(3, dtype=rot.dtype, device=rot.device)
     err = (rot.transpose(1, 2) @ rot - eye).abs().amax()

@@ -42,7 +42,7 @@ def correspondences(src: object, ref: object, weights: object, lengths: object):
     src, ref, weights = _host_checks(src, ref, weights, lengths)
     for name, x in (("src", src), ("ref", ref), ("weights", weights)):
         check.float_tensor(x, name, tuple(x.shape))  # finiteness (one device-to-host read each)
-    if weights.numel() > 0 and bool((weights < 0).any()):
+    if weights.numel() > 0 and check.values_checked() and bool((weights < 0).any()):
         raise ValueError("weights must be non-negative")
     if lengths is None:
         c, p = src.shape[0], src.shape[1]

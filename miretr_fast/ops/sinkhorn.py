@@ -20,7 +20,7 @@ def _alpha(alpha: object, like: torch.Tensor) -> torch.Tensor:
             raise TypeError(f"alpha must have dtype {like.dtype} like scores, got {alpha.dtype}")
         if alpha.device != like.device:
             raise ValueError(f"alpha is on {alpha.device} but scores are on {like.device}")
-        if not bool(torch.isfinite(alpha).all()):
+        if check.values_checked() and not bool(torch.isfinite(alpha).all()):
             raise ValueError("alpha must be finite")
         return alpha.reshape(())
     if isinstance(alpha, bool) or not isinstance(alpha, Real):

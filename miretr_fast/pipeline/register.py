@@ -235,26 +235,28 @@ def register(model: MIRETR, model_points, scene_points, config: PipelineConfig |
         timer.times["backbone"] = marks["b1"] - marks["b0"]
         timer.times["transformer"] = (t1 - t0) - timer.times["backbone"]
 
-    with miretr_fast.use_backend(be["ot"]):
-        with timer.stage("candidates"):
-            masks = predicted_masks(out, cfg.mask_threshold)
-            ref_anchor, src_anchor = out["corr_ref"], out["corr_src"]
-            if cfg.num_correspondences is not None:
-                ref_anchor, src_anchor, _ = superpoint_matching(
-                    out["ref_node_feats"], out["src_node_feats"], int(cfg.num_correspondences),
-                    out["ref_node_masks"], out["src_node_masks"])
-            cand = instance_candidates(out, ref_anchor, src_anchor, masks,
-                                       mcfg.matching.max_candidate_points, cfg.seed)
-        with timer.stage("ot"):
-            scores = candidate_scores(out["ref_feats"], out["src_feats"], cand)
-            log_assignment = optimal_transport(model.optimal_transport, scores, cand)
-            corr = point_correspondences(log_assignment, cand, out["ref_points"], out["src_points"], cfg.topk,
-                                         cfg.confidence)
-    with miretr_fast.use_backend(be["selection"]):
-        with timer.stage("selection"):
-            keys = corr.ref_index * out["src_points"].shape[0] + corr.src_index
-            inst = select_instances(corr.src, corr.ref, corr.scores.to(corr.src.dtype), corr.lengths,
-                                    out["src_points"], out["ref_points"], diameter, cfg, keys=keys)
+    # the op inputs below are the model's outputs: no value re-checks (each a host synchronisation on CUDA)
+    with ops.trusted_inputs():
+        with miretr_fast.use_backend(be["ot"]):
+            with timer.stage("candidates"):
+                masks = predicted_masks(out, cfg.mask_threshold)
+                ref_anchor, src_anchor = out["corr_ref"], out["corr_src"]
+                if cfg.num_correspondences is not None:
+                    ref_anchor, src_anchor, _ = superpoint_matching(
+                        out["ref_node_feats"], out["src_node_feats"], int(cfg.num_correspondences),
+                        out["ref_node_masks"], out["src_node_masks"])
+                cand = instance_candidates(out, ref_anchor, src_anchor, masks,
+                                           mcfg.matching.max_candidate_points, cfg.seed)
+            with timer.stage("ot"):
+                scores = candidate_scores(out["ref_feats"], out["src_feats"], cand)
+                log_assignment = optimal_transport(model.optimal_transport, scores, cand)
+                corr = point_correspondences(log_assignment, cand, out["ref_points"], out["src_points"], cfg.topk,
+                                             cfg.confidence)
+        with miretr_fast.use_backend(be["selection"]):
+            with timer.stage("selection"):
+                keys = corr.ref_index * out["src_points"].shape[0] + corr.src_index
+                inst = select_instances(corr.src, corr.ref, corr.scores.to(corr.src.dtype), corr.lengths,
+                                        out["src_points"], out["ref_points"], diameter, cfg, keys=keys)
     outputs = None
     if return_outputs:
         outputs = {"model": out, "masks": masks, "candidates": cand, "correspondences": corr, "pyramid": pyr,

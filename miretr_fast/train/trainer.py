@@ -173,20 +173,24 @@ class Trainer:
         self.net.train()
         terms = self._forward(batch)
         loss = terms["loss"]
-        finite = torch.isfinite(loss.detach())
+        # the step's one device-to-host read: every loss term, and whether the loss is finite (on all ranks)
+        values = torch.stack([terms[k].detach().float() for k in LOSS_KEYS])
+        finite = torch.isfinite(values[:1])
         if self.world > 1:  # all ranks skip together so DDP stays in step
             flag = finite.float().to(self.device)
             dist.all_reduce(flag, op=dist.ReduceOp.MIN)
             finite = flag > 0
+        host = torch.cat([values, finite.to(values.dtype).to(values.device)]).tolist()
+        ok = host[-1] > 0
         self.optimizer.zero_grad(set_to_none=True)
-        if bool(finite):
+        if ok:
             loss.backward()
             if self.tc.max_grad_norm:
                 torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.tc.max_grad_norm)
             self.optimizer.step()
         self.step += 1
-        out = {k: float(terms[k].detach()) for k in LOSS_KEYS}
-        out["skipped"] = not bool(finite)
+        out = dict(zip(LOSS_KEYS, host[:-1]))
+        out["skipped"] = not ok
         return out
 
     @torch.no_grad()

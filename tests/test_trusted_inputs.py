@@ -1,0 +1,100 @@
+"""ops.trusted_inputs: the value checks that read tensor data (a host synchronisation each on CUDA) are skipped
+inside it and only there; type/shape checks still run; the model's forward and the losses read nothing back."""
+from __future__ import annotations
+
+import math
+import threading
+
+import pytest
+import torch
+from torch.utils._python_dispatch import TorchDispatchMode
+
+from miretr_fast import ops
+from miretr_fast.model import MIRETR, circle_loss, get_config, nll_loss
+from miretr_fast.ops import _validate as check
+from test_losses import _targets
+from test_model import make_batch
+
+HOST_READS = {"_local_scalar_dense", "is_nonzero", "nonzero", "aminmax"}  # aminmax: the validators' value pass
+
+
+class HostReads(TorchDispatchMode):
+    """Records the dispatched ops that read device data back to the host (or that only the validators use)."""
+
+    def __init__(self):
+        super().__init__()
+        self.seen: list[str] = []
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        name = func.__name__.split(".")[0]
+        bool_index = name == "index" and any(t is not None and t.dtype == torch.bool for t in args[1])
+        if name in HOST_READS or bool_index:
+            self.seen.append(name + ("[bool]" if bool_index else ""))
+        return func(*args, **(kwargs or {}))
+
+
+def test_value_checks_skipped_only_inside():
+    bad = torch.tensor([[0.0, math.nan, 0.0]])
+    with pytest.raises(ValueError, match="NaN or inf"):
+        ops.grid_subsample(bad, torch.tensor([1]), 0.1)
+    with pytest.raises(ValueError, match="values must lie"):
+        check.index_tensor(torch.tensor([[3]]), "idx", (1, 1), 2)
+    with ops.trusted_inputs():
+        assert not check.values_checked()
+        assert check.points(bad) is bad
+        check.index_tensor(torch.tensor([[3]]), "idx", (1, 1), 2)
+        check.lengths(torch.tensor([5]), "lengths", 1, torch.device("cpu"))  # sum not checked either
+        # type, dtype and shape checks still run
+        with pytest.raises(TypeError, match="float32 or float64"):
+            check.points(torch.zeros(2, 3, dtype=torch.int32))
+        with pytest.raises(ValueError, match="shape"):
+            check.points(torch.zeros(2, 4))
+        with pytest.raises(TypeError, match="integer tensor"):
+            check.index_tensor(torch.zeros(1, 1), "idx", (1, 1), 2)
+    assert check.values_checked()
+
+
+def test_nesting_exceptions_and_threads():
+    with ops.trusted_inputs():
+        with ops.trusted_inputs():
+            pass
+        assert not check.values_checked()  # the inner block restored the outer state
+        seen = []
+        t = threading.Thread(target=lambda: seen.append(check.values_checked()))
+        t.start()
+        t.join()
+        assert seen == [True]  # another thread still checks
+    with pytest.raises(RuntimeError):
+        with ops.trusted_inputs():
+            raise RuntimeError("boom")
+    assert check.values_checked()
+
+
+def test_model_forward_reads_only_what_it_needs():
+    """A forward dispatches no validator pass; its host reads are the few that size tensors (on CPU also the
+    tolist reads of the backends, which this mode does not see)."""
+    cfg = get_config("tiny")
+    torch.manual_seed(0)
+    model = MIRETR(cfg).eval()
+    batch = make_batch(cfg)
+    mode = HostReads()
+    with torch.no_grad(), mode:
+        model(batch, generator=torch.Generator().manual_seed(0))
+    assert "aminmax" not in mode.seen, mode.seen
+    assert len(mode.seen) <= 4, mode.seen  # the superpoint matching's top-k filter and the geodesic sizing
+    assert check.values_checked()
+
+
+def test_losses_have_no_host_reads():
+    g = torch.Generator().manual_seed(1)
+    t = _targets([[0, 0], [1, 2], [3, 1]], [0.8, 0.5, 0.05], 4)
+    ref, src = torch.randn(4, 8, generator=g), torch.randn(3, 8, generator=g)
+    scores = torch.randn(2, 4, 5, generator=g).log_softmax(-1)
+    labels = torch.rand(2, 4, 5, generator=g) < 0.3
+    mode = HostReads()
+    with mode:
+        c = circle_loss(ref, src, t, get_config("tiny").loss)
+        n = nll_loss(scores, labels)
+    assert mode.seen == []
+    assert torch.isfinite(c) and c > 0
+    torch.testing.assert_close(n, -scores[labels].mean())
