@@ -67,14 +67,23 @@ def add(model_points, pose_est, pose_gt) -> float:
 
 
 def adds(model_points, pose_est, pose_gt, chunk: int = 2048) -> float:
-    """ADD-S: mean over the GT-posed model points of the distance to the nearest estimate-posed point."""
+    """ADD-S: mean over the GT-posed model points of the distance to the nearest estimate-posed point.
+
+    The nearest point comes from squared distances as |a|^2 + |b|^2 - 2 a.b (one matrix product per chunk of
+    ``chunk`` GT points, float64, coordinates centred at the GT centroid: the cancellation error is ~1e-17 m^2,
+    so only exact near-ties can swap); the distance to it is then computed directly."""
     pts = _points(model_points, "model_points")
     a = _apply(_poses(pose_gt, "pose_gt")[0], pts)
     b = _apply(_poses(pose_est, "pose_est")[0], pts)
+    centre = a.mean(0)
+    a, b = a - centre, b - centre
+    bb = (b * b).sum(1)
     total = 0.0
     for s in range(0, len(a), chunk):
-        d = ((a[s:s + chunk, None, :] - b[None, :, :]) ** 2).sum(-1)
-        total += float(np.sqrt(d.min(1)).sum())
+        ac = a[s:s + chunk]
+        d2 = (ac * ac).sum(1)[:, None] + bb[None, :] - 2.0 * (ac @ b.T)
+        nearest = d2.argmin(1)
+        total += float(np.linalg.norm(ac - b[nearest], axis=1).sum())  # the exact distance to the nearest
     return total / len(a)
 
 
@@ -106,12 +115,31 @@ def registration_matches(est_poses, gt_poses, model_points, symmetric: bool, dia
         t = rte(est[:, None, :3, 3], gt[None, :, :3, 3])
         return (r <= rre_threshold) & (t <= rte_threshold)
     out = np.zeros((len(est), len(gt)), dtype=bool)
-    for i, e in enumerate(est):
-        for k, g in enumerate(gt):
-            if box_iou_threshold is not None and box_iou(model_points, e, g) <= box_iou_threshold:
-                continue
-            out[i, k] = adds(model_points, e, g) <= adds_factor * diameter
+    limit = adds_factor * diameter
+    for i, k in zip(*np.nonzero(adds_may_pass(est, gt, model_points, limit))):
+        e, g = est[i], gt[k]
+        if box_iou_threshold is not None and box_iou(model_points, e, g) <= box_iou_threshold:
+            continue
+        # ADD >= ADD-S (the corresponding point is a candidate nearest point): the O(N) ADD decides most pairs
+        out[i, k] = add(model_points, e, g) <= limit or adds(model_points, e, g) <= limit
     return out
+
+
+def adds_may_pass(est_poses, gt_poses, model_points, limit: float) -> np.ndarray:
+    """(P, K) bool: the pairs whose ADD-S can be <= ``limit``; the others certainly exceed it.
+
+    With c the posed centroids and r the model's largest distance from its centroid, every nearest-point
+    distance is at least |a_i - c_est| - r, and by Jensen the mean of |a_i - c_est| is at least |c_gt - c_est|:
+    ADD-S >= |c_gt - c_est| - r. This skips the O(N^2) ADD-S of pairs whose instances are far apart (most of
+    them in a scene of many instances)."""
+    pts = _points(model_points, "model_points")
+    centroid = pts.mean(0)
+    r = float(np.linalg.norm(pts - centroid, axis=1).max()) if len(pts) else 0.0
+    est, gt = _np(est_poses).reshape(-1, 4, 4), _np(gt_poses).reshape(-1, 4, 4)
+    ce = est[:, :3, :3] @ centroid + est[:, :3, 3]
+    cg = gt[:, :3, :3] @ centroid + gt[:, :3, 3]
+    gap = np.linalg.norm(ce[:, None, :] - cg[None, :, :], axis=-1)
+    return gap - r <= limit * (1.0 + 1e-9) + 1e-12
 
 
 def precision_recall(matches) -> tuple[float, float]:

@@ -98,3 +98,57 @@ def test_bad_shapes():
         M.add(np.zeros((3, 2)), np.eye(4), np.eye(4))
     with pytest.raises(ValueError, match="rte_threshold"):
         M.registration_matches(np.eye(4), np.eye(4), RING, False, 0.1, 0.0)
+
+
+def _random_rotation(rng):
+    q = rng.normal(size=4)
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def _adds_brute(pts, est, gt):
+    """ADD-S by explicit differences (the definition, no shortcuts)."""
+    a = pts @ gt[:3, :3].T + gt[:3, 3]
+    b = pts @ est[:3, :3].T + est[:3, 3]
+    return float(np.sqrt(((a[:, None, :] - b[None, :, :]) ** 2).sum(-1)).min(1).mean())
+
+
+def test_adds_matches_the_definition():
+    rng = np.random.default_rng(7)
+    pts = rng.normal(size=(300, 3)) * 0.02 + [0.4, -0.3, 0.8]  # off-origin, metre-scale scene coordinates
+    for scale in (0.0, 1e-4, 0.003, 0.05):
+        gt = pose(_random_rotation(rng), rng.uniform(-0.5, 0.5, 3))
+        est = pose(gt[:3, :3] @ _random_rotation(rng) if scale > 0.01 else gt[:3, :3],
+                   gt[:3, 3] + rng.normal(size=3) * scale)
+        assert M.adds(pts, est, gt, chunk=64) == pytest.approx(_adds_brute(pts, est, gt), rel=1e-9, abs=1e-12)
+
+
+def test_adds_bound_never_skips_a_pair_within_the_limit():
+    """The centroid bound is a true lower bound of ADD-S, and the pruned symmetric matching equals the brute
+    force over all pairs (estimates near and far from the GT instances)."""
+    rng = np.random.default_rng(3)
+    pts = rng.normal(size=(200, 3)) * [0.03, 0.02, 0.01]
+    diameter = 0.08
+    gt = np.stack([pose(_random_rotation(rng), rng.uniform(-0.2, 0.2, 3)) for _ in range(8)])
+    est = []
+    for g in gt:  # near-misses of every size around each instance, plus far-off ones
+        for scale in (0.0, 0.005, 0.02, 0.05):
+            est.append(pose(g[:3, :3] @ _random_rotation(rng) if scale > 0.02 else g[:3, :3],
+                            g[:3, 3] + rng.normal(size=3) * scale))
+    est.append(pose(t=(1.0, 1.0, 1.0)))
+    est = np.stack(est)
+    limit = 0.1 * diameter
+    may = M.adds_may_pass(est, gt, pts, limit)
+    brute = np.array([[_adds_brute(pts, e, g) for g in gt] for e in est])
+    centroid = pts.mean(0)
+    r = np.linalg.norm(pts - centroid, axis=1).max()
+    gap = np.linalg.norm((est[:, None, :3, :3] @ centroid + est[:, None, :3, 3])
+                         - (gt[None, :, :3, :3] @ centroid + gt[None, :, :3, 3]), axis=-1)
+    assert np.all(brute >= gap - r - 1e-12)  # the bound itself
+    assert np.all(may[brute <= limit])  # no passing pair is skipped
+    assert 0 < may.sum() < may.size / 2  # and it does prune
+    matches = M.registration_matches(est, gt, pts, symmetric=True, diameter=diameter, rte_threshold=0.008)
+    np.testing.assert_array_equal(matches, brute <= limit)
+    assert matches.any()
