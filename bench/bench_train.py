@@ -30,14 +30,19 @@ def _batch(device: str):
 
 
 @pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("backend", ["torch", "warp"])
+@pytest.mark.parametrize("backend", ["torch", "warp", "warp+bf16"])
 def test_train_step(benchmark, backend, device):
+    """``warp+bf16``: the Warp backend with ``--amp`` (bf16 autocast of the dense layers, CUDA only)."""
     if device == "cpu" and not QUICK:
         pytest.skip("a full-size training step on the CPU takes minutes (MIRETR_BENCH_QUICK=1 runs config tiny)")
+    if backend == "warp+bf16" and not device.startswith("cuda"):
+        pytest.skip("bf16 autocast is CUDA-only in the trainer")
     from miretr_fast.model import get_config
     from miretr_fast.train import Trainer
 
     batch, n_scene = _batch(device)
-    trainer = Trainer(get_config(CONFIG), [], device=device, backend=backend, progress=False)
+    cfg = get_config(CONFIG)
+    cfg.train.amp = backend == "warp+bf16"
+    trainer = Trainer(cfg, [], device=device, backend=backend.split("+")[0], progress=False)
     measure(benchmark, lambda: trainer.train_step(batch), op="training step (fwd+bwd+Adam)",
             case=f"bin scene {n_scene:,} points, config {CONFIG}", backend=backend, device=device, rounds=5)
