@@ -16,6 +16,9 @@ from .procrustes import lanes_for, mat33_array, scalar_array, vec3_array
 
 # Module switch: True runs the previous kernels (bench label "warp-legacy"); validation then happens in ops.
 LEGACY = False
+# ADD runs one thread per pair on the CPU (a serial loop) and split over the points on CUDA; True takes the CUDA
+# path on the CPU too (tests).
+SPLIT_ADD_ON_CPU = False
 # Threads per block on CUDA for the strided per-block loops, and correspondences per inlier-counting block.
 INLIER_LANES = 256
 INLIER_CHUNK = 4096
@@ -225,8 +228,13 @@ def _distance(rot_a, trans_a, rot_b, trans_b, points, symmetric: bool, pairwise:
     out = torch.empty(n, dtype=points.dtype, device=device)
     poses = [m3(rot_a.detach()), v3(trans_a.detach()), m3(rot_b.detach()), v3(trans_b.detach()),
              v3(points.detach()), int(pairwise), c]
-    if not symmetric:
-        runtime.launch(k.pose_add, n, poses + [a(out)], device)
+    if not symmetric and device.type == "cpu" and not SPLIT_ADD_ON_CPU:
+        runtime.launch(k.pose_add, n, poses + [a(out)], device)  # a serial CPU launch: one pass per pair
+    elif not symmetric:
+        groups = -(-p // int(k.ADD_POINTS_PER_THREAD))
+        partial = torch.empty((groups, n), dtype=points.dtype, device=device)  # (P / 64, C^2): 8 MB at 256 x 2048
+        runtime.launch(k.pose_add_split, (groups, n), poses + [a(partial)], device)
+        runtime.launch(k.mean_columns, n, [a(partial), p, a(out)], device)
     else:
         groups = -(-p // int(k.ADDS_POINTS_PER_THREAD))
         partial = torch.empty((n, groups), dtype=points.dtype, device=device)  # (C^2, P / 16): 8 MB at 256 x 512

@@ -160,6 +160,55 @@ def pose_add(
     out[k] = ((s0 + s1) + (s2 + s3)) / type(dt[0])(n)
 
 
+ADD_POINTS_PER_THREAD = wp.constant(64)
+
+
+@wp.kernel
+def pose_add_split(
+    rot_a: wp.array(dtype=Any),
+    trans_a: wp.array(dtype=Any),
+    rot_b: wp.array(dtype=Any),
+    trans_b: wp.array(dtype=Any),
+    points: wp.array(dtype=Any),
+    pairwise: int,
+    num_poses: int,
+    partial: wp.array2d(dtype=Any),
+):
+    """ADD for the GPU, part 1: thread (g, k) sums |(R_a - R_b) p + (t_a - t_b)| over model points 64g ..
+    64g + 63 of output k into partial[g, k]. One thread per pair leaves too few warps per SM to hide the load
+    and sqrt latency; split over the points, the launch has P / 64 times more. Consecutive threads share g,
+    so each model-point load is one broadcast per warp, and the partial sums are written coalesced."""
+    g, k = wp.tid()
+    a, b = pair_of(k, pairwise, num_poses)
+    dr = rot_a[a] - rot_b[b]
+    dt = trans_a[a] - trans_b[b]
+    p0 = g * ADD_POINTS_PER_THREAD
+    p1 = wp.min(p0 + ADD_POINTS_PER_THREAD, points.shape[0])
+    s0 = type(dt[0])(0.0)
+    s1 = s0
+    s2 = s0
+    s3 = s0
+    q4 = p1 - (p1 - p0) % 4
+    for p in range(p0, q4, 4):
+        s0 += wp.length(dr * points[p] + dt)
+        s1 += wp.length(dr * points[p + 1] + dt)
+        s2 += wp.length(dr * points[p + 2] + dt)
+        s3 += wp.length(dr * points[p + 3] + dt)
+    for p in range(q4, p1):
+        s0 += wp.length(dr * points[p] + dt)
+    partial[g, k] = (s0 + s1) + (s2 + s3)
+
+
+@wp.kernel
+def mean_columns(values: wp.array2d(dtype=Any), count: int, out: wp.array(dtype=Any)):
+    """ADD, part 2: out[k] = (sum of column k, in row order: deterministic) / count (coalesced reads)."""
+    k = wp.tid()
+    s = values[0, k]
+    for j in range(1, values.shape[0]):
+        s += values[j, k]
+    out[k] = s / type(s)(count)
+
+
 ADDS_POINTS_PER_THREAD = wp.constant(16)  # in four register-blocked passes of 4
 
 
@@ -490,6 +539,9 @@ for _s, _v, _m in ((wp.float32, wp.vec3f, wp.mat33f), (wp.float64, wp.vec3d, wp.
     wp.overload(pose_add_s, {"rot_a": _ma, "trans_a": _va, "rot_b": _ma, "trans_b": _va, "points": _va,
                              "partial": wp.array2d(dtype=_s)})
     wp.overload(mean_rows, {"values": wp.array2d(dtype=_s), "out": _sa})
+    wp.overload(pose_add_split, {"rot_a": _ma, "trans_a": _va, "rot_b": _ma, "trans_b": _va, "points": _va,
+                                 "partial": wp.array2d(dtype=_s)})
+    wp.overload(mean_columns, {"values": wp.array2d(dtype=_s), "out": _sa})
     wp.overload(
         refine_poses,
         {"rot_in": _ma, "trans_in": _va, "src": _va, "ref": _va, "weights": _sa, "tau_sq": _s, "rot_out": _ma,

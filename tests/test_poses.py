@@ -352,15 +352,20 @@ def test_cuda_count_inliers_blocked_matches_legacy(p):
         ops.count_inliers(rot, trans, bad, ref, 0.1, backend="warp")
 
 
+@pytest.mark.parametrize("num_points", [37, 203])
 @pytest.mark.parametrize("symmetric", [False, True])
-def test_add_kernels_match_the_legacy_block_kernel(symmetric, monkeypatch):
-    """The thread-per-pair ADD / ADD-S kernels against the previous block-per-pair kernel (poses.LEGACY),
-    on a point count that is not a multiple of the 4- and 16-point blocking."""
+def test_add_kernels_match_the_legacy_block_kernel(symmetric, num_points, monkeypatch):
+    """The thread-per-pair ADD / ADD-S kernels and the split ADD kernel of CUDA against the previous
+    block-per-pair kernel (poses.LEGACY), on a point count that is not a multiple of the 4- and 16-point
+    blocking (37 points: less than one 64-point group of the split kernel; 203: three full groups and a tail)."""
     from miretr_fast.bindings import poses as binding
 
     rot, trans = _poses(6, 3)
-    pts = torch.randn(37, 3, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+    pts = torch.randn(num_points, 3, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
     new = ops.pairwise_add(rot, trans, pts, symmetric=symmetric, backend="warp")
+    monkeypatch.setattr(binding, "SPLIT_ADD_ON_CPU", True)  # the CUDA path of ADD (points split over threads)
+    split = ops.pairwise_add(rot, trans, pts, symmetric=symmetric, backend="warp")
     monkeypatch.setattr(binding, "LEGACY", True)
     old = ops.pairwise_add(rot, trans, pts, symmetric=symmetric, backend="warp")
     torch.testing.assert_close(new, old, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(split, old, rtol=1e-12, atol=1e-12)
