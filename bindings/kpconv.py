@@ -4,14 +4,16 @@ all processed in chunks of queries so that no (M, K, C_in) tensor ever exists.
 Inputs are validated by :func:`miretr_fast.ops.kpconv`. All buffers are torch tensors viewed by Warp without
 copies, and all work runs on torch's current stream; there is no host synchronisation.
 
-Chunking: queries are split into ``n = ceil(M * K * C_in * itemsize / CHUNK_BYTES)`` equal contiguous chunks
-(``CHUNK_BYTES`` is a module-level knob, 4 MiB by default: a 4 MiB float32 chunk is ~262k aggregation
-threads, about one full wave on an H100, and small enough for the stage-3 shape). One (rows, K, C_in)
-buffer is allocated per call and reused by every chunk.
+Chunking: queries are split into ``n = ceil(M * K * C_in * itemsize / budget)`` equal contiguous chunks, the
+budget being ``CHUNK_BYTES`` on the CPU (4 MiB, cache-sized) and ``CUDA_CHUNK_BYTES`` on CUDA (32 MiB: a
+stage-0 layer of the bin model takes 2-3 chunks instead of 11-21; every chunk costs a launch, a matmul and a few
+tensor ops, and at MIRETR's sizes the GPU waits on those, while the buffer costs at most 32 MiB per layer
+until its backward). Both are module-level knobs. One (rows, K, C_in) buffer is allocated per call and
+reused by every chunk.
 
 Forward, per chunk: ``agg = scale * sum_j h * f_j`` (kernel ``aggregate``) into the buffer, then
 ``out[chunk] = agg.view(rows, K * C_in) @ weights.view(K * C_in, C_out)`` written in place. Saved for the
-backward: the inputs, the (M,) neighbour scale and the chunk buffer (<= CHUNK_BYTES), which still holds
+backward: the inputs, the (M,) neighbour scale and the chunk buffer (<= the budget), which still holds
 the last chunk's aggregate; influences are always recomputed from coordinates.
 
 Backward: the transposed neighbour list (per support, the queries naming it, ascending) comes from a stable
@@ -26,7 +28,7 @@ float atomics. Chunked and unchunked results agree to rounding (sums are grouped
 
 Peak memory of forward + backward above what exists before the call (float32, n_e = M * H slots):
 ``out`` 4 M C_out + ``scale`` 4 M + ``d features`` 4 S C_in + ``d weights`` 4 K C_in C_out (the floor:
-output and gradients) plus the chunk buffer (<= CHUNK_BYTES, from the forward to the end of the backward)
+output and gradients) plus the chunk buffer (<= the budget, from the forward to the end of the backward)
 plus the larger of the sort phase (keys and values, double-buffered: 16 n_e) and the chunk phase (sorted
 queries 8 n_e, offsets 8 (S + 1)). Warp's radix sort also takes a small cub scratch buffer outside torch.
 At the bench shapes this gives (MiB, fwd+bwd; floor; torch reference measured on an H100):
@@ -48,8 +50,10 @@ from miretr_fast.kernels import kpconv as k
 from miretr_fast.reference.kpconv import max_pool, nearest_upsample  # noqa: F401  (re-exported, see above)
 from . import runtime
 
-#: Size in bytes of the per-chunk (rows, K, C_in) buffer the queries are processed in (see module docstring).
+#: Size in bytes of the per-chunk (rows, K, C_in) buffer the queries are processed in (see module docstring):
+#: on the CPU, and on CUDA.
 CHUNK_BYTES = 4 << 20
+CUDA_CHUNK_BYTES = 32 << 20
 
 
 _WP_SCALARS = {torch.float32: wp.float32, torch.float64: wp.float64, torch.int32: wp.int32, torch.int64: wp.int64}
@@ -78,12 +82,14 @@ def _blocks(channels: int) -> int:
     return (channels + k.CHANNEL_BLOCK - 1) // k.CHANNEL_BLOCK
 
 
-def _chunk_rows(m: int, kk: int, c: int, dtype: torch.dtype) -> int:
-    """Rows per chunk: ``m`` split evenly into the fewest chunks whose buffer fits ``CHUNK_BYTES``."""
+def _chunk_rows(m: int, kk: int, c: int, dtype: torch.dtype, device: torch.device | None = None) -> int:
+    """Rows per chunk: ``m`` split evenly into the fewest chunks whose buffer fits the device's budget
+    (``CUDA_CHUNK_BYTES`` on CUDA, else ``CHUNK_BYTES``)."""
     if m == 0:
         return 0
+    budget = CUDA_CHUNK_BYTES if device is not None and device.type == "cuda" else CHUNK_BYTES
     total = m * kk * c * torch.empty((), dtype=dtype).element_size()
-    chunks = min(m, max(1, -(-total // max(1, int(CHUNK_BYTES)))))
+    chunks = min(m, max(1, -(-total // max(1, int(budget)))))
     return -(-m // chunks)
 
 
@@ -160,7 +166,7 @@ class KPConvFunction(torch.autograd.Function):
         geo = _Geometry(q_points, s_points, neighbor_idx, kernel_points, sigma, feats.dtype)
         w2 = weights.detach().reshape(kk * c_in, c_out)
         out = torch.empty((m, c_out), dtype=feats.dtype, device=feats.device)
-        rows = _chunk_rows(m, kk, c_in, feats.dtype)
+        rows = _chunk_rows(m, kk, c_in, feats.dtype, feats.device)
         buf = torch.empty((rows, kk, c_in), dtype=feats.dtype, device=feats.device)
         wp_buf = _borrowed(buf)
         for q0, q1 in _chunks(m, rows):

@@ -303,9 +303,24 @@ def test_max_pool_and_upsample(backend):
         ops.max_pool(f, idx + 1, backend=backend)
 
 
+def test_chunk_budget_follows_the_device(monkeypatch):
+    from miretr_fast.bindings import kpconv as binding
+
+    monkeypatch.setattr(binding, "CHUNK_BYTES", 15 * 6 * 4 * 7)  # 7 float32 rows of K = 15, C = 6
+    monkeypatch.setattr(binding, "CUDA_CHUNK_BYTES", 15 * 6 * 4 * 20)
+    assert binding._chunk_rows(60, 15, 6, torch.float32) == 7
+    assert binding._chunk_rows(60, 15, 6, torch.float32, torch.device("cpu")) == 7
+    assert binding._chunk_rows(60, 15, 6, torch.float32, torch.device("cuda")) == 20
+
+
 @pytest.mark.cuda
+@pytest.mark.parametrize("cuda_chunk_bytes", [None, 15 * 32 * 4 * 37])  # default; ~37 rows per chunk
 @pytest.mark.parametrize("c_in,c_out", [(1, 64), (32, 32), (130, 17)])
-def test_cuda_parity(c_in, c_out):
+def test_cuda_parity(c_in, c_out, cuda_chunk_bytes, monkeypatch):
+    from miretr_fast.bindings import kpconv as binding
+
+    if cuda_chunk_bytes is not None:
+        monkeypatch.setattr(binding, "CUDA_CHUNK_BYTES", cuda_chunk_bytes)
     case = make_case(m=300, s=400, h=30, c_in=c_in, c_out=c_out, radius=0.25, seed=c_in)
     ref = run("torch", *[t.double() if torch.is_tensor(t) and t.is_floating_point() else t for t in case])
     cuda_case = [t.cuda() if torch.is_tensor(t) else t for t in case]
