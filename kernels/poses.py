@@ -126,6 +126,25 @@ def pose_distance(
         out[k] = total / type(ta[0])(n)
 
 
+@wp.func
+def add_sum(dr: Any, dt: Any, points: wp.array(dtype=Any), p0: int, p1: int):
+    """Sum over model points p0 .. p1 - 1 of |dr p + dt| (dr = R_a - R_b, dt = t_a - t_b): four running sums
+    hide the sqrt latency and are added in a fixed order (deterministic)."""
+    s0 = type(dt[0])(0.0)
+    s1 = s0
+    s2 = s0
+    s3 = s0
+    q4 = p1 - (p1 - p0) % 4
+    for p in range(p0, q4, 4):
+        s0 += wp.length(dr * points[p] + dt)
+        s1 += wp.length(dr * points[p + 1] + dt)
+        s2 += wp.length(dr * points[p + 2] + dt)
+        s3 += wp.length(dr * points[p + 3] + dt)
+    for p in range(q4, p1):
+        s0 += wp.length(dr * points[p] + dt)
+    return (s0 + s1) + (s2 + s3)
+
+
 @wp.kernel
 def pose_add(
     rot_a: wp.array(dtype=Any),
@@ -137,27 +156,13 @@ def pose_add(
     num_poses: int,
     out: wp.array(dtype=Any),
 ):
-    """ADD, one thread per output: mean over the model points of |(R_a - R_b) p + (t_a - t_b)|. All threads read
-    the same point at once (one broadcast load per warp); four running sums hide the sqrt latency and are
-    added in a fixed order (deterministic)."""
+    """ADD, one thread per output (the CPU path): mean over the model points of |(R_a - R_b) p + (t_a - t_b)|."""
     k = wp.tid()
     a, b = pair_of(k, pairwise, num_poses)
     dr = rot_a[a] - rot_b[b]
     dt = trans_a[a] - trans_b[b]
     n = points.shape[0]
-    s0 = type(dt[0])(0.0)
-    s1 = s0
-    s2 = s0
-    s3 = s0
-    n4 = n - n % 4
-    for p in range(0, n4, 4):
-        s0 += wp.length(dr * points[p] + dt)
-        s1 += wp.length(dr * points[p + 1] + dt)
-        s2 += wp.length(dr * points[p + 2] + dt)
-        s3 += wp.length(dr * points[p + 3] + dt)
-    for p in range(n4, n):
-        s0 += wp.length(dr * points[p] + dt)
-    out[k] = ((s0 + s1) + (s2 + s3)) / type(dt[0])(n)
+    out[k] = add_sum(dr, dt, points, 0, n) / type(dt[0])(n)
 
 
 ADD_POINTS_PER_THREAD = wp.constant(64)
@@ -183,20 +188,7 @@ def pose_add_split(
     dr = rot_a[a] - rot_b[b]
     dt = trans_a[a] - trans_b[b]
     p0 = g * ADD_POINTS_PER_THREAD
-    p1 = wp.min(p0 + ADD_POINTS_PER_THREAD, points.shape[0])
-    s0 = type(dt[0])(0.0)
-    s1 = s0
-    s2 = s0
-    s3 = s0
-    q4 = p1 - (p1 - p0) % 4
-    for p in range(p0, q4, 4):
-        s0 += wp.length(dr * points[p] + dt)
-        s1 += wp.length(dr * points[p + 1] + dt)
-        s2 += wp.length(dr * points[p + 2] + dt)
-        s3 += wp.length(dr * points[p + 3] + dt)
-    for p in range(q4, p1):
-        s0 += wp.length(dr * points[p] + dt)
-    partial[g, k] = (s0 + s1) + (s2 + s3)
+    partial[g, k] = add_sum(dr, dt, points, p0, wp.min(p0 + ADD_POINTS_PER_THREAD, points.shape[0]))
 
 
 @wp.kernel
