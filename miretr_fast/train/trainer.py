@@ -119,7 +119,9 @@ class Trainer:
             self.net = torch.nn.parallel.DistributedDataParallel(self.model, device_ids=ids,
                                                                  find_unused_parameters=True)
         self.loss_fn = MIRETRLoss(config.loss)
-        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.tc.lr, weight_decay=self.tc.weight_decay)
+        # fused on CUDA: one kernel for all parameters instead of a multi-tensor launch per operation
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.tc.lr, weight_decay=self.tc.weight_decay,
+                                          fused=self.device.type == "cuda" or None)
         self.scheduler = torch.optim.lr_scheduler.ExponentialLR(self.optimizer, gamma=self.tc.lr_gamma)
         self.train_data, self.val_data, self.val_metrics_fn = train_data, val_data, val_metrics_fn
         self.out_dir = Path(out_dir) if out_dir is not None else None
