@@ -97,6 +97,20 @@ def test_weighted_procrustes(benchmark, backend, c, device):
             **_extra(src, c))
 
 
+@pytest.mark.parametrize("backend,c,device", [x for x in _params() if x[0] in ("torch", "warp")])
+def test_weighted_procrustes_trusted(benchmark, backend, c, device):
+    """Both backends inside ``ops.trusted_inputs()``, as the pipeline calls the op: no value checks, so no
+    device-to-host read (the checked op above reads once on warp, four times on torch)."""
+    src, ref, w, lengths = candidates(c, device)
+
+    def fn():
+        with ops.trusted_inputs():
+            return ops.weighted_procrustes(src, ref, w, lengths, backend=backend)
+
+    measure(benchmark, fn, op="weighted_procrustes (trusted inputs)", case=f"C={c:,}", backend=backend,
+            device=device, **_extra(src, c))
+
+
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("c", SIZES[:2])
 @pytest.mark.parametrize("backend", ["torch", "warp", "warp-legacy"])

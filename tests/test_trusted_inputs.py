@@ -98,3 +98,50 @@ def test_losses_have_no_host_reads():
     assert mode.seen == []
     assert torch.isfinite(c) and c > 0
     torch.testing.assert_close(n, -scores[labels].mean())
+
+
+def test_pose_and_procrustes_ops_skip_their_device_checks_inside():
+    """The warp pose / Procrustes ops validate data on the device with one host read (their ``unchecked``
+    entries); inside trusted_inputs they take the plain entries (no read) and give identical results."""
+    from miretr_fast.bindings import poses as bposes
+    from miretr_fast.bindings import procrustes as bproc
+
+    g = torch.Generator().manual_seed(3)
+    c, p = 5, 40
+    q = torch.nn.functional.normalize(torch.randn(c, 4, generator=g, dtype=torch.float64), dim=1)
+    w, x, y, z = q.unbind(1)
+    rot = torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+                       2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+                       2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], 1).view(c, 3, 3)
+    trans = torch.randn(c, 3, generator=g, dtype=torch.float64) * 0.1
+    src = torch.randn(c * p, 3, generator=g, dtype=torch.float64) * 0.05
+    ref = torch.einsum("cij,cpj->cpi", rot, src.view(c, p, 3)).reshape(-1, 3) + trans.repeat_interleave(p, 0)
+    weights = torch.rand(c * p, generator=g, dtype=torch.float64)
+    lengths = torch.full((c,), p)
+    pts = src[:p]
+
+    def run():
+        return [
+            ops.transform_points(rot, trans, pts, backend="warp"),
+            ops.count_inliers(rot, trans, src, ref, 0.01, backend="warp"),
+            ops.pairwise_add(rot, trans, pts, backend="warp"),
+            ops.add_metric(rot, trans, rot.flip(0), trans.flip(0), pts, backend="warp"),
+            *ops.refine_poses(rot, trans, src, ref, weights, lengths, 0.01, 2, backend="warp"),
+            *ops.weighted_procrustes(src, ref, weights, lengths, backend="warp"),
+        ]
+
+    checked = run()
+
+    def no_read(*args, **kwargs):
+        raise AssertionError("a device-side validation read ran inside trusted_inputs")
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(bposes.Checks, "raise_if_bad", no_read)
+        mp.setattr(bproc, "raise_flags", no_read)
+        mp.setattr(bproc, "check_correspondences", no_read)
+        with ops.trusted_inputs():
+            trusted = run()
+        with pytest.raises(AssertionError, match="inside trusted_inputs"):
+            run()  # outside, the checks do run (so the patch above is effective)
+    for a, b in zip(checked, trusted):
+        assert torch.equal(a, b)
