@@ -145,3 +145,11 @@ def test_pose_and_procrustes_ops_skip_their_device_checks_inside():
             run()  # outside, the checks do run (so the patch above is effective)
     for a, b in zip(checked, trusted):
         assert torch.equal(a, b)
+
+
+def test_pair_sizes_in_one_read_and_checked():
+    from miretr_fast.model.miretr import _split_pairs
+
+    assert _split_pairs((torch.tensor([5, 3]), "a"), (torch.tensor([9, 4]), "b")) == [5, 3, 9, 4]
+    with pytest.raises(ValueError, match="b must hold 2 clouds"):
+        _split_pairs((torch.tensor([5, 3]), "a"), (torch.tensor([9, 4, 1]), "b"))

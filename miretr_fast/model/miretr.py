@@ -82,11 +82,12 @@ def batch_transforms(batch):
     return poses
 
 
-def _split_pair(lengths: torch.Tensor, name: str) -> tuple[int, int]:
-    if lengths.numel() != 2:
-        raise ValueError(f"{name} must hold 2 clouds (scene, model), got {lengths.numel()}")
-    a, b = lengths.tolist()  # one device-to-host read
-    return int(a), int(b)
+def _split_pairs(*lengths: tuple[torch.Tensor, str]) -> list[int]:
+    """The (scene, model) sizes of each ``(lengths, name)`` stage as host ints, in one device-to-host read."""
+    for x, name in lengths:
+        if x.numel() != 2:
+            raise ValueError(f"{name} must hold 2 clouds (scene, model), got {x.numel()}")
+    return [int(v) for v in torch.cat([x for x, _ in lengths]).tolist()]
 
 
 def _localise(idx: torch.Tensor, valid: torch.Tensor, offset: int, pad: int) -> torch.Tensor:
@@ -207,8 +208,7 @@ class MIRETR(nn.Module):
             feats0 = pts[0].new_ones((pts[0].shape[0], cfg.backbone.input_dim))
         with torch.autocast(pts[0].device.type, enabled=False):  # the KPConv ops take float32/float64 only
             feats_s3, feats_s1 = self.backbone(feats0, pyr)
-        n, m = _split_pair(lens[3], "lengths[3]")
-        nr, ns = _split_pair(lens[1], "lengths[1]")
+        n, m, nr, ns = _split_pairs((lens[3], "lengths[3]"), (lens[1], "lengths[1]"))
         nodes, points1 = pts[3], pts[1]
         ref_nodes, src_nodes = nodes[:n], nodes[n:]
         ref_points, src_points = points1[:nr], points1[nr:]
