@@ -136,7 +136,7 @@ def _cpu_forward(points: torch.Tensor, lengths: torch.Tensor, voxel_size: float,
     dims_t = runtime.typed(torch.tensor(dims, dtype=torch.int64), wp.vec3l)
     base_t = torch.tensor(base, dtype=torch.int64)
     out = torch.empty((n, 3), dtype=points.dtype)  # m <= n voxels; trimmed below
-    counts = torch.empty(n + 1, dtype=torch.int32)  # + the dense compaction's spare slot
+    counts = torch.empty(n, dtype=torch.int32)
     inverse = torch.empty(n if need_inverse else 0, dtype=torch.int32)
     out_lengths = torch.empty(b, dtype=torch.int64)
     num_voxels = torch.empty(1, dtype=torch.int32)
@@ -150,11 +150,10 @@ def _cpu_forward(points: torch.Tensor, lengths: torch.Tensor, voxel_size: float,
              runtime.typed(cell_sum, wp.vec3d), cell_count, keys],
             device,
         )
-        voxel_cell = torch.empty(n + 1, dtype=torch.int32)
         runtime.launch(
             k.cpu_dense_compact, 1,
-            [runtime.typed(cell_sum, wp.vec3d), cell_count, base_t, b, total, voxel_cell, runtime.typed(out, vec),
-             counts, out_lengths, num_voxels],
+            [runtime.typed(cell_sum, wp.vec3d), cell_count, base_t, b, total, runtime.typed(out, vec), counts,
+             out_lengths, num_voxels],
             device,
         )
         if need_inverse:

@@ -318,19 +318,13 @@ def cpu_dense_compact(
     base: wp.array(dtype=wp.int64),
     num_clouds: int,
     total: int,
-    voxel_cell: wp.array(dtype=wp.int32),
     out: wp.array(dtype=Any),
     counts: wp.array(dtype=wp.int32),
     out_lengths: wp.array(dtype=wp.int64),
     num_voxels: wp.array(dtype=wp.int32),
 ):
     """One thread: the occupied cells in key order become the voxels; an occupied cell's count is replaced by
-    its voxel index (for ``cpu_dense_inverse``). Cloud c owns keys [base[c], base[c + 1]).
-
-    The sweep over the cells is branch-free: every cell writes slot m and only an occupied one advances m, so
-    the next cell overwrites an empty cell's write (``voxel_cell`` and ``counts`` have a spare slot past the
-    last voxel); occupancy follows the point distribution, where a branch mispredicts often. The barycenters
-    (three float64 divisions each) are then computed for the voxels only."""
+    its voxel index (for ``cpu_dense_inverse``). Cloud c owns keys [base[c], base[c + 1])."""
     m = int(0)
     for c in range(num_clouds):
         first_voxel = m
@@ -339,14 +333,13 @@ def cpu_dense_compact(
             end = int(base[c + 1])
         for key in range(int(base[c]), end):
             run = cell_count[key]
-            voxel_cell[m] = key
-            counts[m] = run
-            cell_count[key] = m
-            m += wp.where(run > 0, 1, 0)
+            if run > 0:
+                out[m] = barycenter(cell_sum[key], run, out[m])
+                counts[m] = run
+                cell_count[key] = m
+                m += 1
         out_lengths[c] = wp.int64(m - first_voxel)
     num_voxels[0] = m
-    for v in range(m):
-        out[v] = barycenter(cell_sum[voxel_cell[v]], counts[v], out[v])
 
 
 @wp.kernel
