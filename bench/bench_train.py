@@ -29,14 +29,16 @@ def _batch(device: str):
         return collate([scene_to_item(scene)], device=device), len(scene.points)
 
 
-@pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("backend", ["torch", "warp", "warp+bf16"])
+def _params():
+    """(backend, device) cases; ``warp+bf16`` (the trainer's ``--amp``, bf16 autocast of the dense layers) is
+    CUDA-only."""
+    return [(b, d) for d in DEVICES for b in ("torch", "warp", "warp+bf16") if b != "warp+bf16" or d == "cuda"]
+
+
+@pytest.mark.parametrize("backend,device", _params())
 def test_train_step(benchmark, backend, device):
-    """``warp+bf16``: the Warp backend with ``--amp`` (bf16 autocast of the dense layers, CUDA only)."""
     if device == "cpu" and not QUICK:
         pytest.skip("a full-size training step on the CPU takes minutes (MIRETR_BENCH_QUICK=1 runs config tiny)")
-    if backend == "warp+bf16" and not device.startswith("cuda"):
-        pytest.skip("bf16 autocast is CUDA-only in the trainer")
     from miretr_fast.model import get_config
     from miretr_fast.train import Trainer
 

@@ -67,14 +67,18 @@ def add(model_points, pose_est, pose_gt) -> float:
 
 
 def adds(model_points, pose_est, pose_gt, chunk: int = 2048) -> float:
-    """ADD-S: mean over the GT-posed model points of the distance to the nearest estimate-posed point.
+    """ADD-S: mean over the GT-posed model points of the distance to the nearest estimate-posed point."""
+    pts = _points(model_points, "model_points")
+    return _adds_posed(_apply(_poses(pose_gt, "pose_gt")[0], pts), _apply(_poses(pose_est, "pose_est")[0], pts),
+                       chunk)
+
+
+def _adds_posed(a: np.ndarray, b: np.ndarray, chunk: int = 2048) -> float:
+    """ADD-S of the GT-posed (N, 3) ``a`` against the estimate-posed (N, 3) ``b`` (float64).
 
     The nearest point comes from squared distances as |a|^2 + |b|^2 - 2 a.b (one matrix product per chunk of
-    ``chunk`` GT points, float64, coordinates centred at the GT centroid: the cancellation error is ~1e-17 m^2,
-    so only exact near-ties can swap); the distance to it is then computed directly."""
-    pts = _points(model_points, "model_points")
-    a = _apply(_poses(pose_gt, "pose_gt")[0], pts)
-    b = _apply(_poses(pose_est, "pose_est")[0], pts)
+    ``chunk`` GT points, coordinates centred at the GT centroid: the cancellation error is ~1e-17 m^2, so only
+    exact near-ties can swap); the distance to it is then computed directly."""
     centre = a.mean(0)
     a, b = a - centre, b - centre
     bb = (b * b).sum(1)
@@ -116,12 +120,13 @@ def registration_matches(est_poses, gt_poses, model_points, symmetric: bool, dia
         return (r <= rre_threshold) & (t <= rte_threshold)
     out = np.zeros((len(est), len(gt)), dtype=bool)
     limit = adds_factor * diameter
-    for i, k in zip(*np.nonzero(adds_may_pass(est, gt, model_points, limit))):
-        e, g = est[i], gt[k]
-        if box_iou_threshold is not None and box_iou(model_points, e, g) <= box_iou_threshold:
+    pts = _points(model_points, "model_points")
+    for i, k in zip(*np.nonzero(adds_may_pass(est, gt, pts, limit))):
+        if box_iou_threshold is not None and box_iou(pts, est[i], gt[k]) <= box_iou_threshold:
             continue
+        a, b = _apply(gt[k], pts), _apply(est[i], pts)
         # ADD >= ADD-S (the corresponding point is a candidate nearest point): the O(N) ADD decides most pairs
-        out[i, k] = add(model_points, e, g) <= limit or adds(model_points, e, g) <= limit
+        out[i, k] = np.linalg.norm(a - b, axis=1).mean() <= limit or _adds_posed(a, b) <= limit
     return out
 
 

@@ -121,15 +121,22 @@ def test_gradcheck_float64_warp():
     assert torch.autograd.gradcheck(fn, (pts,), eps=1e-6, atol=1e-8)
 
 
-def test_warp_gradient_matches_reference_autograd_float32():
-    pts, lens = random_stacked_points([700, 300], 1.0, 0.0)
-    grads = []
+def _outputs_and_grads(pts, lens, voxel_size, weight_fn):
+    """Per backend (BACKENDS order): (out, out_lengths) and the gradient of sum(out * weight_fn(arange))."""
+    outs, grads = [], []
     for backend in BACKENDS:
         p = pts.clone().requires_grad_(True)
-        out, _ = ops.grid_subsample(p, lens, 0.1, backend=backend)
-        weight = torch.arange(out.numel(), dtype=out.dtype).reshape(out.shape).sin()
+        out, out_lengths = ops.grid_subsample(p, lens, voxel_size, backend=backend)
+        weight = weight_fn(torch.arange(out.numel(), dtype=out.dtype).reshape(out.shape))
         (out * weight).sum().backward()
+        outs.append((out.detach(), out_lengths))
         grads.append(p.grad)
+    return outs, grads
+
+
+def test_warp_gradient_matches_reference_autograd_float32():
+    pts, lens = random_stacked_points([700, 300], 1.0, 0.0)
+    _, grads = _outputs_and_grads(pts, lens, 0.1, torch.sin)
     torch.testing.assert_close(grads[1], grads[0], rtol=1e-6, atol=1e-7)
 
 
@@ -153,15 +160,7 @@ def test_cpu_paths_bit_identical_to_reference_with_gradients(regime, monkeypatch
     pts, lens = random_stacked_points([900, 0, 400, 1], 2.0, -0.7, generator=torch.Generator().manual_seed(3))
     pts = torch.cat([pts[:300], pts[:300], pts[600:]])  # 300 exact duplicates in the first cloud
     lens = torch.tensor([900, 0, 400, 1])
-    grads = []
-    outs = []
-    for backend in BACKENDS:
-        p = pts.clone().requires_grad_(True)
-        out, out_lengths = ops.grid_subsample(p, lens, 0.11, backend=backend)
-        weight = torch.arange(out.numel(), dtype=out.dtype).reshape(out.shape).cos()
-        (out * weight).sum().backward()
-        outs.append((out.detach(), out_lengths))
-        grads.append(p.grad)
+    outs, grads = _outputs_and_grads(pts, lens, 0.11, torch.cos)
     assert original in called
     assert torch.equal(outs[1][1], outs[0][1])
     assert torch.equal(outs[1][0], outs[0][0])  # same float64 sums in the same order: bit-identical

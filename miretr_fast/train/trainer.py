@@ -182,7 +182,7 @@ class Trainer:
             flag = finite.float().to(self.device)
             dist.all_reduce(flag, op=dist.ReduceOp.MIN)
             finite = flag > 0
-        host = torch.cat([values, finite.to(values.dtype).to(values.device)]).tolist()
+        host = torch.cat([values, finite.to(values)]).tolist()
         ok = host[-1] > 0
         self.optimizer.zero_grad(set_to_none=True)
         if ok:
