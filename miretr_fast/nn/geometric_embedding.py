@@ -40,8 +40,7 @@ def _check_pairs(points: torch.Tensor, neighbor_idx: torch.Tensor) -> None:
                          f"{getattr(neighbor_idx, 'shape', type(neighbor_idx))}")
     if neighbor_idx.dtype not in (torch.int32, torch.int64):
         raise TypeError(f"neighbor_idx must be an integer tensor, got {neighbor_idx.dtype}")
-    if neighbor_idx.numel() and check.values_checked() and (int(neighbor_idx.min()) < 0 or int(neighbor_idx.max()) > points.shape[0]):
-        raise ValueError(f"neighbor_idx values must lie in [0, {points.shape[0]}] ({points.shape[0]} = padding)")
+    check.index_tensor(neighbor_idx, "neighbor_idx", tuple(neighbor_idx.shape), points.shape[0])
 
 
 def reference_neighbors(neighbor_idx: torch.Tensor, angle_k: int) -> torch.Tensor:

@@ -44,6 +44,13 @@ def trusted_inputs():
         _state.trusted = previous
 
 
+def device_checked_entry(impl):
+    """The backend's ``unchecked`` entry, which validates the data on the device with one host read, or None:
+    inside :func:`trusted_inputs`, or when the backend has none. With None the caller runs the host checks
+    (skipped inside trusted_inputs) and calls ``impl`` itself."""
+    return getattr(impl, "unchecked", None) if values_checked() else None
+
+
 def tensor(x: object, name: str) -> torch.Tensor:
     if not isinstance(x, torch.Tensor):
         raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")

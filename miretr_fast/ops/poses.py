@@ -71,8 +71,9 @@ def transform_points(R: torch.Tensor, t: torch.Tensor, points: torch.Tensor, *, 
     check.same_dtype(R.dtype, points=points)
     check.same_device(R.device, points=points)
     impl = dispatch(backend, R.device, "poses", "transform_points")
-    if hasattr(impl, "unchecked") and check.values_checked():
-        return impl.unchecked(R, t, points)  # the backend checks finiteness on the device, one host read
+    entry = check.device_checked_entry(impl)
+    if entry is not None:
+        return entry(R, t, points)  # the backend checks finiteness on the device, one host read
     _finite(R=R, t=t, points=points)
     return impl(R, t, points)
 
@@ -96,8 +97,9 @@ def count_inliers(R, t, src, ref, tau, return_mask: bool = False, *, backend: st
     tau = check.positive_float(tau, "tau")
     return_mask = _flag(return_mask, "return_mask")
     impl = dispatch(backend, R.device, "poses", "count_inliers")
-    if hasattr(impl, "unchecked") and check.values_checked():
-        return impl.unchecked(R, t, src, ref, tau, return_mask)  # finiteness checked inside the kernel
+    entry = check.device_checked_entry(impl)
+    if entry is not None:
+        return entry(R, t, src, ref, tau, return_mask)  # finiteness checked inside the kernel
     _finite(R=R, t=t, src=src, ref=ref)
     return impl(R, t, src, ref, tau, return_mask)
 
@@ -118,8 +120,9 @@ def pairwise_add(R, t, model_points, symmetric: bool = False, *, backend: str | 
     points = _model_points(model_points, R.dtype, R.device, finite=False)
     symmetric = _flag(symmetric, "symmetric")
     impl = dispatch(backend, R.device, "poses", "pairwise_add")
-    if hasattr(impl, "unchecked") and check.values_checked():
-        return impl.unchecked(R, t, points, symmetric)  # data checks on the device, one host read
+    entry = check.device_checked_entry(impl)
+    if entry is not None:
+        return entry(R, t, points, symmetric)  # data checks on the device, one host read
     _finite(R=R, t=t)
     _rotations(R, "R")
     _finite(model_points=points)
@@ -142,8 +145,9 @@ def add_metric(R_est, t_est, R_gt, t_gt, model_points, symmetric: bool = False, 
     points = _model_points(model_points, R_est.dtype, R_est.device, finite=False)
     symmetric = _flag(symmetric, "symmetric")
     impl = dispatch(backend, R_est.device, "poses", "add_metric")
-    if hasattr(impl, "unchecked") and check.values_checked():
-        return impl.unchecked(R_est, t_est, R_gt, t_gt, points, symmetric)  # data checks on the device
+    entry = check.device_checked_entry(impl)
+    if entry is not None:
+        return entry(R_est, t_est, R_gt, t_gt, points, symmetric)  # data checks on the device
     _finite(R_est=R_est, t_est=t_est, R_gt=R_gt, t_gt=t_gt)
     _rotations(R_est, "R_est")
     _rotations(R_gt, "R_gt")
@@ -187,8 +191,9 @@ def refine_poses(
         raise ValueError(f"num_iters must be >= 0, got {num_iters}")
     min_inliers = check.positive_int(min_inliers, "min_inliers")
     impl = dispatch(backend, src.device, "poses", "refine_poses")
-    if hasattr(impl, "unchecked") and check.values_checked():  # data checks on the device, one host read
-        return impl.unchecked(R, t, src, ref, weights, lengths, stride, tau, num_iters, min_inliers)
+    entry = check.device_checked_entry(impl)
+    if entry is not None:  # data checks on the device, one host read
+        return entry(R, t, src, ref, weights, lengths, stride, tau, num_iters, min_inliers)
     if lengths is None:  # padded form: back to the shape correspondences() expects
         c = R.shape[0]
         src, ref, weights = src.view(c, stride, 3), ref.view(c, stride, 3), weights.view(c, stride)

@@ -97,10 +97,9 @@ def weighted_procrustes(
     """
     src, ref, weights = _host_checks(src, ref, weights, lengths)
     impl = dispatch(backend, src.device, "procrustes", "weighted_procrustes")
-    unchecked = getattr(impl, "unchecked", None)
-    if unchecked is not None and check.values_checked():
-        # the backend validates the data inside its own kernel (one device-to-host read per call); inside
-        # ops.trusted_inputs the plain entry runs instead, without that read
+    unchecked = check.device_checked_entry(impl)
+    if unchecked is not None:
+        # the backend validates the data inside its own kernel (one device-to-host read per call)
         src, ref, weights, lengths, stride = correspondences_deferred(src, ref, weights, lengths)
         r, t, valid = unchecked(src, ref, weights, lengths, stride)
     else:
