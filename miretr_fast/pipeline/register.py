@@ -210,7 +210,8 @@ def register(model: MIRETR, model_points, scene_points, config: PipelineConfig |
     timer = StageTimer(device)
     v = float(mcfg.voxel_size)
     be = stage_backends(backend, device)
-    with miretr_fast.use_backend(be["pyramid"]):
+    # _cloud checked the user's clouds (shape, dtype, finite): the ops below need not read them again
+    with miretr_fast.use_backend(be["pyramid"]), ops.trusted_inputs():
         with timer.stage("pyramid"):
             pts = torch.cat([ref0, src0])
             lens = torch.tensor([ref0.shape[0], src0.shape[0]], device=device)
