@@ -11,6 +11,19 @@ despite float rounding), enlarged when a cloud's extent would need more than ``a
 (far-off points: the grid stays sparse either way, only the key space is bounded). kNN: first a volumetric
 estimate (about k points per cell if the cloud filled its box), then, since real clouds are surfaces, shrunk
 once so that occupied cells hold about ``max(2, k / 2)`` points on average (surface scaling, one rebuild).
+
+Cell lookup. When the key range over all clouds is small (:func:`dense_table_ok`: at most
+``DENSE_CELLS_PER_POINT * N + DENSE_CELLS_SLACK`` keys, so at most 4 bytes x 8 = 32 bytes per point, less than
+the grid's other buffers), the grid also gets the dense table ``cell_lb``, filled by the scatter launch (no
+launch of its own), which turns a row lookup into two loads; otherwise (far-off points, huge empty extents)
+queries binary-search the occupied cells, whose memory is bounded by N.
+
+Query order. A self search (the query tensor is the support tensor: same storage, shape and strides) runs its
+threads in the grid's cell order (``q_order = sorted_index``, see :mod:`miretr_fast.kernels.neighbors`), which
+makes a warp's loads coherent on CUDA. Each query still uses its own cloud id from ``q_lengths``, so the
+results do not depend on this choice. Distinct query sets keep their input order: sorting them would cost a
+key pass plus a radix sort per call, and the pyramid's distinct sets (pooling and upsampling queries) are
+grid_subsample outputs, already in voxel order.
 """
 from __future__ import annotations
 
@@ -29,6 +42,21 @@ from .batching import cloud_ids, cloud_ids_and_bounds, inclusive_scan, run_start
 
 _KEY_BITS = 62
 _MAX_AXIS = 1 << 20  # cell coordinates stay int32
+# dense cell table when the key range is at most DENSE_CELLS_PER_POINT * N + DENSE_CELLS_SLACK (module docstring)
+DENSE_CELLS_PER_POINT = 8
+DENSE_CELLS_SLACK = 1024
+
+
+def dense_table_ok(total: int, n: int) -> bool:
+    """Whether a grid of ``n`` points and ``total`` cell keys gets the dense table ``cell_lb``."""
+    return total <= DENSE_CELLS_PER_POINT * n + DENSE_CELLS_SLACK and total < (1 << 31) - 1
+
+
+def dense_table(total: int, n: int, device) -> torch.Tensor:
+    """The (total + 1,) int32 buffer of ``cell_lb`` if :func:`dense_table_ok`, else an empty tensor (the
+    kernels then binary-search the occupied cells). The scatter launch fills it (over max(n, total + 1)
+    threads)."""
+    return torch.empty(total + 1 if dense_table_ok(total, n) else 0, dtype=torch.int32, device=device)
 
 
 @dataclass
@@ -41,6 +69,7 @@ class CellGrid:
     cell: torch.Tensor  # (B,) float64
     dims: torch.Tensor  # (B, 3) int64, 0 for an empty cloud
     base: torch.Tensor  # (B,) int64 first key of each cloud
+    cell_lb: torch.Tensor  # (total + 1,) int32 dense lower bounds per key, or empty (see dense_table)
     cell_keys: torch.Tensor  # (Ns,) int64, first num_cells sorted unique
     cell_start: torch.Tensor  # (Ns + 1,) int32
     num_cells: torch.Tensor  # (1,) int32
@@ -51,7 +80,7 @@ class CellGrid:
         # tensors, not wp.array objects: runtime.launch passes them as cheap zero-copy descriptors
         return [
             runtime.typed(self.sorted_points, vec), self.sorted_index, self.origin, self.cell, self.dims,
-            self.base, self.cell_keys, self.cell_start, self.num_cells,
+            self.base, self.cell_lb, self.cell_keys, self.cell_start, self.num_cells,
         ]
 
 
@@ -126,9 +155,9 @@ def _build(points: torch.Tensor, cloud: torch.Tensor, origin, cell, dims, base, 
         skeys = keys[:n]
         run_starts(skeys, flags)
         inclusive_scan(flags, cell_id)
-        runtime.launch(g.scatter_cells, n,
-                       [skeys, flags, cell_id,
-                        cell_keys, cell_start], device)
+        cell_lb = dense_table(total, n, device)
+        runtime.launch(g.scatter_cells, max(n, cell_lb.numel()),
+                       [skeys, flags, cell_id, cell_keys, cell_start, cell_lb], device)
         sorder = order[:n]
         runtime.launch(g.gather_sorted, n, [wpts, sorder, runtime.typed(sorted_points, vec)],
                        device)
@@ -136,8 +165,8 @@ def _build(points: torch.Tensor, cloud: torch.Tensor, origin, cell, dims, base, 
     if count_occupied:
         occupied = torch.zeros(b, dtype=torch.int64, device=device)
         occupied.index_add_(0, cloud[sorder.long()].long(), flags.long())
-    return CellGrid(sorted_points, sorder, origin, cell, dims, base, cell_keys, cell_start, cell_id[n - 1:],
-                    occupied, cloud)
+    return CellGrid(sorted_points, sorder, origin, cell, dims, base, cell_lb, cell_keys, cell_start,
+                    cell_id[n - 1:], occupied, cloud)
 
 
 def radius_grid(s_points: torch.Tensor, s_lengths: torch.Tensor, radius: float) -> CellGrid:
@@ -181,10 +210,22 @@ def knn_grid(s_points: torch.Tensor, s_lengths: torch.Tensor, kk: int) -> CellGr
     return _build(s_points, cloud, *_layout(mins, maxs, counts, refined), count_occupied=True)
 
 
-def _query_args(q_points: torch.Tensor, q_lengths: torch.Tensor):
+def is_self_search(q_points: torch.Tensor, s_points: torch.Tensor) -> bool:
+    """The queries are the supports themselves (same storage, shape and strides): run in cell order."""
+    return (q_points.data_ptr() == s_points.data_ptr() and q_points.shape == s_points.shape
+            and q_points.stride() == s_points.stride() and q_points.dtype == s_points.dtype)
+
+
+def _no_order(device) -> torch.Tensor:
+    return torch.empty(0, dtype=torch.int32, device=device)
+
+
+def _query_args(q_points: torch.Tensor, q_lengths: torch.Tensor, grid: CellGrid, self_search: bool):
+    """Kernel query arguments: points, cloud ids and the thread order (the grid's cell order for a self search)."""
     vec = runtime.vec3_dtype(q_points.dtype)
     q_cloud = cloud_ids(q_lengths, q_points.shape[0])
-    return vec, [runtime.typed(q_points, vec), q_cloud]
+    order = grid.sorted_index if self_search else _no_order(q_points.device)
+    return vec, [runtime.typed(q_points, vec), q_cloud, order]
 
 
 def _scalar(dtype: torch.dtype):
@@ -199,7 +240,7 @@ def radius_count(q_points, s_points, q_lengths, s_lengths, radius: float) -> tor
         return counts
     q_points, s_points = q_points.contiguous(), s_points.contiguous()
     grid = radius_grid(s_points, s_lengths, radius)
-    vec, qargs = _query_args(q_points, q_lengths)
+    vec, qargs = _query_args(q_points, q_lengths, grid, is_self_search(q_points, s_points))
     gargs = grid.args(vec)
     r2 = _scalar(q_points.dtype)(radius * radius)
     runtime.launch(k.radius_count, nq, qargs + [gargs[0]] + gargs[2:] + [r2, counts], device)
@@ -217,9 +258,9 @@ def radius_search(q_points, s_points, q_lengths, s_lengths, radius: float, neigh
         # Larger than any compiled capacity: no query can return more than its neighbour count.
         top = int(radius_count(q_points, s_points, q_lengths, s_lengths, radius).max())
         limit = max(1, min(limit, top))
-    kernel = k.radius_select_kernel(limit, _scalar(q_points.dtype))
+    kernel = k.radius_select_kernel(limit, _scalar(q_points.dtype), device.type == "cuda")
     grid = radius_grid(s_points, s_lengths, radius)
-    vec, qargs = _query_args(q_points, q_lengths)
+    vec, qargs = _query_args(q_points, q_lengths, grid, is_self_search(q_points, s_points))
     r2 = _scalar(q_points.dtype)(radius * radius)
     # the kernel writes every entry of its (nq, limit) body, padding included
     if limit < neighbor_limit:
@@ -245,9 +286,9 @@ def knn(q_points, s_points, kk: int, q_lengths, s_lengths):
     if kk > k.CAPACITIES[-1]:
         # No query can have more candidates than its cloud holds.
         width = max(1, min(kk, int(s_lengths.max())))
-    kernel = k.knn_select_kernel(width, _scalar(q_points.dtype))
+    kernel = k.knn_select_kernel(width, _scalar(q_points.dtype), device.type == "cuda")
     grid = knn_grid(s_points, s_lengths, width)
-    vec, qargs = _query_args(q_points, q_lengths)
+    vec, qargs = _query_args(q_points, q_lengths, grid, is_self_search(q_points, s_points))
     d_body = dist if width == kk else torch.empty((nq, width), dtype=q_points.dtype, device=device)
     i_body = index if width == kk else torch.empty((nq, width), dtype=torch.int64, device=device)
     runtime.launch(kernel, nq, qargs + grid.args(vec) + [width, wp.int64(ns), d_body,
@@ -258,15 +299,18 @@ def knn(q_points, s_points, kk: int, q_lengths, s_lengths):
     return dist, index
 
 
-def _radius_on_grid(grid: CellGrid, q_points, q_cloud, ns: int, radius: float, neighbor_limit: int):
-    """Capped radius search of ``q_points`` (cloud ids ``q_cloud``, (Nq,) int32) in a built grid."""
+def _radius_on_grid(grid: CellGrid, q_points, q_cloud, ns: int, radius: float, neighbor_limit: int,
+                    self_search: bool = False):
+    """Capped radius search of ``q_points`` (cloud ids ``q_cloud``, (Nq,) int32) in a built grid;
+    ``self_search``: the queries are the grid's supports (run in cell order)."""
     device, nq = q_points.device, q_points.shape[0]
     if nq == 0 or ns == 0:
         return torch.full((nq, neighbor_limit), ns, dtype=torch.int64, device=device)
     out = torch.empty((nq, neighbor_limit), dtype=torch.int64, device=device)  # the kernel pads
-    kernel = k.radius_select_kernel(neighbor_limit, _scalar(q_points.dtype))
+    kernel = k.radius_select_kernel(neighbor_limit, _scalar(q_points.dtype), device.type == "cuda")
     vec = runtime.vec3_dtype(q_points.dtype)
-    qargs = [runtime.typed(q_points.contiguous(), vec), q_cloud]
+    order = grid.sorted_index if self_search else _no_order(device)
+    qargs = [runtime.typed(q_points.contiguous(), vec), q_cloud, order]
     r2 = _scalar(q_points.dtype)(radius * radius)
     runtime.launch(kernel, nq, qargs + grid.args(vec) + [r2, neighbor_limit, wp.int64(ns), out],
                    device)
@@ -288,7 +332,7 @@ def pyramid_neighbors(points: list, lengths: list, radii: list, limits: list):
     conv, pool, up = [], [], []
     for s in range(stages):
         ns = points[s].shape[0]
-        conv.append(_radius_on_grid(grids[s], points[s], clouds[s], ns, radii[s], limits[s]))
+        conv.append(_radius_on_grid(grids[s], points[s], clouds[s], ns, radii[s], limits[s], self_search=True))
         if s + 1 < stages:
             pool.append(_radius_on_grid(grids[s], points[s + 1], clouds[s + 1], ns, radii[s], limits[s]))
             ns1 = points[s + 1].shape[0]

@@ -16,7 +16,9 @@ bit-identical results:
   stage (keys -> sort -> run starts -> scan -> ``scatter_gather_cells``); neighbour indices do not depend on
   a grid's cell size or origin as long as its cells are at least the radius wide (every in-radius support is
   a candidate, and candidates are ranked by (distance, index)), so the results equal the per-stage grids'.
-* all conv, pooling and upsampling queries (3 S - 2 sets) run in one launch of ``multi_radius_select``.
+* all conv, pooling and upsampling queries (3 S - 2 sets) run in one launch of ``multi_radius_select``; the
+  grid gets the dense cell table when its key range is small (``neighbors.dense_table``), and the conv sets
+  (self searches) run in the grid's cell order.
 * each stage's host layout goes to the device in one int64 upload (floats as their bit patterns, read through
   a float64 view), right after the stage's read, when the queue is empty.
 
@@ -154,7 +156,7 @@ def _neighbors(pts, clouds, sizes, bounds, b, radii, limits):
     out_off = thread = 0
     for qs, gs_, r, lim in sets:
         nq = sizes[qs]
-        table += [start[qs], nq, gs_, lim, sizes[gs_], out_off, thread, 0]
+        table += [start[qs], nq, gs_, lim, sizes[gs_], out_off, thread, int(qs == gs_)]
         r2.append(r * r)
         shapes.append((out_off, nq, lim))
         out_off += nq * lim
@@ -174,13 +176,15 @@ def _neighbors(pts, clouds, sizes, bounds, b, radii, limits):
     inclusive_scan(flags, ids)
     cell_keys = torch.empty(total_n, dtype=torch.int64, device=device)
     sorted_points = torch.empty((total_n, 3), dtype=dtype, device=device)
-    runtime.launch(kc.scatter_gather_cells, total_n,
-                   [keys, flags, ids, order, p, total_n, cell_keys, cell_start, runtime.typed(sorted_points, vec)],
-                   device)
+    cell_lb = nb.dense_table(total, total_n, device)
+    runtime.launch(kc.scatter_gather_cells, max(total_n, cell_lb.numel()),
+                   [keys, flags, ids, order, p, total_n, cell_keys, cell_start, runtime.typed(sorted_points, vec),
+                    cell_lb], device)
     out = torch.empty(out_off, dtype=torch.int64, device=device)
-    kernel = kn.multi_radius_select_kernel(max(limits), wp.float64 if dtype == torch.float64 else wp.float32)
+    kernel = kn.multi_radius_select_kernel(max(limits), wp.float64 if dtype == torch.float64 else wp.float32,
+                                           device.type == "cuda")
     runtime.launch(kernel, thread,
                    [p, scloud, runtime.typed(sorted_points, vec), order, lay, lay_f, b, o_cell, o_r2, o_dims, o_base,
-                    o_stage, o_sets, len(sets), ids, total_n, cell_keys, cell_start, out], device)
+                    o_stage, o_sets, len(sets), ids, total_n, cell_lb, cell_keys, cell_start, out], device)
     views = [v.view(nq, lim) for v, (_, nq, lim) in zip(out.split([nq * lim for _, nq, lim in shapes]), shapes)]
     return views[:stages], views[stages:2 * stages - 1], views[2 * stages - 1:]

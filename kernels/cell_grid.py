@@ -4,9 +4,17 @@ Per cloud ``c`` the grid has an origin ``origin[c]`` (the cloud's minimum corner
 ``cell[c]`` and ``dims[c]`` cells per axis; a point's cell is ``floor((p - origin) / cell)`` (float64,
 clamped to the grid). Cell keys ``base[c] + ix + nx * (iy + ny * iz)`` are disjoint between clouds, so one
 radix sort of (key, point index) pairs groups every cloud's points by cell in a single launch sequence.
-Only occupied cells are stored: ``cell_keys`` (sorted, unique) and ``cell_start`` (the first sorted point of
-each cell, ``cell_start[num_cells] = N``), so empty space costs no memory; a query finds a run of cells
-along x (contiguous keys) with two binary searches.
+A query scans runs of cells along x (contiguous keys), one run per (iy, iz) row of its stencil; a run's
+sorted points are ``[lb(key(x0)), lb(key(x1) + 1))`` with ``lb(key)`` = the first sorted point whose cell key
+is >= key. Two ways to evaluate ``lb`` (:func:`grid_run`):
+
+* dense table (when the key range ``total`` over all clouds is small, a few cells per point; the host picks,
+  see ``bindings.neighbors.dense_table_ok``): ``cell_lb`` (int32, ``total + 1``) holds ``lb`` for every key,
+  filled by the scatter launch (:func:`fill_dense`: one thread per key, one binary search each), so a row
+  costs two loads;
+* sparse fallback (``cell_lb`` empty; huge empty extents, where a table per key would blow up memory): only
+  occupied cells are stored, ``cell_keys`` (sorted, unique) and ``cell_start`` (the first sorted point of each
+  cell, ``cell_start[num_cells] = N``), and a row costs two binary searches over the occupied keys.
 
 Pipeline (launched by :mod:`miretr_fast.bindings.neighbors`): ``batching.cloud_ids_and_bounds`` -> host picks cell sizes ->
 ``cell_keys_kernel`` -> radix sort -> ``batching.run_starts`` + inclusive scan -> ``scatter_cells`` +
@@ -48,6 +56,24 @@ def lower_bound(keys: wp.array(dtype=wp.int64), n: int, key: wp.int64):
 
 
 @wp.func
+def grid_run(
+    k0: wp.int64,
+    k1: wp.int64,
+    cell_lb: wp.array(dtype=wp.int32),
+    cell_keys: wp.array(dtype=wp.int64),
+    cell_start: wp.array(dtype=wp.int32),
+    num_cells: int,
+):
+    """Sorted-point range [begin, end) of the cells with keys k0..k1: two loads from the dense table
+    ``cell_lb`` when there is one (non-empty), else two binary searches over the occupied ``cell_keys``."""
+    if cell_lb.shape[0] > 0:
+        return wp.vec2i(cell_lb[int(k0)], cell_lb[int(k1) + 1])
+    a = lower_bound(cell_keys, num_cells, k0)
+    b = lower_bound(cell_keys, num_cells, k1 + wp.int64(1))
+    return wp.vec2i(cell_start[a], cell_start[b])
+
+
+@wp.func
 def cell_run(
     c: int,
     x0: int,
@@ -56,14 +82,23 @@ def cell_run(
     iz: int,
     dims: wp.array2d(dtype=wp.int64),
     base: wp.array(dtype=wp.int64),
+    cell_lb: wp.array(dtype=wp.int32),
     cell_keys: wp.array(dtype=wp.int64),
     cell_start: wp.array(dtype=wp.int32),
     num_cells: int,
 ):
-    """Sorted-point range [begin, end) of the occupied cells x0..x1 of row (iy, iz) of cloud c."""
-    a = lower_bound(cell_keys, num_cells, cell_key(c, x0, iy, iz, dims, base))
-    b = lower_bound(cell_keys, num_cells, cell_key(c, x1, iy, iz, dims, base) + wp.int64(1))
-    return wp.vec2i(cell_start[a], cell_start[b])
+    """Sorted-point range [begin, end) of the cells x0..x1 of row (iy, iz) of cloud c (see :func:`grid_run`)."""
+    k0 = cell_key(c, x0, iy, iz, dims, base)
+    return grid_run(k0, k0 + wp.int64(x1 - x0), cell_lb, cell_keys, cell_start, num_cells)
+
+
+@wp.func
+def fill_dense(key: int, sorted_keys: wp.array(dtype=wp.int64), n: int, cell_lb: wp.array(dtype=wp.int32)):
+    """cell_lb[key] = first position in sorted_keys[0:n] whose key is >= key, if key is in the (possibly
+    empty) table. Run by thread ``key`` of the scatter launch, which covers max(N, total + 1) threads, so the
+    table costs no launch of its own; neighbouring threads search neighbouring keys, so their loads coincide."""
+    if key < cell_lb.shape[0]:
+        cell_lb[key] = wp.int32(lower_bound(sorted_keys, n, wp.int64(key)))
 
 
 @wp.kernel
@@ -95,15 +130,19 @@ def scatter_cells(
     cell_id: wp.array(dtype=wp.int32),
     cell_keys: wp.array(dtype=wp.int64),
     cell_start: wp.array(dtype=wp.int32),
+    cell_lb: wp.array(dtype=wp.int32),
 ):
-    """Unique sorted cell keys and their first sorted point; the sentinel cell_start[num_cells] = N."""
+    """Unique sorted cell keys and their first sorted point; the sentinel cell_start[num_cells] = N; and the
+    dense table (:func:`fill_dense`; max(N, len(cell_lb)) threads)."""
     j = wp.tid()
     n = keys.shape[0]
-    if flags[j] == 1:
-        cell_keys[cell_id[j] - 1] = keys[j]
-        cell_start[cell_id[j] - 1] = j
-    if j == n - 1:
-        cell_start[cell_id[j]] = n
+    if j < n:
+        if flags[j] == 1:
+            cell_keys[cell_id[j] - 1] = keys[j]
+            cell_start[cell_id[j] - 1] = j
+        if j == n - 1:
+            cell_start[cell_id[j]] = n
+    fill_dense(j, keys, n, cell_lb)
 
 
 @wp.kernel
@@ -139,14 +178,14 @@ def flat_cell_run(
     lay: wp.array(dtype=wp.int64),
     o_dims: int,
     o_base: int,
+    cell_lb: wp.array(dtype=wp.int32),
     cell_keys: wp.array(dtype=wp.int64),
     cell_start: wp.array(dtype=wp.int32),
     num_cells: int,
 ):
     """:func:`cell_run` with the flat layout."""
-    a = lower_bound(cell_keys, num_cells, flat_key(g, x0, iy, iz, lay, o_dims, o_base))
-    b = lower_bound(cell_keys, num_cells, flat_key(g, x1, iy, iz, lay, o_dims, o_base) + wp.int64(1))
-    return wp.vec2i(cell_start[a], cell_start[b])
+    k0 = flat_key(g, x0, iy, iz, lay, o_dims, o_base)
+    return grid_run(k0, k0 + wp.int64(x1 - x0), cell_lb, cell_keys, cell_start, num_cells)
 
 
 @wp.kernel
@@ -190,15 +229,19 @@ def scatter_gather_cells(
     cell_keys: wp.array(dtype=wp.int64),
     cell_start: wp.array(dtype=wp.int32),
     sorted_points: wp.array(dtype=Any),
+    cell_lb: wp.array(dtype=wp.int32),
 ):
-    """scatter_cells + gather_sorted in one launch (``n`` sorted points; keys/order may be longer)."""
+    """scatter_cells + gather_sorted in one launch (``n`` sorted points; keys/order may be longer), with the
+    dense table (max(n, len(cell_lb)) threads)."""
     j = wp.tid()
-    if flags[j] == 1:
-        cell_keys[cell_id[j] - 1] = keys[j]
-        cell_start[cell_id[j] - 1] = j
-    if j == n - 1:
-        cell_start[cell_id[j]] = n
-    sorted_points[j] = points[order[j]]
+    if j < n:
+        if flags[j] == 1:
+            cell_keys[cell_id[j] - 1] = keys[j]
+            cell_start[cell_id[j] - 1] = j
+        if j == n - 1:
+            cell_start[cell_id[j]] = n
+        sorted_points[j] = points[order[j]]
+    fill_dense(j, keys, n, cell_lb)
 
 
 for _vec in (wp.vec3f, wp.vec3d):

@@ -1,17 +1,38 @@
 """Capped radius search and kNN over a :mod:`miretr_fast.kernels.cell_grid` grid: one thread per query.
 
 Each query scans the cells around its own (the 3x3x3 stencil for radius search, whose cells are at least
-``radius`` wide; growing Chebyshev rings for kNN) and keeps the closest ``limit`` candidates in a fixed-size
-sorted local array by insertion, ordered by (squared distance, support index), so ties go to the smaller index
-and the result does not depend on the scan order. kNN stops after ring R once it holds k candidates and the
-k-th squared distance is below the squared distance from the query to any cell outside the rings seen (with a
-small relative safety margin), or when the rings cover the whole grid.
+``radius`` wide; growing Chebyshev rings for kNN), one x-run of cells per (iy, iz) row (:func:`cell_run`: two
+loads from the grid's dense cell table, or two binary searches without one), and keeps the closest ``limit``
+candidates in a fixed-size sorted local array by insertion, ordered by (squared distance, support index), so
+ties go to the smaller index and the result does not depend on the scan order. kNN stops after ring R once it
+holds k candidates and the k-th squared distance is below the squared distance from the query to any cell
+outside the rings seen (with a small relative safety margin), or when the rings cover the whole grid.
 
-The local arrays have a compile-time capacity, so :func:`select_kernels` builds one kernel per
-(capacity, scalar type) in its own Warp module: a call compiles only the capacity it needs (the smallest power
-of two >= the limit). Squared distances are ``dx*dx + dy*dy + dz*dz`` of coordinate differences in the points'
-dtype with FMA contraction off, exactly the sequence the torch reference computes, so the two agree bit for bit.
+Top-k layout. The local arrays ``dd`` / ``ii`` have a compile-time capacity ``cap`` (the smallest compiled
+power of two >= limit); the first ``cap - limit`` entries hold a sentinel (-inf, -1) that no candidate beats,
+the other ``limit`` the best candidates so far in ascending order, empty ones (inf, INT32_MAX) that every
+candidate beats. So the current ``limit``-th best is always entry ``cap - 1`` (a constant index): a candidate
+is inserted iff it beats that entry, and the result row is entries ``cap - limit ..`` (index INT32_MAX =
+padding). Up to a cut-off capacity (``UNROLL_MAX_CAP`` for radius search, ``KNN_UNROLL_MAX_CAP`` for kNN) the
+insertion is unrolled at compile time: from p = cap - 1 down to 1, entry p becomes entry p - 1 if the
+candidate beats that, else the candidate if it beats entry p, else stays; then entry 0. Every index is then a
+constant and every step two selects, so on CUDA ``dd`` / ``ii`` live in registers instead of local memory
+(it is written inline in each kernel: a Warp function would take and return the arrays by value). Larger
+capacities (only for large limits), and every capacity on CPU, use a shifting loop with runtime indices,
+which stops at the insertion point (on CUDA, large arrays would spill anyway). Both variants give the same
+result; each (capacity, scalar, variant) is its own kernel.
+
+Query order. ``q_order`` (int32, empty = identity) maps thread t to the query it processes: for a self search
+(queries are the supports) the bindings pass the grid's ``sorted_index``, so neighbouring threads take
+neighbouring points in cell order and scan the same cells (coherent loads, similar loop lengths on CUDA); each
+query still reads its own point and cloud and writes its own output row.
+
+The kernels are built per (capacity, scalar type), each in its own Warp module (``radius_select_kernel``,
+``knn_select_kernel``, ``multi_radius_select_kernel`` pick one): a call compiles only the capacity it needs. Squared distances are ``dx*dx + dy*dy + dz*dz`` of
+coordinate differences in the points' dtype with FMA contraction off, exactly the sequence the torch reference
+computes, so the two agree bit for bit.
 """
+import os
 from typing import Any
 
 import warp as wp
@@ -21,7 +42,19 @@ from .cell_grid import cell_coord, cell_run, flat_cell_run
 wp.set_module_options({"enable_backward": False, "fuse_fp": False})
 
 CAPACITIES = (16, 32, 64, 128, 256, 512, 1024)
+# Largest capacity with the compile-time-unrolled (register) top-k insertion, for the radius kernels
+# (radius_select, multi_radius_select) and for kNN. ptxas for sm_90 (tools/check_cuda_compile-style AOT
+# build): radius cap 64 fits in 252 registers without spills (float32), while the kNN kernel, with its ring
+# bookkeeping, spills over 1 KB per thread at cap 64 but not at 32 (float32; float64 spills 96 bytes). The
+# environment variables let a GPU run A/B the cut-off without editing code (read once, at import).
+UNROLL_MAX_CAP = int(os.environ.get("MIRETR_FAST_UNROLL_MAX_CAP", "64"))
+KNN_UNROLL_MAX_CAP = int(os.environ.get("MIRETR_FAST_KNN_UNROLL_MAX_CAP", "32"))
+# On CPU the shifting loop is faster (it stops at the insertion point and the arrays sit in cache: measured
+# 1.3-2x faster than the unrolled sweep at limit 32 / 64), so CPU launches use it; tests set this to run the
+# unrolled kernels on CPU too.
+UNROLL_ON_CPU = False
 _OPTIONS = {"enable_backward": False, "fuse_fp": False}
+_EMPTY = 2147483647  # index of an empty top-k entry (INT32_MAX: beaten by every real candidate on ties)
 
 
 @wp.func
@@ -30,25 +63,41 @@ def sq_dist(a: Any, b: Any):
     return d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
 
 
+@wp.func
+def beats(d: Any, i: wp.int32, e: Any, f: wp.int32):
+    """(d, i) ranks before (e, f): smaller squared distance, ties by smaller index."""
+    return d < e or (d == e and i < f)
+
+
+@wp.func
+def query_of(q_order: wp.array(dtype=wp.int32), t: int):
+    """The query thread t processes: q_order[t], or t when q_order is empty."""
+    if q_order.shape[0] > 0:
+        return int(q_order[t])
+    return t
+
+
 @wp.kernel
 def radius_count(
     q_points: wp.array(dtype=Any),
     q_cloud: wp.array(dtype=wp.int32),
+    q_order: wp.array(dtype=wp.int32),
     sorted_points: wp.array(dtype=Any),
     origin: wp.array2d(dtype=wp.float64),
     cell: wp.array(dtype=wp.float64),
     dims: wp.array2d(dtype=wp.int64),
     base: wp.array(dtype=wp.int64),
+    cell_lb: wp.array(dtype=wp.int32),
     cell_keys: wp.array(dtype=wp.int64),
     cell_start: wp.array(dtype=wp.int32),
     num_cells: wp.array(dtype=wp.int32),
     r2: Any,
     counts: wp.array(dtype=wp.int64),
 ):
-    """counts[t] = number of same-cloud supports with squared distance < r2 (no cap)."""
-    t = wp.tid()
-    q = q_points[t]
-    c = q_cloud[t]
+    """counts[q] = number of same-cloud supports with squared distance < r2 (no cap)."""
+    qi = query_of(q_order, wp.tid())
+    q = q_points[qi]
+    c = q_cloud[qi]
     ncell = num_cells[0]
     total = wp.int64(0)
     if dims[c, 0] > wp.int64(0):
@@ -60,11 +109,11 @@ def radius_count(
         x1 = wp.min(cx + 1, int(dims[c, 0]) - 1)
         for iz in range(wp.max(cz - 1, 0), wp.min(cz + 1, int(dims[c, 2]) - 1) + 1):
             for iy in range(wp.max(cy - 1, 0), wp.min(cy + 1, int(dims[c, 1]) - 1) + 1):
-                run = cell_run(c, x0, x1, iy, iz, dims, base, cell_keys, cell_start, ncell)
+                run = cell_run(c, x0, x1, iy, iz, dims, base, cell_lb, cell_keys, cell_start, ncell)
                 for j in range(run[0], run[1]):
                     if sq_dist(q, sorted_points[j]) < r2:
                         total += wp.int64(1)
-    counts[t] = total
+    counts[qi] = total
 
 
 for _vec, _s in ((wp.vec3f, wp.float32), (wp.vec3d, wp.float64)):
@@ -72,21 +121,31 @@ for _vec, _s in ((wp.vec3f, wp.float32), (wp.vec3d, wp.float64)):
     wp.overload(radius_count, {"q_points": _pts, "sorted_points": _pts, "r2": _s})
 
 
-def _make_radius(cap: int, scalar):
+def _options(cap: int, unrolled: bool) -> dict:
+    """Module options of a capacity's kernel: unrolled ones let their ``range(cap)`` loops unroll."""
+    if unrolled:
+        return dict(_OPTIONS, max_unroll=max(cap, 16))
+    return dict(_OPTIONS)
+
+
+def _make_radius(cap: int, scalar, unrolled: bool):
     vec3 = wp.types.vector(3, scalar)
     dvec = wp.types.vector(length=cap, dtype=scalar)
     ivec = wp.types.vector(length=cap, dtype=wp.int32)
+    last = cap - 1
 
-    @wp.kernel(module="unique", module_options=_OPTIONS)
+    @wp.kernel(module="unique", module_options=_options(cap, unrolled))
     def radius_select(
         q_points: wp.array(dtype=vec3),
         q_cloud: wp.array(dtype=wp.int32),
+        q_order: wp.array(dtype=wp.int32),
         sorted_points: wp.array(dtype=vec3),
         sorted_index: wp.array(dtype=wp.int32),
         origin: wp.array2d(dtype=wp.float64),
         cell: wp.array(dtype=wp.float64),
         dims: wp.array2d(dtype=wp.int64),
         base: wp.array(dtype=wp.int64),
+        cell_lb: wp.array(dtype=wp.int32),
         cell_keys: wp.array(dtype=wp.int64),
         cell_start: wp.array(dtype=wp.int32),
         num_cells: wp.array(dtype=wp.int32),
@@ -95,13 +154,17 @@ def _make_radius(cap: int, scalar):
         pad: wp.int64,
         out: wp.array2d(dtype=wp.int64),
     ):
-        t = wp.tid()
-        q = q_points[t]
-        c = q_cloud[t]
+        qi = query_of(q_order, wp.tid())
+        q = q_points[qi]
+        c = q_cloud[qi]
         ncell = num_cells[0]
+        off = cap - limit  # sentinel entries in front (module docstring)
         dd = dvec()
         ii = ivec()
-        cnt = int(0)
+        for p in range(cap):
+            dd[p] = wp.where(p < off, scalar(-wp.inf), scalar(wp.inf))
+            ii[p] = wp.where(p < off, -1, _EMPTY)
+        cnt = int(0)  # real entries (the shifting loop's start; unused when unrolled)
         if dims[c, 0] > wp.int64(0):
             h = cell[c]
             cx = cell_coord(wp.float64(q[0]), origin[c, 0], h, dims[c, 0])
@@ -111,51 +174,56 @@ def _make_radius(cap: int, scalar):
             x1 = wp.min(cx + 1, int(dims[c, 0]) - 1)
             for iz in range(wp.max(cz - 1, 0), wp.min(cz + 1, int(dims[c, 2]) - 1) + 1):
                 for iy in range(wp.max(cy - 1, 0), wp.min(cy + 1, int(dims[c, 1]) - 1) + 1):
-                    run = cell_run(c, x0, x1, iy, iz, dims, base, cell_keys, cell_start, ncell)
+                    run = cell_run(c, x0, x1, iy, iz, dims, base, cell_lb, cell_keys, cell_start, ncell)
                     for j in range(run[0], run[1]):
                         d2 = sq_dist(q, sorted_points[j])
                         if d2 < r2:
                             idx = sorted_index[j]
-                            last = wp.max(cnt - 1, 0)
-                            better = d2 < dd[last] or (d2 == dd[last] and idx < ii[last])
-                            if cnt < limit or better:
-                                p = wp.min(cnt, limit - 1)
-                                while p > 0:
-                                    pd = dd[p - 1]
-                                    pi = ii[p - 1]
-                                    if pd > d2 or (pd == d2 and pi > idx):
-                                        dd[p] = pd
-                                        ii[p] = pi
+                            if beats(d2, idx, dd[last], ii[last]):
+                                if wp.static(unrolled):
+                                    # unrolled insertion (module docstring): constant indices, two selects per entry
+                                    hi = bool(True)  # (d2, idx) beats entry p (rows are sorted: once false, false below too)
+                                    for p in range(last, 0, -1):
+                                        lo = beats(d2, idx, dd[p - 1], ii[p - 1])
+                                        dd[p] = wp.where(lo, dd[p - 1], wp.where(hi, d2, dd[p]))
+                                        ii[p] = wp.where(lo, ii[p - 1], wp.where(hi, idx, ii[p]))
+                                        hi = lo
+                                    dd[0] = wp.where(hi, d2, dd[0])
+                                    ii[0] = wp.where(hi, idx, ii[0])
+                                else:
+                                    p = off + wp.min(cnt, limit - 1)
+                                    while p > 0 and beats(d2, idx, dd[p - 1], ii[p - 1]):
+                                        dd[p] = dd[p - 1]
+                                        ii[p] = ii[p - 1]
                                         p -= 1
-                                    else:
-                                        break
-                                dd[p] = d2
-                                ii[p] = idx
-                                cnt = wp.min(cnt + 1, limit)
-        for p in range(limit):
-            if p < cnt:
-                out[t, p] = wp.int64(ii[p])
-            else:
-                out[t, p] = pad
+                                    dd[p] = d2
+                                    ii[p] = idx
+                                    cnt = wp.min(cnt + 1, limit)
+        for p in range(cap):
+            if p >= off:
+                out[qi, p - off] = wp.where(ii[p] == _EMPTY, pad, wp.int64(ii[p]))
 
     return radius_select
 
 
-def _make_knn(cap: int, scalar):
+def _make_knn(cap: int, scalar, unrolled: bool):
     vec3 = wp.types.vector(3, scalar)
     dvec = wp.types.vector(length=cap, dtype=scalar)
     ivec = wp.types.vector(length=cap, dtype=wp.int32)
+    last = cap - 1
 
-    @wp.kernel(module="unique", module_options=_OPTIONS)
+    @wp.kernel(module="unique", module_options=_options(cap, unrolled))
     def knn_select(
         q_points: wp.array(dtype=vec3),
         q_cloud: wp.array(dtype=wp.int32),
+        q_order: wp.array(dtype=wp.int32),
         sorted_points: wp.array(dtype=vec3),
         sorted_index: wp.array(dtype=wp.int32),
         origin: wp.array2d(dtype=wp.float64),
         cell: wp.array(dtype=wp.float64),
         dims: wp.array2d(dtype=wp.int64),
         base: wp.array(dtype=wp.int64),
+        cell_lb: wp.array(dtype=wp.int32),
         cell_keys: wp.array(dtype=wp.int64),
         cell_start: wp.array(dtype=wp.int32),
         num_cells: wp.array(dtype=wp.int32),
@@ -164,12 +232,16 @@ def _make_knn(cap: int, scalar):
         out_dist: wp.array2d(dtype=scalar),
         out_index: wp.array2d(dtype=wp.int64),
     ):
-        t = wp.tid()
-        q = q_points[t]
-        c = q_cloud[t]
+        qi = query_of(q_order, wp.tid())
+        q = q_points[qi]
+        c = q_cloud[qi]
         ncell = num_cells[0]
+        off = cap - k
         dd = dvec()
         ii = ivec()
+        for p in range(cap):
+            dd[p] = wp.where(p < off, scalar(-wp.inf), scalar(wp.inf))
+            ii[p] = wp.where(p < off, -1, _EMPTY)
         cnt = int(0)
         if dims[c, 0] > wp.int64(0):
             h = cell[c]
@@ -191,40 +263,41 @@ def _make_knn(cap: int, scalar):
                 for iz in range(wp.max(cz - ring, 0), wp.min(cz + ring, nz - 1) + 1):
                     for iy in range(wp.max(cy - ring, 0), wp.min(cy + ring, ny - 1) + 1):
                         # shell cells of this ring: a whole x-run on the ring's faces, else its two x ends
+                        # (a runtime trip count, so the loop and its insertion code are emitted once)
                         face = wp.abs(iz - cz) == ring or wp.abs(iy - cy) == ring
-                        for part in range(2):
-                            xa = cx - ring
-                            xb = cx - ring
+                        parts = wp.where(face, 1, 2)
+                        for part in range(parts):
+                            xa = cx - ring + 2 * ring * part
+                            xb = xa
                             if face:
                                 xa = wp.max(cx - ring, 0)
                                 xb = wp.min(cx + ring, nx - 1)
-                            elif part == 1:
-                                xa = cx + ring
-                                xb = cx + ring
                             ok = xa >= 0 and xb <= nx - 1 and xa <= xb
-                            if face and part == 1:
-                                ok = False
                             if ok:
-                                run = cell_run(c, xa, xb, iy, iz, dims, base, cell_keys, cell_start, ncell)
+                                run = cell_run(c, xa, xb, iy, iz, dims, base, cell_lb, cell_keys, cell_start, ncell)
                                 for j in range(run[0], run[1]):
                                     d2 = sq_dist(q, sorted_points[j])
                                     idx = sorted_index[j]
-                                    last = wp.max(cnt - 1, 0)
-                                    better = d2 < dd[last] or (d2 == dd[last] and idx < ii[last])
-                                    if cnt < k or better:
-                                        p = wp.min(cnt, k - 1)
-                                        while p > 0:
-                                            pd = dd[p - 1]
-                                            pi = ii[p - 1]
-                                            if pd > d2 or (pd == d2 and pi > idx):
-                                                dd[p] = pd
-                                                ii[p] = pi
+                                    if beats(d2, idx, dd[last], ii[last]):
+                                        if wp.static(unrolled):
+                                            # unrolled insertion (module docstring): constant indices, two selects per entry
+                                            hi = bool(True)  # (d2, idx) beats entry p (rows are sorted: once false, false below too)
+                                            for p in range(last, 0, -1):
+                                                lo = beats(d2, idx, dd[p - 1], ii[p - 1])
+                                                dd[p] = wp.where(lo, dd[p - 1], wp.where(hi, d2, dd[p]))
+                                                ii[p] = wp.where(lo, ii[p - 1], wp.where(hi, idx, ii[p]))
+                                                hi = lo
+                                            dd[0] = wp.where(hi, d2, dd[0])
+                                            ii[0] = wp.where(hi, idx, ii[0])
+                                        else:
+                                            p = off + wp.min(cnt, k - 1)
+                                            while p > 0 and beats(d2, idx, dd[p - 1], ii[p - 1]):
+                                                dd[p] = dd[p - 1]
+                                                ii[p] = ii[p - 1]
                                                 p -= 1
-                                            else:
-                                                break
-                                        dd[p] = d2
-                                        ii[p] = idx
-                                        cnt = wp.min(cnt + 1, k)
+                                            dd[p] = d2
+                                            ii[p] = idx
+                                            cnt = wp.min(cnt + 1, k)
                 # distance from q to the nearest cell outside the rings seen (inf: the rings cover the grid)
                 bound = wp.float64(wp.inf)
                 if cx - ring > 0:
@@ -241,33 +314,38 @@ def _make_knn(cap: int, scalar):
                     bound = wp.min(bound, oz + wp.float64(cz + ring + 1) * h - qz)
                 if bound == wp.float64(wp.inf):
                     done = True
-                elif cnt == k:
+                elif ii[last] != _EMPTY:  # k candidates held; entry last is the k-th
                     b = wp.max(bound, wp.float64(0.0))
-                    if wp.float64(dd[k - 1]) < b * b * wp.float64(0.99999):
+                    if wp.float64(dd[last]) < b * b * wp.float64(0.99999):
                         done = True
                 ring += 1
-        for p in range(k):
-            if p < cnt:
-                out_index[t, p] = wp.int64(ii[p])
-                out_dist[t, p] = dd[p]
-            else:
-                out_index[t, p] = pad
-                out_dist[t, p] = scalar(wp.inf)
+        for p in range(cap):
+            if p >= off:
+                if ii[p] == _EMPTY:
+                    out_index[qi, p - off] = pad
+                    out_dist[qi, p - off] = scalar(wp.inf)
+                else:
+                    out_index[qi, p - off] = wp.int64(ii[p])
+                    out_dist[qi, p - off] = dd[p]
 
     return knn_select
 
 
-def _make_multi(cap: int, scalar):
+def _make_multi(cap: int, scalar, unrolled: bool):
     """Capped radius search of several query sets against one multi-stage grid (see
     :mod:`miretr_fast.kernels.cell_grid`, flat layout) in one launch: the pyramid's conv, pooling and
     upsampling queries of every stage. Set ``s`` is row ``lay[o_sets + 8 s:]`` = (first stacked query point,
-    query count, grid stage, limit, pad value, flat output offset, first thread, unused) and radius^2
-    ``lay_f[o_r2 + s]``. The selection per query is that of ``radius_select``; indices are stage-local."""
+    query count, grid stage, limit, pad value, flat output offset, first thread, self flag) and radius^2
+    ``lay_f[o_r2 + s]``. A self set (its queries are its grid stage's points, flag 1) runs in cell order: its
+    local thread u takes the stacked point ``sorted_index[first + u]`` (the stage's points occupy sorted
+    positions [first, first + count), as keys grow with the stage). The selection per query is that of
+    ``radius_select``; indices are stage-local."""
     vec3 = wp.types.vector(3, scalar)
     dvec = wp.types.vector(length=cap, dtype=scalar)
     ivec = wp.types.vector(length=cap, dtype=wp.int32)
+    last = cap - 1
 
-    @wp.kernel(module="unique", module_options=_OPTIONS)
+    @wp.kernel(module="unique", module_options=_options(cap, unrolled))
     def multi_radius_select(
         q_points: wp.array(dtype=vec3),
         q_cloud: wp.array(dtype=wp.int32),
@@ -285,6 +363,7 @@ def _make_multi(cap: int, scalar):
         num_sets: int,
         cell_id: wp.array(dtype=wp.int32),
         n_sorted: int,
+        cell_lb: wp.array(dtype=wp.int32),
         cell_keys: wp.array(dtype=wp.int64),
         cell_start: wp.array(dtype=wp.int32),
         out: wp.array(dtype=wp.int64),
@@ -295,6 +374,8 @@ def _make_multi(cap: int, scalar):
             s += 1
         row = o_sets + 8 * s
         local = wp.int64(t) - lay[row + 6]
+        if lay[row + 7] != wp.int64(0):
+            local = wp.int64(sorted_index[int(lay[row] + local)]) - lay[row]
         qi = int(lay[row] + local)
         gs = int(lay[row + 2])
         limit = int(lay[row + 3])
@@ -305,8 +386,12 @@ def _make_multi(cap: int, scalar):
         q = q_points[qi]
         c = gs * num_clouds + int(q_cloud[qi])
         ncell = cell_id[n_sorted - 1]
+        off = cap - limit
         dd = dvec()
         ii = ivec()
+        for p in range(cap):
+            dd[p] = wp.where(p < off, scalar(-wp.inf), scalar(wp.inf))
+            ii[p] = wp.where(p < off, -1, _EMPTY)
         cnt = int(0)
         nx = lay[o_dims + 3 * c]
         if nx > wp.int64(0):
@@ -320,32 +405,35 @@ def _make_multi(cap: int, scalar):
             x1 = wp.min(cx + 1, int(nx) - 1)
             for iz in range(wp.max(cz - 1, 0), wp.min(cz + 1, int(nz) - 1) + 1):
                 for iy in range(wp.max(cy - 1, 0), wp.min(cy + 1, int(ny) - 1) + 1):
-                    run = flat_cell_run(c, x0, x1, iy, iz, lay, o_dims, o_base, cell_keys, cell_start, ncell)
+                    run = flat_cell_run(c, x0, x1, iy, iz, lay, o_dims, o_base, cell_lb, cell_keys, cell_start,
+                                        ncell)
                     for j in range(run[0], run[1]):
                         d2 = sq_dist(q, sorted_points[j])
                         if d2 < r2:
                             idx = sorted_index[j] - shift
-                            last = wp.max(cnt - 1, 0)
-                            better = d2 < dd[last] or (d2 == dd[last] and idx < ii[last])
-                            if cnt < limit or better:
-                                p = wp.min(cnt, limit - 1)
-                                while p > 0:
-                                    pd = dd[p - 1]
-                                    pi = ii[p - 1]
-                                    if pd > d2 or (pd == d2 and pi > idx):
-                                        dd[p] = pd
-                                        ii[p] = pi
+                            if beats(d2, idx, dd[last], ii[last]):
+                                if wp.static(unrolled):
+                                    # unrolled insertion (module docstring): constant indices, two selects per entry
+                                    hi = bool(True)  # (d2, idx) beats entry p (rows are sorted: once false, false below too)
+                                    for p in range(last, 0, -1):
+                                        lo = beats(d2, idx, dd[p - 1], ii[p - 1])
+                                        dd[p] = wp.where(lo, dd[p - 1], wp.where(hi, d2, dd[p]))
+                                        ii[p] = wp.where(lo, ii[p - 1], wp.where(hi, idx, ii[p]))
+                                        hi = lo
+                                    dd[0] = wp.where(hi, d2, dd[0])
+                                    ii[0] = wp.where(hi, idx, ii[0])
+                                else:
+                                    p = off + wp.min(cnt, limit - 1)
+                                    while p > 0 and beats(d2, idx, dd[p - 1], ii[p - 1]):
+                                        dd[p] = dd[p - 1]
+                                        ii[p] = ii[p - 1]
                                         p -= 1
-                                    else:
-                                        break
-                                dd[p] = d2
-                                ii[p] = idx
-                                cnt = wp.min(cnt + 1, limit)
-        for p in range(limit):
-            if p < cnt:
-                out[int(dst + wp.int64(p))] = wp.int64(ii[p])
-            else:
-                out[int(dst + wp.int64(p))] = pad
+                                    dd[p] = d2
+                                    ii[p] = idx
+                                    cnt = wp.min(cnt + 1, limit)
+        for p in range(cap):
+            if p >= off:
+                out[int(dst + wp.int64(p - off))] = wp.where(ii[p] == _EMPTY, pad, wp.int64(ii[p]))
 
     return multi_radius_select
 
@@ -355,9 +443,12 @@ _KNN: dict = {}
 _MULTI: dict = {}
 for _cap in CAPACITIES:
     for _s in (wp.float32, wp.float64):
-        _RADIUS[(_cap, _s)] = _make_radius(_cap, _s)
-        _KNN[(_cap, _s)] = _make_knn(_cap, _s)
-        _MULTI[(_cap, _s)] = _make_multi(_cap, _s)
+        for _u in (False, True):
+            if not _u or _cap <= UNROLL_MAX_CAP:
+                _RADIUS[(_cap, _s, _u)] = _make_radius(_cap, _s, _u)
+                _MULTI[(_cap, _s, _u)] = _make_multi(_cap, _s, _u)
+            if not _u or _cap <= KNN_UNROLL_MAX_CAP:
+                _KNN[(_cap, _s, _u)] = _make_knn(_cap, _s, _u)
 
 
 def capacity(limit: int) -> int:
@@ -368,13 +459,19 @@ def capacity(limit: int) -> int:
     raise ValueError(f"neighbour limit {limit} exceeds the largest supported capacity {CAPACITIES[-1]}")
 
 
-def radius_select_kernel(limit: int, scalar):
-    return _RADIUS[(capacity(limit), scalar)]
+def _variant(limit: int, scalar, cuda: bool, cut: int) -> tuple:
+    cap = capacity(limit)
+    return (cap, scalar, cap <= cut and (cuda or UNROLL_ON_CPU))
 
 
-def knn_select_kernel(k: int, scalar):
-    return _KNN[(capacity(k), scalar)]
+def radius_select_kernel(limit: int, scalar, cuda: bool = False):
+    """radius_select for ``limit``: the unrolled (register) insertion on CUDA up to UNROLL_MAX_CAP."""
+    return _RADIUS[_variant(limit, scalar, cuda, UNROLL_MAX_CAP)]
 
 
-def multi_radius_select_kernel(limit: int, scalar):
-    return _MULTI[(capacity(limit), scalar)]
+def knn_select_kernel(k: int, scalar, cuda: bool = False):
+    return _KNN[_variant(k, scalar, cuda, KNN_UNROLL_MAX_CAP)]
+
+
+def multi_radius_select_kernel(limit: int, scalar, cuda: bool = False):
+    return _MULTI[_variant(limit, scalar, cuda, UNROLL_MAX_CAP)]

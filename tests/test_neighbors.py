@@ -195,3 +195,116 @@ def test_cuda_parity(limit):
     want_d, want_i = ops.knn(q, s, limit, ql, sl, backend="torch")
     got_d, got_i = ops.knn(q.cuda(), s.cuda(), limit, ql.cuda(), sl.cuda(), backend="warp")
     assert torch.equal(got_i.cpu(), want_i) and torch.equal(got_d.cpu(), want_d)
+
+
+# ---- grid lookup paths (dense cell table / binary search), query order, top-k variants ----
+
+
+@pytest.fixture(params=["dense", "sparse"])
+def lookup(request, monkeypatch):
+    """Force the grids' cell lookup: the dense table (any key range) or the binary-search fallback."""
+    from miretr_fast.bindings import neighbors as nb
+
+    if request.param == "dense":
+        monkeypatch.setattr(nb, "DENSE_CELLS_PER_POINT", 10**6)
+    else:
+        monkeypatch.setattr(nb, "DENSE_CELLS_PER_POINT", 0)
+        monkeypatch.setattr(nb, "DENSE_CELLS_SLACK", -1)
+    return request.param
+
+
+@pytest.fixture(params=["loop", "unrolled"])
+def topk(request, monkeypatch):
+    """Run the CPU launches with the shifting-loop (CPU default) or the unrolled (CUDA) top-k insertion."""
+    from miretr_fast.kernels import neighbors as kn
+
+    monkeypatch.setattr(kn, "UNROLL_ON_CPU", request.param == "unrolled")
+    return request.param
+
+
+def _clustered(lengths, seed):
+    """Stacked clouds with duplicates (exact ties) and coarse coordinates (many equal distances)."""
+    g = torch.Generator().manual_seed(seed)
+    parts = []
+    for m in lengths:
+        p = torch.randint(0, 8, (m, 3), generator=g).to(torch.float32) * 0.05
+        if m > 4:
+            p[m // 2:m // 2 + m // 4] = p[:m // 4]  # a quarter are exact copies of earlier points
+        parts.append(p)
+    return torch.cat(parts), torch.tensor(lengths)
+
+
+def test_grid_picks_dense_table_unless_key_range_is_huge():
+    from miretr_fast.bindings import neighbors as nb
+    from miretr_fast.bindings import runtime
+
+    runtime.ensure_init()
+    s, sl = random_stacked_points([300, 200])
+    grid = nb.radius_grid(s, sl, 0.1)
+    total = int((grid.dims.prod(1)).sum())
+    assert grid.cell_lb.numel() == total + 1
+    # cell_lb[key] = first sorted point whose cell key is >= key, from the occupied cells' keys and starts
+    m = int(grid.num_cells[0])
+    first = torch.searchsorted(grid.cell_keys[:m], torch.arange(total + 1))
+    assert torch.equal(grid.cell_lb, grid.cell_start[first])
+    a = torch.rand(200, 3) * 0.05
+    far = torch.cat([a, a + 1e5])  # huge empty extent: the key range is far above 8 cells per point
+    grid = nb.radius_grid(far, torch.tensor([400]), 0.01)
+    assert grid.cell_lb.numel() == 0
+    assert nb.dense_table_ok(8 * 1000 + 1024, 1000) and not nb.dense_table_ok(8 * 1000 + 1025, 1000)
+
+
+@pytest.mark.parametrize("limit", [16, 20, 32, 40, 64, 128])
+def test_radius_paths_self_and_distinct_queries(lookup, topk, limit):
+    s, sl = _clustered([500, 0, 300, 7], seed=limit)
+    s[:40] = s[0]  # 40 copies of one point: ties at distance 0 beyond limit 16 and 32
+    want = ops.radius_search(s, s, sl, sl, 0.12, limit, backend="torch")
+    assert int(ops.radius_count(s, s, sl, sl, 0.12, backend="torch").max()) > min(limit, 64)  # the cap binds
+    got_self = ops.radius_search(s, s, sl, sl, 0.12, limit, backend="warp")  # same tensor: cell order
+    got_copy = ops.radius_search(s.clone(), s, sl, sl, 0.12, limit, backend="warp")  # input order
+    assert torch.equal(got_self, want) and torch.equal(got_copy, want)
+    counts = ops.radius_count(s, s, sl, sl, 0.12, backend="warp")
+    assert torch.equal(counts, ops.radius_count(s, s, sl, sl, 0.12, backend="torch"))
+    # the same tensor split into clouds differently: each query keeps its own cloud from q_lengths
+    ql = torch.tensor([300, 200, 300, 7])
+    want = ops.radius_search(s, s, ql, sl, 0.12, limit, backend="torch")
+    assert torch.equal(ops.radius_search(s, s, ql, sl, 0.12, limit, backend="warp"), want)
+    # distinct query set with queries outside the support boxes
+    q, qlen = random_stacked_points([100, 50, 80, 30], scale=0.8, offset=-0.1)
+    _both_radius(q, s, qlen, sl, 0.12, limit)
+
+
+@pytest.mark.parametrize("k", [16, 24, 32, 64, 128])
+def test_knn_paths_self_and_distinct_queries(lookup, topk, k):
+    s, sl = _clustered([600, 90, 0, 250], seed=k)  # the second cloud is smaller than k = 128: padded rows
+    want_d, want_i = ops.knn(s, s, k, sl, sl, backend="torch")
+    for q in (s, s.clone()):
+        d, i = ops.knn(q, s, k, sl, sl, backend="warp")
+        assert torch.equal(i, want_i) and torch.equal(d, want_d)
+    q, ql = random_stacked_points([70, 40, 0, 60], scale=0.7)
+    _both_knn(q, s, k, ql, sl)
+
+
+def test_far_off_clusters_on_both_lookups(lookup, topk):
+    a = torch.rand(150, 3) * 0.05
+    s = torch.cat([a, a + 1e3, a[:20]])  # far cluster + duplicates of the first
+    _both_radius(s, s, [320], [320], 0.01, 16)
+    _both_knn(s, s, 32)
+
+
+@pytest.mark.parametrize("limits", [[20, 40, 33], [16, 128, 9]])
+def test_fused_pyramid_paths(lookup, topk, limits):
+    from miretr_fast.bindings import pyramid as bp
+    from miretr_fast.bindings import runtime
+
+    runtime.ensure_init()
+    g = torch.Generator().manual_seed(5)
+    pts = torch.rand(900, 3, generator=g) * 0.12  # ~40 conv neighbours per point at stage 0
+    lens = torch.tensor([600, 0, 300])
+    radii = [0.025 * 2**s for s in range(3)]
+    fused = bp._fused(pts, lens, 3, 0.01, radii, limits)
+    composed = bp._composed(pts, lens, 3, 0.01, radii, limits)
+    for a, b in zip(fused, composed):
+        assert all(torch.equal(x, y) for x, y in zip(a, b))
+    t = ops.precompute_pyramid(pts, lens, 3, 0.01, 0.025, limits, backend="torch")
+    assert all(torch.equal(x, y) for x, y in zip(t.neighbors, fused[2]))
