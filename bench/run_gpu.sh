@@ -5,6 +5,7 @@
 #   BENCHES="grid_subsample:30 procrustes:60" bash bench/run_gpu.sh
 #   TESTS="tests/test_a.py" bash bench/run_gpu.sh           # subset of CUDA tests
 #   SWEEP=1 BENCHES="pyramid:25" bash bench/run_gpu.sh       # also the one-table sweep of all Sinkhorn kernels
+#   NO_PROFILE=1 TESTS=tests/test_poses.py BENCHES=poses:40 bash bench/run_gpu.sh   # without the overhead profile
 # Warp must be importable (on the GPU machine: `source .device/pN/install.sh` first). Results land in $OUT:
 # info.txt (versions, device, overhead profile), cuda-tests.log and benches.tgz (b_<name>.json, re-packed after
 # every benchmark so a run cut short still returns what finished; the GPU machine returns at most 8 files).
@@ -26,8 +27,10 @@ echo "== CUDA tests"
 timeout "${TEST_LIMIT:-150}" python3 -m pytest -q -m cuda ${TESTS:-tests} -p no:cacheprovider --continue-on-collection-errors -rfE \
   >"$OUT/cuda-tests.log" 2>&1
 tail -8 "$OUT/cuda-tests.log"
-echo "== overhead profile" | tee -a "$OUT/info.txt"
-timeout 60 python3 -m bench.profile_overhead cuda >>"$OUT/info.txt" 2>&1
+if [ -z "${NO_PROFILE:-}" ]; then  # NO_PROFILE=1 skips the per-call overhead profile (up to 60 s)
+  echo "== overhead profile" | tee -a "$OUT/info.txt"
+  timeout 60 python3 -m bench.profile_overhead cuda >>"$OUT/info.txt" 2>&1
+fi
 if [ -n "${SWEEP:-}" ]; then  # every Sinkhorn kernel family side by side (bench/sweep_sinkhorn.py)
   echo "== sinkhorn sweep"
   timeout "${SWEEP_LIMIT:-120}" python3 -m bench.sweep_sinkhorn >"$OUT/sinkhorn-sweep.md" 2>&1
