@@ -157,3 +157,31 @@ def test_backends_agree_on_final_poses():
     assert len(a) == len(b) == 3
     assert torch.equal(a.inliers, b.inliers)
     assert torch.allclose(a.R, b.R, atol=1e-4) and torch.allclose(a.t, b.t, atol=1e-5)
+
+
+def test_trace_records_the_survivors_of_every_step():
+    src, ref, w, lengths, model, scene, diam, poses = make_case(seed=6)
+    trace = {}
+    inst = select_instances(src, ref, w, lengths, model, scene, diam, CFG, backend="torch", trace=trace)
+    plain = select_instances(src, ref, w, lengths, model, scene, diam, CFG, backend="torch")
+    assert torch.equal(inst.R, plain.R) and torch.equal(inst.t, plain.t)  # tracing changes nothing
+    assert set(trace) == {"fit_all", "fit", "refined", "nms", "merged", "kept"}
+    assert trace["refined"]["ids"].tolist() == list(range(9))  # the junk candidate (index 9) is dropped
+    assert trace["nms"]["ids"].numel() == 3 and trace["nms"]["cluster"].shape == (9,)
+    # the candidates of one instance (3 consecutive ones) share a cluster
+    c = trace["nms"]["cluster"].view(3, 3)
+    assert (c == c[:, :1]).all() and c[:, 0].unique().numel() == 3
+    assert torch.allclose(trace["kept"]["R"], inst.R) and torch.allclose(trace["kept"]["t"], inst.t)
+    assert torch.equal(trace["kept"]["inliers"], inst.inliers)
+
+
+def test_pipeline_config_defaults_per_protocol():
+    from miretr_fast.model import get_config
+
+    complete = PipelineConfig.for_model(get_config("complete"))
+    binc = PipelineConfig.for_model(get_config("bin"))
+    assert complete.prune_factor == 0.8 and complete.min_inliers == 15  # whole instances (Scan2CAD-like)
+    assert binc.prune_factor == 0.1 and binc.min_inliers == 30  # partial views (ROBI's values)
+    assert complete.superpoint_per_ref == binc.superpoint_per_ref == 1
+    assert complete.min_correspondences == binc.min_correspondences == 30
+    assert PipelineConfig.for_model(get_config("complete"), prune_factor=0.3).prune_factor == 0.3

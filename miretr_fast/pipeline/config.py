@@ -4,11 +4,29 @@ Lengths are metres. Defaults follow the authors' ROBI values expressed in voxels
 (``v = MIRETRConfig.voxel_size``): acceptance radius r_m = 3 v, NMS threshold tau_s = 0.3 (ADD / diameter),
 pruning tau_3 = 0.1 (of the best instance's model-point inliers), >= 30 correspondences and > 30 inliers per
 candidate, mutual top-3 point matching with confidence > 0.05.
+
+Deviations from the authors, measured with ``tools/diagnose_recall.py`` and ``miretr-fast evaluate`` (val split
+first, then test; numbers in the commit message):
+
+* ``superpoint_per_ref = 1``: the N_c superpoint correspondences are the top N_c of each scene superpoint's best
+  model superpoint, not the global top-N_c over all pairs (the authors' ``CoarseMatching``; ``None`` restores
+  it). The paper only says N_c = 128 matches are "sampled". With a small model (8-100 superpoints) and many
+  copies, the global top-128 went to 2-7 of the copies (complete test scenes: 51 of 92 GT instances touched,
+  3 of 12 in scene 0) because the copies' best scores differ by ~0.01; one per scene superpoint touches 85.
+* configs whose instances are whole (``complete``, like Scan2CAD's inserted CAD models): tau_3 = 0.8, the
+  authors' Scan2CAD pruning factor (ROBI's 0.1 stays for ``bin`` and ``robi``): a right pose of a whole
+  instance has ~all model points on the scene, the wrong ones (flips, shifted copies) 35-79 % of the best.
+  Since that pruning removes the wrong poses, the candidate inlier filter is relaxed from 30 to 15 inliers
+  (per 256-point candidate) for these configs: the model's fine correspondences have a low inlier ratio, and
+  30 dropped ~1/4 of the instances whose candidate poses were right.
 """
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+
+
+COMPLETE_INSTANCE_CONFIGS = ("complete", "scan2cad")  # configs whose instances are seen whole (see for_model)
 
 
 @dataclass
@@ -28,6 +46,7 @@ class PipelineConfig:
     mask_threshold: float = 0.5  # predicted instance-mask threshold at test time
     seed: int = 0  # candidate point sampling and scene subsampling
     num_correspondences: int | None = None  # N_c superpoint correspondences (None: the model config's, 128)
+    superpoint_per_ref: int | None = 1  # at most this many of the N_c per scene superpoint (None: global top-N_c)
 
     def replace(self, **kw) -> "PipelineConfig":
         return dataclasses.replace(self, **kw)
@@ -37,12 +56,15 @@ class PipelineConfig:
         """The defaults scaled to ``model_config`` (its voxel size, candidate size, inference mask threshold).
 
         The candidate thresholds (30 correspondences / inliers for 256-point candidates) shrink in proportion
-        for configs with smaller candidates (the ``tiny`` test config: 32 points -> 4)."""
+        for configs with smaller candidates (the ``tiny`` test config: 32 points -> 4). Configs of
+        :data:`COMPLETE_INSTANCE_CONFIGS` get tau_3 = 0.8 and 15 inliers (module docstring)."""
         v = float(model_config.voxel_size)
         mc = model_config.matching
         scale = min(1.0, mc.max_candidate_points / 256.0)
         n = max(3, int(round(30 * scale)))
         kw = dict(acceptance_radius=3.0 * v, min_correspondences=n, min_inliers=n,
                   mask_threshold=float(mc.inference_mask_threshold))
+        if model_config.name in COMPLETE_INSTANCE_CONFIGS:
+            kw.update(prune_factor=0.8, min_inliers=max(3, int(round(15 * scale))))
         kw.update(overrides)
         return cls(**kw)

@@ -112,7 +112,7 @@ def _empty(dtype, device, counts) -> Instances:
 def select_instances(src: torch.Tensor, ref: torch.Tensor, weights: torch.Tensor, lengths: torch.Tensor,
                      model_points: torch.Tensor, scene_points: torch.Tensor, diameter: float,
                      config: PipelineConfig = PipelineConfig(), keys: torch.Tensor | None = None,
-                     backend: str | None = None) -> Instances:
+                     backend: str | None = None, trace: dict | None = None) -> Instances:
     """Poses of the instances from per-candidate correspondences (steps in the module docstring).
 
     Args:
@@ -123,6 +123,13 @@ def select_instances(src: torch.Tensor, ref: torch.Tensor, weights: torch.Tensor
         keys: optional (Q,) int64 id of each correspondence's (scene point, model point) pair; equal keys are
             merged once. Default: no de-duplication.
         backend: op backend (None = current default).
+        trace: optional dict, filled with the surviving candidates of every step (diagnostics,
+            ``tools/diagnose_recall.py``): ``trace[step] = {"ids": (n,) original candidate indices, "R", "t"}``
+            (poses in the input units) for the steps ``fit_all`` (first fit of every candidate with enough
+            correspondences, with ``inliers``), ``fit`` (its survivors), ``refined``, ``nms`` (the cluster
+            leaders' poses before the refit, with ``votes`` and ``cluster``: the cluster of each refined
+            candidate, in ``trace["refined"]`` order), ``merged`` (the refitted clusters, ``ids`` = leaders,
+            with model-point ``inliers``) and ``kept`` (the output order).
     """
     cfg, tau = config, float(config.acceptance_radius)
     dtype, device = src.dtype, src.device
@@ -135,13 +142,18 @@ def select_instances(src: torch.Tensor, ref: torch.Tensor, weights: torch.Tensor
     scale = 1.0 / float(diameter)
     src, ref, model_points, scene_points = src * scale, ref * scale, model_points * scale, scene_points * scale
     tau, diameter = tau * scale, 1.0
-    inst = _select(src, ref, weights, lengths, model_points, scene_points, diameter, cfg, tau, keys, backend)
+    rec = None
+    if trace is not None:
+        def rec(step, ids, R, t, **extra):
+            trace[step] = {"ids": ids.clone(), "R": R.clone(), "t": t / scale, **extra}
+    inst = _select(src, ref, weights, lengths, model_points, scene_points, diameter, cfg, tau, keys, backend, rec)
     inst.t, inst.corr_src, inst.corr_ref = inst.t / scale, inst.corr_src / scale, inst.corr_ref / scale
     return inst
 
 
-def _select(src, ref, weights, lengths, model_points, scene_points, diameter, cfg, tau, keys, backend):
+def _select(src, ref, weights, lengths, model_points, scene_points, diameter, cfg, tau, keys, backend, rec=None):
     dtype, device = src.dtype, src.device
+    ids = torch.arange(lengths.numel(), device=device)  # original candidate index of each survivor
     counts = {"candidates": int(lengths.numel())}
     gen = torch.Generator().manual_seed(int(cfg.seed))
     if scene_points.shape[0] > cfg.max_scene_points:
@@ -165,16 +177,21 @@ def _select(src, ref, weights, lengths, model_points, scene_points, diameter, cf
                          ops.count_inliers(R, t, src, ref, tau, backend=backend), src, ref,
                          torch.zeros(src.shape[0], dtype=torch.int64, device=device), counts)
     lengths, src, ref, weights, keys = _keep_segments(keep, lengths, src, ref, weights, keys)
+    ids = ids[keep]
 
     # 2. Procrustes, inlier filter
     R, t = ops.weighted_procrustes(src, ref, weights, lengths, backend=backend)
     R, t, n_in = ops.refine_poses(R, t, src, ref, weights, lengths, tau, 0, backend=backend)
     keep = n_in > cfg.min_inliers
     counts["inliers_fit"] = int(keep.sum())
+    if rec is not None:
+        rec("fit_all", ids, R, t, inliers=n_in.clone())
     if not bool(keep.any()):
         return _empty(dtype, device, counts)
-    R, t = R[keep], t[keep]
+    R, t, ids = R[keep], t[keep], ids[keep]
     lengths, src, ref, weights, keys = _keep_segments(keep, lengths, src, ref, weights, keys)
+    if rec is not None:
+        rec("fit", ids, R, t)
 
     # 3. refinement, inlier filter
     R, t, n_in = ops.refine_poses(R, t, src, ref, weights, lengths, tau, cfg.refine_iters, backend=backend)
@@ -182,15 +199,17 @@ def _select(src, ref, weights, lengths, model_points, scene_points, diameter, cf
     counts["inliers_refined"] = int(keep.sum())
     if not bool(keep.any()):
         return _empty(dtype, device, counts)
-    R, t = R[keep], t[keep]
+    R, t, ids = R[keep], t[keep], ids[keep]
     lengths, src, ref, weights, keys = _keep_segments(keep, lengths, src, ref, weights, keys)
     seg = _segments(lengths)
+    if rec is not None:
+        rec("refined", ids, R, t)
 
     # 4. global vote over the union of the surviving correspondences
     uniq, first = _unique_first(keys)
     votes = ops.count_inliers(R, t, src[first], ref[first], tau, backend=backend)
     order = torch.sort(-votes, stable=True).indices
-    R, t, votes = R[order], t[order], votes[order]
+    R, t, votes, ids = R[order], t[order], votes[order], ids[order]
     rank = torch.empty_like(order)
     rank[order] = torch.arange(order.numel(), device=device)
 
@@ -201,6 +220,8 @@ def _select(src, ref, weights, lengths, model_points, scene_points, diameter, cf
     counts["clusters"] = num_clusters
     leader = torch.zeros(num_clusters, dtype=torch.int64, device=device)
     leader.scatter_reduce_(0, cluster, torch.arange(cluster.numel(), device=device), "amin", include_self=False)
+    if rec is not None:
+        rec("nms", ids[leader], R[leader], t[leader], cluster=cluster[rank], votes=votes[leader].clone())
 
     # merge: the correspondences of each cluster, de-duplicated, stacked cluster by cluster
     corr_cluster = cluster[rank[seg]]
@@ -213,19 +234,23 @@ def _select(src, ref, weights, lengths, model_points, scene_points, diameter, cf
     # 6. refit each cluster from its leader
     R, t, _ = ops.refine_poses(R[leader], t[leader], m_src, m_ref, m_w, m_len, tau, cfg.cluster_refine_iters + 1,
                                backend=backend)
-    votes = votes[leader]
+    votes, ids = votes[leader], ids[leader]
 
     # 7. pruning by model-point inliers
     inl = model_point_inliers(R, t, model_points, scene_points, tau, backend)
     keep = inl > cfg.prune_factor * inl.max()
     counts["kept"] = int(keep.sum())
-    R, t, inl, votes = R[keep], t[keep], inl[keep], votes[keep]
+    if rec is not None:
+        rec("merged", ids, R, t, inliers=inl.clone())
+    R, t, inl, votes, ids = R[keep], t[keep], inl[keep], votes[keep], ids[keep]
     new_id = torch.cumsum(keep.long(), 0) - 1
     corr_keep = keep[m_cluster]
     order = torch.sort(-inl, stable=True).indices
-    R, t, inl, votes = R[order], t[order], inl[order], votes[order]
+    R, t, inl, votes, ids = R[order], t[order], inl[order], votes[order], ids[order]
     rank = torch.empty_like(order)
     rank[order] = torch.arange(order.numel(), device=device)
+    if rec is not None:
+        rec("kept", ids, R, t, inliers=inl.clone())
     return Instances(R, t, inl, inl.to(dtype) / model_points.shape[0], votes, m_src[corr_keep], m_ref[corr_keep],
                      rank[new_id[m_cluster[corr_keep]]], counts)
 
