@@ -6,7 +6,8 @@ Warp only builds CUDA code for a device it can see, so a kernel that compiles on
 compile (or spill registers) on the GPU. This script first runs the given CPU tests in-process, which
 resolves the overloads of every generic kernel the library launches, then asks Warp for an ahead-of-time PTX
 build of each module for ``--arch`` (NVRTC ships inside Warp) and assembles it with ``ptxas`` when one is on
-PATH, reporting kernels that spill. Exit status 1 if any module fails.
+PATH, reporting kernels that spill. Kernels in their own Warp module (``module="unique"``) are compiled when
+the tests loaded them. Exit status 1 if any module fails.
 """
 from __future__ import annotations
 
@@ -37,8 +38,16 @@ def main(argv: list[str] | None = None) -> int:
     ptxas = shutil.which("ptxas")
     out_dir = tempfile.mkdtemp(prefix="miretr-cuda-check-")
     failures = 0
-    for name in runtime.kernel_modules():
-        module = importlib.import_module(name)
+    targets = [(name, importlib.import_module(name)) for name in runtime.kernel_modules()]
+    # kernels built in their own Warp module (``module="unique"``, e.g. one per top-k capacity in
+    # kernels/neighbors.py) are not Python modules: take those the CPU tests loaded
+    from warp._src.context import user_modules
+
+    known = {name for name, _ in targets}
+    for name, mod in sorted(user_modules.items()):
+        if name.startswith("miretr_fast.kernels.") and name not in known and getattr(mod, "execs", None):
+            targets.append((name, mod))
+    for name, module in targets:
         try:
             paths = wp.compile_aot_module(module, arch=args.arch, use_ptx=True, module_dir=os.path.join(out_dir, name))
         except Exception as exc:  # noqa: BLE001 - report every module
