@@ -185,3 +185,12 @@ def test_pipeline_config_defaults_per_protocol():
     assert complete.superpoint_per_ref == binc.superpoint_per_ref == 1
     assert complete.min_correspondences == binc.min_correspondences == 30
     assert PipelineConfig.for_model(get_config("complete"), prune_factor=0.3).prune_factor == 0.3
+    # complete only: confidence 0.02 and N_c 256 (val sweep, tools/sweep_pipeline.py); bin keeps the authors'
+    assert complete.confidence == 0.02 and complete.num_correspondences == 256
+    assert binc.confidence == 0.05 and binc.num_correspondences is None and binc.topk == complete.topk == 3
+    scan2cad = PipelineConfig.for_model(get_config("scan2cad"))
+    assert scan2cad.confidence == 0.05 and scan2cad.num_correspondences is None and scan2cad.prune_factor == 0.8
+    # num_correspondences=None (evaluate / demo without --correspondences) keeps the per-config default
+    assert PipelineConfig.for_model(get_config("complete"), num_correspondences=None).num_correspondences == 256
+    assert PipelineConfig.for_model(get_config("complete"), num_correspondences=128).num_correspondences == 128
+    assert PipelineConfig.for_model(get_config("complete"), num_correspondences=32).confidence == 0.02

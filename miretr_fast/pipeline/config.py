@@ -19,6 +19,37 @@ first, then test; numbers in the commit message):
   Since that pruning removes the wrong poses, the candidate inlier filter is relaxed from 30 to 15 inliers
   (per 256-point candidate) for these configs: the model's fine correspondences have a low inlier ratio, and
   30 dropped ~1/4 of the instances whose candidate poses were right.
+* ``complete`` only (:data:`CONFIG_OVERRIDES`): point-matching confidence > 0.02 instead of 0.05, and
+  N_c = 256 superpoint correspondences instead of the model config's 128. Swept with ``tools/sweep_pipeline.py``
+  on the first 8 val scenes (seeds 10000000..10000007, weights ``complete-s4``, warp backend, one factor at a
+  time from the defaults above, then combined), MR / MP / MF in %::
+
+      previous defaults (confidence 0.05, topk 3, N_c 128, 30 corr., 15 inliers, 5 refits)  54.0 / 87.5 / 66.8
+      N_c 192                                        63.6 / 87.5 / 73.7
+      N_c 256                                        68.4 / 87.5 / 76.8
+      confidence 0.02                                77.4 / 100  / 87.3
+      confidence 0.1                                 17.2 / 50.0 / 25.6
+      topk 5                                         62.9 / 100  / 77.2
+      min_correspondences 20                         56.0 / 100  / 71.8
+      min_correspondences 40                         54.0 / 87.5 / 66.8
+      min_inliers 10                                 59.2 / 100  / 74.4
+      min_inliers 20                                 51.7 / 87.5 / 65.0
+      refine_iters 3 or 10                           54.0 / 87.5 / 66.8
+      confidence 0.02 + N_c 192                      88.4 / 100  / 93.9
+      confidence 0.02 + N_c 256       (adopted)      90.2 / 100  / 94.9
+      confidence 0.02 + N_c 256 + topk 5             93.4 / 100  / 96.6
+      confidence 0.02 + N_c 256 + min_inliers 10     90.2 / 100  / 94.9
+
+  The fine correspondences of this model have low inlier ratios, so at 0.05 few candidates keep > 15 inliers
+  (val scene 5: 10 of 128; scene 7: 10 of 126 have >= 30 correspondences, none passes, nothing is found; at
+  0.02: 62 and 95). N_c = 256 reaches instances that the best 128 scene superpoints miss (the val scenes have
+  126-971 scene superpoints, so N_c matters; scenes with fewer than N_c take them all). topk 5 and min_inliers
+  10 add < 3 points on top of the adopted pair and stay at 3 / 15. MP counts every pose that lies on a GT
+  instance as correct, so duplicates are not penalised: 197 poses are kept for the 77 GT instances (86
+  before). Cost: the OT runs on up to twice the candidates (CPU: ~15 -> ~30 s per scene); the CPU demo sets
+  its own N_c (32). Confirmed once on test (10 scenes, numbers in the commit message).
+  ``num_correspondences=None`` passed to :meth:`PipelineConfig.for_model` keeps the per-config default
+  (``evaluate`` and ``demo`` pass None without ``--correspondences``); pass 128 for the paper's N_c.
 """
 from __future__ import annotations
 
@@ -27,6 +58,8 @@ from dataclasses import dataclass
 
 
 COMPLETE_INSTANCE_CONFIGS = ("complete", "scan2cad")  # configs whose instances are seen whole (see for_model)
+# per-config settings swept on the val split (module docstring); scan2cad is not measured and keeps the defaults
+CONFIG_OVERRIDES = {"complete": {"confidence": 0.02, "num_correspondences": 256}}
 
 
 @dataclass
@@ -57,7 +90,9 @@ class PipelineConfig:
 
         The candidate thresholds (30 correspondences / inliers for 256-point candidates) shrink in proportion
         for configs with smaller candidates (the ``tiny`` test config: 32 points -> 4). Configs of
-        :data:`COMPLETE_INSTANCE_CONFIGS` get tau_3 = 0.8 and 15 inliers (module docstring)."""
+        :data:`COMPLETE_INSTANCE_CONFIGS` get tau_3 = 0.8 and 15 inliers, and :data:`CONFIG_OVERRIDES` holds
+        the ``complete`` config's confidence 0.02 and N_c 256 (module docstring). An override
+        ``num_correspondences=None`` keeps the config's default N_c."""
         v = float(model_config.voxel_size)
         mc = model_config.matching
         scale = min(1.0, mc.max_candidate_points / 256.0)
@@ -66,5 +101,8 @@ class PipelineConfig:
                   mask_threshold=float(mc.inference_mask_threshold))
         if model_config.name in COMPLETE_INSTANCE_CONFIGS:
             kw.update(prune_factor=0.8, min_inliers=max(3, int(round(15 * scale))))
+        kw.update(CONFIG_OVERRIDES.get(model_config.name, {}))
+        if overrides.get("num_correspondences", 0) is None:  # "not given" (evaluate / demo without the flag)
+            overrides = {k: v for k, v in overrides.items() if k != "num_correspondences"}
         kw.update(overrides)
         return cls(**kw)
