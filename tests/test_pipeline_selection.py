@@ -165,7 +165,7 @@ def test_trace_records_the_survivors_of_every_step():
     inst = select_instances(src, ref, w, lengths, model, scene, diam, CFG, backend="torch", trace=trace)
     plain = select_instances(src, ref, w, lengths, model, scene, diam, CFG, backend="torch")
     assert torch.equal(inst.R, plain.R) and torch.equal(inst.t, plain.t)  # tracing changes nothing
-    assert set(trace) == {"fit_all", "fit", "refined", "nms", "merged", "kept"}
+    assert set(trace) == {"fit_all", "fit", "refined", "nms", "merged", "deduplicated", "kept"}
     assert trace["refined"]["ids"].tolist() == list(range(9))  # the junk candidate (index 9) is dropped
     assert trace["nms"]["ids"].numel() == 3 and trace["nms"]["cluster"].shape == (9,)
     # the candidates of one instance (3 consecutive ones) share a cluster
@@ -173,6 +173,7 @@ def test_trace_records_the_survivors_of_every_step():
     assert (c == c[:, :1]).all() and c[:, 0].unique().numel() == 3
     assert torch.allclose(trace["kept"]["R"], inst.R) and torch.allclose(trace["kept"]["t"], inst.t)
     assert torch.equal(trace["kept"]["inliers"], inst.inliers)
+    assert trace["deduplicated"]["ids"].numel() == 3 and inst.num_candidates["duplicates"] == 0
 
 
 def test_pipeline_config_defaults_per_protocol():
@@ -183,6 +184,7 @@ def test_pipeline_config_defaults_per_protocol():
     assert complete.prune_factor == 0.8 and complete.min_inliers == 15  # whole instances (Scan2CAD-like)
     assert binc.prune_factor == 0.1 and binc.min_inliers == 30  # partial views (ROBI's values)
     assert complete.superpoint_per_ref == binc.superpoint_per_ref == 1
+    assert complete.duplicate_threshold == binc.duplicate_threshold == 0.1  # ADD-S duplicate suppression
     assert complete.min_correspondences == binc.min_correspondences == 30
     assert PipelineConfig.for_model(get_config("complete"), prune_factor=0.3).prune_factor == 0.3
     # complete only: confidence 0.02 and N_c 256 (val sweep, tools/sweep_pipeline.py); bin keeps the authors'
@@ -194,3 +196,70 @@ def test_pipeline_config_defaults_per_protocol():
     assert PipelineConfig.for_model(get_config("complete"), num_correspondences=None).num_correspondences == 256
     assert PipelineConfig.for_model(get_config("complete"), num_correspondences=128).num_correspondences == 128
     assert PipelineConfig.for_model(get_config("complete"), num_correspondences=32).confidence == 0.02
+
+
+def _candidates_for(model, placements, g, n=60):
+    """One candidate per (R, t) of ``placements``: ``n`` exact correspondences model -> scene."""
+    src, ref = [], []
+    for R, t in placements:
+        s = model[torch.randperm(model.shape[0], generator=g)[:n]]
+        src.append(s)
+        ref.append(s @ R.T + t)
+    src, ref = torch.cat(src).float(), torch.cat(ref).float()
+    return src, ref, torch.ones(src.shape[0]), torch.full((len(placements),), n)
+
+
+def _rz(angle):
+    c, s = np.cos(angle), np.sin(angle)
+    return torch.tensor([[c, -s, 0], [s, c, 0], [0, 0, 1]], dtype=torch.float64)
+
+
+@pytest.mark.parametrize("backend", ["torch", "warp"])
+def test_symmetric_variants_of_one_placement_come_back_once(backend):
+    # a ring (6-fold: a hex nut's symmetry) placed twice; the first placement gets two candidates whose poses
+    # differ by a 60 deg turn about the axis: ADD ~ the radius (> tau_s, NMS keeps both), ADD-S ~ 0
+    g = torch.Generator().manual_seed(7)
+    a = torch.arange(360, dtype=torch.float64) * (2 * np.pi / 360)
+    z = (torch.arange(360) % 4).double() * 0.002 - 0.003
+    model = torch.stack([0.02 * torch.cos(a), 0.02 * torch.sin(a), z], 1)
+    diam = float(torch.cdist(model, model).max())
+    R0, t0 = _rot(g), torch.tensor([0.0, 0.0, 0.0], dtype=torch.float64)
+    R1, t1 = _rot(g), torch.tensor([0.2, 0.0, 0.0], dtype=torch.float64)
+    scene = torch.cat([model @ R0.T + t0, model @ R1.T + t1]).float()
+    placements = [(R0, t0), (R0 @ _rz(np.pi / 3), t0), (R1, t1)]
+    src, ref, w, lengths = _candidates_for(model, placements, g)
+    cfg = CFG.replace(duplicate_threshold=0.1)
+    for disabled in (None, 0.0):  # the authors' pipeline: NMS by ADD keeps both variants, 3 poses
+        off = select_instances(src, ref, w, lengths, model.float(), scene, diam,
+                               cfg.replace(duplicate_threshold=disabled), backend=backend)
+        assert len(off) == 3 and off.num_candidates["duplicates"] == 0
+    trace = {}
+    inst = select_instances(src, ref, w, lengths, model.float(), scene, diam, cfg, backend=backend, trace=trace)
+    assert len(inst) == 2 and inst.num_candidates["duplicates"] == 1
+    assert trace["deduplicated"]["ids"].numel() == 2
+    centres = inst.t.double()
+    assert torch.allclose(centres.sort(0).values, torch.stack([t0, t1]).sort(0).values, atol=1e-4)
+    # the correspondences and their instance ranks stay consistent with the kept instances
+    assert sorted(inst.corr_instance.unique().tolist()) == [0, 1]
+    for k in range(2):
+        mine = inst.corr_instance == k
+        moved = inst.corr_src[mine] @ inst.R[k].T + inst.t[k]
+        near = ((moved - inst.corr_ref[mine]).norm(dim=1) < 1e-3).float().mean()
+        assert near > 0.3  # the dropped variant's correspondences are not attached to a kept instance
+    assert (inst.inliers[:-1] >= inst.inliers[1:]).all()
+
+
+def test_nearby_distinct_instances_are_both_kept():
+    # two boxes (not symmetric) side by side, touching: ADD-S ~ their offset (> 0.1 diameter), both stay
+    g = torch.Generator().manual_seed(8)
+    model = _box(400, g)
+    diam = float(torch.cdist(model, model).max())
+    R0 = _rot(g)
+    t0 = torch.zeros(3, dtype=torch.float64)
+    t1 = torch.tensor([0.0, 0.0, 0.02], dtype=torch.float64)  # a box's thickness apart, same orientation
+    scene = torch.cat([model @ R0.T + t0, model @ R0.T + t1]).float()
+    src, ref, w, lengths = _candidates_for(model, [(R0, t0), (R0, t1)], g)
+    cfg = CFG.replace(nms_threshold=0.1)  # the 2 cm offset is ~0.3 diameter: keep NMS from merging them first
+    inst = select_instances(src, ref, w, lengths, model.float(), scene, diam, cfg, backend="torch")
+    assert len(inst) == 2 and inst.num_candidates["duplicates"] == 0
+    assert torch.allclose(inst.t.double().sort(0).values, torch.stack([t0, t1]).sort(0).values, atol=1e-4)

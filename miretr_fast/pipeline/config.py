@@ -46,10 +46,38 @@ first, then test; numbers in the commit message):
   126-971 scene superpoints, so N_c matters; scenes with fewer than N_c take them all). topk 5 and min_inliers
   10 add < 3 points on top of the adopted pair and stay at 3 / 15. MP counts every pose that lies on a GT
   instance as correct, so duplicates are not penalised: 197 poses are kept for the 77 GT instances (86
-  before). Cost: the OT runs on up to twice the candidates (CPU: ~15 -> ~30 s per scene); the CPU demo sets
-  its own N_c (32). Confirmed once on test (10 scenes, numbers in the commit message).
+  before), which the duplicate suppression below brings to 68. Cost: the OT runs on up to twice the
+  candidates (CPU: ~15 -> ~30 s per scene); the CPU demo sets its own N_c (32). Confirmed once on test (10
+  scenes, numbers in the commit message).
   ``num_correspondences=None`` passed to :meth:`PipelineConfig.for_model` keeps the per-config default
   (``evaluate`` and ``demo`` pass None without ``--correspondences``); pass 128 for the paper's N_c.
+* duplicate suppression (``duplicate_threshold = 0.1``, every config; ``None`` / 0 restores the authors'
+  output): after the pruning, a kept instance whose posed model lies within ADD-S < 0.1 * diameter of a
+  better-ranked one (by model-point inliers) is dropped (selection step 8). The authors' NMS compares poses by
+  ADD (tau_s = 0.3), so two poses of one symmetric part that differ by a symmetry rotation (a hex nut turned by
+  60 deg: ADD ~ 0.5 diameter) both survive, and the paper's metric (no one-to-one assignment) does not count
+  the repeats; ADD-S of such a pair is ~0, while distinct instances are far apart in ADD-S. 0.1 is the
+  metric's own ADD-S equality threshold. Same 8 complete val scenes as above (adopted settings; poses kept /
+  GT instances, MR / MP / MF in %)::
+
+      off (the authors)        197 / 77   90.2 / 100 / 94.9
+      0.05                      76 / 77   90.2 / 100 / 94.9
+      0.1         (adopted)     68 / 77   90.2 / 100 / 94.9   (68 GT instances registered: one pose each)
+      0.2                       68 / 77   90.2 / 100 / 94.9
+
+  bin val (5 scenes, ``bin-s4``, model-limited): 3 poses for 80 GT instances, MR / MP / MF 0 at every
+  threshold; nothing changes.
+  Real neighbours are not merged in our scenes: the smallest ADD-S / diameter between two distinct GT
+  instances is 0.66 on those 8 complete val scenes, 0.20 on 20 bin val scenes (357 instances) and 0.14 on 40
+  bin train scenes (710 instances, with piled washers and gears); none is below 0.1, 14 are below 0.2, so
+  0.2 would risk merging neighbours. Limitation: two washers stacked flat and concentric are 0.04-0.06
+  diameter apart in ADD-S (thickness 0.05-0.08 diameter; 0.11-0.13 when shifted sideways by 0.3 diameter)
+  and would be merged; the metric's ADD-S <= 0.1 cannot tell them apart either, and our piles do not make
+  them. Cost: one (K, K) ADD-S on 256 model points for the K pruned instances.
+  Test, measured once after the choice (``miretr-fast evaluate --config complete --split test --scenes 10``,
+  CPU, warp): MR 88.9 -> 88.9 %, MP 90.3 -> 98.9 %, MF 89.6 -> 93.6 %; 80 poses for 92 GT instances (79
+  registered). MP rises: some dropped repeats registered no GT instance (wrong poses lying on an instance
+  already found).
 """
 from __future__ import annotations
 
@@ -80,6 +108,8 @@ class PipelineConfig:
     seed: int = 0  # candidate point sampling and scene subsampling
     num_correspondences: int | None = None  # N_c superpoint correspondences (None: the model config's, 128)
     superpoint_per_ref: int | None = 1  # at most this many of the N_c per scene superpoint (None: global top-N_c)
+    duplicate_threshold: float | None = 0.1  # kept instances closer than this * diameter (ADD-S) to a better one
+    # are the same placement (symmetric variants) and dropped; None / 0: off (the authors' pipeline)
 
     def replace(self, **kw) -> "PipelineConfig":
         return dataclasses.replace(self, **kw)

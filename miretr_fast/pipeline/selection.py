@@ -1,9 +1,11 @@
-"""Candidate selection: per-candidate poses, filters, global vote, NMS, merge and refit, pruning
-(paper section 4.3; released-code-notes section 5, ``fast_compute_all_transforms``).
+"""Candidate selection: per-candidate poses, filters, global vote, NMS, merge and refit, pruning, duplicate
+suppression (paper section 4.3; released-code-notes section 5, ``fast_compute_all_transforms``; step 8 is ours).
 
 Every candidate is handled in one batched op call (``weighted_procrustes``, ``refine_poses``,
 ``count_inliers``, ``pairwise_add``, ``transform_points``, ``knn`` of :mod:`miretr_fast.ops`); the only Python
-loop is the greedy NMS over the (C, C) ADD matrix, which is sequential by definition (C <= N_c = 128).
+loops are the greedy NMS passes over the (C, C) ADD matrix (step 5) and the (K, K) ADD-S matrix of the kept
+instances (step 8), sequential by definition (C <= N_c, the number of superpoint correspondences: 128 or 256
+for ``complete``; K is the few instances that survive the pruning).
 
 Steps (r_m = ``acceptance_radius``):
 1. keep candidates with >= ``min_correspondences`` correspondences;
@@ -18,9 +20,15 @@ Steps (r_m = ``acceptance_radius``):
    correspondences (the authors refit from a plain Procrustes of the merged set, and skip it when there is
    one cluster; starting from the leader keeps a merged outlier from dragging the first fit);
 7. pruning: model-point inliers (posed model points with a scene point within r_m; the scene subsampled to
-   ``max_scene_points``); keep instances with > ``prune_factor`` * max.
+   ``max_scene_points``); keep instances with > ``prune_factor`` * max;
+8. duplicate suppression (not in the authors' pipeline; ``duplicate_threshold``, None / 0 = off): the kept
+   instances, ranked by their model-point inliers (the output order), go through a greedy NMS by ADD-S /
+   diameter < ``duplicate_threshold`` (ADD-S symmetrised as the max of both directions, on a fixed random
+   subset of ``DUPLICATE_POINTS`` model points drawn with ``seed``); only the best of each group stays, with
+   its correspondences. Poses of a symmetric part that differ by a symmetry rotation have a large ADD (step 5
+   keeps both) but ADD-S ~ 0: without this step one physical instance came back 2-3 times.
 If no candidate passes step 1, one pose is fitted to all correspondences (Procrustes + ``refine_iters``
-refits), as the authors do, and then pruned like the others.
+refits), as the authors do, and then pruned like the others (one pose: nothing to de-duplicate).
 """
 from __future__ import annotations
 
@@ -33,6 +41,8 @@ from miretr_fast import ops
 
 from .config import PipelineConfig
 
+DUPLICATE_POINTS = 256  # model points (a fixed random subset, cfg.seed) of the ADD-S duplicate test (step 8)
+
 
 @dataclass
 class Instances:
@@ -41,7 +51,8 @@ class Instances:
     ``R`` (K, 3, 3), ``t`` (K, 3): model -> scene; ``inliers`` (K,) int64 model points with a scene point within
     r_m; ``scores`` (K,) = inliers / model points; ``votes`` (K,) int64 global-vote inliers of the cluster
     leader; ``corr_src`` / ``corr_ref`` (Q, 3) and ``corr_instance`` (Q,): the merged correspondences of the
-    kept instances; ``num_candidates`` dict of how many candidates survived each step.
+    kept instances; ``num_candidates`` dict of how many candidates survived each step (``kept``: the pruning's
+    survivors, ``duplicates``: how many of those step 8 dropped).
     """
 
     R: torch.Tensor
@@ -129,7 +140,8 @@ def select_instances(src: torch.Tensor, ref: torch.Tensor, weights: torch.Tensor
             correspondences, with ``inliers``), ``fit`` (its survivors), ``refined``, ``nms`` (the cluster
             leaders' poses before the refit, with ``votes`` and ``cluster``: the cluster of each refined
             candidate, in ``trace["refined"]`` order), ``merged`` (the refitted clusters, ``ids`` = leaders,
-            with model-point ``inliers``) and ``kept`` (the output order).
+            with model-point ``inliers``), ``deduplicated`` (the pruning's survivors that step 8 keeps, in
+            ``merged`` order, with ``inliers``) and ``kept`` (the output order).
     """
     cfg, tau = config, float(config.acceptance_radius)
     dtype, device = src.dtype, src.device
@@ -242,6 +254,24 @@ def _select(src, ref, weights, lengths, model_points, scene_points, diameter, cf
     counts["kept"] = int(keep.sum())
     if rec is not None:
         rec("merged", ids, R, t, inliers=inl.clone())
+
+    # 8. duplicate suppression by ADD-S among the kept instances, ranked by model-point inliers (as the output)
+    if cfg.duplicate_threshold and int(keep.sum()) > 1:
+        kept = torch.nonzero(keep).flatten()
+        kept = kept[torch.sort(-inl[kept], stable=True).indices]  # best first, the output's order
+        pts = model_points
+        if pts.shape[0] > DUPLICATE_POINTS:
+            sub = torch.Generator().manual_seed(int(cfg.seed))
+            pts = pts[torch.randperm(pts.shape[0], generator=sub)[:DUPLICATE_POINTS].to(device)]
+        d = ops.pairwise_add(R[kept], t[kept], pts, symmetric=True, backend=backend) / float(diameter)
+        d = torch.maximum(d, d.T)  # both posed models cover the other
+        dup_cluster = greedy_nms(d.cpu().numpy(), float(cfg.duplicate_threshold))
+        leaders = np.unique(dup_cluster, return_index=True)[1]  # the best of each group survives
+        keep = torch.zeros_like(keep)
+        keep[kept[torch.from_numpy(leaders).to(device)]] = True
+    counts["duplicates"] = counts["kept"] - int(keep.sum())
+    if rec is not None:
+        rec("deduplicated", ids[keep], R[keep], t[keep], inliers=inl[keep].clone())
     R, t, inl, votes, ids = R[keep], t[keep], inl[keep], votes[keep], ids[keep]
     new_id = torch.cumsum(keep.long(), 0) - 1
     corr_keep = keep[m_cluster]
