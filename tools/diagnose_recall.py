@@ -55,8 +55,9 @@ OUT_KEYS = ("ref_points", "src_points", "ref_nodes", "src_nodes", "ref_knn", "sr
 
 
 # ---------------------------------------------------------------------------------------------- model pass
-def model_pass(model, item, pcfg, backend, device):
-    """register() as evaluate runs it, plus the OT log assignment; returns a cacheable dict."""
+def register_capturing_ot(model, item, pcfg, backend, device):
+    """register() as evaluate runs it on a dataset item, also capturing the instance candidates and the OT log
+    assignment: returns (result, {"log_assignment", "cand"})."""
     captured = {}
     original = register_module.optimal_transport
 
@@ -72,6 +73,12 @@ def model_pass(model, item, pcfg, backend, device):
                                        return_outputs=True)
     finally:
         register_module.optimal_transport = original
+    return res, captured
+
+
+def model_pass(model, item, pcfg, backend, device):
+    """register() as evaluate runs it, plus the OT log assignment; returns a cacheable dict."""
+    res, captured = register_capturing_ot(model, item, pcfg, backend, device)
     out = res.outputs["model"]
     cand = captured["cand"]
     return {

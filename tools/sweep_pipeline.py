@@ -39,6 +39,8 @@ from miretr_fast.pipeline.matching import candidate_scores, optimal_transport, p
 from miretr_fast.pipeline.selection import select_instances
 
 register_module = sys.modules["miretr_fast.pipeline.register"]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from diagnose_recall import register_capturing_ot  # noqa: E402  (the same capture as the stage audit)
 BASE_SEEDS = {"test": 20_000_000, "val": 10_000_000, "train": 0}
 CAND_KEYS = ("ref_anchor", "src_anchor", "ref_idx", "ref_masks", "src_idx", "src_masks")
 
@@ -50,22 +52,8 @@ def _cand_dict(cand):
 def model_pass(model, item, pcfg, ncs, backend, device, check=False):
     """register() as evaluate runs it (capturing candidates + log assignment at the default N_c), then the
     candidates + OT of the other N_c on the same model outputs. Returns a cacheable dict."""
-    captured = {}
-    original = register_module.optimal_transport
-
-    def capture(layer, scores, cand):
-        la = original(layer, scores, cand)
-        captured["log_assignment"], captured["cand"] = la, cand
-        return la
-
-    register_module.optimal_transport = capture
     t0 = time.perf_counter()
-    try:
-        res = register_module.register(model, item["model_points"], item["points"], pcfg, device=device,
-                                       backend=backend, voxelize=False, diameter=float(item["diameter"]),
-                                       return_outputs=True)
-    finally:
-        register_module.optimal_transport = original
+    res, captured = register_capturing_ot(model, item, pcfg, backend, device)
     out = res.outputs["model"]
     default_nc = pcfg.num_correspondences or model.config.matching.num_correspondences
     per_nc = {int(default_nc): {"cand": _cand_dict(captured["cand"]),
