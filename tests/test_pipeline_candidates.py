@@ -158,19 +158,18 @@ def test_weights_round_trip(tmp_path, tiny_model):
         load_model("tiny", tmp_path / "bad.pt")
 
 
-def test_superpoint_correspondences_cap_per_scene_superpoint():
+def test_superpoint_matching_cap_per_scene_superpoint():
     from miretr_fast.model import superpoint_matching
-    from miretr_fast.pipeline.candidates import superpoint_correspondences
 
     g = torch.Generator().manual_seed(0)
     src = torch.randn(5, 8, generator=g)
     # scene superpoints 0-3 are near-copies of model superpoints (the "best" copy), 4-11 noisier copies
     ref = torch.cat([src[:4] + 0.01 * torch.randn(4, 8, generator=g),
                      src[torch.arange(8) % 5] + 0.3 * torch.randn(8, 8, generator=g)])
-    glob = superpoint_correspondences(ref, src, 10, per_ref=None)
+    glob = superpoint_matching(ref, src, 10, per_ref=None)
     ref_idx, src_idx, scores = superpoint_matching(ref, src, 10)
-    assert torch.equal(glob[0], ref_idx) and torch.equal(glob[1], src_idx)  # None = the authors' global top-k
-    r, s, sc = superpoint_correspondences(ref, src, 10, per_ref=1)
+    assert torch.equal(glob[0], ref_idx) and torch.equal(glob[1], src_idx)  # None (default) = global top-k
+    r, s, sc = superpoint_matching(ref, src, 10, per_ref=1)
     assert r.numel() == 10 and r.unique().numel() == 10  # one pair per scene superpoint
     assert bool((sc[:-1] >= sc[1:]).all())
     full = torch.exp(-(torch.nn.functional.normalize(ref, dim=1)[:, None]
@@ -179,18 +178,18 @@ def test_superpoint_correspondences_cap_per_scene_superpoint():
     assert torch.allclose(sc, full[r, s], atol=1e-5)
     # the 10 pairs are the 10 scene superpoints whose best match scores highest
     assert set(r.tolist()) == set(full.max(1).values.topk(10).indices.tolist())
-    r2, _, _ = superpoint_correspondences(ref, src, 10, per_ref=2)
+    r2, _, _ = superpoint_matching(ref, src, 10, per_ref=2)
     assert torch.bincount(r2).max() <= 2 and r2.numel() == 10
     # masked superpoints are never proposed, and fewer valid pairs than N_c give fewer correspondences
     rm = torch.zeros(12, dtype=torch.bool)
     rm[[1, 6, 7]] = True
-    r3, s3, _ = superpoint_correspondences(ref, src, 10, ref_masks=rm, per_ref=1)
+    r3, s3, _ = superpoint_matching(ref, src, 10, ref_masks=rm, per_ref=1)
     assert sorted(r3.tolist()) == [1, 6, 7]
     with pytest.raises(ValueError, match="per_ref"):
-        superpoint_correspondences(ref, src, 10, per_ref=0)
+        superpoint_matching(ref, src, 10, per_ref=0)
 
 
-def test_register_uses_the_capped_superpoint_correspondences(tiny_model):
+def test_register_uses_the_capped_superpoint_matching(tiny_model):
     model, scene = small_scene(2)
     a = tiny_model.register(model, scene, backend="torch", return_outputs=True)
     anchors = a.outputs["candidates"].ref_anchor

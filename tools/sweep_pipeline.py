@@ -8,7 +8,7 @@ Per scene, :func:`miretr_fast.pipeline.register.register` runs exactly as ``mire
 (``voxelize=False``, the scene's diameter, the default :meth:`PipelineConfig.for_model` settings) and its OT
 log assignment is captured on the way (as ``tools/diagnose_recall.py`` does). For every other N_c of ``--nc``
 the superpoint matching, candidates and OT are re-run on the same model outputs with the pipeline's own
-functions (``superpoint_correspondences``, ``instance_candidates``, ``candidate_scores``,
+functions (``superpoint_matching``, ``instance_candidates``, ``candidate_scores``,
 ``optimal_transport``; the model forward does not depend on N_c). Candidates + log assignments are cached per
 scene and N_c (``--cache``). Then every ``--setting`` (comma-separated ``key=value`` overrides of the default
 :class:`PipelineConfig`; ``num_correspondences`` picks one of the cached N_c) re-runs only
@@ -33,8 +33,8 @@ from miretr_fast.data.config import DataConfig
 from miretr_fast.data.dataset import SyntheticSceneDataset
 from miretr_fast.pipeline import PipelineConfig, load_model
 import miretr_fast.pipeline.register  # noqa: F401  (the module, not the function of the package)
-from miretr_fast.pipeline.candidates import (Candidates, instance_candidates, predicted_masks,
-                                             superpoint_correspondences)
+from miretr_fast.model import superpoint_matching
+from miretr_fast.pipeline.candidates import Candidates, instance_candidates, predicted_masks
 from miretr_fast.pipeline.matching import candidate_scores, optimal_transport, point_correspondences
 from miretr_fast.pipeline.selection import select_instances
 
@@ -66,9 +66,9 @@ def model_pass(model, item, pcfg, ncs, backend, device, check=False):
         t = time.perf_counter()
         # the candidates + ot stages of register(), at another N_c
         with ops.trusted_inputs(), miretr_fast.use_backend(be["ot"]):
-            ra, sa, _ = superpoint_correspondences(out["ref_node_feats"], out["src_node_feats"], int(nc),
-                                                   out["ref_node_masks"], out["src_node_masks"],
-                                                   pcfg.superpoint_per_ref)
+            ra, sa, _ = superpoint_matching(out["ref_node_feats"], out["src_node_feats"], int(nc),
+                                            out["ref_node_masks"], out["src_node_masks"],
+                                            per_ref=pcfg.superpoint_per_ref)
             cand = instance_candidates(out, ra, sa, masks, model.config.matching.max_candidate_points, pcfg.seed)
             la = optimal_transport(model.optimal_transport, candidate_scores(out["ref_feats"], out["src_feats"],
                                                                              cand), cand)

@@ -12,8 +12,7 @@ from dataclasses import dataclass
 
 import torch
 
-from miretr_fast.model import build_candidates, superpoint_matching
-from miretr_fast.model.matching import superpoint_scores
+from miretr_fast.model import build_candidates
 
 
 @dataclass
@@ -41,40 +40,6 @@ def predicted_masks(out: dict, threshold: float) -> torch.Tensor:
     logits = out["mask_logits"][-1]
     n = out["ref_knn"].shape[0]
     return (torch.sigmoid(logits.float()) > threshold) & (out["ref_knn"] < n)
-
-
-def superpoint_correspondences(ref_feats: torch.Tensor, src_feats: torch.Tensor, num_correspondences: int,
-                               ref_masks: torch.Tensor | None = None, src_masks: torch.Tensor | None = None,
-                               per_ref: int | None = 1):
-    """The N_c superpoint correspondences the candidates are built from: ``(ref_idx, src_idx, scores)``,
-    best first.
-
-    ``per_ref=None``: the authors' global top-N_c over all N x M pairs
-    (:func:`miretr_fast.model.superpoint_matching`). ``per_ref=k``: each scene superpoint first keeps its k
-    best model superpoints, and the top N_c of those N k pairs are taken -- so no scene superpoint anchors more
-    than k candidates. On scenes of many copies of a small model (8-100 model superpoints) the global top-N_c
-    spends all N_c pairs on the 2-5 copies whose features happen to score a little higher (scores of all
-    copies within ~0.02 of each other) and never proposes the others; the cap spreads the same number of
-    candidates over N_c distinct scene superpoints (tools/diagnose_recall.py)."""
-    if per_ref is None:
-        return superpoint_matching(ref_feats, src_feats, num_correspondences, ref_masks, src_masks)
-    if int(per_ref) < 1:
-        raise ValueError(f"per_ref must be >= 1 or None, got {per_ref}")
-    scores = superpoint_scores(ref_feats, src_feats)
-    if ref_masks is not None:
-        scores = scores.masked_fill(~ref_masks[:, None], -1.0)
-    if src_masks is not None:
-        scores = scores.masked_fill(~src_masks[None, :], -1.0)
-    n, m = scores.shape
-    k = min(int(per_ref), m)
-    if n == 0 or k == 0:
-        empty = torch.zeros(0, dtype=torch.int64, device=scores.device)
-        return empty, empty.clone(), scores.new_zeros(0)
-    row_top, row_idx = scores.topk(k, dim=1)  # (N, k)
-    top, flat = row_top.flatten().topk(min(int(num_correspondences), n * k))
-    kept = int((top >= 0).sum())  # sorted: the valid pairs are a prefix
-    top, flat = top[:kept], flat[:kept]
-    return flat // k, row_idx.flatten()[flat], top
 
 
 def pad_gather(values: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:

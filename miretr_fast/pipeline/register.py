@@ -20,9 +20,9 @@ import torch
 
 import miretr_fast
 from miretr_fast import ops
-from miretr_fast.model import MIRETR, MIRETRConfig, get_config
+from miretr_fast.model import MIRETR, MIRETRConfig, get_config, superpoint_matching
 
-from .candidates import instance_candidates, predicted_masks, superpoint_correspondences
+from .candidates import instance_candidates, predicted_masks
 from .config import PipelineConfig
 from .matching import candidate_scores, optimal_transport, point_correspondences
 from .selection import Instances, select_instances
@@ -245,9 +245,9 @@ def register(model: MIRETR, model_points, scene_points, config: PipelineConfig |
                 if cfg.num_correspondences is not None or cfg.superpoint_per_ref is not None:
                     num = cfg.num_correspondences if cfg.num_correspondences is not None \
                         else mcfg.matching.num_correspondences
-                    ref_anchor, src_anchor, _ = superpoint_correspondences(
+                    ref_anchor, src_anchor, _ = superpoint_matching(
                         out["ref_node_feats"], out["src_node_feats"], int(num), out["ref_node_masks"],
-                        out["src_node_masks"], cfg.superpoint_per_ref)
+                        out["src_node_masks"], per_ref=cfg.superpoint_per_ref)
                 cand = instance_candidates(out, ref_anchor, src_anchor, masks,
                                            mcfg.matching.max_candidate_points, cfg.seed)
             with timer.stage("ot"):
