@@ -216,16 +216,16 @@ def is_self_search(q_points: torch.Tensor, s_points: torch.Tensor) -> bool:
             and q_points.stride() == s_points.stride() and q_points.dtype == s_points.dtype)
 
 
-def _no_order(device) -> torch.Tensor:
-    return torch.empty(0, dtype=torch.int32, device=device)
+def _thread_order(grid: CellGrid, self_search: bool, device) -> torch.Tensor:
+    """The kernels' ``q_order``: the grid's cell order for a self search, else empty (thread t = query t)."""
+    return grid.sorted_index if self_search else torch.empty(0, dtype=torch.int32, device=device)
 
 
 def _query_args(q_points: torch.Tensor, q_lengths: torch.Tensor, grid: CellGrid, self_search: bool):
-    """Kernel query arguments: points, cloud ids and the thread order (the grid's cell order for a self search)."""
+    """Kernel query arguments: points, cloud ids and the thread order."""
     vec = runtime.vec3_dtype(q_points.dtype)
     q_cloud = cloud_ids(q_lengths, q_points.shape[0])
-    order = grid.sorted_index if self_search else _no_order(q_points.device)
-    return vec, [runtime.typed(q_points, vec), q_cloud, order]
+    return vec, [runtime.typed(q_points, vec), q_cloud, _thread_order(grid, self_search, q_points.device)]
 
 
 def _scalar(dtype: torch.dtype):
@@ -309,8 +309,7 @@ def _radius_on_grid(grid: CellGrid, q_points, q_cloud, ns: int, radius: float, n
     out = torch.empty((nq, neighbor_limit), dtype=torch.int64, device=device)  # the kernel pads
     kernel = k.radius_select_kernel(neighbor_limit, _scalar(q_points.dtype), device.type == "cuda")
     vec = runtime.vec3_dtype(q_points.dtype)
-    order = grid.sorted_index if self_search else _no_order(device)
-    qargs = [runtime.typed(q_points.contiguous(), vec), q_cloud, order]
+    qargs = [runtime.typed(q_points.contiguous(), vec), q_cloud, _thread_order(grid, self_search, device)]
     r2 = _scalar(q_points.dtype)(radius * radius)
     runtime.launch(kernel, nq, qargs + grid.args(vec) + [r2, neighbor_limit, wp.int64(ns), out],
                    device)
