@@ -123,6 +123,19 @@ def cell_keys_kernel(
     order[i] = i
 
 
+@wp.func
+def scatter_cell(j: int, n: int, keys: wp.array(dtype=wp.int64), flags: wp.array(dtype=wp.int32),
+                 cell_id: wp.array(dtype=wp.int32), cell_keys: wp.array(dtype=wp.int64),
+                 cell_start: wp.array(dtype=wp.int32)):
+    """Sorted point j < n of a run start writes its cell's key and first point; the last point writes the
+    sentinel cell_start[num_cells] = n."""
+    if flags[j] == 1:
+        cell_keys[cell_id[j] - 1] = keys[j]
+        cell_start[cell_id[j] - 1] = j
+    if j == n - 1:
+        cell_start[cell_id[j]] = n
+
+
 @wp.kernel
 def scatter_cells(
     keys: wp.array(dtype=wp.int64),
@@ -137,11 +150,7 @@ def scatter_cells(
     j = wp.tid()
     n = keys.shape[0]
     if j < n:
-        if flags[j] == 1:
-            cell_keys[cell_id[j] - 1] = keys[j]
-            cell_start[cell_id[j] - 1] = j
-        if j == n - 1:
-            cell_start[cell_id[j]] = n
+        scatter_cell(j, n, keys, flags, cell_id, cell_keys, cell_start)
     fill_dense(j, keys, n, cell_lb)
 
 
@@ -235,11 +244,7 @@ def scatter_gather_cells(
     dense table (max(n, len(cell_lb)) threads)."""
     j = wp.tid()
     if j < n:
-        if flags[j] == 1:
-            cell_keys[cell_id[j] - 1] = keys[j]
-            cell_start[cell_id[j] - 1] = j
-        if j == n - 1:
-            cell_start[cell_id[j]] = n
+        scatter_cell(j, n, keys, flags, cell_id, cell_keys, cell_start)
         sorted_points[j] = points[order[j]]
     fill_dense(j, keys, n, cell_lb)
 
