@@ -5,6 +5,7 @@
 #   BENCHES="grid_subsample:30 procrustes:60" bash bench/run_gpu.sh
 #   TESTS="tests/test_a.py" bash bench/run_gpu.sh           # subset of CUDA tests
 #   SWEEP=1 BENCHES="pyramid:25" bash bench/run_gpu.sh       # also the one-table sweep of all Sinkhorn kernels
+#   SWEEP=1 SWEEP_ARGS="--sizes 256 --families torch,staged" ...  # a subset of the sweep
 #   NO_PROFILE=1 TESTS=tests/test_poses.py BENCHES=poses:40 bash bench/run_gpu.sh   # without the overhead profile
 # Warp must be importable (on the GPU machine: `source .device/pN/install.sh` first). Results land in $OUT:
 # info.txt (versions, device, overhead profile), cuda-tests.log and benches.tgz (b_<name>.json, re-packed after
@@ -33,7 +34,7 @@ if [ -z "${NO_PROFILE:-}" ]; then  # NO_PROFILE=1 skips the per-call overhead pr
 fi
 if [ -n "${SWEEP:-}" ]; then  # every Sinkhorn kernel family side by side (bench/sweep_sinkhorn.py)
   echo "== sinkhorn sweep"
-  timeout "${SWEEP_LIMIT:-120}" python3 -m bench.sweep_sinkhorn >"$OUT/sinkhorn-sweep.md" 2>&1
+  timeout "${SWEEP_LIMIT:-120}" python3 -m bench.sweep_sinkhorn ${SWEEP_ARGS:-} >"$OUT/sinkhorn-sweep.md" 2>&1
   tail -20 "$OUT/sinkhorn-sweep.md"
 fi
 echo "== benchmarks"

@@ -23,6 +23,7 @@ import torch
 from torch.autograd.function import once_differentiable
 
 from miretr_fast.kernels import sinkhorn as k
+from miretr_fast.kernels import sinkhorn_staged as ks
 from . import runtime
 
 
@@ -37,19 +38,24 @@ from . import runtime
 FAMILY = "auto"
 SLICED = True  # for FAMILY = "legacy" (the pre-"lines" selection): sliced if True, else serial
 AUTO_SERIAL_MAX_LINE = 129  # "auto": sliced forward + serial backward when max(M, N) + 1 <= this, else shift-smem
-# family -> (forward kernel name, backward-duals kernel name, CUDA threads per matrix, fp32 staging floats).
+# family -> (forward kernel, backward-duals kernel, CUDA threads per matrix, fp32 staging floats).
 # The shift families reuse the sliced backward (same U/V contract).
 FAMILIES = {
-    "lines": ("sinkhorn_forward_lines", "sinkhorn_backward_duals_lines", k.LINE_BLOCK_DIM, 0),
-    "sliced": ("sinkhorn_forward_sliced", "sinkhorn_backward_duals_sliced", k.SLICED_BLOCK_DIM, 0),
-    "sliced512": ("sinkhorn_forward_sliced", "sinkhorn_backward_duals_sliced", 512, 0),
-    "serial": ("sinkhorn_forward", "sinkhorn_backward_duals", k.BLOCK_DIM, 0),
-    "shift": ("sinkhorn_forward_shift", "sinkhorn_backward_duals_sliced", k.SLICED_BLOCK_DIM, 0),
-    "shift512": ("sinkhorn_forward_shift", "sinkhorn_backward_duals_sliced", 512, 0),
-    "shift-smem": ("sinkhorn_forward_shift", "sinkhorn_backward_duals_sliced", k.SLICED_BLOCK_DIM,
+    "lines": (k.sinkhorn_forward_lines, k.sinkhorn_backward_duals_lines, k.LINE_BLOCK_DIM, 0),
+    "sliced": (k.sinkhorn_forward_sliced, k.sinkhorn_backward_duals_sliced, k.SLICED_BLOCK_DIM, 0),
+    "sliced512": (k.sinkhorn_forward_sliced, k.sinkhorn_backward_duals_sliced, 512, 0),
+    "serial": (k.sinkhorn_forward, k.sinkhorn_backward_duals, k.BLOCK_DIM, 0),
+    "shift": (k.sinkhorn_forward_shift, k.sinkhorn_backward_duals_sliced, k.SLICED_BLOCK_DIM, 0),
+    "shift512": (k.sinkhorn_forward_shift, k.sinkhorn_backward_duals_sliced, 512, 0),
+    "shift-smem": (k.sinkhorn_forward_shift, k.sinkhorn_backward_duals_sliced, k.SLICED_BLOCK_DIM,
                    int(k.SHIFT_STAGE_FLOATS)),
-    "shift-smem512": ("sinkhorn_forward_shift", "sinkhorn_backward_duals_sliced", 512, int(k.SHIFT_STAGE_FLOATS)),
+    "shift-smem512": (k.sinkhorn_forward_shift, k.sinkhorn_backward_duals_sliced, 512, int(k.SHIFT_STAGE_FLOATS)),
+    "staged": (ks.sinkhorn_forward_staged, ks.sinkhorn_backward_duals_staged, ks.STAGED_BLOCK_DIM,
+               int(ks.STAGED_FLOATS)),
 }
+# Families whose kernels take the staging budget (the "staged" backward too; the shift backward is sliced).
+STAGING_FORWARD = {"shift", "shift512", "shift-smem", "shift-smem512", "staged"}
+STAGING_BACKWARD = {"staged"}
 # Threads per block on CPU. Warp runs CPU blocks on one thread unless ``wp.config.enable_cpu_blocks`` is set
 # (cooperative fibers, then up to 1024); tests set both to run the CUDA block structure on CPU.
 CPU_BLOCK_DIM = 1
@@ -66,6 +72,8 @@ def _family(backward: bool = False, m: int = 0, n: int = 0) -> str:
     if FAMILY not in FAMILIES:
         raise ValueError(f"bindings.sinkhorn.FAMILY must be 'auto', 'legacy' or one of {sorted(FAMILIES)}, "
                          f"not {FAMILY!r}")
+    if FAMILY == "staged" and max(m, n) + 1 > int(ks.STAGED_LINES):  # longer lines than its dual tiles
+        return "sliced" if backward else "shift-smem"
     return FAMILY
 
 
@@ -83,7 +91,7 @@ def _warp_width(device: torch.device) -> int:
 def _kernels(fam: str | None = None):
     """(forward, backward over the duals) of the family (default: the selected one at the largest size)."""
     fwd, bwd, _, _ = FAMILIES[fam or _family()]
-    return getattr(k, fwd), getattr(k, bwd)
+    return fwd, bwd
 
 
 def _launch_tiled(kernel, batch: int, inputs: list, device: torch.device, fam: str) -> None:
@@ -114,9 +122,9 @@ def _width_arg(device: torch.device, fam: str) -> list:
     return [_warp_width(device)] if fam == "lines" else []
 
 
-def _stage_arg(scores: torch.Tensor, fam: str) -> list:
-    """The shift kernels' staging budget: fp32 on CUDA only (the shared tile is float32)."""
-    if not fam.startswith("shift"):
+def _stage_arg(scores: torch.Tensor, fam: str, backward: bool = False) -> list:
+    """The staging budget of the shift and staged kernels: fp32 on CUDA only (the shared tile is float32)."""
+    if fam not in (STAGING_BACKWARD if backward else STAGING_FORWARD):
         return []
     ok = scores.dtype == torch.float32 and (scores.device.type == "cuda" or STAGE_ON_CPU)
     budget = FAMILIES[fam][3] if STAGE_FLOATS is None or FAMILIES[fam][3] == 0 else STAGE_FLOATS
@@ -172,7 +180,7 @@ def backward(scores, alpha, num_iters, row_mask, col_mask, counts, U, V, grad_ou
     tail = [num_iters, runtime.wp_array(U), runtime.wp_array(V), runtime.wp_array(grad_out)]
     _launch_tiled(_kernels(fam)[1], b,
                   _views(scores, alpha, row_mask, col_mask, counts, fam) + [num_iters] + _width_arg(device, fam)
-                  + tail[1:] + [runtime.wp_array(GU), runtime.wp_array(GV)], device, fam)
+                  + _stage_arg(scores, fam, backward=True) + tail[1:] + [runtime.wp_array(GU), runtime.wp_array(GV)], device, fam)
     common = [runtime.wp_array(scores), runtime.wp_array(alpha.reshape(1)), runtime.wp_array(row_mask),
               runtime.wp_array(col_mask), runtime.wp_array(counts)] + tail
     grad_scores = torch.empty_like(scores)

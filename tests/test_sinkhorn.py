@@ -51,7 +51,8 @@ def both(scores, alpha, iters, rm=None, cm=None):
     return [ops.log_sinkhorn(scores, alpha, iters, rm, cm, backend=be) for be in ("torch", "warp")]
 
 
-ALL_FAMILIES = ["lines", "sliced", "sliced512", "serial", "shift", "shift512", "shift-smem", "shift-smem512"]
+ALL_FAMILIES = ["lines", "sliced", "sliced512", "serial", "shift", "shift512", "shift-smem", "shift-smem512",
+                "staged"]
 
 
 def test_fill_constant_agrees():
@@ -166,7 +167,7 @@ def test_shift_fallback_and_staging(monkeypatch):
         rm, cm = random_masks(3, 23, 16, g, p=0.8)
         rm[2] = False
         want = ops.log_sinkhorn(scores, 0.5, 25, rm, cm, backend="torch")
-        for fam in ("shift", "shift-smem", "shift512"):
+        for fam in ("shift", "shift-smem", "shift512", "staged"):
             monkeypatch.setattr(bind, "FAMILY", fam)
             got = ops.log_sinkhorn(scores, 0.5, 25, rm, cm, backend="warp")
             torch.testing.assert_close(got, want, rtol=1e-5, atol=tol)
