@@ -85,23 +85,39 @@ def tile_line_wsum(zs: Any, base: int, stride: int, count: int, w: Any, d: Any, 
 def global_line_sum(z: wp.array3d(dtype=Any), b: int, fixed: int, start: int, count: int, along_first: int,
                     d: Any, shift: Any):
     """sum_{start <= k < count} ex2(z_k log2 e + d[k] + shift), z_k = z[b, k, fixed] (``along_first``) or
-    z[b, fixed, k]."""
+    z[b, fixed, k]. Four loads in flight per step: these entries come from L2, so latency, not bandwidth,
+    bounds a thread's line."""
     l2e = type(shift)(LOG2E)
     s0 = shift - shift
     s1 = s0
+    s2 = s0
+    s3 = s0
+    end4 = count - (count - start) % 4
     if along_first != 0:
-        for k in range(start, count - 1, 2):
+        for k in range(start, end4, 4):
+            x0 = z[b, k, fixed]
+            x1 = z[b, k + 1, fixed]
+            x2 = z[b, k + 2, fixed]
+            x3 = z[b, k + 3, fixed]
+            s0 += ex2(x0 * l2e + d[k] + shift)
+            s1 += ex2(x1 * l2e + d[k + 1] + shift)
+            s2 += ex2(x2 * l2e + d[k + 2] + shift)
+            s3 += ex2(x3 * l2e + d[k + 3] + shift)
+        for k in range(end4, count):
             s0 += ex2(z[b, k, fixed] * l2e + d[k] + shift)
-            s1 += ex2(z[b, k + 1, fixed] * l2e + d[k + 1] + shift)
-        if (count - start) % 2 == 1:
-            s0 += ex2(z[b, count - 1, fixed] * l2e + d[count - 1] + shift)
     else:
-        for k in range(start, count - 1, 2):
+        for k in range(start, end4, 4):
+            x0 = z[b, fixed, k]
+            x1 = z[b, fixed, k + 1]
+            x2 = z[b, fixed, k + 2]
+            x3 = z[b, fixed, k + 3]
+            s0 += ex2(x0 * l2e + d[k] + shift)
+            s1 += ex2(x1 * l2e + d[k + 1] + shift)
+            s2 += ex2(x2 * l2e + d[k + 2] + shift)
+            s3 += ex2(x3 * l2e + d[k + 3] + shift)
+        for k in range(end4, count):
             s0 += ex2(z[b, fixed, k] * l2e + d[k] + shift)
-            s1 += ex2(z[b, fixed, k + 1] * l2e + d[k + 1] + shift)
-        if (count - start) % 2 == 1:
-            s0 += ex2(z[b, fixed, count - 1] * l2e + d[count - 1] + shift)
-    return s0 + s1
+    return (s0 + s1) + (s2 + s3)
 
 
 @wp.func
