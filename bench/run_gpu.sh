@@ -39,9 +39,10 @@ if [ -n "${SWEEP:-}" ]; then  # every Sinkhorn kernel family side by side (bench
 fi
 echo "== benchmarks"
 for item in ${BENCHES:-sinkhorn%B128:60 procrustes:60 poses:60 pyramid:25 neighbors.test_radius_search%100000:60 neighbors.test_knn%32:90 grid_subsample:30 data:30 train:60 kpconv:40 attention:90 geodesic:30 pipeline:90}; do
-  # item = FILE[.TEST][%KEXPR]:SECONDS, e.g. neighbors.test_knn%32:60
+  # item = FILE[.TEST][%KEXPR]:SECONDS, e.g. neighbors.test_knn%32:60 (a + in KEXPR reads as ' or ')
   spec=${item%:*}; limit=${item##*:}; kexpr=""
   [[ $spec == *%* ]] && { kexpr=${spec#*%}; spec=${spec%%\%*}; }
+  kexpr=${kexpr//+/ or }  # sinkhorn%torch+staged -> -k "torch or staged"
   file=${spec%%.*}; test=""; [[ $spec == *.* ]] && test="::${spec#*.}"
   name="${spec//./_}${kexpr:+_${kexpr//[^A-Za-z0-9]/_}}"
   timeout "$limit" python3 -m pytest "bench/bench_$file.py$test" -o python_files='bench_*.py' -p no:cacheprovider -q \
