@@ -83,6 +83,15 @@ def _block_dim(device: torch.device, fam: str) -> int:
     return FAMILIES[fam][2]
 
 
+def _scores_block_dim(device: torch.device, fam: str) -> int:
+    """Block size of the per-entry backward kernel: that of the family's tiled kernels when they live in
+    :mod:`kernels.sinkhorn` too, so the module is built once; the "staged" kernels have a module of their
+    own, and its 416 threads would make a second build of this one, so it takes the sliced size."""
+    if fam == "staged" and device.type == "cuda":
+        return k.SLICED_BLOCK_DIM
+    return _block_dim(device, fam)
+
+
 def _warp_width(device: torch.device) -> int:
     """Lanes per line of the "lines" kernels: a CUDA warp, or 1 on CPU (no shuffles there)."""
     return 32 if device.type == "cuda" else 1
@@ -186,9 +195,7 @@ def backward(scores, alpha, num_iters, row_mask, col_mask, counts, U, V, grad_ou
     grad_scores = torch.empty_like(scores)
     dust = torch.empty((b, m + n + 1), dtype=scores.dtype, device=device)
     runtime.launch(k.sinkhorn_backward_scores, (b, m + 1, n + 1),
-                   common + [GU, GV, grad_scores,
-                             dust], device,
-                   block_dim=_block_dim(device, fam))  # same block size as the tiled kernels: one module build
+                   common + [GU, GV, grad_scores, dust], device, block_dim=_scores_block_dim(device, fam))
     return grad_scores, dust.sum()
 
 

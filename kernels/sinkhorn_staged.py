@@ -1,5 +1,5 @@
-"""Staged Sinkhorn kernels (``bindings.sinkhorn.FAMILY = "staged"``): a thread per row/column, the scores and
-the current duals in shared memory, a max-free inner loop. Same contracts as the other families of
+"""Staged Sinkhorn kernels (``bindings.sinkhorn.FAMILY = "staged"``): the scores and the current duals in
+shared memory, a thread per line, a max-free inner loop. Same contracts as the other families of
 :mod:`kernels.sinkhorn` (same U/V slots, so every backward reads every forward's duals).
 
 Why this layout: in the other families every entry of a half-step costs a global dual load with its address
@@ -9,20 +9,24 @@ broadcast and a thread owns a whole line, so the inner loop is two shared loads,
 
 * The first ``srows`` rows of the fp32 scores are staged once, multiplied by log2(e), in a float32 tile with
   row stride ``ns = N | 1`` (odd): a warp's 32 threads reading 32 rows at one column, or 32 columns of one
-  row, hit 32 different banks. 216 KB hold 215 of the 256 rows of a 257 x 257 problem; the other rows are
+  row, hit 32 different banks. 208 KB hold 207 of the 256 rows of a 257 x 257 problem; the other rows are
   read from L1/L2 (rows from the transposed copy on CUDA, columns from the scores: coalesced either way).
-* The duals live in two shared tiles in log2 units (``us`` = u log2 e, ``vs`` = v log2 e; invalid lines
-  -inf, so they drop out of every sum without a mask test); lines up to STAGED_LINES long.
-* Shift: a line's sum is taken relative to its previous log-sum-exp (read back from its stored dual, which
-  this thread wrote), as in the shift kernels of :mod:`kernels.sinkhorn`; a sum outside [2^-40, 2^40]
-  (duals that moved by more than 40 bits, the first iterations of extreme inputs) makes the thread redo its
-  line exactly with a running maximum. The first iteration is always exact.
+* Those global rows are latency-bound (an L2 round trip per four entries), so in a row half-step each one is
+  split over K <= 4 threads (consecutive lanes: consecutive rows) whose partial sums meet in a shared tile;
+  a thread per staged row and one for the dustbin row run beside them in the same round. The column
+  half-step is a thread per column (its staged entries from the tile, the rest coalesced from L2).
+* The duals live in shared tiles in log2 units (``us`` = u log2 e, ``vs`` = v log2 e; invalid lines -inf,
+  so they drop out of every sum without a mask test); lines up to STAGED_LINES long.
+* Shift: a line's sum is taken relative to its previous log-sum-exp (read back from its stored dual), as in
+  the shift kernels of :mod:`kernels.sinkhorn`; a sum outside [2^-40, 2^40] (duals that moved by more than
+  40 bits, the first iterations of extreme inputs) makes the line's thread redo it exactly with a running
+  maximum. The first iteration is always exact.
 * Every shared write is a block barrier in Warp, so writes sit in block-uniform control flow: idle lanes
-  write a spare slot. Two rounds of barriers per iteration (one per half-step and line chunk).
+  write a spare slot. Two or three barriers per half-step.
 
 :func:`sinkhorn_backward_duals_staged` is the reverse sweep of :func:`kernels.sinkhorn.sinkhorn_backward_duals`
-on the same layout (adjoints and shifted duals in shared memory, the softmax weights are <= 1 so no shift is
-needed). Deterministic: no atomics, every value has one owner.
+on the same layout (adjoints and shifted duals in shared memory; the softmax weights are <= 1, so no shift
+is needed). Deterministic: no atomics, every value has one owner.
 """
 from typing import Any
 
@@ -32,12 +36,15 @@ from .sinkhorn import FILL, LOG2E, SHIFT_HI, SHIFT_LO, ex2, log_mu, row_valid, s
 
 wp.set_module_options({"enable_backward": False})
 
-STAGED_BLOCK_DIM = 288  # 9 warps: one line per thread for the 257 x 257 problems of MIRETR
+STAGED_BLOCK_DIM = 416  # 13 warps: at 257 x 257, 207 staged rows + the dustbin + 4 slices of the 49 others
 STAGED_LINES = wp.constant(320)  # longest line (M + 1 or N + 1) the dual tiles hold; longer: other families
-STAGED_FLOATS = wp.constant(54 * 1024)  # fp32 staging tile (216 KB; + 4 dual tiles of 1.3 KB < 227 KB)
+STAGED_FLOATS = wp.constant(52 * 1024)  # fp32 staging tile, 208 KB: with the dual and partial-sum tiles the
+# fp64 backward needs 227,416 bytes of the 232,448 an H100/H200 block may have (Warp's module metadata)
+STAGED_MAX_SLICES = wp.constant(4)  # threads per global row in a row half-step
 # tile shapes (+ the spare slot that idle lanes write)
-STAGED_TILE = wp.constant(54 * 1024 + 1)
+STAGED_TILE = wp.constant(52 * 1024 + 1)
 STAGED_DUALS = wp.constant(320 + 1)
+STAGED_PARTS = wp.constant(512 + 1)  # partial sums of the sliced rows; block_dim <= 512
 LN2 = wp.constant(0.6931471805599453)
 
 
@@ -82,57 +89,58 @@ def tile_line_wsum(zs: Any, base: int, stride: int, count: int, w: Any, d: Any, 
 
 
 @wp.func
-def global_line_sum(z: wp.array3d(dtype=Any), b: int, fixed: int, start: int, count: int, along_first: int,
-                    d: Any, shift: Any):
-    """sum_{start <= k < count} ex2(z_k log2 e + d[k] + shift), z_k = z[b, k, fixed] (``along_first``) or
-    z[b, fixed, k]. Four loads in flight per step: these entries come from L2, so latency, not bandwidth,
-    bounds a thread's line."""
+def global_value(z: wp.array3d(dtype=Any), b: int, fixed: int, k: int, along_first: int):
+    if along_first != 0:
+        return z[b, k, fixed]
+    return z[b, fixed, k]
+
+
+@wp.func
+def global_line_sum(z: wp.array3d(dtype=Any), b: int, fixed: int, start: int, step: int, count: int,
+                    along_first: int, d: Any, shift: Any):
+    """sum over k = start, start + step, ... < count of ex2(z_k log2 e + d[k] + shift), z_k = z[b, k, fixed]
+    (``along_first``) or z[b, fixed, k]. Four loads in flight per step: these entries come from L2, so
+    latency, not bandwidth, bounds a thread's share of a line."""
     l2e = type(shift)(LOG2E)
     s0 = shift - shift
     s1 = s0
     s2 = s0
     s3 = s0
-    end4 = count - (count - start) % 4
-    if along_first != 0:
-        for k in range(start, end4, 4):
-            x0 = z[b, k, fixed]
-            x1 = z[b, k + 1, fixed]
-            x2 = z[b, k + 2, fixed]
-            x3 = z[b, k + 3, fixed]
-            s0 += ex2(x0 * l2e + d[k] + shift)
-            s1 += ex2(x1 * l2e + d[k + 1] + shift)
-            s2 += ex2(x2 * l2e + d[k + 2] + shift)
-            s3 += ex2(x3 * l2e + d[k + 3] + shift)
-        for k in range(end4, count):
-            s0 += ex2(z[b, k, fixed] * l2e + d[k] + shift)
-    else:
-        for k in range(start, end4, 4):
-            x0 = z[b, fixed, k]
-            x1 = z[b, fixed, k + 1]
-            x2 = z[b, fixed, k + 2]
-            x3 = z[b, fixed, k + 3]
-            s0 += ex2(x0 * l2e + d[k] + shift)
-            s1 += ex2(x1 * l2e + d[k + 1] + shift)
-            s2 += ex2(x2 * l2e + d[k + 2] + shift)
-            s3 += ex2(x3 * l2e + d[k + 3] + shift)
-        for k in range(end4, count):
-            s0 += ex2(z[b, fixed, k] * l2e + d[k] + shift)
+    k = start
+    while k + 3 * step < count:
+        x0 = global_value(z, b, fixed, k, along_first)
+        x1 = global_value(z, b, fixed, k + step, along_first)
+        x2 = global_value(z, b, fixed, k + 2 * step, along_first)
+        x3 = global_value(z, b, fixed, k + 3 * step, along_first)
+        s0 += ex2(x0 * l2e + d[k] + shift)
+        s1 += ex2(x1 * l2e + d[k + step] + shift)
+        s2 += ex2(x2 * l2e + d[k + 2 * step] + shift)
+        s3 += ex2(x3 * l2e + d[k + 3 * step] + shift)
+        k += 4 * step
+    while k < count:
+        s0 += ex2(global_value(z, b, fixed, k, along_first) * l2e + d[k] + shift)
+        k += step
     return (s0 + s1) + (s2 + s3)
 
 
 @wp.func
-def global_line_wsum(z: wp.array3d(dtype=Any), b: int, fixed: int, start: int, count: int, along_first: int,
-                     w: Any, d: Any, shift: Any):
-    """sum_{start <= k < count} w[k] ex2(z_k log2 e + d[k] + shift), z_k as in :func:`global_line_sum`."""
+def global_line_wsum(z: wp.array3d(dtype=Any), b: int, fixed: int, start: int, step: int, count: int,
+                     along_first: int, w: Any, d: Any, shift: Any):
+    """sum over k = start, start + step, ... < count of w[k] ex2(z_k log2 e + d[k] + shift), z_k as in
+    :func:`global_line_sum`."""
     l2e = type(shift)(LOG2E)
     s0 = shift - shift
-    if along_first != 0:
-        for k in range(start, count):
-            s0 += w[k] * ex2(z[b, k, fixed] * l2e + d[k] + shift)
-    else:
-        for k in range(start, count):
-            s0 += w[k] * ex2(z[b, fixed, k] * l2e + d[k] + shift)
-    return s0
+    s1 = s0
+    k = start
+    while k + step < count:
+        x0 = global_value(z, b, fixed, k, along_first)
+        x1 = global_value(z, b, fixed, k + step, along_first)
+        s0 += w[k] * ex2(x0 * l2e + d[k] + shift)
+        s1 += w[k + step] * ex2(x1 * l2e + d[k + step] + shift)
+        k += 2 * step
+    if k < count:
+        s0 += w[k] * ex2(global_value(z, b, fixed, k, along_first) * l2e + d[k] + shift)
+    return s0 + s1
 
 
 @wp.func
@@ -167,7 +175,7 @@ def row_sum(zs: Any, ns: int, srows: int, rows_src: wp.array3d(dtype=Any), rows_
     elif i < srows:
         s += tile_line_sum(zs, i * ns, 1, N, d, shift)
     else:
-        s += global_line_sum(rows_src, b, i, 0, N, rows_transposed, d, shift)
+        s += global_line_sum(rows_src, b, i, 0, 1, N, rows_transposed, d, shift)
     return s
 
 
@@ -180,7 +188,7 @@ def col_sum(zs: Any, ns: int, srows: int, scores: wp.array3d(dtype=Any), b: int,
         s += const_line_sum(a2, M, d, shift)
     else:
         s += tile_line_sum(zs, j, ns, srows, d, shift)
-        s += global_line_sum(scores, b, j, srows, M, 1, d, shift)
+        s += global_line_sum(scores, b, j, srows, 1, M, 1, d, shift)
     return s
 
 
@@ -194,7 +202,7 @@ def row_wsum(zs: Any, ns: int, srows: int, rows_src: wp.array3d(dtype=Any), rows
     elif i < srows:
         s += tile_line_wsum(zs, i * ns, 1, N, w, d, shift)
     else:
-        s += global_line_wsum(rows_src, b, i, 0, N, rows_transposed, w, d, shift)
+        s += global_line_wsum(rows_src, b, i, 0, 1, N, rows_transposed, w, d, shift)
     return s
 
 
@@ -207,7 +215,7 @@ def col_wsum(zs: Any, ns: int, srows: int, scores: wp.array3d(dtype=Any), b: int
         s += const_line_wsum(a2, M, w, d, shift)
     else:
         s += tile_line_wsum(zs, j, ns, srows, w, d, shift)
-        s += global_line_wsum(scores, b, j, srows, M, 1, w, d, shift)
+        s += global_line_wsum(scores, b, j, srows, 1, M, 1, w, d, shift)
     return s
 
 
@@ -257,6 +265,34 @@ def shifted_lse2(s: Any, c2: Any, zs: Any, ns: int, srows: int, scores: wp.array
     if s >= type(s)(SHIFT_LO) and s <= type(s)(SHIFT_HI):
         return c2 + wp.log2(s)
     return exact_lse2(zs, ns, srows, scores, b, line, row_pass, M, N, a2, d)
+
+
+@wp.func
+def row_slices(bd: int, srows: int, M: int):
+    """Threads K per global (not staged) row in a row half-step: up to STAGED_MAX_SLICES when the block
+    has a thread per staged row, one for the dustbin and K per global row; else 1 (a thread per row,
+    block-stride rounds). Block-uniform."""
+    g = M - srows
+    if g == 0:
+        return 1
+    k = wp.min(int(STAGED_MAX_SLICES), (bd - srows - 1) // g)
+    return wp.max(k, 1)
+
+
+@wp.func
+def row_role(v: int, srows: int, M: int, k: int):
+    """(row, slice) of virtual lane v in a row half-step: v < srows the staged row v, v = srows the dustbin
+    row M, then slice (v - srows - 1) // G of global row srows + (v - srows - 1) % G (G = M - srows, so
+    consecutive lanes read consecutive rows of the transposed copy); (-1, 0) past the end."""
+    if v < srows:
+        return v, 0
+    if v == srows:
+        return M, 0
+    r = v - srows - 1
+    g = M - srows
+    if r < k * g:
+        return srows + r % g, r // g
+    return -1, 0
 
 
 @wp.func
@@ -315,10 +351,12 @@ def sinkhorn_forward_staged(
     zs = wp.tile_zeros(shape=(STAGED_TILE,), dtype=wp.float32, storage="shared")
     us = wp.tile_zeros(shape=(STAGED_DUALS,), dtype=alpha.dtype, storage="shared")
     vs = wp.tile_zeros(shape=(STAGED_DUALS,), dtype=alpha.dtype, storage="shared")
+    parts = wp.tile_zeros(shape=(STAGED_PARTS,), dtype=alpha.dtype, storage="shared")
     spare = int(STAGED_LINES)
     a2 = a * l2e
     ns = N + 1 - N % 2
     srows = wp.min(M, stage_floats // ns)
+    K = row_slices(bd, srows, M)
     stage_scores(zs, scores, b, lane, bd, srows, ns, N)
 
     for j0 in range(0, C, bd):
@@ -337,21 +375,37 @@ def sinkhorn_forward_staged(
         su_prev = (t - 1) * store_all
         sv = t * store_all
         sv1 = (t + 1) * store_all
-        # u_t = log mu - LSE_j(Z_ij + v_{t-1, j})
-        for i0 in range(0, R, bd):
-            i = i0 + lane
+        # u_t = log mu - LSE_j(Z_ij + v_{t-1, j}); with K > 1 one round, global rows in K slices
+        for v0 in range(0, srows + 1 + K * (M - srows), bd):
+            i, q = row_role(v0 + lane, srows, M, K)
+            sliced = K > 1 and v0 + lane > srows
+            valid = False
+            s = zero
+            c2 = zero
+            if i >= 0:
+                valid = row_valid(row_mask, b, i, M)
+                if valid and t > 0:
+                    c2 = (log_mu(i, M, True, m, n, zero) - U[b, su_prev, i]) * l2e
+                    if sliced:
+                        s = global_line_sum(rows_src, b, i, q, K, N, rows_transposed, vs, zero - c2)
+                    else:
+                        s = row_sum(zs, ns, srows, rows_src, rows_transposed, b, i, M, N, a2, vs, zero - c2)
+            if K > 1:
+                parts[lane] = s
             dst = spare
             u = neg_inf
-            if i < R:
+            if i >= 0 and q == 0:
                 dst = i
-                if row_valid(row_mask, b, i, M):
+                if valid:
                     lmu = log_mu(i, M, True, m, n, zero)
                     lse2 = zero
                     if t == 0:
                         lse2 = exact_lse2(zs, ns, srows, scores, b, i, 1, M, N, a2, vs)
                     else:
-                        c2 = (lmu - U[b, su_prev, i]) * l2e
-                        s = row_sum(zs, ns, srows, rows_src, rows_transposed, b, i, M, N, a2, vs, zero - c2)
+                        if sliced:
+                            s += ex2(a2 + vs[N] - c2)
+                            for sl in range(1, K):
+                                s += parts[lane + sl * (M - srows)]
                         lse2 = shifted_lse2(s, c2, zs, ns, srows, scores, b, i, 1, M, N, a2, vs)
                     u = lmu - lse2 * ln2
                 U[b, su, i] = u
@@ -430,10 +484,12 @@ def sinkhorn_backward_duals_staged(
     xs = wp.tile_zeros(shape=(STAGED_DUALS,), dtype=alpha.dtype, storage="shared")
     gvs = wp.tile_zeros(shape=(STAGED_DUALS,), dtype=alpha.dtype, storage="shared")
     ws = wp.tile_zeros(shape=(STAGED_DUALS,), dtype=alpha.dtype, storage="shared")
+    parts = wp.tile_zeros(shape=(STAGED_PARTS,), dtype=alpha.dtype, storage="shared")
     spare = int(STAGED_LINES)
     a2 = a * l2e
     ns = N + 1 - N % 2
     srows = wp.min(M, stage_floats // ns)
+    K = row_slices(bd, srows, M)
     stage_scores(zs, scores, b, lane, bd, srows, ns, N)
     T = num_iters
 
@@ -456,20 +512,37 @@ def sinkhorn_backward_duals_staged(
     for k in range(T):
         t = T - k  # iteration being reversed (1-based): u_t in U slot t-1, v_t in V slot t
         # gu_t = [t == T] rowsum(G) - sum_j gv_t,j Q_t(ij),  Q_t = exp(Z + u_t + v_t - log nu)
-        for i0 in range(0, R, bd):
-            i = i0 + lane
+        for v0 in range(0, srows + 1 + K * (M - srows), bd):
+            i, q = row_role(v0 + lane, srows, M, K)
+            sliced = K > 1 and v0 + lane > srows
+            valid = False
+            p = zero
+            ui = zero
+            if i >= 0:
+                valid = row_valid(row_mask, b, i, M)
+                if valid:
+                    ui = U[b, t - 1, i]
+                    if sliced:
+                        p = global_line_wsum(rows_src, b, i, q, K, N, rows_transposed, gvs, ws, ui * l2e)
+                    else:
+                        p = row_wsum(zs, ns, srows, rows_src, rows_transposed, b, i, M, N, a2, gvs, ws, ui * l2e)
+            if K > 1:
+                parts[lane] = p
             dst = spare
             g = zero
             x = neg_inf
-            if i < R:
+            if i >= 0 and q == 0:
                 dst = i
-                if row_valid(row_mask, b, i, M):
-                    ui = U[b, t - 1, i]
+                if valid:
                     if t == T:
                         for j in range(C):
                             if row_valid(col_mask, b, j, N):
                                 g += grad_out[b, i, j]
-                    g -= row_wsum(zs, ns, srows, rows_src, rows_transposed, b, i, M, N, a2, gvs, ws, ui * l2e)
+                    if sliced:
+                        p += gvs[N] * ex2(a2 + ws[N] + ui * l2e)
+                        for sl in range(1, K):
+                            p += parts[lane + sl * (M - srows)]
+                    g -= p
                     x = (ui - log_mu(i, M, True, m, n, zero)) * l2e
                 GU[b, t - 1, i] = g
             gus[dst] = g
