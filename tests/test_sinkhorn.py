@@ -214,6 +214,45 @@ def test_cooperative_blocks_on_cpu(monkeypatch, family):
                                    rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize("scale", [1.0, 300.0])
+def test_staged_sliced_rows_cooperative(monkeypatch, scale):
+    """The staged family's CUDA layout on cooperative CPU blocks (64 threads): fp32 rows 0..7 staged, the
+    other 14 rows split over 4 threads each (8 + 1 + 4 * 14 = 65 lanes would not fit, so 3 slices: 8 + 1 +
+    42 = 51), forward and gradients against float64 torch autograd; scale 300 makes the shifted sums leave
+    their window so lines fall back to the exact log-sum-exp."""
+    import warp as wp
+
+    from miretr_fast.bindings import runtime
+    from miretr_fast.bindings import sinkhorn as bind
+
+    runtime.ensure_init()
+    if not hasattr(wp.config, "enable_cpu_blocks"):
+        pytest.skip("this Warp has no cooperative CPU blocks")
+    monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
+    monkeypatch.setattr(bind, "CPU_BLOCK_DIM", 64)
+    monkeypatch.setattr(bind, "TRANSPOSED_ROWS", {"cpu"})
+    monkeypatch.setattr(bind, "FAMILY", "staged")
+    monkeypatch.setattr(bind, "STAGE_ON_CPU", True)
+    monkeypatch.setattr(bind, "STAGE_FLOATS", 8 * 19)  # N = 18: row stride 19, rows 0..7 staged
+    g = torch.Generator().manual_seed(5)
+    scores = (torch.rand((3, 22, 18), generator=g, dtype=torch.float64) * 2 - 1) * scale
+    rm, cm = random_masks(3, 22, 18, g, p=0.8)
+    cm[1] = False
+    grad = torch.randn((3, 23, 19), generator=g, dtype=torch.float64)
+    s32 = scores.float().double()  # the fp32 values, so both sides see the same scores
+    got = _warp_run(s32.float(), 0.4, 12, rm, cm, grad.float())
+    want_s = s32.clone().requires_grad_()
+    want_a = torch.tensor(0.4, dtype=torch.float64, requires_grad=True)
+    out = ops.log_sinkhorn(want_s, want_a, 12, rm, cm, backend="torch")
+    torch.autograd.backward(out, grad * (out > FILL / 2))
+    tol = 2e-5 * scale
+    torch.testing.assert_close(got[0].double(), out.detach(), rtol=1e-5, atol=tol)
+    # fp32 conditioning: at scale 300 every fp32 family is 2e-4..1e-3 off the fp64 gradients (duals of
+    # magnitude ~300 carry an ulp of 3e-5 each, amplified along the near-permutation transport)
+    torch.testing.assert_close(got[1].double(), want_s.grad, rtol=1e-4, atol=max(1e-4, 1e-5 * scale))
+    torch.testing.assert_close(got[2].double(), want_a.grad, rtol=1e-4, atol=1e-3)
+
+
 def test_gradcheck_float64_warp():
     g = torch.Generator().manual_seed(3)
     scores = torch.randn((2, 3, 4), generator=g, dtype=torch.float64, requires_grad=True)
