@@ -1,9 +1,9 @@
 """``log_sinkhorn`` on Warp: one fused forward launch, and a two-launch exact backward from stored duals.
 
-``FAMILY`` (module flag) selects the kernels: ``"auto"`` (default: up to 129 x 129 the sliced forward and the
-serial backward, above the shift-smem forward and the sliced backward; the H100 numbers behind it are at
-FAMILY below) or one family of
-``FAMILIES``: ``"lines"`` (a warp per row/column), ``"sliced"`` / ``"sliced512"`` (several threads per
+``FAMILY`` (module flag) selects the kernels: ``"auto"`` (default: the staged kernels of
+:mod:`kernels.sinkhorn_staged` for lines up to ``STAGED_LINES`` long, above the shift-smem forward and the
+sliced backward; the H100 numbers behind it are at FAMILY below) or one family of
+``FAMILIES``: ``"staged"`` (a thread per row/column, scores and duals in shared memory), ``"lines"`` (a warp per row/column), ``"sliced"`` / ``"sliced512"`` (several threads per
 row/column merged through shared memory, 1024 / 512 threads), ``"serial"`` (a thread per row/column, 288
 threads), ``"shift"`` / ``"shift512"`` / ``"shift-smem"`` / ``"shift-smem512"`` (the sliced layout with a
 max-free shifted inner loop, optionally fp32 rows staged in shared memory; sliced backward).
@@ -28,16 +28,14 @@ from . import runtime
 
 
 # Kernel family (module flag, for A/B runs and fallback); see FAMILIES. "auto" (default) picks by size, from the
-# H100 sweep of run 4 (bench/results/h100-run4/sinkhorn-sweep.md; B = 128, 100 iterations, fp32, median ms):
-# forward: sliced up to 129 (65: 1.61 vs serial 1.80, shift-smem 1.86; 129: 2.57 vs 2.92 / 2.87), shift-smem
-# above (257: 7.94 vs sliced 10.31, shift 11.68, lines 14.67); forward+backward: sliced forward + serial
-# backward up to 129 x 129 (65: 3.71 vs sliced 3.90; 129: 4.93 vs 6.20), shift-smem forward + sliced backward
-# above (257: 20.77 vs sliced 23.15). One forward family per size, so the no-grad and grad forwards of a
-# problem are bit identical; every family shares the stored-duals contract of the backward. The 512-thread
-# variants win by <= 7% at 65 / 129 but would add a third module build (block sizes 288 and 1024 are in use).
+# H100 sweep of run 8 (bench/results/h100-run8/sinkhorn-sweep.md; B = 128, 100 iterations, fp32, median ms):
+# staged wherever its dual tiles hold the lines (fwd 65 / 129 / 257: 0.82 / 1.04 / 2.70 ms against the
+# previous selection's 1.49 / 2.43 / 7.74; fwd+bwd 2.15 / 2.57 / 8.00 against 2.43 / 4.14 / 20.21), above
+# that the shift-smem forward + sliced backward (run 4: 257: 7.94 / 20.77 vs sliced 10.31 / 23.15). One
+# forward family per size, so the no-grad and grad forwards of a problem are bit identical; every family
+# shares the stored-duals contract of the backward.
 FAMILY = "auto"
 SLICED = True  # for FAMILY = "legacy" (the pre-"lines" selection): sliced if True, else serial
-AUTO_SERIAL_MAX_LINE = 129  # "auto": sliced forward + serial backward when max(M, N) + 1 <= this, else shift-smem
 # family -> (forward kernel, backward-duals kernel, CUDA threads per matrix, fp32 staging floats).
 # The shift families reuse the sliced backward (same U/V contract).
 FAMILIES = {
@@ -66,8 +64,8 @@ def _family(backward: bool = False, m: int = 0, n: int = 0) -> str:
     if FAMILY == "legacy":
         return "sliced" if SLICED else "serial"
     if FAMILY == "auto":
-        if max(m, n) + 1 <= AUTO_SERIAL_MAX_LINE:
-            return "serial" if backward else "sliced"
+        if max(m, n) + 1 <= int(ks.STAGED_LINES):
+            return "staged"
         return "sliced" if backward else "shift-smem"
     if FAMILY not in FAMILIES:
         raise ValueError(f"bindings.sinkhorn.FAMILY must be 'auto', 'legacy' or one of {sorted(FAMILIES)}, "
@@ -98,7 +96,7 @@ def _warp_width(device: torch.device) -> int:
 
 
 def _kernels(fam: str | None = None):
-    """(forward, backward over the duals) of the family (default: the selected one at the largest size)."""
+    """(forward, backward over the duals) of the family (default: the selected one for small problems)."""
     fwd, bwd, _, _ = FAMILIES[fam or _family()]
     return fwd, bwd
 

@@ -5,8 +5,8 @@ alpha): ``scores`` (B, M, N) is read directly, the dustbin is never materialised
 are the numbers of valid rows and columns; a matrix is active when both are > 0.
 
 Several kernel families compute the same thing (``bindings.sinkhorn.FAMILY`` picks one; default "auto" =
-sliced forward, serial backward up to 129 x 129 else sliced, from the H100 table in the bindings; the
-"shift" families are candidates for the next GPU sweep, bench/sweep_sinkhorn.py):
+the "staged" family of :mod:`kernels.sinkhorn_staged` while its shared tiles hold the lines, else the
+shift-smem forward and the sliced backward below, from the H100 tables in the bindings):
 
 * shift / shift512 / shift-smem / shift-smem512 (section at the end): the sliced layout with a max-free
   inner loop (shift = the line's previous LSE, ex2.approx, exact per-line fallback), 1024 or 512 threads,

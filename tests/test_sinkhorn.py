@@ -144,14 +144,17 @@ def test_kernel_families_agree(monkeypatch, layout):
 
 
 def test_default_family_is_auto():
-    """Default: up to 129 x 129 sliced forward + serial backward, above shift-smem forward + sliced backward."""
+    """Default: the staged kernels while their dual tiles hold the lines, above shift-smem forward + sliced
+    backward."""
     from miretr_fast.bindings import sinkhorn as bind
+    from miretr_fast.kernels import sinkhorn_staged as kstaged
 
-    assert bind.FAMILY == "auto" and bind._kernels()[0] is ksink.sinkhorn_forward_sliced
-    assert bind._family(False, 64, 64) == "sliced" and bind._family(False, 128, 128) == "sliced"  # forward
-    assert bind._family(False, 256, 256) == "shift-smem" and bind._family(False, 129, 20) == "shift-smem"
-    assert bind._family(True, 64, 64) == "serial" and bind._family(True, 128, 128) == "serial"
-    assert bind._family(True, 256, 256) == "sliced" and bind._family(True, 129, 20) == "sliced"
+    cap = int(kstaged.STAGED_LINES)
+    assert bind.FAMILY == "auto" and bind._kernels()[0] is kstaged.sinkhorn_forward_staged
+    for backward in (False, True):
+        assert bind._family(backward, 64, 64) == "staged" and bind._family(backward, 256, 256) == "staged"
+        assert bind._family(backward, cap - 1, 20) == "staged"
+    assert bind._family(False, cap, 20) == "shift-smem" and bind._family(True, 20, cap) == "sliced"
 
 
 def test_shift_fallback_and_staging(monkeypatch):
