@@ -72,7 +72,7 @@ class CellGrid:
     cell_lb: torch.Tensor  # (total + 1,) int32 dense lower bounds per key, or empty (see dense_table)
     cell_keys: torch.Tensor  # (Ns,) int64, first num_cells sorted unique
     cell_start: torch.Tensor  # (Ns + 1,) int32
-    num_cells: torch.Tensor  # (1,) int32
+    num_cells: torch.Tensor  # (1,) int32; -count - 1 when a device-laid-out grid does not use cell_lb
     occupied: torch.Tensor | None  # (B,) int64 occupied cells per cloud (only built for kNN grids)
     cloud: torch.Tensor  # (Ns,) int32 cloud of every support, in input order (reused as query cloud ids)
 
@@ -133,10 +133,15 @@ def _to_device(origin, cell, dims, base, device):
     return floats[:3 * b].view(b, 3), floats[3 * b:], ints[:3 * b].view(b, 3), ints[3 * b:]
 
 
-def _build(points: torch.Tensor, cloud: torch.Tensor, origin, cell, dims, base, total: int,
-           count_occupied: bool = False) -> CellGrid:
+def _build(points: torch.Tensor, cloud: torch.Tensor, origin, cell, dims, base, total: int | None,
+           count_occupied: bool = False, dense: torch.Tensor | None = None) -> CellGrid:
+    """Sort the supports into the grid. The layout (origin, cell, dims, base) comes from the host (CPU
+    tensors, ``total`` keys) or, with ``total=None``, already on the device from :func:`radius_layout_on_device`
+    with its ``dense`` flag: then the key range is unknown here, so the sort takes every key bit and the
+    dense table gets its largest size (used only if the flag says it fits)."""
     device, n, b = points.device, points.shape[0], dims.shape[0]
-    origin, cell, dims, base = _to_device(origin, cell, dims, base, device)
+    if total is not None:
+        origin, cell, dims, base = _to_device(origin, cell, dims, base, device)
     vec = runtime.vec3_dtype(points.dtype)
     keys = torch.empty(2 * n, dtype=torch.int64, device=device)
     order = torch.empty(2 * n, dtype=torch.int32, device=device)
@@ -151,13 +156,20 @@ def _build(points: torch.Tensor, cloud: torch.Tensor, origin, cell, dims, base, 
                        [wpts, cloud, origin, cell,
                         dims, base, keys,
                         order], device)
-        sort_pairs(keys, order, n, max(total, 2) - 1)
+        sort_pairs(keys, order, n, max(total, 2) - 1 if total is not None else (1 << _KEY_BITS) - 1)
         skeys = keys[:n]
         run_starts(skeys, flags)
         inclusive_scan(flags, cell_id)
-        cell_lb = dense_table(total, n, device)
-        runtime.launch(g.scatter_cells, max(n, cell_lb.numel()),
-                       [skeys, flags, cell_id, cell_keys, cell_start, cell_lb], device)
+        if total is not None:
+            cell_lb = dense_table(total, n, device)
+            runtime.launch(g.scatter_cells, max(n, cell_lb.numel()),
+                           [skeys, flags, cell_id, cell_keys, cell_start, cell_lb], device)
+            num_cells = cell_id[n - 1:]
+        else:
+            cell_lb = torch.empty(dense_capacity(n) + 1, dtype=torch.int32, device=device)
+            num_cells = torch.empty(1, dtype=torch.int32, device=device)
+            runtime.launch(g.scatter_cells_flagged, max(n, cell_lb.numel()),
+                           [skeys, flags, cell_id, cell_keys, cell_start, cell_lb, dense, num_cells], device)
         sorder = order[:n]
         runtime.launch(g.gather_sorted, n, [wpts, sorder, runtime.typed(sorted_points, vec)],
                        device)
@@ -166,15 +178,33 @@ def _build(points: torch.Tensor, cloud: torch.Tensor, origin, cell, dims, base, 
         occupied = torch.zeros(b, dtype=torch.int64, device=device)
         occupied.index_add_(0, cloud[sorder.long()].long(), flags.long())
     return CellGrid(sorted_points, sorder, origin, cell, dims, base, cell_lb, cell_keys, cell_start,
-                    cell_id[n - 1:], occupied, cloud)
+                    num_cells, occupied, cloud)
+
+
+def dense_capacity(n: int) -> int:
+    """The most keys a dense table of ``n`` points may have (see :func:`dense_table_ok`; -1: none)."""
+    return max(-1, min(DENSE_CELLS_PER_POINT * n + DENSE_CELLS_SLACK, (1 << 31) - 2))
+
+
+def radius_layout_on_device(s_points: torch.Tensor, s_lengths: torch.Tensor, min_cell: float):
+    """Cloud ids, and the grid layout of :func:`_layout_lists` computed on the device (no host read):
+    (cloud, origin (B, 3), cell (B,), dims (B, 3), base (B,), dense (1,) int32)."""
+    device, b, n = s_points.device, s_lengths.numel(), s_points.shape[0]
+    cloud, lo, hi = cloud_ids_and_bounds(s_points, s_lengths)
+    origin = torch.empty((b, 3), dtype=torch.float64, device=device)
+    cell = torch.empty((b, 1), dtype=torch.float64, device=device)
+    dims = torch.empty((b, 3), dtype=torch.int64, device=device)
+    base = torch.empty(b, dtype=torch.int64, device=device)
+    dense = torch.empty(1, dtype=torch.int32, device=device)
+    runtime.launch(g.radius_layout, 1, [lo, hi, s_lengths, wp.float64(min_cell), wp.int64(_axis_cap(b)),
+                                        wp.int64(dense_capacity(n)), origin, cell, dims, base, dense], device)
+    return cloud, origin, cell.view(b), dims, base, dense
 
 
 def radius_grid(s_points: torch.Tensor, s_lengths: torch.Tensor, radius: float) -> CellGrid:
-    """Grid for radius queries: cells at least ``radius`` wide."""
-    b = s_lengths.numel()
-    cloud, mins, maxs, counts = _bounds(s_points, s_lengths)
-    layout = _layout(mins, maxs, counts, [radius * (1.0 + 1e-4)] * b)
-    return _build(s_points, cloud, *layout)
+    """Grid for radius queries: cells at least ``radius`` wide, laid out on the device (no host read)."""
+    cloud, origin, cell, dims, base, dense = radius_layout_on_device(s_points, s_lengths, radius * (1.0 + 1e-4))
+    return _build(s_points, cloud, origin, cell, dims, base, None, dense=dense)
 
 
 def knn_grid(s_points: torch.Tensor, s_lengths: torch.Tensor, kk: int) -> CellGrid:
@@ -211,7 +241,8 @@ def knn_grid(s_points: torch.Tensor, s_lengths: torch.Tensor, kk: int) -> CellGr
 
 
 def is_self_search(q_points: torch.Tensor, s_points: torch.Tensor) -> bool:
-    """The queries are the supports themselves (same storage, shape and strides): run in cell order."""
+    """The queries are the supports themselves (same storage, shape and strides): run in cell order.
+    (Also used to tell that two lengths tensors are one.)"""
     return (q_points.data_ptr() == s_points.data_ptr() and q_points.shape == s_points.shape
             and q_points.stride() == s_points.stride() and q_points.dtype == s_points.dtype)
 
@@ -221,10 +252,13 @@ def _thread_order(grid: CellGrid, self_search: bool, device) -> torch.Tensor:
     return grid.sorted_index if self_search else torch.empty(0, dtype=torch.int32, device=device)
 
 
-def _query_args(q_points: torch.Tensor, q_lengths: torch.Tensor, grid: CellGrid, self_search: bool):
-    """Kernel query arguments: points, cloud ids and the thread order."""
+def _query_args(q_points: torch.Tensor, q_lengths: torch.Tensor, grid: CellGrid, self_search: bool,
+                s_lengths: torch.Tensor | None = None):
+    """Kernel query arguments: points, cloud ids and the thread order. A self search whose lengths are the
+    supports' lengths tensor reuses the grid's cloud ids (no launches)."""
     vec = runtime.vec3_dtype(q_points.dtype)
-    q_cloud = cloud_ids(q_lengths, q_points.shape[0])
+    same_clouds = self_search and s_lengths is not None and is_self_search(q_lengths, s_lengths)
+    q_cloud = grid.cloud if same_clouds else cloud_ids(q_lengths, q_points.shape[0])
     return vec, [runtime.typed(q_points, vec), q_cloud, _thread_order(grid, self_search, q_points.device)]
 
 
@@ -240,7 +274,7 @@ def radius_count(q_points, s_points, q_lengths, s_lengths, radius: float) -> tor
         return counts
     q_points, s_points = q_points.contiguous(), s_points.contiguous()
     grid = radius_grid(s_points, s_lengths, radius)
-    vec, qargs = _query_args(q_points, q_lengths, grid, is_self_search(q_points, s_points))
+    vec, qargs = _query_args(q_points, q_lengths, grid, is_self_search(q_points, s_points), s_lengths)
     gargs = grid.args(vec)
     r2 = _scalar(q_points.dtype)(radius * radius)
     runtime.launch(k.radius_count, nq, qargs + [gargs[0]] + gargs[2:] + [r2, counts], device)
@@ -260,7 +294,7 @@ def radius_search(q_points, s_points, q_lengths, s_lengths, radius: float, neigh
         limit = max(1, min(limit, top))
     kernel = k.radius_select_kernel(limit, _scalar(q_points.dtype), device.type == "cuda")
     grid = radius_grid(s_points, s_lengths, radius)
-    vec, qargs = _query_args(q_points, q_lengths, grid, is_self_search(q_points, s_points))
+    vec, qargs = _query_args(q_points, q_lengths, grid, is_self_search(q_points, s_points), s_lengths)
     r2 = _scalar(q_points.dtype)(radius * radius)
     # the kernel writes every entry of its (nq, limit) body, padding included
     if limit < neighbor_limit:
@@ -288,7 +322,7 @@ def knn(q_points, s_points, kk: int, q_lengths, s_lengths):
         width = max(1, min(kk, int(s_lengths.max())))
     kernel = k.knn_select_kernel(width, _scalar(q_points.dtype), device.type == "cuda")
     grid = knn_grid(s_points, s_lengths, width)
-    vec, qargs = _query_args(q_points, q_lengths, grid, is_self_search(q_points, s_points))
+    vec, qargs = _query_args(q_points, q_lengths, grid, is_self_search(q_points, s_points), s_lengths)
     d_body = dist if width == kk else torch.empty((nq, width), dtype=q_points.dtype, device=device)
     i_body = index if width == kk else torch.empty((nq, width), dtype=torch.int64, device=device)
     runtime.launch(kernel, nq, qargs + grid.args(vec) + [width, wp.int64(ns), d_body,

@@ -65,11 +65,16 @@ def grid_run(
     num_cells: int,
 ):
     """Sorted-point range [begin, end) of the cells with keys k0..k1: two loads from the dense table
-    ``cell_lb`` when there is one (non-empty), else two binary searches over the occupied ``cell_keys``."""
-    if cell_lb.shape[0] > 0:
+    ``cell_lb`` when there is one (non-empty) and ``num_cells >= 0``, else two binary searches over the
+    occupied ``cell_keys`` (``num_cells`` of them, or ``-num_cells - 1``: the mark of a grid laid out on the
+    device whose key range outgrew its table, see :func:`scatter_cells_flagged`)."""
+    if cell_lb.shape[0] > 0 and num_cells >= 0:
         return wp.vec2i(cell_lb[int(k0)], cell_lb[int(k1) + 1])
-    a = lower_bound(cell_keys, num_cells, k0)
-    b = lower_bound(cell_keys, num_cells, k1 + wp.int64(1))
+    count = num_cells
+    if count < 0:
+        count = -num_cells - 1
+    a = lower_bound(cell_keys, count, k0)
+    b = lower_bound(cell_keys, count, k1 + wp.int64(1))
     return wp.vec2i(cell_start[a], cell_start[b])
 
 
@@ -152,6 +157,79 @@ def scatter_cells(
     if j < n:
         scatter_cell(j, n, keys, flags, cell_id, cell_keys, cell_start)
     fill_dense(j, keys, n, cell_lb)
+
+
+@wp.kernel
+def radius_layout(
+    lo: wp.array2d(dtype=wp.float64),
+    hi: wp.array2d(dtype=wp.float64),
+    lengths: wp.array(dtype=wp.int64),
+    min_cell: wp.float64,
+    cap: wp.int64,
+    capacity: wp.int64,
+    origin: wp.array2d(dtype=wp.float64),
+    cell: wp.array2d(dtype=wp.float64),
+    dims: wp.array2d(dtype=wp.int64),
+    base: wp.array(dtype=wp.int64),
+    dense: wp.array(dtype=wp.int32),
+):
+    """The grid layout of ``bindings.neighbors._layout_lists`` computed on the device (one thread), so a
+    radius grid needs no host read of the clouds' bounds: per cloud the origin (its min corner), the cell
+    size (``min_cell``, enlarged when the extent would need more than ``cap`` cells per axis), the dims and
+    the key base; ``dense[0]`` = 1 when the key range fits the dense table of ``capacity`` keys. ``cell``
+    is (B, 1) so that a (B,) view of it is the kernels' cell array."""
+    total = wp.int64(0)
+    for c in range(lengths.shape[0]):
+        base[c] = total
+        if lengths[c] == wp.int64(0):
+            for d in range(3):
+                origin[c, d] = wp.float64(0.0)
+                dims[c, d] = wp.int64(0)
+            cell[c, 0] = wp.float64(1.0)
+            continue
+        emax = wp.max(hi[c, 0] - lo[c, 0], wp.max(hi[c, 1] - lo[c, 1], hi[c, 2] - lo[c, 2]))
+        h = wp.max(min_cell, wp.max(emax / wp.float64(cap - wp.int64(1)), wp.float64(1.0e-300)))
+        cells = wp.int64(1)
+        for d in range(3):
+            nd = wp.int64(wp.floor((hi[c, d] - lo[c, d]) / h)) + wp.int64(1)
+            nd = wp.min(wp.max(nd, wp.int64(1)), cap)
+            origin[c, d] = lo[c, d]
+            dims[c, d] = nd
+            cells = cells * nd
+        cell[c, 0] = h
+        total = total + cells
+    flag = wp.int32(0)
+    if total <= capacity:
+        flag = wp.int32(1)
+    dense[0] = flag
+
+
+@wp.kernel
+def scatter_cells_flagged(
+    keys: wp.array(dtype=wp.int64),
+    flags: wp.array(dtype=wp.int32),
+    cell_id: wp.array(dtype=wp.int32),
+    cell_keys: wp.array(dtype=wp.int64),
+    cell_start: wp.array(dtype=wp.int32),
+    cell_lb: wp.array(dtype=wp.int32),
+    dense: wp.array(dtype=wp.int32),
+    num_cells: wp.array(dtype=wp.int32),
+):
+    """:func:`scatter_cells` for a grid laid out on the device (:func:`radius_layout`): the dense table is
+    filled only when ``dense[0]``, and ``num_cells[0]`` gets the occupied-cell count, or ``-count - 1`` when
+    the table is not to be used (:func:`grid_run` then binary-searches)."""
+    j = wp.tid()
+    n = keys.shape[0]
+    use = dense[0]
+    if j < n:
+        scatter_cell(j, n, keys, flags, cell_id, cell_keys, cell_start)
+        if j == n - 1:
+            if use != 0:
+                num_cells[0] = cell_id[j]
+            else:
+                num_cells[0] = -cell_id[j] - 1
+    if use != 0:
+        fill_dense(j, keys, n, cell_lb)
 
 
 @wp.kernel

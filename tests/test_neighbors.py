@@ -202,11 +202,12 @@ def test_cuda_parity(limit):
 
 @pytest.fixture(params=["dense", "sparse"])
 def lookup(request, monkeypatch):
-    """Force the grids' cell lookup: the dense table (any key range) or the binary-search fallback."""
+    """Force the grids' cell lookup: the dense table (any key range up to 4096 cells per point; radius grids
+    allocate that many) or the binary-search fallback."""
     from miretr_fast.bindings import neighbors as nb
 
     if request.param == "dense":
-        monkeypatch.setattr(nb, "DENSE_CELLS_PER_POINT", 10**6)
+        monkeypatch.setattr(nb, "DENSE_CELLS_PER_POINT", 4096)
     else:
         monkeypatch.setattr(nb, "DENSE_CELLS_PER_POINT", 0)
         monkeypatch.setattr(nb, "DENSE_CELLS_SLACK", -1)
@@ -235,22 +236,33 @@ def _clustered(lengths, seed):
 
 
 def test_grid_picks_dense_table_unless_key_range_is_huge():
+    """Radius grids are laid out on the device: the same layout as the host computation of kNN grids, the
+    dense table used (num_cells >= 0) while the key range fits 8 cells per point, else the occupied-cell
+    binary search (num_cells = -count - 1), with an empty cloud among the others."""
     from miretr_fast.bindings import neighbors as nb
     from miretr_fast.bindings import runtime
 
     runtime.ensure_init()
-    s, sl = random_stacked_points([300, 200])
+    s, sl = random_stacked_points([300, 0, 200])
     grid = nb.radius_grid(s, sl, 0.1)
-    total = int((grid.dims.prod(1)).sum())
-    assert grid.cell_lb.numel() == total + 1
+    _, mins, maxs, counts = nb._bounds(s, sl)
+    origin, cell, dims, base, total = nb._layout(mins, maxs, counts, [0.1 * (1.0 + 1e-4)] * 3)
+    for got, want in ((grid.origin, origin), (grid.cell, cell), (grid.dims, dims), (grid.base, base)):
+        assert torch.equal(got.cpu(), want)
+    assert total == int(grid.dims.prod(1).sum()) and grid.cell_lb.numel() == nb.dense_capacity(500) + 1
     # cell_lb[key] = first sorted point whose cell key is >= key, from the occupied cells' keys and starts
     m = int(grid.num_cells[0])
+    assert m > 0
     first = torch.searchsorted(grid.cell_keys[:m], torch.arange(total + 1))
-    assert torch.equal(grid.cell_lb, grid.cell_start[first])
+    assert torch.equal(grid.cell_lb[:total + 1], grid.cell_start[first])
     a = torch.rand(200, 3) * 0.05
     far = torch.cat([a, a + 1e5])  # huge empty extent: the key range is far above 8 cells per point
     grid = nb.radius_grid(far, torch.tensor([400]), 0.01)
-    assert grid.cell_lb.numel() == 0
+    m = -int(grid.num_cells[0]) - 1
+    assert m > 0 and torch.equal(grid.cell_keys[:m], torch.unique(grid.cell_keys[:m]))
+    got = ops.radius_search(far, far, torch.tensor([400]), torch.tensor([400]), 0.01, 16, backend="warp")
+    assert torch.equal(got, ops.radius_search(far, far, torch.tensor([400]), torch.tensor([400]), 0.01, 16,
+                                              backend="torch"))
     assert nb.dense_table_ok(8 * 1000 + 1024, 1000) and not nb.dense_table_ok(8 * 1000 + 1025, 1000)
 
 

@@ -153,3 +153,40 @@ def test_pair_sizes_in_one_read_and_checked():
     assert _split_pairs((torch.tensor([5, 3]), "a"), (torch.tensor([9, 4]), "b")) == [5, 3, 9, 4]
     with pytest.raises(ValueError, match="b must hold 2 clouds"):
         _split_pairs((torch.tensor([5, 3]), "a"), (torch.tensor([9, 4, 1]), "b"))
+
+
+def test_neighbour_ops_check_values_in_one_read(monkeypatch):
+    """radius_search / knn / radius_count check both clouds' coordinates and both lengths in ONE host read
+    (a self search reads its points once), and each bad value still gets its own message."""
+    reads = []
+    real = torch.Tensor.tolist
+
+    def counting(self):
+        reads.append(self.numel())
+        return real(self)
+
+    g = torch.Generator().manual_seed(0)
+    pts = torch.rand(50, 3, generator=g)
+    q = torch.rand(20, 3, generator=g)
+    lengths = torch.tensor([30, 20])
+    with monkeypatch.context() as mp:
+        mp.setattr(torch.Tensor, "tolist", counting)
+        check.stacked_values([(pts, "q"), (pts, "s")], [(lengths, "ql", 50), (lengths, "sl", 50)])
+        assert reads == [2 + 2 + 2]  # one aminmax pair (same tensor once) and both lengths
+        reads.clear()
+        check.stacked_values([(q, "q"), (pts, "s")], [(torch.tensor([12, 8]), "ql", 20), (lengths, "sl", 50)])
+        assert reads == [4 + 2 + 2]
+        reads.clear()
+        with ops.trusted_inputs():
+            check.stacked_values([(q, "q")], [(lengths, "sl", 50)])
+        assert reads == []
+    bad = pts.clone()
+    bad[3, 1] = math.inf
+    with pytest.raises(ValueError, match="s_points contains NaN or inf"):
+        ops.radius_search(q, bad, torch.tensor([12, 8]), lengths, 0.1, 4, backend="torch")
+    with pytest.raises(ValueError, match="q_points contains NaN or inf"):
+        ops.knn(bad, pts, 3, lengths, lengths, backend="torch")
+    with pytest.raises(ValueError, match="q_lengths must sum to 20"):
+        ops.radius_count(q, pts, torch.tensor([12, 9]), lengths, 0.1, backend="torch")
+    with pytest.raises(ValueError, match="s_lengths must be non-negative"):
+        ops.radius_search(q, pts, torch.tensor([12, 8]), torch.tensor([60, -10]), 0.1, 4, backend="torch")

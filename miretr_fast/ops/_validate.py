@@ -102,6 +102,14 @@ def lengths(x: object, name: str, total: int, device: torch.device) -> torch.Ten
 
     Accepts a tensor (any device) or a sequence of ints; returns int64 on ``device``.
     """
+    x = lengths_structure(x, name, x.device if isinstance(x, torch.Tensor) else torch.device("cpu"))
+    if values_checked():
+        _check_length_values(x.tolist(), name, total)  # B is small: check on the host, one read at most
+    return x.to(device)
+
+
+def lengths_structure(x: object, name: str, device: torch.device) -> torch.Tensor:
+    """The type, dtype and rank checks of :func:`lengths` (no data read); int64 on ``device``."""
     if isinstance(x, (list, tuple)):
         if not all(isinstance(v, Integral) and not isinstance(v, bool) for v in x):
             raise TypeError(f"{name} must contain integers")
@@ -111,14 +119,51 @@ def lengths(x: object, name: str, total: int, device: torch.device) -> torch.Ten
         raise TypeError(f"{name} must be an integer tensor, got {x.dtype}")
     if x.dim() != 1:
         raise ValueError(f"{name} must be 1-D (one size per cloud), got shape {tuple(x.shape)}")
-    if not values_checked():
-        return x.to(device=device, dtype=torch.int64)
-    values = x.tolist()  # B is small: check on the host, one device-to-host read at most
+    return x.to(device=device, dtype=torch.int64)
+
+
+def _check_length_values(values: list[int], name: str, total: int) -> None:
     if any(v < 0 for v in values):
         raise ValueError(f"{name} must be non-negative, got {values if len(values) < 20 else 'negative entries'}")
     if sum(values) != total:
         raise ValueError(f"{name} must sum to {total} (the number of stacked points), got {sum(values)}")
-    return x.to(device=device, dtype=torch.int64)
+
+
+def same_tensor(a: torch.Tensor, b: torch.Tensor) -> bool:
+    """Same storage, shape, strides and dtype: checking one checks the other."""
+    return (a.data_ptr() == b.data_ptr() and a.shape == b.shape and a.stride() == b.stride()
+            and a.dtype == b.dtype and a.device == b.device)
+
+
+def stacked_values(points: list[tuple[torch.Tensor, str]], lengths: list[tuple[torch.Tensor, str, int]]) -> None:
+    """The value checks of :func:`points` (finite) and :func:`lengths` (non-negative, summing to the point
+    count) for several tensors in ONE device-to-host read per device instead of one per tensor. Tensors that
+    are the same tensor are read once. No-op inside :func:`trusted_inputs`."""
+    if not values_checked():
+        return
+    seen: list[torch.Tensor] = []
+    parts: dict[torch.device, list[torch.Tensor]] = {}
+    checks: list[tuple[str, str, int, torch.device, int, int]] = []  # kind, name, total, device, start, count
+    for x, name in points:
+        if x.numel() == 0 or any(same_tensor(x, y) for y in seen):
+            continue
+        seen.append(x)
+        lo, hi = torch.aminmax(x.detach())
+        bucket = parts.setdefault(x.device, [])
+        checks.append(("finite", name, 0, x.device, sum(t.numel() for t in bucket), 2))
+        bucket.append(torch.stack([lo, hi]).to(torch.float64))
+    for x, name, total in lengths:
+        bucket = parts.setdefault(x.device, [])
+        checks.append(("lengths", name, total, x.device, sum(t.numel() for t in bucket), x.numel()))
+        bucket.append(x.to(torch.float64))  # exact: cloud sizes are far below 2^53
+    host = {d: torch.cat(ts).tolist() for d, ts in parts.items() if ts}  # one read per device
+    for kind, name, total, device, start, count in checks:
+        values = host[device][start:start + count]
+        if kind == "finite":
+            if not (math.isfinite(values[0]) and math.isfinite(values[1])):
+                raise ValueError(f"{name} contains NaN or inf")
+        else:
+            _check_length_values([int(v) for v in values], name, total)
 
 
 def positive_float(x: object, name: str) -> float:

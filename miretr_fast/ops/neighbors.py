@@ -10,16 +10,19 @@ from ._dispatch import dispatch
 
 
 def _pair(q_points, s_points, q_lengths, s_lengths, need_lengths: bool):
-    q_points = check.points(q_points, "q_points")
-    s_points = check.points(s_points, "s_points")
+    """Checked (q_points, s_points, q_lengths, s_lengths); every value check in one device read."""
+    q_points = check.float_tensor(q_points, "q_points", (None, 3), finite=False)
+    s_points = check.float_tensor(s_points, "s_points", (None, 3), finite=False)
     check.same_device(q_points.device, s_points=s_points)
     check.same_dtype(q_points.dtype, s_points=s_points)
     if q_lengths is None and s_lengths is None and not need_lengths:
         q_lengths, s_lengths = [q_points.shape[0]], [s_points.shape[0]]
     elif q_lengths is None or s_lengths is None:
         raise ValueError("q_lengths and s_lengths must be given together (or both None for one cloud each)")
-    q_lengths = check.lengths(q_lengths, "q_lengths", q_points.shape[0], q_points.device)
-    s_lengths = check.lengths(s_lengths, "s_lengths", s_points.shape[0], q_points.device)
+    q_lengths = check.lengths_structure(q_lengths, "q_lengths", q_points.device)
+    s_lengths = check.lengths_structure(s_lengths, "s_lengths", q_points.device)
+    check.stacked_values([(q_points, "q_points"), (s_points, "s_points")],
+                         [(q_lengths, "q_lengths", q_points.shape[0]), (s_lengths, "s_lengths", s_points.shape[0])])
     if q_lengths.numel() != s_lengths.numel():
         raise ValueError(
             f"q_lengths and s_lengths must have one entry per cloud each, got {q_lengths.numel()} and "
