@@ -1,9 +1,11 @@
 """``radius_search``, ``knn`` and ``radius_count`` on Warp: a sorted sparse cell grid + one thread per query.
 
 Inputs are already validated by :mod:`miretr_fast.ops.neighbors`. All buffers are torch tensors viewed by
-Warp without copies, on torch's current stream. Host syncs: one read of the per-cloud bounding boxes (B x 6
-values, to choose cell sizes and key packing); kNN adds one read of the per-cloud occupied-cell counts to
-refine its cell size. Outputs are integer indices (and, for kNN, squared distances): nothing to differentiate
+Warp without copies, on torch's current stream. Host syncs: none for radius search and radius count (their
+grid is laid out on the device by ``cell_grid.radius_layout``: the key range is then unknown to the host, so
+the sort takes all key bits and the dense table its largest size, used when a device flag says the keys fit);
+kNN reads the per-cloud bounding boxes (B x 6 values, to choose cell sizes and key packing) and the per-cloud
+occupied-cell counts to refine its cell size. Outputs are integer indices (and, for kNN, squared distances): nothing to differentiate
 here; :func:`miretr_fast.ops.knn` recomputes differentiable distances from the indices when asked.
 
 Cell sizes. Radius search: ``radius * (1 + 1e-4)`` (so the 3x3x3 stencil provably holds every neighbour
@@ -14,9 +16,10 @@ once so that occupied cells hold about ``max(2, k / 2)`` points on average (surf
 
 Cell lookup. When the key range over all clouds is small (:func:`dense_table_ok`: at most
 ``DENSE_CELLS_PER_POINT * N + DENSE_CELLS_SLACK`` keys, so at most 4 bytes x 8 = 32 bytes per point, less than
-the grid's other buffers), the grid also gets the dense table ``cell_lb``, filled by the scatter launch (no
+the grid's other buffers), the grid also uses the dense table ``cell_lb``, filled by the scatter launch (no
 launch of its own), which turns a row lookup into two loads; otherwise (far-off points, huge empty extents)
-queries binary-search the occupied cells, whose memory is bounded by N.
+queries binary-search the occupied cells, whose memory is bounded by N (radius grids mark this case with a
+negative ``num_cells``, see ``cell_grid.grid_run``).
 
 Query order. A self search (the query tensor is the support tensor: same storage, shape and strides) runs its
 threads in the grid's cell order (``q_order = sorted_index``, see :mod:`miretr_fast.kernels.neighbors`), which

@@ -9,16 +9,17 @@ sorted points are ``[lb(key(x0)), lb(key(x1) + 1))`` with ``lb(key)`` = the firs
 is >= key. Two ways to evaluate ``lb`` (:func:`grid_run`):
 
 * dense table (when the key range ``total`` over all clouds is small, a few cells per point; the host picks,
-  see ``bindings.neighbors.dense_table_ok``): ``cell_lb`` (int32, ``total + 1``) holds ``lb`` for every key,
+  see ``bindings.neighbors.dense_table_ok``, or for a device layout the flag of :func:`radius_layout`): ``cell_lb`` (int32, ``total + 1``) holds ``lb`` for every key,
   filled by the scatter launch (:func:`fill_dense`: one thread per key, one binary search each), so a row
   costs two loads;
 * sparse fallback (``cell_lb`` empty; huge empty extents, where a table per key would blow up memory): only
   occupied cells are stored, ``cell_keys`` (sorted, unique) and ``cell_start`` (the first sorted point of each
   cell, ``cell_start[num_cells] = N``), and a row costs two binary searches over the occupied keys.
 
-Pipeline (launched by :mod:`miretr_fast.bindings.neighbors`): ``batching.cloud_ids_and_bounds`` -> host picks cell sizes ->
-``cell_keys_kernel`` -> radix sort -> ``batching.run_starts`` + inclusive scan -> ``scatter_cells`` +
-``gather_sorted``.
+Pipeline (launched by :mod:`miretr_fast.bindings.neighbors`): ``batching.cloud_ids_and_bounds`` -> cell sizes
+and layout (on the host for kNN grids; on the device for radius grids, :func:`radius_layout`) ->
+``cell_keys_kernel`` -> radix sort -> ``batching.run_starts`` + inclusive scan -> ``scatter_cells`` (or
+``scatter_cells_flagged``) + ``gather_sorted``.
 """
 from typing import Any
 
