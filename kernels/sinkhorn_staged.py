@@ -32,7 +32,7 @@ from typing import Any
 
 import warp as wp
 
-from .sinkhorn import FILL, LOG2E, SHIFT_HI, SHIFT_LO, ex2, log_mu, row_valid, sync_block
+from .sinkhorn import FILL, LOG2E, SHIFT_HI, SHIFT_LO, ex2, log_mu, row_valid, stage_rows, write_plan
 
 wp.set_module_options({"enable_backward": False})
 
@@ -295,23 +295,6 @@ def row_role(v: int, srows: int, M: int, k: int):
     return -1, 0
 
 
-@wp.func
-def stage_scores(zs: Any, scores: wp.array3d(dtype=Any), b: int, lane: int, bd: int, srows: int, ns: int, N: int):
-    """zs[i ns + j] = scores[b, i, j] log2 e for i < srows (block-uniform loop; idle lanes write the spare
-    last slot)."""
-    total = srows * ns
-    for e0 in range(0, total, bd):
-        e = e0 + lane
-        dst = int(STAGED_FLOATS)
-        val = float(0.0)
-        if e < total:
-            j = e % ns
-            if j < N:
-                dst = e
-                val = float(scores[b, e // ns, j]) * float(LOG2E)
-        zs[dst] = val
-
-
 @wp.kernel(launch_bounds=STAGED_BLOCK_DIM)
 def sinkhorn_forward_staged(
     scores: wp.array3d(dtype=Any),
@@ -357,7 +340,7 @@ def sinkhorn_forward_staged(
     ns = N + 1 - N % 2
     srows = wp.min(M, stage_floats // ns)
     K = row_slices(bd, srows, M)
-    stage_scores(zs, scores, b, lane, bd, srows, ns, N)
+    stage_rows(zs, int(STAGED_FLOATS), scores, b, lane, bd, srows, ns, float(LOG2E))
 
     for j0 in range(0, C, bd):
         j = j0 + lane
@@ -430,19 +413,8 @@ def sinkhorn_forward_staged(
                 V[b, sv1, j] = v
             vs[dst] = v * l2e
 
-    su = (num_iters - 1) * store_all
-    sv = num_iters * store_all
-    lt = wp.log(type(zero)(m + n))
-    for e in range(lane, R * C, bd):
-        i = e // C
-        j = e % C
-        r = fill
-        if row_valid(row_mask, b, i, M) and row_valid(col_mask, b, j, N):
-            z = a
-            if i < M and j < N:
-                z = scores[b, i, j]
-            r = z + U[b, su, i] + V[b, sv, j] + lt
-        out[b, i, j] = r
+    write_plan(scores, row_mask, col_mask, a, m, n, b, lane, bd, U, V, (num_iters - 1) * store_all,
+               num_iters * store_all, out)
 
 
 @wp.kernel(launch_bounds=STAGED_BLOCK_DIM)
@@ -490,7 +462,7 @@ def sinkhorn_backward_duals_staged(
     ns = N + 1 - N % 2
     srows = wp.min(M, stage_floats // ns)
     K = row_slices(bd, srows, M)
-    stage_scores(zs, scores, b, lane, bd, srows, ns, N)
+    stage_rows(zs, int(STAGED_FLOATS), scores, b, lane, bd, srows, ns, float(LOG2E))
     T = num_iters
 
     # gv_T = column sums of G over valid rows
