@@ -273,7 +273,7 @@ def row_slices(bd: int, srows: int, M: int):
     has a thread per staged row, one for the dustbin and K per global row; else 1 (a thread per row,
     block-stride rounds). Block-uniform."""
     g = M - srows
-    if g == 0:
+    if g == 0 or bd >= int(STAGED_PARTS):  # the partial sums need a slot per lane
         return 1
     k = wp.min(int(STAGED_MAX_SLICES), (bd - srows - 1) // g)
     return wp.max(k, 1)
