@@ -166,6 +166,15 @@ def stacked_values(points: list[tuple[torch.Tensor, str]], lengths: list[tuple[t
             _check_length_values([int(v) for v in values], name, total)
 
 
+def points_with_lengths(points: object, lengths: object, points_name: str = "points",
+                        lengths_name: str = "lengths") -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`points` and :func:`lengths` (on the points' device) with their value checks in one read."""
+    points = float_tensor(points, points_name, (None, 3), finite=False)
+    lengths = lengths_structure(lengths, lengths_name, points.device)
+    stacked_values([(points, points_name)], [(lengths, lengths_name, points.shape[0])])
+    return points, lengths
+
+
 def positive_float(x: object, name: str) -> float:
     """A finite real > 0 (Python number or 0-d tensor)."""
     if isinstance(x, torch.Tensor):

@@ -44,9 +44,8 @@ def geodesic_distances(
     Returns:
         (N, k) distances in the dtype of ``points``, ``inf`` where unreachable.
     """
-    points = check.points(points, "points")
+    points, lengths = check.points_with_lengths(points, lengths)
     n = points.shape[0]
-    lengths = check.lengths(lengths, "lengths", n, points.device)
     check.tensor(neighbor_idx, "neighbor_idx")
     if neighbor_idx.dim() != 2 or neighbor_idx.shape[0] != n:
         raise ValueError(f"neighbor_idx must have shape ({n}, k), got {tuple(neighbor_idx.shape)}")

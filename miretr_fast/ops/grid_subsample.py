@@ -27,8 +27,7 @@ def grid_subsample(
         ``points_sub`` (M, 3) with the dtype of ``points`` and ``lengths_sub`` (B,) int64, both on the device
         of ``points``. Empty clouds give zero-length entries.
     """
-    points = check.points(points, "points")
-    lengths = check.lengths(lengths, "lengths", points.shape[0], points.device)
+    points, lengths = check.points_with_lengths(points, lengths)
     voxel_size = check.positive_float(voxel_size, "voxel_size")
     impl = dispatch(backend, points.device, "grid_subsample", "grid_subsample")
     return impl(points, lengths, voxel_size)

@@ -79,8 +79,7 @@ def precompute_pyramid(
         backend: ``"torch"``, ``"warp"`` or ``None`` (the Warp path, :mod:`miretr_fast.bindings.pyramid`, reads
             each stage's bounds once, builds one cell grid over all stages and runs every query in one launch).
     """
-    points = check.points(points, "points")
-    lengths = check.lengths(lengths, "lengths", points.shape[0], points.device)
+    points, lengths = check.points_with_lengths(points, lengths)
     num_stages = check.positive_int(num_stages, "num_stages")
     voxel_size = check.positive_float(voxel_size, "voxel_size")
     radius = check.positive_float(radius, "radius")
