@@ -7,6 +7,7 @@ repository line that caused them, plus the number of dispatched aten ops (a prox
 
     python tools/host_sync_audit.py                 # forward of the bin config on the bin test scene
     python tools/host_sync_audit.py --mode train    # one training step (forward, losses, backward, Adam)
+    python tools/host_sync_audit.py --mode register # the whole registration of the bin test scene
 
 Adam's per-parameter ``.item()`` calls read CPU step counters (no synchronisation on CUDA); they are
 reported separately.
@@ -75,7 +76,7 @@ class Audit(TorchDispatchMode):
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--mode", choices=["forward", "train"], default="forward")
+    p.add_argument("--mode", choices=["forward", "train", "register"], default="forward")
     p.add_argument("--config", default="bin")
     p.add_argument("--backend", default="warp")
     args = p.parse_args(argv)
@@ -85,7 +86,7 @@ def main(argv=None) -> int:
     from miretr_fast.data.collate import Collate
     from miretr_fast.data.config import DataConfig
     from miretr_fast.data.dataset import SyntheticSceneDataset, make_scene
-    from miretr_fast.pipeline import load_model
+    from miretr_fast.pipeline import load_model, register
     from miretr_fast.pipeline.register import DEFAULT_NEIGHBOR_LIMITS
     from miretr_fast.train import Trainer
 
@@ -102,6 +103,12 @@ def main(argv=None) -> int:
                 model({"pyramid": pyr})  # warm-up (kernel loading)
                 with audit:
                     model({"pyramid": pyr})
+        elif args.mode == "register":
+            s = make_scene("bin", "test", 0, num_instances=8, device="cpu")
+            model_pts, scene_pts = torch.from_numpy(s.model_points), torch.from_numpy(s.points)
+            register(model, model_pts, scene_pts)  # warm-up (kernel loading)
+            with audit:
+                register(model, model_pts, scene_pts)
         else:
             data = DataConfig()
             ds = SyntheticSceneDataset("bin", "train", 1, base_seed=5, config=data, device="cpu")
