@@ -63,9 +63,10 @@ def test_pairwise_add(benchmark, backend, device, symmetric):
     rot, trans = poses(c, device)
     pts = torch.randn(p, 3, generator=torch.Generator().manual_seed(2)).to(device)
     nbytes = c * (9 + 3) * 4 + p * 12 + c * c * 4
-    # ADD: per pair and point |dR p + dt| (15 flops + sqrt ~ 20); ADD-S: per pair, point and model point a
-    # squared distance + min (~9), plus the P transforms per pair (~20)
-    flops = c * c * p * 20 if not symmetric else c * c * (p * p * 9 + p * 20)
+    # ADD: per pair and point |dR p + dt| (15 flops + sqrt ~ 20), over the c (c - 1) / 2 distinct pairs (ADD
+    # is symmetric with a zero diagonal, so that is all the work there is); ADD-S (not symmetric): per ordered
+    # pair, point and model point a squared distance + min (~9), plus the P transforms per pair (~20)
+    flops = c * (c - 1) // 2 * p * 20 if not symmetric else c * c * (p * p * 9 + p * 20)
     measure(benchmark, backend_call(backend, lambda b: ops.pairwise_add(rot, trans, pts, symmetric=symmetric,
                                                                          backend=b)),
             op="pairwise_add (ADD-S)" if symmetric else "pairwise_add (ADD)", case=f"C=256 P={p:,}",

@@ -230,9 +230,19 @@ def _distance(rot_a, trans_a, rot_b, trans_b, points, symmetric: bool, pairwise:
              v3(points.detach()), int(pairwise), c]
     if not symmetric and device.type == "cpu" and not SPLIT_ADD_ON_CPU:
         runtime.launch(k.pose_add, n, poses + [a(out)], device)  # a serial CPU launch: one pass per pair
+    elif not symmetric and pairwise:
+        # ADD is symmetric in (a, b): the split kernel sums the c (c - 1) / 2 upper-triangle pairs only and
+        # the mirrored mean fills both halves and the zero diagonal
+        groups = -(-p // int(k.ADD_POINTS_PER_THREAD))
+        tri = c * (c - 1) // 2
+        partial = torch.empty((groups, max(tri, 1)), dtype=points.dtype, device=device)  # 4 MB at 256 x 2048
+        if tri > 0:
+            runtime.launch(k.pose_add_split, (groups, tri), poses[:5] + [2, c, a(partial)], device)
+        zero = (wp.float64 if points.dtype == torch.float64 else wp.float32)(0.0)
+        runtime.launch(k.mean_columns_mirrored, n, [a(partial), p, c, zero, a(out)], device)
     elif not symmetric:
         groups = -(-p // int(k.ADD_POINTS_PER_THREAD))
-        partial = torch.empty((groups, n), dtype=points.dtype, device=device)  # (P / 64, C^2): 8 MB at 256 x 2048
+        partial = torch.empty((groups, n), dtype=points.dtype, device=device)  # (P / 64, C): paired poses
         runtime.launch(k.pose_add_split, (groups, n), poses + [a(partial)], device)
         runtime.launch(k.mean_columns, n, [a(partial), p, a(out)], device)
     else:

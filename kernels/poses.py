@@ -77,12 +77,59 @@ def count_inliers(
 
 
 @wp.func
+def tri_start(a: int, c: int):
+    """First upper-triangle index of row a (pairs a < b of c poses, row-major)."""
+    return a * (2 * c - a - 1) // 2
+
+
+@wp.func
+def tri_pair(t: int, c: int):
+    """(a, b), a < b, of upper-triangle index t of c poses (inverse of tri_start(a, c) + b - a - 1): a float64
+    estimate, then exact integer correction."""
+    w = wp.float64(2 * c - 1)
+    a = int(wp.floor((w - wp.sqrt(wp.max(w * w - wp.float64(8 * t), wp.float64(0.0)))) * wp.float64(0.5)))
+    a = wp.min(wp.max(a, 0), c - 2)
+    while a < c - 2 and tri_start(a + 1, c) <= t:
+        a += 1
+    while a > 0 and tri_start(a, c) > t:
+        a -= 1
+    return a, t - tri_start(a, c) + a + 1
+
+
+@wp.func
 def pair_of(k: int, pairwise: int, num_poses: int):
-    """(a, b) of output k: all pairs a * num_poses + b of one pose set, else the paired poses k, k."""
-    if pairwise != 0:
+    """(a, b) of output k: ``pairwise`` 1: all pairs a * num_poses + b of one pose set; 2: the upper-triangle
+    pairs a < b (:func:`tri_pair`); 0: the paired poses k, k."""
+    if pairwise == 1:
         a = k // num_poses
         return a, k - a * num_poses
+    if pairwise == 2:
+        return tri_pair(k, num_poses)
     return k, k
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+float y;
+asm("sqrt.approx.ftz.f32 %0, %1;" : "=f"(y) : "f"(x));
+return y;
+#else
+return sqrtf(x);
+#endif
+""")
+def sqrt_approx_f32(x: wp.float32) -> wp.float32: ...
+
+
+@wp.func
+def fast_length(v: wp.vec3f):
+    """|v| with one MUFU sqrt on CUDA (relative error ~2^-23, instead of the ~10 instructions of the
+    correctly rounded one); exactly wp.length on CPU."""
+    return sqrt_approx_f32(wp.dot(v, v))
+
+
+@wp.func
+def fast_length(v: wp.vec3d):  # noqa: F811 (overload): float64 keeps the exact sqrt
+    return wp.length(v)
 
 
 @wp.kernel
@@ -136,12 +183,12 @@ def add_sum(dr: Any, dt: Any, points: wp.array(dtype=Any), p0: int, p1: int):
     s3 = s0
     q4 = p1 - (p1 - p0) % 4
     for p in range(p0, q4, 4):
-        s0 += wp.length(dr * points[p] + dt)
-        s1 += wp.length(dr * points[p + 1] + dt)
-        s2 += wp.length(dr * points[p + 2] + dt)
-        s3 += wp.length(dr * points[p + 3] + dt)
+        s0 += fast_length(dr * points[p] + dt)
+        s1 += fast_length(dr * points[p + 1] + dt)
+        s2 += fast_length(dr * points[p + 2] + dt)
+        s3 += fast_length(dr * points[p + 3] + dt)
     for p in range(q4, p1):
-        s0 += wp.length(dr * points[p] + dt)
+        s0 += fast_length(dr * points[p] + dt)
     return (s0 + s1) + (s2 + s3)
 
 
@@ -199,6 +246,27 @@ def mean_columns(values: wp.array2d(dtype=Any), count: int, out: wp.array(dtype=
     for j in range(1, values.shape[0]):
         s += values[j, k]
     out[k] = s / type(s)(count)
+
+
+@wp.kernel
+def mean_columns_mirrored(values: wp.array2d(dtype=Any), count: int, num_poses: int, zero: Any,
+                          out: wp.array(dtype=Any)):
+    """Pairwise ADD, part 2, from the upper-triangle partial sums (``pose_add_split`` with pairwise = 2):
+    thread k = a * C + b writes the mean of column tri(min(a, b), max(a, b)), so (a, b) and (b, a) are
+    bitwise equal (ADD is symmetric: |(R_a - R_b) p + t_a - t_b| = |(R_b - R_a) p + t_b - t_a|), and 0 on
+    the diagonal."""
+    k = wp.tid()
+    a = k // num_poses
+    b = k - a * num_poses
+    s = zero
+    if a != b:
+        lo = wp.min(a, b)
+        col = tri_start(lo, num_poses) + wp.max(a, b) - lo - 1
+        s = values[0, col]
+        for j in range(1, values.shape[0]):
+            s += values[j, col]
+        s = s / type(s)(count)
+    out[k] = s
 
 
 ADDS_POINTS_PER_THREAD = wp.constant(16)  # in four register-blocked passes of 4
@@ -534,6 +602,7 @@ for _s, _v, _m in ((wp.float32, wp.vec3f, wp.mat33f), (wp.float64, wp.vec3d, wp.
     wp.overload(pose_add_split, {"rot_a": _ma, "trans_a": _va, "rot_b": _ma, "trans_b": _va, "points": _va,
                                  "partial": wp.array2d(dtype=_s)})
     wp.overload(mean_columns, {"values": wp.array2d(dtype=_s), "out": _sa})
+    wp.overload(mean_columns_mirrored, {"values": wp.array2d(dtype=_s), "zero": _s, "out": _sa})
     wp.overload(
         refine_poses,
         {"rot_in": _ma, "trans_in": _va, "src": _va, "ref": _va, "weights": _sa, "tau_sq": _s, "rot_out": _ma,

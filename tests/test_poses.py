@@ -369,3 +369,21 @@ def test_add_kernels_match_the_legacy_block_kernel(symmetric, num_points, monkey
     old = ops.pairwise_add(rot, trans, pts, symmetric=symmetric, backend="warp")
     torch.testing.assert_close(new, old, rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(split, old, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("num_poses", [1, 2, 3, 70])
+def test_split_add_upper_triangle(num_poses, monkeypatch):
+    """The CUDA ADD path sums the upper-triangle pairs only and mirrors them: every (a, b) of 1, 2, 3 and 70
+    poses (triangle index inversion over many rows) against the thread-per-pair kernel, exactly symmetric,
+    zero diagonal."""
+    from miretr_fast.bindings import poses as binding
+
+    rot, trans = _poses(num_poses, 11)
+    pts = torch.randn(150, 3, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    want = ops.pairwise_add(rot, trans, pts, backend="warp")
+    monkeypatch.setattr(binding, "SPLIT_ADD_ON_CPU", True)
+    got = ops.pairwise_add(rot, trans, pts, backend="warp")
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+    assert torch.equal(got, got.T) and torch.equal(got.diagonal(), torch.zeros(num_poses, dtype=got.dtype))
+    got32 = ops.pairwise_add(rot.float(), trans.float(), pts.float(), backend="warp")
+    torch.testing.assert_close(got32, want.float(), rtol=1e-5, atol=1e-6)
