@@ -20,6 +20,7 @@ from typing import Any
 
 import warp as wp
 
+from miretr_fast.kernels.intrinsics import fast_length
 from miretr_fast.kernels.procrustes import rotation_from_covariance
 
 wp.set_module_options({"enable_backward": False})  # gradients are the bindings' torch autograd Functions
@@ -106,30 +107,6 @@ def pair_of(k: int, pairwise: int, num_poses: int):
     if pairwise == 2:
         return tri_pair(k, num_poses)
     return k, k
-
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-float y;
-asm("sqrt.approx.ftz.f32 %0, %1;" : "=f"(y) : "f"(x));
-return y;
-#else
-return sqrtf(x);
-#endif
-""")
-def sqrt_approx_f32(x: wp.float32) -> wp.float32: ...
-
-
-@wp.func
-def fast_length(v: wp.vec3f):
-    """|v| with one MUFU sqrt on CUDA (relative error ~2^-23, instead of the ~10 instructions of the
-    correctly rounded one); exactly wp.length on CPU."""
-    return sqrt_approx_f32(wp.dot(v, v))
-
-
-@wp.func
-def fast_length(v: wp.vec3d):  # noqa: F811 (overload): float64 keeps the exact sqrt
-    return wp.length(v)
 
 
 @wp.kernel

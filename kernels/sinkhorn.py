@@ -45,6 +45,8 @@ from typing import Any
 
 import warp as wp
 
+from .intrinsics import ex2
+
 # Compile without adjoints: the backward is written by hand (faster builds, smaller modules).
 wp.set_module_options({"enable_backward": False})
 
@@ -1072,34 +1074,6 @@ SHIFT_TILE_FLOATS = wp.constant(53 * 1024 + 1)  # + a spare slot for idle lanes;
 SHIFT_LO = wp.constant(9.094947017729282e-13)  # 2^-40
 SHIFT_HI = wp.constant(1099511627776.0)  # 2^40
 LOG2E = wp.constant(1.4426950408889634)
-
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-float y;
-asm("ex2.approx.ftz.f32 %0, %1;" : "=f"(y) : "f"(x));
-return y;
-#else
-return exp2f(x);
-#endif
-""")
-def ex2_f32(x: wp.float32) -> wp.float32: ...
-
-
-@wp.func_native("""
-return exp2(x);
-""")
-def ex2_f64(x: wp.float64) -> wp.float64: ...
-
-
-@wp.func
-def ex2(x: wp.float32):
-    return ex2_f32(x)
-
-
-@wp.func
-def ex2(x: wp.float64):  # noqa: F811 (overload)
-    return ex2_f64(x)
 
 
 @wp.func

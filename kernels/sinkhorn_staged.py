@@ -32,7 +32,8 @@ from typing import Any
 
 import warp as wp
 
-from .sinkhorn import FILL, LOG2E, SHIFT_HI, SHIFT_LO, ex2, log_mu, row_valid, stage_rows, write_plan
+from .intrinsics import ex2
+from .sinkhorn import FILL, LOG2E, SHIFT_HI, SHIFT_LO, log_mu, row_valid, stage_rows, write_plan
 
 wp.set_module_options({"enable_backward": False})
 

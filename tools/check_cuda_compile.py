@@ -51,6 +51,9 @@ def main(argv: list[str] | None = None) -> int:
         try:
             paths = wp.compile_aot_module(module, arch=args.arch, use_ptx=True, module_dir=os.path.join(out_dir, name))
         except Exception as exc:  # noqa: BLE001 - report every module
+            if "No compilable kernels" in str(exc):  # functions only (kernels/intrinsics.py): built into its users
+                print(f"skip  {name}: no kernels of its own")
+                continue
             print(f"FAIL  {name}: {exc}")
             failures += 1
             continue
