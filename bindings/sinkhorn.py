@@ -77,6 +77,8 @@ def _family(backward: bool = False, m: int = 0, n: int = 0) -> str:
 
 def _block_dim(device: torch.device, fam: str) -> int:
     if device.type != "cuda":
+        if fam == "staged":  # its row slices keep a partial sum per lane in a tile of STAGED_PARTS slots
+            return min(CPU_BLOCK_DIM, int(ks.STAGED_PARTS) - 1)
         return CPU_BLOCK_DIM
     return FAMILIES[fam][2]
 

@@ -1,38 +1,9 @@
-"""Fast-math intrinsics shared by the kernels: one PTX instruction on CUDA where the correctly rounded libm
-call costs several, the exact libm function on CPU (so CPU results stay bit-identical to wp.exp2 / wp.length)
-and for float64."""
+"""Fast-math intrinsics: one PTX instruction on CUDA where the correctly rounded libm call costs several, the
+exact libm function on CPU (so CPU results stay bit-identical to wp.length) and for float64. (The Sinkhorn
+kernels' ``ex2`` lives in :mod:`kernels.sinkhorn`, as measured on CUDA in run 8.)"""
 import warp as wp
 
 wp.set_module_options({"enable_backward": False})
-
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-float y;
-asm("ex2.approx.ftz.f32 %0, %1;" : "=f"(y) : "f"(x));
-return y;
-#else
-return exp2f(x);
-#endif
-""")
-def ex2_f32(x: wp.float32) -> wp.float32: ...
-
-
-@wp.func_native("""
-return exp2(x);
-""")
-def ex2_f64(x: wp.float64) -> wp.float64: ...
-
-
-@wp.func
-def ex2(x: wp.float32):
-    """2^x: ``ex2.approx.ftz`` on CUDA (relative error ~2^-22), exp2f on CPU."""
-    return ex2_f32(x)
-
-
-@wp.func
-def ex2(x: wp.float64):  # noqa: F811 (overload): float64 keeps the exact exp2
-    return ex2_f64(x)
 
 
 @wp.func_native("""

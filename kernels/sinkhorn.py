@@ -45,8 +45,6 @@ from typing import Any
 
 import warp as wp
 
-from .intrinsics import ex2
-
 # Compile without adjoints: the backward is written by hand (faster builds, smaller modules).
 wp.set_module_options({"enable_backward": False})
 
@@ -130,29 +128,6 @@ def row_valid(mask: wp.array2d(dtype=wp.bool), b: int, i: int, rows: int):
     return mask[b, i]
 
 
-@wp.func
-def write_plan(scores: wp.array3d(dtype=Any), row_mask: wp.array2d(dtype=wp.bool),
-               col_mask: wp.array2d(dtype=wp.bool), a: Any, m: int, n: int, b: int, lane: int, bd: int,
-               U: wp.array3d(dtype=Any), V: wp.array3d(dtype=Any), su: int, sv: int, out: wp.array3d(dtype=Any)):
-    """out[b] = Z + u + v + log(m + n) from the duals in U slot ``su`` and V slot ``sv`` (FILL where a row
-    or column is padded); the block's threads stride over the (M + 1) x (N + 1) entries."""
-    M = scores.shape[1]
-    N = scores.shape[2]
-    C = N + 1
-    fill = a - a + type(a)(FILL)
-    lt = wp.log(type(a)(m + n))
-    for e in range(lane, (M + 1) * C, bd):
-        i = e // C
-        j = e % C
-        r = fill
-        if row_valid(row_mask, b, i, M) and row_valid(col_mask, b, j, N):
-            z = a
-            if i < M and j < N:
-                z = scores[b, i, j]
-            r = z + U[b, su, i] + V[b, sv, j] + lt
-        out[b, i, j] = r
-
-
 @wp.kernel
 def sinkhorn_forward(
     scores: wp.array3d(dtype=Any),
@@ -231,8 +206,19 @@ def sinkhorn_forward(
             V[b, sv1, j] = v
         block_barrier()
 
-    write_plan(scores, row_mask, col_mask, a, m, n, b, lane, bd, U, V, (num_iters - 1) * store_all,
-               num_iters * store_all, out)
+    su = (num_iters - 1) * store_all
+    sv = num_iters * store_all
+    lt = wp.log(type(zero)(m + n))
+    for e in range(lane, R * C, bd):
+        i = e // C
+        j = e % C
+        r = fill
+        if row_valid(row_mask, b, i, M) and row_valid(col_mask, b, j, N):
+            z = a
+            if i < M and j < N:
+                z = scores[b, i, j]
+            r = z + U[b, su, i] + V[b, sv, j] + lt
+        out[b, i, j] = r
 
 
 @wp.func
@@ -598,8 +584,19 @@ def sinkhorn_forward_sliced(
                 V[b, sv1, j] = v
             sync_block()  # bar[0] = 0 is no barrier in Warp 1.19
 
-    write_plan(scores, row_mask, col_mask, a, m, n, b, lane, bd, U, V, (num_iters - 1) * store_all,
-               num_iters * store_all, out)
+    su = (num_iters - 1) * store_all
+    sv = num_iters * store_all
+    lt = wp.log(type(zero)(m + n))
+    for e in range(lane, R * C, bd):
+        i = e // C
+        j = e % C
+        r = fill
+        if row_valid(row_mask, b, i, M) and row_valid(col_mask, b, j, N):
+            z = a
+            if i < M and j < N:
+                z = scores[b, i, j]
+            r = z + U[b, su, i] + V[b, sv, j] + lt
+        out[b, i, j] = r
 
 
 @wp.kernel(launch_bounds=SLICED_BLOCK_DIM)
@@ -946,8 +943,18 @@ def sinkhorn_forward_lines(
                 V[b, sv1, j] = neg_inf
         sync_block()
 
-    write_plan(scores, row_mask, col_mask, a, m, n, b, lane, bd, U, V, (num_iters - 1) * store_all,
-               num_iters * store_all, out)
+    su = (num_iters - 1) * store_all
+    sv = num_iters * store_all
+    for e in range(lane, R * C, bd):
+        i = e // C
+        j = e % C
+        r = fill
+        if row_valid(row_mask, b, i, M) and row_valid(col_mask, b, j, N):
+            z = a
+            if i < M and j < N:
+                z = scores[b, i, j]
+            r = z + U[b, su, i] + V[b, sv, j] + lt
+        out[b, i, j] = r
 
 
 @wp.kernel(launch_bounds=LINE_BLOCK_DIM)
@@ -1076,6 +1083,34 @@ SHIFT_HI = wp.constant(1099511627776.0)  # 2^40
 LOG2E = wp.constant(1.4426950408889634)
 
 
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+float y;
+asm("ex2.approx.ftz.f32 %0, %1;" : "=f"(y) : "f"(x));
+return y;
+#else
+return exp2f(x);
+#endif
+""")
+def ex2_f32(x: wp.float32) -> wp.float32: ...
+
+
+@wp.func_native("""
+return exp2(x);
+""")
+def ex2_f64(x: wp.float64) -> wp.float64: ...
+
+
+@wp.func
+def ex2(x: wp.float32):
+    return ex2_f32(x)
+
+
+@wp.func
+def ex2(x: wp.float64):  # noqa: F811 (overload)
+    return ex2_f64(x)
+
+
 @wp.func
 def shift_entry(z: wp.array3d(dtype=Any), zs: Any, ns: int, staged: int, b: int, line: int, k: int, row_pass: int,
                 along_first: int, dust: int, a: Any, dual: wp.array3d(dtype=Any), slot: int, c2: Any):
@@ -1124,26 +1159,6 @@ def shift_slice(z: wp.array3d(dtype=Any), zs: Any, ns: int, srows: int, b: int, 
     return acc + acc2
 
 
-@wp.func
-def stage_rows(zs: Any, spare: int, scores: wp.array3d(dtype=Any), b: int, lane: int, bd: int, srows: int,
-               ns: int, scale: float):
-    """zs[i ns + j] = float32(scores[b, i, j]) * scale for rows i < srows (row stride ns >= N). A
-    block-uniform loop, one barrier per bd entries (each shared write is one in Warp); lanes past the end and
-    the padding column write slot ``spare``."""
-    N = scores.shape[2]
-    total = srows * ns
-    for e0 in range(0, total, bd):
-        e = e0 + lane
-        dst = spare
-        val = float(0.0)
-        if e < total:
-            j = e % ns
-            if j < N:
-                dst = e
-                val = float(scores[b, e // ns, j]) * scale
-        zs[dst] = val
-
-
 @wp.kernel(launch_bounds=SLICED_BLOCK_DIM)
 def sinkhorn_forward_shift(
     scores: wp.array3d(dtype=Any),
@@ -1183,11 +1198,24 @@ def sinkhorn_forward_shift(
         return
     scratch = wp.tile_zeros(shape=(1, SLICED_BLOCK_DIM), dtype=alpha.dtype, storage="shared")
     zs = wp.tile_zeros(shape=(SHIFT_TILE_FLOATS,), dtype=wp.float32, storage="shared")
+    lt = wp.log(type(zero)(m + n))
 
-    # stage rows 0 .. srows - 1 of the scores (row stride ns = N | 1)
+    # stage rows 0 .. srows - 1 of the scores (row stride ns = N | 1); block-uniform loop, one barrier per
+    # bd entries (each tile write is one); out-of-range lanes write the spare last slot
     ns = N + 1 - N % 2
     srows = wp.min(M, stage_floats // ns)
-    stage_rows(zs, int(SHIFT_STAGE_FLOATS), scores, b, lane, bd, srows, ns, 1.0)
+    total = srows * ns
+    for e0 in range(0, total, bd):
+        e = e0 + lane
+        dst = SHIFT_STAGE_FLOATS
+        val = float(0.0)
+        if e < total:
+            i = e // ns
+            j = e % ns
+            if j < N:
+                dst = e
+                val = float(scores[b, i, j])
+        zs[dst] = val
 
     rk = slices_per_line(bd, R)
     rg = slice_stride(bd, R, rk)
@@ -1279,8 +1307,18 @@ def sinkhorn_forward_shift(
                 V[b, sv1, j] = v
             sync_block()
 
-    write_plan(scores, row_mask, col_mask, a, m, n, b, lane, bd, U, V, (num_iters - 1) * store_all,
-               num_iters * store_all, out)
+    su = (num_iters - 1) * store_all
+    sv = num_iters * store_all
+    for e in range(lane, R * C, bd):
+        i = e // C
+        j = e % C
+        r = fill
+        if row_valid(row_mask, b, i, M) and row_valid(col_mask, b, j, N):
+            z = a
+            if i < M and j < N:
+                z = scores[b, i, j]
+            r = z + U[b, su, i] + V[b, sv, j] + lt
+        out[b, i, j] = r
 
 
 for _t in (wp.float32, wp.float64):

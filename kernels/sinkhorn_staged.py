@@ -32,8 +32,7 @@ from typing import Any
 
 import warp as wp
 
-from .intrinsics import ex2
-from .sinkhorn import FILL, LOG2E, SHIFT_HI, SHIFT_LO, log_mu, row_valid, stage_rows, write_plan
+from .sinkhorn import FILL, LOG2E, SHIFT_HI, SHIFT_LO, ex2, log_mu, row_valid, sync_block
 
 wp.set_module_options({"enable_backward": False})
 
@@ -274,7 +273,7 @@ def row_slices(bd: int, srows: int, M: int):
     has a thread per staged row, one for the dustbin and K per global row; else 1 (a thread per row,
     block-stride rounds). Block-uniform."""
     g = M - srows
-    if g == 0 or bd >= int(STAGED_PARTS):  # the partial sums need a slot per lane
+    if g == 0:
         return 1
     k = wp.min(int(STAGED_MAX_SLICES), (bd - srows - 1) // g)
     return wp.max(k, 1)
@@ -294,6 +293,23 @@ def row_role(v: int, srows: int, M: int, k: int):
     if r < k * g:
         return srows + r % g, r // g
     return -1, 0
+
+
+@wp.func
+def stage_scores(zs: Any, scores: wp.array3d(dtype=Any), b: int, lane: int, bd: int, srows: int, ns: int, N: int):
+    """zs[i ns + j] = scores[b, i, j] log2 e for i < srows (block-uniform loop; idle lanes write the spare
+    last slot)."""
+    total = srows * ns
+    for e0 in range(0, total, bd):
+        e = e0 + lane
+        dst = int(STAGED_FLOATS)
+        val = float(0.0)
+        if e < total:
+            j = e % ns
+            if j < N:
+                dst = e
+                val = float(scores[b, e // ns, j]) * float(LOG2E)
+        zs[dst] = val
 
 
 @wp.kernel(launch_bounds=STAGED_BLOCK_DIM)
@@ -341,7 +357,7 @@ def sinkhorn_forward_staged(
     ns = N + 1 - N % 2
     srows = wp.min(M, stage_floats // ns)
     K = row_slices(bd, srows, M)
-    stage_rows(zs, int(STAGED_FLOATS), scores, b, lane, bd, srows, ns, float(LOG2E))
+    stage_scores(zs, scores, b, lane, bd, srows, ns, N)
 
     for j0 in range(0, C, bd):
         j = j0 + lane
@@ -414,8 +430,19 @@ def sinkhorn_forward_staged(
                 V[b, sv1, j] = v
             vs[dst] = v * l2e
 
-    write_plan(scores, row_mask, col_mask, a, m, n, b, lane, bd, U, V, (num_iters - 1) * store_all,
-               num_iters * store_all, out)
+    su = (num_iters - 1) * store_all
+    sv = num_iters * store_all
+    lt = wp.log(type(zero)(m + n))
+    for e in range(lane, R * C, bd):
+        i = e // C
+        j = e % C
+        r = fill
+        if row_valid(row_mask, b, i, M) and row_valid(col_mask, b, j, N):
+            z = a
+            if i < M and j < N:
+                z = scores[b, i, j]
+            r = z + U[b, su, i] + V[b, sv, j] + lt
+        out[b, i, j] = r
 
 
 @wp.kernel(launch_bounds=STAGED_BLOCK_DIM)
@@ -463,7 +490,7 @@ def sinkhorn_backward_duals_staged(
     ns = N + 1 - N % 2
     srows = wp.min(M, stage_floats // ns)
     K = row_slices(bd, srows, M)
-    stage_rows(zs, int(STAGED_FLOATS), scores, b, lane, bd, srows, ns, float(LOG2E))
+    stage_scores(zs, scores, b, lane, bd, srows, ns, N)
     T = num_iters
 
     # gv_T = column sums of G over valid rows
