@@ -176,26 +176,31 @@ def test_shift_fallback_and_staging(monkeypatch):
             torch.testing.assert_close(got, want, rtol=1e-5, atol=tol)
 
 
-@pytest.mark.parametrize("family", ALL_FAMILIES)
-def test_cooperative_blocks_on_cpu(monkeypatch, family):
-    """The CUDA block structure on CPU: Warp's cooperative CPU blocks (fibers, real barriers and shared
-    scratch) with 40 threads per matrix and the transposed row source. Shapes cover several threads per
-    line with idle lanes (13 rows -> 3 slices of 13 lanes, 15 columns -> 2 slices) and lines in chunks
-    (46 rows > 40 threads)."""
+def _cooperative_cpu_blocks(monkeypatch, family: str, threads: int, stage_floats: int) -> None:
+    """Run the CUDA block structure on CPU: Warp's cooperative CPU blocks (fibers, real barriers, shared
+    tiles) with ``threads`` per matrix, the transposed row source and fp32 staging of ``stage_floats``."""
     import warp as wp
 
     from miretr_fast.bindings import runtime
     from miretr_fast.bindings import sinkhorn as bind
 
     runtime.ensure_init()
-    if not hasattr(wp.config, "enable_cpu_blocks"):
-        pytest.skip("this Warp has no cooperative CPU blocks")
+    assert hasattr(wp.config, "enable_cpu_blocks"), "the pinned Warp (1.19) has cooperative CPU blocks"
     monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
-    monkeypatch.setattr(bind, "CPU_BLOCK_DIM", 40)
+    monkeypatch.setattr(bind, "CPU_BLOCK_DIM", threads)
     monkeypatch.setattr(bind, "TRANSPOSED_ROWS", {"cpu"})
     monkeypatch.setattr(bind, "FAMILY", family)
     monkeypatch.setattr(bind, "STAGE_ON_CPU", True)
-    monkeypatch.setattr(bind, "STAGE_FLOATS", 7 * 15)  # shift-smem: rows 0..6 staged (fp32 case below)
+    monkeypatch.setattr(bind, "STAGE_FLOATS", stage_floats)
+
+
+@pytest.mark.parametrize("family", ALL_FAMILIES)
+def test_cooperative_blocks_on_cpu(monkeypatch, family):
+    """The CUDA block structure on CPU: Warp's cooperative CPU blocks (fibers, real barriers and shared
+    scratch) with 40 threads per matrix and the transposed row source. Shapes cover several threads per
+    line with idle lanes (13 rows -> 3 slices of 13 lanes, 15 columns -> 2 slices) and lines in chunks
+    (46 rows > 40 threads)."""
+    _cooperative_cpu_blocks(monkeypatch, family, 40, 7 * 15)  # shift-smem: rows 0..6 staged (fp32 case below)
     for shape in ((3, 12, 14), (2, 45, 20)):
         g = torch.Generator().manual_seed(shape[1])
         scores = torch.randn(shape, generator=g, dtype=torch.float64) * 2
@@ -223,25 +228,19 @@ def test_staged_sliced_rows_cooperative(monkeypatch, scale):
     other 14 rows split over 4 threads each (8 + 1 + 4 * 14 = 65 lanes would not fit, so 3 slices: 8 + 1 +
     42 = 51), forward and gradients against float64 torch autograd; scale 300 makes the shifted sums leave
     their window so lines fall back to the exact log-sum-exp."""
-    import warp as wp
-
-    from miretr_fast.bindings import runtime
-    from miretr_fast.bindings import sinkhorn as bind
-
-    runtime.ensure_init()
-    if not hasattr(wp.config, "enable_cpu_blocks"):
-        pytest.skip("this Warp has no cooperative CPU blocks")
-    monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
-    monkeypatch.setattr(bind, "CPU_BLOCK_DIM", 64)
-    monkeypatch.setattr(bind, "TRANSPOSED_ROWS", {"cpu"})
-    monkeypatch.setattr(bind, "FAMILY", "staged")
-    monkeypatch.setattr(bind, "STAGE_ON_CPU", True)
-    monkeypatch.setattr(bind, "STAGE_FLOATS", 8 * 19)  # N = 18: row stride 19, rows 0..7 staged
+    _cooperative_cpu_blocks(monkeypatch, "staged", 64, 8 * 19)  # N = 18: row stride 19, rows 0..7 staged
     g = torch.Generator().manual_seed(5)
     scores = (torch.rand((3, 22, 18), generator=g, dtype=torch.float64) * 2 - 1) * scale
     rm, cm = random_masks(3, 22, 18, g, p=0.8)
     cm[1] = False
     grad = torch.randn((3, 23, 19), generator=g, dtype=torch.float64)
+    from miretr_fast.bindings import sinkhorn as bind
+
+    # the staged partial-sum tile has STAGED_PARTS - 1 lane slots: wider CPU blocks are capped
+    monkeypatch.setattr(bind, "CPU_BLOCK_DIM", 1024)
+    cpu = torch.device("cpu")
+    assert bind._block_dim(cpu, "staged") == 512 and bind._block_dim(cpu, "sliced") == 1024
+    monkeypatch.setattr(bind, "CPU_BLOCK_DIM", 64)
     s32 = scores.float().double()  # the fp32 values, so both sides see the same scores
     got = _warp_run(s32.float(), 0.4, 12, rm, cm, grad.float())
     want_s = s32.clone().requires_grad_()
