@@ -3,8 +3,9 @@
 ``FAMILY`` (module flag) selects the kernels: ``"auto"`` (default: the staged kernels of
 :mod:`kernels.sinkhorn_staged` for lines up to ``STAGED_LINES`` long, above the shift-smem forward and the
 sliced backward; the H100 numbers behind it are at FAMILY below) or one family of
-``FAMILIES``: ``"staged"`` (a thread per row/column, scores and duals in shared memory), ``"lines"`` (a warp per row/column), ``"sliced"`` / ``"sliced512"`` (several threads per
-row/column merged through shared memory, 1024 / 512 threads), ``"serial"`` (a thread per row/column, 288
+``FAMILIES``: ``"staged"`` (a thread per row/column, scores and duals in shared memory), ``"lines"`` (a
+warp per row/column), ``"sliced"`` / ``"sliced512"`` (several threads per row/column merged through shared
+memory, 1024 / 512 threads), ``"serial"`` (a thread per row/column, 288
 threads), ``"shift"`` / ``"shift512"`` / ``"shift-smem"`` / ``"shift-smem512"`` (the sliced layout with a
 max-free shifted inner loop, optionally fp32 rows staged in shared memory; sliced backward).
 ``SLICED`` picks between sliced and serial when FAMILY is ``"legacy"``.
@@ -189,7 +190,8 @@ def backward(scores, alpha, num_iters, row_mask, col_mask, counts, U, V, grad_ou
     tail = [num_iters, runtime.wp_array(U), runtime.wp_array(V), runtime.wp_array(grad_out)]
     _launch_tiled(_kernels(fam)[1], b,
                   _views(scores, alpha, row_mask, col_mask, counts, fam) + [num_iters] + _width_arg(device, fam)
-                  + _stage_arg(scores, fam, backward=True) + tail[1:] + [runtime.wp_array(GU), runtime.wp_array(GV)], device, fam)
+                  + _stage_arg(scores, fam, backward=True) + tail[1:] + [runtime.wp_array(GU), runtime.wp_array(GV)],
+                  device, fam)
     common = [runtime.wp_array(scores), runtime.wp_array(alpha.reshape(1)), runtime.wp_array(row_mask),
               runtime.wp_array(col_mask), runtime.wp_array(counts)] + tail
     grad_scores = torch.empty_like(scores)
