@@ -1,8 +1,8 @@
 """log_sinkhorn: torch reference vs Warp, B = 16/128/512 matrices of (S+1) x (S+1), S = 64/128/256, 100
 iterations, forward and forward+backward, with peak memory. CPU runs only the small cases. ``warp`` is the
 default ("auto": the staged kernels for lines up to 320, else shift-smem + sliced) kernel selection; on
-CUDA every family of ``bindings.sinkhorn.FAMILIES`` runs too, as backend ``warp-<family>``, for A/B (bench/sweep_sinkhorn.py
-prints them all as one table)."""
+CUDA every family of ``bindings.sinkhorn.FAMILIES`` runs too, as backend ``warp-<family>``, for A/B
+(bench/sweep_sinkhorn.py prints them all as one table)."""
 import contextlib
 
 import pytest
