@@ -314,16 +314,31 @@ def print_report(reps, file=sys.stdout):
           file=file)
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def scene_arguments(ap: argparse.ArgumentParser, split: str, scenes: int) -> None:
+    """The command-line options this tool shares with tools/sweep_pipeline.py."""
     ap.add_argument("--config", default="complete")
     ap.add_argument("--weights", default=None)
     ap.add_argument("--protocol", default=None, help="scene protocol (default: the config name)")
-    ap.add_argument("--split", default="test", choices=list(BASE_SEEDS))
-    ap.add_argument("--scenes", type=int, default=5)
-    ap.add_argument("--first", type=int, default=0, help="first scene index")
+    ap.add_argument("--split", default=split, choices=list(BASE_SEEDS))
+    ap.add_argument("--scenes", type=int, default=scenes)
     ap.add_argument("--backend", default="warp")
     ap.add_argument("--cache", default=None, help="directory of cached model passes (read / written)")
+
+
+def open_scenes(args, count: int):
+    """(model, weights info, scene protocol, the first ``count`` scenes of the split, cache dir or None) for
+    the parsed :func:`scene_arguments`; gradients off."""
+    torch.set_grad_enabled(False)
+    model, info = load_model(args.config, args.weights, "cpu", warn=False)
+    protocol = args.protocol or (args.config if args.config in ("bin", "complete") else "bin")
+    ds = SyntheticSceneDataset(protocol, args.split, count, base_seed=BASE_SEEDS[args.split], config=DataConfig())
+    return model, info, protocol, ds, Path(args.cache) if args.cache else None
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    scene_arguments(ap, "test", 5)
+    ap.add_argument("--first", type=int, default=0, help="first scene index")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="PipelineConfig override (repeatable; superpoint_per_ref, num_correspondences and "
                          "mask_threshold change the model pass and get their own cache files)")
@@ -331,18 +346,13 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     data_cfg = DataConfig()
-    torch.set_grad_enabled(False)
-    model, info = load_model(args.config, args.weights, "cpu", warn=False)
-    protocol = args.protocol or (args.config if args.config in ("bin", "complete") else "bin")
+    model, info, protocol, ds, cache = open_scenes(args, args.first + args.scenes)
     over = {}
     for kv in args.set:
         k, v = kv.split("=", 1)
         cur = getattr(PipelineConfig(), k)
         over[k] = None if v == "None" else (type(cur)(v) if cur is not None else int(v))
     pcfg = PipelineConfig.for_model(model.config, **over)
-    ds = SyntheticSceneDataset(protocol, args.split, args.first + args.scenes, base_seed=BASE_SEEDS[args.split],
-                               config=data_cfg)
-    cache = Path(args.cache) if args.cache else None
     reps = []
     for i in range(args.first, args.first + args.scenes):
         item = ds[i]

@@ -30,8 +30,7 @@ import torch
 import miretr_fast
 from miretr_fast import metrics, ops
 from miretr_fast.data.config import DataConfig
-from miretr_fast.data.dataset import SyntheticSceneDataset
-from miretr_fast.pipeline import PipelineConfig, load_model
+from miretr_fast.pipeline import PipelineConfig
 import miretr_fast.pipeline.register  # noqa: F401  (the module, not the function of the package)
 from miretr_fast.model import superpoint_matching
 from miretr_fast.pipeline.candidates import Candidates, instance_candidates, predicted_masks
@@ -40,8 +39,7 @@ from miretr_fast.pipeline.selection import select_instances
 
 register_module = sys.modules["miretr_fast.pipeline.register"]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from diagnose_recall import register_capturing_ot  # noqa: E402  (the same capture as the stage audit)
-BASE_SEEDS = {"test": 20_000_000, "val": 10_000_000, "train": 0}
+from diagnose_recall import open_scenes, register_capturing_ot, scene_arguments  # noqa: E402  (shared with the audit)
 CAND_KEYS = ("ref_anchor", "src_anchor", "ref_idx", "ref_masks", "src_idx", "src_masks")
 
 
@@ -122,14 +120,8 @@ def run_setting(cached, item, pcfg, data_cfg, backend):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--config", default="complete")
-    ap.add_argument("--weights", default=None)
-    ap.add_argument("--protocol", default=None, help="scene protocol (default: the config name)")
-    ap.add_argument("--split", default="val", choices=list(BASE_SEEDS))
-    ap.add_argument("--scenes", type=int, default=8)
-    ap.add_argument("--backend", default="warp")
+    scene_arguments(ap, "val", 8)
     ap.add_argument("--nc", type=int, nargs="+", default=[], help="N_c values to build candidates + OT for")
-    ap.add_argument("--cache", default=None, help="directory of cached model passes (read / written)")
     ap.add_argument("--setting", action="append", default=[], help="'default' or key=value[,key=value...]")
     ap.add_argument("--json", default=None)
     ap.add_argument("--check", action="store_true", help="scene 0: re-run the default N_c's candidates + OT "
@@ -138,12 +130,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     data_cfg = DataConfig()
-    torch.set_grad_enabled(False)
-    model, info = load_model(args.config, args.weights, "cpu", warn=False)
-    protocol = args.protocol or (args.config if args.config in ("bin", "complete") else "bin")
+    model, info, protocol, ds, cache = open_scenes(args, args.scenes)
     base_cfg = PipelineConfig.for_model(model.config)
-    ds = SyntheticSceneDataset(protocol, args.split, args.scenes, base_seed=BASE_SEEDS[args.split], config=data_cfg)
-    cache = Path(args.cache) if args.cache else None
     items, passes = [], []
     for i in range(args.scenes):
         item = ds[i]
