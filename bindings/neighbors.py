@@ -243,11 +243,11 @@ def knn_grid(s_points: torch.Tensor, s_lengths: torch.Tensor, kk: int) -> CellGr
     return _build(s_points, cloud, *_layout(mins, maxs, counts, refined), count_occupied=True)
 
 
-def is_self_search(q_points: torch.Tensor, s_points: torch.Tensor) -> bool:
-    """The queries are the supports themselves (same storage, shape and strides): run in cell order.
-    (Also used to tell that two lengths tensors are one.)"""
-    return (q_points.data_ptr() == s_points.data_ptr() and q_points.shape == s_points.shape
-            and q_points.stride() == s_points.stride() and q_points.dtype == s_points.dtype)
+def same_tensor(a: torch.Tensor, b: torch.Tensor) -> bool:
+    """Same storage, shape, strides and dtype. For the points: a self search (queries = supports), run in
+    cell order; for the lengths: the queries' clouds are the supports' (their cloud ids are reused)."""
+    return (a.data_ptr() == b.data_ptr() and a.shape == b.shape and a.stride() == b.stride()
+            and a.dtype == b.dtype)
 
 
 def _thread_order(grid: CellGrid, self_search: bool, device) -> torch.Tensor:
@@ -260,7 +260,7 @@ def _query_args(q_points: torch.Tensor, q_lengths: torch.Tensor, grid: CellGrid,
     """Kernel query arguments: points, cloud ids and the thread order. A self search whose lengths are the
     supports' lengths tensor reuses the grid's cloud ids (no launches)."""
     vec = runtime.vec3_dtype(q_points.dtype)
-    same_clouds = self_search and s_lengths is not None and is_self_search(q_lengths, s_lengths)
+    same_clouds = self_search and s_lengths is not None and same_tensor(q_lengths, s_lengths)
     q_cloud = grid.cloud if same_clouds else cloud_ids(q_lengths, q_points.shape[0])
     return vec, [runtime.typed(q_points, vec), q_cloud, _thread_order(grid, self_search, q_points.device)]
 
@@ -277,7 +277,7 @@ def radius_count(q_points, s_points, q_lengths, s_lengths, radius: float) -> tor
         return counts
     q_points, s_points = q_points.contiguous(), s_points.contiguous()
     grid = radius_grid(s_points, s_lengths, radius)
-    vec, qargs = _query_args(q_points, q_lengths, grid, is_self_search(q_points, s_points), s_lengths)
+    vec, qargs = _query_args(q_points, q_lengths, grid, same_tensor(q_points, s_points), s_lengths)
     gargs = grid.args(vec)
     r2 = _scalar(q_points.dtype)(radius * radius)
     runtime.launch(k.radius_count, nq, qargs + [gargs[0]] + gargs[2:] + [r2, counts], device)
@@ -297,7 +297,7 @@ def radius_search(q_points, s_points, q_lengths, s_lengths, radius: float, neigh
         limit = max(1, min(limit, top))
     kernel = k.radius_select_kernel(limit, _scalar(q_points.dtype), device.type == "cuda")
     grid = radius_grid(s_points, s_lengths, radius)
-    vec, qargs = _query_args(q_points, q_lengths, grid, is_self_search(q_points, s_points), s_lengths)
+    vec, qargs = _query_args(q_points, q_lengths, grid, same_tensor(q_points, s_points), s_lengths)
     r2 = _scalar(q_points.dtype)(radius * radius)
     # the kernel writes every entry of its (nq, limit) body, padding included
     if limit < neighbor_limit:
@@ -325,7 +325,7 @@ def knn(q_points, s_points, kk: int, q_lengths, s_lengths):
         width = max(1, min(kk, int(s_lengths.max())))
     kernel = k.knn_select_kernel(width, _scalar(q_points.dtype), device.type == "cuda")
     grid = knn_grid(s_points, s_lengths, width)
-    vec, qargs = _query_args(q_points, q_lengths, grid, is_self_search(q_points, s_points), s_lengths)
+    vec, qargs = _query_args(q_points, q_lengths, grid, same_tensor(q_points, s_points), s_lengths)
     d_body = dist if width == kk else torch.empty((nq, width), dtype=q_points.dtype, device=device)
     i_body = index if width == kk else torch.empty((nq, width), dtype=torch.int64, device=device)
     runtime.launch(kernel, nq, qargs + grid.args(vec) + [width, wp.int64(ns), d_body,
