@@ -5,8 +5,12 @@ Beside inlier counting and ADD, ``extra_info["bandwidth_bound_ms"]`` is the time
 (inputs read once, outputs written once) take at H100 HBM3 bandwidth (3.35 TB/s), and
 ``extra_info["roofline_bound_ms"]`` = max(bytes / 3.35 TB/s, flops / 67 TFLOP/s fp32) also counts the arithmetic
 (for ADD / ADD-S the C^2 P (P) point evaluations dominate). On CUDA the previous Warp kernels run as
-"warp-legacy" beside the new ones.
+"warp-legacy" beside the new ones (and the 4-poses-per-thread inlier counting as "warp-x4"), and
+``extra_info["device_ms"]`` is the GPU time per call (profiler kernel durations, no host reads): the number to
+set beside the bounds, while the median latency also pays Python, launch and the one validation read.
 """
+import contextlib
+
 import pytest
 import torch
 from scipy.spatial.transform import Rotation
@@ -34,11 +38,37 @@ def _backends(device):
     return ("torch", "warp", "warp-legacy") if device == "cuda" else ("torch", "warp")
 
 
+def _inlier_backends(device):
+    # "warp-x4": the previous register-blocked kernel (4 poses per thread), beside the wide default
+    return ("torch", "warp", "warp-x4", "warp-legacy") if device == "cuda" else ("torch", "warp")
+
+
+@contextlib.contextmanager
+def _blocked_counting():
+    from miretr_fast.bindings import poses as bpo  # noqa: PLC0415
+
+    old, bpo.WIDE = bpo.WIDE, False
+    try:
+        yield
+    finally:
+        bpo.WIDE = old
+
+
+def _inlier_call(backend, fn):
+    if backend == "warp-x4":
+        def call():
+            with _blocked_counting():
+                return fn("warp")
+        return call
+    return backend_call(backend, fn)
+
+
 def _params(sizes):
     return [(b, c, d) for c in sizes for d in device_params(cpu_ok=c <= 10_000) for b in _backends(d)]
 
 
-@pytest.mark.parametrize("backend,c,device", _params(SIZES))
+@pytest.mark.parametrize("backend,c,device", [(b, c, d) for c in SIZES for d in device_params(cpu_ok=c <= 10_000)
+                                              for b in _inlier_backends(d)])
 def test_count_inliers(benchmark, backend, c, device):
     rot, trans = poses(c, device)
     g = torch.Generator().manual_seed(1)
@@ -46,10 +76,10 @@ def test_count_inliers(benchmark, backend, c, device):
     ref = (src + 0.05 * torch.randn(SHARED, 3, generator=g).to(device))
     nbytes = c * (9 + 3) * 4 + 2 * SHARED * 12 + c * 8 + c * SHARED  # poses, correspondences, counts, bool mask
     flops = c * SHARED * 24  # R x + t - y (18), squared norm (5), compare
-    measure(benchmark, backend_call(backend, lambda b: ops.count_inliers(rot, trans, src, ref, 0.1, return_mask=True,
+    measure(benchmark, _inlier_call(backend, lambda b: ops.count_inliers(rot, trans, src, ref, 0.1, return_mask=True,
                                                                           backend=b)),
             op="count_inliers (+mask)", case=f"C={c:,} P={SHARED:,}", backend=backend, device=device,
-            bandwidth_bound_ms=_bound_ms(nbytes), roofline_bound_ms=roofline_ms(nbytes, flops))
+            bandwidth_bound_ms=_bound_ms(nbytes), roofline_bound_ms=roofline_ms(nbytes, flops), device_time=True)
 
 
 def _add_params():
@@ -71,7 +101,7 @@ def test_pairwise_add(benchmark, backend, device, symmetric):
                                                                          backend=b)),
             op="pairwise_add (ADD-S)" if symmetric else "pairwise_add (ADD)", case=f"C=256 P={p:,}",
             backend=backend, device=device, bandwidth_bound_ms=_bound_ms(nbytes),
-            roofline_bound_ms=roofline_ms(nbytes, flops))
+            roofline_bound_ms=roofline_ms(nbytes, flops), device_time=True)
 
 
 @pytest.mark.parametrize("backend,c,device", _params(SIZES))

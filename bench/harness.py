@@ -87,9 +87,32 @@ def peak_memory_mb(fn: Callable[[], object], device: str) -> float | None:
     return max(0, peak - base) / 1024
 
 
+def device_time_ms(fn: Callable[[], object], reps: int = 20) -> float | None:
+    """CUDA: milliseconds of GPU work per call of ``fn``, the summed durations of the kernels (and memsets /
+    copies) the profiler records over ``reps`` calls, divided by ``reps``. ``fn`` runs inside
+    ``ops.trusted_inputs`` (no host reads), so this is what a bandwidth or roofline bound speaks of; the
+    median per-call latency beside it adds the Python and launch overhead. None if the profiler records no
+    device activity (no CUPTI)."""
+    from torch.autograd import DeviceType
+    from torch.profiler import ProfilerActivity, profile
+
+    from miretr_fast import ops
+
+    with ops.trusted_inputs():
+        fn()
+        torch.cuda.synchronize()
+        with profile(activities=[ProfilerActivity.CUDA]) as prof:
+            for _ in range(reps):
+                fn()
+            torch.cuda.synchronize()
+    total_us = sum(e.time_range.elapsed_us() for e in prof.events() if e.device_type == DeviceType.CUDA)
+    return total_us / reps / 1e3 if total_us > 0 else None
+
+
 def measure(benchmark, fn: Callable[[], object], *, op: str, case: str, backend: str, device: str,
-            rounds: int | None = None, **extra) -> None:
-    """Warm up, record peak memory, then time ``fn`` (synchronised) with pytest-benchmark."""
+            rounds: int | None = None, device_time: bool = False, **extra) -> None:
+    """Warm up, record peak memory, then time ``fn`` (synchronised) with pytest-benchmark. ``device_time``:
+    on CUDA also record :func:`device_time_ms` as ``extra_info["device_ms"]``."""
     import time
 
     start = time.perf_counter()
@@ -97,6 +120,11 @@ def measure(benchmark, fn: Callable[[], object], *, op: str, case: str, backend:
     sync(device)
     first = time.perf_counter() - start
     mem = peak_memory_mb(fn, device)
+    if device_time and device == "cuda":
+        try:
+            extra["device_ms"] = device_time_ms(fn)
+        except Exception as exc:  # noqa: BLE001 - a profiler problem must not lose the latency timing
+            extra["device_ms_error"] = repr(exc)[:200]
 
     def timed():
         fn()

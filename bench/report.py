@@ -52,16 +52,24 @@ def render(items: list[dict]) -> str:
     for op in sorted(by_op):
         group = by_op[op]
         base = {(r["case"], r["device"]): r for r in group if r["backend"] == "torch"}
+        # ops whose benchmark prints a bound: also the GPU time per call and the bound (bench_poses docstring)
+        bounded = any("roofline_bound_ms" in r or "device_ms" in r for r in group)
+        extra_head = " device ms | roofline bound ms |" if bounded else ""
         lines.append(f"### {op}\n")
-        lines.append("| case | device | backend | median ms | peak MiB | speed-up vs torch |")
-        lines.append("|---|---|---|---:|---:|---:|")
+        lines.append(f"| case | device | backend | median ms | peak MiB | speed-up vs torch |{extra_head}")
+        lines.append("|---|---|---|---:|---:|---:|" + ("---:|---:|" if bounded else ""))
         for r in sorted(group, key=lambda r: (r["case"], r["device"], r["backend"] != "torch", r["backend"])):
             ref = base.get((r["case"], r["device"]))
             speed = f"{ref['median_s'] / r['median_s']:.1f}x" if ref and r is not ref else ""
             mem = r.get("peak_mem_mb")
             mem_s = "" if mem is None else f"{mem:.1f}"
+            extra = ""
+            if bounded:
+                dev, bound = r.get("device_ms"), r.get("roofline_bound_ms")
+                extra = f" {'' if dev is None else f'{dev:.3g}'} | {'' if bound is None else f'{bound:.3g}'} |"
             lines.append(
                 f"| {r['case']} | {r['device']} | {r['backend']} | {_fmt_ms(r['median_s'])} | {mem_s} | {speed} |"
+                + extra
             )
         lines.append("")
     return "\n".join(lines)

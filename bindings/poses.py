@@ -26,6 +26,11 @@ INLIER_CHUNK = 4096
 # counts are plain stores; beyond that, one integer atomic per pose and chunk).
 BLOCKED_LANES = 256
 BLOCKED_CHUNK_QUADS = 16384
+# Wide counting (8 poses per thread, the default for float32; float64 would spill): one warp per block on CUDA; a thread's mask words double as
+# byte counters, so it may walk at most 255 quads of a chunk (chunk = 255 * lanes quads at most).
+WIDE = True
+WIDE_LANES = 32
+WIDE_MAX_QUADS_PER_THREAD = 255
 DISTANCE_LANES = 64
 REFINE_LANES = 32
 
@@ -110,8 +115,14 @@ def _count_blocked(rot, trans, src, ref, tau: float, return_mask: bool, check: b
         counts = torch.zeros(c, dtype=torch.int64, device=device)
         return (counts, torch.zeros((c, p), dtype=torch.bool, device=device)) if return_mask else counts
     quads = -(-p // 4)
-    lanes = lanes_for(device, BLOCKED_LANES)
-    chunk_quads = BLOCKED_CHUNK_QUADS if device.type == "cuda" else quads
+    if WIDE and src.dtype == torch.float32:
+        kernel, poses_per_block = k.count_inliers_wide, 8
+        lanes = lanes_for(device, WIDE_LANES)
+        chunk_quads = min(quads, WIDE_MAX_QUADS_PER_THREAD * lanes)
+    else:
+        kernel, poses_per_block = k.count_inliers_blocked, 4
+        lanes = lanes_for(device, BLOCKED_LANES)
+        chunk_quads = BLOCKED_CHUNK_QUADS if device.type == "cuda" else quads
     chunks = -(-quads // chunk_quads)
     counts = (torch.zeros if chunks > 1 else torch.empty)(c, dtype=torch.int64, device=device)
     packed = return_mask and p % 4 == 0
@@ -124,7 +135,7 @@ def _count_blocked(rot, trans, src, ref, tau: float, return_mask: bool, check: b
         words, bytes_ = _placeholder(device, torch.int32), _placeholder(device, torch.bool)
     flags = torch.zeros(8, dtype=torch.int32, device=device) if check else _placeholder(device, torch.int32)
     runtime.launch(
-        k.count_inliers_blocked, (-(-c // 4) * chunks, lanes),
+        kernel, (-(-c // poses_per_block) * chunks, lanes),
         [m3(rot.detach()), v3(trans.detach()), v3(src.detach()), v3(ref.detach()), _scalar(tau * tau, src.dtype),
          c, p, chunk_quads, chunks, int(return_mask), int(packed), int(check), words, bytes_, counts, flags],
         device, block_dim=lanes,

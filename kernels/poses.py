@@ -526,6 +526,191 @@ def count_inliers_blocked(
                     wp.atomic_add(counts, c, wp.int64(tot[i]))
 
 
+# ------------------------------------------------------------------------------------------------------------
+# Wide inlier counting (the default for float32): ``dim = (pose_octets * chunks, lanes)``, ``block_dim = lanes``
+# (one warp on CUDA). Every thread keeps 8 poses in registers and walks the chunk's correspondence quads with
+# stride ``lanes``: each loaded quad serves 32 pose-point tests (0.75 loads per test), the residual is 12 FMA-
+# friendly ops (``(t - y) + R x`` evaluated left to right, so no add is left outside an FMA chain), and the
+# mask words of the quad double as counters: bytes are summed in a uint32 per pose (at most 255 iterations per
+# thread, which the binding guarantees through the chunk size), folded once at the end. Full quads only in
+# the loop; the last partial quad (P % 4 != 0, byte stores) is lane 0's after it.
+
+vec8i = wp.types.vector(length=8, dtype=wp.int32)
+
+
+@wp.func
+def residual_sq(r: Any, t: Any, x: Any, y: Any):
+    """|R x + t - y|^2, evaluated as ``(t - y) + R x`` so each component is one add and three FMAs."""
+    d0 = (t[0] - y[0]) + r[0, 0] * x[0] + r[0, 1] * x[1] + r[0, 2] * x[2]
+    d1 = (t[1] - y[1]) + r[1, 0] * x[0] + r[1, 1] * x[1] + r[1, 2] * x[2]
+    d2 = (t[2] - y[2]) + r[2, 0] * x[0] + r[2, 1] * x[1] + r[2, 2] * x[2]
+    return d0 * d0 + d1 * d1 + d2 * d2
+
+
+@wp.func
+def full_quad_word(r: Any, t: Any, x0: Any, x1: Any, x2: Any, x3: Any, y0: Any, y1: Any, y2: Any, y3: Any,
+                   tau_sq: Any):
+    """Mask word of 4 correspondences under one pose: byte i is 1 where point i is an inlier."""
+    word = wp.uint32(0)
+    if residual_sq(r, t, x0, y0) < tau_sq:
+        word = word | wp.uint32(1)
+    if residual_sq(r, t, x1, y1) < tau_sq:
+        word = word | wp.uint32(256)
+    if residual_sq(r, t, x2, y2) < tau_sq:
+        word = word | wp.uint32(65536)
+    if residual_sq(r, t, x3, y3) < tau_sq:
+        word = word | wp.uint32(16777216)
+    return word
+
+
+@wp.func
+def byte_sum(word: wp.uint32):
+    """Sum of the 4 bytes of ``word`` (each <= 255)."""
+    m = wp.uint32(255)
+    return int((word & m) + ((word >> wp.uint32(8)) & m) + ((word >> wp.uint32(16)) & m) + (word >> wp.uint32(24)))
+
+
+@wp.func
+def emit_word(word: wp.uint32, c: int, last: int, quad: int, num_points: int, write_mask: int, packed: int,
+              mask_words: wp.array(dtype=wp.int32), mask_bytes: wp.array(dtype=wp.bool)):
+    if write_mask != 0 and c <= last:
+        store_quad(int(word), c, quad, 4, num_points, packed, mask_words, mask_bytes)
+
+
+@wp.kernel
+def count_inliers_wide(
+    rot: wp.array(dtype=Any),
+    trans: wp.array(dtype=Any),
+    src: wp.array(dtype=Any),
+    ref: wp.array(dtype=Any),
+    tau_sq: Any,
+    num_poses: int,
+    num_points: int,
+    chunk_quads: int,
+    num_chunks: int,
+    write_mask: int,
+    packed: int,
+    check: int,
+    mask_words: wp.array(dtype=wp.int32),
+    mask_bytes: wp.array(dtype=wp.bool),
+    counts: wp.array(dtype=wp.int64),
+    flags: wp.array(dtype=wp.int32),
+):
+    block, lane = wp.tid()
+    lanes = wp.block_dim()
+    g = block // num_chunks
+    chunk = block - g * num_chunks
+    c0 = 8 * g
+    last = num_poses - 1
+    r0 = rot[wp.min(c0, last)]
+    r1 = rot[wp.min(c0 + 1, last)]
+    r2 = rot[wp.min(c0 + 2, last)]
+    r3 = rot[wp.min(c0 + 3, last)]
+    r4 = rot[wp.min(c0 + 4, last)]
+    r5 = rot[wp.min(c0 + 5, last)]
+    r6 = rot[wp.min(c0 + 6, last)]
+    r7 = rot[wp.min(c0 + 7, last)]
+    t0 = trans[wp.min(c0, last)]
+    t1 = trans[wp.min(c0 + 1, last)]
+    t2 = trans[wp.min(c0 + 2, last)]
+    t3 = trans[wp.min(c0 + 3, last)]
+    t4 = trans[wp.min(c0 + 4, last)]
+    t5 = trans[wp.min(c0 + 5, last)]
+    t6 = trans[wp.min(c0 + 6, last)]
+    t7 = trans[wp.min(c0 + 7, last)]
+    if check != 0 and lane == 0 and chunk == 0:
+        finite_r = wp.isfinite(r0) and wp.isfinite(r1) and wp.isfinite(r2) and wp.isfinite(r3)
+        if not (finite_r and wp.isfinite(r4) and wp.isfinite(r5) and wp.isfinite(r6) and wp.isfinite(r7)):
+            flags[0] = 1
+        finite_t = wp.isfinite(t0) and wp.isfinite(t1) and wp.isfinite(t2) and wp.isfinite(t3)
+        if not (finite_t and wp.isfinite(t4) and wp.isfinite(t5) and wp.isfinite(t6) and wp.isfinite(t7)):
+            flags[1] = 1
+    full_quads = num_points // 4
+    q_begin = chunk * chunk_quads
+    q_end = wp.min(q_begin + chunk_quads, full_quads)
+    a0 = wp.uint32(0)
+    a1 = wp.uint32(0)
+    a2 = wp.uint32(0)
+    a3 = wp.uint32(0)
+    a4 = wp.uint32(0)
+    a5 = wp.uint32(0)
+    a6 = wp.uint32(0)
+    a7 = wp.uint32(0)
+    for q in range(q_begin + lane, q_end, lanes):
+        p = 4 * q
+        x0 = src[p]
+        x1 = src[p + 1]
+        x2 = src[p + 2]
+        x3 = src[p + 3]
+        y0 = ref[p]
+        y1 = ref[p + 1]
+        y2 = ref[p + 2]
+        y3 = ref[p + 3]
+        if check != 0 and g == 0:
+            if not (wp.isfinite(x0) and wp.isfinite(x1) and wp.isfinite(x2) and wp.isfinite(x3)):
+                flags[2] = 1
+            if not (wp.isfinite(y0) and wp.isfinite(y1) and wp.isfinite(y2) and wp.isfinite(y3)):
+                flags[3] = 1
+        w = full_quad_word(r0, t0, x0, x1, x2, x3, y0, y1, y2, y3, tau_sq)
+        a0 += w
+        emit_word(w, c0, last, q, num_points, write_mask, packed, mask_words, mask_bytes)
+        w = full_quad_word(r1, t1, x0, x1, x2, x3, y0, y1, y2, y3, tau_sq)
+        a1 += w
+        emit_word(w, c0 + 1, last, q, num_points, write_mask, packed, mask_words, mask_bytes)
+        w = full_quad_word(r2, t2, x0, x1, x2, x3, y0, y1, y2, y3, tau_sq)
+        a2 += w
+        emit_word(w, c0 + 2, last, q, num_points, write_mask, packed, mask_words, mask_bytes)
+        w = full_quad_word(r3, t3, x0, x1, x2, x3, y0, y1, y2, y3, tau_sq)
+        a3 += w
+        emit_word(w, c0 + 3, last, q, num_points, write_mask, packed, mask_words, mask_bytes)
+        w = full_quad_word(r4, t4, x0, x1, x2, x3, y0, y1, y2, y3, tau_sq)
+        a4 += w
+        emit_word(w, c0 + 4, last, q, num_points, write_mask, packed, mask_words, mask_bytes)
+        w = full_quad_word(r5, t5, x0, x1, x2, x3, y0, y1, y2, y3, tau_sq)
+        a5 += w
+        emit_word(w, c0 + 5, last, q, num_points, write_mask, packed, mask_words, mask_bytes)
+        w = full_quad_word(r6, t6, x0, x1, x2, x3, y0, y1, y2, y3, tau_sq)
+        a6 += w
+        emit_word(w, c0 + 6, last, q, num_points, write_mask, packed, mask_words, mask_bytes)
+        w = full_quad_word(r7, t7, x0, x1, x2, x3, y0, y1, y2, y3, tau_sq)
+        a7 += w
+        emit_word(w, c0 + 7, last, q, num_points, write_mask, packed, mask_words, mask_bytes)
+    n = vec8i(byte_sum(a0), byte_sum(a1), byte_sum(a2), byte_sum(a3),
+              byte_sum(a4), byte_sum(a5), byte_sum(a6), byte_sum(a7))
+    tail = full_quads * 4
+    if lane == 0 and tail < num_points and chunk == num_chunks - 1:
+        # the last partial quad: indices clamped to the cloud, points past it masked out by nvalid
+        nvalid = num_points - tail
+        p1 = wp.min(tail + 1, num_points - 1)
+        p2 = wp.min(tail + 2, num_points - 1)
+        x0 = src[tail]
+        x1 = src[p1]
+        x2 = src[p2]
+        y0 = ref[tail]
+        y1 = ref[p1]
+        y2 = ref[p2]
+        if check != 0 and g == 0:
+            if not (wp.isfinite(x0) and wp.isfinite(x1) and wp.isfinite(x2)):
+                flags[2] = 1
+            if not (wp.isfinite(y0) and wp.isfinite(y1) and wp.isfinite(y2)):
+                flags[3] = 1
+        for i in range(8):
+            c = wp.min(c0 + i, last)
+            word, cnt = quad_inliers(rot[c], trans[c], x0, x1, x2, x2, y0, y1, y2, y2, tau_sq, nvalid)
+            n[i] = n[i] + cnt
+            if write_mask != 0 and c0 + i <= last:
+                store_quad(word, c0 + i, full_quads, nvalid, num_points, packed, mask_words, mask_bytes)
+    tot = wp.tile_sum(wp.tile(n, preserve_type=True))[0]
+    if lane == 0:
+        for i in range(8):
+            c = c0 + i
+            if c <= last:
+                if num_chunks == 1:
+                    counts[c] = wp.int64(tot[i])
+                elif tot[i] > 0:
+                    wp.atomic_add(counts, c, wp.int64(tot[i]))
+
+
 @wp.kernel
 def validate_poses(
     rot: wp.array(dtype=Any),
@@ -588,3 +773,7 @@ for _s, _v, _m in ((wp.float32, wp.vec3f, wp.mat33f), (wp.float64, wp.vec3d, wp.
     wp.overload(count_inliers_blocked, {"rot": _ma, "trans": _va, "src": _va, "ref": _va, "tau_sq": _s})
     wp.overload(validate_poses, {"rot": _ma, "trans": _va, "tol": _s, "err": _sa})
     wp.overload(validate_points, {"points": _va})
+# float32 only: 8 float64 poses per thread spill registers; float64 counting keeps count_inliers_blocked
+wp.overload(count_inliers_wide, {"rot": wp.array(dtype=wp.mat33f), "trans": wp.array(dtype=wp.vec3f),
+                                 "src": wp.array(dtype=wp.vec3f), "ref": wp.array(dtype=wp.vec3f),
+                                 "tau_sq": wp.float32})

@@ -307,6 +307,40 @@ def test_count_inliers_mask_packed_and_byte_paths(p):
     assert torch.equal(ops.count_inliers(rot, trans, src, ref, 0.3, backend="warp"), a[0])
 
 
+def _with_blocked(fn):
+    """Runs ``fn`` with the previous 4-poses-per-thread counting kernel instead of the wide one."""
+    from miretr_fast.bindings import poses as bpo
+
+    old = bpo.WIDE
+    bpo.WIDE = False
+    try:
+        return fn()
+    finally:
+        bpo.WIDE = old
+
+
+@pytest.mark.parametrize("c,p", [(1, 5), (7, 4), (8, 1023), (9, 1020), (17, 1024), (20, 2051)])
+def test_count_inliers_wide_matches_blocked(c, p):
+    # poses: a partial last octet (1, 7, 9, 17, 20) or a full one (8); points: a partial last quad (5, 1023, 2051)
+    # or none; on the CPU a thread walks at most 255 quads, so 1023+ points take several chunks (atomics)
+    rot, trans, src, ref = _inlier_case(c=c, p=p, seed=30 + c)
+    wide = ops.count_inliers(rot, trans, src, ref, 0.2, return_mask=True, backend="warp")
+    blocked = _with_blocked(lambda: ops.count_inliers(rot, trans, src, ref, 0.2, return_mask=True, backend="warp"))
+    reference = ops.count_inliers(rot, trans, src, ref, 0.2, return_mask=True, backend="torch")
+    for got in (wide, blocked):
+        assert torch.equal(got[0], reference[0]) and torch.equal(got[1], reference[1])
+    assert torch.equal(wide[0], wide[1].sum(1))
+    assert wide[0].sum() > 0
+
+
+@pytest.mark.parametrize("quads", [255, 256])
+def test_count_inliers_wide_byte_counters_at_their_limit(quads):
+    # every point an inlier: each byte counter of a thread reaches 255 (one chunk) or the chunk splits in two
+    rot, trans, src, ref = _inlier_case(c=9, p=4 * quads, seed=5)
+    counts, mask = ops.count_inliers(rot, trans, src, ref, 1e6, return_mask=True, backend="warp")
+    assert counts.tolist() == [4 * quads] * 9 and bool(mask.all())
+
+
 def test_pose_ops_non_finite_raise_on_warp():
     rot, trans, src, ref = _inlier_case(c=3, p=40)
     bad = src.clone()
@@ -336,14 +370,18 @@ def _with_legacy(fn):
 
 
 @pytest.mark.cuda
-@pytest.mark.parametrize("p", [4096, 70001])
-def test_cuda_count_inliers_blocked_matches_legacy(p):
-    # 4096: packed mask words, one chunk (plain count stores); 70001: byte stores, several chunks (atomics),
-    # 1001 poses: a partial last group of 4
+@pytest.mark.parametrize("p", [4096, 32640, 70001])
+def test_cuda_count_inliers_wide_matches_blocked_and_legacy(p):
+    # 4096: packed mask words, one chunk (plain count stores); 32640: 255 quads per thread, the byte counters'
+    # limit; 70001: byte stores, several chunks (atomics); 1001 poses: partial last groups of 4 and 8
     rot, trans, src, ref = (x.cuda() for x in _inlier_case(c=1001, p=p, seed=25))
     new = ops.count_inliers(rot, trans, src, ref, 0.1, return_mask=True, backend="warp")
+    blocked = _with_blocked(lambda: ops.count_inliers(rot, trans, src, ref, 0.1, return_mask=True, backend="warp"))
     old = _with_legacy(lambda: ops.count_inliers(rot, trans, src, ref, 0.1, return_mask=True, backend="warp"))
-    assert torch.equal(new[0], old[0]) and torch.equal(new[1], old[1])
+    for other in (blocked, old):
+        assert torch.equal(new[0], other[0]) and torch.equal(new[1], other[1])
+    everything = ops.count_inliers(rot[:9], trans[:9], src, ref, 1e6, backend="warp")
+    assert everything.tolist() == [p] * 9
     assert torch.equal(new[0], new[1].sum(1))
     assert torch.equal(ops.count_inliers(rot, trans, src, ref, 0.1, backend="warp"), new[0])
     bad = src.clone()
