@@ -5,7 +5,8 @@ Beside inlier counting and ADD, ``extra_info["bandwidth_bound_ms"]`` is the time
 (inputs read once, outputs written once) take at H100 HBM3 bandwidth (3.35 TB/s), and
 ``extra_info["roofline_bound_ms"]`` = max(bytes / 3.35 TB/s, flops / 67 TFLOP/s fp32) also counts the arithmetic
 (for ADD / ADD-S the C^2 P (P) point evaluations dominate). On CUDA the previous Warp kernels run as
-"warp-legacy" beside the new ones (and the 4-poses-per-thread inlier counting as "warp-x4"), and
+"warp-legacy" beside the new ones (and the 4-poses-per-thread inlier counting as "warp-x4", the split ADD
+with one pose pair per thread as "warp-x1"), and
 ``extra_info["device_ms"]`` is the GPU time per call (profiler kernel durations, no host reads): the number to
 set beside the bounds, while the median latency also pays Python, launch and the one validation read.
 """
@@ -44,20 +45,26 @@ def _inlier_backends(device):
 
 
 @contextlib.contextmanager
-def _blocked_counting():
+def _binding_setting(name: str, value):
     from miretr_fast.bindings import poses as bpo  # noqa: PLC0415
 
-    old, bpo.WIDE = bpo.WIDE, False
+    old = getattr(bpo, name)
+    setattr(bpo, name, value)
     try:
         yield
     finally:
-        bpo.WIDE = old
+        setattr(bpo, name, old)
 
 
-def _inlier_call(backend, fn):
-    if backend == "warp-x4":
+# bench labels of the previous kernel variants: inlier counting with 4 poses per thread ("warp-x4") and the
+# split ADD with one pose pair per thread ("warp-x1")
+VARIANTS = {"warp-x4": ("WIDE", False), "warp-x1": ("ADD_PAIRS_PER_THREAD", 1)}
+
+
+def _variant_call(backend, fn):
+    if backend in VARIANTS:
         def call():
-            with _blocked_counting():
+            with _binding_setting(*VARIANTS[backend]):
                 return fn("warp")
         return call
     return backend_call(backend, fn)
@@ -76,7 +83,7 @@ def test_count_inliers(benchmark, backend, c, device):
     ref = (src + 0.05 * torch.randn(SHARED, 3, generator=g).to(device))
     nbytes = c * (9 + 3) * 4 + 2 * SHARED * 12 + c * 8 + c * SHARED  # poses, correspondences, counts, bool mask
     flops = c * SHARED * 24  # R x + t - y (18), squared norm (5), compare
-    measure(benchmark, _inlier_call(backend, lambda b: ops.count_inliers(rot, trans, src, ref, 0.1, return_mask=True,
+    measure(benchmark, _variant_call(backend, lambda b: ops.count_inliers(rot, trans, src, ref, 0.1, return_mask=True,
                                                                           backend=b)),
             op="count_inliers (+mask)", case=f"C={c:,} P={SHARED:,}", backend=backend, device=device,
             bandwidth_bound_ms=_bound_ms(nbytes), roofline_bound_ms=roofline_ms(nbytes, flops), device_time=True)
@@ -84,7 +91,8 @@ def test_count_inliers(benchmark, backend, c, device):
 
 def _add_params():
     # ADD-S is O(C^2 P^2): CUDA only (on CPU it would take minutes per call)
-    return [(b, d, s) for s in (False, True) for d in device_params(cpu_ok=not s) for b in _backends(d)]
+    return [(b, d, s) for s in (False, True) for d in device_params(cpu_ok=not s)
+            for b in _backends(d) + (("warp-x1",) if d == "cuda" and not s else ())]
 
 
 @pytest.mark.parametrize("backend,device,symmetric", _add_params())
@@ -97,7 +105,7 @@ def test_pairwise_add(benchmark, backend, device, symmetric):
     # is symmetric with a zero diagonal, so that is all the work there is); ADD-S (not symmetric): per ordered
     # pair, point and model point a squared distance + min (~9), plus the P transforms per pair (~20)
     flops = c * (c - 1) // 2 * p * 20 if not symmetric else c * c * (p * p * 9 + p * 20)
-    measure(benchmark, backend_call(backend, lambda b: ops.pairwise_add(rot, trans, pts, symmetric=symmetric,
+    measure(benchmark, _variant_call(backend, lambda b: ops.pairwise_add(rot, trans, pts, symmetric=symmetric,
                                                                          backend=b)),
             op="pairwise_add (ADD-S)" if symmetric else "pairwise_add (ADD)", case=f"C=256 P={p:,}",
             backend=backend, device=device, bandwidth_bound_ms=_bound_ms(nbytes),

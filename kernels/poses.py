@@ -215,6 +215,79 @@ def pose_add_split(
     partial[g, k] = add_sum(dr, dt, points, p0, wp.min(p0 + ADD_POINTS_PER_THREAD, points.shape[0]))
 
 
+@wp.func
+def affine_length(dr: Any, dt: Any, x: Any):
+    """|dr x + dt|, each component as ``dt_i + dr_i0 x_0 + dr_i1 x_1 + dr_i2 x_2`` (three FMAs)."""
+    d = type(dt)(dt[0] + dr[0, 0] * x[0] + dr[0, 1] * x[1] + dr[0, 2] * x[2],
+                 dt[1] + dr[1, 0] * x[0] + dr[1, 1] * x[1] + dr[1, 2] * x[2],
+                 dt[2] + dr[2, 0] * x[0] + dr[2, 1] * x[1] + dr[2, 2] * x[2])
+    return fast_length(d)
+
+
+@wp.kernel
+def pose_add_split4(
+    rot: wp.array(dtype=Any),
+    trans: wp.array(dtype=Any),
+    points: wp.array(dtype=Any),
+    num_poses: int,
+    num_pairs: int,
+    partial: wp.array2d(dtype=Any),
+):
+    """Pairwise ADD for the GPU, part 1, register-blocked: thread (g, j) sums |(R_a - R_b) p + (t_a - t_b)|
+    over model points 64g .. 64g + 63 for the 4 upper-triangle pairs 4j .. 4j + 3 (:func:`tri_pair`) into
+    partial[g, 4j + i]: every model-point load (a broadcast per warp) serves 4 pairs. Per pair, 4 running
+    sums over points p = 0, 1, 2, 3 mod 4, added in a fixed order (deterministic)."""
+    g, j = wp.tid()
+    k0 = 4 * j
+    last = num_pairs - 1
+    a0, b0 = tri_pair(wp.min(k0, last), num_poses)
+    a1, b1 = tri_pair(wp.min(k0 + 1, last), num_poses)
+    a2, b2 = tri_pair(wp.min(k0 + 2, last), num_poses)
+    a3, b3 = tri_pair(wp.min(k0 + 3, last), num_poses)
+    dr0 = rot[a0] - rot[b0]
+    dr1 = rot[a1] - rot[b1]
+    dr2 = rot[a2] - rot[b2]
+    dr3 = rot[a3] - rot[b3]
+    dt0 = trans[a0] - trans[b0]
+    dt1 = trans[a1] - trans[b1]
+    dt2 = trans[a2] - trans[b2]
+    dt3 = trans[a3] - trans[b3]
+    p0 = g * ADD_POINTS_PER_THREAD
+    p1 = wp.min(p0 + ADD_POINTS_PER_THREAD, points.shape[0])
+    zero = type(dt0[0])(0.0)
+    s0 = wp.vector(zero, zero, zero, zero)  # pair 0's running sums over p mod 4, likewise s1 .. s3
+    s1 = s0
+    s2 = s0
+    s3 = s0
+    q4 = p1 - (p1 - p0) % 4
+    for p in range(p0, q4, 4):
+        x0 = points[p]
+        x1 = points[p + 1]
+        x2 = points[p + 2]
+        x3 = points[p + 3]
+        s0 += wp.vector(affine_length(dr0, dt0, x0), affine_length(dr0, dt0, x1), affine_length(dr0, dt0, x2),
+                        affine_length(dr0, dt0, x3))
+        s1 += wp.vector(affine_length(dr1, dt1, x0), affine_length(dr1, dt1, x1), affine_length(dr1, dt1, x2),
+                        affine_length(dr1, dt1, x3))
+        s2 += wp.vector(affine_length(dr2, dt2, x0), affine_length(dr2, dt2, x1), affine_length(dr2, dt2, x2),
+                        affine_length(dr2, dt2, x3))
+        s3 += wp.vector(affine_length(dr3, dt3, x0), affine_length(dr3, dt3, x1), affine_length(dr3, dt3, x2),
+                        affine_length(dr3, dt3, x3))
+    for p in range(q4, p1):
+        x = points[p]
+        s0 += wp.vector(affine_length(dr0, dt0, x), zero, zero, zero)
+        s1 += wp.vector(affine_length(dr1, dt1, x), zero, zero, zero)
+        s2 += wp.vector(affine_length(dr2, dt2, x), zero, zero, zero)
+        s3 += wp.vector(affine_length(dr3, dt3, x), zero, zero, zero)
+    partial[g, wp.min(k0, last)] = (s0[0] + s0[1]) + (s0[2] + s0[3])
+    if k0 + 1 <= last:
+        partial[g, k0 + 1] = (s1[0] + s1[1]) + (s1[2] + s1[3])
+    if k0 + 2 <= last:
+        partial[g, k0 + 2] = (s2[0] + s2[1]) + (s2[2] + s2[3])
+    if k0 + 3 <= last:
+        partial[g, k0 + 3] = (s3[0] + s3[1]) + (s3[2] + s3[3])
+
+
 @wp.kernel
 def mean_columns(values: wp.array2d(dtype=Any), count: int, out: wp.array(dtype=Any)):
     """ADD, part 2: out[k] = (sum of column k, in row order: deterministic) / count (coalesced reads)."""
@@ -763,6 +836,7 @@ for _s, _v, _m in ((wp.float32, wp.vec3f, wp.mat33f), (wp.float64, wp.vec3d, wp.
     wp.overload(mean_rows, {"values": wp.array2d(dtype=_s), "out": _sa})
     wp.overload(pose_add_split, {"rot_a": _ma, "trans_a": _va, "rot_b": _ma, "trans_b": _va, "points": _va,
                                  "partial": wp.array2d(dtype=_s)})
+    wp.overload(pose_add_split4, {"rot": _ma, "trans": _va, "points": _va, "partial": wp.array2d(dtype=_s)})
     wp.overload(mean_columns, {"values": wp.array2d(dtype=_s), "out": _sa})
     wp.overload(mean_columns_mirrored, {"values": wp.array2d(dtype=_s), "zero": _s, "out": _sa})
     wp.overload(

@@ -425,3 +425,8 @@ def test_split_add_upper_triangle(num_poses, monkeypatch):
     assert torch.equal(got, got.T) and torch.equal(got.diagonal(), torch.zeros(num_poses, dtype=got.dtype))
     got32 = ops.pairwise_add(rot.float(), trans.float(), pts.float(), backend="warp")
     torch.testing.assert_close(got32, want.float(), rtol=1e-5, atol=1e-6)
+    # the thread-per-pair split kernel (one pair per thread instead of 4) gives the same matrix
+    monkeypatch.setattr(binding, "ADD_PAIRS_PER_THREAD", 1)
+    one = ops.pairwise_add(rot, trans, pts, backend="warp")
+    torch.testing.assert_close(one, got, rtol=1e-12, atol=1e-12)
+    assert torch.equal(one, one.T)
