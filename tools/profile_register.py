@@ -1,0 +1,84 @@
+"""Where one ``register`` call of the bin benchmark scene spends its time: the torch profiler over a few warm
+calls, GPU kernel time per kernel name and host (CPU) time per op, plus wall time and launch counts.
+
+    python tools/profile_register.py [--device cuda] [--backend warp] [--stage register|forward|train] [--rows 30]
+
+``--stage forward`` profiles the model's forward alone, ``train`` one training step (forward, losses,
+backward, Adam) on the same scene. Wall time well above the summed kernel time means the stage is bound by
+Python and launch overhead, not by the kernels.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repo root: bench/
+
+import torch  # noqa: E402
+from torch.autograd import DeviceType  # noqa: E402
+from torch.profiler import ProfilerActivity, profile  # noqa: E402
+
+import miretr_fast  # noqa: E402
+from bench import bench_pipeline  # noqa: E402
+
+
+def _callable(stage: str, device: str, backend: str):
+    st = bench_pipeline._state(device)
+    if stage in ("register", "forward"):
+        fn = bench_pipeline._stage_fn(stage, st)
+
+        def run():
+            with miretr_fast.use_backend(backend), torch.no_grad():
+                return fn()
+        return run
+    from bench.bench_train import CONFIG, _batch  # noqa: PLC0415
+    from miretr_fast.model import get_config  # noqa: PLC0415
+    from miretr_fast.train import Trainer  # noqa: PLC0415
+
+    batch, _ = _batch(device)
+    trainer = Trainer(get_config(CONFIG), [], device=device, backend=backend, progress=False)
+    return lambda: trainer.train_step(batch)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--backend", default="warp")
+    p.add_argument("--stage", default="register", choices=["register", "forward", "train"])
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--rows", type=int, default=30)
+    args = p.parse_args(argv)
+    run = _callable(args.stage, args.device, args.backend)
+    cuda = args.device.startswith("cuda")
+    sync = torch.cuda.synchronize if cuda else (lambda: None)
+    run()
+    sync()
+    start = time.perf_counter()
+    for _ in range(args.repeats):
+        run()
+    sync()
+    wall = (time.perf_counter() - start) / args.repeats
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
+    with profile(activities=activities) as prof:
+        for _ in range(args.repeats):
+            run()
+        sync()
+    events = prof.events()
+    kernels = [e for e in events if e.device_type == DeviceType.CUDA]
+    gpu_ms = sum(e.time_range.elapsed_us() for e in kernels) / 1e3 / args.repeats
+    name = torch.cuda.get_device_name() if cuda else "CPU"
+    print(f"{args.stage}, backend {args.backend}, {name}: wall {wall * 1e3:.2f} ms per call (unprofiled), "
+          f"GPU busy {gpu_ms:.2f} ms, {len(kernels) / args.repeats:.0f} device activities per call")
+    table = prof.key_averages()
+    if cuda:
+        print(f"\n## top {args.rows} by GPU time (totals over {args.repeats} calls)\n")
+        print(table.table(sort_by="self_device_time_total", row_limit=args.rows, max_name_column_width=60))
+    print(f"\n## top {args.rows} by host self time\n")
+    print(table.table(sort_by="self_cpu_time_total", row_limit=args.rows, max_name_column_width=60))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
