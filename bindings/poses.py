@@ -30,9 +30,13 @@ BLOCKED_LANES = 256
 BLOCKED_CHUNK_QUADS = 16384
 # Wide counting (8 poses per thread, the default for float32; float64 would spill): one warp per block on CUDA; a thread's mask words double as
 # byte counters, so it may walk at most 255 quads of a chunk (chunk = 255 * lanes quads at most).
+# On CUDA it pays only with many poses (H100 run 9, 4096 correspondences, GPU time: 0.65 vs 0.74 ms at 100k
+# poses, but 0.116 vs 0.081 ms at 10k and 0.042 vs 0.011 ms at 1k, where C / 8 one-warp blocks leave the GPU
+# idle), so CUDA takes it from WIDE_MIN_POSES_CUDA poses; on the CPU it is 5-10 % faster at every size.
 WIDE = True
 WIDE_LANES = 32
 WIDE_MAX_QUADS_PER_THREAD = 255
+WIDE_MIN_POSES_CUDA = 50_000
 DISTANCE_LANES = 64
 REFINE_LANES = 32
 
@@ -117,7 +121,7 @@ def _count_blocked(rot, trans, src, ref, tau: float, return_mask: bool, check: b
         counts = torch.zeros(c, dtype=torch.int64, device=device)
         return (counts, torch.zeros((c, p), dtype=torch.bool, device=device)) if return_mask else counts
     quads = -(-p // 4)
-    if WIDE and src.dtype == torch.float32:
+    if WIDE and src.dtype == torch.float32 and (device.type != "cuda" or c >= WIDE_MIN_POSES_CUDA):
         kernel, poses_per_block = k.count_inliers_wide, 8
         lanes = lanes_for(device, WIDE_LANES)
         chunk_quads = min(quads, WIDE_MAX_QUADS_PER_THREAD * lanes)

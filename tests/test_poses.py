@@ -375,12 +375,18 @@ def test_cuda_count_inliers_wide_matches_blocked_and_legacy(p):
     # 4096: packed mask words, one chunk (plain count stores); 32640: 255 quads per thread, the byte counters'
     # limit; 70001: byte stores, several chunks (atomics); 1001 poses: partial last groups of 4 and 8
     rot, trans, src, ref = (x.cuda() for x in _inlier_case(c=1001, p=p, seed=25))
-    new = ops.count_inliers(rot, trans, src, ref, 0.1, return_mask=True, backend="warp")
+    from miretr_fast.bindings import poses as bpo
+
+    old_min, bpo.WIDE_MIN_POSES_CUDA = bpo.WIDE_MIN_POSES_CUDA, 0  # the wide kernel at any pose count
+    try:
+        new = ops.count_inliers(rot, trans, src, ref, 0.1, return_mask=True, backend="warp")
+        everything = ops.count_inliers(rot[:9], trans[:9], src, ref, 1e6, backend="warp")
+    finally:
+        bpo.WIDE_MIN_POSES_CUDA = old_min
     blocked = _with_blocked(lambda: ops.count_inliers(rot, trans, src, ref, 0.1, return_mask=True, backend="warp"))
     old = _with_legacy(lambda: ops.count_inliers(rot, trans, src, ref, 0.1, return_mask=True, backend="warp"))
     for other in (blocked, old):
         assert torch.equal(new[0], other[0]) and torch.equal(new[1], other[1])
-    everything = ops.count_inliers(rot[:9], trans[:9], src, ref, 1e6, backend="warp")
     assert everything.tolist() == [p] * 9
     assert torch.equal(new[0], new[1].sum(1))
     assert torch.equal(ops.count_inliers(rot, trans, src, ref, 0.1, backend="warp"), new[0])

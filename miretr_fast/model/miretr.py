@@ -43,6 +43,7 @@ import torch
 from torch import nn
 
 from miretr_fast import ops
+from miretr_fast.reference.gather import gather_rows
 from miretr_fast.nn.geometric_embedding import GeodesicEmbedding, GeometricStructureEmbedding
 from miretr_fast.nn.optimal_transport import LearnableLogOptimalTransport
 
@@ -182,8 +183,10 @@ class MIRETR(nn.Module):
             out["ref_knn"], out["src_knn"], ref_neighbor_masks, out["ref_patches"], out["src_patches"],
             ref_anchor, src_anchor, self.config.matching.max_candidate_points, out["ref_points"].shape[0],
             out["src_points"].shape[0], generator)
-        rf = torch.cat([out["ref_feats"], out["ref_feats"].new_zeros(1, out["ref_feats"].shape[1])])[ref_idx]
-        sf = torch.cat([out["src_feats"], out["src_feats"].new_zeros(1, out["src_feats"].shape[1])])[src_idx]
+        rf = gather_rows(torch.cat([out["ref_feats"], out["ref_feats"].new_zeros(1, out["ref_feats"].shape[1])]),
+                         ref_idx)
+        sf = gather_rows(torch.cat([out["src_feats"], out["src_feats"].new_zeros(1, out["src_feats"].shape[1])]),
+                         src_idx)
         scores = torch.einsum("pac,pbc->pab", rf, sf) / math.sqrt(rf.shape[-1])
         # the working dtype of the points (float32/float64), up from autocast's half precision
         log_assignment = self.optimal_transport(scores.to(out["ref_points"].dtype), ref_masks, src_masks)

@@ -25,6 +25,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from miretr_fast import ops
+from miretr_fast.reference.gather import gather_rows
 
 from .config import TransformerConfig
 
@@ -102,7 +103,7 @@ class MaskHead(nn.Module):
     def forward(self, y, neighbor_idx, geo_embedding):
         y = self.out_proj(y)
         y_pad = torch.cat([y, y.new_zeros(1, y.shape[1])], 0)  # padded slots gather zeros (ignored later)
-        diff = y_pad[neighbor_idx] - y[:, None, :]
+        diff = gather_rows(y_pad, neighbor_idx) - y[:, None, :]
         return self.mlp(torch.cat([diff, geo_embedding], dim=-1)).squeeze(-1)
 
 

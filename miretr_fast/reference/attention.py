@@ -5,6 +5,8 @@ import math
 
 import torch
 
+from .gather import gather_rows
+
 
 def keep_slots(neighbor_idx: torch.Tensor, num_keys: int, mask: torch.Tensor | None) -> torch.Tensor:
     """(N, K) bool: slots that take part in the softmax (valid, kept by the mask, with the all-masked
@@ -27,8 +29,8 @@ def masked_local_attention(q, k, v, neighbor_idx, rel=None, bias=None, mask=None
         k_g = q.new_zeros((n, neighbor_idx.shape[1], h, d))
         v_g = k_g
     else:
-        k_g = k[idx]  # (N, K, H, D)
-        v_g = v[idx]
+        k_g = gather_rows(k, idx)  # (N, K, H, D)
+        v_g = gather_rows(v, idx)
     if rel is not None:
         k_g = k_g + rel
     scores = torch.einsum("nhd,nkhd->nhk", q, k_g) / math.sqrt(d)

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import torch
 
+from .gather import gather_rows
+
 
 def _pad_zero_row(features: torch.Tensor) -> torch.Tensor:
     """(S, C) -> (S + 1, C) with a zero row at index S (the padding index)."""
@@ -35,7 +37,7 @@ def kpconv(q_points, s_points, neighbor_idx, features, kernel_points, weights, s
     diff = neighbors[:, :, None, :] - kernel_points[None, None, :, :]  # (M, H, K, 3)
     dist = torch.sqrt((diff * diff).sum(dim=-1))  # (M, H, K)
     influence = torch.clamp(1.0 - dist / sigma, min=0.0) * valid[:, :, None].to(features.dtype)
-    neighbor_feats = _pad_zero_row(features)[neighbor_idx]  # (M, H, C_in)
+    neighbor_feats = gather_rows(_pad_zero_row(features), neighbor_idx)  # (M, H, C_in)
     agg = influence.transpose(1, 2) @ neighbor_feats  # (M, K, C_in)
     out = (agg.permute(1, 0, 2) @ weights).sum(dim=0)  # (K, M, C_out) -> (M, C_out)
     positive = torch.cat([positive_rows(features), positive_rows(features).new_zeros(1)])
@@ -48,11 +50,11 @@ def max_pool(features: torch.Tensor, neighbor_idx: torch.Tensor) -> torch.Tensor
     m, h = neighbor_idx.shape
     if h == 0:
         return features.new_zeros((m, features.shape[1])) + features.sum() * 0
-    return _pad_zero_row(features)[neighbor_idx].max(dim=1).values
+    return gather_rows(_pad_zero_row(features), neighbor_idx).max(dim=1).values
 
 
 def nearest_upsample(features: torch.Tensor, upsampling_idx: torch.Tensor) -> torch.Tensor:
     """See :func:`miretr_fast.ops.nearest_upsample`. A padding index reads a zero row."""
     if upsampling_idx.shape[1] == 0:
         return features.new_zeros((upsampling_idx.shape[0], features.shape[1])) + features.sum() * 0
-    return _pad_zero_row(features)[upsampling_idx[:, 0]]
+    return gather_rows(_pad_zero_row(features), upsampling_idx[:, 0])
