@@ -1,10 +1,11 @@
 """Where one ``register`` call of the bin benchmark scene spends its time: the torch profiler over a few warm
 calls, GPU kernel time per kernel name and host (CPU) time per op, plus wall time and launch counts.
 
-    python tools/profile_register.py [--device cuda] [--backend warp] [--stage register|forward|train] [--rows 30]
+    python tools/profile_register.py [--device cuda] [--backend warp] [--stage STAGE] [--rows 30]
 
 ``--stage forward`` profiles the model's forward alone, ``train`` one training step (forward, losses,
-backward, Adam) on the same scene. Wall time well above the summed kernel time means the stage is bound by
+backward, Adam) on the same scene; ``knn`` / ``radius`` one kNN (k = 32) / radius search (limit 16) on the
+neighbour benchmark's cloud pair of ``--points`` points. Wall time well above the summed kernel time means the stage is bound by
 Python and launch overhead, not by the kernels.
 """
 from __future__ import annotations
@@ -24,7 +25,15 @@ import miretr_fast  # noqa: E402
 from bench import bench_pipeline  # noqa: E402
 
 
-def _callable(stage: str, device: str, backend: str):
+def _callable(stage: str, device: str, backend: str, points: int):
+    if stage in ("knn", "radius"):
+        from bench.bench_neighbors import VOXEL, cloud_pair  # noqa: PLC0415
+        from miretr_fast import ops  # noqa: PLC0415
+
+        pts, lengths = cloud_pair(points, device)
+        if stage == "knn":
+            return lambda: ops.knn(pts, pts, 32, lengths, lengths, backend=backend)
+        return lambda: ops.radius_search(pts, pts, lengths, lengths, 2.5 * VOXEL, 16, backend=backend)
     st = bench_pipeline._state(device)
     if stage in ("register", "forward"):
         fn = bench_pipeline._stage_fn(stage, st)
@@ -46,11 +55,12 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--backend", default="warp")
-    p.add_argument("--stage", default="register", choices=["register", "forward", "train"])
+    p.add_argument("--stage", default="register", choices=["register", "forward", "train", "knn", "radius"])
+    p.add_argument("--points", type=int, default=50_000, help="cloud size of the knn / radius stages")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--rows", type=int, default=30)
     args = p.parse_args(argv)
-    run = _callable(args.stage, args.device, args.backend)
+    run = _callable(args.stage, args.device, args.backend, args.points)
     cuda = args.device.startswith("cuda")
     sync = torch.cuda.synchronize if cuda else (lambda: None)
     run()
