@@ -44,6 +44,7 @@ from torch import nn
 
 from miretr_fast import ops
 from miretr_fast.reference.gather import gather_rows
+from miretr_fast.reference.random_keys import uniform_keys
 from miretr_fast.nn.geometric_embedding import GeodesicEmbedding, GeometricStructureEmbedding
 from miretr_fast.nn.optimal_transport import LearnableLogOptimalTransport
 
@@ -131,7 +132,7 @@ def build_candidates(ref_knn, src_knn, ref_neighbor_masks, ref_patches, src_patc
         pidx = idx_pad[nodes].flatten(1)  # (P, k*K)
         pmsk = (msk_pad[nodes] & keep[..., None]).flatten(1)
         width = min(max_points, pidx.shape[1])
-        key = torch.rand(pidx.shape, generator=generator, device="cpu").to(pidx.device)
+        key = uniform_keys(tuple(pidx.shape), generator, pidx.device)
         key = torch.where(pmsk, key, torch.full_like(key, -1.0))
         top, sel = key.topk(width, dim=1)
         ok = top >= 0
