@@ -148,6 +148,17 @@ def test_model_point_inliers_by_hand():
     R = torch.eye(3).repeat(2, 1, 1)
     t = torch.tensor([[1.0, 0, 0], [0.0, 0, 0]])
     assert model_point_inliers(R, t, model, scene, 0.003, backend="torch").tolist() == [2, 0]
+    # the nearest-point search on its own backend (register's "auto" on the CPU: pose ops torch, search warp)
+    assert model_point_inliers(R, t, model, scene, 0.003, backend="torch", neighbor_backend="warp").tolist() == [2, 0]
+    with pytest.raises(ValueError, match="backend"):  # the search really goes through neighbor_backend
+        model_point_inliers(R, t, model, scene, 0.003, backend="torch", neighbor_backend="no-such-backend")
+
+
+def test_selection_neighbour_search_on_its_own_backend():
+    src, ref, w, lengths, model, scene, diam, poses = make_case(seed=5)
+    a = select_instances(src, ref, w, lengths, model, scene, diam, CFG, backend="torch")
+    b = select_instances(src, ref, w, lengths, model, scene, diam, CFG, backend="torch", neighbor_backend="warp")
+    assert len(a) == len(b) == 3 and torch.equal(a.inliers, b.inliers) and torch.equal(a.R, b.R)
 
 
 def test_backends_agree_on_final_poses():

@@ -167,7 +167,8 @@ def stage_backends(backend, device) -> dict:
     ``backend``: a name for every stage, a dict of names (missing stages: the current default), None (the
     current default everywhere), or ``"auto"``: warp everywhere on CUDA; on the CPU warp except the selection,
     whose pose ops run on the torch reference (small batched 3x3 work: compiling their Warp kernels from a
-    cold cache costs more than they ever save on one CPU thread)."""
+    cold cache costs more than they ever save on one CPU thread). The selection's one neighbour search (the
+    pruning's nearest scene points) takes the pyramid's backend in :func:`register`."""
     device = torch.device(device)
     if backend == "auto":
         return {s: ("torch" if s == "selection" and device.type == "cpu" else "warp") for s in BACKEND_STAGES}
@@ -259,7 +260,8 @@ def register(model: MIRETR, model_points, scene_points, config: PipelineConfig |
             with timer.stage("selection"):
                 keys = corr.ref_index * out["src_points"].shape[0] + corr.src_index
                 inst = select_instances(corr.src, corr.ref, corr.scores.to(corr.src.dtype), corr.lengths,
-                                        out["src_points"], out["ref_points"], diameter, cfg, keys=keys)
+                                        out["src_points"], out["ref_points"], diameter, cfg, keys=keys,
+                                        neighbor_backend=be["pyramid"])
     outputs = None
     if return_outputs:
         outputs = {"model": out, "masks": masks, "candidates": cand, "correspondences": corr, "pyramid": pyr,

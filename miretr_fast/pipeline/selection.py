@@ -103,13 +103,15 @@ def greedy_nms(dist: np.ndarray, threshold: float) -> np.ndarray:
     return cluster
 
 
-def model_point_inliers(R, t, model_points, scene_points, radius: float, backend=None) -> torch.Tensor:
-    """(K,) int64: posed model points whose nearest scene point is closer than ``radius`` (``Cal_Inliers``)."""
+def model_point_inliers(R, t, model_points, scene_points, radius: float, backend=None,
+                        neighbor_backend=None) -> torch.Tensor:
+    """(K,) int64: posed model points whose nearest scene point is closer than ``radius`` (``Cal_Inliers``);
+    the nearest-point search runs on ``neighbor_backend`` (None = ``backend``)."""
     k, m = R.shape[0], model_points.shape[0]
     if k == 0 or scene_points.shape[0] == 0:
         return torch.zeros(k, dtype=torch.int64, device=R.device)
     moved = ops.transform_points(R, t, model_points, backend=backend).reshape(-1, 3)
-    d2, _ = ops.knn(moved, scene_points, 1, backend=backend)
+    d2, _ = ops.knn(moved, scene_points, 1, backend=neighbor_backend or backend)
     return (d2[:, 0] < radius * radius).reshape(k, m).sum(1)
 
 
@@ -123,7 +125,8 @@ def _empty(dtype, device, counts) -> Instances:
 def select_instances(src: torch.Tensor, ref: torch.Tensor, weights: torch.Tensor, lengths: torch.Tensor,
                      model_points: torch.Tensor, scene_points: torch.Tensor, diameter: float,
                      config: PipelineConfig = PipelineConfig(), keys: torch.Tensor | None = None,
-                     backend: str | None = None, trace: dict | None = None) -> Instances:
+                     backend: str | None = None, trace: dict | None = None,
+                     neighbor_backend: str | None = None) -> Instances:
     """Poses of the instances from per-candidate correspondences (steps in the module docstring).
 
     Args:
@@ -134,6 +137,9 @@ def select_instances(src: torch.Tensor, ref: torch.Tensor, weights: torch.Tensor
         keys: optional (Q,) int64 id of each correspondence's (scene point, model point) pair; equal keys are
             merged once. Default: no de-duplication.
         backend: op backend (None = current default).
+        neighbor_backend: backend of the nearest-scene-point search of the pruning step (None = ``backend``);
+            :func:`miretr_fast.pipeline.register` passes the pyramid's, so that a CPU selection on the torch
+            reference (``backend="auto"``) does not brute-force it (tens of seconds for a 20k-point scene).
         trace: optional dict, filled with the surviving candidates of every step (diagnostics,
             ``tools/diagnose_recall.py``): ``trace[step] = {"ids": (n,) original candidate indices, "R", "t"}``
             (poses in the input units) for the steps ``fit_all`` (first fit of every candidate with enough
@@ -158,12 +164,14 @@ def select_instances(src: torch.Tensor, ref: torch.Tensor, weights: torch.Tensor
     if trace is not None:
         def rec(step, ids, R, t, **extra):
             trace[step] = {"ids": ids.clone(), "R": R.clone(), "t": t / scale, **extra}
-    inst = _select(src, ref, weights, lengths, model_points, scene_points, diameter, cfg, tau, keys, backend, rec)
+    inst = _select(src, ref, weights, lengths, model_points, scene_points, diameter, cfg, tau, keys, backend, rec,
+                   neighbor_backend)
     inst.t, inst.corr_src, inst.corr_ref = inst.t / scale, inst.corr_src / scale, inst.corr_ref / scale
     return inst
 
 
-def _select(src, ref, weights, lengths, model_points, scene_points, diameter, cfg, tau, keys, backend, rec=None):
+def _select(src, ref, weights, lengths, model_points, scene_points, diameter, cfg, tau, keys, backend, rec=None,
+            neighbor_backend=None):
     dtype, device = src.dtype, src.device
     ids = torch.arange(lengths.numel(), device=device)  # original candidate index of each survivor
     counts = {"candidates": int(lengths.numel())}
@@ -181,7 +189,7 @@ def _select(src, ref, weights, lengths, model_points, scene_points, diameter, cf
         one = torch.tensor([src.shape[0]], device=device)
         R, t = ops.weighted_procrustes(src, ref, weights, one, backend=backend)
         R, t, _ = ops.refine_poses(R, t, src, ref, weights, one, tau, cfg.refine_iters, backend=backend)
-        inl = model_point_inliers(R, t, model_points, scene_points, tau, backend)
+        inl = model_point_inliers(R, t, model_points, scene_points, tau, backend, neighbor_backend)
         counts["fallback"] = 1
         if int(inl[0]) == 0:
             return _empty(dtype, device, counts)
@@ -249,7 +257,7 @@ def _select(src, ref, weights, lengths, model_points, scene_points, diameter, cf
     votes, ids = votes[leader], ids[leader]
 
     # 7. pruning by model-point inliers
-    inl = model_point_inliers(R, t, model_points, scene_points, tau, backend)
+    inl = model_point_inliers(R, t, model_points, scene_points, tau, backend, neighbor_backend)
     keep = inl > cfg.prune_factor * inl.max()
     counts["kept"] = int(keep.sum())
     if rec is not None:
