@@ -115,3 +115,4 @@ def test_evaluate_runs_and_writes_json(capsys, tmp_path):
         assert 0.0 <= data["summary"][key] <= 1.0
     assert set(data["mean_timings"]) == {"pyramid", "backbone", "transformer", "candidates", "ot", "selection"}
     assert "MR" in stdout and "mIoU" in stdout
+    assert data["backend"] == "warp"  # the default: the CPU selection's pose ops on Warp too (see --help)

@@ -20,7 +20,9 @@ def register(sub) -> None:
     p.add_argument("--data-dir", default=None, help="evaluate the .npz scenes of this directory instead")
     p.add_argument("--weights", default=None, help="weights .pt (default: the shipped weights of --config)")
     p.add_argument("--device", default=None, help="cpu or cuda (default: cuda if available)")
-    p.add_argument("--backend", choices=["auto", "torch", "warp"], default="auto", help="op backend")
+    p.add_argument("--backend", choices=["auto", "torch", "warp"], default="warp",
+                   help="op backend (default warp: over many scenes the pose kernels' one-time compile pays off; "
+                        "'auto', the demo's default, runs the CPU selection on the torch reference)")
     p.add_argument("--correspondences", type=int, default=None, help="N_c (default: the config's)")
     p.add_argument("--out", default="evaluation.json", help="JSON output (default evaluation.json)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
