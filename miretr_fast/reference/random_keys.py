@@ -9,11 +9,12 @@ _MASK32 = 0xFFFFFFFF
 
 
 def _mix32(x: torch.Tensor) -> torch.Tensor:
-    """A 32-bit integer hash (xor-shift-multiply rounds) of int64 values in [0, 2^32), elementwise."""
+    """A 32-bit integer hash (xor-shift-multiply rounds) of int64 values in [0, 2^32), elementwise. Both
+    multipliers are below 2^31, so no int64 product overflows (signed overflow is undefined in C++)."""
     x = x ^ (x >> 16)
-    x = (x * 0x7FEB352D) & _MASK32  # int64 products may wrap; the low 32 bits stay exact
+    x = (x * 0x7FEB352D) & _MASK32
     x = x ^ (x >> 15)
-    x = (x * 0x846CA68B) & _MASK32
+    x = (x * 0x5BD1E995) & _MASK32
     return x ^ (x >> 16)
 
 
