@@ -504,6 +504,30 @@ def store_quad(word: int, c: int, quad: int, nvalid: int, num_points: int, packe
                 mask_bytes[base + i] = ((word >> (8 * i)) & 1) != 0
 
 
+@wp.func
+def flag_non_finite_quad(x0: Any, x1: Any, x2: Any, x3: Any, y0: Any, y1: Any, y2: Any, y3: Any,
+                         flags: wp.array(dtype=wp.int32)):
+    """The fused input check of the counting kernels: a non-finite src point sets flags[2], ref flags[3]."""
+    if not (wp.isfinite(x0) and wp.isfinite(x1) and wp.isfinite(x2) and wp.isfinite(x3)):
+        flags[2] = 1
+    if not (wp.isfinite(y0) and wp.isfinite(y1) and wp.isfinite(y2) and wp.isfinite(y3)):
+        flags[3] = 1
+
+
+@wp.func
+def store_pose_counts(tot: Any, c0: int, width: int, last: int, num_chunks: int,
+                      counts: wp.array(dtype=wp.int64)):
+    """Counts of poses c0 .. c0 + width - 1 (those <= last) from a block's summed counts ``tot``: a plain
+    store when one chunk covers all correspondences, else one integer atomic per pose (deterministic)."""
+    for i in range(width):
+        c = c0 + i
+        if c <= last:
+            if num_chunks == 1:
+                counts[c] = wp.int64(tot[i])
+            elif tot[i] > 0:
+                wp.atomic_add(counts, c, wp.int64(tot[i]))
+
+
 @wp.kernel
 def count_inliers_blocked(
     rot: wp.array(dtype=Any),
@@ -568,10 +592,7 @@ def count_inliers_blocked(
         y2 = ref[p2]
         y3 = ref[p3]
         if check != 0 and g == 0:
-            if not (wp.isfinite(x0) and wp.isfinite(x1) and wp.isfinite(x2) and wp.isfinite(x3)):
-                flags[2] = 1
-            if not (wp.isfinite(y0) and wp.isfinite(y1) and wp.isfinite(y2) and wp.isfinite(y3)):
-                flags[3] = 1
+            flag_non_finite_quad(x0, x1, x2, x3, y0, y1, y2, y3, flags)
         word, n = quad_inliers(ra, ta, x0, x1, x2, x3, y0, y1, y2, y3, tau_sq, nvalid)
         na += n
         if write_mask != 0:
@@ -590,13 +611,7 @@ def count_inliers_blocked(
             store_quad(word, c0 + 3, q, nvalid, num_points, packed, mask_words, mask_bytes)
     tot = wp.tile_sum(wp.tile(wp.vec4i(na, nb, nc, nd), preserve_type=True))[0]
     if lane == 0:
-        for i in range(4):
-            c = c0 + i
-            if c <= last:
-                if num_chunks == 1:
-                    counts[c] = wp.int64(tot[i])
-                elif tot[i] > 0:
-                    wp.atomic_add(counts, c, wp.int64(tot[i]))
+        store_pose_counts(tot, c0, 4, last, num_chunks, counts)
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -720,10 +735,7 @@ def count_inliers_wide(
         y2 = ref[p + 2]
         y3 = ref[p + 3]
         if check != 0 and g == 0:
-            if not (wp.isfinite(x0) and wp.isfinite(x1) and wp.isfinite(x2) and wp.isfinite(x3)):
-                flags[2] = 1
-            if not (wp.isfinite(y0) and wp.isfinite(y1) and wp.isfinite(y2) and wp.isfinite(y3)):
-                flags[3] = 1
+            flag_non_finite_quad(x0, x1, x2, x3, y0, y1, y2, y3, flags)
         w = full_quad_word(r0, t0, x0, x1, x2, x3, y0, y1, y2, y3, tau_sq)
         a0 += w
         emit_word(w, c0, last, q, num_points, write_mask, packed, mask_words, mask_bytes)
@@ -763,10 +775,7 @@ def count_inliers_wide(
         y1 = ref[p1]
         y2 = ref[p2]
         if check != 0 and g == 0:
-            if not (wp.isfinite(x0) and wp.isfinite(x1) and wp.isfinite(x2)):
-                flags[2] = 1
-            if not (wp.isfinite(y0) and wp.isfinite(y1) and wp.isfinite(y2)):
-                flags[3] = 1
+            flag_non_finite_quad(x0, x1, x2, x2, y0, y1, y2, y2, flags)
         for i in range(8):
             c = wp.min(c0 + i, last)
             word, cnt = quad_inliers(rot[c], trans[c], x0, x1, x2, x2, y0, y1, y2, y2, tau_sq, nvalid)
@@ -775,13 +784,7 @@ def count_inliers_wide(
                 store_quad(word, c0 + i, full_quads, nvalid, num_points, packed, mask_words, mask_bytes)
     tot = wp.tile_sum(wp.tile(n, preserve_type=True))[0]
     if lane == 0:
-        for i in range(8):
-            c = c0 + i
-            if c <= last:
-                if num_chunks == 1:
-                    counts[c] = wp.int64(tot[i])
-                elif tot[i] > 0:
-                    wp.atomic_add(counts, c, wp.int64(tot[i]))
+        store_pose_counts(tot, c0, 8, last, num_chunks, counts)
 
 
 @wp.kernel
