@@ -371,18 +371,16 @@ def _with_legacy(fn):
 
 @pytest.mark.cuda
 @pytest.mark.parametrize("p", [4096, 32640, 70001])
-def test_cuda_count_inliers_wide_matches_blocked_and_legacy(p):
+def test_cuda_count_inliers_wide_matches_blocked_and_legacy(p, monkeypatch):
     # 4096: packed mask words, one chunk (plain count stores); 32640: 255 quads per thread, the byte counters'
     # limit; 70001: byte stores, several chunks (atomics); 1001 poses: partial last groups of 4 and 8
     rot, trans, src, ref = (x.cuda() for x in _inlier_case(c=1001, p=p, seed=25))
     from miretr_fast.bindings import poses as bpo
 
-    old_min, bpo.WIDE_MIN_POSES_CUDA = bpo.WIDE_MIN_POSES_CUDA, 0  # the wide kernel at any pose count
-    try:
+    with monkeypatch.context() as m:
+        m.setattr(bpo, "WIDE_MIN_POSES_CUDA", 0)  # the wide kernel at any pose count
         new = ops.count_inliers(rot, trans, src, ref, 0.1, return_mask=True, backend="warp")
         everything = ops.count_inliers(rot[:9], trans[:9], src, ref, 1e6, backend="warp")
-    finally:
-        bpo.WIDE_MIN_POSES_CUDA = old_min
     blocked = _with_blocked(lambda: ops.count_inliers(rot, trans, src, ref, 0.1, return_mask=True, backend="warp"))
     old = _with_legacy(lambda: ops.count_inliers(rot, trans, src, ref, 0.1, return_mask=True, backend="warp"))
     for other in (blocked, old):

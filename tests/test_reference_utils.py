@@ -7,9 +7,6 @@ import torch
 from miretr_fast.reference.gather import gather_rows
 from miretr_fast.reference.random_keys import uniform_keys
 
-DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
-
-
 @pytest.mark.parametrize("table_shape", [(7, 5), (7, 2, 3)])
 def test_gather_rows_matches_indexing_values_and_gradients(table_shape):
     g = torch.Generator().manual_seed(0)
@@ -46,7 +43,6 @@ def test_uniform_keys_reproducible_uniform_and_advancing():
 
 
 @pytest.mark.cuda
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_uniform_keys_same_on_cuda():
     a = uniform_keys((33, 77), torch.Generator().manual_seed(9), "cpu")
     b = uniform_keys((33, 77), torch.Generator().manual_seed(9), "cuda")

@@ -1,7 +1,8 @@
-"""Where one ``register`` call of the bin benchmark scene spends its time: the torch profiler over a few warm
-calls, GPU kernel time per kernel name and host (CPU) time per op, plus wall time and launch counts.
+"""Where a stage spends its time (a ``register`` call of the bin benchmark scene by default): the torch
+profiler over a few warm calls, GPU kernel time per kernel name and host (CPU) time per op, plus wall time
+and launch counts.
 
-    python tools/profile_register.py [--device cuda] [--backend warp] [--stage STAGE] [--rows 30]
+    python tools/profile_stages.py [--device cuda] [--backend warp] [--stage STAGE] [--rows 30]
 
 ``--stage forward`` profiles the model's forward alone, ``train`` one training step (forward, losses,
 backward, Adam) on the same scene; ``knn`` / ``radius`` one kNN (k = 32) / radius search (limit 16) on the
