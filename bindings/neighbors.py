@@ -1,25 +1,23 @@
 """``radius_search``, ``knn`` and ``radius_count`` on Warp: a sorted sparse cell grid + one thread per query.
 
-Inputs are already validated by :mod:`miretr_fast.ops.neighbors`. All buffers are torch tensors viewed by
-Warp without copies, on torch's current stream. Host syncs: none for radius search and radius count (their
-grid is laid out on the device by ``cell_grid.radius_layout``: the key range is then unknown to the host, so
-the sort takes all key bits and the dense table its largest size, used when a device flag says the keys fit);
-kNN reads the per-cloud bounding boxes (B x 6 values, to choose cell sizes and key packing) and the per-cloud
-occupied-cell counts to refine its cell size. Outputs are integer indices (and, for kNN, squared distances): nothing to differentiate
-here; :func:`miretr_fast.ops.knn` recomputes differentiable distances from the indices when asked.
+Inputs are validated by :mod:`miretr_fast.ops.neighbors`: fully on the host for the plain entries, or, for
+the ``unchecked`` entries the public ops call on user input, only their types and shapes, the values being
+checked by the grid build itself with its one device read (:mod:`miretr_fast.bindings.grid_build`). Inside
+``ops.trusted_inputs`` nothing is read back. All buffers are torch tensors viewed by Warp without copies, on
+torch's current stream. Outputs are integer indices (and, for kNN, squared distances): nothing to
+differentiate here; :func:`miretr_fast.ops.knn` recomputes differentiable distances from the indices when
+asked.
 
-Cell sizes. Radius search: ``radius * (1 + 1e-4)`` (so the 3x3x3 stencil provably holds every neighbour
-despite float rounding), enlarged when a cloud's extent would need more than ``axis_cap`` cells per axis
-(far-off points: the grid stays sparse either way, only the key space is bounded). kNN: first a volumetric
-estimate (about k points per cell if the cloud filled its box), then, since real clouds are surfaces, shrunk
-once so that occupied cells hold about ``max(2, k / 2)`` points on average (surface scaling, one rebuild).
+Cell sizes (:func:`miretr_fast.kernels.cell_grid.grid_layout`). Radius search: ``radius * (1 + 1e-4)`` (so
+the 3x3x3 stencil provably holds every neighbour despite float rounding), enlarged when a cloud's extent
+would need more than ``axis_cap`` cells per axis (far-off points: the grid stays sparse either way, only the
+key space is bounded). kNN: the smaller of a volumetric and a surface estimate, about max(2, k / 2) points
+per occupied cell on surface data, in one build.
 
-Cell lookup. When the key range over all clouds is small (:func:`dense_table_ok`: at most
-``DENSE_CELLS_PER_POINT * N + DENSE_CELLS_SLACK`` keys, so at most 4 bytes x 8 = 32 bytes per point, less than
-the grid's other buffers), the grid also uses the dense table ``cell_lb``, filled by the scatter launch (no
-launch of its own), which turns a row lookup into two loads; otherwise (far-off points, huge empty extents)
-queries binary-search the occupied cells, whose memory is bounded by N (radius grids mark this case with a
-negative ``num_cells``, see ``cell_grid.grid_run``).
+Cell lookup. When the key range over all clouds is small (``grid_build.dense_table_ok``: at most
+``DENSE_CELLS_PER_POINT * N + DENSE_CELLS_SLACK`` keys, so at most 4 bytes x 8 = 32 bytes per point), the grid
+has the dense table ``cell_lb`` and a row lookup is two loads; otherwise (far-off points, huge empty extents)
+queries binary-search the sorted point keys, whose memory is bounded by N.
 
 Query order. A self search (the query tensor is the support tensor: same storage, shape and strides) runs its
 threads in the grid's cell order (``q_order = sorted_index``, see :mod:`miretr_fast.kernels.neighbors`), which
@@ -31,76 +29,44 @@ grid_subsample outputs, already in voxel order.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import torch
 import warp as wp
 
-from miretr_fast.kernels import cell_grid as g
 from miretr_fast.kernels import neighbors as k
 from miretr_fast.reference.neighbors import pyramid_neighbors as reference_pyramid_neighbors
 
-from . import runtime
-from .batching import cloud_ids, cloud_ids_and_bounds, inclusive_scan, run_starts, sort_pairs
+from miretr_fast.ops import _validate as check
 
-_KEY_BITS = 62
-_MAX_AXIS = 1 << 20  # cell coordinates stay int32
-# dense cell table when the key range is at most DENSE_CELLS_PER_POINT * N + DENSE_CELLS_SLACK (module docstring)
-DENSE_CELLS_PER_POINT = 8
-DENSE_CELLS_SLACK = 1024
+from . import grid_build
+from . import runtime
+from .grid_build import CellGrid, Names, build_grid
 
 
 def dense_table_ok(total: int, n: int) -> bool:
-    """Whether a grid of ``n`` points and ``total`` cell keys gets the dense table ``cell_lb``."""
-    return total <= DENSE_CELLS_PER_POINT * n + DENSE_CELLS_SLACK and total < (1 << 31) - 1
+    """Whether a grid of ``n`` points and ``total`` cell keys gets a dense table (see ``grid_build``)."""
+    return grid_build.dense_table_ok(total, n)
+
+
+def dense_capacity(n: int) -> int:
+    return grid_build.dense_capacity(n)
 
 
 def dense_table(total: int, n: int, device) -> torch.Tensor:
     """The (total + 1,) int32 buffer of ``cell_lb`` if :func:`dense_table_ok`, else an empty tensor (the
     kernels then binary-search the occupied cells). The scatter launch fills it (over max(n, total + 1)
-    threads)."""
+    threads). Used by the fused pyramid (``bindings.pyramid``)."""
     return torch.empty(total + 1 if dense_table_ok(total, n) else 0, dtype=torch.int32, device=device)
 
 
-@dataclass
-class CellGrid:
-    """A built grid (see :mod:`miretr_fast.kernels.cell_grid`); all tensors on the supports' device."""
-
-    sorted_points: torch.Tensor  # (Ns, 3) supports in cell order
-    sorted_index: torch.Tensor  # (Ns,) int32 stacked support index of each sorted point
-    origin: torch.Tensor  # (B, 3) float64
-    cell: torch.Tensor  # (B,) float64
-    dims: torch.Tensor  # (B, 3) int64, 0 for an empty cloud
-    base: torch.Tensor  # (B,) int64 first key of each cloud
-    cell_lb: torch.Tensor  # (total + 1,) int32 dense lower bounds per key, or empty (see dense_table)
-    cell_keys: torch.Tensor  # (Ns,) int64, first num_cells sorted unique
-    cell_start: torch.Tensor  # (Ns + 1,) int32
-    num_cells: torch.Tensor  # (1,) int32; -count - 1 when a device-laid-out grid does not use cell_lb
-    occupied: torch.Tensor | None  # (B,) int64 occupied cells per cloud (only built for kNN grids)
-    cloud: torch.Tensor  # (Ns,) int32 cloud of every support, in input order (reused as query cloud ids)
-
-    def args(self, vec) -> list:
-        # tensors, not wp.array objects: runtime.launch passes them as cheap zero-copy descriptors
-        return [
-            runtime.typed(self.sorted_points, vec), self.sorted_index, self.origin, self.cell, self.dims,
-            self.base, self.cell_lb, self.cell_keys, self.cell_start, self.num_cells,
-        ]
-
-
-def _bounds(points: torch.Tensor, lengths: torch.Tensor):
-    """Cloud id per point, and as Python lists (one device read): per-cloud min and max corners, sizes."""
-    cloud, mins, maxs = cloud_ids_and_bounds(points, lengths)
-    rows = torch.cat([mins, maxs, lengths.to(torch.float64)[:, None]], 1).tolist()
-    return cloud, [r[0:3] for r in rows], [r[3:6] for r in rows], [int(r[6]) for r in rows]
-
-
 def _axis_cap(b: int) -> int:
-    return max(2, min(_MAX_AXIS, int((2.0**_KEY_BITS / max(b, 1)) ** (1.0 / 3.0)) - 1))
+    return grid_build.axis_cap(b)
 
 
 def _layout_lists(mins: list, maxs: list, counts: list[int], cells: list[float], cap: int):
-    """Host-side grid layout per cloud in plain Python: origin, cell size (enlarged to the axis cap), dims,
-    key base (lists) and the total key count."""
+    """Host-side grid layout per cloud in plain Python (the fused pyramid's; ``cell_grid.grid_layout`` is
+    the device twin): origin, cell size (enlarged to the axis cap), dims, key base (lists) and the total key
+    count."""
     origin, cell, dims, base = [], [], [], []
     total = 0
     for c in range(len(counts)):
@@ -121,126 +87,14 @@ def _layout_lists(mins: list, maxs: list, counts: list[int], cells: list[float],
     return origin, cell, dims, base, total
 
 
-def _layout(mins: list, maxs: list, counts: list[int], cells: list[float]):
-    """:func:`_layout_lists` with the axis cap of ``len(counts)`` clouds, as float64 / int64 CPU tensors."""
-    origin, cell, dims, base, total = _layout_lists(mins, maxs, counts, cells, _axis_cap(len(counts)))
-    return (torch.tensor(origin, dtype=torch.float64), torch.tensor(cell, dtype=torch.float64),
-            torch.tensor(dims, dtype=torch.int64), torch.tensor(base, dtype=torch.int64), total)
-
-
-def _to_device(origin, cell, dims, base, device):
-    """The host layout on ``device`` in two copies (one float64, one int64 buffer), as contiguous views."""
-    b = cell.shape[0]
-    floats = torch.cat([origin.reshape(-1), cell]).to(device)
-    ints = torch.cat([dims.reshape(-1), base]).to(device)
-    return floats[:3 * b].view(b, 3), floats[3 * b:], ints[:3 * b].view(b, 3), ints[3 * b:]
-
-
-def _build(points: torch.Tensor, cloud: torch.Tensor, origin, cell, dims, base, total: int | None,
-           count_occupied: bool = False, dense: torch.Tensor | None = None) -> CellGrid:
-    """Sort the supports into the grid. The layout (origin, cell, dims, base) comes from the host (CPU
-    tensors, ``total`` keys) or, with ``total=None``, already on the device from :func:`radius_layout_on_device`
-    with its ``dense`` flag: then the key range is unknown here, so the sort takes every key bit and the
-    dense table gets its largest size (used only if the flag says it fits)."""
-    device, n, b = points.device, points.shape[0], dims.shape[0]
-    if total is not None:
-        origin, cell, dims, base = _to_device(origin, cell, dims, base, device)
-    vec = runtime.vec3_dtype(points.dtype)
-    keys = torch.empty(2 * n, dtype=torch.int64, device=device)
-    order = torch.empty(2 * n, dtype=torch.int32, device=device)
-    flags = torch.empty(n, dtype=torch.int32, device=device)
-    cell_id = torch.empty(n, dtype=torch.int32, device=device)
-    cell_keys = torch.empty(n, dtype=torch.int64, device=device)
-    cell_start = torch.empty(n + 1, dtype=torch.int32, device=device)
-    sorted_points = torch.empty((n, 3), dtype=points.dtype, device=device)
-    wpts = runtime.typed(points, vec)
-    with runtime.torch_stream(device):
-        runtime.launch(g.cell_keys_kernel, n,
-                       [wpts, cloud, origin, cell,
-                        dims, base, keys,
-                        order], device)
-        sort_pairs(keys, order, n, max(total, 2) - 1 if total is not None else (1 << _KEY_BITS) - 1)
-        skeys = keys[:n]
-        run_starts(skeys, flags)
-        inclusive_scan(flags, cell_id)
-        if total is not None:
-            cell_lb = dense_table(total, n, device)
-            runtime.launch(g.scatter_cells, max(n, cell_lb.numel()),
-                           [skeys, flags, cell_id, cell_keys, cell_start, cell_lb], device)
-            num_cells = cell_id[n - 1:]
-        else:
-            cell_lb = torch.empty(dense_capacity(n) + 1, dtype=torch.int32, device=device)
-            num_cells = torch.empty(1, dtype=torch.int32, device=device)
-            runtime.launch(g.scatter_cells_flagged, max(n, cell_lb.numel()),
-                           [skeys, flags, cell_id, cell_keys, cell_start, cell_lb, dense, num_cells], device)
-        sorder = order[:n]
-        runtime.launch(g.gather_sorted, n, [wpts, sorder, runtime.typed(sorted_points, vec)],
-                       device)
-    occupied = None
-    if count_occupied:
-        occupied = torch.zeros(b, dtype=torch.int64, device=device)
-        occupied.index_add_(0, cloud[sorder.long()].long(), flags.long())
-    return CellGrid(sorted_points, sorder, origin, cell, dims, base, cell_lb, cell_keys, cell_start,
-                    num_cells, occupied, cloud)
-
-
-def dense_capacity(n: int) -> int:
-    """The most keys a dense table of ``n`` points may have (see :func:`dense_table_ok`; -1: none)."""
-    return max(-1, min(DENSE_CELLS_PER_POINT * n + DENSE_CELLS_SLACK, (1 << 31) - 2))
-
-
-def radius_layout_on_device(s_points: torch.Tensor, s_lengths: torch.Tensor, min_cell: float):
-    """Cloud ids, and the grid layout of :func:`_layout_lists` computed on the device (no host read):
-    (cloud, origin (B, 3), cell (B,), dims (B, 3), base (B,), dense (1,) int32)."""
-    device, b, n = s_points.device, s_lengths.numel(), s_points.shape[0]
-    cloud, lo, hi = cloud_ids_and_bounds(s_points, s_lengths)
-    origin = torch.empty((b, 3), dtype=torch.float64, device=device)
-    cell = torch.empty((b, 1), dtype=torch.float64, device=device)
-    dims = torch.empty((b, 3), dtype=torch.int64, device=device)
-    base = torch.empty(b, dtype=torch.int64, device=device)
-    dense = torch.empty(1, dtype=torch.int32, device=device)
-    runtime.launch(g.radius_layout, 1, [lo, hi, s_lengths, wp.float64(min_cell), wp.int64(_axis_cap(b)),
-                                        wp.int64(dense_capacity(n)), origin, cell, dims, base, dense], device)
-    return cloud, origin, cell.view(b), dims, base, dense
-
-
 def radius_grid(s_points: torch.Tensor, s_lengths: torch.Tensor, radius: float) -> CellGrid:
-    """Grid for radius queries: cells at least ``radius`` wide, laid out on the device (no host read)."""
-    cloud, origin, cell, dims, base, dense = radius_layout_on_device(s_points, s_lengths, radius * (1.0 + 1e-4))
-    return _build(s_points, cloud, origin, cell, dims, base, None, dense=dense)
+    """Grid for radius queries (trusted inputs: no host read)."""
+    return build_grid(s_points, s_lengths, radius=radius)[0]
 
 
 def knn_grid(s_points: torch.Tensor, s_lengths: torch.Tensor, kk: int) -> CellGrid:
-    """Grid for kNN queries: about max(2, k / 2) points per occupied cell (see the module docstring)."""
-    b = s_lengths.numel()
-    cloud, mins, maxs, counts = _bounds(s_points, s_lengths)
-    cells = []
-    for c in range(b):
-        if counts[c] == 0:
-            cells.append(1.0)
-            continue
-        ext = [hi - lo for hi, lo in zip(maxs[c], mins[c])]
-        emax = max(ext)
-        if emax == 0.0:
-            cells.append(1.0)  # all points coincide: one cell
-            continue
-        vol = math.prod(max(e, emax * 1e-3) for e in ext)
-        cells.append((vol * min(kk, counts[c]) / counts[c]) ** (1.0 / 3.0))
-    layout = _layout(mins, maxs, counts, cells)
-    grid = _build(s_points, cloud, *layout, count_occupied=True)
-    occupied = grid.occupied.cpu().tolist()
-    target = max(2.0, kk / 2.0)
-    refined, changed = [], False
-    host_cells = layout[1].tolist()
-    for c in range(b):
-        h = host_cells[c]
-        if counts[c] > 0 and occupied[c] > 0 and counts[c] / occupied[c] > 2.0 * target:
-            h *= max(0.125, math.sqrt(target * occupied[c] / counts[c]))  # bounded: rings stay few
-            changed = True
-        refined.append(h)
-    if not changed:
-        return grid
-    return _build(s_points, cloud, *_layout(mins, maxs, counts, refined), count_occupied=True)
+    """Grid for kNN queries (trusted inputs: no host read)."""
+    return build_grid(s_points, s_lengths, knn_k=kk)[0]
 
 
 def same_tensor(a: torch.Tensor, b: torch.Tensor) -> bool:
@@ -255,49 +109,69 @@ def _thread_order(grid: CellGrid, self_search: bool, device) -> torch.Tensor:
     return grid.sorted_index if self_search else torch.empty(0, dtype=torch.int32, device=device)
 
 
-def _query_args(q_points: torch.Tensor, q_lengths: torch.Tensor, grid: CellGrid, self_search: bool,
-                s_lengths: torch.Tensor | None = None):
-    """Kernel query arguments: points, cloud ids and the thread order. A self search whose lengths are the
-    supports' lengths tensor reuses the grid's cloud ids (no launches)."""
+def _grid_and_queries(q_points, s_points, q_lengths, s_lengths, checked: bool, radius: float | None = None,
+                      knn_k: int = 0):
+    """Build the supports' grid (validating the values when ``checked``) and the query kernel arguments:
+    points, cloud ids (a self search with the supports' lengths tensor reuses the grid's) and thread order."""
+    self_search = same_tensor(q_points, s_points)
+    same_lengths = same_tensor(q_lengths, s_lengths)
+    grid, q_cloud = build_grid(s_points, s_lengths, radius=radius, knn_k=knn_k,
+                               q_points=None if self_search else q_points,
+                               q_lengths=None if same_lengths else q_lengths, checked=checked, names=Names())
     vec = runtime.vec3_dtype(q_points.dtype)
-    same_clouds = self_search and s_lengths is not None and same_tensor(q_lengths, s_lengths)
-    q_cloud = grid.cloud if same_clouds else cloud_ids(q_lengths, q_points.shape[0])
-    return vec, [runtime.typed(q_points, vec), q_cloud, _thread_order(grid, self_search, q_points.device)]
+    return grid, vec, [runtime.typed(q_points, vec), q_cloud, _thread_order(grid, self_search, q_points.device)]
 
 
 def _scalar(dtype: torch.dtype):
     return wp.float64 if dtype == torch.float64 else wp.float32
 
 
-def radius_count(q_points, s_points, q_lengths, s_lengths, radius: float) -> torch.Tensor:
+def _host_checked(q_points, s_points, q_lengths, s_lengths) -> None:
+    """The host value checks (one read), for the cases an unchecked entry hands back to the plain one."""
+    check.stacked_values([(q_points, "q_points"), (s_points, "s_points")],
+                         [(q_lengths, "q_lengths", q_points.shape[0]), (s_lengths, "s_lengths", s_points.shape[0])])
+
+
+def _device_checkable(q_points, s_points, s_lengths) -> bool:
+    return q_points.shape[0] > 0 and s_points.shape[0] > 0 and s_lengths.numel() > 0
+
+
+def radius_count(q_points, s_points, q_lengths, s_lengths, radius: float, checked: bool = False) -> torch.Tensor:
     """(Nq,) int64 number of same-cloud supports with squared distance < radius^2 (uncapped)."""
     device, nq = q_points.device, q_points.shape[0]
-    counts = torch.zeros(nq, dtype=torch.int64, device=device)
-    if nq == 0 or s_points.shape[0] == 0:
-        return counts
+    if not _device_checkable(q_points, s_points, s_lengths):
+        if checked:
+            _host_checked(q_points, s_points, q_lengths, s_lengths)
+        return torch.zeros(nq, dtype=torch.int64, device=device)
     q_points, s_points = q_points.contiguous(), s_points.contiguous()
-    grid = radius_grid(s_points, s_lengths, radius)
-    vec, qargs = _query_args(q_points, q_lengths, grid, same_tensor(q_points, s_points), s_lengths)
+    grid, vec, qargs = _grid_and_queries(q_points, s_points, q_lengths, s_lengths, checked, radius=radius)
     gargs = grid.args(vec)
     r2 = _scalar(q_points.dtype)(radius * radius)
+    counts = torch.empty(nq, dtype=torch.int64, device=device)
     runtime.launch(k.radius_count, nq, qargs + [gargs[0]] + gargs[2:] + [r2, counts], device)
     return counts
 
 
-def radius_search(q_points, s_points, q_lengths, s_lengths, radius: float, neighbor_limit: int) -> torch.Tensor:
-    """Warp implementation of :func:`miretr_fast.ops.radius_search` (validated inputs)."""
+def radius_search(q_points, s_points, q_lengths, s_lengths, radius: float, neighbor_limit: int,
+                  checked: bool = False) -> torch.Tensor:
+    """Warp implementation of :func:`miretr_fast.ops.radius_search` (validated inputs, or with ``checked`` the
+    value checks done here, see :func:`radius_search_unchecked`)."""
     device, nq, ns = q_points.device, q_points.shape[0], s_points.shape[0]
-    if nq == 0 or ns == 0:
+    if not _device_checkable(q_points, s_points, s_lengths):
+        if checked:
+            _host_checked(q_points, s_points, q_lengths, s_lengths)
         return torch.full((nq, neighbor_limit), ns, dtype=torch.int64, device=device)
     q_points, s_points = q_points.contiguous(), s_points.contiguous()
     limit = neighbor_limit
     if limit > k.CAPACITIES[-1]:
+        if checked:
+            _host_checked(q_points, s_points, q_lengths, s_lengths)
+            checked = False
         # Larger than any compiled capacity: no query can return more than its neighbour count.
         top = int(radius_count(q_points, s_points, q_lengths, s_lengths, radius).max())
         limit = max(1, min(limit, top))
     kernel = k.radius_select_kernel(limit, _scalar(q_points.dtype), device.type == "cuda")
-    grid = radius_grid(s_points, s_lengths, radius)
-    vec, qargs = _query_args(q_points, q_lengths, grid, same_tensor(q_points, s_points), s_lengths)
+    grid, vec, qargs = _grid_and_queries(q_points, s_points, q_lengths, s_lengths, checked, radius=radius)
     r2 = _scalar(q_points.dtype)(radius * radius)
     # the kernel writes every entry of its (nq, limit) body, padding included
     if limit < neighbor_limit:
@@ -311,29 +185,58 @@ def radius_search(q_points, s_points, q_lengths, s_lengths, radius: float, neigh
     return out
 
 
-def knn(q_points, s_points, kk: int, q_lengths, s_lengths):
-    """Warp implementation of :func:`miretr_fast.ops.knn` (validated inputs; lengths are tensors)."""
+def knn(q_points, s_points, kk: int, q_lengths, s_lengths, checked: bool = False):
+    """Warp implementation of :func:`miretr_fast.ops.knn` (validated inputs; lengths are tensors; with
+    ``checked`` the value checks are done here, see :func:`knn_unchecked`)."""
     device, nq, ns = q_points.device, q_points.shape[0], s_points.shape[0]
-    dist = torch.full((nq, kk), math.inf, dtype=q_points.dtype, device=device)
-    index = torch.full((nq, kk), ns, dtype=torch.int64, device=device)
-    if nq == 0 or ns == 0:
-        return dist, index
+    if not _device_checkable(q_points, s_points, s_lengths):
+        if checked:
+            _host_checked(q_points, s_points, q_lengths, s_lengths)
+        return (torch.full((nq, kk), math.inf, dtype=q_points.dtype, device=device),
+                torch.full((nq, kk), ns, dtype=torch.int64, device=device))
     q_points, s_points = q_points.contiguous(), s_points.contiguous()
     width = kk
     if kk > k.CAPACITIES[-1]:
+        if checked:
+            _host_checked(q_points, s_points, q_lengths, s_lengths)
+            checked = False
         # No query can have more candidates than its cloud holds.
         width = max(1, min(kk, int(s_lengths.max())))
     kernel = k.knn_select_kernel(width, _scalar(q_points.dtype), device.type == "cuda")
-    grid = knn_grid(s_points, s_lengths, width)
-    vec, qargs = _query_args(q_points, q_lengths, grid, same_tensor(q_points, s_points), s_lengths)
-    d_body = dist if width == kk else torch.empty((nq, width), dtype=q_points.dtype, device=device)
-    i_body = index if width == kk else torch.empty((nq, width), dtype=torch.int64, device=device)
-    runtime.launch(kernel, nq, qargs + grid.args(vec) + [width, wp.int64(ns), d_body,
-                                                          i_body], device)
+    grid, vec, qargs = _grid_and_queries(q_points, s_points, q_lengths, s_lengths, checked, knn_k=width)
+    if width == kk:  # the kernel writes every entry, padding included
+        dist = d_body = torch.empty((nq, kk), dtype=q_points.dtype, device=device)
+        index = i_body = torch.empty((nq, kk), dtype=torch.int64, device=device)
+    else:
+        dist = torch.full((nq, kk), math.inf, dtype=q_points.dtype, device=device)
+        index = torch.full((nq, kk), ns, dtype=torch.int64, device=device)
+        d_body = torch.empty((nq, width), dtype=q_points.dtype, device=device)
+        i_body = torch.empty((nq, width), dtype=torch.int64, device=device)
+    runtime.launch(kernel, nq, qargs + grid.args(vec) + [width, wp.int64(ns), d_body, i_body], device)
     if width != kk:
         dist[:, :width].copy_(d_body)
         index[:, :width].copy_(i_body)
     return dist, index
+
+
+def radius_search_unchecked(q_points, s_points, q_lengths, s_lengths, radius: float, neighbor_limit: int):
+    """:func:`radius_search` on inputs whose types, shapes and devices were checked: the grid build validates
+    the values (finite points, lengths) with its one device read and raises the host checks' ValueError."""
+    return radius_search(q_points, s_points, q_lengths, s_lengths, radius, neighbor_limit, checked=True)
+
+
+def radius_count_unchecked(q_points, s_points, q_lengths, s_lengths, radius: float):
+    return radius_count(q_points, s_points, q_lengths, s_lengths, radius, checked=True)
+
+
+def knn_unchecked(q_points, s_points, kk: int, q_lengths, s_lengths):
+    return knn(q_points, s_points, kk, q_lengths, s_lengths, checked=True)
+
+
+# the public ops hand the value checks to these entries (see miretr_fast.ops._validate.device_checked_entry)
+radius_search.unchecked = radius_search_unchecked
+radius_count.unchecked = radius_count_unchecked
+knn.unchecked = knn_unchecked
 
 
 def _radius_on_grid(grid: CellGrid, q_points, q_cloud, ns: int, radius: float, neighbor_limit: int,

@@ -25,6 +25,8 @@ from typing import Any
 
 import warp as wp
 
+from .cloud_bounds import slot_box
+
 wp.set_module_options({"enable_backward": False, "fuse_fp": False})
 
 
@@ -68,7 +70,9 @@ def grid_run(
     """Sorted-point range [begin, end) of the cells with keys k0..k1: two loads from the dense table
     ``cell_lb`` when there is one (non-empty) and ``num_cells >= 0``, else two binary searches over the
     occupied ``cell_keys`` (``num_cells`` of them, or ``-num_cells - 1``: the mark of a grid laid out on the
-    device whose key range outgrew its table, see :func:`scatter_cells_flagged`)."""
+    device whose key range outgrew its table, see :func:`scatter_cells_flagged`). With an empty
+    ``cell_start`` (grids of :func:`grid_layout` + :func:`gather_and_table`), ``cell_keys`` holds every sorted
+    point's key (duplicates included): the lower bounds are then the sorted positions themselves."""
     if cell_lb.shape[0] > 0 and num_cells >= 0:
         return wp.vec2i(cell_lb[int(k0)], cell_lb[int(k1) + 1])
     count = num_cells
@@ -76,6 +80,8 @@ def grid_run(
         count = -num_cells - 1
     a = lower_bound(cell_keys, count, k0)
     b = lower_bound(cell_keys, count, k1 + wp.int64(1))
+    if cell_start.shape[0] == 0:  # cell_keys are the sorted points' own keys (grid_build): positions are direct
+        return wp.vec2i(a, b)
     return wp.vec2i(cell_start[a], cell_start[b])
 
 
@@ -234,6 +240,115 @@ def scatter_cells_flagged(
 
 
 @wp.kernel
+def grid_layout(
+    slots: wp.array(dtype=wp.int32),
+    lengths: wp.array(dtype=wp.int64),
+    q_lengths: wp.array(dtype=wp.int64),
+    status: wp.array(dtype=wp.int32),
+    min_cell: wp.float64,
+    knn_k: int,
+    cap: wp.int64,
+    capacity: wp.int64,
+    origin: wp.array2d(dtype=wp.float64),
+    cell: wp.array2d(dtype=wp.float64),
+    dims: wp.array2d(dtype=wp.int64),
+    base: wp.array(dtype=wp.int64),
+    dense: wp.array(dtype=wp.int32),
+    report: wp.array(dtype=wp.int64),
+):
+    """One thread: the grid layout from the clouds' boxes (``cloud_bounds.slot_box``), as
+    :func:`radius_layout` does, with the cell size rule of the grid's use:
+
+    * radius grids (``knn_k == 0``): ``min_cell``;
+    * kNN grids: ``min(h_vol, h_surf)`` with ``h_vol = (V * min(k, n) / n)^(1/3)`` (about k points per cell
+      if the cloud filled its box, V the box volume with every side at least 1e-3 of the longest) and
+      ``h_surf = (A * max(1, k / 4) / n)^(1/2)`` (A the box's surface area: real clouds are surfaces, about
+      half the box's area, so occupied cells then hold about max(2, k / 2) points). A too small cell only
+      costs the query a ring more; a too large one makes it scan a volume's worth of points.
+
+    Both are enlarged when an extent would need more than ``cap`` cells per axis. ``dense[0]`` = 1 when the
+    key range fits the dense table of ``capacity`` keys. ``report`` (int64, 3 + B + Bq) gets what the host's
+    one validation read needs: [non-finite supports, non-finite queries (0/1), total keys, lengths...,
+    q_lengths...] (``status`` = the bounds passes' non-finite flags, INT32_MAX = none)."""
+    b = lengths.shape[0]
+    total = wp.int64(0)
+    for c in range(b):
+        base[c] = total
+        report[3 + c] = lengths[c]
+        lo, hi = slot_box(slots, b, c)
+        if lengths[c] <= wp.int64(0) or lo[0] > hi[0]:
+            # empty: no cells; no finite point (an input the host rejects): one cell, so keys stay in range
+            one = wp.where(lengths[c] > wp.int64(0), wp.int64(1), wp.int64(0))
+            for d in range(3):
+                origin[c, d] = wp.float64(0.0)
+                dims[c, d] = one
+            cell[c, 0] = wp.float64(1.0)
+            total = total + one
+            continue
+        ext = hi - lo
+        emax = wp.max(ext[0], wp.max(ext[1], ext[2]))
+        h = min_cell
+        if knn_k > 0:
+            h = wp.float64(1.0)  # all points coincide: one cell
+            if emax > wp.float64(0.0):
+                e = wp.vec3d(wp.max(ext[0], emax * wp.float64(1.0e-3)), wp.max(ext[1], emax * wp.float64(1.0e-3)),
+                             wp.max(ext[2], emax * wp.float64(1.0e-3)))
+                count = wp.float64(lengths[c])
+                kk = wp.min(wp.float64(knn_k), count)
+                h_vol = wp.pow(e[0] * e[1] * e[2] * kk / count, wp.float64(1.0 / 3.0))
+                area = wp.float64(2.0) * (e[0] * e[1] + e[1] * e[2] + e[0] * e[2])
+                h_surf = wp.sqrt(area * wp.max(wp.float64(1.0), wp.float64(knn_k) / wp.float64(4.0)) / count)
+                h = wp.min(h_vol, h_surf)
+        h = wp.max(h, wp.max(emax / wp.float64(cap - wp.int64(1)), wp.float64(1.0e-300)))
+        cells = wp.int64(1)
+        for d in range(3):
+            nd = wp.int64(wp.floor(ext[d] / h)) + wp.int64(1)
+            nd = wp.min(wp.max(nd, wp.int64(1)), cap)
+            origin[c, d] = lo[d]
+            dims[c, d] = nd
+            cells = cells * nd
+        cell[c, 0] = h
+        total = total + cells
+    for c in range(q_lengths.shape[0]):
+        report[3 + b + c] = q_lengths[c]
+    report[0] = wp.where(status[0] != 2147483647, wp.int64(1), wp.int64(0))
+    report[1] = wp.where(status[1] != 2147483647, wp.int64(1), wp.int64(0))
+    report[2] = total
+    flag = wp.int32(0)
+    if total <= capacity:
+        flag = wp.int32(1)
+    dense[0] = flag
+
+
+@wp.kernel
+def gather_and_table(
+    points: wp.array(dtype=Any),
+    order: wp.array(dtype=wp.int32),
+    sorted_keys: wp.array(dtype=wp.int64),
+    n: int,
+    dense: wp.array(dtype=wp.int32),
+    cell_lb: wp.array(dtype=wp.int32),
+    sorted_points: wp.array(dtype=Any),
+    num_cells: wp.array(dtype=wp.int32),
+):
+    """The rest of a :func:`grid_layout` grid after the sort, in one launch over max(n, len(cell_lb))
+    threads: the supports in cell order, the dense table (:func:`fill_dense`) when ``dense[0]``, and
+    ``num_cells[0]`` = n (table used) or -n - 1 (lookups binary-search the n sorted keys, see
+    :func:`grid_run`). No unique-cell arrays: the sorted keys serve the fallback directly."""
+    j = wp.tid()
+    use = dense[0]
+    if j < n:
+        sorted_points[j] = points[order[j]]
+    if j == 0:
+        if use != 0:
+            num_cells[0] = n
+        else:
+            num_cells[0] = -n - 1
+    if use != 0:
+        fill_dense(j, sorted_keys, n, cell_lb)
+
+
+@wp.kernel
 def gather_sorted(points: wp.array(dtype=Any), order: wp.array(dtype=wp.int32), sorted_points: wp.array(dtype=Any)):
     j = wp.tid()
     sorted_points[j] = points[order[j]]
@@ -243,6 +358,7 @@ for _vec in (wp.vec3f, wp.vec3d):
     _pts = wp.array(dtype=_vec)
     wp.overload(cell_keys_kernel, {"points": _pts})
     wp.overload(gather_sorted, {"points": _pts, "sorted_points": _pts})
+    wp.overload(gather_and_table, {"points": _pts, "sorted_points": _pts})
 
 
 # ---- one grid over every stage of a pyramid (bindings/pyramid.py) ----

@@ -202,15 +202,15 @@ def test_cuda_parity(limit):
 
 @pytest.fixture(params=["dense", "sparse"])
 def lookup(request, monkeypatch):
-    """Force the grids' cell lookup: the dense table (any key range up to 4096 cells per point; radius grids
+    """Force the grids' cell lookup: the dense table (any key range up to 4096 cells per point; trusted grids
     allocate that many) or the binary-search fallback."""
-    from miretr_fast.bindings import neighbors as nb
+    from miretr_fast.bindings import grid_build as gb
 
     if request.param == "dense":
-        monkeypatch.setattr(nb, "DENSE_CELLS_PER_POINT", 4096)
+        monkeypatch.setattr(gb, "DENSE_CELLS_PER_POINT", 4096)
     else:
-        monkeypatch.setattr(nb, "DENSE_CELLS_PER_POINT", 0)
-        monkeypatch.setattr(nb, "DENSE_CELLS_SLACK", -1)
+        monkeypatch.setattr(gb, "DENSE_CELLS_PER_POINT", 0)
+        monkeypatch.setattr(gb, "DENSE_CELLS_SLACK", -1)
     return request.param
 
 
@@ -235,31 +235,35 @@ def _clustered(lengths, seed):
     return torch.cat(parts), torch.tensor(lengths)
 
 
-def test_grid_picks_dense_table_unless_key_range_is_huge():
-    """Radius grids are laid out on the device: the same layout as the host computation of kNN grids, the
-    dense table used (num_cells >= 0) while the key range fits 8 cells per point, else the occupied-cell
-    binary search (num_cells = -count - 1), with an empty cloud among the others."""
+@pytest.mark.parametrize("checked", [False, True])
+def test_grid_picks_dense_table_unless_key_range_is_huge(checked):
+    """Grids are laid out on the device: the host layout of the same boxes and cell sizes, the dense table
+    used (num_cells = N) while the key range fits 8 cells per point, else a binary search over the sorted
+    point keys (num_cells = -N - 1), with an empty cloud among the others. A checked build (one read) sizes
+    the table exactly, a trusted one (no read) at its largest."""
+    from miretr_fast.bindings import grid_build as gb
     from miretr_fast.bindings import neighbors as nb
     from miretr_fast.bindings import runtime
 
     runtime.ensure_init()
     s, sl = random_stacked_points([300, 0, 200])
-    grid = nb.radius_grid(s, sl, 0.1)
-    _, mins, maxs, counts = nb._bounds(s, sl)
-    origin, cell, dims, base, total = nb._layout(mins, maxs, counts, [0.1 * (1.0 + 1e-4)] * 3)
-    for got, want in ((grid.origin, origin), (grid.cell, cell), (grid.dims, dims), (grid.base, base)):
-        assert torch.equal(got.cpu(), want)
-    assert total == int(grid.dims.prod(1).sum()) and grid.cell_lb.numel() == nb.dense_capacity(500) + 1
-    # cell_lb[key] = first sorted point whose cell key is >= key, from the occupied cells' keys and starts
-    m = int(grid.num_cells[0])
-    assert m > 0
-    first = torch.searchsorted(grid.cell_keys[:m], torch.arange(total + 1))
-    assert torch.equal(grid.cell_lb[:total + 1], grid.cell_start[first])
+    grid, _ = gb.build_grid(s, sl, radius=0.1, checked=checked)
+    parts = s.split(sl.tolist())
+    mins = [p.double().amin(0).tolist() if len(p) else [0.0] * 3 for p in parts]
+    maxs = [p.double().amax(0).tolist() if len(p) else [0.0] * 3 for p in parts]
+    origin, cell, dims, base, total = nb._layout_lists(mins, maxs, sl.tolist(), [0.1 * (1.0 + 1e-4)] * 3,
+                                                       gb.axis_cap(3))
+    assert torch.equal(grid.origin, torch.tensor(origin, dtype=torch.float64))
+    assert torch.equal(grid.cell, torch.tensor(cell, dtype=torch.float64))
+    assert torch.equal(grid.dims, torch.tensor(dims)) and torch.equal(grid.base, torch.tensor(base))
+    assert grid.cell_lb.numel() == (total + 1 if checked else gb.dense_capacity(500) + 1)
+    assert int(grid.num_cells[0]) == 500 and torch.all(grid.cell_keys[1:] >= grid.cell_keys[:-1])
+    # cell_lb[key] = first sorted point whose cell key is >= key
+    assert torch.equal(grid.cell_lb[:total + 1].long(), torch.searchsorted(grid.cell_keys, torch.arange(total + 1)))
     a = torch.rand(200, 3) * 0.05
     far = torch.cat([a, a + 1e5])  # huge empty extent: the key range is far above 8 cells per point
-    grid = nb.radius_grid(far, torch.tensor([400]), 0.01)
-    m = -int(grid.num_cells[0]) - 1
-    assert m > 0 and torch.equal(grid.cell_keys[:m], torch.unique(grid.cell_keys[:m]))
+    grid, _ = gb.build_grid(far, torch.tensor([400]), radius=0.01, checked=checked)
+    assert int(grid.num_cells[0]) == -401 and (grid.cell_lb.numel() == 0) == checked
     got = ops.radius_search(far, far, torch.tensor([400]), torch.tensor([400]), 0.01, 16, backend="warp")
     assert torch.equal(got, ops.radius_search(far, far, torch.tensor([400]), torch.tensor([400]), 0.01, 16,
                                               backend="torch"))

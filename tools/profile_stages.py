@@ -6,7 +6,8 @@ and launch counts.
 
 ``--stage forward`` profiles the model's forward alone, ``train`` one training step (forward, losses,
 backward, Adam) on the same scene; ``knn`` / ``radius`` one kNN (k = 32) / radius search (limit 16) on the
-neighbour benchmark's cloud pair of ``--points`` points. Wall time well above the summed kernel time means the stage is bound by
+neighbour benchmark's cloud pair of ``--points`` points, ``hashgrid`` the radius benchmark's HashGrid peer
+on the same pair (CUDA). Wall time well above the summed kernel time means the stage is bound by
 Python and launch overhead, not by the kernels.
 """
 from __future__ import annotations
@@ -27,11 +28,16 @@ from bench import bench_pipeline  # noqa: E402
 
 
 def _callable(stage: str, device: str, backend: str, points: int):
-    if stage in ("knn", "radius"):
+    if stage in ("knn", "radius", "hashgrid"):
         from bench.bench_neighbors import VOXEL, cloud_pair  # noqa: PLC0415
         from miretr_fast import ops  # noqa: PLC0415
 
         pts, lengths = cloud_pair(points, device)
+        if stage == "hashgrid":
+            from bench.peer_hashgrid import HashGridRadius  # noqa: PLC0415
+
+            peer, host_lengths = HashGridRadius(pts.device), lengths.tolist()
+            return lambda: peer(pts, host_lengths, 2.5 * VOXEL, 16)
         if stage == "knn":
             return lambda: ops.knn(pts, pts, 32, lengths, lengths, backend=backend)
         return lambda: ops.radius_search(pts, pts, lengths, lengths, 2.5 * VOXEL, 16, backend=backend)
@@ -56,7 +62,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--backend", default="warp")
-    p.add_argument("--stage", default="register", choices=["register", "forward", "train", "knn", "radius"])
+    p.add_argument("--stage", default="register", choices=["register", "forward", "train", "knn", "radius", "hashgrid"])
     p.add_argument("--points", type=int, default=50_000, help="cloud size of the knn / radius stages")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--rows", type=int, default=30)

@@ -104,7 +104,7 @@ def lengths(x: object, name: str, total: int, device: torch.device) -> torch.Ten
     """
     x = lengths_structure(x, name, x.device if isinstance(x, torch.Tensor) else torch.device("cpu"))
     if values_checked():
-        _check_length_values(x.tolist(), name, total)  # B is small: check on the host, one read at most
+        check_length_values(x.tolist(), name, total)  # B is small: check on the host, one read at most
     return x.to(device)
 
 
@@ -122,7 +122,8 @@ def lengths_structure(x: object, name: str, device: torch.device) -> torch.Tenso
     return x.to(device=device, dtype=torch.int64)
 
 
-def _check_length_values(values: list[int], name: str, total: int) -> None:
+def check_length_values(values: list[int], name: str, total: int) -> None:
+    """ValueError unless the cloud sizes ``values`` are non-negative and sum to ``total``."""
     if any(v < 0 for v in values):
         raise ValueError(f"{name} must be non-negative, got {values if len(values) < 20 else 'negative entries'}")
     if sum(values) != total:
@@ -163,7 +164,7 @@ def stacked_values(points: list[tuple[torch.Tensor, str]], lengths: list[tuple[t
             if not (math.isfinite(values[0]) and math.isfinite(values[1])):
                 raise ValueError(f"{name} contains NaN or inf")
         else:
-            _check_length_values([int(v) for v in values], name, total)
+            check_length_values([int(v) for v in values], name, total)
 
 
 def points_with_lengths(points: object, lengths: object, points_name: str = "points",

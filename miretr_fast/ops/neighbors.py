@@ -9,8 +9,9 @@ from . import _validate as check
 from ._dispatch import dispatch
 
 
-def _pair(q_points, s_points, q_lengths, s_lengths, need_lengths: bool):
-    """Checked (q_points, s_points, q_lengths, s_lengths); every value check in one device read."""
+def _pair(q_points, s_points, q_lengths, s_lengths, need_lengths: bool, values: bool = True):
+    """Checked (q_points, s_points, q_lengths, s_lengths); every value check in one device read (none with
+    ``values=False``: the backend's unchecked entry then checks the values itself)."""
     q_points = check.float_tensor(q_points, "q_points", (None, 3), finite=False)
     s_points = check.float_tensor(s_points, "s_points", (None, 3), finite=False)
     check.same_device(q_points.device, s_points=s_points)
@@ -21,14 +22,25 @@ def _pair(q_points, s_points, q_lengths, s_lengths, need_lengths: bool):
         raise ValueError("q_lengths and s_lengths must be given together (or both None for one cloud each)")
     q_lengths = check.lengths_structure(q_lengths, "q_lengths", q_points.device)
     s_lengths = check.lengths_structure(s_lengths, "s_lengths", q_points.device)
-    check.stacked_values([(q_points, "q_points"), (s_points, "s_points")],
-                         [(q_lengths, "q_lengths", q_points.shape[0]), (s_lengths, "s_lengths", s_points.shape[0])])
+    if values:
+        check.stacked_values([(q_points, "q_points"), (s_points, "s_points")],
+                             [(q_lengths, "q_lengths", q_points.shape[0]),
+                              (s_lengths, "s_lengths", s_points.shape[0])])
     if q_lengths.numel() != s_lengths.numel():
         raise ValueError(
             f"q_lengths and s_lengths must have one entry per cloud each, got {q_lengths.numel()} and "
             f"{s_lengths.numel()} clouds"
         )
     return q_points, s_points, q_lengths, s_lengths
+
+
+def _entry(name: str, backend, q_points):
+    """(callable, values): the backend's unchecked entry, which validates the values itself with its one
+    device read, when it has one and values are checked here; else the plain entry, after the host checks."""
+    device = check.float_tensor(q_points, "q_points", (None, 3), finite=False).device
+    impl = dispatch(backend, device, "neighbors", name)
+    entry = check.device_checked_entry(impl)
+    return (impl, True) if entry is None else (entry, False)
 
 
 def radius_search(
@@ -59,10 +71,10 @@ def radius_search(
     Returns:
         (Nq, neighbor_limit) int64 stacked support indices, padded with ``Ns``. Not differentiable.
     """
-    q_points, s_points, q_lengths, s_lengths = _pair(q_points, s_points, q_lengths, s_lengths, True)
+    impl, values = _entry("radius_search", backend, q_points)
+    q_points, s_points, q_lengths, s_lengths = _pair(q_points, s_points, q_lengths, s_lengths, True, values)
     radius = check.positive_float(radius, "radius")
     neighbor_limit = check.positive_int(neighbor_limit, "neighbor_limit")
-    impl = dispatch(backend, q_points.device, "neighbors", "radius_search")
     return impl(q_points, s_points, q_lengths, s_lengths, radius, neighbor_limit)
 
 
@@ -79,9 +91,9 @@ def radius_count(
 
     Same arguments as :func:`radius_search`; used by :func:`calibrate_neighbor_limits`.
     """
-    q_points, s_points, q_lengths, s_lengths = _pair(q_points, s_points, q_lengths, s_lengths, True)
+    impl, values = _entry("radius_count", backend, q_points)
+    q_points, s_points, q_lengths, s_lengths = _pair(q_points, s_points, q_lengths, s_lengths, True, values)
     radius = check.positive_float(radius, "radius")
-    impl = dispatch(backend, q_points.device, "neighbors", "radius_count")
     return impl(q_points, s_points, q_lengths, s_lengths, radius)
 
 
@@ -109,9 +121,9 @@ def knn(
         (padded with ``Ns``). When autograd is on and an input requires grad, ``sq_dists`` is recomputed
         from the indices with differentiable torch ops (the same arithmetic, so the values are unchanged).
     """
-    q_points, s_points, q_lengths, s_lengths = _pair(q_points, s_points, q_lengths, s_lengths, False)
+    impl, values = _entry("knn", backend, q_points)
+    q_points, s_points, q_lengths, s_lengths = _pair(q_points, s_points, q_lengths, s_lengths, False, values)
     k = check.positive_int(k, "k")
-    impl = dispatch(backend, q_points.device, "neighbors", "knn")
     dist, index = impl(q_points, s_points, k, q_lengths, s_lengths)
     if torch.is_grad_enabled() and (q_points.requires_grad or s_points.requires_grad):
         dist = _differentiable_sq_dists(q_points, s_points, index)

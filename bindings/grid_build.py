@@ -1,0 +1,190 @@
+"""Building the sorted cell grid of radius search and kNN (:mod:`miretr_fast.kernels.cell_grid`) in few
+launches, with the data validation fused in.
+
+Pipeline (all on the supports' device, torch's current stream):
+
+1. one fill of an int32 workspace, then ``cloud_bounds.cloud_ids_and_boxes`` over the supports (and over
+   distinct queries): cloud ids, per-cloud boxes with uncontended int atomics, non-finite flags;
+2. ``cell_grid.grid_layout`` (one thread): origin, cell size (the radius rule or the kNN rule), dims, key
+   bases, the dense-table flag, and a small ``report`` of what validation needs;
+3. only for a *checked* build (user input, see ``ops._validate.device_checked_entry``): one device-to-host
+   read of the report, which raises the same ``ValueError`` as the host checks, and gives the host the exact
+   key range, so the radix sort takes only the bits in use and the dense table its exact size. A *trusted*
+   build (inside ``ops.trusted_inputs``) reads nothing: the sort takes every key bit and the table its
+   largest size, used when the device flag says the range fits;
+4. ``cell_keys_kernel``, a radix sort of (key, index) pairs, and ``gather_and_table`` (sorted points, the
+   dense table, the lookup mode). No unique-cell arrays: the binary-search fallback searches the sorted point
+   keys themselves (``cell_grid.grid_run`` with an empty ``cell_start``).
+
+So a checked radius search is one read and 6 launches plus the sort's; the host no longer computes layouts
+or counts occupied cells, and kNN needs no second grid build (its cell rule is surface-aware up front).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import warp as wp
+
+from miretr_fast.kernels import cell_grid as g
+from miretr_fast.kernels import cloud_bounds as cb
+from miretr_fast.ops import _validate as check
+
+from . import runtime
+from .batching import sort_pairs
+
+KEY_BITS = 62
+MAX_AXIS = 1 << 20  # cell coordinates stay int32
+# dense cell table when the key range is at most DENSE_CELLS_PER_POINT * N + DENSE_CELLS_SLACK (4 bytes x 8 =
+# 32 bytes per point, less than the grid's other buffers); tests lower or raise these to force either lookup
+DENSE_CELLS_PER_POINT = 8
+DENSE_CELLS_SLACK = 1024
+_INT32_MAX = 2147483647
+
+
+@dataclass
+class CellGrid:
+    """A built grid; all tensors on the supports' device."""
+
+    sorted_points: torch.Tensor  # (Ns, 3) supports in cell order
+    sorted_index: torch.Tensor  # (Ns,) int32 stacked support index of each sorted point
+    origin: torch.Tensor  # (B, 3) float64
+    cell: torch.Tensor  # (B,) float64
+    dims: torch.Tensor  # (B, 3) int64, 0 for an empty cloud
+    base: torch.Tensor  # (B,) int64 first key of each cloud
+    cell_lb: torch.Tensor  # (K,) int32 dense lower bound per key (used when num_cells >= 0)
+    cell_keys: torch.Tensor  # (Ns,) int64 cell key of each sorted point (ascending)
+    cell_start: torch.Tensor  # empty: lookups are sorted positions (cell_grid.grid_run)
+    num_cells: torch.Tensor  # (1,) int32: Ns with the dense table, -Ns - 1 without
+    cloud: torch.Tensor  # (Ns,) int32 cloud of every support, in input order (reused as query cloud ids)
+
+    def args(self, vec) -> list:
+        # tensors, not wp.array objects: runtime.launch passes them as cheap zero-copy descriptors
+        return [
+            runtime.typed(self.sorted_points, vec), self.sorted_index, self.origin, self.cell, self.dims,
+            self.base, self.cell_lb, self.cell_keys, self.cell_start, self.num_cells,
+        ]
+
+
+def dense_table_ok(total: int, n: int) -> bool:
+    """Whether a grid of ``n`` points and ``total`` cell keys gets the dense table ``cell_lb``."""
+    return total <= DENSE_CELLS_PER_POINT * n + DENSE_CELLS_SLACK and total < (1 << 31) - 1
+
+
+def dense_capacity(n: int) -> int:
+    """The most keys a dense table of ``n`` points may have (see :func:`dense_table_ok`; -1: none)."""
+    return max(-1, min(DENSE_CELLS_PER_POINT * n + DENSE_CELLS_SLACK, (1 << 31) - 2))
+
+
+def axis_cap(b: int) -> int:
+    """Cells per axis at most, so that ``b`` clouds' keys fit KEY_BITS."""
+    return max(2, min(MAX_AXIS, int((2.0**KEY_BITS / max(b, 1)) ** (1.0 / 3.0)) - 1))
+
+
+def _per_lane(n: int, device: torch.device) -> int:
+    # CUDA: 8 points per lane (enough threads to hide latency, few atomics); CPU: few long loops
+    return 8 if device.type == "cuda" else max(1, n // 64)
+
+
+def _boxes(points: torch.Tensor, lengths: torch.Tensor, slots: torch.Tensor, status: torch.Tensor,
+           cloud: torch.Tensor) -> None:
+    n = points.shape[0]
+    per = _per_lane(n, points.device)
+    threads = -(-n // (32 * per)) * 32
+    runtime.launch(cb.cloud_ids_and_boxes, threads,
+                   [runtime.typed(points, runtime.vec3_dtype(points.dtype)), lengths, per, cloud, slots, status],
+                   points.device)
+
+
+@dataclass
+class Names:
+    """What the validation messages call the arguments (see ``ops._validate.stacked_values``)."""
+
+    q_points: str = "q_points"
+    s_points: str = "s_points"
+    q_lengths: str = "q_lengths"
+    s_lengths: str = "s_lengths"
+
+
+def _raise_invalid(report: list[int], b: int, nq: int, ns: int, distinct_q: bool, own_q_lengths: bool,
+                   names: Names) -> None:
+    """The host checks' errors, from the report of :func:`cell_grid.grid_layout`, in their order."""
+    if report[1] or (not distinct_q and report[0]):
+        raise ValueError(f"{names.q_points} contains NaN or inf")
+    if report[0]:
+        raise ValueError(f"{names.s_points} contains NaN or inf")
+    s_values = report[3:3 + b]
+    q_values = report[3 + b:] if own_q_lengths else s_values
+    check.check_length_values(q_values, names.q_lengths, nq)
+    check.check_length_values(s_values, names.s_lengths, ns)
+
+
+def build_grid(s_points: torch.Tensor, s_lengths: torch.Tensor, *, radius: float | None = None, knn_k: int = 0,
+               q_points: torch.Tensor | None = None, q_lengths: torch.Tensor | None = None,
+               checked: bool = False, names: Names | None = None) -> tuple[CellGrid, torch.Tensor]:
+    """Grid of the supports for radius queries (cells at least ``radius * (1 + 1e-4)`` wide, so the 3x3x3
+    stencil holds every neighbour despite rounding) or kNN queries (``knn_k``, the layout kernel's rule).
+
+    Args:
+        s_points: (Ns, 3) contiguous float32/float64 supports, Ns >= 1; s_lengths: (B,) int64, B >= 1.
+        q_points, q_lengths: the queries, when they are not the supports (q_points None or the same tensor)
+            or their lengths are another tensor: their cloud ids are computed (and validated when checked).
+        checked: validate the values (finite points, lengths >= 0 summing to the point counts) with one
+            device read, raising ValueError like the host checks; False reads nothing (trusted inputs).
+
+    Returns:
+        (grid, q_cloud): q_cloud (Nq,) int32 cloud ids of the queries (the grid's own for a self search).
+    """
+    device, n, b = s_points.device, s_points.shape[0], s_lengths.numel()
+    self_points = q_points is None or q_points is s_points
+    own_q_lengths = q_lengths is not None and q_lengths is not s_lengths
+    distinct_q = not self_points
+    nq = n if self_points else q_points.shape[0]
+    # int32 workspace: support slots | query slots | 2 non-finite flags (INT32_MAX = none seen) | dense | count
+    s_slots = cb.NUM_SLOTS * b * 6
+    q_slots = s_slots if (distinct_q or own_q_lengths) else 0
+    ws = torch.full((s_slots + q_slots + 4,), _INT32_MAX, dtype=torch.int32, device=device)
+    status = ws[s_slots + q_slots:s_slots + q_slots + 2]
+    dense, num_cells = ws[-2:-1], ws[-1:]
+    cloud = torch.empty(n, dtype=torch.int32, device=device)
+    with runtime.torch_stream(device):
+        _boxes(s_points, s_lengths, ws[:s_slots], status[0:1], cloud)
+        q_cloud = cloud
+        if distinct_q or own_q_lengths:
+            q_cloud = torch.empty(nq, dtype=torch.int32, device=device)
+            _boxes(s_points if self_points else q_points, q_lengths if own_q_lengths else s_lengths,
+                   ws[s_slots:s_slots + q_slots], status[1:2], q_cloud)
+        floats = torch.empty(4 * b, dtype=torch.float64, device=device)
+        ints = torch.empty(4 * b + 3 + b + (q_lengths.numel() if own_q_lengths else 0), dtype=torch.int64,
+                           device=device)
+        origin, cell = floats[:3 * b].view(b, 3), floats[3 * b:].view(b, 1)
+        dims, base, report = ints[:3 * b].view(b, 3), ints[3 * b:4 * b], ints[4 * b:]
+        min_cell = radius * (1.0 + 1e-4) if radius is not None else 0.0
+        runtime.launch(g.grid_layout, 1,
+                       [ws[:s_slots], s_lengths, q_lengths if own_q_lengths else s_lengths[:0], status,
+                        wp.float64(min_cell), int(knn_k), wp.int64(axis_cap(b)), wp.int64(dense_capacity(n)),
+                        origin, cell, dims, base, dense, report], device)
+        if checked:
+            host = report.tolist()  # the one device-to-host read
+            _raise_invalid(host, b, nq, n, distinct_q, own_q_lengths, names or Names())
+            total = host[2]
+            table = total + 1 if dense_table_ok(total, n) else 0
+            largest = max(total, 2) - 1
+        else:
+            table = dense_capacity(n) + 1
+            largest = (1 << KEY_BITS) - 1
+        vec = runtime.vec3_dtype(s_points.dtype)
+        keys = torch.empty(2 * n, dtype=torch.int64, device=device)
+        order = torch.empty(2 * n, dtype=torch.int32, device=device)
+        wpts = runtime.typed(s_points, vec)
+        runtime.launch(g.cell_keys_kernel, n, [wpts, cloud, origin, cell.view(b), dims, base, keys, order], device)
+        sort_pairs(keys, order, n, largest)
+        cell_lb = torch.empty(max(table, 0), dtype=torch.int32, device=device)
+        sorted_points = torch.empty((n, 3), dtype=s_points.dtype, device=device)
+        skeys, sorder = keys[:n], order[:n]
+        runtime.launch(g.gather_and_table, max(n, cell_lb.numel()),
+                       [wpts, sorder, skeys, n, dense, cell_lb, runtime.typed(sorted_points, vec), num_cells],
+                       device)
+    grid = CellGrid(sorted_points, sorder, origin, cell.view(b), dims, base, cell_lb, skeys,
+                    torch.empty(0, dtype=torch.int32, device=device), num_cells, cloud)
+    return grid, q_cloud

@@ -1,0 +1,201 @@
+"""The fused grid build of radius search / kNN (bindings/grid_build.py): cloud boxes by ordered int keys,
+the device layout's cell rules, and the value checks done by its single device read."""
+import numpy as np
+import pytest
+import torch
+
+from miretr_fast import ops
+from miretr_fast.bindings import grid_build as gb
+from miretr_fast.bindings import runtime
+from miretr_fast.kernels import cloud_bounds as cb
+
+
+@pytest.fixture(autouse=True)
+def _init():
+    runtime.ensure_init()
+
+
+def _boxes(points, lengths, per_lane):
+    """Run the bounds kernel with ``per_lane`` points per lane; returns cloud ids, (lo, hi) per cloud, flag."""
+    n, b, dev = points.shape[0], lengths.numel(), points.device
+    slots = torch.full((cb.NUM_SLOTS * b * 6,), 2**31 - 1, dtype=torch.int32, device=dev)
+    status = torch.full((1,), 2**31 - 1, dtype=torch.int32, device=dev)
+    cloud = torch.empty(n, dtype=torch.int32, device=dev)
+    threads = -(-n // (32 * per_lane)) * 32
+    runtime.launch(cb.cloud_ids_and_boxes, threads,
+                   [runtime.typed(points, runtime.vec3_dtype(points.dtype)), lengths, per_lane, cloud, slots,
+                    status], points.device)
+    keys = slots.view(cb.NUM_SLOTS, b, 6).amin(0).cpu()
+    return cloud.cpu(), keys, int(status[0]) != 2**31 - 1
+
+
+def _key_to_float(keys: torch.Tensor) -> torch.Tensor:
+    """Independent inverse of the ordered key (numpy bit casts)."""
+    k = keys.numpy().astype(np.int32)
+    bits = np.where(k >= 0, k, k ^ np.int32(0x7FFFFFFF)).astype(np.int32)
+    return torch.from_numpy(bits.view(np.float32).astype(np.float64))
+
+
+@pytest.mark.parametrize("per_lane", [1, 3, 8, 100])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_boxes_and_cloud_ids_match_torch(per_lane, dtype):
+    """Clouds of many sizes (0, 1, crossing warp chunks), signs and -0.0: exact float32 boxes, ids."""
+    sizes = [1, 37, 0, 300, 5, 0, 64, 2]
+    g = torch.Generator().manual_seed(per_lane)
+    pts = ((torch.rand(sum(sizes), 3, generator=g) - 0.5) * 100).to(dtype)
+    pts[3, 1] = -0.0
+    lengths = torch.tensor(sizes)
+    cloud, keys, bad = _boxes(pts, lengths, per_lane)
+    assert not bad
+    assert torch.equal(cloud.long(), torch.repeat_interleave(torch.arange(len(sizes)), lengths))
+    lo = _key_to_float(keys[:, :3])
+    hi = _key_to_float(-keys[:, 3:])
+    for c, part in enumerate(pts.split(sizes)):
+        if len(part) == 0:
+            assert torch.all(keys[c] == 2**31 - 1)  # untouched: the layout treats the cloud as empty
+            continue
+        want_lo = part.float().double().amin(0)
+        want_hi = part.float().double().amax(0)
+        assert torch.equal(lo[c], want_lo) and torch.equal(hi[c], want_hi)
+
+
+def test_boxes_flag_non_finite_and_keep_them_out():
+    pts = torch.rand(100, 3)
+    pts[7, 2] = float("nan")
+    pts[50, 0] = float("-inf")
+    cloud, keys, bad = _boxes(pts, torch.tensor([60, 40]), 2)
+    assert bad
+    ok = torch.ones(100, dtype=torch.bool)
+    ok[[7, 50]] = False
+    lo = _key_to_float(keys[:, :3])
+    assert torch.equal(lo[0], pts[:60][ok[:60]].double().amin(0))
+    assert torch.isfinite(lo).all()
+    # float64 values beyond the float32 range are finite: clamped into range, not flagged
+    big = torch.tensor([[1e300, -1e300, 0.0], [1.0, 2.0, 3.0]], dtype=torch.float64)
+    _, keys, bad = _boxes(big, torch.tensor([2]), 1)
+    assert not bad and torch.isfinite(_key_to_float(keys[:, :3])).all()
+
+
+def test_bad_lengths_cannot_index_out_of_range():
+    """Lengths that do not sum to N (or are negative) still give in-range cloud ids (the host then raises)."""
+    pts = torch.rand(50, 3)
+    for lengths in ([10, 10], [-5, 100], [60, 0]):
+        cloud, _, _ = _boxes(pts, torch.tensor(lengths), 4)
+        assert int(cloud.min()) >= 0 and int(cloud.max()) < len(lengths)
+
+
+def _shell(n, seed):
+    g = torch.Generator().manual_seed(seed)
+    d = torch.randn(n, 3, generator=g)
+    return d / d.norm(dim=1, keepdim=True)
+
+
+@pytest.mark.parametrize("k", [4, 16, 32, 64])
+def test_knn_cell_rule_is_surface_aware(k):
+    """On a sphere surface, occupied kNN cells hold about max(2, k / 2) points (within 4x) in one build; in a
+    filled cube fewer (the surface estimate is the smaller one there: the query scans a ring more), but not
+    below half a point per cell."""
+    for pts, low in ((_shell(20_000, k), max(2, k / 2) / 4), (torch.rand(20_000, 3), 0.5)):
+        grid, _ = gb.build_grid(pts, torch.tensor([20_000]), knn_k=k, checked=True)
+        occupied = torch.unique(grid.cell_keys).numel()
+        per_cell = 20_000 / occupied
+        assert low <= per_cell <= 4 * max(2, k / 2), per_cell
+        small = pts[:3000]
+        da, ia = ops.knn(small, small, k, backend="torch")
+        db, ib = ops.knn(small, small, k, backend="warp")
+        assert torch.equal(ia, ib) and torch.equal(da, db)
+
+
+def test_knn_cell_rule_degenerate_extents():
+    """Points on a line, on an axis plane, and all identical: finite cells, exact kNN."""
+    t = torch.linspace(0, 1, 500)[:, None]
+    line = torch.cat([t, 2 * t, 0 * t], 1)
+    plane = torch.cat([torch.rand(500, 2), torch.zeros(500, 1)], 1)
+    same = torch.ones(300, 3)
+    for pts in (line, plane, same):
+        grid, _ = gb.build_grid(pts, torch.tensor([pts.shape[0]]), knn_k=16, checked=True)
+        assert torch.isfinite(grid.cell).all() and (grid.cell > 0).all()
+        da, ia = ops.knn(pts, pts, 16, backend="torch")
+        db, ib = ops.knn(pts, pts, 16, backend="warp")
+        assert torch.equal(ia, ib) and torch.equal(da, db)
+
+
+@pytest.mark.parametrize("op", ["radius", "count", "knn"])
+def test_device_checks_raise_like_host_checks(op):
+    """The warp entries validate values with the grid build's read: the torch backend's messages, for bad
+    values in queries, supports, query lengths and support lengths, self and distinct searches."""
+    p = torch.rand(20, 3)
+    q = torch.rand(8, 3)
+    nan_q, nan_s = q.clone(), p.clone()
+    nan_q[3, 1] = float("nan")
+    nan_s[11, 0] = float("inf")
+
+    def call(backend, qq, ss, ql, sl):
+        if op == "radius":
+            return ops.radius_search(qq, ss, ql, sl, 0.3, 4, backend=backend)
+        if op == "count":
+            return ops.radius_count(qq, ss, ql, sl, 0.3, backend=backend)
+        return ops.knn(qq, ss, 3, ql, sl, backend=backend)
+
+    cases = [
+        (nan_q, p, [4, 4], [10, 10], "q_points contains NaN"),
+        (q, nan_s, [4, 4], [10, 10], "s_points contains NaN"),
+        (nan_s, nan_s, [10, 10], [10, 10], "q_points contains NaN"),  # self search: named once, as queries
+        (q, p, [4, 5], [10, 10], "q_lengths must sum to 8"),
+        (q, p, [4, 4], [10, 11], "s_lengths must sum to 20"),
+        (q, p, [-1, 9], [10, 10], "q_lengths must be non-negative"),
+        (p, p, [10, 10], [25, -5], "s_lengths must be non-negative"),
+    ]
+    for qq, ss, ql, sl, message in cases:
+        for backend in ("torch", "warp"):
+            with pytest.raises(ValueError, match=message):
+                call(backend, qq, ss, torch.tensor(ql), torch.tensor(sl))
+    # the same lengths tensor for a self search is read once and checked under both names' rules
+    lengths = torch.tensor([12, 9])
+    for backend in ("torch", "warp"):
+        with pytest.raises(ValueError, match="q_lengths must sum to 20"):
+            call(backend, p, p, lengths, lengths)
+
+
+def test_trusted_build_reads_nothing(monkeypatch):
+    """Inside trusted_inputs the warp search never reads the device (no report.tolist())."""
+    calls = []
+    real = torch.Tensor.tolist
+
+    def spy(self):
+        calls.append(self.shape)
+        return real(self)
+
+    p = torch.rand(300, 3)
+    lengths = torch.tensor([100, 200])
+    want = ops.radius_search(p, p, lengths, lengths, 0.2, 8, backend="torch")
+    monkeypatch.setattr(torch.Tensor, "tolist", spy)
+    with ops.trusted_inputs():
+        got = ops.radius_search(p, p, lengths, lengths, 0.2, 8, backend="warp")
+        ops.knn(p, p, 8, lengths, lengths, backend="warp")
+    assert calls == [] and torch.equal(got, want)
+    ops.radius_search(p, p, lengths, lengths, 0.2, 8, backend="warp")
+    assert len(calls) == 1  # checked: exactly the one report read
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_cuda_boxes_and_fused_build(dtype):
+    """The warp-reduced boxes (full warps, __reduce_min_sync) and both builds on CUDA against the CPU."""
+    sizes = [1, 37, 0, 3000, 5, 0, 6400, 2]
+    g = torch.Generator().manual_seed(3)
+    pts = ((torch.rand(sum(sizes), 3, generator=g) - 0.5) * 100).to(dtype)
+    lengths = torch.tensor(sizes)
+    want_cloud, want_keys, _ = _boxes(pts, lengths, 8)
+    got_cloud, got_keys, bad = _boxes(pts.cuda(), lengths.cuda(), 8)
+    assert not bad and torch.equal(got_cloud.cpu(), want_cloud) and torch.equal(got_keys.cpu(), want_keys)
+    for checked in (False, True):
+        cpu, _ = gb.build_grid(pts, lengths, radius=0.7, checked=checked)
+        cuda, _ = gb.build_grid(pts.cuda(), lengths.cuda(), radius=0.7, checked=checked)
+        assert torch.equal(cuda.cell_keys.cpu(), cpu.cell_keys) and torch.equal(cuda.origin.cpu(), cpu.origin)
+        assert torch.equal(cuda.cell_lb.cpu()[:cpu.cell_lb.numel()], cpu.cell_lb)
+    with pytest.raises(ValueError, match="s_points contains NaN"):
+        bad_pts = pts.cuda().clone()
+        bad_pts[100, 2] = float("nan")
+        ops.radius_search(pts.cuda(), bad_pts, lengths.cuda(), lengths.cuda(), 0.7, 16, backend="warp")
