@@ -7,6 +7,7 @@
 #   SWEEP=1 BENCHES="pyramid:25" bash bench/run_gpu.sh       # also the one-table sweep of all Sinkhorn kernels
 #   SWEEP=1 SWEEP_ARGS="--sizes 256 --families torch,staged" ...  # a subset of the sweep
 #   NO_PROFILE=1 TESTS=tests/test_poses.py BENCHES=poses:40 bash bench/run_gpu.sh   # without the overhead profile
+#   PROFILES="radius:100000 hashgrid:100000 knn:50000 register" ...  # tools/profile_stages.py, one file each
 # Warp must be importable (on the GPU machine: `source .device/pN/install.sh` first). Results land in $OUT:
 # info.txt (versions, device, overhead profile), cuda-tests.log and benches.tgz (b_<name>.json, re-packed after
 # every benchmark so a run cut short still returns what finished; the GPU machine returns at most 8 files).
@@ -37,6 +38,12 @@ if [ -n "${SWEEP:-}" ]; then  # every Sinkhorn kernel family side by side (bench
   timeout "${SWEEP_LIMIT:-120}" python3 -m bench.sweep_sinkhorn ${SWEEP_ARGS:-} >"$OUT/sinkhorn-sweep.md" 2>&1
   tail -20 "$OUT/sinkhorn-sweep.md"
 fi
+for prof in ${PROFILES:-}; do  # PROFILES="radius:100000 knn:50000 register": tools/profile_stages.py views
+  stage=${prof%%:*}; points=""; [[ $prof == *:* ]] && points="--points ${prof#*:}"
+  timeout 120 python3 tools/profile_stages.py --stage "$stage" $points --repeats 10 --rows 25 \
+    >"$OUT/profile-${stage}${points:+-${prof#*:}}.txt" 2>&1
+  grep -m1 "wall" "$OUT/profile-${stage}${points:+-${prof#*:}}.txt"
+done
 echo "== benchmarks"
 for item in ${BENCHES:-sinkhorn%B128:60 procrustes:60 poses:60 pyramid:25 neighbors.test_radius_search%100000:60 neighbors.test_knn%32:90 grid_subsample:30 data:30 train:60 kpconv:40 attention:90 geodesic:30 pipeline:90}; do
   # item = FILE[.TEST][%KEXPR]:SECONDS, e.g. neighbors.test_knn%32:60 (a + in KEXPR reads as ' or ')

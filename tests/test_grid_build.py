@@ -182,20 +182,33 @@ def test_trusted_build_reads_nothing(monkeypatch):
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_cuda_boxes_and_fused_build(dtype):
-    """The warp-reduced boxes (full warps, __reduce_min_sync) and both builds on CUDA against the CPU."""
+    """The warp-reduced boxes (full warps, __reduce_min_sync) against torch, and both builds on CUDA: sorted
+    keys and dense table against torch's sort and searchsorted, results against the torch reference. (No
+    CPU Warp kernels here: the GPU machine has no CPU compiler for them.)"""
     sizes = [1, 37, 0, 3000, 5, 0, 6400, 2]
     g = torch.Generator().manual_seed(3)
     pts = ((torch.rand(sum(sizes), 3, generator=g) - 0.5) * 100).to(dtype)
     lengths = torch.tensor(sizes)
-    want_cloud, want_keys, _ = _boxes(pts, lengths, 8)
-    got_cloud, got_keys, bad = _boxes(pts.cuda(), lengths.cuda(), 8)
-    assert not bad and torch.equal(got_cloud.cpu(), want_cloud) and torch.equal(got_keys.cpu(), want_keys)
+    cloud, keys, bad = _boxes(pts.cuda(), lengths.cuda(), 8)
+    assert not bad
+    assert torch.equal(cloud.long(), torch.repeat_interleave(torch.arange(len(sizes)), lengths))
+    lo, hi = _key_to_float(keys[:, :3]), _key_to_float(-keys[:, 3:])
+    for c, part in enumerate(pts.split(sizes)):
+        if len(part):
+            assert torch.equal(lo[c], part.float().double().amin(0)) and torch.equal(hi[c], part.float().double().amax(0))
     for checked in (False, True):
-        cpu, _ = gb.build_grid(pts, lengths, radius=0.7, checked=checked)
-        cuda, _ = gb.build_grid(pts.cuda(), lengths.cuda(), radius=0.7, checked=checked)
-        assert torch.equal(cuda.cell_keys.cpu(), cpu.cell_keys) and torch.equal(cuda.origin.cpu(), cpu.origin)
-        assert torch.equal(cuda.cell_lb.cpu()[:cpu.cell_lb.numel()], cpu.cell_lb)
+        grid, _ = gb.build_grid(pts.cuda(), lengths.cuda(), radius=0.7, checked=checked)
+        keys = grid.cell_keys.cpu()
+        assert torch.all(keys[1:] >= keys[:-1]) and int(grid.num_cells[0]) == pts.shape[0]
+        total = int(grid.dims.prod(1).sum())
+        want_lb = torch.searchsorted(keys, torch.arange(total + 1))
+        assert torch.equal(grid.cell_lb.cpu()[:total + 1].long(), want_lb)
+    q = pts[::7].contiguous()
+    ql = torch.bincount(torch.repeat_interleave(torch.arange(len(sizes)), lengths)[::7], minlength=len(sizes))
+    want = ops.radius_search(q, pts, ql, lengths, 0.7, 16, backend="torch")
+    got = ops.radius_search(q.cuda(), pts.cuda(), ql.cuda(), lengths.cuda(), 0.7, 16, backend="warp")
+    assert torch.equal(got.cpu(), want)
+    bad_pts = pts.cuda().clone()
+    bad_pts[100, 2] = float("nan")
     with pytest.raises(ValueError, match="s_points contains NaN"):
-        bad_pts = pts.cuda().clone()
-        bad_pts[100, 2] = float("nan")
         ops.radius_search(pts.cuda(), bad_pts, lengths.cuda(), lengths.cuda(), 0.7, 16, backend="warp")

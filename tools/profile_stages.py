@@ -66,6 +66,8 @@ def main(argv=None) -> int:
     p.add_argument("--points", type=int, default=50_000, help="cloud size of the knn / radius stages")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--rows", type=int, default=30)
+    p.add_argument("--python", action="store_true",
+                   help="also cProfile the calls: Python functions by own time (where host time goes)")
     args = p.parse_args(argv)
     run = _callable(args.stage, args.device, args.backend, args.points)
     cuda = args.device.startswith("cuda")
@@ -82,6 +84,18 @@ def main(argv=None) -> int:
         for _ in range(args.repeats):
             run()
         sync()
+    if args.python:
+        import cProfile  # noqa: PLC0415
+        import pstats  # noqa: PLC0415
+
+        py = cProfile.Profile()
+        py.enable()
+        for _ in range(args.repeats):
+            run()
+        sync()
+        py.disable()
+        print(f"\n## Python functions by own time ({args.repeats} calls, cProfile)\n")
+        pstats.Stats(py, stream=sys.stdout).sort_stats("tottime").print_stats(args.rows)
     events = prof.events()
     kernels = [e for e in events if e.device_type == DeviceType.CUDA]
     gpu_ms = sum(e.time_range.elapsed_us() for e in kernels) / 1e3 / args.repeats
