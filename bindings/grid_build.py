@@ -139,52 +139,51 @@ def build_grid(s_points: torch.Tensor, s_lengths: torch.Tensor, *, radius: float
     self_points = q_points is None or q_points is s_points
     own_q_lengths = q_lengths is not None and q_lengths is not s_lengths
     distinct_q = not self_points
+    q_ids = distinct_q or own_q_lengths  # the queries need cloud ids of their own
     nq = n if self_points else q_points.shape[0]
-    # int32 workspace: support slots | query slots | 2 non-finite flags (INT32_MAX = none seen) | dense | count
+    bq = q_lengths.numel() if own_q_lengths else 0
+    # few allocations (host time is the cost at these sizes); int32: slots | query slots | 2 non-finite flags
+    # (INT32_MAX = none seen) | dense flag | lookup mode, then cloud ids, query cloud ids, sort values
     s_slots = cb.NUM_SLOTS * b * 6
-    q_slots = s_slots if (distinct_q or own_q_lengths) else 0
-    ws = torch.full((s_slots + q_slots + 4,), _INT32_MAX, dtype=torch.int32, device=device)
-    status = ws[s_slots + q_slots:s_slots + q_slots + 2]
-    dense, num_cells = ws[-2:-1], ws[-1:]
-    cloud = torch.empty(n, dtype=torch.int32, device=device)
-    with runtime.torch_stream(device):
-        _boxes(s_points, s_lengths, ws[:s_slots], status[0:1], cloud)
-        q_cloud = cloud
-        if distinct_q or own_q_lengths:
-            q_cloud = torch.empty(nq, dtype=torch.int32, device=device)
-            _boxes(s_points if self_points else q_points, q_lengths if own_q_lengths else s_lengths,
-                   ws[s_slots:s_slots + q_slots], status[1:2], q_cloud)
-        floats = torch.empty(4 * b, dtype=torch.float64, device=device)
-        ints = torch.empty(4 * b + 3 + b + (q_lengths.numel() if own_q_lengths else 0), dtype=torch.int64,
-                           device=device)
-        origin, cell = floats[:3 * b].view(b, 3), floats[3 * b:].view(b, 1)
-        dims, base, report = ints[:3 * b].view(b, 3), ints[3 * b:4 * b], ints[4 * b:]
-        min_cell = radius * (1.0 + 1e-4) if radius is not None else 0.0
-        runtime.launch(g.grid_layout, 1,
-                       [ws[:s_slots], s_lengths, q_lengths if own_q_lengths else s_lengths[:0], status,
-                        wp.float64(min_cell), int(knn_k), wp.int64(axis_cap(b)), wp.int64(dense_capacity(n)),
-                        origin, cell, dims, base, dense, report], device)
-        if checked:
-            host = report.tolist()  # the one device-to-host read
-            _raise_invalid(host, b, nq, n, distinct_q, own_q_lengths, names or Names())
-            total = host[2]
-            table = total + 1 if dense_table_ok(total, n) else 0
-            largest = max(total, 2) - 1
-        else:
-            table = dense_capacity(n) + 1
-            largest = (1 << KEY_BITS) - 1
-        vec = runtime.vec3_dtype(s_points.dtype)
-        keys = torch.empty(2 * n, dtype=torch.int64, device=device)
-        order = torch.empty(2 * n, dtype=torch.int32, device=device)
-        wpts = runtime.typed(s_points, vec)
-        runtime.launch(g.cell_keys_kernel, n, [wpts, cloud, origin, cell.view(b), dims, base, keys, order], device)
-        sort_pairs(keys, order, n, largest)
-        cell_lb = torch.empty(max(table, 0), dtype=torch.int32, device=device)
-        sorted_points = torch.empty((n, 3), dtype=s_points.dtype, device=device)
-        skeys, sorder = keys[:n], order[:n]
-        runtime.launch(g.gather_and_table, max(n, cell_lb.numel()),
-                       [wpts, sorder, skeys, n, dense, cell_lb, runtime.typed(sorted_points, vec), num_cells],
-                       device)
-    grid = CellGrid(sorted_points, sorder, origin, cell.view(b), dims, base, cell_lb, skeys,
-                    torch.empty(0, dtype=torch.int32, device=device), num_cells, cloud)
+    q_slots = s_slots if q_ids else 0
+    head = s_slots + q_slots + 4
+    ws = torch.full((head,), _INT32_MAX, dtype=torch.int32, device=device)
+    i32 = torch.empty(n + (nq if q_ids else 0) + 2 * n, dtype=torch.int32, device=device)
+    i64 = torch.empty(2 * n + 4 * b + 3 + b + bq, dtype=torch.int64, device=device)
+    floats = torch.empty(4 * b, dtype=torch.float64, device=device)
+    status, dense, num_cells = ws[head - 4:head - 2], ws[head - 2:head - 1], ws[head - 1:]
+    cloud, order = i32[:n], i32[i32.numel() - 2 * n:]
+    keys, dims, base, report = i64[:2 * n], i64[2 * n:2 * n + 3 * b].view(b, 3), i64[2 * n + 3 * b:2 * n + 4 * b], \
+        i64[2 * n + 4 * b:]
+    origin, cell = floats[:3 * b].view(b, 3), floats[3 * b:]
+    _boxes(s_points, s_lengths, ws[:s_slots], status[0:1], cloud)
+    q_cloud = cloud
+    if q_ids:
+        q_cloud = i32[n:n + nq]
+        _boxes(s_points if self_points else q_points, q_lengths if own_q_lengths else s_lengths,
+               ws[s_slots:s_slots + q_slots], status[1:2], q_cloud)
+    min_cell = radius * (1.0 + 1e-4) if radius is not None else 0.0
+    runtime.launch(g.grid_layout, 1,
+                   [ws[:s_slots], s_lengths, q_lengths if own_q_lengths else s_lengths[:0], status,
+                    wp.float64(min_cell), int(knn_k), wp.int64(axis_cap(b)), wp.int64(dense_capacity(n)),
+                    origin, cell.view(b, 1), dims, base, dense, report], device)
+    if checked:
+        host = report.tolist()  # the one device-to-host read
+        _raise_invalid(host, b, nq, n, distinct_q, own_q_lengths, names or Names())
+        total = host[2]
+        table = total + 1 if dense_table_ok(total, n) else 0
+        largest = max(total, 2) - 1
+    else:
+        table = dense_capacity(n) + 1
+        largest = (1 << KEY_BITS) - 1
+    vec = runtime.vec3_dtype(s_points.dtype)
+    wpts = runtime.typed(s_points, vec)
+    runtime.launch(g.cell_keys_kernel, n, [wpts, cloud, origin, cell, dims, base, keys, order], device)
+    sort_pairs(keys, order, n, largest)
+    cell_lb = torch.empty(max(table, 0), dtype=torch.int32, device=device)
+    sorted_points = torch.empty((n, 3), dtype=s_points.dtype, device=device)
+    skeys, sorder = keys[:n], order[:n]
+    runtime.launch(g.gather_and_table, max(n, cell_lb.numel()),
+                   [wpts, sorder, skeys, n, dense, cell_lb, runtime.typed(sorted_points, vec), num_cells], device)
+    grid = CellGrid(sorted_points, sorder, origin, cell, dims, base, cell_lb, skeys, ws[:0], num_cells, cloud)
     return grid, q_cloud

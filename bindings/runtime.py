@@ -86,10 +86,21 @@ def warp_device(device: torch.device) -> wp.Device:
     raise BackendError(f"backend 'warp' cannot run on device {device}")
 
 
+_raw_stream = getattr(torch._C, "_cuda_getCurrentRawStream", None)
+
+
 def _stream_for(device: torch.device) -> wp.Stream | None:
+    """The Warp stream wrapping torch's current stream of ``device`` (cached by its raw handle: building a
+    torch Stream object per launch costs several microseconds of host time)."""
     if device.type != "cuda":
         return None
-    ts = torch.cuda.current_stream(device)
+    index = device.index if device.index is not None else torch.cuda.current_device()
+    if _raw_stream is not None:
+        key = (index, _raw_stream(index))
+        stream = _streams.get(key)
+        if stream is not None:
+            return stream
+    ts = torch.cuda.current_stream(index)
     key = (ts.device.index, ts.cuda_stream)
     stream = _streams.get(key)
     if stream is None:
@@ -135,6 +146,11 @@ def typed(tensor: torch.Tensor, dtype) -> Typed:
 
 _overloads: dict[tuple, object] = {}
 _launches: dict[tuple, object] = {}
+_cmd_dims: dict[tuple, object] = {}
+# Warp scalar instances (wp.float64(x), wp.int64(n), ...): their .value re-initialises the recorded ctypes
+# parameter in place, skipping set_param_at_index's per-call type resolution (measured ~8 us per scalar)
+_WARP_SCALARS = frozenset((wp.int8, wp.uint8, wp.int16, wp.uint16, wp.int32, wp.uint32, wp.int64, wp.uint64,
+                           wp.float32, wp.float64))  # the launch size each recorded launch currently holds
 # Launch replay (default on; MIRETR_FAST_LAUNCH_CACHE=0 turns it off): each kernel overload's launch is
 # recorded once per (device, block size) as a Warp Launch object and later calls only swap the launch size and
 # the packed parameters, skipping wp.launch's per-call overload, module and argument checks. Tensors become
@@ -260,11 +276,20 @@ def launch(kernel, dim: int | Sequence[int], inputs: Sequence, device: torch.dev
                         record_cmd=True)
         cmd.fwd_args = None  # keep no references to this call's arguments
         _launches[key] = cmd
+        _cmd_dims[key] = dim
     else:
-        cmd.set_dim(dim)
+        if _cmd_dims.get(key) != dim:  # set_dim rebuilds and re-validates the launch bounds: only on change
+            cmd.set_dim(dim)
+            _cmd_dims[key] = dim
+        params = cmd.params
         for i, value in enumerate(packed):
-            if type(value) is _array_t:
+            tv = type(value)
+            if tv is _array_t:
                 cmd.set_param_at_index_from_ctype(i, value)
+            elif tv is int or tv is float or tv is bool:
+                params[i + 1].__init__(value)  # the recorded ctypes scalar, in place (its address is kept)
+            elif tv in _WARP_SCALARS:
+                params[i + 1].__init__(value.value)
             else:
                 cmd.set_param_at_index(i, value)
     cmd.launch(stream=stream)
