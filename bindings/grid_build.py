@@ -21,6 +21,7 @@ or counts occupied cells, and kNN needs no second grid build (its cell rule is s
 """
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import torch
@@ -119,21 +120,70 @@ def _raise_invalid(report: list[int], b: int, nq: int, ns: int, distinct_q: bool
     check.check_length_values(s_values, names.s_lengths, ns)
 
 
+class PendingChecks:
+    """The value checks of a checked build, read back after the caller has launched its query: the report of
+    :func:`cell_grid.grid_layout` is copied to pinned host memory right after the layout (CUDA), so by the
+    time the host has issued the rest of the build and the query, the copy has long landed and reading it
+    does not stall the host behind the GPU. ``finish`` raises the host checks' ValueError for bad input
+    (the kernels ran on it safely: clamped cloud ids and cells, outputs then discarded) and tells whether
+    the counted grid was usable."""
+
+    _buffers = threading.local()
+
+    def __init__(self, report: torch.Tensor, b: int, nq: int, ns: int, distinct_q: bool, own_q_lengths: bool,
+                 names: Names):
+        self.meta = (b, nq, ns, distinct_q, own_q_lengths, names)
+        self.event = None
+        if report.device.type == "cuda":
+            pinned = getattr(self._buffers, "pinned", None)
+            if pinned is None or pinned.numel() < report.numel():
+                pinned = torch.empty(max(64, 2 * report.numel()), dtype=torch.int64, pin_memory=True)
+                self._buffers.pinned = pinned
+            self.host = pinned[:report.numel()]
+            self.host.copy_(report, non_blocking=True)
+            events = getattr(self._buffers, "events", None)
+            if events is None:
+                events = self._buffers.events = {}
+            self.event = events.get(report.device)
+            if self.event is None:
+                self.event = events[report.device] = torch.cuda.Event()
+            self.event.record(torch.cuda.current_stream(report.device))
+        else:
+            self.host = report
+
+    def finish(self) -> int | None:
+        """Raise ValueError for invalid values; return None when the counted grid served the queries, else the
+        key range (the caller rebuilds by sorting, with exactly its bits)."""
+        if self.event is not None:
+            self.event.synchronize()
+        report = self.host.tolist()
+        b, nq, ns, distinct_q, own_q_lengths, names = self.meta
+        _raise_invalid(report, b, nq, ns, distinct_q, own_q_lengths, names)
+        total = report[2]
+        return None if dense_table_ok(total, ns) else total
+
+
 def build_grid(s_points: torch.Tensor, s_lengths: torch.Tensor, *, radius: float | None = None, knn_k: int = 0,
                q_points: torch.Tensor | None = None, q_lengths: torch.Tensor | None = None,
-               checked: bool = False, names: Names | None = None) -> tuple[CellGrid, torch.Tensor]:
+               checked: bool = False, total: int | None = None,
+               names: Names | None = None) -> tuple[CellGrid, torch.Tensor, PendingChecks | None]:
     """Grid of the supports for radius queries (cells at least ``radius * (1 + 1e-4)`` wide, so the 3x3x3
     stencil holds every neighbour despite rounding) or kNN queries (``knn_k``, the layout kernel's rule).
+
+    Three ways to build (the module docstring): ``checked`` (user input: counting sort into a dense table of
+    the largest size, values checked by the returned :class:`PendingChecks`, whose ``finish`` the caller
+    must call after launching its query); ``total`` given (the key range, known from a checked build whose
+    keys outgrew the table: radix sort with exactly those bits); neither (trusted input: radix sort of every
+    key bit, no read).
 
     Args:
         s_points: (Ns, 3) contiguous float32/float64 supports, Ns >= 1; s_lengths: (B,) int64, B >= 1.
         q_points, q_lengths: the queries, when they are not the supports (q_points None or the same tensor)
             or their lengths are another tensor: their cloud ids are computed (and validated when checked).
-        checked: validate the values (finite points, lengths >= 0 summing to the point counts) with one
-            device read, raising ValueError like the host checks; False reads nothing (trusted inputs).
 
     Returns:
-        (grid, q_cloud): q_cloud (Nq,) int32 cloud ids of the queries (the grid's own for a self search).
+        (grid, q_cloud, pending): q_cloud (Nq,) int32 cloud ids of the queries (the grid's own for a self
+        search); pending None unless checked.
     """
     device, n, b = s_points.device, s_points.shape[0], s_lengths.numel()
     self_points = q_points is None or q_points is s_points
@@ -142,19 +192,22 @@ def build_grid(s_points: torch.Tensor, s_lengths: torch.Tensor, *, radius: float
     q_ids = distinct_q or own_q_lengths  # the queries need cloud ids of their own
     nq = n if self_points else q_points.shape[0]
     bq = q_lengths.numel() if own_q_lengths else 0
+    counted = checked
+    capacity = dense_capacity(n)
     # few allocations (host time is the cost at these sizes); int32: slots | query slots | 2 non-finite flags
-    # (INT32_MAX = none seen) | dense flag | lookup mode, then cloud ids, query cloud ids, sort values
+    # (INT32_MAX = none seen) | dense flag | lookup mode, then cloud ids, query cloud ids, sorted index, and
+    # the sort's values or the counted keys
     s_slots = cb.NUM_SLOTS * b * 6
     q_slots = s_slots if q_ids else 0
     head = s_slots + q_slots + 4
     ws = torch.full((head,), _INT32_MAX, dtype=torch.int32, device=device)
     i32 = torch.empty(n + (nq if q_ids else 0) + 2 * n, dtype=torch.int32, device=device)
-    i64 = torch.empty(2 * n + 4 * b + 3 + b + bq, dtype=torch.int64, device=device)
+    i64 = torch.empty((0 if counted else 2 * n) + 4 * b + 3 + b + bq, dtype=torch.int64, device=device)
     floats = torch.empty(4 * b, dtype=torch.float64, device=device)
     status, dense, num_cells = ws[head - 4:head - 2], ws[head - 2:head - 1], ws[head - 1:]
     cloud, order = i32[:n], i32[i32.numel() - 2 * n:]
-    keys, dims, base, report = i64[:2 * n], i64[2 * n:2 * n + 3 * b].view(b, 3), i64[2 * n + 3 * b:2 * n + 4 * b], \
-        i64[2 * n + 4 * b:]
+    k0 = 0 if counted else 2 * n
+    dims, base, report = i64[k0:k0 + 3 * b].view(b, 3), i64[k0 + 3 * b:k0 + 4 * b], i64[k0 + 4 * b:]
     origin, cell = floats[:3 * b].view(b, 3), floats[3 * b:]
     _boxes(s_points, s_lengths, ws[:s_slots], status[0:1], cloud)
     q_cloud = cloud
@@ -165,25 +218,38 @@ def build_grid(s_points: torch.Tensor, s_lengths: torch.Tensor, *, radius: float
     min_cell = radius * (1.0 + 1e-4) if radius is not None else 0.0
     runtime.launch(g.grid_layout, 1,
                    [ws[:s_slots], s_lengths, q_lengths if own_q_lengths else s_lengths[:0], status,
-                    wp.float64(min_cell), int(knn_k), wp.int64(axis_cap(b)), wp.int64(dense_capacity(n)),
+                    wp.float64(min_cell), int(knn_k), wp.int64(axis_cap(b)), wp.int64(capacity),
                     origin, cell.view(b, 1), dims, base, dense, report], device)
-    if checked:
-        host = report.tolist()  # the one device-to-host read
-        _raise_invalid(host, b, nq, n, distinct_q, own_q_lengths, names or Names())
-        total = host[2]
-        table = total + 1 if dense_table_ok(total, n) else 0
-        largest = max(total, 2) - 1
-    else:
-        table = dense_capacity(n) + 1
-        largest = (1 << KEY_BITS) - 1
     vec = runtime.vec3_dtype(s_points.dtype)
     wpts = runtime.typed(s_points, vec)
-    runtime.launch(g.cell_keys_kernel, n, [wpts, cloud, origin, cell, dims, base, keys, order], device)
-    sort_pairs(keys, order, n, largest)
-    cell_lb = torch.empty(max(table, 0), dtype=torch.int32, device=device)
     sorted_points = torch.empty((n, 3), dtype=s_points.dtype, device=device)
-    skeys, sorder = keys[:n], order[:n]
-    runtime.launch(g.gather_and_table, max(n, cell_lb.numel()),
-                   [wpts, sorder, skeys, n, dense, cell_lb, runtime.typed(sorted_points, vec), num_cells], device)
+    pending = None
+    if counted:
+        pending = PendingChecks(report, b, nq, n, distinct_q, own_q_lengths, names or Names())
+        table = max(capacity, 0) + 1
+        counts_lb = torch.zeros(2 * table, dtype=torch.int32, device=device)
+        counts, cell_lb = counts_lb[:table], counts_lb[table:]
+        sorder, key_of = order[:n], order[n:]
+        runtime.launch(g.count_cells, n, [wpts, cloud, origin, cell, dims, base, dense, key_of, counts], device)
+        torch.cumsum(counts, 0, out=cell_lb)
+        runtime.launch(g.scatter_counted, n,
+                       [wpts, key_of, cell_lb, counts, dense, runtime.typed(sorted_points, vec), sorder,
+                        num_cells], device)
+        skeys = i64[:0]  # no per-point keys: lookups use the table (a grid that outgrows it is rebuilt)
+    else:
+        keys = i64[:2 * n]
+        if total is not None:
+            table = total + 1 if dense_table_ok(total, n) else 0
+            largest = max(total, 2) - 1
+        else:
+            table = capacity + 1
+            largest = (1 << KEY_BITS) - 1
+        runtime.launch(g.cell_keys_kernel, n, [wpts, cloud, origin, cell, dims, base, keys, order], device)
+        sort_pairs(keys, order, n, largest)
+        cell_lb = torch.empty(max(table, 0), dtype=torch.int32, device=device)
+        skeys, sorder = keys[:n], order[:n]
+        runtime.launch(g.gather_and_table, max(n, cell_lb.numel()),
+                       [wpts, sorder, skeys, n, dense, cell_lb, runtime.typed(sorted_points, vec), num_cells],
+                       device)
     grid = CellGrid(sorted_points, sorder, origin, cell, dims, base, cell_lb, skeys, ws[:0], num_cells, cloud)
-    return grid, q_cloud
+    return grid, q_cloud, pending

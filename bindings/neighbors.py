@@ -92,11 +92,6 @@ def radius_grid(s_points: torch.Tensor, s_lengths: torch.Tensor, radius: float) 
     return build_grid(s_points, s_lengths, radius=radius)[0]
 
 
-def knn_grid(s_points: torch.Tensor, s_lengths: torch.Tensor, kk: int) -> CellGrid:
-    """Grid for kNN queries (trusted inputs: no host read)."""
-    return build_grid(s_points, s_lengths, knn_k=kk)[0]
-
-
 def same_tensor(a: torch.Tensor, b: torch.Tensor) -> bool:
     """Same storage, shape, strides and dtype. For the points: a self search (queries = supports), run in
     cell order; for the lengths: the queries' clouds are the supports' (their cloud ids are reused)."""
@@ -110,16 +105,32 @@ def _thread_order(grid: CellGrid, self_search: bool, device) -> torch.Tensor:
 
 
 def _grid_and_queries(q_points, s_points, q_lengths, s_lengths, checked: bool, radius: float | None = None,
-                      knn_k: int = 0):
-    """Build the supports' grid (validating the values when ``checked``) and the query kernel arguments:
-    points, cloud ids (a self search with the supports' lengths tensor reuses the grid's) and thread order."""
+                      knn_k: int = 0, total: int | None = None):
+    """Build the supports' grid (see ``grid_build.build_grid`` for ``checked`` / ``total``) and the query
+    kernel arguments: points, cloud ids (a self search with the supports' lengths tensor reuses the grid's)
+    and thread order. Returns (grid, vec, query args, pending checks or None)."""
     self_search = same_tensor(q_points, s_points)
     same_lengths = same_tensor(q_lengths, s_lengths)
-    grid, q_cloud = build_grid(s_points, s_lengths, radius=radius, knn_k=knn_k,
-                               q_points=None if self_search else q_points,
-                               q_lengths=None if same_lengths else q_lengths, checked=checked, names=Names())
+    grid, q_cloud, pending = build_grid(s_points, s_lengths, radius=radius, knn_k=knn_k,
+                                        q_points=None if self_search else q_points,
+                                        q_lengths=None if same_lengths else q_lengths, checked=checked,
+                                        total=total, names=Names())
     vec = runtime.vec3_dtype(q_points.dtype)
-    return grid, vec, [runtime.typed(q_points, vec), q_cloud, _thread_order(grid, self_search, q_points.device)]
+    return grid, vec, [runtime.typed(q_points, vec), q_cloud, _thread_order(grid, self_search, q_points.device)], \
+        pending
+
+
+def _searched(q_points, s_points, q_lengths, s_lengths, checked: bool, query, **grid_kw) -> None:
+    """Build, run ``query(grid, vec, qargs)``, then settle a checked build's value checks (raising for bad
+    input); when its counted grid's keys outgrew the dense table, rebuild by sorting and query again."""
+    grid, vec, qargs, pending = _grid_and_queries(q_points, s_points, q_lengths, s_lengths, checked, **grid_kw)
+    query(grid, vec, qargs)
+    if pending is not None:
+        total = pending.finish()
+        if total is not None:
+            grid, vec, qargs, _ = _grid_and_queries(q_points, s_points, q_lengths, s_lengths, False, total=total,
+                                                    **grid_kw)
+            query(grid, vec, qargs)
 
 
 def _scalar(dtype: torch.dtype):
@@ -144,11 +155,14 @@ def radius_count(q_points, s_points, q_lengths, s_lengths, radius: float, checke
             _host_checked(q_points, s_points, q_lengths, s_lengths)
         return torch.zeros(nq, dtype=torch.int64, device=device)
     q_points, s_points = q_points.contiguous(), s_points.contiguous()
-    grid, vec, qargs = _grid_and_queries(q_points, s_points, q_lengths, s_lengths, checked, radius=radius)
-    gargs = grid.args(vec)
     r2 = _scalar(q_points.dtype)(radius * radius)
     counts = torch.empty(nq, dtype=torch.int64, device=device)
-    runtime.launch(k.radius_count, nq, qargs + [gargs[0]] + gargs[2:] + [r2, counts], device)
+
+    def query(grid, vec, qargs):
+        gargs = grid.args(vec)
+        runtime.launch(k.radius_count, nq, qargs + [gargs[0]] + gargs[2:] + [r2, counts], device)
+
+    _searched(q_points, s_points, q_lengths, s_lengths, checked, query, radius=radius)
     return counts
 
 
@@ -171,7 +185,6 @@ def radius_search(q_points, s_points, q_lengths, s_lengths, radius: float, neigh
         top = int(radius_count(q_points, s_points, q_lengths, s_lengths, radius).max())
         limit = max(1, min(limit, top))
     kernel = k.radius_select_kernel(limit, _scalar(q_points.dtype), device.type == "cuda")
-    grid, vec, qargs = _grid_and_queries(q_points, s_points, q_lengths, s_lengths, checked, radius=radius)
     r2 = _scalar(q_points.dtype)(radius * radius)
     # the kernel writes every entry of its (nq, limit) body, padding included
     if limit < neighbor_limit:
@@ -179,7 +192,11 @@ def radius_search(q_points, s_points, q_lengths, s_lengths, radius: float, neigh
         body = torch.empty((nq, limit), dtype=torch.int64, device=device)
     else:
         out = body = torch.empty((nq, limit), dtype=torch.int64, device=device)
-    runtime.launch(kernel, nq, qargs + grid.args(vec) + [r2, limit, wp.int64(ns), body], device)
+
+    def query(grid, vec, qargs):
+        runtime.launch(kernel, nq, qargs + grid.args(vec) + [r2, limit, wp.int64(ns), body], device)
+
+    _searched(q_points, s_points, q_lengths, s_lengths, checked, query, radius=radius)
     if body is not out:
         out[:, :limit].copy_(body)
     return out
@@ -203,7 +220,6 @@ def knn(q_points, s_points, kk: int, q_lengths, s_lengths, checked: bool = False
         # No query can have more candidates than its cloud holds.
         width = max(1, min(kk, int(s_lengths.max())))
     kernel = k.knn_select_kernel(width, _scalar(q_points.dtype), device.type == "cuda")
-    grid, vec, qargs = _grid_and_queries(q_points, s_points, q_lengths, s_lengths, checked, knn_k=width)
     if width == kk:  # the kernel writes every entry, padding included
         dist = d_body = torch.empty((nq, kk), dtype=q_points.dtype, device=device)
         index = i_body = torch.empty((nq, kk), dtype=torch.int64, device=device)
@@ -212,7 +228,11 @@ def knn(q_points, s_points, kk: int, q_lengths, s_lengths, checked: bool = False
         index = torch.full((nq, kk), ns, dtype=torch.int64, device=device)
         d_body = torch.empty((nq, width), dtype=q_points.dtype, device=device)
         i_body = torch.empty((nq, width), dtype=torch.int64, device=device)
-    runtime.launch(kernel, nq, qargs + grid.args(vec) + [width, wp.int64(ns), d_body, i_body], device)
+
+    def query(grid, vec, qargs):
+        runtime.launch(kernel, nq, qargs + grid.args(vec) + [width, wp.int64(ns), d_body, i_body], device)
+
+    _searched(q_points, s_points, q_lengths, s_lengths, checked, query, knn_k=width)
     if width != kk:
         dist[:, :width].copy_(d_body)
         index[:, :width].copy_(i_body)

@@ -27,6 +27,10 @@ import warp as wp
 
 from .cloud_bounds import slot_box
 
+# num_cells value of a counted grid (count_cells + scatter_counted) whose key range outgrew its dense table:
+# query kernels then return at once, and the host (which learns it from its one read) rebuilds by sorting
+GRID_UNUSABLE = wp.constant(-2147483648)
+
 wp.set_module_options({"enable_backward": False, "fuse_fp": False})
 
 
@@ -349,6 +353,65 @@ def gather_and_table(
 
 
 @wp.kernel
+def count_cells(
+    points: wp.array(dtype=Any),
+    cloud: wp.array(dtype=wp.int32),
+    origin: wp.array2d(dtype=wp.float64),
+    cell: wp.array(dtype=wp.float64),
+    dims: wp.array2d(dtype=wp.int64),
+    base: wp.array(dtype=wp.int64),
+    dense: wp.array(dtype=wp.int32),
+    key_of: wp.array(dtype=wp.int32),
+    counts: wp.array(dtype=wp.int32),
+):
+    """Counting sort, pass 1 (grids whose key range fits the dense table, ``dense[0]``): each point's cell
+    key, and counts[key + 1] += 1, so that an inclusive prefix sum of ``counts`` (zeroed, capacity + 1
+    entries) is the dense table ``cell_lb`` itself. No radix sort: at 100k points its host cost (several
+    CUB launches, ~80 us) was the largest item of a radius search."""
+    i = wp.tid()
+    if dense[0] == 0:
+        return
+    p = points[i]
+    c = cloud[i]
+    h = cell[c]
+    ix = cell_coord(wp.float64(p[0]), origin[c, 0], h, dims[c, 0])
+    iy = cell_coord(wp.float64(p[1]), origin[c, 1], h, dims[c, 1])
+    iz = cell_coord(wp.float64(p[2]), origin[c, 2], h, dims[c, 2])
+    key = int(cell_key(c, ix, iy, iz, dims, base))
+    key_of[i] = wp.int32(key)
+    wp.atomic_add(counts, key + 1, 1)
+
+
+@wp.kernel
+def scatter_counted(
+    points: wp.array(dtype=Any),
+    key_of: wp.array(dtype=wp.int32),
+    cell_lb: wp.array(dtype=wp.int32),
+    counts: wp.array(dtype=wp.int32),
+    dense: wp.array(dtype=wp.int32),
+    sorted_points: wp.array(dtype=Any),
+    sorted_index: wp.array(dtype=wp.int32),
+    num_cells: wp.array(dtype=wp.int32),
+):
+    """Counting sort, pass 2: point i goes to cell_lb[key] + (its cell's remaining count - 1), taken with an
+    atomic decrement of ``counts`` (pass 1's, no longer needed). The order inside a cell is whatever the
+    atomics give: the query kernels' results do not depend on scan order (ties go by index). Sets
+    num_cells[0] = N (dense lookups), or GRID_UNUSABLE when the keys did not fit."""
+    i = wp.tid()
+    n = points.shape[0]
+    if dense[0] == 0:
+        if i == 0:
+            num_cells[0] = GRID_UNUSABLE
+        return
+    key = int(key_of[i])
+    pos = int(cell_lb[key]) + int(wp.atomic_sub(counts, key + 1, 1)) - 1
+    sorted_points[pos] = points[i]
+    sorted_index[pos] = wp.int32(i)
+    if i == 0:
+        num_cells[0] = wp.int32(n)
+
+
+@wp.kernel
 def gather_sorted(points: wp.array(dtype=Any), order: wp.array(dtype=wp.int32), sorted_points: wp.array(dtype=Any)):
     j = wp.tid()
     sorted_points[j] = points[order[j]]
@@ -359,6 +422,8 @@ for _vec in (wp.vec3f, wp.vec3d):
     wp.overload(cell_keys_kernel, {"points": _pts})
     wp.overload(gather_sorted, {"points": _pts, "sorted_points": _pts})
     wp.overload(gather_and_table, {"points": _pts, "sorted_points": _pts})
+    wp.overload(count_cells, {"points": _pts})
+    wp.overload(scatter_counted, {"points": _pts, "sorted_points": _pts})
 
 
 # ---- one grid over every stage of a pyramid (bindings/pyramid.py) ----

@@ -37,7 +37,7 @@ from typing import Any
 
 import warp as wp
 
-from .cell_grid import cell_coord, cell_run, flat_cell_run
+from .cell_grid import GRID_UNUSABLE, cell_coord, cell_run, flat_cell_run
 
 wp.set_module_options({"enable_backward": False, "fuse_fp": False})
 
@@ -95,10 +95,12 @@ def radius_count(
     counts: wp.array(dtype=wp.int64),
 ):
     """counts[q] = number of same-cloud supports with squared distance < r2 (no cap)."""
+    ncell = num_cells[0]
+    if ncell == GRID_UNUSABLE:
+        return
     qi = query_of(q_order, wp.tid())
     q = q_points[qi]
     c = q_cloud[qi]
-    ncell = num_cells[0]
     total = wp.int64(0)
     if dims[c, 0] > wp.int64(0):
         h = cell[c]
@@ -154,10 +156,12 @@ def _make_radius(cap: int, scalar, unrolled: bool):
         pad: wp.int64,
         out: wp.array2d(dtype=wp.int64),
     ):
+        ncell = num_cells[0]
+        if ncell == GRID_UNUSABLE:  # a counted grid whose keys outgrew its table: the host rebuilds
+            return
         qi = query_of(q_order, wp.tid())
         q = q_points[qi]
         c = q_cloud[qi]
-        ncell = num_cells[0]
         off = cap - limit  # sentinel entries in front (module docstring)
         dd = dvec()
         ii = ivec()
@@ -232,10 +236,12 @@ def _make_knn(cap: int, scalar, unrolled: bool):
         out_dist: wp.array2d(dtype=scalar),
         out_index: wp.array2d(dtype=wp.int64),
     ):
+        ncell = num_cells[0]
+        if ncell == GRID_UNUSABLE:  # a counted grid whose keys outgrew its table: the host rebuilds
+            return
         qi = query_of(q_order, wp.tid())
         q = q_points[qi]
         c = q_cloud[qi]
-        ncell = num_cells[0]
         off = cap - k
         dd = dvec()
         ii = ivec()

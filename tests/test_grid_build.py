@@ -96,7 +96,7 @@ def test_knn_cell_rule_is_surface_aware(k):
     filled cube fewer (the surface estimate is the smaller one there: the query scans a ring more), but not
     below half a point per cell."""
     for pts, low in ((_shell(20_000, k), max(2, k / 2) / 4), (torch.rand(20_000, 3), 0.5)):
-        grid, _ = gb.build_grid(pts, torch.tensor([20_000]), knn_k=k, checked=True)
+        grid = gb.build_grid(pts, torch.tensor([20_000]), knn_k=k)[0]
         occupied = torch.unique(grid.cell_keys).numel()
         per_cell = 20_000 / occupied
         assert low <= per_cell <= 4 * max(2, k / 2), per_cell
@@ -113,7 +113,7 @@ def test_knn_cell_rule_degenerate_extents():
     plane = torch.cat([torch.rand(500, 2), torch.zeros(500, 1)], 1)
     same = torch.ones(300, 3)
     for pts in (line, plane, same):
-        grid, _ = gb.build_grid(pts, torch.tensor([pts.shape[0]]), knn_k=16, checked=True)
+        grid = gb.build_grid(pts, torch.tensor([pts.shape[0]]), knn_k=16)[0]
         assert torch.isfinite(grid.cell).all() and (grid.cell > 0).all()
         da, ia = ops.knn(pts, pts, 16, backend="torch")
         db, ib = ops.knn(pts, pts, 16, backend="warp")
@@ -196,18 +196,30 @@ def test_cuda_boxes_and_fused_build(dtype):
     for c, part in enumerate(pts.split(sizes)):
         if len(part):
             assert torch.equal(lo[c], part.float().double().amin(0)) and torch.equal(hi[c], part.float().double().amax(0))
-    for checked in (False, True):
-        grid, _ = gb.build_grid(pts.cuda(), lengths.cuda(), radius=0.7, checked=checked)
-        keys = grid.cell_keys.cpu()
-        assert torch.all(keys[1:] >= keys[:-1]) and int(grid.num_cells[0]) == pts.shape[0]
-        total = int(grid.dims.prod(1).sum())
-        want_lb = torch.searchsorted(keys, torch.arange(total + 1))
-        assert torch.equal(grid.cell_lb.cpu()[:total + 1].long(), want_lb)
+    for radius in (7.0, 0.7):  # dense table; a key range beyond it (counted grid unusable, rebuilt)
+        for checked in (False, True):
+            grid, _, pending = gb.build_grid(pts.cuda(), lengths.cuda(), radius=radius, checked=checked)
+            total = int(grid.dims.prod(1).sum())
+            dense = gb.dense_table_ok(total, pts.shape[0])
+            if pending is not None:
+                assert (pending.finish() is None) == dense
+            if not dense:
+                continue
+            assert int(grid.num_cells[0]) == pts.shape[0]
+            order = grid.sorted_index.long().cpu()
+            assert torch.equal(torch.sort(order).values, torch.arange(pts.shape[0]))
+            assert torch.equal(grid.sorted_points.cpu(), pts[order])
+            lb = grid.cell_lb.cpu().long()
+            assert torch.all(lb[1:total + 1] >= lb[:total]) and int(lb[total]) == pts.shape[0]
     q = pts[::7].contiguous()
     ql = torch.bincount(torch.repeat_interleave(torch.arange(len(sizes)), lengths)[::7], minlength=len(sizes))
-    want = ops.radius_search(q, pts, ql, lengths, 0.7, 16, backend="torch")
-    got = ops.radius_search(q.cuda(), pts.cuda(), ql.cuda(), lengths.cuda(), 0.7, 16, backend="warp")
-    assert torch.equal(got.cpu(), want)
+    for radius in (7.0, 0.7):
+        want = ops.radius_search(q, pts, ql, lengths, radius, 16, backend="torch")
+        got = ops.radius_search(q.cuda(), pts.cuda(), ql.cuda(), lengths.cuda(), radius, 16, backend="warp")
+        assert torch.equal(got.cpu(), want)
+        wd, wi = ops.knn(q, pts, 16, ql, lengths, backend="torch")
+        gd, gi = ops.knn(q.cuda(), pts.cuda(), 16, ql.cuda(), lengths.cuda(), backend="warp")
+        assert torch.equal(gi.cpu(), wi) and torch.equal(gd.cpu(), wd)
     bad_pts = pts.cuda().clone()
     bad_pts[100, 2] = float("nan")
     with pytest.raises(ValueError, match="s_points contains NaN"):

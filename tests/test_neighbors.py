@@ -235,35 +235,54 @@ def _clustered(lengths, seed):
     return torch.cat(parts), torch.tensor(lengths)
 
 
-@pytest.mark.parametrize("checked", [False, True])
-def test_grid_picks_dense_table_unless_key_range_is_huge(checked):
+def _host_cell_keys(points, lengths, grid):
+    """Independent float64 torch evaluation of every point's cell key from a grid's layout."""
+    cloud = torch.repeat_interleave(torch.arange(lengths.numel()), lengths)
+    f = torch.floor((points.double() - grid.origin[cloud]) / grid.cell[cloud, None])
+    ijk = torch.minimum(f.clamp(min=0), (grid.dims[cloud] - 1).double()).long()
+    return grid.base[cloud] + ijk[:, 0] + grid.dims[cloud, 0] * (ijk[:, 1] + grid.dims[cloud, 1] * ijk[:, 2])
+
+
+@pytest.mark.parametrize("mode", ["trusted", "exact", "checked"])
+def test_grid_picks_dense_table_unless_key_range_is_huge(mode):
     """Grids are laid out on the device: the host layout of the same boxes and cell sizes, the dense table
-    used (num_cells = N) while the key range fits 8 cells per point, else a binary search over the sorted
-    point keys (num_cells = -N - 1), with an empty cloud among the others. A checked build (one read) sizes
-    the table exactly, a trusted one (no read) at its largest."""
+    used (num_cells = N) while the key range fits 8 cells per point, with an empty cloud among the others.
+    Beyond that a sorted grid binary-searches its sorted point keys (num_cells = -N - 1) and a counted
+    (checked) grid reports itself unusable, so the search rebuilds by sorting. Table sizes: exact when the
+    key range is known, the largest otherwise."""
     from miretr_fast.bindings import grid_build as gb
     from miretr_fast.bindings import neighbors as nb
     from miretr_fast.bindings import runtime
+    from miretr_fast.kernels import cell_grid as kc
 
     runtime.ensure_init()
     s, sl = random_stacked_points([300, 0, 200])
-    grid, _ = gb.build_grid(s, sl, radius=0.1, checked=checked)
     parts = s.split(sl.tolist())
     mins = [p.double().amin(0).tolist() if len(p) else [0.0] * 3 for p in parts]
     maxs = [p.double().amax(0).tolist() if len(p) else [0.0] * 3 for p in parts]
     origin, cell, dims, base, total = nb._layout_lists(mins, maxs, sl.tolist(), [0.1 * (1.0 + 1e-4)] * 3,
                                                        gb.axis_cap(3))
+    grid, _, pending = gb.build_grid(s, sl, radius=0.1, checked=mode == "checked",
+                                     total=total if mode == "exact" else None)
+    assert (pending is not None) == (mode == "checked") and (pending is None or pending.finish() is None)
     assert torch.equal(grid.origin, torch.tensor(origin, dtype=torch.float64))
     assert torch.equal(grid.cell, torch.tensor(cell, dtype=torch.float64))
     assert torch.equal(grid.dims, torch.tensor(dims)) and torch.equal(grid.base, torch.tensor(base))
-    assert grid.cell_lb.numel() == (total + 1 if checked else gb.dense_capacity(500) + 1)
-    assert int(grid.num_cells[0]) == 500 and torch.all(grid.cell_keys[1:] >= grid.cell_keys[:-1])
-    # cell_lb[key] = first sorted point whose cell key is >= key
-    assert torch.equal(grid.cell_lb[:total + 1].long(), torch.searchsorted(grid.cell_keys, torch.arange(total + 1)))
+    assert grid.cell_lb.numel() == (total + 1 if mode == "exact" else gb.dense_capacity(500) + 1)
+    assert int(grid.num_cells[0]) == 500
+    keys = _host_cell_keys(s, sl, grid)
+    # every support sits in its cell's range of the sorted order; cell_lb[key] = first point with a key >= key
+    assert torch.equal(torch.sort(keys[grid.sorted_index.long()]).values, keys[grid.sorted_index.long()])
+    assert torch.equal(grid.sorted_points, s[grid.sorted_index.long()])
+    want_lb = torch.searchsorted(torch.sort(keys).values, torch.arange(total + 1))
+    assert torch.equal(grid.cell_lb[:total + 1].long(), want_lb)
     a = torch.rand(200, 3) * 0.05
     far = torch.cat([a, a + 1e5])  # huge empty extent: the key range is far above 8 cells per point
-    grid, _ = gb.build_grid(far, torch.tensor([400]), radius=0.01, checked=checked)
-    assert int(grid.num_cells[0]) == -401 and (grid.cell_lb.numel() == 0) == checked
+    grid, _, pending = gb.build_grid(far, torch.tensor([400]), radius=0.01, checked=mode == "checked")
+    if mode == "checked":
+        assert int(grid.num_cells[0]) == kc.GRID_UNUSABLE and pending.finish() > gb.dense_capacity(400)
+    else:
+        assert int(grid.num_cells[0]) == -401 and torch.all(grid.cell_keys[1:] >= grid.cell_keys[:-1])
     got = ops.radius_search(far, far, torch.tensor([400]), torch.tensor([400]), 0.01, 16, backend="warp")
     assert torch.equal(got, ops.radius_search(far, far, torch.tensor([400]), torch.tensor([400]), 0.01, 16,
                                               backend="torch"))
