@@ -1,6 +1,10 @@
 """radius_search and knn at 10k / 100k / 1M points, limit / k = 16, 32, 64: torch reference vs Warp, with
 scipy cKDTree (workers=1, CPU) and pykeops (CUDA, if importable) as peers. 1M cases are CUDA-only; the
-torch reference (brute force) runs up to 100k points."""
+torch reference (brute force) runs up to 100k points. On CUDA "warp-loop" runs the Warp op with the
+shifting-loop top-k insertion (local memory) instead of the compile-time unrolled one (registers), the A/B
+of ``kernels.neighbors.UNROLL_MAX_CAP`` / ``KNN_UNROLL_MAX_CAP`` side by side."""
+import contextlib
+
 import numpy as np
 import pytest
 import torch
@@ -76,8 +80,32 @@ def _has_pykeops() -> bool:
         return False
 
 
-BACKENDS = ["torch", "warp", "scipy", "pykeops", "hashgrid"]
-KNN_BACKENDS = ["torch", "warp", "scipy", "pykeops"]  # the HashGrid peer is for the capped radius search
+BACKENDS = ["torch", "warp", "warp-loop", "scipy", "pykeops", "hashgrid"]
+KNN_BACKENDS = ["torch", "warp", "warp-loop", "scipy", "pykeops"]  # HashGrid: the capped radius search's peer
+
+
+@contextlib.contextmanager
+def _loop_insertion():
+    """Select the shifting-loop top-k kernels (read per call by kernels.neighbors' kernel selection)."""
+    from miretr_fast.kernels import neighbors as kn
+
+    saved = kn.UNROLL_MAX_CAP, kn.KNN_UNROLL_MAX_CAP
+    kn.UNROLL_MAX_CAP = kn.KNN_UNROLL_MAX_CAP = 0
+    try:
+        yield
+    finally:
+        kn.UNROLL_MAX_CAP, kn.KNN_UNROLL_MAX_CAP = saved
+
+
+def _warp_op(backend, fn):
+    """``fn`` for the warp backend, under the loop-insertion switch for "warp-loop"."""
+    if backend != "warp-loop":
+        return fn
+
+    def run():
+        with _loop_insertion():
+            return fn()
+    return run
 
 
 @pytest.mark.parametrize("limit", LIMITS)
@@ -90,6 +118,8 @@ def test_radius_search(benchmark, backend, n, device, limit):
         pytest.skip("scipy is the CPU peer; pykeops has no capped radius search")
     if backend == "hashgrid" and device != "cuda":
         pytest.skip("the plain wp.HashGrid kernel is the CUDA peer")
+    if backend == "warp-loop" and device != "cuda":
+        pytest.skip("the loop insertion is already the CPU default")
     if backend == "torch" and device == "cpu" and n > 10_000:
         pytest.skip("CPU brute force at 100k takes minutes")
     pts, lengths = cloud_pair(n, device)
@@ -102,7 +132,8 @@ def test_radius_search(benchmark, backend, n, device, limit):
         peer, host_lengths = HashGridRadius(pts.device), lengths.tolist()
         fn = lambda: peer(pts, host_lengths, r, limit)  # noqa: E731
     else:
-        fn = lambda: ops.radius_search(pts, pts, lengths, lengths, r, limit, backend=backend)  # noqa: E731
+        fn = _warp_op(backend, lambda: ops.radius_search(pts, pts, lengths, lengths, r, limit,  # noqa: E731
+                                                         backend="torch" if backend == "torch" else "warp"))
     measure(benchmark, fn, op="radius_search", case=f"N={n:,} limit={limit}", backend=backend, device=device,
             rounds=3 if backend == "torch" and n >= 50_000 else None)  # brute force: seconds per call
 
@@ -119,6 +150,8 @@ def test_knn(benchmark, backend, n, device, k):
         pytest.skip("pykeops is the CUDA peer (needs `import pykeops`)")
     if backend == "torch" and device == "cpu" and n > 10_000:
         pytest.skip("CPU brute force at 100k takes minutes")
+    if backend == "warp-loop" and device != "cuda":
+        pytest.skip("the loop insertion is already the CPU default")
     if backend == "pykeops" and n >= 1_000_000 and k != 32:
         pytest.skip("pykeops at 1M points takes seconds per call: k = 32 only (the issue's comparison point)")
     pts, lengths = cloud_pair(n, device)
@@ -127,6 +160,7 @@ def test_knn(benchmark, backend, n, device, k):
     elif backend == "pykeops":
         fn = lambda: _pykeops_knn(pts, lengths, k)  # noqa: E731
     else:
-        fn = lambda: ops.knn(pts, pts, k, lengths, lengths, backend=backend)  # noqa: E731
+        fn = _warp_op(backend, lambda: ops.knn(pts, pts, k, lengths, lengths,  # noqa: E731
+                                               backend="torch" if backend == "torch" else "warp"))
     measure(benchmark, fn, op="knn", case=f"N={n:,} k={k}", backend=backend, device=device,
             rounds=3 if (backend == "pykeops" and n >= 1_000_000) or (backend == "torch" and n >= 50_000) else None)
