@@ -1,8 +1,10 @@
 """radius_search and knn at 10k / 100k / 1M points, limit / k = 16, 32, 64: torch reference vs Warp, with
 scipy cKDTree (workers=1, CPU) and pykeops (CUDA, if importable) as peers. 1M cases are CUDA-only; the
-torch reference (brute force) runs up to 100k points. On CUDA "warp-loop" runs the Warp op with the
-shifting-loop top-k insertion (local memory) instead of the compile-time unrolled one (registers), the A/B
-of ``kernels.neighbors.UNROLL_MAX_CAP`` / ``KNN_UNROLL_MAX_CAP`` side by side."""
+torch reference (brute force) runs up to 100k points. On CUDA, two A/B labels run the Warp op with other
+top-k kernels side by side: "warp-loop" the shifting-loop insertion (local memory) instead of the
+compile-time unrolled one (registers, ``kernels.neighbors.UNROLL_MAX_CAP`` / ``KNN_UNROLL_MAX_CAP``), and
+"warp-direct" (radius search) the unrolled insertion inside the cell scan instead of the staged one
+(``kernels.neighbors.STAGED``)."""
 import contextlib
 
 import numpy as np
@@ -80,30 +82,36 @@ def _has_pykeops() -> bool:
         return False
 
 
-BACKENDS = ["torch", "warp", "warp-loop", "scipy", "pykeops", "hashgrid"]
-KNN_BACKENDS = ["torch", "warp", "warp-loop", "scipy", "pykeops"]  # HashGrid: the capped radius search's peer
+BACKENDS = ["torch", "warp", "warp-direct", "warp-loop", "scipy", "pykeops", "hashgrid"]
+KNN_BACKENDS = ["torch", "warp", "warp-loop", "scipy", "pykeops"]  # HashGrid: the radius search's peer
+
+
+_VARIANTS = {"warp-loop": {"UNROLL_MAX_CAP": 0, "KNN_UNROLL_MAX_CAP": 0}, "warp-direct": {"STAGED": False}}
 
 
 @contextlib.contextmanager
-def _loop_insertion():
-    """Select the shifting-loop top-k kernels (read per call by kernels.neighbors' kernel selection)."""
+def _kernel_variant(backend: str):
+    """Select another top-k kernel family (kernels.neighbors reads these switches per call)."""
     from miretr_fast.kernels import neighbors as kn
 
-    saved = kn.UNROLL_MAX_CAP, kn.KNN_UNROLL_MAX_CAP
-    kn.UNROLL_MAX_CAP = kn.KNN_UNROLL_MAX_CAP = 0
+    switches = _VARIANTS.get(backend, {})
+    saved = {name: getattr(kn, name) for name in switches}
+    for name, value in switches.items():
+        setattr(kn, name, value)
     try:
         yield
     finally:
-        kn.UNROLL_MAX_CAP, kn.KNN_UNROLL_MAX_CAP = saved
+        for name, value in saved.items():
+            setattr(kn, name, value)
 
 
 def _warp_op(backend, fn):
-    """``fn`` for the warp backend, under the loop-insertion switch for "warp-loop"."""
-    if backend != "warp-loop":
+    """``fn`` for the warp backend, under the kernel switches of an A/B label."""
+    if backend not in _VARIANTS:
         return fn
 
     def run():
-        with _loop_insertion():
+        with _kernel_variant(backend):
             return fn()
     return run
 
@@ -118,8 +126,8 @@ def test_radius_search(benchmark, backend, n, device, limit):
         pytest.skip("scipy is the CPU peer; pykeops has no capped radius search")
     if backend == "hashgrid" and device != "cuda":
         pytest.skip("the plain wp.HashGrid kernel is the CUDA peer")
-    if backend == "warp-loop" and device != "cuda":
-        pytest.skip("the loop insertion is already the CPU default")
+    if backend in _VARIANTS and device != "cuda":
+        pytest.skip("A/B of the CUDA kernel variants (the loop insertion is the CPU default)")
     if backend == "torch" and device == "cpu" and n > 10_000:
         pytest.skip("CPU brute force at 100k takes minutes")
     pts, lengths = cloud_pair(n, device)
@@ -150,8 +158,8 @@ def test_knn(benchmark, backend, n, device, k):
         pytest.skip("pykeops is the CUDA peer (needs `import pykeops`)")
     if backend == "torch" and device == "cpu" and n > 10_000:
         pytest.skip("CPU brute force at 100k takes minutes")
-    if backend == "warp-loop" and device != "cuda":
-        pytest.skip("the loop insertion is already the CPU default")
+    if backend in _VARIANTS and device != "cuda":
+        pytest.skip("A/B of the CUDA kernel variants (the loop insertion is the CPU default)")
     if backend == "pykeops" and n >= 1_000_000 and k != 32:
         pytest.skip("pykeops at 1M points takes seconds per call: k = 32 only (the issue's comparison point)")
     pts, lengths = cloud_pair(n, device)

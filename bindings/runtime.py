@@ -59,18 +59,25 @@ def kernel_cache_dir() -> str:
     return str(wp.config.kernel_cache_dir)
 
 
+_cuda_ok = False  # set once Warp has reported a CUDA device (it does not go away within a process)
+
+
 def cuda_available() -> bool:
     """True when Warp can run on CUDA here (driver and a device present)."""
+    global _cuda_ok
     ensure_init()
-    return wp.is_cuda_available()
+    _cuda_ok = _cuda_ok or wp.is_cuda_available()
+    return _cuda_ok
 
 
 def check_device(device: torch.device) -> None:
+    if device.type == "cpu" and _initialized:
+        return
     ensure_init()
     if device.type == "cpu":
         return
     if device.type == "cuda":
-        if not cuda_available():
+        if not _cuda_ok and not cuda_available():
             raise BackendError(f"backend 'warp' cannot run on {device}: Warp sees no CUDA device here")
         return
     raise BackendError(f"backend 'warp' cannot run on device {device}; it supports cpu and cuda")
@@ -172,32 +179,38 @@ def _info(dtype) -> tuple[int, int, tuple]:
 _descriptors: dict[tuple, object] = {}
 
 
-def descriptor(t: torch.Tensor, dtype) -> "wp.types.array_t":
-    """Zero-copy Warp array descriptor of ``t`` viewed as ``dtype`` (a scalar or vector/matrix Warp type whose
-    trailing dims must match ``t``'s trailing, contiguous dims).
-
-    Descriptors are memoised by (address, shape, strides, dtype): torch's caching allocator hands the same
-    addresses back call after call, and a descriptor is a pure function of that key (it owns no memory)."""
-    shape, strides = t.shape, t.stride()
-    key = (t.data_ptr(), shape, strides, dtype)
-    d = _descriptors.get(key)
-    if d is not None:
-        return d
+def _described(t: torch.Tensor, dtype) -> tuple:
+    """(descriptor, its address) of ``t`` viewed as ``dtype``, memoised (see :func:`descriptor`)."""
+    key = (t.data_ptr(), t.shape, t.stride(), dtype)
+    entry = _descriptors.get(key)
+    if entry is not None:
+        return entry
+    shape, strides = key[1], key[2]
     size, ninner, inner = _info(dtype)
     if ninner:
         if tuple(shape[-ninner:]) != inner:
             raise ValueError(f"tensor of shape {tuple(shape)} cannot be viewed as {dtype.__name__} arrays")
         shape, strides = shape[:-ninner] or (1,), strides[:-ninner] or (1,)
     d = _array_t()
-    d.data = t.data_ptr()
+    d.data = key[0]
     d.ndim = len(shape)
     for i, (n, st) in enumerate(zip(shape, strides)):
         d.shape[i] = n
         d.strides[i] = st * size
     if len(_descriptors) > 8192:
         _descriptors.clear()
-    _descriptors[key] = d
-    return d
+    entry = (d, ctypes.addressof(d))
+    _descriptors[key] = entry
+    return entry
+
+
+def descriptor(t: torch.Tensor, dtype) -> "wp.types.array_t":
+    """Zero-copy Warp array descriptor of ``t`` viewed as ``dtype`` (a scalar or vector/matrix Warp type whose
+    trailing dims must match ``t``'s trailing, contiguous dims).
+
+    Descriptors are memoised by (address, shape, strides, dtype): torch's caching allocator hands the same
+    addresses back call after call, and a descriptor is a pure function of that key (it owns no memory)."""
+    return _described(t, dtype)[0]
 
 
 def _signature_of(x):
@@ -242,37 +255,43 @@ def launch(kernel, dim: int | Sequence[int], inputs: Sequence, device: torch.dev
     """
     if (isinstance(dim, int) and dim == 0) or (not isinstance(dim, int) and 0 in tuple(dim)):
         return
-    sig = [kernel]
+    generic = kernel.is_generic
+    sig = [kernel] if generic else None
     staged: list = []
-    packed: list = []
+    packed: list = []  # per input: a (descriptor, address) pair for tensors, the value itself otherwise
     for x in inputs:
-        if type(x) is Typed:
+        tx = type(x)
+        if tx is Typed:
             t, dt = x.tensor, x.dtype
-        elif isinstance(x, torch.Tensor):
+        elif tx is torch.Tensor or isinstance(x, torch.Tensor):
             t, dt = x, _WP_DTYPES[x.dtype]
         else:
-            sig.append(_signature_of(x))
-            staged.append(None)
+            if generic:
+                sig.append(_signature_of(x))
+                staged.append(None)
             packed.append(x)
             continue
         if not t.is_contiguous():
             t = t.contiguous()
-        sig.append((dt, t.dim()))
-        staged.append((t, dt))
-        packed.append(descriptor(t, dt))
-    sig = tuple(sig)
-    kernel = _resolve(kernel, sig, staged, inputs)
+        if generic:
+            sig.append((dt, t.dim()))
+            staged.append((t, dt))
+        packed.append(_described(t, dt))
+    if generic:
+        kernel = _resolve(kernel, tuple(sig), staged, inputs)
     stream = _stream_for(device)
     wdevice = _warp_device_cached(device)
     if not _LAUNCH_CACHE:
-        wp.launch(kernel, dim=dim, inputs=packed, device=wdevice, stream=stream, block_dim=block_dim)
+        values = [v[0] if type(v) is tuple else v for v in packed]
+        wp.launch(kernel, dim=dim, inputs=values, device=wdevice, stream=stream, block_dim=block_dim)
         return
     key = (kernel, wdevice.alias, block_dim)
     cmd = _launches.get(key)
     if cmd is not None and kernel.module.execs.get((wdevice.context, cmd.block_dim)) is not cmd.module_exec:
         cmd = None  # the module was rebuilt (e.g. a new overload was added): record again
     if cmd is None:
-        cmd = wp.launch(kernel, dim=dim, inputs=packed, device=wdevice, stream=stream, block_dim=block_dim,
+        values = [v[0] if type(v) is tuple else v for v in packed]
+        cmd = wp.launch(kernel, dim=dim, inputs=values, device=wdevice, stream=stream, block_dim=block_dim,
                         record_cmd=True)
         cmd.fwd_args = None  # keep no references to this call's arguments
         _launches[key] = cmd
@@ -281,17 +300,20 @@ def launch(kernel, dim: int | Sequence[int], inputs: Sequence, device: torch.dev
         if _cmd_dims.get(key) != dim:  # set_dim rebuilds and re-validates the launch bounds: only on change
             cmd.set_dim(dim)
             _cmd_dims[key] = dim
-        params = cmd.params
-        for i, value in enumerate(packed):
+        # what Launch.set_param_at_index_from_ctype does, inlined (the per-call cost is host time here)
+        params, addrs = cmd.params, cmd.params_addr
+        for i, value in enumerate(packed, 1):
             tv = type(value)
-            if tv is _array_t:
-                cmd.set_param_at_index_from_ctype(i, value)
+            if tv is tuple:
+                params[i] = value[0]
+                if addrs:
+                    addrs[i] = value[1]
             elif tv is int or tv is float or tv is bool:
-                params[i + 1].__init__(value)  # the recorded ctypes scalar, in place (its address is kept)
+                params[i].__init__(value)  # the recorded ctypes scalar, in place (its address is kept)
             elif tv in _WARP_SCALARS:
-                params[i + 1].__init__(value.value)
+                params[i].__init__(value.value)
             else:
-                cmd.set_param_at_index(i, value)
+                cmd.set_param_at_index(i - 1, value)
     cmd.launch(stream=stream)
 
 

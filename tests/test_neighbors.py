@@ -343,3 +343,21 @@ def test_fused_pyramid_paths(lookup, topk, limits):
         assert all(torch.equal(x, y) for x, y in zip(a, b))
     t = ops.precompute_pyramid(pts, lens, 3, 0.01, 0.025, limits, backend="torch")
     assert all(torch.equal(x, y) for x, y in zip(t.neighbors, fused[2]))
+
+
+@pytest.mark.parametrize("limit", [16, 64])
+def test_staged_radius_buffer_overflow(monkeypatch, limit):
+    """The staged kernels (CUDA default, here forced on CPU) with far more in-range candidates than their
+    buffer holds (STAGE_SIZE): the overflow goes straight to the insertion, results stay exact."""
+    from miretr_fast.kernels import neighbors as kn
+
+    monkeypatch.setattr(kn, "UNROLL_ON_CPU", True)
+    assert kn.radius_select_kernel(limit, kn.wp.float32) is kn._STAGED[(kn.capacity(limit), kn.wp.float32)]
+    g = torch.Generator().manual_seed(limit)
+    s = torch.cat([torch.rand(300, 3, generator=g) * 0.01, torch.rand(200, 3, generator=g)])
+    s[310:330] = s[0]  # exact duplicates: ties by index across the buffer boundary
+    sl = torch.tensor([500])
+    assert int(ops.radius_count(s, s, sl, sl, 0.05, backend="torch").max()) > 3 * kn.STAGE_SIZE
+    _both_radius(s, s, sl, sl, 0.05, limit)
+    q = torch.rand(50, 3, generator=g) * 0.01
+    _both_radius(q, s, torch.tensor([50]), sl, 0.05, limit)

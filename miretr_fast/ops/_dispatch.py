@@ -73,9 +73,18 @@ def resolve_backend(backend: str | None, device: torch.device) -> str:
     return name
 
 
+_implementations: dict[tuple[str, str, str], Callable] = {}
+
+
 def implementation(backend: str, module: str, function: str) -> Callable:
-    """The function ``function`` of backend package submodule ``module`` (e.g. ``"grid_subsample"``)."""
-    return getattr(importlib.import_module(f"{_PACKAGES[backend]}.{module}"), function)
+    """The function ``function`` of backend package submodule ``module`` (e.g. ``"grid_subsample"``),
+    looked up once (ops dispatch on every call; the import machinery costs microseconds each time)."""
+    key = (backend, module, function)
+    impl = _implementations.get(key)
+    if impl is None:
+        impl = getattr(importlib.import_module(f"{_PACKAGES[backend]}.{module}"), function)
+        _implementations[key] = impl
+    return impl
 
 
 def dispatch(backend: str | None, device: torch.device, module: str, function: str) -> Callable:
