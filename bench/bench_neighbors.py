@@ -2,9 +2,9 @@
 scipy cKDTree (workers=1, CPU) and pykeops (CUDA, if importable) as peers. 1M cases are CUDA-only; the
 torch reference (brute force) runs up to 100k points. On CUDA, two A/B labels run the Warp op with other
 top-k kernels side by side: "warp-loop" the shifting-loop insertion (local memory) instead of the
-compile-time unrolled one (registers, ``kernels.neighbors.UNROLL_MAX_CAP`` / ``KNN_UNROLL_MAX_CAP``), and
-"warp-direct" (radius search) the unrolled insertion inside the cell scan instead of the staged one
-(``kernels.neighbors.STAGED``)."""
+compile-time unrolled one (registers, ``kernels.neighbors.UNROLL_MAX_CAP`` / ``KNN_UNROLL_MAX_CAP``), and,
+for the radius search, "warp-staged" / "warp-direct" the staged / in-scan insertion at every capacity
+(``kernels.neighbors.STAGED_MIN_CAP``)."""
 import contextlib
 
 import numpy as np
@@ -82,11 +82,12 @@ def _has_pykeops() -> bool:
         return False
 
 
-BACKENDS = ["torch", "warp", "warp-direct", "warp-loop", "scipy", "pykeops", "hashgrid"]
+BACKENDS = ["torch", "warp", "warp-staged", "warp-direct", "warp-loop", "scipy", "pykeops", "hashgrid"]
 KNN_BACKENDS = ["torch", "warp", "warp-loop", "scipy", "pykeops"]  # HashGrid: the radius search's peer
 
 
-_VARIANTS = {"warp-loop": {"UNROLL_MAX_CAP": 0, "KNN_UNROLL_MAX_CAP": 0}, "warp-direct": {"STAGED": False}}
+_VARIANTS = {"warp-loop": {"UNROLL_MAX_CAP": 0, "KNN_UNROLL_MAX_CAP": 0}, "warp-staged": {"STAGED_MIN_CAP": 0},
+             "warp-direct": {"STAGED_MIN_CAP": 1 << 30}}
 
 
 @contextlib.contextmanager

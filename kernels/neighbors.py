@@ -216,8 +216,12 @@ def _make_radius(cap: int, scalar, unrolled: bool):
 # at different candidates, so a warp pays the cap-long insertion at almost every candidate any lane inserts
 # (divergence); staged, it pays it once per buffered candidate. A full buffer is inserted and the scan resumes
 # (exact in any order: the top-k is a total order with ties by index).
+# H100, run 11 (bench_neighbors, 100k / 1M points on two sphere shells, ~40 neighbours in range): staged is
+# 26 % / 34 % faster at limit 64, even at 32, and 18 % / 29 % slower at 16 (a 16-long insertion is cheap
+# enough that the buffer's local-memory traffic costs more than the divergence it saves). So CUDA radius
+# searches use it from capacity STAGED_MIN_CAP (bench A/B labels "warp-staged" / "warp-direct").
 STAGE_SIZE = 64
-STAGED = True  # radius searches on CUDA use the staged kernels for unrolled capacities (bench A/B: "warp-direct")
+STAGED_MIN_CAP = 64
 
 
 def _make_insert(cap: int, scalar):
@@ -600,9 +604,9 @@ def _variant(limit: int, scalar, cuda: bool, cut: int) -> tuple:
 
 def radius_select_kernel(limit: int, scalar, cuda: bool = False):
     """radius_select for ``limit``: the unrolled (register) insertion on CUDA up to UNROLL_MAX_CAP, staged
-    (STAGED) by default there."""
+    from STAGED_MIN_CAP."""
     key = _variant(limit, scalar, cuda, UNROLL_MAX_CAP)
-    if key[2] and STAGED:
+    if key[2] and key[0] >= STAGED_MIN_CAP:
         return _STAGED[key[:2]]
     return _RADIUS[key]
 

@@ -347,11 +347,12 @@ def test_fused_pyramid_paths(lookup, topk, limits):
 
 @pytest.mark.parametrize("limit", [16, 64])
 def test_staged_radius_buffer_overflow(monkeypatch, limit):
-    """The staged kernels (CUDA default, here forced on CPU) with far more in-range candidates than their
-    buffer holds (STAGE_SIZE): the overflow goes straight to the insertion, results stay exact."""
+    """The staged kernels (CUDA's from STAGED_MIN_CAP, here forced on CPU) with far more in-range candidates
+    than their buffer holds (STAGE_SIZE): each full buffer is inserted and the scan resumes, results exact."""
     from miretr_fast.kernels import neighbors as kn
 
     monkeypatch.setattr(kn, "UNROLL_ON_CPU", True)
+    monkeypatch.setattr(kn, "STAGED_MIN_CAP", 0)
     assert kn.radius_select_kernel(limit, kn.wp.float32) is kn._STAGED[(kn.capacity(limit), kn.wp.float32)]
     g = torch.Generator().manual_seed(limit)
     s = torch.cat([torch.rand(300, 3, generator=g) * 0.01, torch.rand(200, 3, generator=g)])
