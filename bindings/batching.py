@@ -52,15 +52,6 @@ def offsets(lengths: torch.Tensor) -> torch.Tensor:
     return out
 
 
-def cloud_ids(lengths: torch.Tensor, total: int) -> torch.Tensor:
-    """(total,) int32: the cloud index of every stacked point."""
-    out = torch.empty(total, dtype=torch.int32, device=lengths.device)
-    runtime.launch(
-        k.cloud_ids, total, [runtime.wp_array(offsets(lengths)), lengths.numel(), runtime.wp_array(out)], lengths.device
-    )
-    return out
-
-
 def cloud_ids_and_bounds(points: torch.Tensor, lengths: torch.Tensor, offs: torch.Tensor | None = None):
     """Cloud id of every point and each cloud's bounding box, in one chunked pass.
 

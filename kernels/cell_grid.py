@@ -1,25 +1,26 @@
-"""A sparse uniform cell grid over a stacked batch of support clouds, built by sorting.
+"""A sparse uniform cell grid over a stacked batch of support clouds.
 
 Per cloud ``c`` the grid has an origin ``origin[c]`` (the cloud's minimum corner, float64), a cell size
 ``cell[c]`` and ``dims[c]`` cells per axis; a point's cell is ``floor((p - origin) / cell)`` (float64,
-clamped to the grid). Cell keys ``base[c] + ix + nx * (iy + ny * iz)`` are disjoint between clouds, so one
-radix sort of (key, point index) pairs groups every cloud's points by cell in a single launch sequence.
-A query scans runs of cells along x (contiguous keys), one run per (iy, iz) row of its stencil; a run's
-sorted points are ``[lb(key(x0)), lb(key(x1) + 1))`` with ``lb(key)`` = the first sorted point whose cell key
-is >= key. Two ways to evaluate ``lb`` (:func:`grid_run`):
+clamped to the grid: queries and supports map alike, so a clamped point loses no neighbour). Cell keys
+``base[c] + ix + nx * (iy + ny * iz)`` are disjoint between clouds, so one sort of the points by key groups
+every cloud's points by cell in a single launch sequence. A query scans runs of cells along x (contiguous
+keys), one run per (iy, iz) row of its stencil; a run's sorted points are ``[lb(key(x0)), lb(key(x1) + 1))``
+with ``lb(key)`` = the first sorted point whose cell key is >= key. Two ways to evaluate ``lb``
+(:func:`grid_run`):
 
-* dense table (when the key range ``total`` over all clouds is small, a few cells per point; the host picks,
-  see ``bindings.neighbors.dense_table_ok``, or for a device layout the flag of :func:`radius_layout`): ``cell_lb`` (int32, ``total + 1``) holds ``lb`` for every key,
-  filled by the scatter launch (:func:`fill_dense`: one thread per key, one binary search each), so a row
-  costs two loads;
-* sparse fallback (``cell_lb`` empty; huge empty extents, where a table per key would blow up memory): only
-  occupied cells are stored, ``cell_keys`` (sorted, unique) and ``cell_start`` (the first sorted point of each
-  cell, ``cell_start[num_cells] = N``), and a row costs two binary searches over the occupied keys.
+* dense table (the key range ``total`` over all clouds is small, a few cells per point, see
+  ``bindings.grid_build.dense_table_ok``; the layout kernel's ``dense`` flag): ``cell_lb`` (int32) holds
+  ``lb`` for every key, so a row costs two loads;
+* sparse fallback (huge empty extents, where a table per key would blow up memory): two binary searches over
+  the sorted keys (of the occupied cells with their first points, ``cell_keys`` / ``cell_start``, in the fused
+  pyramid; of every sorted point, with an empty ``cell_start``, in ``bindings.grid_build``).
 
-Pipeline (launched by :mod:`miretr_fast.bindings.neighbors`): ``batching.cloud_ids_and_bounds`` -> cell sizes
-and layout (on the host for kNN grids; on the device for radius grids, :func:`radius_layout`) ->
-``cell_keys_kernel`` -> radix sort -> ``batching.run_starts`` + inclusive scan -> ``scatter_cells`` (or
-``scatter_cells_flagged``) + ``gather_sorted``.
+Builds: ``bindings.grid_build`` (radius search, kNN): ``cloud_bounds.cloud_ids_and_boxes`` ->
+:func:`grid_layout` (device) -> either counting (:func:`count_cells`, a prefix sum that is the dense table,
+:func:`scatter_counted`) or :func:`cell_keys_kernel` + radix sort + :func:`gather_and_table`. The fused pyramid
+(``bindings.pyramid``): host layout -> :func:`multi_cell_keys` -> radix sort -> run starts + scan ->
+:func:`scatter_gather_cells` (dense table by :func:`fill_dense`).
 """
 from typing import Any
 
@@ -74,7 +75,7 @@ def grid_run(
     """Sorted-point range [begin, end) of the cells with keys k0..k1: two loads from the dense table
     ``cell_lb`` when there is one (non-empty) and ``num_cells >= 0``, else two binary searches over the
     occupied ``cell_keys`` (``num_cells`` of them, or ``-num_cells - 1``: the mark of a grid laid out on the
-    device whose key range outgrew its table, see :func:`scatter_cells_flagged`). With an empty
+    trusted grid whose key range outgrew its table, see ``bindings.grid_build``). With an empty
     ``cell_start`` (grids of :func:`grid_layout` + :func:`gather_and_table`), ``cell_keys`` holds every sorted
     point's key (duplicates included): the lower bounds are then the sorted positions themselves."""
     if cell_lb.shape[0] > 0 and num_cells >= 0:
@@ -153,97 +154,6 @@ def scatter_cell(j: int, n: int, keys: wp.array(dtype=wp.int64), flags: wp.array
 
 
 @wp.kernel
-def scatter_cells(
-    keys: wp.array(dtype=wp.int64),
-    flags: wp.array(dtype=wp.int32),
-    cell_id: wp.array(dtype=wp.int32),
-    cell_keys: wp.array(dtype=wp.int64),
-    cell_start: wp.array(dtype=wp.int32),
-    cell_lb: wp.array(dtype=wp.int32),
-):
-    """Unique sorted cell keys and their first sorted point; the sentinel cell_start[num_cells] = N; and the
-    dense table (:func:`fill_dense`; max(N, len(cell_lb)) threads)."""
-    j = wp.tid()
-    n = keys.shape[0]
-    if j < n:
-        scatter_cell(j, n, keys, flags, cell_id, cell_keys, cell_start)
-    fill_dense(j, keys, n, cell_lb)
-
-
-@wp.kernel
-def radius_layout(
-    lo: wp.array2d(dtype=wp.float64),
-    hi: wp.array2d(dtype=wp.float64),
-    lengths: wp.array(dtype=wp.int64),
-    min_cell: wp.float64,
-    cap: wp.int64,
-    capacity: wp.int64,
-    origin: wp.array2d(dtype=wp.float64),
-    cell: wp.array2d(dtype=wp.float64),
-    dims: wp.array2d(dtype=wp.int64),
-    base: wp.array(dtype=wp.int64),
-    dense: wp.array(dtype=wp.int32),
-):
-    """The grid layout of ``bindings.neighbors._layout_lists`` computed on the device (one thread), so a
-    radius grid needs no host read of the clouds' bounds: per cloud the origin (its min corner), the cell
-    size (``min_cell``, enlarged when the extent would need more than ``cap`` cells per axis), the dims and
-    the key base; ``dense[0]`` = 1 when the key range fits the dense table of ``capacity`` keys. ``cell``
-    is (B, 1) so that a (B,) view of it is the kernels' cell array."""
-    total = wp.int64(0)
-    for c in range(lengths.shape[0]):
-        base[c] = total
-        if lengths[c] == wp.int64(0):
-            for d in range(3):
-                origin[c, d] = wp.float64(0.0)
-                dims[c, d] = wp.int64(0)
-            cell[c, 0] = wp.float64(1.0)
-            continue
-        emax = wp.max(hi[c, 0] - lo[c, 0], wp.max(hi[c, 1] - lo[c, 1], hi[c, 2] - lo[c, 2]))
-        h = wp.max(min_cell, wp.max(emax / wp.float64(cap - wp.int64(1)), wp.float64(1.0e-300)))
-        cells = wp.int64(1)
-        for d in range(3):
-            nd = wp.int64(wp.floor((hi[c, d] - lo[c, d]) / h)) + wp.int64(1)
-            nd = wp.min(wp.max(nd, wp.int64(1)), cap)
-            origin[c, d] = lo[c, d]
-            dims[c, d] = nd
-            cells = cells * nd
-        cell[c, 0] = h
-        total = total + cells
-    flag = wp.int32(0)
-    if total <= capacity:
-        flag = wp.int32(1)
-    dense[0] = flag
-
-
-@wp.kernel
-def scatter_cells_flagged(
-    keys: wp.array(dtype=wp.int64),
-    flags: wp.array(dtype=wp.int32),
-    cell_id: wp.array(dtype=wp.int32),
-    cell_keys: wp.array(dtype=wp.int64),
-    cell_start: wp.array(dtype=wp.int32),
-    cell_lb: wp.array(dtype=wp.int32),
-    dense: wp.array(dtype=wp.int32),
-    num_cells: wp.array(dtype=wp.int32),
-):
-    """:func:`scatter_cells` for a grid laid out on the device (:func:`radius_layout`): the dense table is
-    filled only when ``dense[0]``, and ``num_cells[0]`` gets the occupied-cell count, or ``-count - 1`` when
-    the table is not to be used (:func:`grid_run` then binary-searches)."""
-    j = wp.tid()
-    n = keys.shape[0]
-    use = dense[0]
-    if j < n:
-        scatter_cell(j, n, keys, flags, cell_id, cell_keys, cell_start)
-        if j == n - 1:
-            if use != 0:
-                num_cells[0] = cell_id[j]
-            else:
-                num_cells[0] = -cell_id[j] - 1
-    if use != 0:
-        fill_dense(j, keys, n, cell_lb)
-
-
-@wp.kernel
 def grid_layout(
     slots: wp.array(dtype=wp.int32),
     lengths: wp.array(dtype=wp.int64),
@@ -261,7 +171,7 @@ def grid_layout(
     report: wp.array(dtype=wp.int64),
 ):
     """One thread: the grid layout from the clouds' boxes (``cloud_bounds.slot_box``), as
-    :func:`radius_layout` does, with the cell size rule of the grid's use:
+    ``bindings.neighbors._layout_lists`` does on the host, with the cell size rule of the grid's use:
 
     * radius grids (``knn_k == 0``): ``min_cell``;
     * kNN grids: ``min(h_vol, h_surf)`` with ``h_vol = (V * min(k, n) / n)^(1/3)`` (about k points per cell
@@ -411,16 +321,9 @@ def scatter_counted(
         num_cells[0] = wp.int32(n)
 
 
-@wp.kernel
-def gather_sorted(points: wp.array(dtype=Any), order: wp.array(dtype=wp.int32), sorted_points: wp.array(dtype=Any)):
-    j = wp.tid()
-    sorted_points[j] = points[order[j]]
-
-
 for _vec in (wp.vec3f, wp.vec3d):
     _pts = wp.array(dtype=_vec)
     wp.overload(cell_keys_kernel, {"points": _pts})
-    wp.overload(gather_sorted, {"points": _pts, "sorted_points": _pts})
     wp.overload(gather_and_table, {"points": _pts, "sorted_points": _pts})
     wp.overload(count_cells, {"points": _pts})
     wp.overload(scatter_counted, {"points": _pts, "sorted_points": _pts})
