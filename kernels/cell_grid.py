@@ -118,6 +118,17 @@ def fill_dense(key: int, sorted_keys: wp.array(dtype=wp.int64), n: int, cell_lb:
         cell_lb[key] = wp.int32(lower_bound(sorted_keys, n, wp.int64(key)))
 
 
+@wp.func
+def point_key(p: Any, c: wp.int32, origin: wp.array2d(dtype=wp.float64), cell: wp.array(dtype=wp.float64),
+              dims: wp.array2d(dtype=wp.int64), base: wp.array(dtype=wp.int64)):
+    """The cell key of point p of cloud c."""
+    h = cell[c]
+    ix = cell_coord(wp.float64(p[0]), origin[c, 0], h, dims[c, 0])
+    iy = cell_coord(wp.float64(p[1]), origin[c, 1], h, dims[c, 1])
+    iz = cell_coord(wp.float64(p[2]), origin[c, 2], h, dims[c, 2])
+    return cell_key(int(c), ix, iy, iz, dims, base)
+
+
 @wp.kernel
 def cell_keys_kernel(
     points: wp.array(dtype=Any),
@@ -130,13 +141,7 @@ def cell_keys_kernel(
     order: wp.array(dtype=wp.int32),
 ):
     i = wp.tid()
-    p = points[i]
-    c = cloud[i]
-    h = cell[c]
-    ix = cell_coord(wp.float64(p[0]), origin[c, 0], h, dims[c, 0])
-    iy = cell_coord(wp.float64(p[1]), origin[c, 1], h, dims[c, 1])
-    iz = cell_coord(wp.float64(p[2]), origin[c, 2], h, dims[c, 2])
-    keys[i] = cell_key(c, ix, iy, iz, dims, base)
+    keys[i] = point_key(points[i], cloud[i], origin, cell, dims, base)
     order[i] = i
 
 
@@ -191,13 +196,14 @@ def grid_layout(
         report[3 + c] = lengths[c]
         lo, hi = slot_box(slots, b, c)
         if lengths[c] <= wp.int64(0) or lo[0] > hi[0]:
-            # empty: no cells; no finite point (an input the host rejects): one cell, so keys stay in range
-            one = wp.where(lengths[c] > wp.int64(0), wp.int64(1), wp.int64(0))
+            # empty, or no finite point: one cell, so that every point's key stays inside the table even for
+            # input the host will reject (a cloud id clamped onto a cloud of length <= 0); queries of an empty
+            # cloud scan that one empty cell
             for d in range(3):
                 origin[c, d] = wp.float64(0.0)
-                dims[c, d] = one
+                dims[c, d] = wp.int64(1)
             cell[c, 0] = wp.float64(1.0)
-            total = total + one
+            total = total + wp.int64(1)
             continue
         ext = hi - lo
         emax = wp.max(ext[0], wp.max(ext[1], ext[2]))
@@ -281,13 +287,7 @@ def count_cells(
     i = wp.tid()
     if dense[0] == 0:
         return
-    p = points[i]
-    c = cloud[i]
-    h = cell[c]
-    ix = cell_coord(wp.float64(p[0]), origin[c, 0], h, dims[c, 0])
-    iy = cell_coord(wp.float64(p[1]), origin[c, 1], h, dims[c, 1])
-    iz = cell_coord(wp.float64(p[2]), origin[c, 2], h, dims[c, 2])
-    key = int(cell_key(c, ix, iy, iz, dims, base))
+    key = int(point_key(points[i], cloud[i], origin, cell, dims, base))
     key_of[i] = wp.int32(key)
     wp.atomic_add(counts, key + 1, 1)
 

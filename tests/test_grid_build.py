@@ -76,12 +76,25 @@ def test_boxes_flag_non_finite_and_keep_them_out():
     assert not bad and torch.isfinite(_key_to_float(keys[:, :3])).all()
 
 
-def test_bad_lengths_cannot_index_out_of_range():
-    """Lengths that do not sum to N (or are negative) still give in-range cloud ids (the host then raises)."""
+@pytest.mark.parametrize("lengths", [[10, 10], [-5, 100], [60, 0], [0], [-3], [40, 0, 0]])
+def test_bad_lengths_cannot_index_out_of_range(lengths):
+    """Lengths that do not sum to N (or are negative) give in-range cloud ids, and every point's cell key
+    stays inside the layout's key range, also for points clamped onto a cloud of length <= 0; the counted
+    build then sorts them in range and the search raises the host checks' error."""
     pts = torch.rand(50, 3)
-    for lengths in ([10, 10], [-5, 100], [60, 0]):
-        cloud, _, _ = _boxes(pts, torch.tensor(lengths), 4)
-        assert int(cloud.min()) >= 0 and int(cloud.max()) < len(lengths)
+    cloud, _, _ = _boxes(pts, torch.tensor(lengths), 4)
+    assert int(cloud.min()) >= 0 and int(cloud.max()) < len(lengths)
+    grid, _, pending = gb.build_grid(pts, torch.tensor(lengths), radius=0.3, checked=True)
+    total = int(grid.dims.prod(1).sum())
+    assert gb.dense_table_ok(total, 50)  # so the counted grid is used (not rebuilt)
+    keys = torch.tensor(
+        [int(grid.base[c]) for c in cloud.tolist()])  # lower bound of each point's key: its cloud's base
+    assert int(keys.max()) < total
+    assert torch.equal(torch.sort(grid.sorted_index.long()).values, torch.arange(50))
+    with pytest.raises(ValueError, match="q_lengths"):  # a self search names the queries first
+        pending.finish()
+    with pytest.raises(ValueError, match="lengths"):
+        ops.radius_search(pts, pts, torch.tensor(lengths), torch.tensor(lengths), 0.1, 8, backend="warp")
 
 
 def _shell(n, seed):

@@ -262,6 +262,9 @@ def test_grid_picks_dense_table_unless_key_range_is_huge(mode):
     maxs = [p.double().amax(0).tolist() if len(p) else [0.0] * 3 for p in parts]
     origin, cell, dims, base, total = nb._layout_lists(mins, maxs, sl.tolist(), [0.1 * (1.0 + 1e-4)] * 3,
                                                        gb.axis_cap(3))
+    dims[1] = [1, 1, 1]  # the device layout gives an empty cloud one (empty) cell: keys always in range
+    base[2] += 1
+    total += 1
     grid, _, pending = gb.build_grid(s, sl, radius=0.1, checked=mode == "checked",
                                      total=total if mode == "exact" else None)
     assert (pending is not None) == (mode == "checked") and (pending is None or pending.finish() is None)
