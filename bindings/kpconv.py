@@ -49,29 +49,12 @@ import warp as wp
 from miretr_fast.kernels import kpconv as k
 from miretr_fast.reference.kpconv import max_pool, nearest_upsample  # noqa: F401  (re-exported, see above)
 from . import runtime
+from .batching import sort_pairs
 
 #: Size in bytes of the per-chunk (rows, K, C_in) buffer the queries are processed in (see module docstring):
 #: on the CPU, and on CUDA.
 CHUNK_BYTES = 4 << 20
 CUDA_CHUNK_BYTES = 32 << 20
-
-
-_WP_SCALARS = {torch.float32: wp.float32, torch.float64: wp.float64, torch.int32: wp.int32, torch.int64: wp.int64}
-
-
-def _borrowed(t: torch.Tensor):
-    """A non-owning Warp view of the contiguous tensor ``t``, for buffers this binding allocates.
-
-    ``runtime.launch`` caches one recorded launch per kernel, and a ``wp.from_torch`` descriptor in it keeps
-    its tensor alive until that kernel's next launch (in this call or a later one): the forward's chunk
-    buffer would live on through the backward, and a backward's sort buffers and gradients past the call.
-    A view made from the bare pointer holds no reference, so every buffer dies with its last torch use;
-    this is safe because all work is ordered on torch's current stream, which torch's allocator respects.
-    """
-    if t.numel() == 0:
-        return t
-    return wp.array(ptr=t.data_ptr(), dtype=_WP_SCALARS[t.dtype], shape=tuple(t.shape), copy=False,
-                    device=runtime.warp_device(t.device))
 
 
 def _scalar(x: float, dtype: torch.dtype):
@@ -124,7 +107,7 @@ class _Geometry:
 
 
 def _aggregate_chunk(geo: _Geometry, features, scale, q0: int, q1: int, buf) -> None:
-    """buf[:q1 - q0] (rows, K, C_in) <- the aggregate of queries ``q0 .. q1`` (``buf`` borrowed, see above)."""
+    """buf[:q1 - q0] (rows, K, C_in) <- the aggregate of queries ``q0 .. q1``."""
     kk, c = buf.shape[1], buf.shape[2]
     runtime.launch(
         k.aggregate, (q1 - q0, kk, _blocks(c)),
@@ -144,11 +127,9 @@ def _transpose_neighbors(neighbor_idx: torch.Tensor, num_supports: int):
     device = neighbor_idx.device
     keys = torch.empty(2 * n, dtype=torch.int32, device=device)
     queries = torch.empty(2 * n, dtype=torch.int32, device=device)
-    wp_keys, wp_queries = _borrowed(keys), _borrowed(queries)
-    runtime.launch(k.transpose_entries, (m, h), [neighbor_idx, wp_keys, wp_queries], device)
+    runtime.launch(k.transpose_entries, (m, h), [neighbor_idx, keys, queries], device)
     if n:
-        with runtime.torch_stream(device):
-            wp.utils.radix_sort_pairs(wp_keys, wp_queries, n, 0, max(1, int(num_supports).bit_length()))
+        sort_pairs(keys, queries, n, max(1, int(num_supports)))
     bounds = torch.arange(num_supports + 1, dtype=torch.int32, device=device)
     offsets = torch.searchsorted(keys[:n], bounds)
     return offsets, queries
@@ -168,9 +149,8 @@ class KPConvFunction(torch.autograd.Function):
         out = torch.empty((m, c_out), dtype=feats.dtype, device=feats.device)
         rows = _chunk_rows(m, kk, c_in, feats.dtype, feats.device)
         buf = torch.empty((rows, kk, c_in), dtype=feats.dtype, device=feats.device)
-        wp_buf = _borrowed(buf)
         for q0, q1 in _chunks(m, rows):
-            _aggregate_chunk(geo, feats, scale, q0, q1, wp_buf)
+            _aggregate_chunk(geo, feats, scale, q0, q1, buf)
             torch.mm(buf[: q1 - q0].view(q1 - q0, kk * c_in), w2, out=out[q0:q1])
         ctx.sigma = sigma
         # scratch owned by this node, not a saved tensor (the backward overwrites it, which would trip the
@@ -195,14 +175,11 @@ class KPConvFunction(torch.autograd.Function):
         grad_features = grad_weights = None
         if need_f:
             grad_features = torch.zeros((s, c_in), dtype=dtype, device=device)
-            wp_grad_features = _borrowed(grad_features)
             offsets, queries = _transpose_neighbors(neighbor_idx, s)  # before the chunk buffer: lower peak
-            wp_queries = _borrowed(queries)
         if need_w:
             grad_weights = torch.zeros((kk, c_in, c_out), dtype=dtype, device=device)
             gw2 = grad_weights.view(kk * c_in, c_out)
         rows = buf.shape[0]
-        wp_buf = _borrowed(buf)
         # last chunk first: its aggregate is still in the forward's buffer (unless a backward already ran)
         reuse = ctx.last_chunk_in_buffer
         ctx.last_chunk_in_buffer = False
@@ -211,15 +188,14 @@ class KPConvFunction(torch.autograd.Function):
             g = grad_out[q0:q1]
             if need_w:
                 if not reuse:
-                    _aggregate_chunk(geo, feats, scale, q0, q1, wp_buf)
+                    _aggregate_chunk(geo, feats, scale, q0, q1, buf)
                 gw2.addmm_(flat.t(), g)
             reuse = False
             if need_f:
                 torch.mm(g, w2.t(), out=flat)
                 runtime.launch(
                     k.scatter_features_grad, (s, _blocks(c_in)),
-                    [geo.q, geo.s, offsets, wp_queries, q0, q1, geo.kp, geo.inv_sigma, scale, wp_buf,
-                     wp_grad_features],
+                    [geo.q, geo.s, offsets, queries, q0, q1, geo.kp, geo.inv_sigma, scale, buf, grad_features],
                     device,
                 )
         return None, None, None, grad_features, None, grad_weights, None
