@@ -1,23 +1,29 @@
-"""Building the sorted cell grid of radius search and kNN (:mod:`miretr_fast.kernels.cell_grid`) in few
-launches, with the data validation fused in.
+"""Building the cell grid of radius search and kNN (:mod:`miretr_fast.kernels.cell_grid`) in few launches,
+with the value checks of user input fused in.
 
 Pipeline (all on the supports' device, torch's current stream):
 
 1. one fill of an int32 workspace, then ``cloud_bounds.cloud_ids_and_boxes`` over the supports (and over
-   distinct queries): cloud ids, per-cloud boxes with uncontended int atomics, non-finite flags;
+   distinct queries): cloud ids, per-cloud boxes from warp-reduced int atomics, non-finite flags;
 2. ``cell_grid.grid_layout`` (one thread): origin, cell size (the radius rule or the kNN rule), dims, key
    bases, the dense-table flag, and a small ``report`` of what validation needs;
-3. only for a *checked* build (user input, see ``ops._validate.device_checked_entry``): one device-to-host
-   read of the report, which raises the same ``ValueError`` as the host checks, and gives the host the exact
-   key range, so the radix sort takes only the bits in use and the dense table its exact size. A *trusted*
-   build (inside ``ops.trusted_inputs``) reads nothing: the sort takes every key bit and the table its
-   largest size, used when the device flag says the range fits;
-4. ``cell_keys_kernel``, a radix sort of (key, index) pairs, and ``gather_and_table`` (sorted points, the
-   dense table, the lookup mode). No unique-cell arrays: the binary-search fallback searches the sorted point
-   keys themselves (``cell_grid.grid_run`` with an empty ``cell_start``).
+3. then one of three builds:
 
-So a checked radius search is one read and 6 launches plus the sort's; the host no longer computes layouts
-or counts occupied cells, and kNN needs no second grid build (its cell rule is surface-aware up front).
+   * *checked* (user input, see ``ops._validate.device_checked_entry``): the report is copied to pinned
+     memory (:class:`PendingChecks`) and the points are sorted by counting into a dense table of the
+     largest size (``count_cells``, ``torch.cumsum``, ``scatter_counted``); the caller launches its query,
+     then ``PendingChecks.finish`` reads the report, raising the host checks' ``ValueError`` for bad input.
+     If the key range outgrew the table (far-off clusters), the grid marked itself unusable, the query
+     kernels returned at once, and the caller rebuilds with the exact key range:
+   * *exact* (``total`` given): ``cell_keys_kernel``, a radix sort of only the bits in use,
+     ``gather_and_table`` (sorted points, the dense table or the binary-search fallback over the sorted
+     point keys, ``cell_grid.grid_run`` with an empty ``cell_start``);
+   * *trusted* (inside ``ops.trusted_inputs``): as exact, with every key bit and the largest table, used when
+     the device flag says the range fits; nothing is read back.
+
+A checked radius search is thus 5 Warp launches, 4 torch ops and no host wait (the report has landed by the
+time it is read); the host computes no layout and counts no occupied cells, and kNN needs no second build
+(its cell rule is surface-aware up front). Run 11 (H100, 100k points): 0.40 ms per call, of which 0.18 ms GPU.
 """
 from __future__ import annotations
 
