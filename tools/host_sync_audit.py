@@ -44,6 +44,8 @@ class Audit(TorchDispatchMode):
     def __init__(self):
         super().__init__()
         self.ops = 0
+        self.by_line: collections.Counter = collections.Counter()  # aten ops per source line (with --ops)
+        self.count_lines = False
         self.reads: collections.Counter = collections.Counter()
         self._originals = {}
 
@@ -68,6 +70,8 @@ class Audit(TorchDispatchMode):
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
         self.ops += 1
         name = func.__name__.split(".")[0]
+        if self.count_lines:
+            self.by_line[_caller()] += 1
         bool_index = name == "index" and any(t is not None and t.dtype == torch.bool for t in args[1])
         if name in SYNC_OPS or bool_index:
             self.reads[(name + ("[bool]" if bool_index else ""), _caller())] += 1
@@ -79,6 +83,8 @@ def main(argv=None) -> int:
     p.add_argument("--mode", choices=["forward", "train", "register"], default="forward")
     p.add_argument("--config", default="bin")
     p.add_argument("--backend", default="warp")
+    p.add_argument("--ops", type=int, default=0, metavar="N",
+                   help="also list the N source lines that dispatch the most aten ops (each a launch on CUDA)")
     args = p.parse_args(argv)
 
     import miretr_fast
@@ -92,6 +98,7 @@ def main(argv=None) -> int:
 
     model, _ = load_model(args.config, device="cpu", warn=False)
     audit = Audit()
+    audit.count_lines = args.ops > 0
     with miretr_fast.use_backend(args.backend):
         if args.mode == "forward":
             s = make_scene("bin", "test", 0, num_instances=8, device="cpu")
@@ -123,6 +130,10 @@ def main(argv=None) -> int:
     for (name, where), count in sorted(audit.reads.items(), key=lambda x: -x[1]):
         if not (name == "item" and "train_step" in where):
             print(f"{count:6d}  {name:18s} {where}")
+    if args.ops:
+        print(f"\naten ops by source line (top {args.ops}):")
+        for where, count in audit.by_line.most_common(args.ops):
+            print(f"{count:6d}  {where}")
     return 0
 
 
