@@ -34,6 +34,9 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sizes", type=int, nargs="+", default=[100_000, 1_000_000])
     args = p.parse_args(argv)
+    if not torch.cuda.is_available():
+        print("bench.profile_sort measures CUDA sorts: no CUDA device here")
+        return 0
     runtime.ensure_init()
     print(f"{torch.cuda.get_device_name()}\n\n| n | sort | host us | wall us |\n|---|---|---:|---:|")
     for n in args.sizes:
