@@ -130,86 +130,6 @@ def _options(cap: int, unrolled: bool) -> dict:
     return dict(_OPTIONS)
 
 
-def _make_radius(cap: int, scalar, unrolled: bool):
-    vec3 = wp.types.vector(3, scalar)
-    dvec = wp.types.vector(length=cap, dtype=scalar)
-    ivec = wp.types.vector(length=cap, dtype=wp.int32)
-    last = cap - 1
-
-    @wp.kernel(module="unique", module_options=_options(cap, unrolled))
-    def radius_select(
-        q_points: wp.array(dtype=vec3),
-        q_cloud: wp.array(dtype=wp.int32),
-        q_order: wp.array(dtype=wp.int32),
-        sorted_points: wp.array(dtype=vec3),
-        sorted_index: wp.array(dtype=wp.int32),
-        origin: wp.array2d(dtype=wp.float64),
-        cell: wp.array(dtype=wp.float64),
-        dims: wp.array2d(dtype=wp.int64),
-        base: wp.array(dtype=wp.int64),
-        cell_lb: wp.array(dtype=wp.int32),
-        cell_keys: wp.array(dtype=wp.int64),
-        cell_start: wp.array(dtype=wp.int32),
-        num_cells: wp.array(dtype=wp.int32),
-        r2: scalar,
-        limit: int,
-        pad: wp.int64,
-        out: wp.array2d(dtype=wp.int64),
-    ):
-        ncell = num_cells[0]
-        if ncell == GRID_UNUSABLE:  # a counted grid whose keys outgrew its table: the host rebuilds
-            return
-        qi = query_of(q_order, wp.tid())
-        q = q_points[qi]
-        c = q_cloud[qi]
-        off = cap - limit  # sentinel entries in front (module docstring)
-        dd = dvec()
-        ii = ivec()
-        for p in range(cap):
-            dd[p] = wp.where(p < off, scalar(-wp.inf), scalar(wp.inf))
-            ii[p] = wp.where(p < off, -1, _EMPTY)
-        cnt = int(0)  # real entries (the shifting loop's start; unused when unrolled)
-        if dims[c, 0] > wp.int64(0):
-            h = cell[c]
-            cx = cell_coord(wp.float64(q[0]), origin[c, 0], h, dims[c, 0])
-            cy = cell_coord(wp.float64(q[1]), origin[c, 1], h, dims[c, 1])
-            cz = cell_coord(wp.float64(q[2]), origin[c, 2], h, dims[c, 2])
-            x0 = wp.max(cx - 1, 0)
-            x1 = wp.min(cx + 1, int(dims[c, 0]) - 1)
-            for iz in range(wp.max(cz - 1, 0), wp.min(cz + 1, int(dims[c, 2]) - 1) + 1):
-                for iy in range(wp.max(cy - 1, 0), wp.min(cy + 1, int(dims[c, 1]) - 1) + 1):
-                    run = cell_run(c, x0, x1, iy, iz, dims, base, cell_lb, cell_keys, cell_start, ncell)
-                    for j in range(run[0], run[1]):
-                        d2 = sq_dist(q, sorted_points[j])
-                        if d2 < r2:
-                            idx = sorted_index[j]
-                            if beats(d2, idx, dd[last], ii[last]):
-                                if wp.static(unrolled):
-                                    # unrolled insertion (module docstring): constant indices, two selects per entry
-                                    hi = bool(True)  # (d2, idx) beats entry p (rows are sorted: once false, false below too)
-                                    for p in range(last, 0, -1):
-                                        lo = beats(d2, idx, dd[p - 1], ii[p - 1])
-                                        dd[p] = wp.where(lo, dd[p - 1], wp.where(hi, d2, dd[p]))
-                                        ii[p] = wp.where(lo, ii[p - 1], wp.where(hi, idx, ii[p]))
-                                        hi = lo
-                                    dd[0] = wp.where(hi, d2, dd[0])
-                                    ii[0] = wp.where(hi, idx, ii[0])
-                                else:
-                                    p = off + wp.min(cnt, limit - 1)
-                                    while p > 0 and beats(d2, idx, dd[p - 1], ii[p - 1]):
-                                        dd[p] = dd[p - 1]
-                                        ii[p] = ii[p - 1]
-                                        p -= 1
-                                    dd[p] = d2
-                                    ii[p] = idx
-                                    cnt = wp.min(cnt + 1, limit)
-        for p in range(cap):
-            if p >= off:
-                out[qi, p - off] = wp.where(ii[p] == _EMPTY, pad, wp.int64(ii[p]))
-
-    return radius_select
-
-
 # Staged radius selection: in-range candidates are first appended to a per-thread local-memory buffer of
 # STAGE_SIZE entries (a store each), and only after the cell scan are they inserted into the register top-k,
 # all lanes of a warp inserting together. With the insertion inside the scan, lanes take the insertion branch
@@ -247,16 +167,20 @@ def _make_insert(cap: int, scalar):
     return insert_sorted
 
 
-def _make_radius_staged(cap: int, scalar):
+def _make_radius(cap: int, scalar, unrolled: bool, staged: bool = False):
+    """radius_select for one capacity and scalar type: the shifting-loop or the unrolled insertion inside the
+    cell scan (written out: as a function call it costs registers, ptxas sm_90), or with ``staged`` (unrolled
+    only) the staged insertion after the scan (see STAGE_SIZE)."""
     vec3 = wp.types.vector(3, scalar)
     dvec = wp.types.vector(length=cap, dtype=scalar)
     ivec = wp.types.vector(length=cap, dtype=wp.int32)
-    sdvec = wp.types.vector(length=STAGE_SIZE, dtype=scalar)
-    sivec = wp.types.vector(length=STAGE_SIZE, dtype=wp.int32)
+    sdvec = wp.types.vector(length=STAGE_SIZE if staged else 1, dtype=scalar)
+    sivec = wp.types.vector(length=STAGE_SIZE if staged else 1, dtype=wp.int32)
     insert_sorted = _make_insert(cap, scalar)
+    last = cap - 1
 
-    @wp.kernel(module="unique", module_options=_options(cap, True))
-    def radius_select_staged(
+    @wp.kernel(module="unique", module_options=_options(cap, unrolled))
+    def radius_select(
         q_points: wp.array(dtype=vec3),
         q_cloud: wp.array(dtype=wp.int32),
         q_order: wp.array(dtype=wp.int32),
@@ -275,68 +199,105 @@ def _make_radius_staged(cap: int, scalar):
         pad: wp.int64,
         out: wp.array2d(dtype=wp.int64),
     ):
-        """radius_select with the staged insertion (see STAGE_SIZE): same arguments, same results."""
         ncell = num_cells[0]
-        if ncell == GRID_UNUSABLE:
+        if ncell == GRID_UNUSABLE:  # a counted grid whose keys outgrew its table: the host rebuilds
             return
         qi = query_of(q_order, wp.tid())
         q = q_points[qi]
         c = q_cloud[qi]
-        off = cap - limit
+        off = cap - limit  # sentinel entries in front (module docstring)
         dd = dvec()
         ii = ivec()
         for p in range(cap):
             dd[p] = wp.where(p < off, scalar(-wp.inf), scalar(wp.inf))
             ii[p] = wp.where(p < off, -1, _EMPTY)
-        sd = sdvec()
-        si = sivec()
-        nx = int(dims[c, 0])
-        if nx > 0:
-            ny = int(dims[c, 1])
-            nz = int(dims[c, 2])
-            h = cell[c]
-            cx = cell_coord(wp.float64(q[0]), origin[c, 0], h, dims[c, 0])
-            cy = cell_coord(wp.float64(q[1]), origin[c, 1], h, dims[c, 1])
-            cz = cell_coord(wp.float64(q[2]), origin[c, 2], h, dims[c, 2])
-            x0 = wp.max(cx - 1, 0)
-            x1 = wp.min(cx + 1, nx - 1)
-            # one flat scan over the 9 rows of the stencil (row r: iz = cz - 1 + r / 3, iy = cy - 1 + r % 3),
-            # resumable, so that the insertion below has a single call site (fewer registers)
-            row = int(-1)
-            j = int(0)
-            j_end = int(0)
-            done = bool(False)
-            while not done:
-                staged = int(0)
-                while staged < STAGE_SIZE and not done:
-                    if j < j_end:
-                        d2 = sq_dist(q, sorted_points[j])
-                        if d2 < r2:
-                            sd[staged] = d2
-                            si[staged] = sorted_index[j]
-                            staged += 1
-                        j += 1
-                    else:
-                        row += 1
-                        if row == 9:
-                            done = True
+        if wp.static(staged):
+            sd = sdvec()
+            si = sivec()
+            nx = int(dims[c, 0])
+            if nx > 0:
+                ny = int(dims[c, 1])
+                nz = int(dims[c, 2])
+                h = cell[c]
+                cx = cell_coord(wp.float64(q[0]), origin[c, 0], h, dims[c, 0])
+                cy = cell_coord(wp.float64(q[1]), origin[c, 1], h, dims[c, 1])
+                cz = cell_coord(wp.float64(q[2]), origin[c, 2], h, dims[c, 2])
+                x0 = wp.max(cx - 1, 0)
+                x1 = wp.min(cx + 1, nx - 1)
+                # one flat scan over the 9 rows of the stencil (row r: iz = cz - 1 + r / 3, iy = cy - 1 + r % 3),
+                # resumable, so that the insertion below has a single call site (fewer registers)
+                row = int(-1)
+                j = int(0)
+                j_end = int(0)
+                done = bool(False)
+                while not done:
+                    buffered = int(0)
+                    while buffered < STAGE_SIZE and not done:
+                        if j < j_end:
+                            d2 = sq_dist(q, sorted_points[j])
+                            if d2 < r2:
+                                sd[buffered] = d2
+                                si[buffered] = sorted_index[j]
+                                buffered += 1
+                            j += 1
                         else:
-                            iz = cz - 1 + row // 3
-                            iy = cy - 1 + row % 3
-                            j = 0
-                            j_end = 0
-                            if iz >= 0 and iz < nz and iy >= 0 and iy < ny:
-                                run = cell_run(c, x0, x1, iy, iz, dims, base, cell_lb, cell_keys, cell_start,
-                                               ncell)
-                                j = run[0]
-                                j_end = run[1]
-                for e in range(staged):  # all lanes of a warp insert together (the STAGE_SIZE comment)
-                    dd, ii = insert_sorted(dd, ii, sd[e], si[e])
+                            row += 1
+                            if row == 9:
+                                done = True
+                            else:
+                                iz = cz - 1 + row // 3
+                                iy = cy - 1 + row % 3
+                                j = 0
+                                j_end = 0
+                                if iz >= 0 and iz < nz and iy >= 0 and iy < ny:
+                                    run = cell_run(c, x0, x1, iy, iz, dims, base, cell_lb, cell_keys, cell_start,
+                                                   ncell)
+                                    j = run[0]
+                                    j_end = run[1]
+                    for e in range(buffered):  # all lanes of a warp insert together (the STAGE_SIZE comment)
+                        dd, ii = insert_sorted(dd, ii, sd[e], si[e])
+        else:
+            cnt = int(0)  # real entries (the shifting loop's start; unused when unrolled)
+            if dims[c, 0] > wp.int64(0):
+                h = cell[c]
+                cx = cell_coord(wp.float64(q[0]), origin[c, 0], h, dims[c, 0])
+                cy = cell_coord(wp.float64(q[1]), origin[c, 1], h, dims[c, 1])
+                cz = cell_coord(wp.float64(q[2]), origin[c, 2], h, dims[c, 2])
+                x0 = wp.max(cx - 1, 0)
+                x1 = wp.min(cx + 1, int(dims[c, 0]) - 1)
+                for iz in range(wp.max(cz - 1, 0), wp.min(cz + 1, int(dims[c, 2]) - 1) + 1):
+                    for iy in range(wp.max(cy - 1, 0), wp.min(cy + 1, int(dims[c, 1]) - 1) + 1):
+                        run = cell_run(c, x0, x1, iy, iz, dims, base, cell_lb, cell_keys, cell_start, ncell)
+                        for j in range(run[0], run[1]):
+                            d2 = sq_dist(q, sorted_points[j])
+                            if d2 < r2:
+                                idx = sorted_index[j]
+                                if beats(d2, idx, dd[last], ii[last]):
+                                    if wp.static(unrolled):
+                                        # unrolled insertion (module docstring): constant indices, two selects
+                                        # per entry; hi: (d2, idx) beats entry p (rows are sorted)
+                                        hi = bool(True)
+                                        for p in range(last, 0, -1):
+                                            lo = beats(d2, idx, dd[p - 1], ii[p - 1])
+                                            dd[p] = wp.where(lo, dd[p - 1], wp.where(hi, d2, dd[p]))
+                                            ii[p] = wp.where(lo, ii[p - 1], wp.where(hi, idx, ii[p]))
+                                            hi = lo
+                                        dd[0] = wp.where(hi, d2, dd[0])
+                                        ii[0] = wp.where(hi, idx, ii[0])
+                                    else:
+                                        p = off + wp.min(cnt, limit - 1)
+                                        while p > 0 and beats(d2, idx, dd[p - 1], ii[p - 1]):
+                                            dd[p] = dd[p - 1]
+                                            ii[p] = ii[p - 1]
+                                            p -= 1
+                                        dd[p] = d2
+                                        ii[p] = idx
+                                        cnt = wp.min(cnt + 1, limit)
         for p in range(cap):
             if p >= off:
                 out[qi, p - off] = wp.where(ii[p] == _EMPTY, pad, wp.int64(ii[p]))
 
-    return radius_select_staged
+    return radius_select
 
 
 def _make_knn(cap: int, scalar, unrolled: bool):
@@ -583,7 +544,7 @@ for _cap in CAPACITIES:
             if not _u or _cap <= UNROLL_MAX_CAP:
                 _RADIUS[(_cap, _s, _u)] = _make_radius(_cap, _s, _u)
                 if _u:
-                    _STAGED[(_cap, _s)] = _make_radius_staged(_cap, _s)
+                    _STAGED[(_cap, _s)] = _make_radius(_cap, _s, True, staged=True)
                 _MULTI[(_cap, _s, _u)] = _make_multi(_cap, _s, _u)
             if not _u or _cap <= KNN_UNROLL_MAX_CAP:
                 _KNN[(_cap, _s, _u)] = _make_knn(_cap, _s, _u)
