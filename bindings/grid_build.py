@@ -103,27 +103,17 @@ def _boxes(points: torch.Tensor, lengths: torch.Tensor, slots: torch.Tensor, sta
                    points.device)
 
 
-@dataclass
-class Names:
-    """What the validation messages call the arguments (see ``ops._validate.stacked_values``)."""
-
-    q_points: str = "q_points"
-    s_points: str = "s_points"
-    q_lengths: str = "q_lengths"
-    s_lengths: str = "s_lengths"
-
-
-def _raise_invalid(report: list[int], b: int, nq: int, ns: int, distinct_q: bool, own_q_lengths: bool,
-                   names: Names) -> None:
-    """The host checks' errors, from the report of :func:`cell_grid.grid_layout`, in their order."""
+def _raise_invalid(report: list[int], b: int, nq: int, ns: int, distinct_q: bool, own_q_lengths: bool) -> None:
+    """The host checks' errors (``ops.neighbors``' argument names), from the report of
+    :func:`cell_grid.grid_layout`, in their order."""
     if report[1] or (not distinct_q and report[0]):
-        raise ValueError(f"{names.q_points} contains NaN or inf")
+        raise ValueError("q_points contains NaN or inf")
     if report[0]:
-        raise ValueError(f"{names.s_points} contains NaN or inf")
+        raise ValueError("s_points contains NaN or inf")
     s_values = report[3:3 + b]
     q_values = report[3 + b:] if own_q_lengths else s_values
-    check.check_length_values(q_values, names.q_lengths, nq)
-    check.check_length_values(s_values, names.s_lengths, ns)
+    check.check_length_values(q_values, "q_lengths", nq)
+    check.check_length_values(s_values, "s_lengths", ns)
 
 
 class PendingChecks:
@@ -136,9 +126,9 @@ class PendingChecks:
 
     _buffers = threading.local()
 
-    def __init__(self, report: torch.Tensor, b: int, nq: int, ns: int, distinct_q: bool, own_q_lengths: bool,
-                 names: Names):
-        self.meta = (b, nq, ns, distinct_q, own_q_lengths, names)
+    def __init__(self, report: torch.Tensor, b: int, nq: int, ns: int, distinct_q: bool, own_q_lengths: bool):
+        self.meta = (b, nq, ns, distinct_q, own_q_lengths)
+        self.num_supports = ns
         self.event = None
         if report.device.type == "cuda":
             pinned = getattr(self._buffers, "pinned", None)
@@ -163,16 +153,14 @@ class PendingChecks:
         if self.event is not None:
             self.event.synchronize()
         report = self.host.tolist()
-        b, nq, ns, distinct_q, own_q_lengths, names = self.meta
-        _raise_invalid(report, b, nq, ns, distinct_q, own_q_lengths, names)
+        _raise_invalid(report, *self.meta)
         total = report[2]
-        return None if dense_table_ok(total, ns) else total
+        return None if dense_table_ok(total, self.num_supports) else total
 
 
 def build_grid(s_points: torch.Tensor, s_lengths: torch.Tensor, *, radius: float | None = None, knn_k: int = 0,
                q_points: torch.Tensor | None = None, q_lengths: torch.Tensor | None = None,
-               checked: bool = False, total: int | None = None,
-               names: Names | None = None) -> tuple[CellGrid, torch.Tensor, PendingChecks | None]:
+               checked: bool = False, total: int | None = None) -> tuple[CellGrid, torch.Tensor, PendingChecks | None]:
     """Grid of the supports for radius queries (cells at least ``radius * (1 + 1e-4)`` wide, so the 3x3x3
     stencil holds every neighbour despite rounding) or kNN queries (``knn_k``, the layout kernel's rule).
 
@@ -231,7 +219,7 @@ def build_grid(s_points: torch.Tensor, s_lengths: torch.Tensor, *, radius: float
     sorted_points = torch.empty((n, 3), dtype=s_points.dtype, device=device)
     pending = None
     if counted:
-        pending = PendingChecks(report, b, nq, n, distinct_q, own_q_lengths, names or Names())
+        pending = PendingChecks(report, b, nq, n, distinct_q, own_q_lengths)
         table = max(capacity, 0) + 1
         counts_lb = torch.zeros(2 * table, dtype=torch.int32, device=device)
         counts, cell_lb = counts_lb[:table], counts_lb[table:]

@@ -34,22 +34,11 @@ import torch
 import warp as wp
 
 from miretr_fast.kernels import neighbors as k
+from miretr_fast.ops import _validate as check
 from miretr_fast.reference.neighbors import pyramid_neighbors as reference_pyramid_neighbors
 
-from miretr_fast.ops import _validate as check
-
-from . import grid_build
 from . import runtime
-from .grid_build import CellGrid, Names, build_grid
-
-
-def dense_table_ok(total: int, n: int) -> bool:
-    """Whether a grid of ``n`` points and ``total`` cell keys gets a dense table (see ``grid_build``)."""
-    return grid_build.dense_table_ok(total, n)
-
-
-def dense_capacity(n: int) -> int:
-    return grid_build.dense_capacity(n)
+from .grid_build import CellGrid, axis_cap, build_grid, dense_capacity, dense_table_ok  # noqa: F401 (re-exported)
 
 
 def dense_table(total: int, n: int, device) -> torch.Tensor:
@@ -57,10 +46,6 @@ def dense_table(total: int, n: int, device) -> torch.Tensor:
     kernels then binary-search the occupied cells). The scatter launch fills it (over max(n, total + 1)
     threads). Used by the fused pyramid (``bindings.pyramid``)."""
     return torch.empty(total + 1 if dense_table_ok(total, n) else 0, dtype=torch.int32, device=device)
-
-
-def _axis_cap(b: int) -> int:
-    return grid_build.axis_cap(b)
 
 
 def _layout_lists(mins: list, maxs: list, counts: list[int], cells: list[float], cap: int):
@@ -114,7 +99,7 @@ def _grid_and_queries(q_points, s_points, q_lengths, s_lengths, checked: bool, r
     grid, q_cloud, pending = build_grid(s_points, s_lengths, radius=radius, knn_k=knn_k,
                                         q_points=None if self_search else q_points,
                                         q_lengths=None if same_lengths else q_lengths, checked=checked,
-                                        total=total, names=Names())
+                                        total=total)
     vec = runtime.vec3_dtype(q_points.dtype)
     return grid, vec, [runtime.typed(q_points, vec), q_cloud, _thread_order(grid, self_search, q_points.device)], \
         pending
@@ -137,12 +122,6 @@ def _scalar(dtype: torch.dtype):
     return wp.float64 if dtype == torch.float64 else wp.float32
 
 
-def _host_checked(q_points, s_points, q_lengths, s_lengths) -> None:
-    """The host value checks (one read), for the cases an unchecked entry hands back to the plain one."""
-    check.stacked_values([(q_points, "q_points"), (s_points, "s_points")],
-                         [(q_lengths, "q_lengths", q_points.shape[0]), (s_lengths, "s_lengths", s_points.shape[0])])
-
-
 def _device_checkable(q_points, s_points, s_lengths) -> bool:
     return q_points.shape[0] > 0 and s_points.shape[0] > 0 and s_lengths.numel() > 0
 
@@ -152,7 +131,7 @@ def radius_count(q_points, s_points, q_lengths, s_lengths, radius: float, checke
     device, nq = q_points.device, q_points.shape[0]
     if not _device_checkable(q_points, s_points, s_lengths):
         if checked:
-            _host_checked(q_points, s_points, q_lengths, s_lengths)
+            check.query_support_values(q_points, s_points, q_lengths, s_lengths)
         return torch.zeros(nq, dtype=torch.int64, device=device)
     q_points, s_points = q_points.contiguous(), s_points.contiguous()
     r2 = _scalar(q_points.dtype)(radius * radius)
@@ -173,13 +152,13 @@ def radius_search(q_points, s_points, q_lengths, s_lengths, radius: float, neigh
     device, nq, ns = q_points.device, q_points.shape[0], s_points.shape[0]
     if not _device_checkable(q_points, s_points, s_lengths):
         if checked:
-            _host_checked(q_points, s_points, q_lengths, s_lengths)
+            check.query_support_values(q_points, s_points, q_lengths, s_lengths)
         return torch.full((nq, neighbor_limit), ns, dtype=torch.int64, device=device)
     q_points, s_points = q_points.contiguous(), s_points.contiguous()
     limit = neighbor_limit
     if limit > k.CAPACITIES[-1]:
         if checked:
-            _host_checked(q_points, s_points, q_lengths, s_lengths)
+            check.query_support_values(q_points, s_points, q_lengths, s_lengths)
             checked = False
         # Larger than any compiled capacity: no query can return more than its neighbour count.
         top = int(radius_count(q_points, s_points, q_lengths, s_lengths, radius).max())
@@ -208,14 +187,14 @@ def knn(q_points, s_points, kk: int, q_lengths, s_lengths, checked: bool = False
     device, nq, ns = q_points.device, q_points.shape[0], s_points.shape[0]
     if not _device_checkable(q_points, s_points, s_lengths):
         if checked:
-            _host_checked(q_points, s_points, q_lengths, s_lengths)
+            check.query_support_values(q_points, s_points, q_lengths, s_lengths)
         return (torch.full((nq, kk), math.inf, dtype=q_points.dtype, device=device),
                 torch.full((nq, kk), ns, dtype=torch.int64, device=device))
     q_points, s_points = q_points.contiguous(), s_points.contiguous()
     width = kk
     if kk > k.CAPACITIES[-1]:
         if checked:
-            _host_checked(q_points, s_points, q_lengths, s_lengths)
+            check.query_support_values(q_points, s_points, q_lengths, s_lengths)
             checked = False
         # No query can have more candidates than its cloud holds.
         width = max(1, min(kk, int(s_lengths.max())))

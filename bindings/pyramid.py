@@ -141,7 +141,7 @@ def _neighbors(pts, clouds, sizes, bounds, b, radii, limits):
     maxs = [m for _, hi, _ in bounds for m in hi]
     counts = [c for _, _, cs in bounds for c in cs]
     cells = [radii[s] * (1.0 + 1e-4) for s in range(stages) for _ in range(b)]
-    origin, cell, dims, base, total = nb._layout_lists(mins, maxs, counts, cells, nb._axis_cap(stages * b))
+    origin, cell, dims, base, total = nb._layout_lists(mins, maxs, counts, cells, nb.axis_cap(stages * b))
     # query sets: (query stage, grid stage, radius, limit); output lists conv, pool, up
     sets = [(s, s, radii[s], limits[s]) for s in range(stages)]
     sets += [(s + 1, s, radii[s], limits[s]) for s in range(stages - 1)]

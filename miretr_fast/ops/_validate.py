@@ -167,6 +167,13 @@ def stacked_values(points: list[tuple[torch.Tensor, str]], lengths: list[tuple[t
             check_length_values([int(v) for v in values], name, total)
 
 
+def query_support_values(q_points: torch.Tensor, s_points: torch.Tensor, q_lengths: torch.Tensor,
+                         s_lengths: torch.Tensor) -> None:
+    """:func:`stacked_values` for a query / support pair of the neighbour ops (one read per device)."""
+    stacked_values([(q_points, "q_points"), (s_points, "s_points")],
+                   [(q_lengths, "q_lengths", q_points.shape[0]), (s_lengths, "s_lengths", s_points.shape[0])])
+
+
 def points_with_lengths(points: object, lengths: object, points_name: str = "points",
                         lengths_name: str = "lengths") -> tuple[torch.Tensor, torch.Tensor]:
     """:func:`points` and :func:`lengths` (on the points' device) with their value checks in one read."""

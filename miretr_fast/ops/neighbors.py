@@ -11,7 +11,7 @@ from ._dispatch import dispatch
 
 def _pair(q_points, s_points, q_lengths, s_lengths, need_lengths: bool, values: bool = True):
     """Checked (q_points, s_points, q_lengths, s_lengths); every value check in one device read (none with
-    ``values=False``: the backend's unchecked entry then checks the values itself)."""
+    ``values=False``)."""
     q_points = check.float_tensor(q_points, "q_points", (None, 3), finite=False)
     s_points = check.float_tensor(s_points, "s_points", (None, 3), finite=False)
     check.same_device(q_points.device, s_points=s_points)
@@ -22,25 +22,27 @@ def _pair(q_points, s_points, q_lengths, s_lengths, need_lengths: bool, values: 
         raise ValueError("q_lengths and s_lengths must be given together (or both None for one cloud each)")
     q_lengths = check.lengths_structure(q_lengths, "q_lengths", q_points.device)
     s_lengths = check.lengths_structure(s_lengths, "s_lengths", q_points.device)
-    if values:
-        check.stacked_values([(q_points, "q_points"), (s_points, "s_points")],
-                             [(q_lengths, "q_lengths", q_points.shape[0]),
-                              (s_lengths, "s_lengths", s_points.shape[0])])
     if q_lengths.numel() != s_lengths.numel():
         raise ValueError(
             f"q_lengths and s_lengths must have one entry per cloud each, got {q_lengths.numel()} and "
             f"{s_lengths.numel()} clouds"
         )
+    if values:
+        check.query_support_values(q_points, s_points, q_lengths, s_lengths)
     return q_points, s_points, q_lengths, s_lengths
 
 
-def _entry(name: str, backend, q_points):
-    """(callable, values): the backend's unchecked entry, which validates the values itself with its one
-    device read, when it has one and values are checked here; else the plain entry, after the host checks."""
-    device = check.float_tensor(q_points, "q_points", (None, 3), finite=False).device
-    impl = dispatch(backend, device, "neighbors", name)
+def _checked(name: str, backend, q_points, s_points, q_lengths, s_lengths, need_lengths: bool):
+    """(implementation, checked inputs). The value checks run here on the host, unless the backend has an
+    ``unchecked`` entry that validates the values itself with its one device read (then that entry runs)."""
+    q_points, s_points, q_lengths, s_lengths = _pair(q_points, s_points, q_lengths, s_lengths, need_lengths,
+                                                     values=False)
+    impl = dispatch(backend, q_points.device, "neighbors", name)
     entry = check.device_checked_entry(impl)
-    return (impl, True) if entry is None else (entry, False)
+    if entry is None:
+        check.query_support_values(q_points, s_points, q_lengths, s_lengths)
+        entry = impl
+    return entry, q_points, s_points, q_lengths, s_lengths
 
 
 def radius_search(
@@ -71,8 +73,8 @@ def radius_search(
     Returns:
         (Nq, neighbor_limit) int64 stacked support indices, padded with ``Ns``. Not differentiable.
     """
-    impl, values = _entry("radius_search", backend, q_points)
-    q_points, s_points, q_lengths, s_lengths = _pair(q_points, s_points, q_lengths, s_lengths, True, values)
+    impl, q_points, s_points, q_lengths, s_lengths = _checked("radius_search", backend, q_points, s_points, q_lengths,
+                                                             s_lengths, True)
     radius = check.positive_float(radius, "radius")
     neighbor_limit = check.positive_int(neighbor_limit, "neighbor_limit")
     return impl(q_points, s_points, q_lengths, s_lengths, radius, neighbor_limit)
@@ -91,8 +93,8 @@ def radius_count(
 
     Same arguments as :func:`radius_search`; used by :func:`calibrate_neighbor_limits`.
     """
-    impl, values = _entry("radius_count", backend, q_points)
-    q_points, s_points, q_lengths, s_lengths = _pair(q_points, s_points, q_lengths, s_lengths, True, values)
+    impl, q_points, s_points, q_lengths, s_lengths = _checked("radius_count", backend, q_points, s_points, q_lengths,
+                                                             s_lengths, True)
     radius = check.positive_float(radius, "radius")
     return impl(q_points, s_points, q_lengths, s_lengths, radius)
 
@@ -121,8 +123,8 @@ def knn(
         (padded with ``Ns``). When autograd is on and an input requires grad, ``sq_dists`` is recomputed
         from the indices with differentiable torch ops (the same arithmetic, so the values are unchanged).
     """
-    impl, values = _entry("knn", backend, q_points)
-    q_points, s_points, q_lengths, s_lengths = _pair(q_points, s_points, q_lengths, s_lengths, False, values)
+    impl, q_points, s_points, q_lengths, s_lengths = _checked("knn", backend, q_points, s_points, q_lengths,
+                                                             s_lengths, False)
     k = check.positive_int(k, "k")
     dist, index = impl(q_points, s_points, k, q_lengths, s_lengths)
     if torch.is_grad_enabled() and (q_points.requires_grad or s_points.requires_grad):
