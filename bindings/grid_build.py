@@ -221,6 +221,8 @@ def build_grid(s_points: torch.Tensor, s_lengths: torch.Tensor, *, radius: float
     if counted:
         pending = PendingChecks(report, b, nq, n, distinct_q, own_q_lengths)
         table = max(capacity, 0) + 1
+        # one allocation for both (the cumsum overwrites cell_lb, so only counts needs the zeros, but a second
+        # allocation costs more host time than zeroing 4 more bytes per table entry)
         counts_lb = torch.zeros(2 * table, dtype=torch.int32, device=device)
         counts, cell_lb = counts_lb[:table], counts_lb[table:]
         sorder, key_of = order[:n], order[n:]

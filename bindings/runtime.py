@@ -153,11 +153,11 @@ def typed(tensor: torch.Tensor, dtype) -> Typed:
 
 _overloads: dict[tuple, object] = {}
 _launches: dict[tuple, object] = {}
-_cmd_dims: dict[tuple, object] = {}
+_cmd_dims: dict[tuple, object] = {}  # the launch size each recorded launch currently holds
 # Warp scalar instances (wp.float64(x), wp.int64(n), ...): their .value re-initialises the recorded ctypes
 # parameter in place, skipping set_param_at_index's per-call type resolution (measured ~8 us per scalar)
 _WARP_SCALARS = frozenset((wp.int8, wp.uint8, wp.int16, wp.uint16, wp.int32, wp.uint32, wp.int64, wp.uint64,
-                           wp.float32, wp.float64))  # the launch size each recorded launch currently holds
+                           wp.float32, wp.float64))
 # Launch replay (default on; MIRETR_FAST_LAUNCH_CACHE=0 turns it off): each kernel overload's launch is
 # recorded once per (device, block size) as a Warp Launch object and later calls only swap the launch size and
 # the packed parameters, skipping wp.launch's per-call overload, module and argument checks. Tensors become
@@ -179,8 +179,12 @@ def _info(dtype) -> tuple[int, int, tuple]:
 _descriptors: dict[tuple, object] = {}
 
 
-def _described(t: torch.Tensor, dtype) -> tuple:
-    """(descriptor, its address) of ``t`` viewed as ``dtype``, memoised (see :func:`descriptor`)."""
+def descriptor(t: torch.Tensor, dtype) -> tuple:
+    """(zero-copy Warp array descriptor, its address) of ``t`` viewed as ``dtype`` (a scalar or vector/matrix
+    Warp type whose trailing dims must match ``t``'s trailing, contiguous dims).
+
+    Memoised by (address, shape, strides, dtype): torch's caching allocator hands the same addresses back call
+    after call, and a descriptor is a pure function of that key (it owns no memory)."""
     key = (t.data_ptr(), t.shape, t.stride(), dtype)
     entry = _descriptors.get(key)
     if entry is not None:
@@ -202,15 +206,6 @@ def _described(t: torch.Tensor, dtype) -> tuple:
     entry = (d, ctypes.addressof(d))
     _descriptors[key] = entry
     return entry
-
-
-def descriptor(t: torch.Tensor, dtype) -> "wp.types.array_t":
-    """Zero-copy Warp array descriptor of ``t`` viewed as ``dtype`` (a scalar or vector/matrix Warp type whose
-    trailing dims must match ``t``'s trailing, contiguous dims).
-
-    Descriptors are memoised by (address, shape, strides, dtype): torch's caching allocator hands the same
-    addresses back call after call, and a descriptor is a pure function of that key (it owns no memory)."""
-    return _described(t, dtype)[0]
 
 
 def _signature_of(x):
@@ -276,7 +271,7 @@ def launch(kernel, dim: int | Sequence[int], inputs: Sequence, device: torch.dev
         if generic:
             sig.append((dt, t.dim()))
             staged.append((t, dt))
-        packed.append(_described(t, dt))
+        packed.append(descriptor(t, dt))
     if generic:
         kernel = _resolve(kernel, tuple(sig), staged, inputs)
     stream = _stream_for(device)
