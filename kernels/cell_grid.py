@@ -44,6 +44,56 @@ def cell_coord(x: wp.float64, lo: wp.float64, h: wp.float64, n: wp.int64):
     return wp.int32(f)
 
 
+# Stencil trimming (radius queries, cells at least as wide as the radius). A query q in cell ci along an axis
+# sits at gaps ``below`` / ``above`` (in cell units) from the faces of its cell; a support in a neighbouring
+# row or cell is at least the squared gaps away (summed over the axes where it is not in q's cell), so rows
+# and the x-neighbour cells whose gaps already reach the radius are skipped (bench cloud at 100k points: 16 %
+# fewer candidates, 10 % fewer rows). The gaps are lowered by TRIM_SLACK (cell units; covers the float64
+# rounding of (x - lo) / h for cell indices up to 2^20) before rounding to float32, and the squared reach
+# (radius / cell)^2 is raised by 1e-5 relative (covers float32 rounding of gaps, sums, and the scalar-dtype
+# distance test), so a support the distance test accepts is never skipped.
+TRIM_SLACK = wp.constant(wp.float64(1.0e-9))
+
+
+@wp.func
+def cell_and_gaps(x: wp.float64, lo: wp.float64, h: wp.float64, n: wp.int64):
+    """(:func:`cell_coord` of x, gap down to the cell's lower face, gap up to its upper face): the gaps in cell
+    units, lowered by TRIM_SLACK, clipped at 0 (a query clamped into an edge cell from outside is at gap 0
+    of the far side)."""
+    u = (x - lo) / h
+    f = wp.floor(u)
+    f = wp.max(f, wp.float64(0.0))
+    f = wp.min(f, wp.float64(n - wp.int64(1)))
+    below = wp.max(u - f - TRIM_SLACK, wp.float64(0.0))
+    above = wp.max(f + wp.float64(1.0) - u - TRIM_SLACK, wp.float64(0.0))
+    return wp.int32(f), wp.float32(below), wp.float32(above)
+
+
+@wp.func
+def trim_reach2(r2: wp.float64, h: wp.float64):
+    """(radius / cell)^2 raised by the trimming margin (see TRIM_SLACK), float32."""
+    return wp.float32(r2 / (h * h) * wp.float64(1.00001))
+
+
+@wp.func
+def face_gap(i: int, ci: int, below: wp.float32, above: wp.float32):
+    """Gap (cell units) from the query to row i along one axis: 0 in its own row, else the face gap."""
+    return wp.where(i < ci, below, wp.where(i > ci, above, wp.float32(0.0)))
+
+
+@wp.func
+def trimmed_x_run(cx: int, nx: int, below: wp.float32, above: wp.float32, row_gap2: wp.float32,
+                  reach2: wp.float32):
+    """(x0, x1) of a row at squared gap ``row_gap2``: q's cell, with each x-neighbour kept only if in reach."""
+    x0 = cx
+    x1 = cx
+    if cx > 0 and below * below + row_gap2 < reach2:
+        x0 = cx - 1
+    if cx < nx - 1 and above * above + row_gap2 < reach2:
+        x1 = cx + 1
+    return x0, x1
+
+
 @wp.func
 def cell_key(c: int, ix: int, iy: int, iz: int, dims: wp.array2d(dtype=wp.int64), base: wp.array(dtype=wp.int64)):
     return base[c] + wp.int64(ix) + dims[c, 0] * (wp.int64(iy) + dims[c, 1] * wp.int64(iz))

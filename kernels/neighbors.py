@@ -37,7 +37,8 @@ from typing import Any
 
 import warp as wp
 
-from .cell_grid import GRID_UNUSABLE, cell_coord, cell_run, flat_cell_run
+from .cell_grid import (GRID_UNUSABLE, cell_and_gaps, cell_coord, cell_run, face_gap, flat_cell_run,
+                        trim_reach2, trimmed_x_run)
 
 wp.set_module_options({"enable_backward": False, "fuse_fp": False})
 
@@ -104,17 +105,22 @@ def radius_count(
     total = wp.int64(0)
     if dims[c, 0] > wp.int64(0):
         h = cell[c]
-        cx = cell_coord(wp.float64(q[0]), origin[c, 0], h, dims[c, 0])
-        cy = cell_coord(wp.float64(q[1]), origin[c, 1], h, dims[c, 1])
-        cz = cell_coord(wp.float64(q[2]), origin[c, 2], h, dims[c, 2])
-        x0 = wp.max(cx - 1, 0)
-        x1 = wp.min(cx + 1, int(dims[c, 0]) - 1)
+        cx, bx, ax = cell_and_gaps(wp.float64(q[0]), origin[c, 0], h, dims[c, 0])
+        cy, by, ay = cell_and_gaps(wp.float64(q[1]), origin[c, 1], h, dims[c, 1])
+        cz, bz, az = cell_and_gaps(wp.float64(q[2]), origin[c, 2], h, dims[c, 2])
+        reach2 = trim_reach2(wp.float64(r2), h)
+        nx = int(dims[c, 0])
         for iz in range(wp.max(cz - 1, 0), wp.min(cz + 1, int(dims[c, 2]) - 1) + 1):
+            gz = face_gap(iz, cz, bz, az)
             for iy in range(wp.max(cy - 1, 0), wp.min(cy + 1, int(dims[c, 1]) - 1) + 1):
-                run = cell_run(c, x0, x1, iy, iz, dims, base, cell_lb, cell_keys, cell_start, ncell)
-                for j in range(run[0], run[1]):
-                    if sq_dist(q, sorted_points[j]) < r2:
-                        total += wp.int64(1)
+                gy = face_gap(iy, cy, by, ay)
+                g2 = gy * gy + gz * gz
+                if g2 < reach2:  # rows and x-neighbours out of reach are skipped (cell_grid.TRIM_SLACK)
+                    x0, x1 = trimmed_x_run(cx, nx, bx, ax, g2, reach2)
+                    run = cell_run(c, x0, x1, iy, iz, dims, base, cell_lb, cell_keys, cell_start, ncell)
+                    for j in range(run[0], run[1]):
+                        if sq_dist(q, sorted_points[j]) < r2:
+                            total += wp.int64(1)
     counts[qi] = total
 
 
@@ -219,11 +225,10 @@ def _make_radius(cap: int, scalar, unrolled: bool, staged: bool = False):
                 ny = int(dims[c, 1])
                 nz = int(dims[c, 2])
                 h = cell[c]
-                cx = cell_coord(wp.float64(q[0]), origin[c, 0], h, dims[c, 0])
-                cy = cell_coord(wp.float64(q[1]), origin[c, 1], h, dims[c, 1])
-                cz = cell_coord(wp.float64(q[2]), origin[c, 2], h, dims[c, 2])
-                x0 = wp.max(cx - 1, 0)
-                x1 = wp.min(cx + 1, nx - 1)
+                cx, bx, ax = cell_and_gaps(wp.float64(q[0]), origin[c, 0], h, dims[c, 0])
+                cy, by, ay = cell_and_gaps(wp.float64(q[1]), origin[c, 1], h, dims[c, 1])
+                cz, bz, az = cell_and_gaps(wp.float64(q[2]), origin[c, 2], h, dims[c, 2])
+                reach2 = trim_reach2(wp.float64(r2), h)
                 # one flat scan over the 9 rows of the stencil (row r: iz = cz - 1 + r / 3, iy = cy - 1 + r % 3),
                 # resumable, so that the insertion below has a single call site (fewer registers)
                 row = int(-1)
@@ -250,49 +255,59 @@ def _make_radius(cap: int, scalar, unrolled: bool, staged: bool = False):
                                 j = 0
                                 j_end = 0
                                 if iz >= 0 and iz < nz and iy >= 0 and iy < ny:
-                                    run = cell_run(c, x0, x1, iy, iz, dims, base, cell_lb, cell_keys, cell_start,
-                                                   ncell)
-                                    j = run[0]
-                                    j_end = run[1]
+                                    gz = face_gap(iz, cz, bz, az)
+                                    gy = face_gap(iy, cy, by, ay)
+                                    g2 = gy * gy + gz * gz
+                                    if g2 < reach2:  # (trimmed stencil: cell_grid.TRIM_SLACK)
+                                        x0, x1 = trimmed_x_run(cx, nx, bx, ax, g2, reach2)
+                                        run = cell_run(c, x0, x1, iy, iz, dims, base, cell_lb, cell_keys,
+                                                       cell_start, ncell)
+                                        j = run[0]
+                                        j_end = run[1]
                     for e in range(buffered):  # all lanes of a warp insert together (the STAGE_SIZE comment)
                         dd, ii = insert_sorted(dd, ii, sd[e], si[e])
         else:
             cnt = int(0)  # real entries (the shifting loop's start; unused when unrolled)
             if dims[c, 0] > wp.int64(0):
                 h = cell[c]
-                cx = cell_coord(wp.float64(q[0]), origin[c, 0], h, dims[c, 0])
-                cy = cell_coord(wp.float64(q[1]), origin[c, 1], h, dims[c, 1])
-                cz = cell_coord(wp.float64(q[2]), origin[c, 2], h, dims[c, 2])
-                x0 = wp.max(cx - 1, 0)
-                x1 = wp.min(cx + 1, int(dims[c, 0]) - 1)
+                cx, bx, ax = cell_and_gaps(wp.float64(q[0]), origin[c, 0], h, dims[c, 0])
+                cy, by, ay = cell_and_gaps(wp.float64(q[1]), origin[c, 1], h, dims[c, 1])
+                cz, bz, az = cell_and_gaps(wp.float64(q[2]), origin[c, 2], h, dims[c, 2])
+                reach2 = trim_reach2(wp.float64(r2), h)
+                nx = int(dims[c, 0])
                 for iz in range(wp.max(cz - 1, 0), wp.min(cz + 1, int(dims[c, 2]) - 1) + 1):
+                    gz = face_gap(iz, cz, bz, az)
                     for iy in range(wp.max(cy - 1, 0), wp.min(cy + 1, int(dims[c, 1]) - 1) + 1):
-                        run = cell_run(c, x0, x1, iy, iz, dims, base, cell_lb, cell_keys, cell_start, ncell)
-                        for j in range(run[0], run[1]):
-                            d2 = sq_dist(q, sorted_points[j])
-                            if d2 < r2:
-                                idx = sorted_index[j]
-                                if beats(d2, idx, dd[last], ii[last]):
-                                    if wp.static(unrolled):
-                                        # unrolled insertion (module docstring): constant indices, two selects
-                                        # per entry; hi: (d2, idx) beats entry p (rows are sorted)
-                                        hi = bool(True)
-                                        for p in range(last, 0, -1):
-                                            lo = beats(d2, idx, dd[p - 1], ii[p - 1])
-                                            dd[p] = wp.where(lo, dd[p - 1], wp.where(hi, d2, dd[p]))
-                                            ii[p] = wp.where(lo, ii[p - 1], wp.where(hi, idx, ii[p]))
-                                            hi = lo
-                                        dd[0] = wp.where(hi, d2, dd[0])
-                                        ii[0] = wp.where(hi, idx, ii[0])
-                                    else:
-                                        p = off + wp.min(cnt, limit - 1)
-                                        while p > 0 and beats(d2, idx, dd[p - 1], ii[p - 1]):
-                                            dd[p] = dd[p - 1]
-                                            ii[p] = ii[p - 1]
-                                            p -= 1
-                                        dd[p] = d2
-                                        ii[p] = idx
-                                        cnt = wp.min(cnt + 1, limit)
+                        gy = face_gap(iy, cy, by, ay)
+                        g2 = gy * gy + gz * gz
+                        if g2 < reach2:  # rows out of reach are skipped (trimmed stencil: cell_grid.TRIM_SLACK)
+                            x0, x1 = trimmed_x_run(cx, nx, bx, ax, g2, reach2)
+                            run = cell_run(c, x0, x1, iy, iz, dims, base, cell_lb, cell_keys, cell_start, ncell)
+                            for j in range(run[0], run[1]):
+                                d2 = sq_dist(q, sorted_points[j])
+                                if d2 < r2:
+                                    idx = sorted_index[j]
+                                    if beats(d2, idx, dd[last], ii[last]):
+                                        if wp.static(unrolled):
+                                            # unrolled insertion (module docstring): constant indices, two selects
+                                            # per entry; hi: (d2, idx) beats entry p (rows are sorted)
+                                            hi = bool(True)
+                                            for p in range(last, 0, -1):
+                                                lo = beats(d2, idx, dd[p - 1], ii[p - 1])
+                                                dd[p] = wp.where(lo, dd[p - 1], wp.where(hi, d2, dd[p]))
+                                                ii[p] = wp.where(lo, ii[p - 1], wp.where(hi, idx, ii[p]))
+                                                hi = lo
+                                            dd[0] = wp.where(hi, d2, dd[0])
+                                            ii[0] = wp.where(hi, idx, ii[0])
+                                        else:
+                                            p = off + wp.min(cnt, limit - 1)
+                                            while p > 0 and beats(d2, idx, dd[p - 1], ii[p - 1]):
+                                                dd[p] = dd[p - 1]
+                                                ii[p] = ii[p - 1]
+                                                p -= 1
+                                            dd[p] = d2
+                                            ii[p] = idx
+                                            cnt = wp.min(cnt + 1, limit)
         for p in range(cap):
             if p >= off:
                 out[qi, p - off] = wp.where(ii[p] == _EMPTY, pad, wp.int64(ii[p]))
@@ -494,39 +509,43 @@ def _make_multi(cap: int, scalar, unrolled: bool):
             ny = lay[o_dims + 3 * c + 1]
             nz = lay[o_dims + 3 * c + 2]
             h = lay_f[o_cell + c]
-            cx = cell_coord(wp.float64(q[0]), lay_f[3 * c], h, nx)
-            cy = cell_coord(wp.float64(q[1]), lay_f[3 * c + 1], h, ny)
-            cz = cell_coord(wp.float64(q[2]), lay_f[3 * c + 2], h, nz)
-            x0 = wp.max(cx - 1, 0)
-            x1 = wp.min(cx + 1, int(nx) - 1)
+            cx, bx, ax = cell_and_gaps(wp.float64(q[0]), lay_f[3 * c], h, nx)
+            cy, by, ay = cell_and_gaps(wp.float64(q[1]), lay_f[3 * c + 1], h, ny)
+            cz, bz, az = cell_and_gaps(wp.float64(q[2]), lay_f[3 * c + 2], h, nz)
+            reach2 = trim_reach2(wp.float64(r2), h)
             for iz in range(wp.max(cz - 1, 0), wp.min(cz + 1, int(nz) - 1) + 1):
+                gz = face_gap(iz, cz, bz, az)
                 for iy in range(wp.max(cy - 1, 0), wp.min(cy + 1, int(ny) - 1) + 1):
-                    run = flat_cell_run(c, x0, x1, iy, iz, lay, o_dims, o_base, cell_lb, cell_keys, cell_start,
-                                        ncell)
-                    for j in range(run[0], run[1]):
-                        d2 = sq_dist(q, sorted_points[j])
-                        if d2 < r2:
-                            idx = sorted_index[j] - shift
-                            if beats(d2, idx, dd[last], ii[last]):
-                                if wp.static(unrolled):
-                                    # unrolled insertion (module docstring): constant indices, two selects per entry
-                                    hi = bool(True)  # (d2, idx) beats entry p (rows are sorted: once false, false below too)
-                                    for p in range(last, 0, -1):
-                                        lo = beats(d2, idx, dd[p - 1], ii[p - 1])
-                                        dd[p] = wp.where(lo, dd[p - 1], wp.where(hi, d2, dd[p]))
-                                        ii[p] = wp.where(lo, ii[p - 1], wp.where(hi, idx, ii[p]))
-                                        hi = lo
-                                    dd[0] = wp.where(hi, d2, dd[0])
-                                    ii[0] = wp.where(hi, idx, ii[0])
-                                else:
-                                    p = off + wp.min(cnt, limit - 1)
-                                    while p > 0 and beats(d2, idx, dd[p - 1], ii[p - 1]):
-                                        dd[p] = dd[p - 1]
-                                        ii[p] = ii[p - 1]
-                                        p -= 1
-                                    dd[p] = d2
-                                    ii[p] = idx
-                                    cnt = wp.min(cnt + 1, limit)
+                    gy = face_gap(iy, cy, by, ay)
+                    g2 = gy * gy + gz * gz
+                    if g2 < reach2:  # rows out of reach are skipped (trimmed stencil: cell_grid.TRIM_SLACK)
+                        x0, x1 = trimmed_x_run(cx, int(nx), bx, ax, g2, reach2)
+                        run = flat_cell_run(c, x0, x1, iy, iz, lay, o_dims, o_base, cell_lb, cell_keys, cell_start,
+                                            ncell)
+                        for j in range(run[0], run[1]):
+                            d2 = sq_dist(q, sorted_points[j])
+                            if d2 < r2:
+                                idx = sorted_index[j] - shift
+                                if beats(d2, idx, dd[last], ii[last]):
+                                    if wp.static(unrolled):
+                                        # unrolled insertion (module docstring): constant indices, two selects per entry
+                                        hi = bool(True)  # (d2, idx) beats entry p (rows are sorted: once false, false below too)
+                                        for p in range(last, 0, -1):
+                                            lo = beats(d2, idx, dd[p - 1], ii[p - 1])
+                                            dd[p] = wp.where(lo, dd[p - 1], wp.where(hi, d2, dd[p]))
+                                            ii[p] = wp.where(lo, ii[p - 1], wp.where(hi, idx, ii[p]))
+                                            hi = lo
+                                        dd[0] = wp.where(hi, d2, dd[0])
+                                        ii[0] = wp.where(hi, idx, ii[0])
+                                    else:
+                                        p = off + wp.min(cnt, limit - 1)
+                                        while p > 0 and beats(d2, idx, dd[p - 1], ii[p - 1]):
+                                            dd[p] = dd[p - 1]
+                                            ii[p] = ii[p - 1]
+                                            p -= 1
+                                        dd[p] = d2
+                                        ii[p] = idx
+                                        cnt = wp.min(cnt + 1, limit)
         for p in range(cap):
             if p >= off:
                 out[int(dst + wp.int64(p - off))] = wp.where(ii[p] == _EMPTY, pad, wp.int64(ii[p]))

@@ -132,6 +132,64 @@ def test_radius_smaller_than_every_distance_and_empty():
     assert torch.isinf(d).all() and (i == 0).all()
 
 
+def _across_faces(dtype, offset: float, r: float, seed: int):
+    """Queries each with one support at r * s (s < 1) along an axis, face or body diagonal, the query placed so
+    that its gaps to the faces it crosses are just under the support's offsets along them (by 1e-7 relative
+    in float64, 1e-6 in float32): the support lies just across those faces, in a stencil cell whose face-gap
+    bound is within 1e-5 .. 1e-7 of the distance. Two anchor supports pin the grid origin and extent (cell
+    r (1 + 1e-4), cell_grid.grid_layout). Returns (q, s, index of each query's support)."""
+    g = torch.Generator().manual_seed(seed)
+    h = r * (1.0 + 1e-4)
+    dirs = []
+    for d in ([1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 0], [1, 0, 1], [0, 1, 1], [1, 1, 1]):
+        for signs in ([1, 1, 1], [-1, 1, 1], [1, -1, 1], [1, 1, -1], [-1, -1, -1]):
+            dirs.append([a * b for a, b in zip(d, signs)])
+    dirs = torch.tensor(dirs, dtype=torch.float64)
+    unit = dirs / dirs.norm(dim=1, keepdim=True)
+    scales = [1 - 1e-5, 1 - 1e-3] + ([1 - 1e-7] if dtype == torch.float64 else [])
+    tight = 1e-7 if dtype == torch.float64 else 1e-6
+    qs, ss = [], []
+    for sc in scales:
+        cells = torch.randint(1, 8, (len(dirs), 3), generator=g).to(torch.float64)
+        step = r * sc * unit.abs()  # the support's offset along each axis
+        # axis a with dirs[a] > 0: gap up to the upper face = step (1 - tight); < 0: gap down; 0: mid-cell
+        q = torch.where(dirs > 0, (cells + 1) * h - step * (1 - tight),
+                        torch.where(dirs < 0, cells * h + step * (1 - tight), (cells + 0.5) * h))
+        qs.append(q)
+        ss.append(q + r * sc * unit)
+    q, sup = torch.cat(qs), torch.cat(ss)
+    anchors = torch.tensor([[0.0, 0.0, 0.0], [10 * h] * 3], dtype=torch.float64)
+    pts = torch.cat([anchors, sup]) + offset
+    return (q + offset).to(dtype), pts.to(dtype), torch.arange(q.shape[0]) + 2
+
+
+@pytest.mark.parametrize("variant", ["loop", "unrolled", "staged"])
+@pytest.mark.parametrize("dtype,offset", [(torch.float32, 0.0), (torch.float64, 0.0), (torch.float64, 1e6)])
+def test_trimmed_stencil_keeps_neighbours_at_the_reach(monkeypatch, variant, dtype, offset):
+    """The radius kernels skip stencil rows and x-neighbour cells whose face gaps reach the radius
+    (cell_grid.TRIM_SLACK); supports just across the faces at just under the radius (:func:`_across_faces`)
+    are still found, as the reference finds them, by the search (each top-k variant), the counts and the fused
+    pyramid kernel (a reach cut by 5e-5 relative fails this test)."""
+    from miretr_fast.bindings import pyramid as bp
+    from miretr_fast.kernels import neighbors as kn
+
+    monkeypatch.setattr(kn, "UNROLL_ON_CPU", variant != "loop")
+    monkeypatch.setattr(kn, "STAGED_MIN_CAP", 0 if variant == "staged" else kn.STAGED_MIN_CAP)
+    r = 0.1
+    q, s, own = _across_faces(dtype, offset, r, seed=3)
+    ql, sl = torch.tensor([q.shape[0]]), torch.tensor([s.shape[0]])
+    got = _both_radius(q, s, ql, sl, r, 16)
+    assert (got == own[:, None]).any(1).all()  # every query found its support across the faces
+    counts = ops.radius_count(q, s, ql, sl, r, backend="warp")
+    assert torch.equal(counts, ops.radius_count(q, s, ql, sl, r, backend="torch"))
+    # the fused pyramid's multi-set kernel (one stage, its conv neighbours): the queries are the supports
+    both = torch.cat([s, q])
+    bl = torch.tensor([both.shape[0]])
+    conv = bp._fused(both, bl, 1, r / 2.5, [r], [16])[2][0]
+    assert torch.equal(conv, ops.radius_search(both, both, bl, bl, r, 16, backend="torch"))
+    assert (conv[s.shape[0]:] == own[:, None]).any(1).all()
+
+
 def test_float64_radius_parity():
     q, ql = random_stacked_points([200, 100], dtype=torch.float64)
     got = _both_radius(q, q, ql, ql, 0.2, 16)
