@@ -65,8 +65,20 @@ def _rss_kb() -> int | None:
     return None
 
 
+def _release_kept_buffers() -> None:
+    """Free the buffers ops keep between calls (the grid workspaces of checked neighbour searches), so that
+    the peak of the measured call counts them."""
+    try:
+        from miretr_fast.bindings import grid_build
+    except Exception:  # noqa: BLE001 - no Warp: nothing kept
+        return
+    grid_build.release_workspaces()
+
+
 def peak_memory_mb(fn: Callable[[], object], device: str) -> float | None:
-    """Peak extra memory (MiB) one call of ``fn`` needs, above what was allocated before it."""
+    """Peak extra memory (MiB) one call of ``fn`` needs, above what was allocated before it (buffers kept
+    between calls included: they are released first)."""
+    _release_kept_buffers()
     if device == "cuda":
         torch.cuda.synchronize()
         torch.cuda.reset_peak_memory_stats()

@@ -21,9 +21,14 @@ Pipeline (all on the supports' device, torch's current stream):
    * *trusted* (inside ``ops.trusted_inputs``): as exact, with every key bit and the largest table, used when
      the device flag says the range fits; nothing is read back.
 
-A checked radius search is thus 5 Warp launches, 4 torch ops and no host wait (the report has landed by the
-time it is read); the host computes no layout and counts no occupied cells, and kNN needs no second build
-(its cell rule is surface-aware up front). Run 11 (H100, 100k points): 0.40 ms per call, of which 0.18 ms GPU.
+A checked radius search is thus 5 Warp launches, a scan, a copy and no host wait (the report has landed by
+the time it is read); the host computes no layout and counts no occupied cells, and kNN needs no second build
+(its cell rule is surface-aware up front). Run 11 (H100, 100k points): 0.40 ms per call, of which 0.18 ms GPU:
+host time was the cost, much of it allocations, fills and views. So checked builds allocate nothing: their
+buffers live in a :class:`Workspace` per thread, device and stream, kept between calls and grown on demand,
+whose invariants the kernels restore every call (box slots and flags at INT32_MAX, counts at 0). A counted
+grid is thus only valid until the next checked build on the same thread and stream (the searches use it
+within their call); :func:`release_workspaces` frees the buffers.
 """
 from __future__ import annotations
 
@@ -122,30 +127,25 @@ class PendingChecks:
     time the host has issued the rest of the build and the query, the copy has long landed and reading it
     does not stall the host behind the GPU. ``finish`` raises the host checks' ValueError for bad input
     (the kernels ran on it safely: clamped cloud ids and cells, outputs then discarded) and tells whether
-    the counted grid was usable."""
-
-    _buffers = threading.local()
+    the counted grid was usable. One instance per workspace plan, re-armed by :meth:`start` each call."""
 
     def __init__(self, report: torch.Tensor, b: int, nq: int, ns: int, distinct_q: bool, own_q_lengths: bool):
         self.meta = (b, nq, ns, distinct_q, own_q_lengths)
         self.num_supports = ns
+        self.report = report
         self.event = None
         if report.device.type == "cuda":
-            pinned = getattr(self._buffers, "pinned", None)
-            if pinned is None or pinned.numel() < report.numel():
-                pinned = torch.empty(max(64, 2 * report.numel()), dtype=torch.int64, pin_memory=True)
-                self._buffers.pinned = pinned
-            self.host = pinned[:report.numel()]
-            self.host.copy_(report, non_blocking=True)
-            events = getattr(self._buffers, "events", None)
-            if events is None:
-                events = self._buffers.events = {}
-            self.event = events.get(report.device)
-            if self.event is None:
-                self.event = events[report.device] = torch.cuda.Event()
-            self.event.record(torch.cuda.current_stream(report.device))
+            self.host = torch.empty(report.numel(), dtype=torch.int64, pin_memory=True)
+            self.event = torch.cuda.Event()
         else:
             self.host = report
+
+    def start(self) -> "PendingChecks":
+        """Queue the report's copy (after the layout launch, on the current stream)."""
+        if self.event is not None:
+            self.host.copy_(self.report, non_blocking=True)
+            self.event.record()
+        return self
 
     def finish(self) -> int | None:
         """Raise ValueError for invalid values; return None when the counted grid served the queries, else the
@@ -156,6 +156,176 @@ class PendingChecks:
         _raise_invalid(report, *self.meta)
         total = report[2]
         return None if dense_table_ok(total, self.num_supports) else total
+
+
+class Workspace:
+    """The buffers of the checked (counted) builds of one thread, device and stream, kept between calls.
+
+    Layout: ``head`` int32 = [dense flag, num_cells, 2 non-finite flags, support box slots, query box slots]
+    (everything from the flags on holds INT32_MAX between calls: ``count_cells`` refills what the layout read),
+    ``counts`` int32 (all 0 between calls: ``scatter_counted`` decrements each count back), ``cell_lb`` int32,
+    ``ints`` int32 (cloud ids, query cloud ids, sorted index, keys), ``longs`` int64 (dims, bases, report),
+    ``reals`` float64 (origins, cell sizes), sorted points per dtype. Buffers grow (by at least 1.25x) when a
+    call needs more; the views of each call signature (:class:`_Plan`) are kept for the next identical call.
+    ``clean`` is False while a build is being issued: one interrupted on the host (an exception between
+    launches) leaves it False, and the next build re-initialises the invariant buffers first."""
+
+    MAX_PLANS = 8
+
+    def __init__(self, device: torch.device):
+        self.device = device
+        self.buffers: dict[str, torch.Tensor] = {}
+        self.plans: dict[tuple, _Plan] = {}
+        self.clean = True
+
+    def nbytes(self) -> int:
+        return sum(t.numel() * t.element_size() for t in self.buffers.values())
+
+    def _buffer(self, name: str, numel: int, dtype: torch.dtype, fill: int | None, rows: int = 0) -> torch.Tensor:
+        """The named buffer with at least ``numel`` entries (``rows`` > 0: (rows, 3) points), grown if needed
+        (which drops every plan: their views point into the old buffers)."""
+        have = self.buffers.get(name)
+        size = rows if rows else numel
+        if have is not None and have.shape[0] >= size:
+            return have
+        size = max(size, int(1.25 * have.shape[0]) if have is not None else 0)
+        shape = (size, 3) if rows else (size,)
+        if fill is None:
+            t = torch.empty(shape, dtype=dtype, device=self.device)
+        else:
+            t = torch.full(shape, fill, dtype=dtype, device=self.device)
+        self.buffers[name] = t
+        self.plans.clear()
+        return t
+
+    def reinitialise(self) -> None:
+        """Restore the invariants (after a build interrupted on the host)."""
+        if "head" in self.buffers:
+            self.buffers["head"][2:].fill_(_INT32_MAX)
+        if "counts" in self.buffers:
+            self.buffers["counts"].zero_()
+        self.clean = True
+
+    def plan(self, n: int, nq: int, b: int, bq: int, q_ids: bool, distinct_q: bool, own_q_lengths: bool,
+             dtype: torch.dtype) -> "_Plan":
+        key = (n, nq, b, bq, q_ids, distinct_q, own_q_lengths, dtype)
+        plan = self.plans.get(key)
+        if plan is None:
+            # size every buffer first (growing one drops the plans), then take the views
+            s_slots = cb.NUM_SLOTS * b * 6
+            q_slots = s_slots if q_ids else 0
+            table = max(dense_capacity(n), 0) + 1
+            sizes = {"head": (4 + s_slots + q_slots, torch.int32, _INT32_MAX),
+                     "counts": (table, torch.int32, 0), "cell_lb": (table, torch.int32, None),
+                     "ints": (3 * n + (nq if q_ids else 0), torch.int32, None),
+                     "longs": (4 * b + 3 + b + bq, torch.int64, None), "reals": (4 * b, torch.float64, None)}
+            for name, (numel, dt, fill) in sizes.items():
+                self._buffer(name, numel, dt, fill)
+            self._buffer(f"points_{dtype}", 0, dtype, None, rows=n)
+            if len(self.plans) >= self.MAX_PLANS:
+                self.plans.pop(next(iter(self.plans)))
+            plan = self.plans[key] = _Plan(self, n, nq, b, bq, q_ids, distinct_q, own_q_lengths, dtype)
+        return plan
+
+
+class _Plan:
+    """Views of a :class:`Workspace` for one call signature, and the pieces of its build that do not change."""
+
+    def __init__(self, ws: Workspace, n, nq, b, bq, q_ids, distinct_q, own_q_lengths, dtype):
+        buf = ws.buffers
+        head = buf["head"]
+        s_slots = cb.NUM_SLOTS * b * 6
+        q_slots = s_slots if q_ids else 0
+        self.dense, self.num_cells, self.status = head[0:1], head[1:2], head[2:4]
+        self.status_s, self.status_q = head[2:3], head[3:4]
+        self.s_slots, self.q_slots = head[4:4 + s_slots], head[4 + s_slots:4 + s_slots + q_slots]
+        self.reset = head[2:4 + s_slots + q_slots]
+        ints = buf["ints"]
+        self.cloud = ints[:n]
+        self.q_cloud = ints[n:n + nq] if q_ids else self.cloud
+        self.sorted_index, self.key_of = ints[n + (nq if q_ids else 0):][:n], ints[2 * n + (nq if q_ids else 0):][:n]
+        longs, reals = buf["longs"], buf["reals"]
+        self.dims, self.base = longs[:3 * b].view(b, 3), longs[3 * b:4 * b]
+        self.no_lengths = longs[:0]
+        self.report = longs[4 * b:4 * b + 3 + b + bq]
+        self.origin, self.cell = reals[:3 * b].view(b, 3), reals[3 * b:4 * b]
+        self.cell2d = self.cell.view(b, 1)
+        table = max(dense_capacity(n), 0) + 1
+        self.counts, self.cell_lb = buf["counts"][:table], buf["cell_lb"][:table]
+        self.sorted_points = buf[f"points_{dtype}"][:n]
+        self.vec = runtime.vec3_dtype(dtype)
+        self.grid = CellGrid(self.sorted_points, self.sorted_index, self.origin, self.cell, self.dims, self.base,
+                             self.cell_lb, self.no_lengths, ints[:0], self.num_cells, self.cloud)
+        self.grid_args = self.grid.args(self.vec)
+        self.checks = PendingChecks(self.report, b, nq, n, distinct_q, own_q_lengths)
+        self.capacity = dense_capacity(n)
+        self.axis_cap = wp.int64(axis_cap(b))
+        self.capacity_arg = wp.int64(self.capacity)
+        self.threads = -(-n // (32 * _per_lane(n, ws.device))) * 32
+        self.per_lane = _per_lane(n, ws.device)
+        self.sorted_typed = runtime.typed(self.sorted_points, self.vec)
+
+
+_workspaces = threading.local()
+
+
+def workspace(device: torch.device) -> Workspace:
+    """This thread's workspace for ``device`` and its current stream."""
+    table = getattr(_workspaces, "table", None)
+    if table is None:
+        table = _workspaces.table = {}
+    key = runtime.stream_key(device)
+    ws = table.get(key)
+    if ws is None:
+        ws = table[key] = Workspace(device)
+    return ws
+
+
+def release_workspaces() -> int:
+    """Free this thread's kept build buffers (every device and stream); returns the bytes released. The next
+    checked search allocates them again."""
+    table = getattr(_workspaces, "table", None) or {}
+    freed = sum(ws.nbytes() for ws in table.values())
+    table.clear()
+    return freed
+
+
+def _counted_build(s_points, s_lengths, q_points, q_lengths, min_cell: float, knn_k: int, self_points: bool,
+                   own_q_lengths: bool):
+    """The checked build (module docstring), on a kept workspace: 4 or 5 Warp launches, a scan and the
+    report's copy; no allocation once the signature has been seen."""
+    device, n, b = s_points.device, s_points.shape[0], s_lengths.numel()
+    distinct_q = not self_points
+    q_ids = distinct_q or own_q_lengths
+    nq = n if self_points else q_points.shape[0]
+    ws = workspace(device)
+    plan = ws.plan(n, nq, b, q_lengths.numel() if own_q_lengths else 0, q_ids, distinct_q, own_q_lengths,
+                   s_points.dtype)
+    if not ws.clean:
+        ws.reinitialise()
+    ws.clean = False
+    vec = plan.vec
+    wpts = runtime.typed(s_points, vec)
+    runtime.launch(cb.cloud_ids_and_boxes, plan.threads, [wpts, s_lengths, plan.per_lane, plan.cloud,
+                                                          plan.s_slots, plan.status_s], device)
+    if q_ids:
+        qp = s_points if self_points else q_points
+        ql = q_lengths if own_q_lengths else s_lengths
+        per = _per_lane(nq, device)
+        runtime.launch(cb.cloud_ids_and_boxes, -(-nq // (32 * per)) * 32,
+                       [runtime.typed(qp, vec), ql, per, plan.q_cloud, plan.q_slots, plan.status_q], device)
+    runtime.launch(g.grid_layout, 1,
+                   [plan.s_slots, s_lengths, q_lengths if own_q_lengths else plan.no_lengths, plan.status,
+                    wp.float64(min_cell), int(knn_k), plan.axis_cap, plan.capacity_arg, plan.origin, plan.cell2d,
+                    plan.dims, plan.base, plan.dense, plan.report], device)
+    pending = plan.checks.start()
+    runtime.launch(g.count_cells, n, [wpts, plan.cloud, plan.origin, plan.cell, plan.dims, plan.base, plan.dense,
+                                      plan.key_of, plan.counts, plan.reset], device)
+    torch.cumsum(plan.counts, 0, out=plan.cell_lb)
+    runtime.launch(g.scatter_counted, n, [wpts, plan.key_of, plan.cell_lb, plan.counts, plan.dense,
+                                          plan.sorted_typed, plan.sorted_index, plan.num_cells], device)
+    ws.clean = True
+    return plan.grid, plan.q_cloud, pending
 
 
 def build_grid(s_points: torch.Tensor, s_lengths: torch.Tensor, *, radius: float | None = None, knn_k: int = 0,
@@ -182,11 +352,13 @@ def build_grid(s_points: torch.Tensor, s_lengths: torch.Tensor, *, radius: float
     device, n, b = s_points.device, s_points.shape[0], s_lengths.numel()
     self_points = q_points is None or q_points is s_points
     own_q_lengths = q_lengths is not None and q_lengths is not s_lengths
+    min_cell = radius * (1.0 + 1e-4) if radius is not None else 0.0
+    if checked:
+        return _counted_build(s_points, s_lengths, q_points, q_lengths, min_cell, knn_k, self_points, own_q_lengths)
     distinct_q = not self_points
     q_ids = distinct_q or own_q_lengths  # the queries need cloud ids of their own
     nq = n if self_points else q_points.shape[0]
     bq = q_lengths.numel() if own_q_lengths else 0
-    counted = checked
     capacity = dense_capacity(n)
     # few allocations (host time is the cost at these sizes); int32: slots | query slots | 2 non-finite flags
     # (INT32_MAX = none seen) | dense flag | lookup mode, then cloud ids, query cloud ids, sorted index, and
@@ -196,11 +368,11 @@ def build_grid(s_points: torch.Tensor, s_lengths: torch.Tensor, *, radius: float
     head = s_slots + q_slots + 4
     ws = torch.full((head,), _INT32_MAX, dtype=torch.int32, device=device)
     i32 = torch.empty(n + (nq if q_ids else 0) + 2 * n, dtype=torch.int32, device=device)
-    i64 = torch.empty((0 if counted else 2 * n) + 4 * b + 3 + b + bq, dtype=torch.int64, device=device)
+    i64 = torch.empty(2 * n + 4 * b + 3 + b + bq, dtype=torch.int64, device=device)
     floats = torch.empty(4 * b, dtype=torch.float64, device=device)
     status, dense, num_cells = ws[head - 4:head - 2], ws[head - 2:head - 1], ws[head - 1:]
     cloud, order = i32[:n], i32[i32.numel() - 2 * n:]
-    k0 = 0 if counted else 2 * n
+    k0 = 2 * n
     dims, base, report = i64[k0:k0 + 3 * b].view(b, 3), i64[k0 + 3 * b:k0 + 4 * b], i64[k0 + 4 * b:]
     origin, cell = floats[:3 * b].view(b, 3), floats[3 * b:]
     _boxes(s_points, s_lengths, ws[:s_slots], status[0:1], cloud)
@@ -209,7 +381,6 @@ def build_grid(s_points: torch.Tensor, s_lengths: torch.Tensor, *, radius: float
         q_cloud = i32[n:n + nq]
         _boxes(s_points if self_points else q_points, q_lengths if own_q_lengths else s_lengths,
                ws[s_slots:s_slots + q_slots], status[1:2], q_cloud)
-    min_cell = radius * (1.0 + 1e-4) if radius is not None else 0.0
     runtime.launch(g.grid_layout, 1,
                    [ws[:s_slots], s_lengths, q_lengths if own_q_lengths else s_lengths[:0], status,
                     wp.float64(min_cell), int(knn_k), wp.int64(axis_cap(b)), wp.int64(capacity),
@@ -217,35 +388,19 @@ def build_grid(s_points: torch.Tensor, s_lengths: torch.Tensor, *, radius: float
     vec = runtime.vec3_dtype(s_points.dtype)
     wpts = runtime.typed(s_points, vec)
     sorted_points = torch.empty((n, 3), dtype=s_points.dtype, device=device)
-    pending = None
-    if counted:
-        pending = PendingChecks(report, b, nq, n, distinct_q, own_q_lengths)
-        table = max(capacity, 0) + 1
-        # one allocation for both (the cumsum overwrites cell_lb, so only counts needs the zeros, but a second
-        # allocation costs more host time than zeroing 4 more bytes per table entry)
-        counts_lb = torch.zeros(2 * table, dtype=torch.int32, device=device)
-        counts, cell_lb = counts_lb[:table], counts_lb[table:]
-        sorder, key_of = order[:n], order[n:]
-        runtime.launch(g.count_cells, n, [wpts, cloud, origin, cell, dims, base, dense, key_of, counts], device)
-        torch.cumsum(counts, 0, out=cell_lb)
-        runtime.launch(g.scatter_counted, n,
-                       [wpts, key_of, cell_lb, counts, dense, runtime.typed(sorted_points, vec), sorder,
-                        num_cells], device)
-        skeys = i64[:0]  # no per-point keys: lookups use the table (a grid that outgrows it is rebuilt)
+    keys = i64[:2 * n]
+    if total is not None:
+        table = total + 1 if dense_table_ok(total, n) else 0
+        largest = max(total, 2) - 1
     else:
-        keys = i64[:2 * n]
-        if total is not None:
-            table = total + 1 if dense_table_ok(total, n) else 0
-            largest = max(total, 2) - 1
-        else:
-            table = capacity + 1
-            largest = (1 << KEY_BITS) - 1
-        runtime.launch(g.cell_keys_kernel, n, [wpts, cloud, origin, cell, dims, base, keys, order], device)
-        sort_pairs(keys, order, n, largest)
-        cell_lb = torch.empty(max(table, 0), dtype=torch.int32, device=device)
-        skeys, sorder = keys[:n], order[:n]
-        runtime.launch(g.gather_and_table, max(n, cell_lb.numel()),
-                       [wpts, sorder, skeys, n, dense, cell_lb, runtime.typed(sorted_points, vec), num_cells],
-                       device)
+        table = capacity + 1
+        largest = (1 << KEY_BITS) - 1
+    runtime.launch(g.cell_keys_kernel, n, [wpts, cloud, origin, cell, dims, base, keys, order], device)
+    sort_pairs(keys, order, n, largest)
+    cell_lb = torch.empty(max(table, 0), dtype=torch.int32, device=device)
+    skeys, sorder = keys[:n], order[:n]
+    runtime.launch(g.gather_and_table, max(n, cell_lb.numel()),
+                   [wpts, sorder, skeys, n, dense, cell_lb, runtime.typed(sorted_points, vec), num_cells],
+                   device)
     grid = CellGrid(sorted_points, sorder, origin, cell, dims, base, cell_lb, skeys, ws[:0], num_cells, cloud)
-    return grid, q_cloud, pending
+    return grid, q_cloud, None

@@ -116,6 +116,17 @@ def _stream_for(device: torch.device) -> wp.Stream | None:
     return stream
 
 
+def stream_key(device: torch.device) -> tuple:
+    """A cheap hashable identity of torch's current stream on ``device`` ((index, raw handle) on CUDA; the CPU
+    has one): what buffers reused between calls are keyed by, so work on other streams never shares them."""
+    if device.type != "cuda":
+        return ("cpu",)
+    index = device.index if device.index is not None else torch.cuda.current_device()
+    if _raw_stream is not None:
+        return (index, _raw_stream(index))
+    return (index, torch.cuda.current_stream(index).cuda_stream)
+
+
 @contextlib.contextmanager
 def torch_stream(device: torch.device) -> Iterator[None]:
     """Run the Warp calls inside on torch's current stream of ``device`` (no-op on CPU)."""

@@ -329,12 +329,19 @@ def count_cells(
     dense: wp.array(dtype=wp.int32),
     key_of: wp.array(dtype=wp.int32),
     counts: wp.array(dtype=wp.int32),
+    reset: wp.array(dtype=wp.int32),
 ):
     """Counting sort, pass 1 (grids whose key range fits the dense table, ``dense[0]``): each point's cell
     key, and counts[key + 1] += 1, so that an inclusive prefix sum of ``counts`` (zeroed, capacity + 1
     entries) is the dense table ``cell_lb`` itself. No radix sort: at 100k points its host cost (several
-    CUB launches, ~80 us) was the largest item of a radius search."""
+    CUB launches, ~80 us) was the largest item of a radius search.
+
+    Also refills ``reset`` (the box slots and non-finite flags the layout has read, in stream order before
+    this launch) with INT32_MAX, so a kept workspace (``bindings.grid_build``) needs no fill launch; the
+    counts return to 0 in :func:`scatter_counted`."""
     i = wp.tid()
+    for r in range(i, reset.shape[0], points.shape[0]):
+        reset[r] = 2147483647
     if dense[0] == 0:
         return
     key = int(point_key(points[i], cloud[i], origin, cell, dims, base))

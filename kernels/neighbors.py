@@ -528,8 +528,9 @@ def _make_multi(cap: int, scalar, unrolled: bool):
                                 idx = sorted_index[j] - shift
                                 if beats(d2, idx, dd[last], ii[last]):
                                     if wp.static(unrolled):
-                                        # unrolled insertion (module docstring): constant indices, two selects per entry
-                                        hi = bool(True)  # (d2, idx) beats entry p (rows are sorted: once false, false below too)
+                                        # unrolled insertion (module docstring): constant indices, two selects
+                                        # per entry; hi: (d2, idx) beats entry p (rows are sorted)
+                                        hi = bool(True)
                                         for p in range(last, 0, -1):
                                             lo = beats(d2, idx, dd[p - 1], ii[p - 1])
                                             dd[p] = wp.where(lo, dd[p - 1], wp.where(hi, d2, dd[p]))

@@ -237,3 +237,98 @@ def test_cuda_boxes_and_fused_build(dtype):
     bad_pts[100, 2] = float("nan")
     with pytest.raises(ValueError, match="s_points contains NaN"):
         ops.radius_search(pts.cuda(), bad_pts, lengths.cuda(), lengths.cuda(), 0.7, 16, backend="warp")
+
+
+# ---- the kept workspace of checked builds ----
+
+
+def _search_both(q, s, ql, sl, radius, limit, k):
+    got = ops.radius_search(q, s, ql, sl, radius, limit, backend="warp")
+    assert torch.equal(got, ops.radius_search(q, s, ql, sl, radius, limit, backend="torch"))
+    gd, gi = ops.knn(q, s, k, ql, sl, backend="warp")
+    wd, wi = ops.knn(q, s, k, ql, sl, backend="torch")
+    assert torch.equal(gi, wi) and torch.equal(gd, wd)
+
+
+def test_workspace_serves_changing_signatures_and_is_reused():
+    """Checked searches of alternating sizes, cloud counts, dtypes and query kinds share one workspace: every
+    result exact, the buffers grown (not re-made) as sizes rise and a repeated signature reusing its plan (no
+    new buffer, the same views)."""
+    gb.release_workspaces()
+    g = torch.Generator().manual_seed(11)
+    cases = []
+    for n, b, dtype in [(400, 2, torch.float32), (1500, 3, torch.float32), (300, 1, torch.float64),
+                        (1500, 3, torch.float32), (2500, 5, torch.float64)]:
+        s = (torch.rand(n, 3, generator=g, dtype=torch.float64) * 0.6).to(dtype)
+        sl = torch.tensor([n // b] * (b - 1) + [n - (b - 1) * (n // b)])
+        cases.append((s, sl))
+    for s, sl in cases + cases[::-1]:
+        _search_both(s, s, sl, sl, 0.08, 16, 8)  # self search
+        q = s[::3].contiguous()
+        ql = torch.bincount(torch.repeat_interleave(torch.arange(sl.numel()), sl)[::3], minlength=sl.numel())
+        _search_both(q, s, ql, sl, 0.08, 32, 5)  # distinct queries with their own lengths
+    ws = gb.workspace(torch.device("cpu"))
+    buffers = {k: v.data_ptr() for k, v in ws.buffers.items()}
+    plans = dict(ws.plans)
+    s, sl = cases[1]
+    _search_both(s, s, sl, sl, 0.08, 16, 8)
+    assert {k: v.data_ptr() for k, v in ws.buffers.items()} == buffers
+    assert all(ws.plans[k] is plans[k] for k in plans if k in ws.plans)
+    assert gb.release_workspaces() > 0 and gb.workspace(torch.device("cpu")).buffers == {}
+
+
+def test_workspace_invariants_survive_bad_input_and_interrupted_builds(monkeypatch):
+    """Bad values raise (the kernels still ran and restored the slots and counts); a build interrupted on
+    the host between its launches leaves the workspace marked, and the next one re-initialises it: results
+    stay exact either way."""
+    g = torch.Generator().manual_seed(12)
+    s = torch.rand(800, 3, generator=g)
+    sl = torch.tensor([500, 300])
+    _search_both(s, s, sl, sl, 0.1, 16, 8)
+    bad = s.clone()
+    bad[10, 1] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        ops.radius_search(bad, bad, sl, sl, 0.1, 16, backend="warp")
+    with pytest.raises(ValueError, match="lengths"):
+        ops.radius_search(s, s, torch.tensor([500, 200]), torch.tensor([500, 200]), 0.1, 16, backend="warp")
+    _search_both(s, s, sl, sl, 0.1, 16, 8)
+    real_launch = runtime.launch
+
+    def interrupted(points, at: int):
+        calls = {"n": 0}
+
+        def failing_launch(kernel, *args, **kw):
+            calls["n"] += 1
+            if calls["n"] == at:
+                raise KeyboardInterrupt
+            return real_launch(kernel, *args, **kw)
+
+        monkeypatch.setattr(runtime, "launch", failing_launch)
+        with pytest.raises(KeyboardInterrupt):
+            ops.radius_search(points, points, sl, sl, 0.1, 16, backend="warp")
+        monkeypatch.setattr(runtime, "launch", real_launch)
+        assert not gb.workspace(torch.device("cpu")).clean
+
+    interrupted(bad, 2)  # the boxes flagged the NaN, the layout (which reads and then clears it) never ran
+    _search_both(s, s, sl, sl, 0.1, 16, 8)  # a stale flag would raise here
+    interrupted(s, 4)  # the cells were counted, the scatter (which counts them back to 0) never ran
+    _search_both(s, s, sl, sl, 0.1, 16, 8)  # stale counts would misplace points
+    assert gb.workspace(torch.device("cpu")).clean
+
+
+def test_workspaces_are_per_thread():
+    import threading
+
+    s = torch.rand(300, 3)
+    sl = torch.tensor([300])
+    seen = []
+
+    def work():
+        _search_both(s, s, sl, sl, 0.1, 16, 4)
+        seen.append(gb.workspace(torch.device("cpu")))
+
+    t = threading.Thread(target=work)
+    t.start()
+    t.join()
+    work()
+    assert len(seen) == 2 and seen[0] is not seen[1]
