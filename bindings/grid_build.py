@@ -69,13 +69,30 @@ class CellGrid:
     cell_start: torch.Tensor  # empty: lookups are sorted positions (cell_grid.grid_run)
     num_cells: torch.Tensor  # (1,) int32: Ns with the dense table, -Ns - 1 without
     cloud: torch.Tensor  # (Ns,) int32 cloud of every support, in input order (reused as query cloud ids)
+    # a workspace grid's prepared query launches (kernel -> runtime.PreparedLaunch); None: plain launches
+    queries: dict | None = None
+    _args: tuple | None = None
 
     def args(self, vec) -> list:
-        # tensors, not wp.array objects: runtime.launch passes them as cheap zero-copy descriptors
-        return [
-            runtime.typed(self.sorted_points, vec), self.sorted_index, self.origin, self.cell, self.dims,
-            self.base, self.cell_lb, self.cell_keys, self.cell_start, self.num_cells,
-        ]
+        # tensors, not wp.array objects: runtime.launch passes them as cheap zero-copy descriptors; the list is
+        # kept (the same objects each call let a prepared query launch skip re-packing them)
+        if self._args is None or self._args[0] is not vec:
+            self._args = (vec, [
+                runtime.typed(self.sorted_points, vec), self.sorted_index, self.origin, self.cell, self.dims,
+                self.base, self.cell_lb, self.cell_keys, self.cell_start, self.num_cells,
+            ])
+        return list(self._args[1])
+
+    def launch_query(self, kernel, dim: int, inputs: list, varying: tuple, device: torch.device) -> None:
+        """Launch a query kernel over this grid: prepared (only ``varying`` positions re-packed) for a
+        workspace grid, a plain :func:`runtime.launch` otherwise."""
+        if self.queries is None:
+            runtime.launch(kernel, dim, inputs, device)
+            return
+        prepared = self.queries.get(kernel)
+        if prepared is None:
+            prepared = self.queries[kernel] = runtime.PreparedLaunch(kernel, device, varying=varying)
+        prepared(dim, inputs)
 
 
 def dense_table_ok(total: int, n: int) -> bool:
@@ -256,7 +273,6 @@ class _Plan:
         self.vec = runtime.vec3_dtype(dtype)
         self.grid = CellGrid(self.sorted_points, self.sorted_index, self.origin, self.cell, self.dims, self.base,
                              self.cell_lb, self.no_lengths, ints[:0], self.num_cells, self.cloud)
-        self.grid_args = self.grid.args(self.vec)
         self.checks = PendingChecks(self.report, b, nq, n, distinct_q, own_q_lengths)
         self.capacity = dense_capacity(n)
         self.axis_cap = wp.int64(axis_cap(b))
@@ -264,6 +280,15 @@ class _Plan:
         self.threads = -(-n // (32 * _per_lane(n, ws.device))) * 32
         self.per_lane = _per_lane(n, ws.device)
         self.sorted_typed = runtime.typed(self.sorted_points, self.vec)
+        dev = ws.device
+        # the build's launches, arguments packed once (runtime.PreparedLaunch); varying: the inputs and scalars
+        self.boxes_s = runtime.PreparedLaunch(cb.cloud_ids_and_boxes, dev, varying=(0, 1))
+        self.boxes_q = runtime.PreparedLaunch(cb.cloud_ids_and_boxes, dev, varying=(0, 1))
+        self.layout = runtime.PreparedLaunch(g.grid_layout, dev, varying=(1, 2, 4, 5))
+        self.count = runtime.PreparedLaunch(g.count_cells, dev, varying=(0,))
+        self.scatter = runtime.PreparedLaunch(g.scatter_counted, dev, varying=(0,))
+        self.queries: dict = {}  # query kernel -> its PreparedLaunch (CellGrid.launch_query)
+        self.grid.queries = self.queries
 
 
 _workspaces = threading.local()
@@ -306,24 +331,22 @@ def _counted_build(s_points, s_lengths, q_points, q_lengths, min_cell: float, kn
     ws.clean = False
     vec = plan.vec
     wpts = runtime.typed(s_points, vec)
-    runtime.launch(cb.cloud_ids_and_boxes, plan.threads, [wpts, s_lengths, plan.per_lane, plan.cloud,
-                                                          plan.s_slots, plan.status_s], device)
+    plan.boxes_s(plan.threads, [wpts, s_lengths, plan.per_lane, plan.cloud, plan.s_slots, plan.status_s])
     if q_ids:
         qp = s_points if self_points else q_points
         ql = q_lengths if own_q_lengths else s_lengths
         per = _per_lane(nq, device)
-        runtime.launch(cb.cloud_ids_and_boxes, -(-nq // (32 * per)) * 32,
-                       [runtime.typed(qp, vec), ql, per, plan.q_cloud, plan.q_slots, plan.status_q], device)
-    runtime.launch(g.grid_layout, 1,
-                   [plan.s_slots, s_lengths, q_lengths if own_q_lengths else plan.no_lengths, plan.status,
+        plan.boxes_q(-(-nq // (32 * per)) * 32, [runtime.typed(qp, vec), ql, per, plan.q_cloud, plan.q_slots,
+                                                  plan.status_q])
+    plan.layout(1, [plan.s_slots, s_lengths, q_lengths if own_q_lengths else plan.no_lengths, plan.status,
                     wp.float64(min_cell), int(knn_k), plan.axis_cap, plan.capacity_arg, plan.origin, plan.cell2d,
-                    plan.dims, plan.base, plan.dense, plan.report], device)
+                    plan.dims, plan.base, plan.dense, plan.report])
     pending = plan.checks.start()
-    runtime.launch(g.count_cells, n, [wpts, plan.cloud, plan.origin, plan.cell, plan.dims, plan.base, plan.dense,
-                                      plan.key_of, plan.counts, plan.reset], device)
+    plan.count(n, [wpts, plan.cloud, plan.origin, plan.cell, plan.dims, plan.base, plan.dense, plan.key_of,
+                   plan.counts, plan.reset])
     torch.cumsum(plan.counts, 0, out=plan.cell_lb)
-    runtime.launch(g.scatter_counted, n, [wpts, plan.key_of, plan.cell_lb, plan.counts, plan.dense,
-                                          plan.sorted_typed, plan.sorted_index, plan.num_cells], device)
+    plan.scatter(n, [wpts, plan.key_of, plan.cell_lb, plan.counts, plan.dense, plan.sorted_typed,
+                     plan.sorted_index, plan.num_cells])
     ws.clean = True
     return plan.grid, plan.q_cloud, pending
 

@@ -85,8 +85,9 @@ def same_tensor(a: torch.Tensor, b: torch.Tensor) -> bool:
 
 
 def _thread_order(grid: CellGrid, self_search: bool, device) -> torch.Tensor:
-    """The kernels' ``q_order``: the grid's cell order for a self search, else empty (thread t = query t)."""
-    return grid.sorted_index if self_search else torch.empty(0, dtype=torch.int32, device=device)
+    """The kernels' ``q_order``: the grid's cell order for a self search, else empty (thread t = query t; the
+    grid's own empty int32 ``cell_start``, the same object every call of a workspace grid)."""
+    return grid.sorted_index if self_search else grid.cell_start
 
 
 def _grid_and_queries(q_points, s_points, q_lengths, s_lengths, checked: bool, radius: float | None = None,
@@ -118,6 +119,11 @@ def _searched(q_points, s_points, q_lengths, s_lengths, checked: bool, query, **
             query(grid, vec, qargs)
 
 
+# the arguments of a query launch that change between calls on one workspace grid (CellGrid.launch_query):
+# the query points, then after the grid's 10 arguments the scalars and the outputs
+_QUERY_VARYING = (0, 13, 14, 15, 16)
+
+
 def _scalar(dtype: torch.dtype):
     return wp.float64 if dtype == torch.float64 else wp.float32
 
@@ -139,7 +145,7 @@ def radius_count(q_points, s_points, q_lengths, s_lengths, radius: float, checke
 
     def query(grid, vec, qargs):
         gargs = grid.args(vec)
-        runtime.launch(k.radius_count, nq, qargs + [gargs[0]] + gargs[2:] + [r2, counts], device)
+        grid.launch_query(k.radius_count, nq, qargs + [gargs[0]] + gargs[2:] + [r2, counts], (0, 12, 13), device)
 
     _searched(q_points, s_points, q_lengths, s_lengths, checked, query, radius=radius)
     return counts
@@ -173,7 +179,8 @@ def radius_search(q_points, s_points, q_lengths, s_lengths, radius: float, neigh
         out = body = torch.empty((nq, limit), dtype=torch.int64, device=device)
 
     def query(grid, vec, qargs):
-        runtime.launch(kernel, nq, qargs + grid.args(vec) + [r2, limit, wp.int64(ns), body], device)
+        grid.launch_query(kernel, nq, qargs + grid.args(vec) + [r2, limit, wp.int64(ns), body], _QUERY_VARYING,
+                          device)
 
     _searched(q_points, s_points, q_lengths, s_lengths, checked, query, radius=radius)
     if body is not out:
@@ -209,7 +216,8 @@ def knn(q_points, s_points, kk: int, q_lengths, s_lengths, checked: bool = False
         i_body = torch.empty((nq, width), dtype=torch.int64, device=device)
 
     def query(grid, vec, qargs):
-        runtime.launch(kernel, nq, qargs + grid.args(vec) + [width, wp.int64(ns), d_body, i_body], device)
+        grid.launch_query(kernel, nq, qargs + grid.args(vec) + [width, wp.int64(ns), d_body, i_body],
+                          _QUERY_VARYING, device)
 
     _searched(q_points, s_points, q_lengths, s_lengths, checked, query, knn_k=width)
     if width != kk:

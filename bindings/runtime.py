@@ -251,6 +251,63 @@ def _warp_device_cached(device: torch.device) -> wp.Device:
     return wdevice
 
 
+def _pack_one(x, generic: bool, sig: list | None, staged: list):
+    """One kernel argument as passed to a recorded launch: a (descriptor, address) pair for tensors (made
+    contiguous first), the value itself otherwise; records the overload signature of generic kernels."""
+    tx = type(x)
+    if tx is Typed:
+        t, dt = x.tensor, x.dtype
+    elif tx is torch.Tensor or isinstance(x, torch.Tensor):
+        t, dt = x, _WP_DTYPES[x.dtype]
+    else:
+        if generic:
+            sig.append(_signature_of(x))
+            staged.append(None)
+        return x
+    if not t.is_contiguous():
+        t = t.contiguous()
+    if generic:
+        sig.append((dt, t.dim()))
+        staged.append((t, dt))
+    return descriptor(t, dt)
+
+
+def _pack(kernel, inputs: Sequence) -> tuple:
+    """(the overload of ``kernel`` for these arguments, their packed values, see :func:`_pack_one`)."""
+    generic = kernel.is_generic
+    sig = [kernel] if generic else None
+    staged: list = []
+    packed = [_pack_one(x, generic, sig, staged) for x in inputs]
+    if generic:
+        kernel = _resolve(kernel, tuple(sig), staged, inputs)
+    return kernel, packed
+
+
+def _set_param(cmd, i: int, value) -> None:
+    """Parameter ``i`` (0-based kernel argument) of a recorded launch from a packed value: what
+    Launch.set_param_at_index_from_ctype does, inlined (the per-call cost is host time here)."""
+    params, addrs = cmd.params, cmd.params_addr
+    tv = type(value)
+    if tv is tuple:
+        params[i + 1] = value[0]
+        if addrs:
+            addrs[i + 1] = value[1]
+    elif tv is int or tv is float or tv is bool:
+        params[i + 1].__init__(value)  # the recorded ctypes scalar, in place (its address is kept)
+    elif tv in _WARP_SCALARS:
+        params[i + 1].__init__(value.value)
+    else:
+        cmd.set_param_at_index(i, value)
+
+
+def _record(kernel, dim, packed: list, wdevice, stream, block_dim: int):
+    values = [v[0] if type(v) is tuple else v for v in packed]
+    cmd = wp.launch(kernel, dim=dim, inputs=values, device=wdevice, stream=stream, block_dim=block_dim,
+                    record_cmd=True)
+    cmd.fwd_args = None  # keep no references to this call's arguments
+    return cmd
+
+
 def launch(kernel, dim: int | Sequence[int], inputs: Sequence, device: torch.device, block_dim: int = 256) -> None:
     """Launch ``kernel`` over ``dim`` threads on ``device``, on torch's current CUDA stream.
 
@@ -261,30 +318,7 @@ def launch(kernel, dim: int | Sequence[int], inputs: Sequence, device: torch.dev
     """
     if (isinstance(dim, int) and dim == 0) or (not isinstance(dim, int) and 0 in tuple(dim)):
         return
-    generic = kernel.is_generic
-    sig = [kernel] if generic else None
-    staged: list = []
-    packed: list = []  # per input: a (descriptor, address) pair for tensors, the value itself otherwise
-    for x in inputs:
-        tx = type(x)
-        if tx is Typed:
-            t, dt = x.tensor, x.dtype
-        elif tx is torch.Tensor or isinstance(x, torch.Tensor):
-            t, dt = x, _WP_DTYPES[x.dtype]
-        else:
-            if generic:
-                sig.append(_signature_of(x))
-                staged.append(None)
-            packed.append(x)
-            continue
-        if not t.is_contiguous():
-            t = t.contiguous()
-        if generic:
-            sig.append((dt, t.dim()))
-            staged.append((t, dt))
-        packed.append(descriptor(t, dt))
-    if generic:
-        kernel = _resolve(kernel, tuple(sig), staged, inputs)
+    kernel, packed = _pack(kernel, inputs)
     stream = _stream_for(device)
     wdevice = _warp_device_cached(device)
     if not _LAUNCH_CACHE:
@@ -296,31 +330,62 @@ def launch(kernel, dim: int | Sequence[int], inputs: Sequence, device: torch.dev
     if cmd is not None and kernel.module.execs.get((wdevice.context, cmd.block_dim)) is not cmd.module_exec:
         cmd = None  # the module was rebuilt (e.g. a new overload was added): record again
     if cmd is None:
-        values = [v[0] if type(v) is tuple else v for v in packed]
-        cmd = wp.launch(kernel, dim=dim, inputs=values, device=wdevice, stream=stream, block_dim=block_dim,
-                        record_cmd=True)
-        cmd.fwd_args = None  # keep no references to this call's arguments
-        _launches[key] = cmd
+        cmd = _launches[key] = _record(kernel, dim, packed, wdevice, stream, block_dim)
         _cmd_dims[key] = dim
     else:
         if _cmd_dims.get(key) != dim:  # set_dim rebuilds and re-validates the launch bounds: only on change
             cmd.set_dim(dim)
             _cmd_dims[key] = dim
-        # what Launch.set_param_at_index_from_ctype does, inlined (the per-call cost is host time here)
-        params, addrs = cmd.params, cmd.params_addr
-        for i, value in enumerate(packed, 1):
-            tv = type(value)
-            if tv is tuple:
-                params[i] = value[0]
-                if addrs:
-                    addrs[i] = value[1]
-            elif tv is int or tv is float or tv is bool:
-                params[i].__init__(value)  # the recorded ctypes scalar, in place (its address is kept)
-            elif tv in _WARP_SCALARS:
-                params[i].__init__(value.value)
-            else:
-                cmd.set_param_at_index(i - 1, value)
+        for i, value in enumerate(packed):
+            _set_param(cmd, i, value)
     cmd.launch(stream=stream)
+
+
+class PreparedLaunch:
+    """A launch of one kernel, mostly with the same buffers call after call (a kept workspace's): it owns its
+    recorded Warp launch, re-packs only the arguments at the ``varying`` positions (and any other argument
+    that is not the very object it was recorded with) and launches. :func:`launch` packs every argument
+    every call (a descriptor lookup per tensor, ~1.5 us each on the 2-core dev VM): for a 10-argument kernel
+    most of its host time. The launch holds the recorded objects (not the varying ones), so their memory
+    stays valid while it lives."""
+
+    __slots__ = ("kernel", "device", "block_dim", "varying", "fixed", "cmd", "exec_key", "module_exec", "dim")
+
+    def __init__(self, kernel, device: torch.device, varying: Sequence[int] = (), block_dim: int = 256):
+        self.kernel, self.device, self.block_dim = kernel, device, block_dim
+        self.varying = frozenset(varying)
+        self.fixed: list = []
+        self.cmd = None
+        self.exec_key = self.module_exec = self.dim = None
+
+    def __call__(self, dim: int, inputs: Sequence) -> None:
+        if dim == 0:
+            return
+        cmd, device = self.cmd, self.device
+        stream = _stream_for(device)
+        if cmd is None or cmd.kernel.module.execs.get(self.exec_key) is not self.module_exec:
+            kernel, packed = _pack(self.kernel, inputs)
+            wdevice = _warp_device_cached(device)
+            if not _LAUNCH_CACHE:
+                wp.launch(kernel, dim=dim, inputs=[v[0] if type(v) is tuple else v for v in packed],
+                          device=wdevice, stream=stream, block_dim=self.block_dim)
+                return
+            cmd = self.cmd = _record(kernel, dim, packed, wdevice, stream, self.block_dim)
+            self.exec_key, self.module_exec, self.dim = (wdevice.context, cmd.block_dim), cmd.module_exec, dim
+            self.fixed = [None if i in self.varying else x for i, x in enumerate(inputs)]
+            cmd.launch(stream=stream)
+            return
+        if dim != self.dim:
+            cmd.set_dim(dim)
+            self.dim = dim
+        fixed, varying = self.fixed, self.varying
+        for i, x in enumerate(inputs):
+            if i in varying:
+                _set_param(cmd, i, _pack_one(x, False, None, []))
+            elif x is not fixed[i]:  # not the recorded object: pack it (and keep it, it is the new fixed one)
+                _set_param(cmd, i, _pack_one(x, False, None, []))
+                fixed[i] = x
+        cmd.launch(stream=stream)
 
 
 def vec3_dtype(dtype: torch.dtype):

@@ -292,21 +292,21 @@ def test_workspace_invariants_survive_bad_input_and_interrupted_builds(monkeypat
     with pytest.raises(ValueError, match="lengths"):
         ops.radius_search(s, s, torch.tensor([500, 200]), torch.tensor([500, 200]), 0.1, 16, backend="warp")
     _search_both(s, s, sl, sl, 0.1, 16, 8)
-    real_launch = runtime.launch
+    real_launch = runtime.PreparedLaunch.__call__  # the builds' launches
 
     def interrupted(points, at: int):
         calls = {"n": 0}
 
-        def failing_launch(kernel, *args, **kw):
+        def failing_launch(self, *args, **kw):
             calls["n"] += 1
             if calls["n"] == at:
                 raise KeyboardInterrupt
-            return real_launch(kernel, *args, **kw)
+            return real_launch(self, *args, **kw)
 
-        monkeypatch.setattr(runtime, "launch", failing_launch)
+        monkeypatch.setattr(runtime.PreparedLaunch, "__call__", failing_launch)
         with pytest.raises(KeyboardInterrupt):
             ops.radius_search(points, points, sl, sl, 0.1, 16, backend="warp")
-        monkeypatch.setattr(runtime, "launch", real_launch)
+        monkeypatch.setattr(runtime.PreparedLaunch, "__call__", real_launch)
         assert not gb.workspace(torch.device("cpu")).clean
 
     interrupted(bad, 2)  # the boxes flagged the NaN, the layout (which reads and then clears it) never ran
@@ -332,3 +332,29 @@ def test_workspaces_are_per_thread():
     t.join()
     work()
     assert len(seen) == 2 and seen[0] is not seen[1]
+
+
+def test_prepared_launch_repacks_what_changed():
+    """runtime.PreparedLaunch: varying arguments are re-packed every call; a fixed one passed as another
+    object is re-packed too (and becomes the fixed one); a changed launch size is applied."""
+    prepared = runtime.PreparedLaunch(cb.cloud_ids_and_boxes, torch.device("cpu"), varying=(0, 1))
+
+    def run(points, lengths, cloud, per_lane=1):
+        b = lengths.numel()
+        slots = torch.full((cb.NUM_SLOTS * b * 6,), 2**31 - 1, dtype=torch.int32)
+        status = torch.full((1,), 2**31 - 1, dtype=torch.int32)
+        threads = -(-points.shape[0] // (32 * per_lane)) * 32
+        prepared(threads, [runtime.typed(points, runtime.vec3_dtype(points.dtype)), lengths, per_lane, cloud, slots,
+                           status])
+        return slots.view(cb.NUM_SLOTS, b, 6).amin(0)
+
+    cloud = torch.empty(64, dtype=torch.int32)
+    a, b = torch.rand(64, 3), torch.rand(64, 3) + 5.0
+    keys_a = run(a, torch.tensor([64]), cloud)
+    keys_b = run(b, torch.tensor([30, 34]), cloud)  # varying: new points and lengths
+    assert torch.equal(cloud.long(), torch.repeat_interleave(torch.arange(2), torch.tensor([30, 34])))
+    assert not torch.equal(keys_a[0], keys_b[0])
+    other = torch.empty(64, dtype=torch.int32)
+    run(a, torch.tensor([10, 54]), other, per_lane=2)  # a new object at a fixed position, another size
+    assert torch.equal(other.long(), torch.repeat_interleave(torch.arange(2), torch.tensor([10, 54])))
+    assert torch.equal(cloud.long(), torch.repeat_interleave(torch.arange(2), torch.tensor([30, 34])))
