@@ -8,6 +8,7 @@
 #   SWEEP=1 SWEEP_ARGS="--sizes 256 --families torch,staged" ...  # a subset of the sweep
 #   NO_PROFILE=1 TESTS=tests/test_poses.py BENCHES=poses:40 bash bench/run_gpu.sh   # without the overhead profile
 #   PROFILES="radius:100000 hashgrid:100000 knn:50000 register" ...  # tools/profile_stages.py, one file each
+#   HOSTLINES="radius:100000" ...  # tools/profile_host_lines.py: throughput, latency, peer, per-line host time
 # Warp must be importable (on the GPU machine: `source .device/pN/install.sh` first). Results land in $OUT:
 # info.txt (versions, device, overhead profile), cuda-tests.log and benches.tgz (b_<name>.json, re-packed after
 # every benchmark so a run cut short still returns what finished; the GPU machine returns at most 8 files).
@@ -38,6 +39,12 @@ if [ -n "${SWEEP:-}" ]; then  # every Sinkhorn kernel family side by side (bench
   timeout "${SWEEP_LIMIT:-120}" python3 -m bench.sweep_sinkhorn ${SWEEP_ARGS:-} >"$OUT/sinkhorn-sweep.md" 2>&1
   tail -20 "$OUT/sinkhorn-sweep.md"
 fi
+for item in ${HOSTLINES:-}; do  # HOSTLINES="radius:100000 knn:50000": tools/profile_host_lines.py (per-line host time)
+  stage=${item%%:*}; points=${item#*:}
+  ls .whl/line_profiler* >/dev/null 2>&1 && python3 -m pip install -q --no-deps .whl/line_profiler* >>"$OUT/info.txt" 2>&1
+  timeout 120 python3 tools/profile_host_lines.py --stage "$stage" --points "$points" >"$OUT/host-lines-$stage-$points.txt" 2>&1
+  grep -m3 "us/call" "$OUT/host-lines-$stage-$points.txt"
+done
 for prof in ${PROFILES:-}; do  # PROFILES="radius:100000 knn:50000 register": tools/profile_stages.py views
   stage=${prof%%:*}; points=""; [[ $prof == *:* ]] && points="--points ${prof#*:}"
   timeout 120 python3 tools/profile_stages.py --stage "$stage" $points --repeats 10 --rows 25 \
