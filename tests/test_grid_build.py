@@ -358,3 +358,32 @@ def test_prepared_launch_repacks_what_changed():
     run(a, torch.tensor([10, 54]), other, per_lane=2)  # a new object at a fixed position, another size
     assert torch.equal(other.long(), torch.repeat_interleave(torch.arange(2), torch.tensor([10, 54])))
     assert torch.equal(cloud.long(), torch.repeat_interleave(torch.arange(2), torch.tensor([30, 34])))
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_workspaces_per_stream_and_signature():
+    """On CUDA: checked searches of changing signatures on the default and a side stream, each exact against
+    the torch reference (on the CPU: the GPU machine has no CPU compiler for Warp), one workspace per stream,
+    reused by a repeated call."""
+    g = torch.Generator().manual_seed(21)
+    cases = []
+    for n, b in [(3000, 2), (9000, 3), (3000, 2)]:
+        s = torch.rand(n, 3, generator=g)
+        sl = torch.tensor([n // b] * (b - 1) + [n - (b - 1) * (n // b)])
+        cases.append((s, sl, ops.radius_search(s, s, sl, sl, 0.05, 16, backend="torch"),
+                      ops.knn(s, s, 8, sl, sl, backend="torch")))
+    side = torch.cuda.Stream()
+    for stream in (torch.cuda.current_stream(), side, torch.cuda.current_stream()):
+        with torch.cuda.stream(stream):
+            for s, sl, want_r, (want_d, want_i) in cases:
+                sc, slc = s.cuda(), sl.cuda()
+                got = ops.radius_search(sc, sc, slc, slc, 0.05, 16, backend="warp")
+                gd, gi = ops.knn(sc, sc, 8, slc, slc, backend="warp")
+                assert torch.equal(got.cpu(), want_r) and torch.equal(gi.cpu(), want_i)
+                assert torch.equal(gd.cpu(), want_d)
+        torch.cuda.synchronize()
+    dev = torch.device("cuda")
+    main_ws = gb.workspace(dev)
+    with torch.cuda.stream(side):
+        assert gb.workspace(dev) is not main_ws
