@@ -253,7 +253,9 @@ def _warp_device_cached(device: torch.device) -> wp.Device:
 
 def _pack_one(x, generic: bool, sig: list | None, staged: list):
     """One kernel argument as passed to a recorded launch: a (descriptor, address) pair for tensors (made
-    contiguous first), the value itself otherwise; records the overload signature of generic kernels."""
+    contiguous first: the copy goes into ``staged``, which the caller keeps until the launch is issued, as
+    the descriptor does not own it), the value itself otherwise; records the overload signature of generic
+    kernels (``sig``)."""
     tx = type(x)
     if tx is Typed:
         t, dt = x.tensor, x.dtype
@@ -266,6 +268,8 @@ def _pack_one(x, generic: bool, sig: list | None, staged: list):
         return x
     if not t.is_contiguous():
         t = t.contiguous()
+        if not generic:
+            staged.append((t, dt))
     if generic:
         sig.append((dt, t.dim()))
         staged.append((t, dt))
@@ -273,14 +277,15 @@ def _pack_one(x, generic: bool, sig: list | None, staged: list):
 
 
 def _pack(kernel, inputs: Sequence) -> tuple:
-    """(the overload of ``kernel`` for these arguments, their packed values, see :func:`_pack_one`)."""
+    """(the overload of ``kernel`` for these arguments, their packed values (see :func:`_pack_one`), the
+    tensors to keep alive until the launch is issued)."""
     generic = kernel.is_generic
     sig = [kernel] if generic else None
     staged: list = []
     packed = [_pack_one(x, generic, sig, staged) for x in inputs]
     if generic:
         kernel = _resolve(kernel, tuple(sig), staged, inputs)
-    return kernel, packed
+    return kernel, packed, staged
 
 
 def _set_param(cmd, i: int, value) -> None:
@@ -318,7 +323,7 @@ def launch(kernel, dim: int | Sequence[int], inputs: Sequence, device: torch.dev
     """
     if (isinstance(dim, int) and dim == 0) or (not isinstance(dim, int) and 0 in tuple(dim)):
         return
-    kernel, packed = _pack(kernel, inputs)
+    kernel, packed, _keep = _pack(kernel, inputs)  # _keep: contiguous copies, alive until the launch
     stream = _stream_for(device)
     wdevice = _warp_device_cached(device)
     if not _LAUNCH_CACHE:
@@ -339,6 +344,12 @@ def launch(kernel, dim: int | Sequence[int], inputs: Sequence, device: torch.dev
         for i, value in enumerate(packed):
             _set_param(cmd, i, value)
     cmd.launch(stream=stream)
+
+
+def _needs_copy(x) -> bool:
+    """Whether :func:`_pack_one` packs a contiguous copy of argument ``x`` (a non-contiguous tensor)."""
+    t = x.tensor if type(x) is Typed else x
+    return isinstance(t, torch.Tensor) and not t.is_contiguous()
 
 
 class PreparedLaunch:
@@ -364,7 +375,7 @@ class PreparedLaunch:
         cmd, device = self.cmd, self.device
         stream = _stream_for(device)
         if cmd is None or cmd.kernel.module.execs.get(self.exec_key) is not self.module_exec:
-            kernel, packed = _pack(self.kernel, inputs)
+            kernel, packed, _keep = _pack(self.kernel, inputs)
             wdevice = _warp_device_cached(device)
             if not _LAUNCH_CACHE:
                 wp.launch(kernel, dim=dim, inputs=[v[0] if type(v) is tuple else v for v in packed],
@@ -372,19 +383,23 @@ class PreparedLaunch:
                 return
             cmd = self.cmd = _record(kernel, dim, packed, wdevice, stream, self.block_dim)
             self.exec_key, self.module_exec, self.dim = (wdevice.context, cmd.block_dim), cmd.module_exec, dim
-            self.fixed = [None if i in self.varying else x for i, x in enumerate(inputs)]
+            # a fixed argument that had to be copied (not contiguous) is re-packed every call: the recorded
+            # descriptor points into a copy that dies with this call
+            self.fixed = [None if i in self.varying or _needs_copy(x) else x for i, x in enumerate(inputs)]
             cmd.launch(stream=stream)
             return
         if dim != self.dim:
             cmd.set_dim(dim)
             self.dim = dim
         fixed, varying = self.fixed, self.varying
+        keep: list = []  # contiguous copies, alive until the launch is issued
         for i, x in enumerate(inputs):
             if i in varying:
-                _set_param(cmd, i, _pack_one(x, False, None, []))
+                _set_param(cmd, i, _pack_one(x, False, None, keep))
             elif x is not fixed[i]:  # not the recorded object: pack it (and keep it, it is the new fixed one)
-                _set_param(cmd, i, _pack_one(x, False, None, []))
-                fixed[i] = x
+                copies = len(keep)
+                _set_param(cmd, i, _pack_one(x, False, None, keep))
+                fixed[i] = x if len(keep) == copies else None  # a copy: re-packed next call too
         cmd.launch(stream=stream)
 
 

@@ -387,3 +387,22 @@ def test_cuda_workspaces_per_stream_and_signature():
     main_ws = gb.workspace(dev)
     with torch.cuda.stream(side):
         assert gb.workspace(dev) is not main_ws
+
+
+def test_prepared_launch_repacks_non_contiguous_fixed_arguments():
+    """A fixed argument that is not contiguous is passed as a copy: the copy dies with its call, so each
+    call packs a fresh one (a change to the original shows in the next launch)."""
+    prepared = runtime.PreparedLaunch(cb.cloud_ids_and_boxes, torch.device("cpu"))
+    points = torch.rand(64, 3)
+    lengths_storage = torch.tensor([[20, 0], [44, 0]])
+    lengths = lengths_storage[:, 0]  # strided view: not contiguous
+    assert not lengths.is_contiguous()
+    cloud = torch.empty(64, dtype=torch.int32)
+    slots = torch.full((cb.NUM_SLOTS * 2 * 6,), 2**31 - 1, dtype=torch.int32)
+    status = torch.full((1,), 2**31 - 1, dtype=torch.int32)
+    args = [runtime.typed(points, runtime.vec3_dtype(points.dtype)), lengths, 1, cloud, slots, status]
+    prepared(64, args)
+    assert int((cloud == 0).sum()) == 20
+    lengths_storage[0, 0], lengths_storage[1, 0] = 50, 14
+    prepared(64, args)  # the same objects: the view's new values must be copied again
+    assert int((cloud == 0).sum()) == 50
