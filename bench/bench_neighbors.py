@@ -32,12 +32,27 @@ def cloud_pair(n: int, device: str):
     return torch.cat(parts).to(device), torch.tensor(lengths, device=device)
 
 
-def _params(cpu_max: int):
-    out = []
-    for n in SIZES:
-        for dev in device_params(cpu_ok=n <= cpu_max):
-            out.append(pytest.param(n, dev, id=f"{n}-{dev}"))
-    return out
+def _runs(backend: str, n: int, device: str, radius: bool) -> bool:
+    """Which (backend, size, device) cases are benchmarked: peers on their own device (scipy CPU, HashGrid
+    and pykeops CUDA; pykeops has no capped radius search), the A/B kernel labels on CUDA only (the loop
+    insertion is the CPU default), the brute-force torch reference up to 100k points (10k on the CPU)."""
+    if backend == "torch":
+        return n <= (10_000 if device == "cpu" else 100_000)
+    if backend == "scipy":
+        return device == "cpu"
+    if backend == "pykeops":
+        return device == "cuda" and not radius
+    if backend == "hashgrid":
+        return device == "cuda" and radius
+    if backend in _VARIANTS:
+        return device == "cuda"
+    return True
+
+
+def _cases(backends, radius: bool):
+    """pytest params (backend, n, device) of the cases :func:`_runs` keeps."""
+    return [pytest.param(b, n, dev, id=f"{b}-{n}-{dev}") for n in SIZES
+            for dev in device_params(cpu_ok=n <= 100_000) for b in backends if _runs(b, n, dev, radius)]
 
 
 def _scipy_radius(pts, lengths, r, limit):
@@ -118,19 +133,8 @@ def _warp_op(backend, fn):
 
 
 @pytest.mark.parametrize("limit", LIMITS)
-@pytest.mark.parametrize("n,device", _params(100_000))
-@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("backend,n,device", _cases(BACKENDS, radius=True))
 def test_radius_search(benchmark, backend, n, device, limit):
-    if backend == "torch" and n > 100_000:
-        pytest.skip("brute-force reference beyond 100k points")
-    if backend == "scipy" and device != "cpu" or backend == "pykeops":
-        pytest.skip("scipy is the CPU peer; pykeops has no capped radius search")
-    if backend == "hashgrid" and device != "cuda":
-        pytest.skip("the plain wp.HashGrid kernel is the CUDA peer")
-    if backend in _VARIANTS and device != "cuda":
-        pytest.skip("A/B of the CUDA kernel variants (the loop insertion is the CPU default)")
-    if backend == "torch" and device == "cpu" and n > 10_000:
-        pytest.skip("CPU brute force at 100k takes minutes")
     pts, lengths = cloud_pair(n, device)
     r = 2.5 * VOXEL
     if backend == "scipy":
@@ -148,19 +152,10 @@ def test_radius_search(benchmark, backend, n, device, limit):
 
 
 @pytest.mark.parametrize("k", LIMITS)
-@pytest.mark.parametrize("n,device", _params(100_000))
-@pytest.mark.parametrize("backend", KNN_BACKENDS)
+@pytest.mark.parametrize("backend,n,device", _cases(KNN_BACKENDS, radius=False))
 def test_knn(benchmark, backend, n, device, k):
-    if backend == "torch" and n > 100_000:
-        pytest.skip("brute-force reference beyond 100k points")
-    if backend == "scipy" and device != "cpu":
-        pytest.skip("scipy is the CPU peer")
-    if backend == "pykeops" and (device != "cuda" or not _has_pykeops()):
+    if backend == "pykeops" and not _has_pykeops():
         pytest.skip("pykeops is the CUDA peer (needs `import pykeops`)")
-    if backend == "torch" and device == "cpu" and n > 10_000:
-        pytest.skip("CPU brute force at 100k takes minutes")
-    if backend in _VARIANTS and device != "cuda":
-        pytest.skip("A/B of the CUDA kernel variants (the loop insertion is the CPU default)")
     if backend == "pykeops" and n >= 1_000_000 and k != 32:
         pytest.skip("pykeops at 1M points takes seconds per call: k = 32 only (the issue's comparison point)")
     pts, lengths = cloud_pair(n, device)

@@ -110,16 +110,16 @@ def axis_cap(b: int) -> int:
     return max(2, min(MAX_AXIS, int((2.0**KEY_BITS / max(b, 1)) ** (1.0 / 3.0)) - 1))
 
 
-def _per_lane(n: int, device: torch.device) -> int:
-    # CUDA: 8 points per lane (enough threads to hide latency, few atomics); CPU: few long loops
-    return 8 if device.type == "cuda" else max(1, n // 64)
+def _box_launch(n: int, device: torch.device) -> tuple[int, int]:
+    """(threads, points per lane) of a ``cloud_ids_and_boxes`` launch over ``n`` points: CUDA 8 points per
+    lane (enough threads to hide latency, few atomics), CPU few long loops; whole warps."""
+    per = 8 if device.type == "cuda" else max(1, n // 64)
+    return -(-n // (32 * per)) * 32, per
 
 
 def _boxes(points: torch.Tensor, lengths: torch.Tensor, slots: torch.Tensor, status: torch.Tensor,
            cloud: torch.Tensor) -> None:
-    n = points.shape[0]
-    per = _per_lane(n, points.device)
-    threads = -(-n // (32 * per)) * 32
+    threads, per = _box_launch(points.shape[0], points.device)
     runtime.launch(cb.cloud_ids_and_boxes, threads,
                    [runtime.typed(points, runtime.vec3_dtype(points.dtype)), lengths, per, cloud, slots, status],
                    points.device)
@@ -229,9 +229,7 @@ class Workspace:
         plan = self.plans.get(key)
         if plan is None:
             # size every buffer first (growing one drops the plans), then take the views
-            s_slots = cb.NUM_SLOTS * b * 6
-            q_slots = s_slots if q_ids else 0
-            table = max(dense_capacity(n), 0) + 1
+            s_slots, q_slots, table = _plan_sizes(n, b, q_ids)
             sizes = {"head": (4 + s_slots + q_slots, torch.int32, _INT32_MAX),
                      "counts": (table, torch.int32, 0), "cell_lb": (table, torch.int32, None),
                      "ints": (3 * n + (nq if q_ids else 0), torch.int32, None),
@@ -245,14 +243,19 @@ class Workspace:
         return plan
 
 
+def _plan_sizes(n: int, b: int, q_ids: bool) -> tuple[int, int, int]:
+    """(support box slots, query box slots, dense table entries) of a counted build."""
+    s_slots = cb.NUM_SLOTS * b * 6
+    return s_slots, s_slots if q_ids else 0, max(dense_capacity(n), 0) + 1
+
+
 class _Plan:
     """Views of a :class:`Workspace` for one call signature, and the pieces of its build that do not change."""
 
     def __init__(self, ws: Workspace, n, nq, b, bq, q_ids, distinct_q, own_q_lengths, dtype):
         buf = ws.buffers
         head = buf["head"]
-        s_slots = cb.NUM_SLOTS * b * 6
-        q_slots = s_slots if q_ids else 0
+        s_slots, q_slots, table = _plan_sizes(n, b, q_ids)
         self.dense, self.num_cells, self.status = head[0:1], head[1:2], head[2:4]
         self.status_s, self.status_q = head[2:3], head[3:4]
         self.s_slots, self.q_slots = head[4:4 + s_slots], head[4 + s_slots:4 + s_slots + q_slots]
@@ -267,18 +270,16 @@ class _Plan:
         self.report = longs[4 * b:4 * b + 3 + b + bq]
         self.origin, self.cell = reals[:3 * b].view(b, 3), reals[3 * b:4 * b]
         self.cell2d = self.cell.view(b, 1)
-        table = max(dense_capacity(n), 0) + 1
         self.counts, self.cell_lb = buf["counts"][:table], buf["cell_lb"][:table]
         self.sorted_points = buf[f"points_{dtype}"][:n]
         self.vec = runtime.vec3_dtype(dtype)
         self.grid = CellGrid(self.sorted_points, self.sorted_index, self.origin, self.cell, self.dims, self.base,
                              self.cell_lb, self.no_lengths, ints[:0], self.num_cells, self.cloud)
         self.checks = PendingChecks(self.report, b, nq, n, distinct_q, own_q_lengths)
-        self.capacity = dense_capacity(n)
         self.axis_cap = wp.int64(axis_cap(b))
-        self.capacity_arg = wp.int64(self.capacity)
-        self.threads = -(-n // (32 * _per_lane(n, ws.device))) * 32
-        self.per_lane = _per_lane(n, ws.device)
+        self.capacity = wp.int64(dense_capacity(n))
+        self.box_s = _box_launch(n, ws.device)
+        self.box_q = _box_launch(nq, ws.device)
         self.sorted_typed = runtime.typed(self.sorted_points, self.vec)
         dev = ws.device
         # the build's launches, arguments packed once (runtime.PreparedLaunch); varying: the inputs and scalars
@@ -331,15 +332,14 @@ def _counted_build(s_points, s_lengths, q_points, q_lengths, min_cell: float, kn
     ws.clean = False
     vec = plan.vec
     wpts = runtime.typed(s_points, vec)
-    plan.boxes_s(plan.threads, [wpts, s_lengths, plan.per_lane, plan.cloud, plan.s_slots, plan.status_s])
+    plan.boxes_s(plan.box_s[0], [wpts, s_lengths, plan.box_s[1], plan.cloud, plan.s_slots, plan.status_s])
     if q_ids:
         qp = s_points if self_points else q_points
         ql = q_lengths if own_q_lengths else s_lengths
-        per = _per_lane(nq, device)
-        plan.boxes_q(-(-nq // (32 * per)) * 32, [runtime.typed(qp, vec), ql, per, plan.q_cloud, plan.q_slots,
-                                                  plan.status_q])
+        plan.boxes_q(plan.box_q[0], [runtime.typed(qp, vec), ql, plan.box_q[1], plan.q_cloud, plan.q_slots,
+                                     plan.status_q])
     plan.layout(1, [plan.s_slots, s_lengths, q_lengths if own_q_lengths else plan.no_lengths, plan.status,
-                    wp.float64(min_cell), int(knn_k), plan.axis_cap, plan.capacity_arg, plan.origin, plan.cell2d,
+                    wp.float64(min_cell), int(knn_k), plan.axis_cap, plan.capacity, plan.origin, plan.cell2d,
                     plan.dims, plan.base, plan.dense, plan.report])
     pending = plan.checks.start()
     plan.count(n, [wpts, plan.cloud, plan.origin, plan.cell, plan.dims, plan.base, plan.dense, plan.key_of,

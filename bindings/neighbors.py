@@ -132,12 +132,19 @@ def _device_checkable(q_points, s_points, s_lengths) -> bool:
     return q_points.shape[0] > 0 and s_points.shape[0] > 0 and s_lengths.numel() > 0
 
 
+def _checked_on_host(checked: bool, q_points, s_points, q_lengths, s_lengths) -> bool:
+    """The value checks of a ``checked`` call that takes a path without the checked grid build, done on the
+    host; returns False (what is left to check)."""
+    if checked:
+        check.query_support_values(q_points, s_points, q_lengths, s_lengths)
+    return False
+
+
 def radius_count(q_points, s_points, q_lengths, s_lengths, radius: float, checked: bool = False) -> torch.Tensor:
     """(Nq,) int64 number of same-cloud supports with squared distance < radius^2 (uncapped)."""
     device, nq = q_points.device, q_points.shape[0]
     if not _device_checkable(q_points, s_points, s_lengths):
-        if checked:
-            check.query_support_values(q_points, s_points, q_lengths, s_lengths)
+        _checked_on_host(checked, q_points, s_points, q_lengths, s_lengths)
         return torch.zeros(nq, dtype=torch.int64, device=device)
     q_points, s_points = q_points.contiguous(), s_points.contiguous()
     r2 = _scalar(q_points.dtype)(radius * radius)
@@ -157,15 +164,12 @@ def radius_search(q_points, s_points, q_lengths, s_lengths, radius: float, neigh
     value checks done here, see :func:`radius_search_unchecked`)."""
     device, nq, ns = q_points.device, q_points.shape[0], s_points.shape[0]
     if not _device_checkable(q_points, s_points, s_lengths):
-        if checked:
-            check.query_support_values(q_points, s_points, q_lengths, s_lengths)
+        _checked_on_host(checked, q_points, s_points, q_lengths, s_lengths)
         return torch.full((nq, neighbor_limit), ns, dtype=torch.int64, device=device)
     q_points, s_points = q_points.contiguous(), s_points.contiguous()
     limit = neighbor_limit
     if limit > k.CAPACITIES[-1]:
-        if checked:
-            check.query_support_values(q_points, s_points, q_lengths, s_lengths)
-            checked = False
+        checked = _checked_on_host(checked, q_points, s_points, q_lengths, s_lengths)
         # Larger than any compiled capacity: no query can return more than its neighbour count.
         top = int(radius_count(q_points, s_points, q_lengths, s_lengths, radius).max())
         limit = max(1, min(limit, top))
@@ -193,16 +197,13 @@ def knn(q_points, s_points, kk: int, q_lengths, s_lengths, checked: bool = False
     ``checked`` the value checks are done here, see :func:`knn_unchecked`)."""
     device, nq, ns = q_points.device, q_points.shape[0], s_points.shape[0]
     if not _device_checkable(q_points, s_points, s_lengths):
-        if checked:
-            check.query_support_values(q_points, s_points, q_lengths, s_lengths)
+        _checked_on_host(checked, q_points, s_points, q_lengths, s_lengths)
         return (torch.full((nq, kk), math.inf, dtype=q_points.dtype, device=device),
                 torch.full((nq, kk), ns, dtype=torch.int64, device=device))
     q_points, s_points = q_points.contiguous(), s_points.contiguous()
     width = kk
     if kk > k.CAPACITIES[-1]:
-        if checked:
-            check.query_support_values(q_points, s_points, q_lengths, s_lengths)
-            checked = False
+        checked = _checked_on_host(checked, q_points, s_points, q_lengths, s_lengths)
         # No query can have more candidates than its cloud holds.
         width = max(1, min(kk, int(s_lengths.max())))
     kernel = k.knn_select_kernel(width, _scalar(q_points.dtype), device.type == "cuda")

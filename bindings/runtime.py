@@ -96,35 +96,27 @@ def warp_device(device: torch.device) -> wp.Device:
 _raw_stream = getattr(torch._C, "_cuda_getCurrentRawStream", None)
 
 
-def _stream_for(device: torch.device) -> wp.Stream | None:
-    """The Warp stream wrapping torch's current stream of ``device`` (cached by its raw handle: building a
-    torch Stream object per launch costs several microseconds of host time)."""
-    if device.type != "cuda":
-        return None
-    index = device.index if device.index is not None else torch.cuda.current_device()
-    if _raw_stream is not None:
-        key = (index, _raw_stream(index))
-        stream = _streams.get(key)
-        if stream is not None:
-            return stream
-    ts = torch.cuda.current_stream(index)
-    key = (ts.device.index, ts.cuda_stream)
-    stream = _streams.get(key)
-    if stream is None:
-        stream = wp.stream_from_torch(ts)
-        _streams[key] = stream
-    return stream
-
-
 def stream_key(device: torch.device) -> tuple:
     """A cheap hashable identity of torch's current stream on ``device`` ((index, raw handle) on CUDA; the CPU
-    has one): what buffers reused between calls are keyed by, so work on other streams never shares them."""
+    has one): what Warp streams and buffers reused between calls are keyed by, so work on other streams never
+    shares them (building a torch Stream object per launch costs several microseconds of host time)."""
     if device.type != "cuda":
         return ("cpu",)
     index = device.index if device.index is not None else torch.cuda.current_device()
     if _raw_stream is not None:
         return (index, _raw_stream(index))
     return (index, torch.cuda.current_stream(index).cuda_stream)
+
+
+def _stream_for(device: torch.device) -> wp.Stream | None:
+    """The Warp stream wrapping torch's current stream of ``device`` (cached by :func:`stream_key`)."""
+    if device.type != "cuda":
+        return None
+    key = stream_key(device)
+    stream = _streams.get(key)
+    if stream is None:
+        stream = _streams[key] = wp.stream_from_torch(torch.cuda.current_stream(key[0]))
+    return stream
 
 
 @contextlib.contextmanager
