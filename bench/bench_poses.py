@@ -5,7 +5,8 @@ Beside inlier counting and ADD, ``extra_info["bandwidth_bound_ms"]`` is the time
 (inputs read once, outputs written once) take at H100 HBM3 bandwidth (3.35 TB/s), and
 ``extra_info["roofline_bound_ms"]`` = max(bytes / 3.35 TB/s, flops / 67 TFLOP/s fp32) also counts the arithmetic
 (for ADD / ADD-S the C^2 P (P) point evaluations dominate). On CUDA the previous Warp kernels run as
-"warp-legacy" beside the new ones (and the 4-poses-per-thread inlier counting as "warp-x4", the split ADD
+"warp-legacy" beside the new ones (and the 4-poses-per-thread inlier counting as "warp-x4", the streamed one
+(``kernels.inliers_streamed``) as "warp-stream", the split ADD
 with one pose pair per thread as "warp-x1"), and
 ``extra_info["device_ms"]`` is the GPU time per call (profiler kernel durations, no host reads): the number to
 set beside the bounds, while the median latency also pays Python, launch and the one validation read.
@@ -41,7 +42,7 @@ def _backends(device):
 
 def _inlier_backends(device):
     # "warp-x4": the previous register-blocked kernel (4 poses per thread), beside the wide default
-    return ("torch", "warp", "warp-x4", "warp-legacy") if device == "cuda" else ("torch", "warp")
+    return ("torch", "warp", "warp-stream", "warp-x4", "warp-legacy") if device == "cuda" else ("torch", "warp")
 
 
 @contextlib.contextmanager
@@ -56,9 +57,9 @@ def _binding_setting(name: str, value):
         setattr(bpo, name, old)
 
 
-# bench labels of the previous kernel variants: inlier counting with 4 poses per thread ("warp-x4") and the
-# split ADD with one pose pair per thread ("warp-x1")
-VARIANTS = {"warp-x4": ("WIDE", False), "warp-x1": ("ADD_PAIRS_PER_THREAD", 1)}
+# bench labels of kernel variants: inlier counting with 4 poses per thread ("warp-x4") or streamed poses over
+# correspondences held in registers ("warp-stream"), and the split ADD with one pose pair per thread ("warp-x1")
+VARIANTS = {"warp-x4": ("WIDE", False), "warp-stream": ("STREAMED", True), "warp-x1": ("ADD_PAIRS_PER_THREAD", 1)}
 
 
 def _variant_call(backend, fn):

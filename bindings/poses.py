@@ -8,7 +8,7 @@ from __future__ import annotations
 import torch
 import warp as wp
 
-from miretr_fast.kernels import poses as k
+from miretr_fast.kernels import inliers_streamed as ks, poses as k
 from . import runtime
 from .batching import offsets as segment_offsets
 from . import procrustes as _procrustes
@@ -37,6 +37,14 @@ WIDE = True
 WIDE_LANES = 32
 WIDE_MAX_QUADS_PER_THREAD = 255
 WIDE_MIN_POSES_CUDA = 50_000
+# Streamed counting (kernels.inliers_streamed: correspondences in registers, poses streamed past them): True
+# takes it on every device (bench label "warp-stream"); a group of threads holds all correspondences and walks
+# poses_per_group poses, chosen so that about STREAM_TARGET_THREADS threads run (at most STREAM_MAX_POSES per
+# group). On the CPU a thread is its own warp.
+STREAMED = False
+STREAM_LANES = 256
+STREAM_TARGET_THREADS = 1 << 20
+STREAM_MAX_POSES = 64
 DISTANCE_LANES = 64
 REFINE_LANES = 32
 
@@ -121,6 +129,8 @@ def _count_blocked(rot, trans, src, ref, tau: float, return_mask: bool, check: b
         counts = torch.zeros(c, dtype=torch.int64, device=device)
         return (counts, torch.zeros((c, p), dtype=torch.bool, device=device)) if return_mask else counts
     quads = -(-p // 4)
+    if STREAMED and src.dtype == torch.float32:
+        return _count_streamed(rot, trans, src, ref, tau, return_mask, check)
     if WIDE and src.dtype == torch.float32 and (device.type != "cuda" or c >= WIDE_MIN_POSES_CUDA):
         kernel, poses_per_block = k.count_inliers_wide, 8
         lanes = lanes_for(device, WIDE_LANES)
@@ -131,26 +141,66 @@ def _count_blocked(rot, trans, src, ref, tau: float, return_mask: bool, check: b
         chunk_quads = BLOCKED_CHUNK_QUADS if device.type == "cuda" else quads
     chunks = -(-quads // chunk_quads)
     counts = (torch.zeros if chunks > 1 else torch.empty)(c, dtype=torch.int64, device=device)
-    packed = return_mask and p % 4 == 0
-    if return_mask:
-        mask = torch.empty((c, p), dtype=torch.bool, device=device)
-        words = mask.view(torch.int32).view(-1) if packed else _placeholder(device, torch.int32)
-        bytes_ = _placeholder(device, torch.bool) if packed else mask.view(-1)
-    else:
-        mask = None
-        words, bytes_ = _placeholder(device, torch.int32), _placeholder(device, torch.bool)
+    words, bytes_, mask = _mask_views(c, p, return_mask, device)
+    packed = int(return_mask and p % 4 == 0)
     flags = torch.zeros(8, dtype=torch.int32, device=device) if check else _placeholder(device, torch.int32)
     runtime.launch(
         kernel, (-(-c // poses_per_block) * chunks, lanes),
         [m3(rot.detach()), v3(trans.detach()), v3(src.detach()), v3(ref.detach()), _scalar(tau * tau, src.dtype),
-         c, p, chunk_quads, chunks, int(return_mask), int(packed), int(check), words, bytes_, counts, flags],
+         c, p, chunk_quads, chunks, int(return_mask), packed, int(check), words, bytes_, counts, flags],
         device, block_dim=lanes,
     )
     if check:
-        values = flags.tolist()  # the call's one device-to-host read
-        for slot, name in enumerate(("R", "t", "src", "ref")):
-            if values[slot]:
-                raise ValueError(f"{name} contains NaN or inf")
+        _raise_count_flags(flags)
+    return (counts, mask) if return_mask else counts
+
+
+def _mask_views(c: int, p: int, return_mask: bool, device: torch.device):
+    """(mask words, mask bytes, mask) kernel arguments: the (C, P) bool mask viewed as int32 words when
+    P % 4 == 0 (packed stores), else as bytes; placeholders for the unused view (and without a mask)."""
+    if not return_mask:
+        return _placeholder(device, torch.int32), _placeholder(device, torch.bool), None
+    mask = torch.empty((c, p), dtype=torch.bool, device=device)
+    if p % 4 == 0:
+        return mask.view(torch.int32).view(-1), _placeholder(device, torch.bool), mask
+    return _placeholder(device, torch.int32), mask.view(-1), mask
+
+
+def _raise_count_flags(flags: torch.Tensor) -> None:
+    values = flags.tolist()  # the call's one device-to-host read
+    for slot, name in enumerate(("R", "t", "src", "ref")):
+        if values[slot]:
+            raise ValueError(f"{name} contains NaN or inf")
+
+
+def stream_layout(c: int, p: int, device: torch.device) -> tuple[int, int, int]:
+    """(threads per group, poses per group, warp width) of the streamed counting kernel for C poses over P
+    correspondences: two quads per thread, groups a whole number of warps, and enough groups for about
+    ``STREAM_TARGET_THREADS`` threads."""
+    warp_width = 32 if device.type == "cuda" else 1
+    per_group = -(-(-(-p // 4)) // 2)
+    per_group = -(-per_group // warp_width) * warp_width
+    poses = -(-c * per_group // STREAM_TARGET_THREADS)
+    return per_group, max(1, min(STREAM_MAX_POSES, poses)), warp_width
+
+
+def _count_streamed(rot, trans, src, ref, tau: float, return_mask: bool, check: bool):
+    device, c, p = src.device, rot.shape[0], src.shape[0]
+    per_group, poses, warp_width = stream_layout(c, p, device)
+    groups = -(-c // poses)
+    counts = torch.zeros(c, dtype=torch.int64, device=device)
+    words, bytes_, mask = _mask_views(c, p, return_mask, device)
+    flags = torch.zeros(8, dtype=torch.int32, device=device) if check else _placeholder(device, torch.int32)
+    vec = wp.vec3f
+    runtime.launch(
+        ks.count_inliers_streamed, groups * per_group,
+        [m3(rot.detach().contiguous()), v3(trans.detach().contiguous()), v3(src.detach()), v3(ref.detach()),
+         wp.float32(-tau * tau), vec(float("inf"), float("inf"), float("inf")), c, p, per_group, poses, warp_width, int(return_mask),
+         int(return_mask and p % 4 == 0), int(check), words, bytes_, counts, flags],
+        device, block_dim=lanes_for(device, STREAM_LANES),
+    )
+    if check:
+        _raise_count_flags(flags)
     return (counts, mask) if return_mask else counts
 
 

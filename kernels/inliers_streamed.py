@@ -1,0 +1,208 @@
+"""Streamed inlier counting: the correspondences stay in registers, the poses stream past them.
+
+``dim = groups * threads_per_group`` (1D). The threads of a group hold all correspondences of the shared
+set, two quads of 4 each (quads ``i`` and ``i + threads_per_group``, so the lanes of a warp hold consecutive
+quads and every mask store of a warp is one contiguous 128-byte line), and walk the group's
+``poses_per_group`` poses in order. Per pose a thread loads R, t (one warp-uniform address: a broadcast from
+L1), tests its 8 correspondences (12 FMA-chain ops and 3 for the norm each, ``kernels.poses.residual_sq``),
+writes its two mask words and adds its count into a warp sum (``__reduce_add_sync``); the warp's first lane
+adds the sum to the pose's count with one integer atomic (skipped when zero; integer atomics keep the
+counts deterministic). Registers hold 8 correspondences and one pose, about a third of the wide kernel's
+8 poses plus their loads, so several times more warps stay resident to hide the load latency.
+
+Slots past the cloud read a clamped real correspondence and ref = +inf: their residual is +inf (never an
+inlier) with no per-test bounds check. The fused input check (``check``) looks at the real points only.
+On CUDA ``threads_per_group`` is a multiple of 32 (``warp_width``), so a warp never spans two groups and
+the warp sum sees one pose; on the CPU ``warp_width`` is 1 and every thread adds its own count.
+"""
+from typing import Any
+
+import warp as wp
+
+from miretr_fast.kernels.poses import flag_non_finite_quad, store_quad
+
+wp.set_module_options({"enable_backward": False})
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
+return (int32_t)__reduce_add_sync(0xffffffffu, (unsigned)x);
+#elif defined(__CUDA_ARCH__)
+int v = x;
+for (int m = 16; m > 0; m >>= 1) v += __shfl_xor_sync(0xffffffffu, v, m);
+return v;
+#else
+return x;
+#endif
+""")
+def warp_sum_i32(x: int) -> int: ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+return __popc(a) + __popc(b);
+#else
+return __builtin_popcount(a) + __builtin_popcount(b);
+#endif
+""")
+def popcount2(a: wp.uint32, b: wp.uint32) -> int: ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+unsigned lo = __byte_perm(__float_as_uint(n0), __float_as_uint(n1), 0x0073);
+unsigned hi = __byte_perm(__float_as_uint(n2), __float_as_uint(n3), 0x0073);
+return (__byte_perm(lo, hi, 0x5410) >> 7) & 0x01010101u;
+#else
+unsigned u0, u1, u2, u3;
+__builtin_memcpy(&u0, &n0, 4);
+__builtin_memcpy(&u1, &n1, 4);
+__builtin_memcpy(&u2, &n2, 4);
+__builtin_memcpy(&u3, &n3, 4);
+return (u0 >> 31) | ((u1 >> 31) << 8) | ((u2 >> 31) << 16) | ((u3 >> 31) << 24);
+#endif
+""")
+def sign_word(n0: wp.float32, n1: wp.float32, n2: wp.float32, n3: wp.float32) -> wp.uint32:
+    """Byte i is 1 where n_i has its sign bit set (n_i < 0): 3 byte permutes, a shift and a mask on CUDA."""
+    ...
+
+
+@wp.func_native("return rot.data[c];")
+def pose_rotation(rot: wp.array(dtype=wp.mat33f), c: int) -> wp.mat33f:
+    """rot[c] of a contiguous array by raw pointer (no index wrap, a 32x32->64 bit address multiply)."""
+    ...
+
+
+@wp.func_native("return trans.data[c];")
+def pose_translation(trans: wp.array(dtype=wp.vec3f), c: int) -> wp.vec3f: ...
+
+
+@wp.func_native("words.data[i] = (wp::int32)w;")
+def store_word(words: wp.array(dtype=wp.int32), i: wp.int64, w: wp.uint32): ...
+
+
+@wp.func
+def excess(r: wp.mat33f, t: wp.vec3f, x: wp.vec3f, y: wp.vec3f, neg_tau_sq: wp.float32):
+    """|R x + t - y|^2 - tau^2 in 15 ops: per component one add and three FMAs, then three FMAs for the norm
+    seeded with -tau^2 (negative: an inlier)."""
+    d0 = (t[0] - y[0]) + r[0, 0] * x[0] + r[0, 1] * x[1] + r[0, 2] * x[2]
+    d1 = (t[1] - y[1]) + r[1, 0] * x[0] + r[1, 1] * x[1] + r[1, 2] * x[2]
+    d2 = (t[2] - y[2]) + r[2, 0] * x[0] + r[2, 1] * x[1] + r[2, 2] * x[2]
+    return neg_tau_sq + d0 * d0 + d1 * d1 + d2 * d2
+
+
+@wp.func
+def inlier_word(r: wp.mat33f, t: wp.vec3f, x0: wp.vec3f, x1: wp.vec3f, x2: wp.vec3f, x3: wp.vec3f,
+                y0: wp.vec3f, y1: wp.vec3f, y2: wp.vec3f, y3: wp.vec3f, neg_tau_sq: wp.float32):
+    """Mask word of 4 correspondences under one pose: byte i is 1 where point i is an inlier."""
+    return sign_word(excess(r, t, x0, y0, neg_tau_sq), excess(r, t, x1, y1, neg_tau_sq),
+                     excess(r, t, x2, y2, neg_tau_sq), excess(r, t, x3, y3, neg_tau_sq))
+
+
+@wp.func
+def load_quad(src: wp.array(dtype=Any), ref: wp.array(dtype=Any), q: int, num_points: int, far: Any,
+              check: int, flags: wp.array(dtype=wp.int32)):
+    """Correspondences 4q .. 4q + 3 (x0..x3 from ``src``, y0..y3 from ``ref``) and how many are real;
+    slots past the cloud get a clamped real src point and ref = ``far`` (+inf), an outlier for every pose."""
+    p = 4 * q
+    last = num_points - 1
+    nvalid = wp.max(wp.min(num_points - p, 4), 0)
+    i0 = wp.min(p, last)
+    i1 = wp.min(p + 1, last)
+    i2 = wp.min(p + 2, last)
+    i3 = wp.min(p + 3, last)
+    x0 = src[i0]
+    x1 = src[i1]
+    x2 = src[i2]
+    x3 = src[i3]
+    y0 = ref[i0]
+    y1 = ref[i1]
+    y2 = ref[i2]
+    y3 = ref[i3]
+    if check != 0:
+        flag_non_finite_quad(x0, x1, x2, x3, y0, y1, y2, y3, flags)
+    if nvalid < 1:
+        y0 = far
+    if nvalid < 2:
+        y1 = far
+    if nvalid < 3:
+        y2 = far
+    if nvalid < 4:
+        y3 = far
+    return x0, x1, x2, x3, y0, y1, y2, y3, nvalid
+
+
+@wp.kernel
+def count_inliers_streamed(
+    rot: wp.array(dtype=wp.mat33f),
+    trans: wp.array(dtype=wp.vec3f),
+    src: wp.array(dtype=wp.vec3f),
+    ref: wp.array(dtype=wp.vec3f),
+    neg_tau_sq: wp.float32,
+    far: wp.vec3f,
+    num_poses: int,
+    num_points: int,
+    threads_per_group: int,
+    poses_per_group: int,
+    warp_width: int,
+    write_mask: int,
+    packed: int,
+    check: int,
+    mask_words: wp.array(dtype=wp.int32),
+    mask_bytes: wp.array(dtype=wp.bool),
+    counts: wp.array(dtype=wp.int64),
+    flags: wp.array(dtype=wp.int32),
+):
+    tid = wp.tid()
+    g = tid // threads_per_group
+    i = tid - g * threads_per_group
+    num_quads = (num_points + 3) // 4
+    qa = i
+    qb = i + threads_per_group
+    check_points = int(0)
+    if check != 0 and g == 0:
+        check_points = 1
+    xa0, xa1, xa2, xa3, ya0, ya1, ya2, ya3, na = load_quad(src, ref, qa, num_points, far, check_points, flags)
+    xb0, xb1, xb2, xb3, yb0, yb1, yb2, yb3, nb = load_quad(src, ref, qb, num_points, far, check_points, flags)
+    c_begin = g * poses_per_group
+    c_end = wp.min(c_begin + poses_per_group, num_poses)
+    if check != 0 and i < poses_per_group and c_begin + i < c_end:
+        if not wp.isfinite(rot[c_begin + i]):
+            flags[0] = 1
+        if not wp.isfinite(trans[c_begin + i]):
+            flags[1] = 1
+    words_per_pose = wp.int64(num_points // 4)
+    word_a = wp.int64(c_begin) * words_per_pose + wp.int64(qa)
+    word_b = word_a + wp.int64(threads_per_group)
+    store_a = write_mask != 0 and qa < num_quads
+    store_b = write_mask != 0 and qb < num_quads
+    head = i % warp_width == 0
+    if write_mask != 0 and packed != 0:
+        # the packed-mask loop (P % 4 == 0): one 32-bit store per quad, word indices carried along
+        for c in range(c_begin, c_end):
+            r = pose_rotation(rot, c)
+            t = pose_translation(trans, c)
+            wa = inlier_word(r, t, xa0, xa1, xa2, xa3, ya0, ya1, ya2, ya3, neg_tau_sq)
+            wb = inlier_word(r, t, xb0, xb1, xb2, xb3, yb0, yb1, yb2, yb3, neg_tau_sq)
+            if store_a:
+                store_word(mask_words, word_a, wa)
+            if store_b:
+                store_word(mask_words, word_b, wb)
+            word_a += words_per_pose
+            word_b += words_per_pose
+            s = warp_sum_i32(popcount2(wa, wb))
+            if head and s > 0:
+                wp.atomic_add(counts, c, wp.int64(s))
+    else:
+        for c in range(c_begin, c_end):
+            r = pose_rotation(rot, c)
+            t = pose_translation(trans, c)
+            wa = inlier_word(r, t, xa0, xa1, xa2, xa3, ya0, ya1, ya2, ya3, neg_tau_sq)
+            wb = inlier_word(r, t, xb0, xb1, xb2, xb3, yb0, yb1, yb2, yb3, neg_tau_sq)
+            if store_a:
+                store_quad(int(wa), c, qa, na, num_points, 0, mask_words, mask_bytes)
+            if store_b:
+                store_quad(int(wb), c, qb, nb, num_points, 0, mask_words, mask_bytes)
+            s = warp_sum_i32(popcount2(wa, wb))
+            if head and s > 0:
+                wp.atomic_add(counts, c, wp.int64(s))
