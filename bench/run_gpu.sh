@@ -7,7 +7,8 @@
 #   SWEEP=1 BENCHES="pyramid:25" bash bench/run_gpu.sh       # also the one-table sweep of all Sinkhorn kernels
 #   SWEEP=1 SWEEP_ARGS="--sizes 256 --families torch,staged" ...  # a subset of the sweep
 #   NO_PROFILE=1 TESTS=tests/test_poses.py BENCHES=poses:40 bash bench/run_gpu.sh   # without the overhead profile
-#   PROFILES="radius:100000 hashgrid:100000 knn:50000 register" ...  # tools/profile_stages.py, one file each
+#   PROFILES="radius:100000 hashgrid:100000 knn:50000 register add inliers:100000 inliers+s:100000" ...
+#                                                           # tools/profile_stages.py, one file each
 #   HOSTLINES="radius:100000" ...  # tools/profile_host_lines.py: throughput, latency, peer, per-line host time
 # Warp must be importable (on the GPU machine: `source .device/pN/install.sh` first). Results land in $OUT:
 # info.txt (versions, device, overhead profile), cuda-tests.log and benches.tgz (b_<name>.json, re-packed after
@@ -45,11 +46,12 @@ for item in ${HOSTLINES:-}; do  # HOSTLINES="radius:100000 knn:50000": tools/pro
   timeout 120 python3 tools/profile_host_lines.py --stage "$stage" --points "$points" >"$OUT/host-lines-$stage-$points.txt" 2>&1
   grep -m3 "us/call" "$OUT/host-lines-$stage-$points.txt"
 done
-for prof in ${PROFILES:-}; do  # PROFILES="radius:100000 knn:50000 register": tools/profile_stages.py views
+for prof in ${PROFILES:-}; do  # PROFILES="radius:100000 knn:50000 register add inliers+s:100000": profile_stages.py
   stage=${prof%%:*}; points=""; [[ $prof == *:* ]] && points="--points ${prof#*:}"
-  timeout 120 python3 tools/profile_stages.py --stage "$stage" $points --repeats 10 --rows 25 \
-    >"$OUT/profile-${stage}${points:+-${prof#*:}}.txt" 2>&1
-  grep -m1 "wall" "$OUT/profile-${stage}${points:+-${prof#*:}}.txt"
+  extra=""; [[ $stage == *+s ]] && { stage=${stage%+s}; extra="--streamed"; }  # inliers+s: the streamed kernel
+  file="$OUT/profile-${stage}${extra:+-streamed}${points:+-${prof#*:}}.txt"
+  timeout 120 python3 tools/profile_stages.py --stage "$stage" $points $extra --repeats 10 --rows 25 >"$file" 2>&1
+  grep -m1 "wall" "$file"
 done
 echo "== benchmarks"
 for item in ${BENCHES:-sinkhorn%B128:60 procrustes:60 poses:60 pyramid:25 neighbors.test_radius_search%100000:60 neighbors.test_knn%32:90 grid_subsample:30 data:30 train:60 kpconv:40 attention:90 geodesic:30 pipeline:90}; do

@@ -7,7 +7,9 @@ and launch counts.
 ``--stage forward`` profiles the model's forward alone, ``train`` one training step (forward, losses,
 backward, Adam) on the same scene; ``knn`` / ``radius`` one kNN (k = 32) / radius search (limit 16) on the
 neighbour benchmark's cloud pair of ``--points`` points, ``hashgrid`` the radius benchmark's HashGrid peer
-on the same pair (CUDA). Wall time well above the summed kernel time means the stage is bound by
+on the same pair (CUDA); ``add`` the pose benchmark's pairwise ADD (256 poses x 2048 model points), ``inliers``
+its inlier counting with the mask (``--points`` poses x 4096 correspondences; ``--streamed`` takes the streamed
+kernel). Wall time well above the summed kernel time means the stage is bound by
 Python and launch overhead, not by the kernels.
 """
 from __future__ import annotations
@@ -27,7 +29,24 @@ import miretr_fast  # noqa: E402
 from bench import bench_pipeline  # noqa: E402
 
 
+def _pose_callable(stage: str, device: str, backend: str, points: int):
+    from bench.bench_poses import MODEL_POINTS, SHARED, poses  # noqa: PLC0415
+    from miretr_fast import ops  # noqa: PLC0415
+
+    g = torch.Generator().manual_seed(1)
+    if stage == "add":
+        rot, trans = poses(256, device)
+        pts = torch.randn(MODEL_POINTS, 3, generator=g).to(device)
+        return lambda: ops.pairwise_add(rot, trans, pts, backend=backend)
+    rot, trans = poses(points, device)
+    src = torch.randn(SHARED, 3, generator=g).to(device)
+    ref = src + 0.05 * torch.randn(SHARED, 3, generator=g).to(device)
+    return lambda: ops.count_inliers(rot, trans, src, ref, 0.1, return_mask=True, backend=backend)
+
+
 def _callable(stage: str, device: str, backend: str, points: int):
+    if stage in ("add", "inliers"):
+        return _pose_callable(stage, device, backend, points)
     if stage in ("knn", "radius", "hashgrid"):
         from bench.bench_neighbors import VOXEL, cloud_pair  # noqa: PLC0415
         from miretr_fast import ops  # noqa: PLC0415
@@ -62,13 +81,18 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--backend", default="warp")
-    p.add_argument("--stage", default="register", choices=["register", "forward", "train", "knn", "radius", "hashgrid"])
+    p.add_argument("--stage", default="register", choices=["register", "forward", "train", "knn", "radius", "hashgrid", "add", "inliers"])
+    p.add_argument("--streamed", action="store_true", help="inliers: the streamed counting kernel")
     p.add_argument("--points", type=int, default=50_000, help="cloud size of the knn / radius stages")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--rows", type=int, default=30)
     p.add_argument("--python", action="store_true",
                    help="also cProfile the calls: Python functions by own time (where host time goes)")
     args = p.parse_args(argv)
+    if args.streamed:
+        from miretr_fast.bindings import poses as bpo  # noqa: PLC0415
+
+        bpo.STREAMED = True
     run = _callable(args.stage, args.device, args.backend, args.points)
     cuda = args.device.startswith("cuda")
     sync = torch.cuda.synchronize if cuda else (lambda: None)
