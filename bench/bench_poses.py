@@ -41,31 +41,35 @@ def _backends(device):
 
 
 def _inlier_backends(device):
-    # "warp-x4": the previous register-blocked kernel (4 poses per thread), beside the wide default
-    return ("torch", "warp", "warp-stream", "warp-x4", "warp-legacy") if device == "cuda" else ("torch", "warp")
+    # the register-blocked kernels (4 and 8 poses per thread) and the streamed one beside the default
+    return ("torch", "warp", "warp-stream", "warp-wide", "warp-x4", "warp-legacy") if device == "cuda" else ("torch", "warp")
 
 
 @contextlib.contextmanager
-def _binding_setting(name: str, value):
+def _binding_settings(settings: dict):
     from miretr_fast.bindings import poses as bpo  # noqa: PLC0415
 
-    old = getattr(bpo, name)
-    setattr(bpo, name, value)
+    old = {name: getattr(bpo, name) for name in settings}
+    for name, value in settings.items():
+        setattr(bpo, name, value)
     try:
         yield
     finally:
-        setattr(bpo, name, old)
+        for name, value in old.items():
+            setattr(bpo, name, value)
 
 
-# bench labels of kernel variants: inlier counting with 4 poses per thread ("warp-x4") or streamed poses over
-# correspondences held in registers ("warp-stream"), and the split ADD with one pose pair per thread ("warp-x1")
-VARIANTS = {"warp-x4": ("WIDE", False), "warp-stream": ("STREAMED", True), "warp-x1": ("ADD_PAIRS_PER_THREAD", 1)}
+# bench labels of kernel variants: inlier counting with 4 poses per thread ("warp-x4"), 8 ("warp-wide", from
+# 50k poses) or streamed poses over correspondences held in registers ("warp-stream", at every size), and the
+# split ADD with one pose pair per thread ("warp-x1")
+VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False}, "warp-stream": {"STREAMED": True},
+            "warp-wide": {"STREAMED": False}, "warp-x1": {"ADD_PAIRS_PER_THREAD": 1}}
 
 
 def _variant_call(backend, fn):
     if backend in VARIANTS:
         def call():
-            with _binding_setting(*VARIANTS[backend]):
+            with _binding_settings(VARIANTS[backend]):
                 return fn("warp")
         return call
     return backend_call(backend, fn)

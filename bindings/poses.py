@@ -37,11 +37,14 @@ WIDE = True
 WIDE_LANES = 32
 WIDE_MAX_QUADS_PER_THREAD = 255
 WIDE_MIN_POSES_CUDA = 50_000
-# Streamed counting (kernels.inliers_streamed: correspondences in registers, poses streamed past them): True
-# takes it on every device (bench label "warp-stream"); a group of threads holds all correspondences and walks
-# poses_per_group poses, chosen so that about STREAM_TARGET_THREADS threads run (at most STREAM_MAX_POSES per
-# group). On the CPU a thread is its own warp.
-STREAMED = False
+# Streamed counting (kernels.inliers_streamed: correspondences in registers, poses streamed past them), float32:
+# None (auto) takes it on CUDA from STREAM_MIN_POSES_CUDA poses (H100 run 12: 0.503 vs 0.646 ms GPU time at
+# 100k poses, a tie at 10k, 2x slower at 1k where its one-pose groups leave too little work per thread); True
+# on every device and size (bench label "warp-stream"), False never ("warp-wide"). A group of threads holds all
+# correspondences and walks poses_per_group poses, chosen so that about STREAM_TARGET_THREADS threads run (at
+# most STREAM_MAX_POSES per group). On the CPU a thread is its own warp.
+STREAMED = None
+STREAM_MIN_POSES_CUDA = 50_000
 STREAM_LANES = 256
 STREAM_TARGET_THREADS = 1 << 20
 STREAM_MAX_POSES = 64
@@ -129,7 +132,8 @@ def _count_blocked(rot, trans, src, ref, tau: float, return_mask: bool, check: b
         counts = torch.zeros(c, dtype=torch.int64, device=device)
         return (counts, torch.zeros((c, p), dtype=torch.bool, device=device)) if return_mask else counts
     quads = -(-p // 4)
-    if STREAMED and src.dtype == torch.float32:
+    if src.dtype == torch.float32 and (STREAMED or (STREAMED is None and device.type == "cuda"
+                                                    and c >= STREAM_MIN_POSES_CUDA)):
         return _count_streamed(rot, trans, src, ref, tau, return_mask, check)
     if WIDE and src.dtype == torch.float32 and (device.type != "cuda" or c >= WIDE_MIN_POSES_CUDA):
         kernel, poses_per_block = k.count_inliers_wide, 8
@@ -191,10 +195,12 @@ def _count_streamed(rot, trans, src, ref, tau: float, return_mask: bool, check: 
     counts = torch.zeros(c, dtype=torch.int64, device=device)
     words, bytes_, mask = _mask_views(c, p, return_mask, device)
     flags = torch.zeros(8, dtype=torch.int32, device=device) if check else _placeholder(device, torch.int32)
+    rot, trans = rot.detach(), trans.detach()
+    rows = torch.cat((rot, trans.unsqueeze(-1)), dim=-1)  # (C, 3, 4): pose rows (R_k., t_k), 16-byte aligned
     vec = wp.vec3f
     runtime.launch(
         ks.count_inliers_streamed, groups * per_group,
-        [m3(rot.detach().contiguous()), v3(trans.detach().contiguous()), v3(src.detach()), v3(ref.detach()),
+        [m3(rot), v3(trans), runtime.typed(rows.view(-1, 4), wp.vec4f), v3(src.detach()), v3(ref.detach()),
          wp.float32(-tau * tau), vec(float("inf"), float("inf"), float("inf")), c, p, per_group, poses, warp_width, int(return_mask),
          int(return_mask and p % 4 == 0), int(check), words, bytes_, counts, flags],
         device, block_dim=lanes_for(device, STREAM_LANES),

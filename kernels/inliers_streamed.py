@@ -50,9 +50,11 @@ def popcount2(a: wp.uint32, b: wp.uint32) -> int: ...
 
 @wp.func_native("""
 #if defined(__CUDA_ARCH__)
-unsigned lo = __byte_perm(__float_as_uint(n0), __float_as_uint(n1), 0x0073);
-unsigned hi = __byte_perm(__float_as_uint(n2), __float_as_uint(n3), 0x0073);
-return (__byte_perm(lo, hi, 0x5410) >> 7) & 0x01010101u;
+unsigned lo, hi, w;
+asm("prmt.b32 %0, %1, %2, 0x00FB;" : "=r"(lo) : "r"(__float_as_uint(n0)), "r"(__float_as_uint(n1)));
+asm("prmt.b32 %0, %1, %2, 0x00FB;" : "=r"(hi) : "r"(__float_as_uint(n2)), "r"(__float_as_uint(n3)));
+asm("prmt.b32 %0, %1, %2, 0x5410;" : "=r"(w) : "r"(lo), "r"(hi));
+return w & 0x01010101u;
 #else
 unsigned u0, u1, u2, u3;
 __builtin_memcpy(&u0, &n0, 4);
@@ -63,18 +65,23 @@ return (u0 >> 31) | ((u1 >> 31) << 8) | ((u2 >> 31) << 16) | ((u3 >> 31) << 24);
 #endif
 """)
 def sign_word(n0: wp.float32, n1: wp.float32, n2: wp.float32, n3: wp.float32) -> wp.uint32:
-    """Byte i is 1 where n_i has its sign bit set (n_i < 0): 3 byte permutes, a shift and a mask on CUDA."""
+    """Byte i is 1 where n_i has its sign bit set (n_i < 0): on CUDA three byte permutes that replicate the
+    sign bytes (``prmt`` selector nibbles with bit 3 set) and one mask."""
     ...
 
 
-@wp.func_native("return rot.data[c];")
-def pose_rotation(rot: wp.array(dtype=wp.mat33f), c: int) -> wp.mat33f:
-    """rot[c] of a contiguous array by raw pointer (no index wrap, a 32x32->64 bit address multiply)."""
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+float4 v = __ldg(reinterpret_cast<const float4*>(rows.data) + i);
+return wp::vec4f(v.x, v.y, v.z, v.w);
+#else
+return rows.data[i];
+#endif
+""")
+def pose_row(rows: wp.array(dtype=wp.vec4f), i: int) -> wp.vec4f:
+    """Row i of the packed poses, (R_k0, R_k1, R_k2, t_k) of pose i // 3: one 16-byte load on CUDA (the
+    binding's packed tensor is 16-byte aligned and contiguous)."""
     ...
-
-
-@wp.func_native("return trans.data[c];")
-def pose_translation(trans: wp.array(dtype=wp.vec3f), c: int) -> wp.vec3f: ...
 
 
 @wp.func_native("words.data[i] = (wp::int32)w;")
@@ -82,21 +89,21 @@ def store_word(words: wp.array(dtype=wp.int32), i: wp.int64, w: wp.uint32): ...
 
 
 @wp.func
-def excess(r: wp.mat33f, t: wp.vec3f, x: wp.vec3f, y: wp.vec3f, neg_tau_sq: wp.float32):
-    """|R x + t - y|^2 - tau^2 in 15 ops: per component one add and three FMAs, then three FMAs for the norm
-    seeded with -tau^2 (negative: an inlier)."""
-    d0 = (t[0] - y[0]) + r[0, 0] * x[0] + r[0, 1] * x[1] + r[0, 2] * x[2]
-    d1 = (t[1] - y[1]) + r[1, 0] * x[0] + r[1, 1] * x[1] + r[1, 2] * x[2]
-    d2 = (t[2] - y[2]) + r[2, 0] * x[0] + r[2, 1] * x[1] + r[2, 2] * x[2]
+def excess(r0: wp.vec4f, r1: wp.vec4f, r2: wp.vec4f, x: wp.vec3f, y: wp.vec3f, neg_tau_sq: wp.float32):
+    """|R x + t - y|^2 - tau^2 from the pose rows (R_k., t_k) in 15 ops: per component one add and three FMAs,
+    then three FMAs for the norm seeded with -tau^2 (negative: an inlier)."""
+    d0 = (r0[3] - y[0]) + r0[0] * x[0] + r0[1] * x[1] + r0[2] * x[2]
+    d1 = (r1[3] - y[1]) + r1[0] * x[0] + r1[1] * x[1] + r1[2] * x[2]
+    d2 = (r2[3] - y[2]) + r2[0] * x[0] + r2[1] * x[1] + r2[2] * x[2]
     return neg_tau_sq + d0 * d0 + d1 * d1 + d2 * d2
 
 
 @wp.func
-def inlier_word(r: wp.mat33f, t: wp.vec3f, x0: wp.vec3f, x1: wp.vec3f, x2: wp.vec3f, x3: wp.vec3f,
-                y0: wp.vec3f, y1: wp.vec3f, y2: wp.vec3f, y3: wp.vec3f, neg_tau_sq: wp.float32):
+def inlier_word(r0: wp.vec4f, r1: wp.vec4f, r2: wp.vec4f, x0: wp.vec3f, x1: wp.vec3f, x2: wp.vec3f,
+                x3: wp.vec3f, y0: wp.vec3f, y1: wp.vec3f, y2: wp.vec3f, y3: wp.vec3f, neg_tau_sq: wp.float32):
     """Mask word of 4 correspondences under one pose: byte i is 1 where point i is an inlier."""
-    return sign_word(excess(r, t, x0, y0, neg_tau_sq), excess(r, t, x1, y1, neg_tau_sq),
-                     excess(r, t, x2, y2, neg_tau_sq), excess(r, t, x3, y3, neg_tau_sq))
+    return sign_word(excess(r0, r1, r2, x0, y0, neg_tau_sq), excess(r0, r1, r2, x1, y1, neg_tau_sq),
+                     excess(r0, r1, r2, x2, y2, neg_tau_sq), excess(r0, r1, r2, x3, y3, neg_tau_sq))
 
 
 @wp.func
@@ -136,6 +143,7 @@ def load_quad(src: wp.array(dtype=Any), ref: wp.array(dtype=Any), q: int, num_po
 def count_inliers_streamed(
     rot: wp.array(dtype=wp.mat33f),
     trans: wp.array(dtype=wp.vec3f),
+    rows: wp.array(dtype=wp.vec4f),
     src: wp.array(dtype=wp.vec3f),
     ref: wp.array(dtype=wp.vec3f),
     neg_tau_sq: wp.float32,
@@ -176,14 +184,31 @@ def count_inliers_streamed(
     word_b = word_a + wp.int64(threads_per_group)
     store_a = write_mask != 0 and qa < num_quads
     store_b = write_mask != 0 and qb < num_quads
-    head = i % warp_width == 0
+    # a warp's first lane adds its warp's count when positive; the others never (one compare per pose)
+    floor = int(2147483647)
+    if i % warp_width == 0:
+        floor = 0
+    # the next pose's rows are loaded one iteration ahead (their L2 latency overlaps this pose's tests)
+    last_row = 3 * (c_end - 1)
+    r0 = pose_row(rows, last_row)
+    r1 = r0
+    r2 = r0
+    if c_begin < c_end:
+        r0 = pose_row(rows, 3 * c_begin)
+        r1 = pose_row(rows, 3 * c_begin + 1)
+        r2 = pose_row(rows, 3 * c_begin + 2)
     if write_mask != 0 and packed != 0:
         # the packed-mask loop (P % 4 == 0): one 32-bit store per quad, word indices carried along
         for c in range(c_begin, c_end):
-            r = pose_rotation(rot, c)
-            t = pose_translation(trans, c)
-            wa = inlier_word(r, t, xa0, xa1, xa2, xa3, ya0, ya1, ya2, ya3, neg_tau_sq)
-            wb = inlier_word(r, t, xb0, xb1, xb2, xb3, yb0, yb1, yb2, yb3, neg_tau_sq)
+            p0 = r0
+            p1 = r1
+            p2 = r2
+            nxt = wp.min(3 * (c + 1), last_row)
+            r0 = pose_row(rows, nxt)
+            r1 = pose_row(rows, nxt + 1)
+            r2 = pose_row(rows, nxt + 2)
+            wa = inlier_word(p0, p1, p2, xa0, xa1, xa2, xa3, ya0, ya1, ya2, ya3, neg_tau_sq)
+            wb = inlier_word(p0, p1, p2, xb0, xb1, xb2, xb3, yb0, yb1, yb2, yb3, neg_tau_sq)
             if store_a:
                 store_word(mask_words, word_a, wa)
             if store_b:
@@ -191,18 +216,23 @@ def count_inliers_streamed(
             word_a += words_per_pose
             word_b += words_per_pose
             s = warp_sum_i32(popcount2(wa, wb))
-            if head and s > 0:
+            if s > floor:
                 wp.atomic_add(counts, c, wp.int64(s))
     else:
         for c in range(c_begin, c_end):
-            r = pose_rotation(rot, c)
-            t = pose_translation(trans, c)
-            wa = inlier_word(r, t, xa0, xa1, xa2, xa3, ya0, ya1, ya2, ya3, neg_tau_sq)
-            wb = inlier_word(r, t, xb0, xb1, xb2, xb3, yb0, yb1, yb2, yb3, neg_tau_sq)
+            p0 = r0
+            p1 = r1
+            p2 = r2
+            nxt = wp.min(3 * (c + 1), last_row)
+            r0 = pose_row(rows, nxt)
+            r1 = pose_row(rows, nxt + 1)
+            r2 = pose_row(rows, nxt + 2)
+            wa = inlier_word(p0, p1, p2, xa0, xa1, xa2, xa3, ya0, ya1, ya2, ya3, neg_tau_sq)
+            wb = inlier_word(p0, p1, p2, xb0, xb1, xb2, xb3, yb0, yb1, yb2, yb3, neg_tau_sq)
             if store_a:
                 store_quad(int(wa), c, qa, na, num_points, 0, mask_words, mask_bytes)
             if store_b:
                 store_quad(int(wb), c, qb, nb, num_points, 0, mask_words, mask_bytes)
             s = warp_sum_i32(popcount2(wa, wb))
-            if head and s > 0:
+            if s > floor:
                 wp.atomic_add(counts, c, wp.int64(s))

@@ -144,10 +144,11 @@ def _options(cap: int, unrolled: bool) -> dict:
 # (exact in any order: the top-k is a total order with ties by index).
 # H100, run 11 (bench_neighbors, 100k / 1M points on two sphere shells, ~40 neighbours in range): staged is
 # 26 % / 34 % faster at limit 64, even at 32, and 18 % / 29 % slower at 16 (a 16-long insertion is cheap
-# enough that the buffer's local-memory traffic costs more than the divergence it saves). So CUDA radius
+# enough that the buffer's local-memory traffic costs more than the divergence it saves). Run 12 (trimmed
+# stencils) again: staged 0.467 vs direct 0.521 ms at 100k and limit 32, 2.40 vs 3.22 ms at 1M. So CUDA radius
 # searches use it from capacity STAGED_MIN_CAP (bench A/B labels "warp-staged" / "warp-direct").
 STAGE_SIZE = 64
-STAGED_MIN_CAP = 64
+STAGED_MIN_CAP = 32
 
 
 def _make_insert(cap: int, scalar):

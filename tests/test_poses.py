@@ -308,15 +308,15 @@ def test_count_inliers_mask_packed_and_byte_paths(p):
 
 
 def _with_blocked(fn):
-    """Runs ``fn`` with the previous 4-poses-per-thread counting kernel instead of the wide one."""
+    """Runs ``fn`` with the 4-poses-per-thread counting kernel instead of the wide or streamed one."""
     from miretr_fast.bindings import poses as bpo
 
-    old = bpo.WIDE
-    bpo.WIDE = False
+    old = bpo.WIDE, bpo.STREAMED
+    bpo.WIDE, bpo.STREAMED = False, False
     try:
         return fn()
     finally:
-        bpo.WIDE = old
+        bpo.WIDE, bpo.STREAMED = old
 
 
 @pytest.mark.parametrize("c,p", [(1, 5), (7, 4), (8, 1023), (9, 1020), (17, 1024), (20, 2051)])
