@@ -42,7 +42,8 @@ def _backends(device):
 
 def _inlier_backends(device):
     # the register-blocked kernels (4 and 8 poses per thread) and the streamed one beside the default
-    return ("torch", "warp", "warp-stream", "warp-wide", "warp-x4", "warp-legacy") if device == "cuda" else ("torch", "warp")
+    cuda = ("torch", "warp", "warp-stream", "warp-stream1", "warp-wide", "warp-x4", "warp-legacy")
+    return cuda if device == "cuda" else ("torch", "warp")
 
 
 @contextlib.contextmanager
@@ -60,9 +61,11 @@ def _binding_settings(settings: dict):
 
 
 # bench labels of kernel variants: inlier counting with 4 poses per thread ("warp-x4"), 8 ("warp-wide", from
-# 50k poses) or streamed poses over correspondences held in registers ("warp-stream", at every size), and the
+# 50k poses) or streamed poses over correspondences held in registers ("warp-stream", at every size; with one
+# quad per thread instead of two "warp-stream1"), and the
 # split ADD with one pose pair per thread ("warp-x1")
 VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False}, "warp-stream": {"STREAMED": True},
+            "warp-stream1": {"STREAMED": True, "STREAM_QUADS": 1},
             "warp-wide": {"STREAMED": False}, "warp-x1": {"ADD_PAIRS_PER_THREAD": 1}}
 
 
@@ -87,7 +90,7 @@ def test_count_inliers(benchmark, backend, c, device):
     src = torch.randn(SHARED, 3, generator=g).to(device)
     ref = (src + 0.05 * torch.randn(SHARED, 3, generator=g).to(device))
     nbytes = c * (9 + 3) * 4 + 2 * SHARED * 12 + c * 8 + c * SHARED  # poses, correspondences, counts, bool mask
-    flops = c * SHARED * 24  # R x + t - y (18), squared norm (5), compare
+    flops = c * SHARED * 27  # R x (9 mul + 6 add) + t - y (6), squared norm (3 mul + 2 add), compare
     measure(benchmark, _variant_call(backend, lambda b: ops.count_inliers(rot, trans, src, ref, 0.1, return_mask=True,
                                                                           backend=b)),
             op="count_inliers (+mask)", case=f"C={c:,} P={SHARED:,}", backend=backend, device=device,

@@ -7,7 +7,7 @@
 #   SWEEP=1 BENCHES="pyramid:25" bash bench/run_gpu.sh       # also the one-table sweep of all Sinkhorn kernels
 #   SWEEP=1 SWEEP_ARGS="--sizes 256 --families torch,staged" ...  # a subset of the sweep
 #   NO_PROFILE=1 TESTS=tests/test_poses.py BENCHES=poses:40 bash bench/run_gpu.sh   # without the overhead profile
-#   PROFILES="radius:100000 hashgrid:100000 knn:50000 register add inliers:100000 inliers+s:100000" ...
+#   PROFILES="radius:100000 radius@64:100000 hashgrid@64:100000 knn:50000 register add inliers+s:100000" ...
 #                                                           # tools/profile_stages.py, one file each
 #   HOSTLINES="radius:100000" ...  # tools/profile_host_lines.py: throughput, latency, peer, per-line host time
 # Warp must be importable (on the GPU machine: `source .device/pN/install.sh` first). Results land in $OUT:
@@ -49,7 +49,8 @@ done
 for prof in ${PROFILES:-}; do  # PROFILES="radius:100000 knn:50000 register add inliers+s:100000": profile_stages.py
   stage=${prof%%:*}; points=""; [[ $prof == *:* ]] && points="--points ${prof#*:}"
   extra=""; [[ $stage == *+s ]] && { stage=${stage%+s}; extra="--streamed"; }  # inliers+s: the streamed kernel
-  file="$OUT/profile-${stage}${extra:+-streamed}${points:+-${prof#*:}}.txt"
+  [[ $stage == *@* ]] && { extra="--limit ${stage#*@}"; stage=${stage%@*}; }  # radius@64: neighbour limit 64
+  file="$OUT/profile-${stage}${extra:+-${extra//[^a-z0-9]/}}${points:+-${prof#*:}}.txt"
   timeout 120 python3 tools/profile_stages.py --stage "$stage" $points $extra --repeats 10 --rows 25 >"$file" 2>&1
   grep -m1 "wall" "$file"
 done

@@ -45,6 +45,8 @@ WIDE_MIN_POSES_CUDA = 50_000
 # most STREAM_MAX_POSES per group). On the CPU a thread is its own warp.
 STREAMED = None
 STREAM_MIN_POSES_CUDA = 50_000
+# Correspondence quads per thread of the streamed kernel: 2 (8 tests per pose load) or 1 (half the registers).
+STREAM_QUADS = 2
 STREAM_LANES = 256
 STREAM_TARGET_THREADS = 1 << 20
 STREAM_MAX_POSES = 64
@@ -179,10 +181,10 @@ def _raise_count_flags(flags: torch.Tensor) -> None:
 
 def stream_layout(c: int, p: int, device: torch.device) -> tuple[int, int, int]:
     """(threads per group, poses per group, warp width) of the streamed counting kernel for C poses over P
-    correspondences: two quads per thread, groups a whole number of warps, and enough groups for about
+    correspondences: ``STREAM_QUADS`` quads per thread, groups a whole number of warps, and enough groups for about
     ``STREAM_TARGET_THREADS`` threads."""
     warp_width = 32 if device.type == "cuda" else 1
-    per_group = -(-(-(-p // 4)) // 2)
+    per_group = -(-(-(-p // 4)) // STREAM_QUADS)
     per_group = -(-per_group // warp_width) * warp_width
     poses = -(-c * per_group // STREAM_TARGET_THREADS)
     return per_group, max(1, min(STREAM_MAX_POSES, poses)), warp_width
@@ -199,7 +201,7 @@ def _count_streamed(rot, trans, src, ref, tau: float, return_mask: bool, check: 
     rows = torch.cat((rot, trans.unsqueeze(-1)), dim=-1)  # (C, 3, 4): pose rows (R_k., t_k), 16-byte aligned
     vec = wp.vec3f
     runtime.launch(
-        ks.count_inliers_streamed, groups * per_group,
+        ks.count_inliers_streamed if STREAM_QUADS == 2 else ks.count_inliers_streamed1, groups * per_group,
         [m3(rot), v3(trans), runtime.typed(rows.view(-1, 4), wp.vec4f), v3(src.detach()), v3(ref.detach()),
          wp.float32(-tau * tau), vec(float("inf"), float("inf"), float("inf")), c, p, per_group, poses, warp_width, int(return_mask),
          int(return_mask and p % 4 == 0), int(check), words, bytes_, counts, flags],

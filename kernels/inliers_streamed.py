@@ -40,12 +40,12 @@ def warp_sum_i32(x: int) -> int: ...
 
 @wp.func_native("""
 #if defined(__CUDA_ARCH__)
-return __popc(a) + __popc(b);
+return __popc(a);
 #else
-return __builtin_popcount(a) + __builtin_popcount(b);
+return __builtin_popcount(a);
 #endif
 """)
-def popcount2(a: wp.uint32, b: wp.uint32) -> int: ...
+def popcount_u32(a: wp.uint32) -> int: ...
 
 
 @wp.func_native("""
@@ -139,66 +139,71 @@ def load_quad(src: wp.array(dtype=Any), ref: wp.array(dtype=Any), q: int, num_po
     return x0, x1, x2, x3, y0, y1, y2, y3, nvalid
 
 
-@wp.kernel
-def count_inliers_streamed(
-    rot: wp.array(dtype=wp.mat33f),
-    trans: wp.array(dtype=wp.vec3f),
-    rows: wp.array(dtype=wp.vec4f),
-    src: wp.array(dtype=wp.vec3f),
-    ref: wp.array(dtype=wp.vec3f),
-    neg_tau_sq: wp.float32,
-    far: wp.vec3f,
-    num_poses: int,
-    num_points: int,
-    threads_per_group: int,
-    poses_per_group: int,
-    warp_width: int,
-    write_mask: int,
-    packed: int,
-    check: int,
-    mask_words: wp.array(dtype=wp.int32),
-    mask_bytes: wp.array(dtype=wp.bool),
-    counts: wp.array(dtype=wp.int64),
-    flags: wp.array(dtype=wp.int32),
-):
-    tid = wp.tid()
-    g = tid // threads_per_group
-    i = tid - g * threads_per_group
-    num_quads = (num_points + 3) // 4
-    qa = i
-    qb = i + threads_per_group
-    check_points = int(0)
-    if check != 0 and g == 0:
-        check_points = 1
-    xa0, xa1, xa2, xa3, ya0, ya1, ya2, ya3, na = load_quad(src, ref, qa, num_points, far, check_points, flags)
-    xb0, xb1, xb2, xb3, yb0, yb1, yb2, yb3, nb = load_quad(src, ref, qb, num_points, far, check_points, flags)
-    c_begin = g * poses_per_group
-    c_end = wp.min(c_begin + poses_per_group, num_poses)
-    if check != 0 and i < poses_per_group and c_begin + i < c_end:
-        if not wp.isfinite(rot[c_begin + i]):
-            flags[0] = 1
-        if not wp.isfinite(trans[c_begin + i]):
-            flags[1] = 1
-    words_per_pose = wp.int64(num_points // 4)
-    word_a = wp.int64(c_begin) * words_per_pose + wp.int64(qa)
-    word_b = word_a + wp.int64(threads_per_group)
-    store_a = write_mask != 0 and qa < num_quads
-    store_b = write_mask != 0 and qb < num_quads
-    # a warp's first lane adds its warp's count when positive; the others never (one compare per pose)
-    floor = int(2147483647)
-    if i % warp_width == 0:
-        floor = 0
-    # the next pose's rows are loaded one iteration ahead (their L2 latency overlaps this pose's tests)
-    last_row = 3 * (c_end - 1)
-    r0 = pose_row(rows, last_row)
-    r1 = r0
-    r2 = r0
-    if c_begin < c_end:
-        r0 = pose_row(rows, 3 * c_begin)
-        r1 = pose_row(rows, 3 * c_begin + 1)
-        r2 = pose_row(rows, 3 * c_begin + 2)
-    if write_mask != 0 and packed != 0:
-        # the packed-mask loop (P % 4 == 0): one 32-bit store per quad, word indices carried along
+def _streamed_kernel(quads: int):
+    """The streamed counting kernel with ``quads`` (1 or 2) correspondence quads per thread: 2 amortises each
+    pose's loads and warp sum over 8 tests, 1 holds half the registers (more resident warps)."""
+
+    @wp.kernel(module="unique")
+    def count_inliers_streamed(
+        rot: wp.array(dtype=wp.mat33f),
+        trans: wp.array(dtype=wp.vec3f),
+        rows: wp.array(dtype=wp.vec4f),
+        src: wp.array(dtype=wp.vec3f),
+        ref: wp.array(dtype=wp.vec3f),
+        neg_tau_sq: wp.float32,
+        far: wp.vec3f,
+        num_poses: int,
+        num_points: int,
+        threads_per_group: int,
+        poses_per_group: int,
+        warp_width: int,
+        write_mask: int,
+        packed: int,
+        check: int,
+        mask_words: wp.array(dtype=wp.int32),
+        mask_bytes: wp.array(dtype=wp.bool),
+        counts: wp.array(dtype=wp.int64),
+        flags: wp.array(dtype=wp.int32),
+    ):
+        tid = wp.tid()
+        g = tid // threads_per_group
+        i = tid - g * threads_per_group
+        num_quads = (num_points + 3) // 4
+        check_points = int(0)
+        if check != 0 and g == 0:
+            check_points = 1
+        qa = i
+        xa0, xa1, xa2, xa3, ya0, ya1, ya2, ya3, na = load_quad(src, ref, qa, num_points, far, check_points, flags)
+        store_a = write_mask != 0 and qa < num_quads
+        qb = i + threads_per_group
+        if wp.static(quads == 2):
+            xb0, xb1, xb2, xb3, yb0, yb1, yb2, yb3, nb = load_quad(src, ref, qb, num_points, far, check_points,
+                                                                   flags)
+            store_b = write_mask != 0 and qb < num_quads
+        c_begin = g * poses_per_group
+        c_end = wp.min(c_begin + poses_per_group, num_poses)
+        if check != 0 and i < poses_per_group and c_begin + i < c_end:
+            if not wp.isfinite(rot[c_begin + i]):
+                flags[0] = 1
+            if not wp.isfinite(trans[c_begin + i]):
+                flags[1] = 1
+        words_per_pose = wp.int64(num_points // 4)
+        word_a = wp.int64(c_begin) * words_per_pose + wp.int64(qa)
+        word_b = word_a + wp.int64(threads_per_group)
+        # a warp's first lane adds its warp's count when positive; the others never (one compare per pose)
+        floor = int(2147483647)
+        if i % warp_width == 0:
+            floor = 0
+        # the next pose's rows are loaded one iteration ahead (their L2 latency overlaps this pose's tests)
+        last_row = 3 * (c_end - 1)
+        r0 = pose_row(rows, last_row)
+        r1 = r0
+        r2 = r0
+        if c_begin < c_end:
+            r0 = pose_row(rows, 3 * c_begin)
+            r1 = pose_row(rows, 3 * c_begin + 1)
+            r2 = pose_row(rows, 3 * c_begin + 2)
+        packed_mask = write_mask != 0 and packed != 0
         for c in range(c_begin, c_end):
             p0 = r0
             p1 = r1
@@ -208,31 +213,30 @@ def count_inliers_streamed(
             r1 = pose_row(rows, nxt + 1)
             r2 = pose_row(rows, nxt + 2)
             wa = inlier_word(p0, p1, p2, xa0, xa1, xa2, xa3, ya0, ya1, ya2, ya3, neg_tau_sq)
-            wb = inlier_word(p0, p1, p2, xb0, xb1, xb2, xb3, yb0, yb1, yb2, yb3, neg_tau_sq)
-            if store_a:
-                store_word(mask_words, word_a, wa)
-            if store_b:
-                store_word(mask_words, word_b, wb)
-            word_a += words_per_pose
-            word_b += words_per_pose
-            s = warp_sum_i32(popcount2(wa, wb))
-            if s > floor:
-                wp.atomic_add(counts, c, wp.int64(s))
-    else:
-        for c in range(c_begin, c_end):
-            p0 = r0
-            p1 = r1
-            p2 = r2
-            nxt = wp.min(3 * (c + 1), last_row)
-            r0 = pose_row(rows, nxt)
-            r1 = pose_row(rows, nxt + 1)
-            r2 = pose_row(rows, nxt + 2)
-            wa = inlier_word(p0, p1, p2, xa0, xa1, xa2, xa3, ya0, ya1, ya2, ya3, neg_tau_sq)
-            wb = inlier_word(p0, p1, p2, xb0, xb1, xb2, xb3, yb0, yb1, yb2, yb3, neg_tau_sq)
-            if store_a:
+            n = popcount_u32(wa)
+            if wp.static(quads == 2):
+                wb = inlier_word(p0, p1, p2, xb0, xb1, xb2, xb3, yb0, yb1, yb2, yb3, neg_tau_sq)
+                n += popcount_u32(wb)
+            if packed_mask:
+                # P % 4 == 0: one 32-bit store per quad, word indices carried along
+                if store_a:
+                    store_word(mask_words, word_a, wa)
+                word_a += words_per_pose
+                if wp.static(quads == 2):
+                    if store_b:
+                        store_word(mask_words, word_b, wb)
+                    word_b += words_per_pose
+            elif store_a:
                 store_quad(int(wa), c, qa, na, num_points, 0, mask_words, mask_bytes)
-            if store_b:
-                store_quad(int(wb), c, qb, nb, num_points, 0, mask_words, mask_bytes)
-            s = warp_sum_i32(popcount2(wa, wb))
+            if wp.static(quads == 2):
+                if not packed_mask and store_b:
+                    store_quad(int(wb), c, qb, nb, num_points, 0, mask_words, mask_bytes)
+            s = warp_sum_i32(n)
             if s > floor:
                 wp.atomic_add(counts, c, wp.int64(s))
+
+    return count_inliers_streamed
+
+
+count_inliers_streamed = _streamed_kernel(2)
+count_inliers_streamed1 = _streamed_kernel(1)

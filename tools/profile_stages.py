@@ -44,7 +44,7 @@ def _pose_callable(stage: str, device: str, backend: str, points: int):
     return lambda: ops.count_inliers(rot, trans, src, ref, 0.1, return_mask=True, backend=backend)
 
 
-def _callable(stage: str, device: str, backend: str, points: int):
+def _callable(stage: str, device: str, backend: str, points: int, limit: int = 16):
     if stage in ("add", "inliers"):
         return _pose_callable(stage, device, backend, points)
     if stage in ("knn", "radius", "hashgrid"):
@@ -56,10 +56,10 @@ def _callable(stage: str, device: str, backend: str, points: int):
             from bench.peer_hashgrid import HashGridRadius  # noqa: PLC0415
 
             peer, host_lengths = HashGridRadius(pts.device), lengths.tolist()
-            return lambda: peer(pts, host_lengths, 2.5 * VOXEL, 16)
+            return lambda: peer(pts, host_lengths, 2.5 * VOXEL, limit)
         if stage == "knn":
             return lambda: ops.knn(pts, pts, 32, lengths, lengths, backend=backend)
-        return lambda: ops.radius_search(pts, pts, lengths, lengths, 2.5 * VOXEL, 16, backend=backend)
+        return lambda: ops.radius_search(pts, pts, lengths, lengths, 2.5 * VOXEL, limit, backend=backend)
     st = bench_pipeline._state(device)
     if stage in ("register", "forward"):
         fn = bench_pipeline._stage_fn(stage, st)
@@ -84,6 +84,7 @@ def main(argv=None) -> int:
     p.add_argument("--stage", default="register", choices=["register", "forward", "train", "knn", "radius", "hashgrid", "add", "inliers"])
     p.add_argument("--streamed", action="store_true", help="inliers: the streamed counting kernel")
     p.add_argument("--points", type=int, default=50_000, help="cloud size of the knn / radius stages")
+    p.add_argument("--limit", type=int, default=16, help="neighbour limit of the radius / hashgrid stages")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--rows", type=int, default=30)
     p.add_argument("--python", action="store_true",
@@ -93,7 +94,7 @@ def main(argv=None) -> int:
         from miretr_fast.bindings import poses as bpo  # noqa: PLC0415
 
         bpo.STREAMED = True
-    run = _callable(args.stage, args.device, args.backend, args.points)
+    run = _callable(args.stage, args.device, args.backend, args.points, args.limit)
     cuda = args.device.startswith("cuda")
     sync = torch.cuda.synchronize if cuda else (lambda: None)
     run()
