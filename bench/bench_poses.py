@@ -61,10 +61,10 @@ def _binding_settings(settings: dict):
 
 
 # bench labels of kernel variants: inlier counting with 4 poses per thread ("warp-x4"), 8 ("warp-wide", from
-# 50k poses) or streamed poses over correspondences held in registers ("warp-stream", at every size; with one
-# quad per thread instead of two "warp-stream1"), and the
+# 50k poses) or streamed poses over correspondences held in registers at every size, two quads per thread
+# ("warp-stream") or one ("warp-stream1", the default from 10k poses), and the
 # split ADD with one pose pair per thread ("warp-x1")
-VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False}, "warp-stream": {"STREAMED": True},
+VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False}, "warp-stream": {"STREAMED": True, "STREAM_QUADS": 2},
             "warp-stream1": {"STREAMED": True, "STREAM_QUADS": 1},
             "warp-wide": {"STREAMED": False}, "warp-x1": {"ADD_PAIRS_PER_THREAD": 1}}
 

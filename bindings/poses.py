@@ -38,15 +38,16 @@ WIDE_LANES = 32
 WIDE_MAX_QUADS_PER_THREAD = 255
 WIDE_MIN_POSES_CUDA = 50_000
 # Streamed counting (kernels.inliers_streamed: correspondences in registers, poses streamed past them), float32:
-# None (auto) takes it on CUDA from STREAM_MIN_POSES_CUDA poses (H100 run 12: 0.503 vs 0.646 ms GPU time at
-# 100k poses, a tie at 10k, 2x slower at 1k where its one-pose groups leave too little work per thread); True
-# on every device and size (bench label "warp-stream"), False never ("warp-wide"). A group of threads holds all
-# correspondences and walks poses_per_group poses, chosen so that about STREAM_TARGET_THREADS threads run (at
-# most STREAM_MAX_POSES per group). On the CPU a thread is its own warp.
+# None (auto) takes it on CUDA from STREAM_MIN_POSES_CUDA poses; True on every device and size (bench label
+# "warp-stream"), False never ("warp-wide"). H100 run 14, GPU time at 100k / 10k / 1k poses x 4096: one quad
+# per thread 0.405 / 0.057 / 0.024 ms, two quads 0.443 / 0.074 / 0.025, wide 0.646 / 0.079 / 0.011, 4-pose
+# 0.724 / 0.079 / 0.011 (at 1k the groups are too few to fill the GPU). A group of threads holds all
+# correspondences (STREAM_QUADS quads per thread: 1 holds 63 registers, 32 warps per SM; 2 amortises each
+# pose's loads over 8 tests at 95 registers) and walks poses_per_group poses, chosen so that about
+# STREAM_TARGET_THREADS threads run (at most STREAM_MAX_POSES per group). On the CPU a thread is its own warp.
 STREAMED = None
-STREAM_MIN_POSES_CUDA = 50_000
-# Correspondence quads per thread of the streamed kernel: 2 (8 tests per pose load) or 1 (half the registers).
-STREAM_QUADS = 2
+STREAM_MIN_POSES_CUDA = 10_000
+STREAM_QUADS = 1
 STREAM_LANES = 256
 STREAM_TARGET_THREADS = 1 << 20
 STREAM_MAX_POSES = 64

@@ -439,10 +439,13 @@ def test_count_inliers_streamed_matches_reference(c, p, target, quads, monkeypat
 def test_count_inliers_streamed_layout_and_bad_input(monkeypatch):
     from miretr_fast.bindings import poses as bpo
 
-    per_group, poses, width = bpo.stream_layout(100_000, 4096, torch.device("cuda"))
-    assert (per_group, width) == (512, 32) and poses == min(bpo.STREAM_MAX_POSES, -(-100_000 * 512 // (1 << 20)))
-    assert bpo.stream_layout(3, 5, torch.device("cuda"))[:1] == (32,)  # one quad pair, a whole warp
-    assert bpo.stream_layout(3, 5, torch.device("cpu")) == (1, 1, 1)
+    monkeypatch.setattr(bpo, "STREAM_TARGET_THREADS", 1 << 20)
+    monkeypatch.setattr(bpo, "STREAM_MAX_POSES", 64)
+    for quads, per_group, poses in ((2, 512, 49), (1, 1024, 64)):  # 64: capped (98)
+        monkeypatch.setattr(bpo, "STREAM_QUADS", quads)
+        assert bpo.stream_layout(100_000, 4096, torch.device("cuda")) == (per_group, poses, 32)
+        assert bpo.stream_layout(3, 5, torch.device("cuda"))[:1] == (32,)  # one or two quads, a whole warp
+    assert bpo.stream_layout(3, 5, torch.device("cpu")) == (2, 1, 1)  # one quad per thread: 2 quads, 2 threads
     rot, trans, src, ref = _inlier_case(c=3, p=40)
     bad = src.clone()
     bad[37, 2] = float("nan")  # in the last thread's second quad
