@@ -42,7 +42,7 @@ def _backends(device):
 
 def _inlier_backends(device):
     # the register-blocked kernels (4 and 8 poses per thread) and the streamed one beside the default
-    cuda = ("torch", "warp", "warp-pairs", "warp-stream", "warp-stream1", "warp-wide", "warp-x4", "warp-legacy")
+    cuda = ("torch", "warp", "warp-stream", "warp-stream1", "warp-wide", "warp-x4", "warp-legacy")
     return cuda if device == "cuda" else ("torch", "warp")
 
 
@@ -62,12 +62,10 @@ def _binding_settings(settings: dict):
 
 # bench labels of kernel variants: inlier counting with 4 poses per thread ("warp-x4"), 8 ("warp-wide", from
 # 50k poses) or streamed poses over correspondences held in registers at every size, two quads per thread
-# ("warp-stream") or one, with the poses one by one ("warp-stream1") or in pairs ("warp-pairs", the default
-# from 10k poses), and the
+# ("warp-stream") or one ("warp-stream1", the default from 10k poses), and the
 # split ADD with one pose pair per thread ("warp-x1")
 VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False}, "warp-stream": {"STREAMED": True, "STREAM_QUADS": 2},
-            "warp-stream1": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_PAIRS": False},
-            "warp-pairs": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_PAIRS": True},
+            "warp-stream1": {"STREAMED": True, "STREAM_QUADS": 1},
             "warp-wide": {"STREAMED": False}, "warp-x1": {"ADD_PAIRS_PER_THREAD": 1}}
 
 

@@ -48,9 +48,6 @@ WIDE_MIN_POSES_CUDA = 50_000
 STREAMED = None
 STREAM_MIN_POSES_CUDA = 10_000
 STREAM_QUADS = 1
-# With one quad per thread, take the poses in pairs (kernels.inliers_streamed.count_inliers_streamed_pairs: no
-# register copies for the read-ahead, one warp sum per two poses); False: one pose per iteration.
-STREAM_PAIRS = True
 STREAM_LANES = 256
 STREAM_TARGET_THREADS = 1 << 20
 STREAM_MAX_POSES = 64
@@ -202,11 +199,8 @@ def _count_streamed(rot, trans, src, ref, tau: float, return_mask: bool, check: 
     words, bytes_, mask = _mask_views(c, p, return_mask, device)
     flags = torch.zeros(8, dtype=torch.int32, device=device) if check else _placeholder(device, torch.int32)
     rot, trans = rot.detach(), trans.detach()
-    # (C + 3, 3, 4) pose rows (R_k., t_k), 16-byte aligned; the 3 spare poses are read ahead, never used
-    rows = torch.empty((c + 3, 3, 4), dtype=torch.float32, device=device)
-    torch.cat((rot, trans.unsqueeze(-1)), dim=-1, out=rows[:c])
-    kernel = {1: ks.count_inliers_streamed_pairs, 2: ks.count_inliers_streamed}[STREAM_QUADS] if STREAM_PAIRS \
-        else {1: ks.count_inliers_streamed1, 2: ks.count_inliers_streamed}[STREAM_QUADS]
+    rows = torch.cat((rot, trans.unsqueeze(-1)), dim=-1)  # (C, 3, 4): pose rows (R_k., t_k), 16-byte aligned
+    kernel = ks.count_inliers_streamed1 if STREAM_QUADS == 1 else ks.count_inliers_streamed
     vec = wp.vec3f
     runtime.launch(
         kernel, groups * per_group,

@@ -84,38 +84,8 @@ def pose_row(rows: wp.array(dtype=wp.vec4f), i: int) -> wp.vec4f:
     ...
 
 
-mat34f = wp.types.matrix(shape=(3, 4), dtype=wp.float32)
-
-
-@wp.func_native("""
-const float4* p = reinterpret_cast<const float4*>(rows.data) + 3 * c;
-#if defined(__CUDA_ARCH__)
-float4 a = __ldg(p), b = __ldg(p + 1), d = __ldg(p + 2);
-#else
-float4 a = p[0], b = p[1], d = p[2];
-#endif
-wp::mat_t<3, 4, wp::float32> m;
-m.data[0][0] = a.x; m.data[0][1] = a.y; m.data[0][2] = a.z; m.data[0][3] = a.w;
-m.data[1][0] = b.x; m.data[1][1] = b.y; m.data[1][2] = b.z; m.data[1][3] = b.w;
-m.data[2][0] = d.x; m.data[2][1] = d.y; m.data[2][2] = d.z; m.data[2][3] = d.w;
-return m;
-""")
-def pose_at(rows: wp.array(dtype=wp.vec4f), c: int) -> mat34f:
-    """Pose c of the packed rows as a 3x4 [R | t]: one address and three 16-byte loads."""
-    ...
-
-
 @wp.func_native("words.data[i] = (wp::int32)w;")
 def store_word(words: wp.array(dtype=wp.int32), i: wp.int64, w: wp.uint32): ...
-
-
-@wp.func
-def excess_pose(m: mat34f, x: wp.vec3f, y: wp.vec3f, neg_tau_sq: wp.float32):
-    """As :func:`excess`, from a 3x4 [R | t]."""
-    d0 = (m[0, 3] - y[0]) + m[0, 0] * x[0] + m[0, 1] * x[1] + m[0, 2] * x[2]
-    d1 = (m[1, 3] - y[1]) + m[1, 0] * x[0] + m[1, 1] * x[1] + m[1, 2] * x[2]
-    d2 = (m[2, 3] - y[2]) + m[2, 0] * x[0] + m[2, 1] * x[1] + m[2, 2] * x[2]
-    return neg_tau_sq + d0 * d0 + d1 * d1 + d2 * d2
 
 
 @wp.func
@@ -271,90 +241,3 @@ def _streamed_kernel(quads: int):
 count_inliers_streamed = _streamed_kernel(2)
 count_inliers_streamed1 = _streamed_kernel(1)
 
-
-@wp.func
-def count_pose(c: int, m: mat34f, x0: wp.vec3f, x1: wp.vec3f, x2: wp.vec3f, x3: wp.vec3f,
-               y0: wp.vec3f, y1: wp.vec3f, y2: wp.vec3f, y3: wp.vec3f, neg_tau_sq: wp.float32,
-               store: int, word: wp.int64, quad: int, nvalid: int, num_points: int, packed: int,
-               mask_words: wp.array(dtype=wp.int32), mask_bytes: wp.array(dtype=wp.bool)):
-    """One pose's mask word over a thread's quad, stored (packed word or bytes); returns its inlier count."""
-    w = sign_word(excess_pose(m, x0, y0, neg_tau_sq), excess_pose(m, x1, y1, neg_tau_sq),
-                  excess_pose(m, x2, y2, neg_tau_sq), excess_pose(m, x3, y3, neg_tau_sq))
-    if store != 0:
-        if packed != 0:
-            store_word(mask_words, word, w)
-        else:
-            store_quad(int(w), c, quad, nvalid, num_points, 0, mask_words, mask_bytes)
-    return popcount_u32(w)
-
-
-@wp.kernel
-def count_inliers_streamed_pairs(
-    rot: wp.array(dtype=wp.mat33f),
-    trans: wp.array(dtype=wp.vec3f),
-    rows: wp.array(dtype=wp.vec4f),
-    src: wp.array(dtype=wp.vec3f),
-    ref: wp.array(dtype=wp.vec3f),
-    neg_tau_sq: wp.float32,
-    far: wp.vec3f,
-    num_poses: int,
-    num_points: int,
-    threads_per_group: int,
-    poses_per_group: int,
-    warp_width: int,
-    write_mask: int,
-    packed: int,
-    check: int,
-    mask_words: wp.array(dtype=wp.int32),
-    mask_bytes: wp.array(dtype=wp.bool),
-    counts: wp.array(dtype=wp.int64),
-    flags: wp.array(dtype=wp.int32),
-):
-    """The streamed counting with one quad per thread and the poses taken in pairs: pose c from one register
-    set of rows, c + 1 from another, each reloaded two poses ahead right after its use (no register copies,
-    loads in flight across a pose's tests), and one warp sum of both counts (16-bit halves). ``rows`` holds
-    3 rows per pose plus 3 spare poses past the end (read ahead, never used)."""
-    tid = wp.tid()
-    g = tid // threads_per_group
-    i = tid - g * threads_per_group
-    num_quads = (num_points + 3) // 4
-    check_points = int(0)
-    if check != 0 and g == 0:
-        check_points = 1
-    x0, x1, x2, x3, y0, y1, y2, y3, nvalid = load_quad(src, ref, i, num_points, far, check_points, flags)
-    store = int(0)
-    if write_mask != 0 and i < num_quads:
-        store = 1
-    c_begin = g * poses_per_group
-    c_end = wp.min(c_begin + poses_per_group, num_poses)
-    if check != 0 and i < poses_per_group and c_begin + i < c_end:
-        if not wp.isfinite(rot[c_begin + i]):
-            flags[0] = 1
-        if not wp.isfinite(trans[c_begin + i]):
-            flags[1] = 1
-    words_per_pose = wp.int64(num_points // 4)
-    word = wp.int64(c_begin) * words_per_pose + wp.int64(i)
-    floor = int(2147483647)
-    if i % warp_width == 0:
-        floor = 0
-    pa = pose_at(rows, c_begin)
-    pb = pose_at(rows, c_begin + 1)
-    two_poses = words_per_pose + words_per_pose
-    for c in range(c_begin, c_end, 2):
-        n = count_pose(c, pa, x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq, store, word, i, nvalid,
-                       num_points, packed, mask_words, mask_bytes)
-        pa = pose_at(rows, c + 2)
-        if c + 1 < c_end:
-            n += count_pose(c + 1, pb, x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq, store, word + words_per_pose, i,
-                            nvalid, num_points, packed, mask_words, mask_bytes) << 16
-        # unconditional (in bounds: the spare poses), so no select keeps the old rows alive
-        pb = pose_at(rows, c + 3)
-        word += two_poses
-        s = warp_sum_i32(n)
-        if s > floor:
-            lo = s & 65535
-            hi = s >> 16
-            if lo > 0:
-                wp.atomic_add(counts, c, wp.int64(lo))
-            if hi > 0:
-                wp.atomic_add(counts, c + 1, wp.int64(hi))
