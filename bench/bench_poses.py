@@ -42,7 +42,8 @@ def _backends(device):
 
 def _inlier_backends(device):
     # the register-blocked kernels (4 and 8 poses per thread) and the streamed one beside the default
-    cuda = ("torch", "warp", "warp-stream", "warp-stream1", "warp-wide", "warp-x4", "warp-legacy")
+    cuda = ("torch", "warp", "warp-stream", "warp-stream1", "warp-stream1-b128", "warp-stream1-direct",
+            "warp-stream1-r48", "warp-wide", "warp-x4", "warp-legacy")
     return cuda if device == "cuda" else ("torch", "warp")
 
 
@@ -62,10 +63,15 @@ def _binding_settings(settings: dict):
 
 # bench labels of kernel variants: inlier counting with 4 poses per thread ("warp-x4"), 8 ("warp-wide", from
 # 50k poses) or streamed poses over correspondences held in registers at every size, two quads per thread
-# ("warp-stream") or one ("warp-stream1", the default from 10k poses), and the
+# ("warp-stream") or one ("warp-stream1", the default from 10k poses; "-b128": 128-thread blocks; "-direct":
+# without the read-ahead of the next pose, 56 registers, 128-thread blocks; "-r48": capped at 48), and the
 # split ADD with one pose pair per thread ("warp-x1")
 VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False}, "warp-stream": {"STREAMED": True, "STREAM_QUADS": 2},
             "warp-stream1": {"STREAMED": True, "STREAM_QUADS": 1},
+            "warp-stream1-b128": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_LANES": 128},
+            "warp-stream1-direct": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": False, "STREAM_LANES": 128},
+            "warp-stream1-r48": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": False, "STREAM_LANES": 128,
+                                 "STREAM_MAX_REGISTERS": 48},
             "warp-wide": {"STREAMED": False}, "warp-x1": {"ADD_PAIRS_PER_THREAD": 1}}
 
 

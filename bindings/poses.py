@@ -48,6 +48,11 @@ WIDE_MIN_POSES_CUDA = 50_000
 STREAMED = None
 STREAM_MIN_POSES_CUDA = 10_000
 STREAM_QUADS = 1
+# Load the next pose's rows during this pose's tests (one quad per thread; False: load at use, 12 fewer
+# registers).
+STREAM_READ_AHEAD = True
+# Register cap of the one-quad kernel without read-ahead: None (56 registers) or 48 (spills a little).
+STREAM_MAX_REGISTERS = None
 STREAM_LANES = 256
 STREAM_TARGET_THREADS = 1 << 20
 STREAM_MAX_POSES = 64
@@ -200,7 +205,12 @@ def _count_streamed(rot, trans, src, ref, tau: float, return_mask: bool, check: 
     flags = torch.zeros(8, dtype=torch.int32, device=device) if check else _placeholder(device, torch.int32)
     rot, trans = rot.detach(), trans.detach()
     rows = torch.cat((rot, trans.unsqueeze(-1)), dim=-1)  # (C, 3, 4): pose rows (R_k., t_k), 16-byte aligned
-    kernel = ks.count_inliers_streamed1 if STREAM_QUADS == 1 else ks.count_inliers_streamed
+    if STREAM_QUADS == 2:
+        kernel = ks.count_inliers_streamed
+    elif STREAM_READ_AHEAD:
+        kernel = ks.count_inliers_streamed1
+    else:
+        kernel = ks.count_inliers_streamed1_r48 if STREAM_MAX_REGISTERS == 48 else ks.count_inliers_streamed1_direct
     vec = wp.vec3f
     runtime.launch(
         kernel, groups * per_group,

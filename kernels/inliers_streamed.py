@@ -139,11 +139,13 @@ def load_quad(src: wp.array(dtype=Any), ref: wp.array(dtype=Any), q: int, num_po
     return x0, x1, x2, x3, y0, y1, y2, y3, nvalid
 
 
-def _streamed_kernel(quads: int):
+def _streamed_kernel(quads: int, read_ahead: bool = True, max_registers: int | None = None):
     """The streamed counting kernel with ``quads`` (1 or 2) correspondence quads per thread: 2 amortises each
-    pose's loads and warp sum over 8 tests, 1 holds half the registers (more resident warps)."""
+    pose's loads and warp sum over 8 tests, 1 holds half the registers (more resident warps). ``read_ahead``
+    loads the next pose's rows during this pose's tests (12 more registers); ``max_registers`` caps the
+    registers per thread on CUDA (more resident warps)."""
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", enable_backward=False, cuda_max_registers=max_registers)
     def count_inliers_streamed(
         rot: wp.array(dtype=wp.mat33f),
         trans: wp.array(dtype=wp.vec3f),
@@ -205,13 +207,18 @@ def _streamed_kernel(quads: int):
             r2 = pose_row(rows, 3 * c_begin + 2)
         packed_mask = write_mask != 0 and packed != 0
         for c in range(c_begin, c_end):
-            p0 = r0
-            p1 = r1
-            p2 = r2
-            nxt = wp.min(3 * (c + 1), last_row)
-            r0 = pose_row(rows, nxt)
-            r1 = pose_row(rows, nxt + 1)
-            r2 = pose_row(rows, nxt + 2)
+            if wp.static(read_ahead):
+                p0 = r0
+                p1 = r1
+                p2 = r2
+                nxt = wp.min(3 * (c + 1), last_row)
+                r0 = pose_row(rows, nxt)
+                r1 = pose_row(rows, nxt + 1)
+                r2 = pose_row(rows, nxt + 2)
+            else:
+                p0 = pose_row(rows, 3 * c)
+                p1 = pose_row(rows, 3 * c + 1)
+                p2 = pose_row(rows, 3 * c + 2)
             wa = inlier_word(p0, p1, p2, xa0, xa1, xa2, xa3, ya0, ya1, ya2, ya3, neg_tau_sq)
             n = popcount_u32(wa)
             if wp.static(quads == 2):
@@ -240,4 +247,6 @@ def _streamed_kernel(quads: int):
 
 count_inliers_streamed = _streamed_kernel(2)
 count_inliers_streamed1 = _streamed_kernel(1)
+count_inliers_streamed1_direct = _streamed_kernel(1, read_ahead=False)
+count_inliers_streamed1_r48 = _streamed_kernel(1, read_ahead=False, max_registers=48)
 

@@ -396,12 +396,15 @@ def test_cuda_count_inliers_wide_matches_blocked_and_legacy(p, monkeypatch):
 
 def _streamed(fn, monkeypatch, target_threads=None, quads=2):
     """Runs ``fn`` with the streamed counting kernel (``bindings.poses.STREAMED``) of ``quads`` quads per
-    thread, optionally with fewer target threads so that each group of threads walks several poses."""
+    thread (0: one quad, without the read-ahead; -1: also capped at 48 registers), optionally with fewer target
+    threads so that each group of threads walks several poses."""
     from miretr_fast.bindings import poses as bpo
 
     with monkeypatch.context() as m:
         m.setattr(bpo, "STREAMED", True)
-        m.setattr(bpo, "STREAM_QUADS", quads)
+        m.setattr(bpo, "STREAM_QUADS", max(quads, 1))
+        m.setattr(bpo, "STREAM_READ_AHEAD", quads > 0)
+        m.setattr(bpo, "STREAM_MAX_REGISTERS", 48 if quads < 0 else None)
         if target_threads is not None:
             m.setattr(bpo, "STREAM_TARGET_THREADS", target_threads)
         return fn()
@@ -417,7 +420,7 @@ def _assert_counts_match(got, want, rot, trans, src, ref, tau):
     assert (got[0].cpu() - want[0].cpu()).abs().max() <= int((~safe).sum())
 
 
-@pytest.mark.parametrize("quads", [1, 2])
+@pytest.mark.parametrize("quads", [0, 1, 2])
 @pytest.mark.parametrize("c,p,target", [(1, 5, None), (7, 4, None), (9, 1023, None), (20, 2051, 64),
                                         (33, 1024, 64), (300, 4096, None), (5, 3, 1), (6, 8, 8)])
 def test_count_inliers_streamed_matches_reference(c, p, target, quads, monkeypatch):
@@ -449,7 +452,7 @@ def test_count_inliers_streamed_layout_and_bad_input(monkeypatch):
     rot, trans, src, ref = _inlier_case(c=3, p=40)
     bad = src.clone()
     bad[37, 2] = float("nan")  # in the last quad
-    for quads in (1, 2):
+    for quads in (0, 1, 2):
         with pytest.raises(ValueError, match="src contains NaN"):
             _streamed(lambda: ops.count_inliers(rot, trans, bad, ref, 0.1, backend="warp"), monkeypatch, None, quads)
         with pytest.raises(ValueError, match="ref contains NaN"):
@@ -465,7 +468,8 @@ def test_count_inliers_streamed_layout_and_bad_input(monkeypatch):
 
 @pytest.mark.cuda
 @pytest.mark.parametrize("p", [4096, 32640, 70001])
-@pytest.mark.parametrize("target,quads", [(None, 2), (4096, 2), (None, 1), (4096, 1)])
+@pytest.mark.parametrize("target,quads", [(None, 2), (4096, 2), (None, 1), (4096, 1), (None, 0), (4096, 0),
+                                          (None, -1)])
 def test_cuda_count_inliers_streamed_matches_blocked(p, target, quads, monkeypatch):
     # 1001 poses: one pose per group (default target) or 64 per group with a partial last one (target 4096);
     # 70001 points: byte stores and a partial last quad; warps of 32 lanes sum the counts
