@@ -420,7 +420,7 @@ def _assert_counts_match(got, want, rot, trans, src, ref, tau):
     assert (got[0].cpu() - want[0].cpu()).abs().max() <= int((~safe).sum())
 
 
-@pytest.mark.parametrize("quads", [0, 1, 2])
+@pytest.mark.parametrize("quads", [-1, 0, 1, 2])
 @pytest.mark.parametrize("c,p,target", [(1, 5, None), (7, 4, None), (9, 1023, None), (20, 2051, 64),
                                         (33, 1024, 64), (300, 4096, None), (5, 3, 1), (6, 8, 8)])
 def test_count_inliers_streamed_matches_reference(c, p, target, quads, monkeypatch):
@@ -452,7 +452,7 @@ def test_count_inliers_streamed_layout_and_bad_input(monkeypatch):
     rot, trans, src, ref = _inlier_case(c=3, p=40)
     bad = src.clone()
     bad[37, 2] = float("nan")  # in the last quad
-    for quads in (0, 1, 2):
+    for quads in (-1, 0, 1, 2):
         with pytest.raises(ValueError, match="src contains NaN"):
             _streamed(lambda: ops.count_inliers(rot, trans, bad, ref, 0.1, backend="warp"), monkeypatch, None, quads)
         with pytest.raises(ValueError, match="ref contains NaN"):

@@ -21,6 +21,13 @@ import sys
 import tempfile
 
 
+def _defined_here(mod) -> bool:
+    """Whether a Warp module holds kernels written in this package (a ``module="unique"`` kernel's Warp module
+    is named after the kernel, e.g. ``_make_radius__locals__radius_select_<hash>``)."""
+    return any(getattr(kernel.func, "__module__", "").startswith("miretr_fast.kernels.")
+               for kernel in getattr(mod, "kernels", {}).values())
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--arch", type=int, default=90, help="SM architecture, e.g. 80 (A100), 90 (H100/H200)")
@@ -45,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
 
     known = {name for name, _ in targets}
     for name, mod in sorted(user_modules.items()):
-        if name.startswith("miretr_fast.kernels.") and name not in known and getattr(mod, "execs", None):
+        if name not in known and getattr(mod, "execs", None) and _defined_here(mod):
             targets.append((name, mod))
     for name, module in targets:
         try:
