@@ -4,6 +4,7 @@ torch reference (brute force) runs up to 100k points. On CUDA, two A/B labels ru
 top-k kernels side by side: "warp-loop" the shifting-loop insertion (local memory) instead of the
 compile-time unrolled one (registers, ``kernels.neighbors.UNROLL_MAX_CAP`` / ``KNN_UNROLL_MAX_CAP``), and,
 for the radius search, "warp-staged" / "warp-direct" the staged / in-scan insertion at every capacity
+("warp-staged-sort": staged, a query whose candidates all fit the buffer sorts it, kernels.neighbors.STAGED_SORT_MIN_CAP)
 (``kernels.neighbors.STAGED_MIN_CAP``)."""
 import contextlib
 
@@ -97,11 +98,13 @@ def _has_pykeops() -> bool:
         return False
 
 
-BACKENDS = ["torch", "warp", "warp-staged", "warp-direct", "warp-loop", "scipy", "pykeops", "hashgrid"]
+BACKENDS = ["torch", "warp", "warp-staged", "warp-staged-sort", "warp-direct", "warp-loop", "scipy", "pykeops",
+            "hashgrid"]
 KNN_BACKENDS = ["torch", "warp", "warp-loop", "scipy", "pykeops"]  # HashGrid: the radius search's peer
 
 
 _VARIANTS = {"warp-loop": {"UNROLL_MAX_CAP": 0, "KNN_UNROLL_MAX_CAP": 0}, "warp-staged": {"STAGED_MIN_CAP": 0},
+             "warp-staged-sort": {"STAGED_MIN_CAP": 0, "STAGED_SORT_MIN_CAP": 0},
              "warp-direct": {"STAGED_MIN_CAP": 1 << 30}}
 
 

@@ -149,6 +149,12 @@ def _options(cap: int, unrolled: bool) -> dict:
 # searches use it from capacity STAGED_MIN_CAP (bench A/B labels "warp-staged" / "warp-direct").
 STAGE_SIZE = 64
 STAGED_MIN_CAP = 32
+# The staged kernels' common case, a query whose in-range candidates all fit the buffer (~40 on the benchmark
+# cloud at limit 64): sort the buffer (an insertion sort, ~n^2/4 compare-moves in local memory) and writes
+# it out instead of inserting every entry into the cap-long register list (cap compares and 4 selects each).
+# Used from capacity STAGED_SORT_MIN_CAP; not yet measured on a GPU (bench label "warp-staged-sort"), so off.
+# ptxas sm_90, float32: 148 registers against 120 at capacity 32, 216 against 248 at 64.
+STAGED_SORT_MIN_CAP = 1 << 30
 
 
 def _make_insert(cap: int, scalar):
@@ -174,10 +180,11 @@ def _make_insert(cap: int, scalar):
     return insert_sorted
 
 
-def _make_radius(cap: int, scalar, unrolled: bool, staged: bool = False):
+def _make_radius(cap: int, scalar, unrolled: bool, staged: bool = False, sort_buffer: bool = False):
     """radius_select for one capacity and scalar type: the shifting-loop or the unrolled insertion inside the
     cell scan (written out: as a function call it costs registers, ptxas sm_90), or with ``staged`` (unrolled
-    only) the staged insertion after the scan (see STAGE_SIZE)."""
+    only) the staged insertion after the scan (see STAGE_SIZE). With ``sort_buffer`` (staged only), a query
+    whose whole scan fits the buffer sorts the buffer instead (STAGED_SORT_MIN_CAP)."""
     vec3 = wp.types.vector(3, scalar)
     dvec = wp.types.vector(length=cap, dtype=scalar)
     ivec = wp.types.vector(length=cap, dtype=wp.int32)
@@ -218,9 +225,11 @@ def _make_radius(cap: int, scalar, unrolled: bool, staged: bool = False):
         for p in range(cap):
             dd[p] = wp.where(p < off, scalar(-wp.inf), scalar(wp.inf))
             ii[p] = wp.where(p < off, -1, _EMPTY)
+        direct = bool(False)  # the output is written (sort_buffer)
         if wp.static(staged):
             sd = sdvec()
             si = sivec()
+            first = bool(True)
             nx = int(dims[c, 0])
             if nx > 0:
                 ny = int(dims[c, 1])
@@ -265,8 +274,37 @@ def _make_radius(cap: int, scalar, unrolled: bool, staged: bool = False):
                                                        cell_start, ncell)
                                         j = run[0]
                                         j_end = run[1]
-                    for e in range(buffered):  # all lanes of a warp insert together (the STAGE_SIZE comment)
-                        dd, ii = insert_sorted(dd, ii, sd[e], si[e])
+                    if wp.static(sort_buffer):
+                        if first and done:
+                            # every candidate is in the buffer: insertion-sort it by (d2, index) and write the
+                            # closest `limit` out directly (no pass over the cap-long register list per entry)
+                            for k in range(1, buffered):
+                                kd = sd[k]
+                                ki = si[k]
+                                j = k - 1
+                                while j >= 0:
+                                    if beats(kd, ki, sd[j], si[j]):
+                                        sd[j + 1] = sd[j]
+                                        si[j + 1] = si[j]
+                                        j -= 1
+                                    else:
+                                        break
+                                sd[j + 1] = kd
+                                si[j + 1] = ki
+                            n = wp.min(buffered, limit)
+                            for p in range(limit):
+                                if p < n:
+                                    out[qi, p] = wp.int64(si[p])
+                                else:
+                                    out[qi, p] = pad
+                            direct = True
+                        else:
+                            for e in range(buffered):
+                                dd, ii = insert_sorted(dd, ii, sd[e], si[e])
+                        first = False
+                    else:
+                        for e in range(buffered):  # all lanes of a warp insert together (the STAGE_SIZE comment)
+                            dd, ii = insert_sorted(dd, ii, sd[e], si[e])
         else:
             cnt = int(0)  # real entries (the shifting loop's start; unused when unrolled)
             if dims[c, 0] > wp.int64(0):
@@ -309,9 +347,10 @@ def _make_radius(cap: int, scalar, unrolled: bool, staged: bool = False):
                                             dd[p] = d2
                                             ii[p] = idx
                                             cnt = wp.min(cnt + 1, limit)
-        for p in range(cap):
-            if p >= off:
-                out[qi, p - off] = wp.where(ii[p] == _EMPTY, pad, wp.int64(ii[p]))
+        if not direct:
+            for p in range(cap):
+                if p >= off:
+                    out[qi, p - off] = wp.where(ii[p] == _EMPTY, pad, wp.int64(ii[p]))
 
     return radius_select
 
@@ -557,6 +596,7 @@ def _make_multi(cap: int, scalar, unrolled: bool):
 
 _RADIUS: dict = {}
 _STAGED: dict = {}
+_STAGED_SORT: dict = {}
 _KNN: dict = {}
 _MULTI: dict = {}
 for _cap in CAPACITIES:
@@ -566,6 +606,7 @@ for _cap in CAPACITIES:
                 _RADIUS[(_cap, _s, _u)] = _make_radius(_cap, _s, _u)
                 if _u:
                     _STAGED[(_cap, _s)] = _make_radius(_cap, _s, True, staged=True)
+                    _STAGED_SORT[(_cap, _s)] = _make_radius(_cap, _s, True, staged=True, sort_buffer=True)
                 _MULTI[(_cap, _s, _u)] = _make_multi(_cap, _s, _u)
             if not _u or _cap <= KNN_UNROLL_MAX_CAP:
                 _KNN[(_cap, _s, _u)] = _make_knn(_cap, _s, _u)
@@ -589,7 +630,7 @@ def radius_select_kernel(limit: int, scalar, cuda: bool = False):
     from STAGED_MIN_CAP."""
     key = _variant(limit, scalar, cuda, UNROLL_MAX_CAP)
     if key[2] and key[0] >= STAGED_MIN_CAP:
-        return _STAGED[key[:2]]
+        return (_STAGED_SORT if key[0] >= STAGED_SORT_MIN_CAP else _STAGED)[key[:2]]
     return _RADIUS[key]
 
 
