@@ -69,9 +69,10 @@ def _binding_settings(settings: dict):
 VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False}, "warp-stream": {"STREAMED": True, "STREAM_QUADS": 2},
             "warp-stream1": {"STREAMED": True, "STREAM_QUADS": 1},
             "warp-stream1-b128": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_LANES": 128},
-            "warp-stream1-direct": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": False, "STREAM_LANES": 128},
-            "warp-stream1-r48": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": False, "STREAM_LANES": 128,
-                                 "STREAM_MAX_REGISTERS": 48},
+            "warp-stream1-direct": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": False,
+                                    "STREAM_LANES": 128},
+            "warp-stream1-r48": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": False,
+                                 "STREAM_LANES": 128, "STREAM_MAX_REGISTERS": 48},
             "warp-wide": {"STREAMED": False}, "warp-x1": {"ADD_PAIRS_PER_THREAD": 1}}
 
 

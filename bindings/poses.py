@@ -187,8 +187,8 @@ def _raise_count_flags(flags: torch.Tensor) -> None:
 
 def stream_layout(c: int, p: int, device: torch.device) -> tuple[int, int, int]:
     """(threads per group, poses per group, warp width) of the streamed counting kernel for C poses over P
-    correspondences: ``STREAM_QUADS`` quads per thread, groups a whole number of warps, and enough groups for about
-    ``STREAM_TARGET_THREADS`` threads."""
+    correspondences: ``STREAM_QUADS`` quads per thread, groups a whole number of warps, and enough groups for
+    about ``STREAM_TARGET_THREADS`` threads."""
     warp_width = 32 if device.type == "cuda" else 1
     per_group = -(-(-(-p // 4)) // STREAM_QUADS)
     per_group = -(-per_group // warp_width) * warp_width
@@ -211,11 +211,11 @@ def _count_streamed(rot, trans, src, ref, tau: float, return_mask: bool, check: 
         kernel = ks.count_inliers_streamed1
     else:
         kernel = ks.count_inliers_streamed1_r48 if STREAM_MAX_REGISTERS == 48 else ks.count_inliers_streamed1_direct
-    vec = wp.vec3f
+    far = wp.vec3f(float("inf"), float("inf"), float("inf"))  # ref of the slots past the cloud
     runtime.launch(
         kernel, groups * per_group,
         [m3(rot), v3(trans), runtime.typed(rows.view(-1, 4), wp.vec4f), v3(src.detach()), v3(ref.detach()),
-         wp.float32(-tau * tau), vec(float("inf"), float("inf"), float("inf")), c, p, per_group, poses, warp_width, int(return_mask),
+         wp.float32(-tau * tau), far, c, p, per_group, poses, warp_width, int(return_mask),
          int(return_mask and p % 4 == 0), int(check), words, bytes_, counts, flags],
         device, block_dim=lanes_for(device, STREAM_LANES),
     )

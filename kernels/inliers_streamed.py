@@ -1,14 +1,19 @@
 """Streamed inlier counting: the correspondences stay in registers, the poses stream past them.
 
 ``dim = groups * threads_per_group`` (1D). The threads of a group hold all correspondences of the shared
-set, two quads of 4 each (quads ``i`` and ``i + threads_per_group``, so the lanes of a warp hold consecutive
-quads and every mask store of a warp is one contiguous 128-byte line), and walk the group's
-``poses_per_group`` poses in order. Per pose a thread loads R, t (one warp-uniform address: a broadcast from
-L1), tests its 8 correspondences (12 FMA-chain ops and 3 for the norm each, ``kernels.poses.residual_sq``),
-writes its two mask words and adds its count into a warp sum (``__reduce_add_sync``); the warp's first lane
-adds the sum to the pose's count with one integer atomic (skipped when zero; integer atomics keep the
-counts deterministic). Registers hold 8 correspondences and one pose, about a third of the wide kernel's
-8 poses plus their loads, so several times more warps stay resident to hide the load latency.
+set, one or two quads of 4 per thread (quads ``i`` and ``i + threads_per_group``, so the lanes of a warp hold
+consecutive quads and every mask store of a warp is one contiguous 128-byte line), and walk the group's
+``poses_per_group`` poses in order. Per pose a thread reads the pose as three 16-byte rows (R_k., t_k) of the
+binding's packed (C, 3, 4) tensor (one warp-uniform address: a broadcast), by default one pose ahead; tests
+its correspondences (per test one add and three FMAs per component, three FMAs for the norm seeded with
+-tau^2: :func:`excess`); builds each quad's mask word from the four sign bits (:func:`sign_word`), stores it
+and adds the quad's count into a warp sum (``__reduce_add_sync``); the warp's first lane adds the sum to the
+pose's count with one integer atomic (skipped when zero; integer atomics keep the counts deterministic).
+
+The kernel is bound by the warps resident per SM (H100 runs 14-15): one quad per thread (63 registers, 32
+warps per SM) beats two (95 registers) and a pose-pair variant (80 registers), so one quad is the binding's
+default; ``count_inliers_streamed1_direct`` (no read-ahead, 56 registers) and ``_r48`` (capped at 48) are
+variants still to measure.
 
 Slots past the cloud read a clamped real correspondence and ref = +inf: their residual is +inf (never an
 inlier) with no per-test bounds check. The fused input check (``check``) looks at the real points only.
