@@ -65,7 +65,7 @@ def _binding_settings(settings: dict):
 # 50k poses) or streamed poses over correspondences held in registers at every size, two quads per thread
 # ("warp-stream") or one ("warp-stream1", the default from 10k poses; "-b128": 128-thread blocks; "-direct":
 # without the read-ahead of the next pose, 56 registers, 128-thread blocks; "-r48": capped at 48), and the
-# split ADD with one pose pair per thread ("warp-x1")
+# split ADD with one pose pair per thread ("warp-x1") or in 128-thread blocks ("warp-add-b128")
 VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False}, "warp-stream": {"STREAMED": True, "STREAM_QUADS": 2},
             "warp-stream1": {"STREAMED": True, "STREAM_QUADS": 1},
             "warp-stream1-b128": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_LANES": 128},
@@ -73,7 +73,8 @@ VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False}, "warp-stream": {"STRE
                                     "STREAM_LANES": 128},
             "warp-stream1-r48": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": False,
                                  "STREAM_LANES": 128, "STREAM_MAX_REGISTERS": 48},
-            "warp-wide": {"STREAMED": False}, "warp-x1": {"ADD_PAIRS_PER_THREAD": 1}}
+            "warp-wide": {"STREAMED": False}, "warp-x1": {"ADD_PAIRS_PER_THREAD": 1},
+            "warp-add-b128": {"ADD_BLOCK_DIM": 128}}
 
 
 def _variant_call(backend, fn):
@@ -107,7 +108,7 @@ def test_count_inliers(benchmark, backend, c, device):
 def _add_params():
     # ADD-S is O(C^2 P^2): CUDA only (on CPU it would take minutes per call)
     return [(b, d, s) for s in (False, True) for d in device_params(cpu_ok=not s)
-            for b in _backends(d) + (("warp-x1",) if d == "cuda" and not s else ())]
+            for b in _backends(d) + (("warp-x1", "warp-add-b128") if d == "cuda" and not s else ())]
 
 
 @pytest.mark.parametrize("backend,device,symmetric", _add_params())
@@ -116,10 +117,12 @@ def test_pairwise_add(benchmark, backend, device, symmetric):
     rot, trans = poses(c, device)
     pts = torch.randn(p, 3, generator=torch.Generator().manual_seed(2)).to(device)
     nbytes = c * (9 + 3) * 4 + p * 12 + c * c * 4
-    # ADD: per pair and point |dR p + dt| (15 flops + sqrt ~ 20), over the c (c - 1) / 2 distinct pairs (ADD
-    # is symmetric with a zero diagonal, so that is all the work there is); ADD-S (not symmetric): per ordered
-    # pair, point and model point a squared distance + min (~9), plus the P transforms per pair (~20)
-    flops = c * (c - 1) // 2 * p * 20 if not symmetric else c * c * (p * p * 9 + p * 20)
+    # ADD: per pair and point |dR p + dt|: dR p 15 flops (9 mul, 6 add), + dt 3, squared norm 5, the running
+    # sum 1 (the sqrt runs on the SFU pipe, whose bound is lower), over the c (c - 1) / 2 distinct pairs (ADD
+    # is symmetric with a zero diagonal, so that is all the work there is; the count was 20 until run 15);
+    # ADD-S (not symmetric): per ordered pair, point and model point a squared distance + min (~9), plus the
+    # P transforms per pair (~20)
+    flops = c * (c - 1) // 2 * p * 24 if not symmetric else c * c * (p * p * 9 + p * 20)
     measure(benchmark, _variant_call(backend, lambda b: ops.pairwise_add(rot, trans, pts, symmetric=symmetric,
                                                                          backend=b)),
             op="pairwise_add (ADD-S)" if symmetric else "pairwise_add (ADD)", case=f"C=256 P={p:,}",

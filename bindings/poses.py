@@ -21,6 +21,9 @@ LEGACY = False
 SPLIT_ADD_ON_CPU = False
 # Upper-triangle pairs per thread of the split pairwise ADD: 4 (pose_add_split4, the default) or 1 (pose_add_split).
 ADD_PAIRS_PER_THREAD = 4
+# Threads per block of the split ADD kernels on CUDA (bench label "warp-add-b128": 128, not measured yet; at
+# 96 registers pose_add_split4 fits 2 blocks of 256 (16 warps) or 5 of 128 (20 warps) per SM).
+ADD_BLOCK_DIM = 256
 # Threads per block on CUDA for the strided per-block loops, and correspondences per inlier-counting block.
 INLIER_LANES = 256
 INLIER_CHUNK = 4096
@@ -325,9 +328,10 @@ def _distance(rot_a, trans_a, rot_b, trans_b, points, symmetric: bool, pairwise:
         partial = torch.empty((groups, max(tri, 1)), dtype=points.dtype, device=device)  # 4 MB at 256 x 2048
         if tri > 0 and ADD_PAIRS_PER_THREAD == 4:
             runtime.launch(k.pose_add_split4, (groups, -(-tri // 4)),
-                           [poses[0], poses[1], poses[4], c, tri, a(partial)], device)
+                           [poses[0], poses[1], poses[4], c, tri, a(partial)], device, block_dim=ADD_BLOCK_DIM)
         elif tri > 0:
-            runtime.launch(k.pose_add_split, (groups, tri), poses[:5] + [2, c, a(partial)], device)
+            runtime.launch(k.pose_add_split, (groups, tri), poses[:5] + [2, c, a(partial)], device,
+                           block_dim=ADD_BLOCK_DIM)
         zero = (wp.float64 if points.dtype == torch.float64 else wp.float32)(0.0)
         runtime.launch(k.mean_columns_mirrored, n, [a(partial), p, c, zero, a(out)], device)
     elif not symmetric:
