@@ -1,11 +1,12 @@
 """radius_search and knn at 10k / 100k / 1M points, limit / k = 16, 32, 64: torch reference vs Warp, with
 scipy cKDTree (workers=1, CPU) and pykeops (CUDA, if importable) as peers. 1M cases are CUDA-only; the
-torch reference (brute force) runs up to 100k points. On CUDA, two A/B labels run the Warp op with other
-top-k kernels side by side: "warp-loop" the shifting-loop insertion (local memory) instead of the
-compile-time unrolled one (registers, ``kernels.neighbors.UNROLL_MAX_CAP`` / ``KNN_UNROLL_MAX_CAP``), and,
-for the radius search, "warp-staged" / "warp-direct" the staged / in-scan insertion at every capacity
-("warp-staged-sort": staged, a query whose candidates all fit the buffer sorts it, kernels.neighbors.STAGED_SORT_MIN_CAP)
-(``kernels.neighbors.STAGED_MIN_CAP``)."""
+torch reference (brute force) runs up to 100k points. On CUDA, A/B labels run the Warp op with other top-k
+kernels side by side: "warp-loop" the shifting-loop insertion (local memory) instead of the compile-time
+unrolled one (registers, ``kernels.neighbors.UNROLL_MAX_CAP`` / ``KNN_UNROLL_MAX_CAP``), and, for the radius
+search, "warp-staged" / "warp-direct" the staged / in-scan insertion at every capacity
+(``kernels.neighbors.STAGED_MIN_CAP``), "warp-staged-sort" the staged kernel that sorts a buffer holding all
+of a query's candidates (``STAGED_SORT_MIN_CAP``), "warp-buffered" the kernel without a register top-k (a
+local buffer sorted at the end, capacities up to 64, ``BUFFERED_MIN_CAP``)."""
 import contextlib
 
 import numpy as np
@@ -98,13 +99,14 @@ def _has_pykeops() -> bool:
         return False
 
 
-BACKENDS = ["torch", "warp", "warp-staged", "warp-staged-sort", "warp-direct", "warp-loop", "scipy", "pykeops",
-            "hashgrid"]
+BACKENDS = ["torch", "warp", "warp-staged", "warp-staged-sort", "warp-buffered", "warp-direct", "warp-loop",
+            "scipy", "pykeops", "hashgrid"]
 KNN_BACKENDS = ["torch", "warp", "warp-loop", "scipy", "pykeops"]  # HashGrid: the radius search's peer
 
 
 _VARIANTS = {"warp-loop": {"UNROLL_MAX_CAP": 0, "KNN_UNROLL_MAX_CAP": 0}, "warp-staged": {"STAGED_MIN_CAP": 0},
              "warp-staged-sort": {"STAGED_MIN_CAP": 0, "STAGED_SORT_MIN_CAP": 0},
+             "warp-buffered": {"BUFFERED_MIN_CAP": 0},
              "warp-direct": {"STAGED_MIN_CAP": 1 << 30}}
 
 

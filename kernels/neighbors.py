@@ -155,6 +155,9 @@ STAGED_MIN_CAP = 32
 # Used from capacity STAGED_SORT_MIN_CAP; not yet measured on a GPU (bench label "warp-staged-sort"), so off.
 # ptxas sm_90, float32: 148 registers against 120 at capacity 32, 216 against 248 at 64.
 STAGED_SORT_MIN_CAP = 1 << 30
+# The buffered kernel (:func:`_make_radius_buffered`: no register top-k at all, capacities <= STAGE_SIZE) from
+# this capacity; not yet measured on a GPU (bench label "warp-buffered"), so off.
+BUFFERED_MIN_CAP = 1 << 30
 
 
 def _make_insert(cap: int, scalar):
@@ -351,6 +354,117 @@ def _make_radius(cap: int, scalar, unrolled: bool, staged: bool = False, sort_bu
             for p in range(cap):
                 if p >= off:
                     out[qi, p - off] = wp.where(ii[p] == _EMPTY, pad, wp.int64(ii[p]))
+
+    return radius_select
+
+
+def _make_radius_buffered(cap: int, scalar):
+    """radius_select without a register top-k, for capacities up to STAGE_SIZE (``BUFFERED_MAX_CAP``): in-range
+    candidates are appended to a local-memory buffer during the scan (a store, no per-candidate compare
+    against a list), which is insertion-sorted by (d2, index) once at the end. A query with more than
+    STAGE_SIZE candidates scans again, inserting into a sorted list of its closest ``limit`` by shifting (the
+    "loop" insertion; few queries at MIRETR's limits), which the final sort then passes in O(limit). Without
+    the cap-long register arrays the kernel holds far fewer registers (more resident warps)."""
+    vec3 = wp.types.vector(3, scalar)
+    sdvec = wp.types.vector(length=STAGE_SIZE, dtype=scalar)
+    sivec = wp.types.vector(length=STAGE_SIZE, dtype=wp.int32)
+
+    @wp.kernel(module="unique", module_options=_options(cap, False))
+    def radius_select(
+        q_points: wp.array(dtype=vec3),
+        q_cloud: wp.array(dtype=wp.int32),
+        q_order: wp.array(dtype=wp.int32),
+        sorted_points: wp.array(dtype=vec3),
+        sorted_index: wp.array(dtype=wp.int32),
+        origin: wp.array2d(dtype=wp.float64),
+        cell: wp.array(dtype=wp.float64),
+        dims: wp.array2d(dtype=wp.int64),
+        base: wp.array(dtype=wp.int64),
+        cell_lb: wp.array(dtype=wp.int32),
+        cell_keys: wp.array(dtype=wp.int64),
+        cell_start: wp.array(dtype=wp.int32),
+        num_cells: wp.array(dtype=wp.int32),
+        r2: scalar,
+        limit: int,
+        pad: wp.int64,
+        out: wp.array2d(dtype=wp.int64),
+    ):
+        ncell = num_cells[0]
+        if ncell == GRID_UNUSABLE:  # a counted grid whose keys outgrew its table: the host rebuilds
+            return
+        qi = query_of(q_order, wp.tid())
+        q = q_points[qi]
+        c = q_cloud[qi]
+        sd = sdvec()
+        si = sivec()
+        n = int(0)  # entries in the buffer
+        nx = int(dims[c, 0])
+        if nx > 0:
+            h = cell[c]
+            cx, bx, ax = cell_and_gaps(wp.float64(q[0]), origin[c, 0], h, dims[c, 0])
+            cy, by, ay = cell_and_gaps(wp.float64(q[1]), origin[c, 1], h, dims[c, 1])
+            cz, bz, az = cell_and_gaps(wp.float64(q[2]), origin[c, 2], h, dims[c, 2])
+            reach2 = trim_reach2(wp.float64(r2), h)
+            insert = bool(False)  # second pass: the buffer is the sorted closest-`limit` list
+            scanning = bool(True)
+            while scanning:
+                overflow = bool(False)
+                for iz in range(wp.max(cz - 1, 0), wp.min(cz + 1, int(dims[c, 2]) - 1) + 1):
+                    gz = face_gap(iz, cz, bz, az)
+                    for iy in range(wp.max(cy - 1, 0), wp.min(cy + 1, int(dims[c, 1]) - 1) + 1):
+                        gy = face_gap(iy, cy, by, ay)
+                        g2 = gy * gy + gz * gz
+                        if g2 < reach2 and not overflow:  # trimmed stencil: cell_grid.TRIM_SLACK
+                            x0, x1 = trimmed_x_run(cx, nx, bx, ax, g2, reach2)
+                            run = cell_run(c, x0, x1, iy, iz, dims, base, cell_lb, cell_keys, cell_start, ncell)
+                            for j in range(run[0], run[1]):
+                                d2 = sq_dist(q, sorted_points[j])
+                                if d2 < r2:
+                                    idx = sorted_index[j]
+                                    if not insert:
+                                        if n == STAGE_SIZE:
+                                            overflow = True
+                                            break
+                                        sd[n] = d2
+                                        si[n] = idx
+                                        n += 1
+                                    elif n < limit or beats(d2, idx, sd[limit - 1], si[limit - 1]):
+                                        p = wp.min(n, limit - 1)
+                                        while p > 0:
+                                            if beats(d2, idx, sd[p - 1], si[p - 1]):
+                                                sd[p] = sd[p - 1]
+                                                si[p] = si[p - 1]
+                                                p -= 1
+                                            else:
+                                                break
+                                        sd[p] = d2
+                                        si[p] = idx
+                                        n = wp.min(n + 1, limit)
+                scanning = False
+                if overflow:  # more candidates than the buffer holds: scan again, inserting
+                    insert = True
+                    scanning = True
+                    n = 0
+        # insertion sort of the buffer by (d2, index) (a sorted second-pass list passes in O(n))
+        for k in range(1, n):
+            kd = sd[k]
+            ki = si[k]
+            p = k
+            while p > 0:
+                if beats(kd, ki, sd[p - 1], si[p - 1]):
+                    sd[p] = sd[p - 1]
+                    si[p] = si[p - 1]
+                    p -= 1
+                else:
+                    break
+            sd[p] = kd
+            si[p] = ki
+        m = wp.min(n, limit)
+        for p in range(limit):
+            if p < m:
+                out[qi, p] = wp.int64(si[p])
+            else:
+                out[qi, p] = pad
 
     return radius_select
 
@@ -597,6 +711,7 @@ def _make_multi(cap: int, scalar, unrolled: bool):
 _RADIUS: dict = {}
 _STAGED: dict = {}
 _STAGED_SORT: dict = {}
+_BUFFERED: dict = {}
 _KNN: dict = {}
 _MULTI: dict = {}
 for _cap in CAPACITIES:
@@ -607,6 +722,8 @@ for _cap in CAPACITIES:
                 if _u:
                     _STAGED[(_cap, _s)] = _make_radius(_cap, _s, True, staged=True)
                     _STAGED_SORT[(_cap, _s)] = _make_radius(_cap, _s, True, staged=True, sort_buffer=True)
+                if _u and _cap <= STAGE_SIZE:
+                    _BUFFERED[(_cap, _s)] = _make_radius_buffered(_cap, _s)
                 _MULTI[(_cap, _s, _u)] = _make_multi(_cap, _s, _u)
             if not _u or _cap <= KNN_UNROLL_MAX_CAP:
                 _KNN[(_cap, _s, _u)] = _make_knn(_cap, _s, _u)
@@ -629,6 +746,8 @@ def radius_select_kernel(limit: int, scalar, cuda: bool = False):
     """radius_select for ``limit``: the unrolled (register) insertion on CUDA up to UNROLL_MAX_CAP, staged
     from STAGED_MIN_CAP."""
     key = _variant(limit, scalar, cuda, UNROLL_MAX_CAP)
+    if key[2] and BUFFERED_MIN_CAP <= key[0] <= STAGE_SIZE:
+        return _BUFFERED[key[:2]]
     if key[2] and key[0] >= STAGED_MIN_CAP:
         return (_STAGED_SORT if key[0] >= STAGED_SORT_MIN_CAP else _STAGED)[key[:2]]
     return _RADIUS[key]

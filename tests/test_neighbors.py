@@ -163,7 +163,7 @@ def _across_faces(dtype, offset: float, r: float, seed: int):
     return (q + offset).to(dtype), pts.to(dtype), torch.arange(q.shape[0]) + 2
 
 
-@pytest.mark.parametrize("variant", ["loop", "unrolled", "staged", "staged-sort"])
+@pytest.mark.parametrize("variant", ["loop", "unrolled", "staged", "staged-sort", "buffered"])
 @pytest.mark.parametrize("dtype,offset", [(torch.float32, 0.0), (torch.float64, 0.0), (torch.float64, 1e6)])
 def test_trimmed_stencil_keeps_neighbours_at_the_reach(monkeypatch, variant, dtype, offset):
     """The radius kernels skip stencil rows and x-neighbour cells whose face gaps reach the radius
@@ -176,6 +176,7 @@ def test_trimmed_stencil_keeps_neighbours_at_the_reach(monkeypatch, variant, dty
     monkeypatch.setattr(kn, "UNROLL_ON_CPU", variant != "loop")
     monkeypatch.setattr(kn, "STAGED_MIN_CAP", 0 if variant.startswith("staged") else kn.STAGED_MIN_CAP)
     monkeypatch.setattr(kn, "STAGED_SORT_MIN_CAP", 0 if variant == "staged-sort" else 1 << 30)
+    monkeypatch.setattr(kn, "BUFFERED_MIN_CAP", 0 if variant == "buffered" else 1 << 30)
     r = 0.1
     q, s, own = _across_faces(dtype, offset, r, seed=3)
     ql, sl = torch.tensor([q.shape[0]]), torch.tensor([s.shape[0]])
@@ -407,17 +408,19 @@ def test_fused_pyramid_paths(lookup, topk, limits):
     assert all(torch.equal(x, y) for x, y in zip(t.neighbors, fused[2]))
 
 
-@pytest.mark.parametrize("sort", [False, True])
+@pytest.mark.parametrize("family", ["staged", "staged-sort", "buffered"])
 @pytest.mark.parametrize("limit", [16, 64])
-def test_staged_radius_buffer_overflow(monkeypatch, limit, sort):
-    """The staged kernels (CUDA's from STAGED_MIN_CAP, here forced on CPU) with far more in-range candidates
-    than their buffer holds (STAGE_SIZE): each full buffer is inserted and the scan resumes, results exact."""
+def test_staged_radius_buffer_overflow(monkeypatch, limit, family):
+    """The buffering kernels (CUDA's staged one from STAGED_MIN_CAP, here forced on CPU) with far more
+    in-range candidates than their buffer holds (STAGE_SIZE): each full buffer is inserted and the scan
+    resumes (staged), or the query scans again with insertion (buffered); results exact."""
     from miretr_fast.kernels import neighbors as kn
 
     monkeypatch.setattr(kn, "UNROLL_ON_CPU", True)
     monkeypatch.setattr(kn, "STAGED_MIN_CAP", 0)
-    monkeypatch.setattr(kn, "STAGED_SORT_MIN_CAP", 0 if sort else 1 << 30)
-    family = kn._STAGED_SORT if sort else kn._STAGED
+    monkeypatch.setattr(kn, "STAGED_SORT_MIN_CAP", 0 if family == "staged-sort" else 1 << 30)
+    monkeypatch.setattr(kn, "BUFFERED_MIN_CAP", 0 if family == "buffered" else 1 << 30)
+    family = {"staged": kn._STAGED, "staged-sort": kn._STAGED_SORT, "buffered": kn._BUFFERED}[family]
     assert kn.radius_select_kernel(limit, kn.wp.float32) is family[(kn.capacity(limit), kn.wp.float32)]
     g = torch.Generator().manual_seed(limit)
     s = torch.cat([torch.rand(300, 3, generator=g) * 0.01, torch.rand(200, 3, generator=g)])
@@ -429,16 +432,18 @@ def test_staged_radius_buffer_overflow(monkeypatch, limit, sort):
     _both_radius(q, s, torch.tensor([50]), sl, 0.05, limit)
 
 
+@pytest.mark.parametrize("family", ["staged-sort", "buffered"])
 @pytest.mark.parametrize("limit", [16, 32, 64])
-def test_staged_sorted_buffer_matches_reference(monkeypatch, limit):
-    """STAGED_SORT_MIN_CAP: queries whose candidates all fit the buffer (up to STAGE_SIZE, more or fewer than the
-    limit) are sorted in the buffer, the rest (more than STAGE_SIZE) take the register top-k; both exact, ties
-    by index (duplicated points)."""
+def test_sorted_buffer_kernels_match_reference(monkeypatch, limit, family):
+    """STAGED_SORT_MIN_CAP / BUFFERED_MIN_CAP: queries whose candidates all fit the buffer (up to STAGE_SIZE,
+    more or fewer than the limit) are sorted in the buffer, the rest (more than STAGE_SIZE) take the register
+    top-k (staged-sort) or a second, inserting scan (buffered); exact, ties by index (duplicated points)."""
     from miretr_fast.kernels import neighbors as kn
 
     monkeypatch.setattr(kn, "UNROLL_ON_CPU", True)
     monkeypatch.setattr(kn, "STAGED_MIN_CAP", 0)
-    monkeypatch.setattr(kn, "STAGED_SORT_MIN_CAP", 0)
+    monkeypatch.setattr(kn, "STAGED_SORT_MIN_CAP", 0 if family == "staged-sort" else 1 << 30)
+    monkeypatch.setattr(kn, "BUFFERED_MIN_CAP", 0 if family == "buffered" else 1 << 30)
     g = torch.Generator().manual_seed(7 + limit)
     p = torch.rand(500, 3, generator=g)
     p[100:120] = p[5]
