@@ -243,6 +243,28 @@ def test_bad_input(backend):
 
 
 @pytest.mark.cuda
+@pytest.mark.parametrize("family", ["direct", "staged", "staged-sort", "buffered"])
+@pytest.mark.parametrize("limit", [16, 32, 64])
+def test_cuda_radius_kernel_families(monkeypatch, limit, family):
+    """Every radius top-k family on CUDA against the reference: 2-96 candidates per query (buffers that fit,
+    overflow, and more or fewer candidates than the limit), duplicated points (ties by index)."""
+    from miretr_fast.kernels import neighbors as kn
+
+    monkeypatch.setattr(kn, "STAGED_MIN_CAP", 1 << 30 if family == "direct" else 0)
+    monkeypatch.setattr(kn, "STAGED_SORT_MIN_CAP", 0 if family == "staged-sort" else 1 << 30)
+    monkeypatch.setattr(kn, "BUFFERED_MIN_CAP", 0 if family == "buffered" else 1 << 30)
+    g = torch.Generator().manual_seed(11 + limit)
+    p = torch.rand(5000, 3, generator=g)
+    p[100:140] = p[5]
+    lengths = torch.tensor([4000, 1000])
+    want = ops.radius_search(p, p, lengths, lengths, 0.16, limit, backend="torch")
+    counts = ops.radius_count(p, p, lengths, lengths, 0.16, backend="torch")
+    assert (counts > kn.STAGE_SIZE).any() and (counts < limit).any()
+    got = ops.radius_search(p.cuda(), p.cuda(), lengths.cuda(), lengths.cuda(), 0.16, limit, backend="warp")
+    assert torch.equal(got.cpu(), want)
+
+
+@pytest.mark.cuda
 @pytest.mark.parametrize("limit", [16, 32, 64])
 def test_cuda_parity(limit):
     g = torch.Generator().manual_seed(limit)
