@@ -155,8 +155,8 @@ STAGED_MIN_CAP = 32
 # Used from capacity STAGED_SORT_MIN_CAP; not yet measured on a GPU (bench label "warp-staged-sort"), so off.
 # ptxas sm_90, float32: 148 registers against 120 at capacity 32, 216 against 248 at 64.
 STAGED_SORT_MIN_CAP = 1 << 30
-# The buffered kernel (:func:`_make_radius_buffered`: no register top-k at all, capacities <= STAGE_SIZE) from
-# this capacity; not yet measured on a GPU (bench label "warp-buffered"), so off.
+# The buffered kernel (:func:`_make_radius_buffered`: no register top-k at all, float32, capacities <=
+# STAGE_SIZE) from this capacity; not yet measured on a GPU (bench label "warp-buffered"), so off.
 BUFFERED_MIN_CAP = 1 << 30
 
 
@@ -358,23 +358,37 @@ def _make_radius(cap: int, scalar, unrolled: bool, staged: bool = False, sort_bu
     return radius_select
 
 
-def _make_radius_buffered(cap: int, scalar):
-    """radius_select without a register top-k, for capacities up to STAGE_SIZE (``BUFFERED_MAX_CAP``): in-range
-    candidates are appended to a local-memory buffer during the scan (a store, no per-candidate compare
-    against a list), which is insertion-sorted by (d2, index) once at the end. A query with more than
-    STAGE_SIZE candidates scans again, inserting into a sorted list of its closest ``limit`` by shifting (the
-    "loop" insertion; few queries at MIRETR's limits), which the final sort then passes in O(limit). Without
-    the cap-long register arrays the kernel holds far fewer registers (more resident warps)."""
-    vec3 = wp.types.vector(3, scalar)
-    sdvec = wp.types.vector(length=STAGE_SIZE, dtype=scalar)
-    sivec = wp.types.vector(length=STAGE_SIZE, dtype=wp.int32)
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+return (uint64_t(__float_as_uint(d2)) << 32) | uint64_t(uint32_t(idx));
+#else
+uint32_t u;
+__builtin_memcpy(&u, &d2, 4);
+return (uint64_t(u) << 32) | uint64_t(uint32_t(idx));
+#endif
+""")
+def entry_key(d2: wp.float32, idx: wp.int32) -> wp.uint64:
+    """(d2, idx) as one key whose unsigned order is :func:`beats`' order: d2 >= 0, so its bits order as the
+    value does; the index (>= 0) breaks ties."""
+    ...
+
+
+def _make_radius_buffered(cap: int):
+    """float32 radius_select without a register top-k, for capacities up to STAGE_SIZE: in-range candidates
+    are appended to a local-memory buffer of (d2, index) keys (:func:`entry_key`, one 8-byte store) during the
+    scan, which is insertion-sorted once at the end (one 64-bit compare and move per step). A query with more
+    than STAGE_SIZE candidates scans again, inserting into a sorted list of its closest ``limit`` by shifting
+    (the "loop" insertion; few queries at MIRETR's limits), which the final sort then passes in O(limit).
+    Without the cap-long register arrays the kernel holds far fewer registers (more resident warps)."""
+    kvec = wp.types.vector(length=STAGE_SIZE, dtype=wp.uint64)
+    low32 = wp.uint64(4294967295)
 
     @wp.kernel(module="unique", module_options=_options(cap, False))
     def radius_select(
-        q_points: wp.array(dtype=vec3),
+        q_points: wp.array(dtype=wp.vec3f),
         q_cloud: wp.array(dtype=wp.int32),
         q_order: wp.array(dtype=wp.int32),
-        sorted_points: wp.array(dtype=vec3),
+        sorted_points: wp.array(dtype=wp.vec3f),
         sorted_index: wp.array(dtype=wp.int32),
         origin: wp.array2d(dtype=wp.float64),
         cell: wp.array(dtype=wp.float64),
@@ -384,7 +398,7 @@ def _make_radius_buffered(cap: int, scalar):
         cell_keys: wp.array(dtype=wp.int64),
         cell_start: wp.array(dtype=wp.int32),
         num_cells: wp.array(dtype=wp.int32),
-        r2: scalar,
+        r2: wp.float32,
         limit: int,
         pad: wp.int64,
         out: wp.array2d(dtype=wp.int64),
@@ -395,8 +409,7 @@ def _make_radius_buffered(cap: int, scalar):
         qi = query_of(q_order, wp.tid())
         q = q_points[qi]
         c = q_cloud[qi]
-        sd = sdvec()
-        si = sivec()
+        buf = kvec()
         n = int(0)  # entries in the buffer
         nx = int(dims[c, 0])
         if nx > 0:
@@ -420,49 +433,43 @@ def _make_radius_buffered(cap: int, scalar):
                             for j in range(run[0], run[1]):
                                 d2 = sq_dist(q, sorted_points[j])
                                 if d2 < r2:
-                                    idx = sorted_index[j]
+                                    key = entry_key(d2, sorted_index[j])
                                     if not insert:
                                         if n == STAGE_SIZE:
                                             overflow = True
                                             break
-                                        sd[n] = d2
-                                        si[n] = idx
+                                        buf[n] = key
                                         n += 1
-                                    elif n < limit or beats(d2, idx, sd[limit - 1], si[limit - 1]):
+                                    elif n < limit or key < buf[limit - 1]:
                                         p = wp.min(n, limit - 1)
                                         while p > 0:
-                                            if beats(d2, idx, sd[p - 1], si[p - 1]):
-                                                sd[p] = sd[p - 1]
-                                                si[p] = si[p - 1]
+                                            if key < buf[p - 1]:
+                                                buf[p] = buf[p - 1]
                                                 p -= 1
                                             else:
                                                 break
-                                        sd[p] = d2
-                                        si[p] = idx
+                                        buf[p] = key
                                         n = wp.min(n + 1, limit)
                 scanning = False
                 if overflow:  # more candidates than the buffer holds: scan again, inserting
                     insert = True
                     scanning = True
                     n = 0
-        # insertion sort of the buffer by (d2, index) (a sorted second-pass list passes in O(n))
+        # insertion sort of the buffer (a sorted second-pass list passes in O(n))
         for k in range(1, n):
-            kd = sd[k]
-            ki = si[k]
+            key = buf[k]
             p = k
             while p > 0:
-                if beats(kd, ki, sd[p - 1], si[p - 1]):
-                    sd[p] = sd[p - 1]
-                    si[p] = si[p - 1]
+                if key < buf[p - 1]:
+                    buf[p] = buf[p - 1]
                     p -= 1
                 else:
                     break
-            sd[p] = kd
-            si[p] = ki
+            buf[p] = key
         m = wp.min(n, limit)
         for p in range(limit):
             if p < m:
-                out[qi, p] = wp.int64(si[p])
+                out[qi, p] = wp.int64(buf[p] & low32)
             else:
                 out[qi, p] = pad
 
@@ -722,8 +729,8 @@ for _cap in CAPACITIES:
                 if _u:
                     _STAGED[(_cap, _s)] = _make_radius(_cap, _s, True, staged=True)
                     _STAGED_SORT[(_cap, _s)] = _make_radius(_cap, _s, True, staged=True, sort_buffer=True)
-                if _u and _cap <= STAGE_SIZE:
-                    _BUFFERED[(_cap, _s)] = _make_radius_buffered(_cap, _s)
+                if _u and _cap <= STAGE_SIZE and _s == wp.float32:
+                    _BUFFERED[_cap] = _make_radius_buffered(_cap)
                 _MULTI[(_cap, _s, _u)] = _make_multi(_cap, _s, _u)
             if not _u or _cap <= KNN_UNROLL_MAX_CAP:
                 _KNN[(_cap, _s, _u)] = _make_knn(_cap, _s, _u)
@@ -746,8 +753,8 @@ def radius_select_kernel(limit: int, scalar, cuda: bool = False):
     """radius_select for ``limit``: the unrolled (register) insertion on CUDA up to UNROLL_MAX_CAP, staged
     from STAGED_MIN_CAP."""
     key = _variant(limit, scalar, cuda, UNROLL_MAX_CAP)
-    if key[2] and BUFFERED_MIN_CAP <= key[0] <= STAGE_SIZE:
-        return _BUFFERED[key[:2]]
+    if key[2] and BUFFERED_MIN_CAP <= key[0] <= STAGE_SIZE and scalar == wp.float32:
+        return _BUFFERED[key[0]]
     if key[2] and key[0] >= STAGED_MIN_CAP:
         return (_STAGED_SORT if key[0] >= STAGED_SORT_MIN_CAP else _STAGED)[key[:2]]
     return _RADIUS[key]

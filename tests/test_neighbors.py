@@ -442,8 +442,10 @@ def test_staged_radius_buffer_overflow(monkeypatch, limit, family):
     monkeypatch.setattr(kn, "STAGED_MIN_CAP", 0)
     monkeypatch.setattr(kn, "STAGED_SORT_MIN_CAP", 0 if family == "staged-sort" else 1 << 30)
     monkeypatch.setattr(kn, "BUFFERED_MIN_CAP", 0 if family == "buffered" else 1 << 30)
-    family = {"staged": kn._STAGED, "staged-sort": kn._STAGED_SORT, "buffered": kn._BUFFERED}[family]
-    assert kn.radius_select_kernel(limit, kn.wp.float32) is family[(kn.capacity(limit), kn.wp.float32)]
+    kernels = {"staged": kn._STAGED, "staged-sort": kn._STAGED_SORT}
+    want = (kn._BUFFERED[kn.capacity(limit)] if family == "buffered"
+            else kernels[family][(kn.capacity(limit), kn.wp.float32)])
+    assert kn.radius_select_kernel(limit, kn.wp.float32) is want
     g = torch.Generator().manual_seed(limit)
     s = torch.cat([torch.rand(300, 3, generator=g) * 0.01, torch.rand(200, 3, generator=g)])
     s[310:330] = s[0]  # exact duplicates: ties by index across the buffer boundary
