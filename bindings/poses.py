@@ -54,7 +54,8 @@ STREAM_QUADS = 1
 # Load the next pose's rows during this pose's tests (one quad per thread; False: load at use, 12 fewer
 # registers).
 STREAM_READ_AHEAD = True
-# Register cap of the one-quad kernel without read-ahead: None (56 registers) or 48 (spills a little).
+# Register cap of the one-quad kernel without read-ahead: None (56 registers) or 48 (spills a little); the
+# built combinations: kernels.inliers_streamed.STREAMED_KERNELS.
 STREAM_MAX_REGISTERS = None
 STREAM_LANES = 256
 STREAM_TARGET_THREADS = 1 << 20
@@ -142,10 +143,10 @@ def _count_blocked(rot, trans, src, ref, tau: float, return_mask: bool, check: b
             checks.raise_if_bad()
         counts = torch.zeros(c, dtype=torch.int64, device=device)
         return (counts, torch.zeros((c, p), dtype=torch.bool, device=device)) if return_mask else counts
-    quads = -(-p // 4)
     if src.dtype == torch.float32 and (STREAMED or (STREAMED is None and device.type == "cuda"
                                                     and c >= STREAM_MIN_POSES_CUDA)):
         return _count_streamed(rot, trans, src, ref, tau, return_mask, check)
+    quads = -(-p // 4)
     if WIDE and src.dtype == torch.float32 and (device.type != "cuda" or c >= WIDE_MIN_POSES_CUDA):
         kernel, poses_per_block = k.count_inliers_wide, 8
         lanes = lanes_for(device, WIDE_LANES)
@@ -156,8 +157,7 @@ def _count_blocked(rot, trans, src, ref, tau: float, return_mask: bool, check: b
         chunk_quads = BLOCKED_CHUNK_QUADS if device.type == "cuda" else quads
     chunks = -(-quads // chunk_quads)
     counts = (torch.zeros if chunks > 1 else torch.empty)(c, dtype=torch.int64, device=device)
-    words, bytes_, mask = _mask_views(c, p, return_mask, device)
-    packed = int(return_mask and p % 4 == 0)
+    words, bytes_, mask, packed = _mask_views(c, p, return_mask, device)
     flags = torch.zeros(8, dtype=torch.int32, device=device) if check else _placeholder(device, torch.int32)
     runtime.launch(
         kernel, (-(-c // poses_per_block) * chunks, lanes),
@@ -171,14 +171,15 @@ def _count_blocked(rot, trans, src, ref, tau: float, return_mask: bool, check: b
 
 
 def _mask_views(c: int, p: int, return_mask: bool, device: torch.device):
-    """(mask words, mask bytes, mask) kernel arguments: the (C, P) bool mask viewed as int32 words when
-    P % 4 == 0 (packed stores), else as bytes; placeholders for the unused view (and without a mask)."""
+    """(mask words, mask bytes, mask, packed) for the counting kernels: the (C, P) bool mask viewed as int32
+    words when P % 4 == 0 (packed = 1: 32-bit stores), else as bytes; placeholders for the unused view (and
+    without a mask)."""
     if not return_mask:
-        return _placeholder(device, torch.int32), _placeholder(device, torch.bool), None
+        return _placeholder(device, torch.int32), _placeholder(device, torch.bool), None, 0
     mask = torch.empty((c, p), dtype=torch.bool, device=device)
     if p % 4 == 0:
-        return mask.view(torch.int32).view(-1), _placeholder(device, torch.bool), mask
-    return _placeholder(device, torch.int32), mask.view(-1), mask
+        return mask.view(torch.int32).view(-1), _placeholder(device, torch.bool), mask, 1
+    return _placeholder(device, torch.int32), mask.view(-1), mask, 0
 
 
 def _raise_count_flags(flags: torch.Tensor) -> None:
@@ -204,22 +205,21 @@ def _count_streamed(rot, trans, src, ref, tau: float, return_mask: bool, check: 
     per_group, poses, warp_width = stream_layout(c, p, device)
     groups = -(-c // poses)
     counts = torch.zeros(c, dtype=torch.int64, device=device)
-    words, bytes_, mask = _mask_views(c, p, return_mask, device)
+    kernel = ks.STREAMED_KERNELS.get((STREAM_QUADS, STREAM_READ_AHEAD, STREAM_MAX_REGISTERS))
+    if kernel is None:
+        raise ValueError(f"no streamed counting kernel for STREAM_QUADS={STREAM_QUADS}, STREAM_READ_AHEAD="
+                         f"{STREAM_READ_AHEAD}, STREAM_MAX_REGISTERS={STREAM_MAX_REGISTERS} "
+                         f"(built: {sorted(ks.STREAMED_KERNELS, key=str)})")
+    words, bytes_, mask, packed = _mask_views(c, p, return_mask, device)
     flags = torch.zeros(8, dtype=torch.int32, device=device) if check else _placeholder(device, torch.int32)
     rot, trans = rot.detach(), trans.detach()
     rows = torch.cat((rot, trans.unsqueeze(-1)), dim=-1)  # (C, 3, 4): pose rows (R_k., t_k), 16-byte aligned
-    if STREAM_QUADS == 2:
-        kernel = ks.count_inliers_streamed
-    elif STREAM_READ_AHEAD:
-        kernel = ks.count_inliers_streamed1
-    else:
-        kernel = ks.count_inliers_streamed1_r48 if STREAM_MAX_REGISTERS == 48 else ks.count_inliers_streamed1_direct
     far = wp.vec3f(float("inf"), float("inf"), float("inf"))  # ref of the slots past the cloud
     runtime.launch(
         kernel, groups * per_group,
         [m3(rot), v3(trans), runtime.typed(rows.view(-1, 4), wp.vec4f), v3(src.detach()), v3(ref.detach()),
-         wp.float32(-tau * tau), far, c, p, per_group, poses, warp_width, int(return_mask),
-         int(return_mask and p % 4 == 0), int(check), words, bytes_, counts, flags],
+         wp.float32(-tau * tau), far, c, p, per_group, poses, warp_width, int(return_mask), packed, int(check),
+         words, bytes_, counts, flags],
         device, block_dim=lanes_for(device, STREAM_LANES),
     )
     if check:

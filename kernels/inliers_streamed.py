@@ -201,12 +201,9 @@ def _streamed_kernel(quads: int, read_ahead: bool = True, max_registers: int | N
         floor = int(2147483647)
         if i % warp_width == 0:
             floor = 0
-        # the next pose's rows are loaded one iteration ahead (their L2 latency overlaps this pose's tests)
-        last_row = 3 * (c_end - 1)
-        r0 = pose_row(rows, last_row)
-        r1 = r0
-        r2 = r0
-        if c_begin < c_end:
+        last_row = 3 * (c_end - 1)  # every group has a pose (groups = ceil(C / poses_per_group))
+        if wp.static(read_ahead):
+            # the next pose's rows are loaded one iteration ahead (their L2 latency overlaps this pose's tests)
             r0 = pose_row(rows, 3 * c_begin)
             r1 = pose_row(rows, 3 * c_begin + 1)
             r2 = pose_row(rows, 3 * c_begin + 2)
@@ -254,4 +251,11 @@ count_inliers_streamed = _streamed_kernel(2)
 count_inliers_streamed1 = _streamed_kernel(1)
 count_inliers_streamed1_direct = _streamed_kernel(1, read_ahead=False)
 count_inliers_streamed1_r48 = _streamed_kernel(1, read_ahead=False, max_registers=48)
+#: The streamed kernels by (quads per thread, read-ahead, register cap).
+STREAMED_KERNELS = {
+    (2, True, None): count_inliers_streamed,
+    (1, True, None): count_inliers_streamed1,
+    (1, False, None): count_inliers_streamed1_direct,
+    (1, False, 48): count_inliers_streamed1_r48,
+}
 

@@ -394,17 +394,22 @@ def test_cuda_count_inliers_wide_matches_blocked_and_legacy(p, monkeypatch):
         ops.count_inliers(rot, trans, bad, ref, 0.1, backend="warp")
 
 
-def _streamed(fn, monkeypatch, target_threads=None, quads=2):
-    """Runs ``fn`` with the streamed counting kernel (``bindings.poses.STREAMED``) of ``quads`` quads per
-    thread (0: one quad, without the read-ahead; -1: also capped at 48 registers), optionally with fewer target
-    threads so that each group of threads walks several poses."""
+# the streamed counting kernels (kernels.inliers_streamed.STREAMED_KERNELS) by the bindings' switches:
+# (STREAM_QUADS, STREAM_READ_AHEAD, STREAM_MAX_REGISTERS)
+STREAMED_VARIANTS = {"2": (2, True, None), "1": (1, True, None), "1-direct": (1, False, None),
+                     "1-r48": (1, False, 48)}
+
+
+def _streamed(fn, monkeypatch, target_threads=None, variant="2"):
+    """Runs ``fn`` with the streamed counting kernel ``variant`` (``bindings.poses.STREAMED``), optionally
+    with fewer target threads so that each group of threads walks several poses."""
     from miretr_fast.bindings import poses as bpo
 
     with monkeypatch.context() as m:
         m.setattr(bpo, "STREAMED", True)
-        m.setattr(bpo, "STREAM_QUADS", max(quads, 1))
-        m.setattr(bpo, "STREAM_READ_AHEAD", quads > 0)
-        m.setattr(bpo, "STREAM_MAX_REGISTERS", 48 if quads < 0 else None)
+        for name, value in zip(("STREAM_QUADS", "STREAM_READ_AHEAD", "STREAM_MAX_REGISTERS"),
+                               STREAMED_VARIANTS[variant]):
+            m.setattr(bpo, name, value)
         if target_threads is not None:
             m.setattr(bpo, "STREAM_TARGET_THREADS", target_threads)
         return fn()
@@ -420,22 +425,22 @@ def _assert_counts_match(got, want, rot, trans, src, ref, tau):
     assert (got[0].cpu() - want[0].cpu()).abs().max() <= int((~safe).sum())
 
 
-@pytest.mark.parametrize("quads", [-1, 0, 1, 2])
+@pytest.mark.parametrize("variant", list(STREAMED_VARIANTS))
 @pytest.mark.parametrize("c,p,target", [(1, 5, None), (7, 4, None), (9, 1023, None), (20, 2051, 64),
                                         (33, 1024, 64), (300, 4096, None), (5, 3, 1), (6, 8, 8)])
-def test_count_inliers_streamed_matches_reference(c, p, target, quads, monkeypatch):
+def test_count_inliers_streamed_matches_reference(c, p, target, variant, monkeypatch):
     # partial last quads (5, 1023, 2051, 3: byte stores), packed words (4, 1024, 4096); with a small thread
     # target each group walks several poses (up to STREAM_MAX_POSES) and the last group is partial
     rot, trans, src, ref = _inlier_case(c=c, p=p, seed=40 + c)
     want = ops.count_inliers(rot, trans, src, ref, 0.2, return_mask=True, backend="torch")
     got = _streamed(lambda: ops.count_inliers(rot, trans, src, ref, 0.2, return_mask=True, backend="warp"),
-                    monkeypatch, target, quads)
+                    monkeypatch, target, variant)
     _assert_counts_match(got, want, rot, trans, src, ref, 0.2)
     counts = _streamed(lambda: ops.count_inliers(rot, trans, src, ref, 0.2, backend="warp"), monkeypatch, target,
-                       quads)
+                       variant)
     assert torch.equal(counts, got[0]) and counts.sum() > 0
     everything = _streamed(lambda: ops.count_inliers(rot, trans, src, ref, 1e6, backend="warp"), monkeypatch,
-                           quads=quads)
+                           variant=variant)
     assert everything.tolist() == [p] * c
 
 
@@ -450,43 +455,48 @@ def test_count_inliers_streamed_layout_and_bad_input(monkeypatch):
         assert bpo.stream_layout(3, 5, torch.device("cuda"))[:1] == (32,)  # one or two quads, a whole warp
     assert bpo.stream_layout(3, 5, torch.device("cpu")) == (2, 1, 1)  # one quad per thread: 2 quads, 2 threads
     rot, trans, src, ref = _inlier_case(c=3, p=40)
+    with monkeypatch.context() as m:  # a switch combination no kernel is built for
+        m.setattr(bpo, "STREAM_QUADS", 2)
+        m.setattr(bpo, "STREAM_READ_AHEAD", False)
+        with pytest.raises(ValueError, match="no streamed counting kernel"):
+            bpo._count_streamed(rot, trans, src, ref, 0.1, False, False)
     bad = src.clone()
     bad[37, 2] = float("nan")  # in the last quad
-    for quads in (-1, 0, 1, 2):
+    for variant in STREAMED_VARIANTS:
         with pytest.raises(ValueError, match="src contains NaN"):
-            _streamed(lambda: ops.count_inliers(rot, trans, bad, ref, 0.1, backend="warp"), monkeypatch, None, quads)
+            _streamed(lambda: ops.count_inliers(rot, trans, bad, ref, 0.1, backend="warp"), monkeypatch, None, variant)
         with pytest.raises(ValueError, match="ref contains NaN"):
             _streamed(lambda: ops.count_inliers(rot, trans, src, ref * float("inf"), 0.1, backend="warp"), monkeypatch,
-                      None, quads)
+                      None, variant)
         with pytest.raises(ValueError, match="R contains NaN"):
             _streamed(lambda: ops.count_inliers(rot * float("nan"), trans, src, ref, 0.1, backend="warp"), monkeypatch,
-                      None, quads)
+                      None, variant)
         with pytest.raises(ValueError, match="t contains NaN"):
             _streamed(lambda: ops.count_inliers(rot, trans * float("inf"), src, ref, 0.1, backend="warp"), monkeypatch,
-                      None, quads)
+                      None, variant)
 
 
 @pytest.mark.cuda
 @pytest.mark.parametrize("p", [4096, 32640, 70001])
-@pytest.mark.parametrize("target,quads", [(None, 2), (4096, 2), (None, 1), (4096, 1), (None, 0), (4096, 0),
-                                          (None, -1)])
-def test_cuda_count_inliers_streamed_matches_blocked(p, target, quads, monkeypatch):
+@pytest.mark.parametrize("target,variant", [(None, "2"), (4096, "2"), (None, "1"), (4096, "1"), (None, "1-direct"),
+                                            (4096, "1-direct"), (None, "1-r48")])
+def test_cuda_count_inliers_streamed_matches_blocked(p, target, variant, monkeypatch):
     # 1001 poses: one pose per group (default target) or 64 per group with a partial last one (target 4096);
     # 70001 points: byte stores and a partial last quad; warps of 32 lanes sum the counts
     rot, trans, src, ref = (x.cuda() for x in _inlier_case(c=1001, p=p, seed=26))
     blocked = _with_blocked(lambda: ops.count_inliers(rot, trans, src, ref, 0.1, return_mask=True, backend="warp"))
     got = _streamed(lambda: ops.count_inliers(rot, trans, src, ref, 0.1, return_mask=True, backend="warp"),
-                    monkeypatch, target, quads)
+                    monkeypatch, target, variant)
     _assert_counts_match(got, blocked, rot, trans, src, ref, 0.1)
     assert int(got[0].sum()) > 1000
     everything = _streamed(lambda: ops.count_inliers(rot[:9], trans[:9], src, ref, 1e6, backend="warp"),
-                           monkeypatch, target, quads)
+                           monkeypatch, target, variant)
     assert everything.tolist() == [p] * 9
     bad = src.clone()
     bad[-1, 0] = float("inf")
     with pytest.raises(ValueError, match="src contains NaN"):
         _streamed(lambda: ops.count_inliers(rot, trans, bad, ref, 0.1, backend="warp"), monkeypatch, target,
-                  quads)
+                  variant)
 
 
 @pytest.mark.parametrize("num_points", [37, 203])
