@@ -65,7 +65,8 @@ def _binding_settings(settings: dict):
 # 50k poses) or streamed poses over correspondences held in registers at every size, two quads per thread
 # ("warp-stream") or one ("warp-stream1", the default from 10k poses; "-b128": 128-thread blocks; "-direct":
 # without the read-ahead of the next pose, 56 registers, 128-thread blocks; "-r48": capped at 48), and the
-# split ADD with one pose pair per thread ("warp-x1") or in 128-thread blocks ("warp-add-b128")
+# split ADD with one pose pair per thread ("warp-x1") or in 128-thread blocks ("warp-add-b128"), and the one-launch
+# ADD (kernels.pairwise_add: "warp-add-fused", "-b128")
 VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False}, "warp-stream": {"STREAMED": True, "STREAM_QUADS": 2},
             "warp-stream1": {"STREAMED": True, "STREAM_QUADS": 1},
             "warp-stream1-b128": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_LANES": 128},
@@ -74,7 +75,8 @@ VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False}, "warp-stream": {"STRE
             "warp-stream1-r48": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": False,
                                  "STREAM_LANES": 128, "STREAM_MAX_REGISTERS": 48},
             "warp-wide": {"STREAMED": False}, "warp-x1": {"ADD_PAIRS_PER_THREAD": 1},
-            "warp-add-b128": {"ADD_BLOCK_DIM": 128}}
+            "warp-add-b128": {"ADD_BLOCK_DIM": 128}, "warp-add-fused": {"ADD_FUSED": True},
+            "warp-add-fused-b128": {"ADD_FUSED": True, "ADD_BLOCK_DIM": 128}}
 
 
 def _variant_call(backend, fn):
@@ -108,7 +110,8 @@ def test_count_inliers(benchmark, backend, c, device):
 def _add_params():
     # ADD-S is O(C^2 P^2): CUDA only (on CPU it would take minutes per call)
     return [(b, d, s) for s in (False, True) for d in device_params(cpu_ok=not s)
-            for b in _backends(d) + (("warp-x1", "warp-add-b128") if d == "cuda" and not s else ())]
+            for b in _backends(d) + (("warp-x1", "warp-add-b128", "warp-add-fused", "warp-add-fused-b128")
+                                     if d == "cuda" and not s else ("warp-add-fused",) if not s else ())]
 
 
 @pytest.mark.parametrize("backend,device,symmetric", _add_params())

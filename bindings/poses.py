@@ -8,7 +8,7 @@ from __future__ import annotations
 import torch
 import warp as wp
 
-from miretr_fast.kernels import inliers_streamed as ks, poses as k
+from miretr_fast.kernels import inliers_streamed as ks, pairwise_add as kpa, poses as k
 from . import runtime
 from .batching import offsets as segment_offsets
 from . import procrustes as _procrustes
@@ -24,6 +24,10 @@ ADD_PAIRS_PER_THREAD = 4
 # Threads per block of the split ADD kernels on CUDA (bench label "warp-add-b128": 128, not measured yet; at
 # 96 registers pose_add_split4 fits 2 blocks of 256 (16 warps) or 5 of 128 (20 warps) per SM).
 ADD_BLOCK_DIM = 256
+# Pairwise ADD in one launch (kernels.pairwise_add: a warp per 4 pairs, the points over its lanes, a warp
+# shuffle sum; no partial sums, no mean kernel) on CUDA, and 4 pairs per thread on the CPU (bench label
+# "warp-add-fused"; not measured on a GPU yet).
+ADD_FUSED = False
 # Threads per block on CUDA for the strided per-block loops, and correspondences per inlier-counting block.
 INLIER_LANES = 256
 INLIER_CHUNK = 4096
@@ -318,7 +322,13 @@ def _distance(rot_a, trans_a, rot_b, trans_b, points, symmetric: bool, pairwise:
     out = torch.empty(n, dtype=points.dtype, device=device)
     poses = [m3(rot_a.detach()), v3(trans_a.detach()), m3(rot_b.detach()), v3(trans_b.detach()),
              v3(points.detach()), int(pairwise), c]
-    if not symmetric and device.type == "cpu" and not SPLIT_ADD_ON_CPU:
+    if not symmetric and pairwise and ADD_FUSED:
+        width = 32 if device.type == "cuda" else 1
+        warps = max(-(-(c * (c - 1) // 2) // kpa.PAIRS_PER_WARP), -(-c // width))
+        runtime.launch(kpa.pose_add_warp4, warps * width,
+                       [poses[0], poses[1], poses[4], c, c * (c - 1) // 2, width, a(out)], device,
+                       block_dim=ADD_BLOCK_DIM)
+    elif not symmetric and device.type == "cpu" and not SPLIT_ADD_ON_CPU:
         runtime.launch(k.pose_add, n, poses + [a(out)], device)  # a serial CPU launch: one pass per pair
     elif not symmetric and pairwise:
         # ADD is symmetric in (a, b): the split kernel sums the c (c - 1) / 2 upper-triangle pairs only and

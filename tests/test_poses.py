@@ -262,10 +262,37 @@ def test_refine_padded_form_and_bad_input():
         ops.refine_poses(r0[:6], t0[:6], pad[0], pad[1], -pad[2], None, 0.1)
 
 
+@pytest.mark.parametrize("num_poses", [1, 2, 3, 9, 70])
+@pytest.mark.parametrize("num_points", [1, 37, 203])
+def test_fused_add_matches_thread_per_pair(num_poses, num_points, monkeypatch):
+    """The one-launch ADD (kernels.pairwise_add, a thread per 4 upper-triangle pairs on the CPU) against the
+    thread-per-pair kernel: every (a, b), with a pair count that is not a multiple of 4 (1, 3, 36, 2415 pairs)
+    and fewer pair groups than poses (2 and 3 poses: the zero diagonal still written), exactly symmetric."""
+    from miretr_fast.bindings import poses as binding
+
+    rot, trans = _poses(num_poses, 13)
+    pts = torch.randn(num_points, 3, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
+    want = ops.pairwise_add(rot, trans, pts, backend="warp")
+    monkeypatch.setattr(binding, "ADD_FUSED", True)
+    got = ops.pairwise_add(rot, trans, pts, backend="warp")
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+    assert torch.equal(got, got.T) and torch.equal(got.diagonal(), torch.zeros(num_poses, dtype=got.dtype))
+    got32 = ops.pairwise_add(rot.float(), trans.float(), pts.float(), backend="warp")
+    torch.testing.assert_close(got32, want.float(), rtol=1e-5, atol=1e-6)
+    if num_poses > 1:  # against the float64 definition, independent of both kernels
+        posed = torch.einsum("cij,pj->cpi", rot, pts) + trans[:, None]
+        ref = (posed[:, None] - posed[None]).norm(dim=-1).mean(-1)
+        torch.testing.assert_close(got, ref, rtol=1e-10, atol=1e-12)
+
+
 # ---------------------------------------------------------------- CUDA
 
 @pytest.mark.cuda
-def test_cuda_pose_kernels_match_reference():
+@pytest.mark.parametrize("fused_add", [False, True])
+def test_cuda_pose_kernels_match_reference(fused_add, monkeypatch):
+    from miretr_fast.bindings import poses as binding
+
+    monkeypatch.setattr(binding, "ADD_FUSED", fused_add)
     rot, trans, src, ref = _inlier_case(c=300, p=20000, seed=12)
     a = ops.count_inliers(rot, trans, src, ref, 0.1, return_mask=True, backend="torch")
     b = ops.count_inliers(rot.cuda(), trans.cuda(), src.cuda(), ref.cuda(), 0.1, return_mask=True, backend="warp")
@@ -277,6 +304,12 @@ def test_cuda_pose_kernels_match_reference():
     torch.testing.assert_close(out.cpu(), ops.transform_points(rot, trans, src[:500], backend="torch"))
     pts = src[:300]
     for sym in (False, True):
+        for c in (3, 64, 257):  # 257: a pair count not a multiple of 4, a partial last block
+            want = ops.pairwise_add(rot[:c], trans[:c], pts, symmetric=sym, backend="torch")
+            got = ops.pairwise_add(rot[:c].cuda(), trans[:c].cuda(), pts.cuda(), symmetric=sym, backend="warp")
+            torch.testing.assert_close(got.cpu(), want, atol=2e-5, rtol=1e-5)
+            if not sym:
+                assert torch.equal(got, got.T) and not got.diagonal().any()
         want = ops.pairwise_add(rot[:64], trans[:64], pts, symmetric=sym, backend="torch")
         got = ops.pairwise_add(rot[:64].cuda(), trans[:64].cuda(), pts.cuda(), symmetric=sym, backend="warp")
         torch.testing.assert_close(got.cpu(), want, atol=2e-5, rtol=1e-5)
