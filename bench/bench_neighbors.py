@@ -6,7 +6,9 @@ unrolled one (registers, ``kernels.neighbors.UNROLL_MAX_CAP`` / ``KNN_UNROLL_MAX
 search, "warp-staged" / "warp-direct" the staged / in-scan insertion at every capacity
 (``kernels.neighbors.STAGED_MIN_CAP``), "warp-staged-sort" the staged kernel that sorts a buffer holding all
 of a query's candidates (``STAGED_SORT_MIN_CAP``), "warp-buffered" the kernel without a register top-k (a
-local buffer sorted at the end, capacities up to 64, ``BUFFERED_MIN_CAP``)."""
+local buffer sorted at the end, capacities up to 64, ``BUFFERED_MIN_CAP``), "warp-rows" / "-r64" the two-launch
+family (an unsorted scan into the output rows, a warp sorts each row: ``kernels.radius_rows``, ``ROWS_MIN_CAP``;
+the scan with 80 registers or capped at 64)."""
 import contextlib
 
 import numpy as np
@@ -99,7 +101,8 @@ def _has_pykeops() -> bool:
         return False
 
 
-BACKENDS = ["torch", "warp", "warp-staged", "warp-staged-sort", "warp-buffered", "warp-direct", "warp-loop",
+# ("warp-direct" and "warp-loop" lost at every radius case of runs 11-12 and are left out of the radius runs)
+BACKENDS = ["torch", "warp", "warp-staged", "warp-staged-sort", "warp-buffered", "warp-rows", "warp-rows-r64",
             "scipy", "pykeops", "hashgrid"]
 KNN_BACKENDS = ["torch", "warp", "warp-loop", "scipy", "pykeops"]  # HashGrid: the radius search's peer
 
@@ -107,23 +110,28 @@ KNN_BACKENDS = ["torch", "warp", "warp-loop", "scipy", "pykeops"]  # HashGrid: t
 _VARIANTS = {"warp-loop": {"UNROLL_MAX_CAP": 0, "KNN_UNROLL_MAX_CAP": 0}, "warp-staged": {"STAGED_MIN_CAP": 0},
              "warp-staged-sort": {"STAGED_MIN_CAP": 0, "STAGED_SORT_MIN_CAP": 0},
              "warp-buffered": {"BUFFERED_MIN_CAP": 0},
-             "warp-direct": {"STAGED_MIN_CAP": 1 << 30}}
+             "warp-direct": {"STAGED_MIN_CAP": 1 << 30},
+             "warp-rows": {"ROWS_MIN_CAP": 0}, "warp-rows-r64": {"ROWS_MIN_CAP": 0, "radius_rows.MAX_REGISTERS": 64}}
 
 
 @contextlib.contextmanager
 def _kernel_variant(backend: str):
-    """Select another top-k kernel family (kernels.neighbors reads these switches per call)."""
-    from miretr_fast.kernels import neighbors as kn
+    """Select another top-k kernel family (kernels.neighbors and kernels.radius_rows read these switches per
+    call; a "radius_rows." prefix names the latter's)."""
+    from miretr_fast.kernels import neighbors as kn, radius_rows as kr
+
+    def target(name):
+        return (kr, name.split(".", 1)[1]) if name.startswith("radius_rows.") else (kn, name)
 
     switches = _VARIANTS.get(backend, {})
-    saved = {name: getattr(kn, name) for name in switches}
+    saved = {name: getattr(*target(name)) for name in switches}
     for name, value in switches.items():
-        setattr(kn, name, value)
+        setattr(*target(name), value)
     try:
         yield
     finally:
         for name, value in saved.items():
-            setattr(kn, name, value)
+            setattr(*target(name), value)
 
 
 def _warp_op(backend, fn):

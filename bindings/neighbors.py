@@ -33,7 +33,7 @@ import math
 import torch
 import warp as wp
 
-from miretr_fast.kernels import neighbors as k
+from miretr_fast.kernels import neighbors as k, radius_rows as kr
 from miretr_fast.ops import _validate as check
 from miretr_fast.reference.neighbors import pyramid_neighbors as reference_pyramid_neighbors
 
@@ -158,6 +158,26 @@ def radius_count(q_points, s_points, q_lengths, s_lengths, radius: float, checke
     return counts
 
 
+class _RowSort:
+    """The second launch of a :mod:`kernels.radius_rows` search (the scan leaves unsorted keys and counts):
+    ``args`` / ``varying`` extend the scan's inputs, :meth:`sort` sorts the rows; a no-op for other kernels."""
+
+    def __init__(self, kernel, nq: int, device: torch.device):
+        self.device = device
+        self.counts = torch.empty(nq, dtype=torch.int32, device=device) if kr.is_rows_kernel(kernel) else None
+        self.args = [] if self.counts is None else [self.counts]
+        self.varying = () if self.counts is None else (_QUERY_VARYING[-1] + 1,)
+
+    def sort(self, out: torch.Tensor, limit: int, ns: int) -> None:
+        if self.counts is None:
+            return
+        args = [out, self.counts, limit, wp.int64(ns)]
+        if self.device.type == "cuda":
+            runtime.launch(kr.sort_rows, out.shape[0] * 32, args, self.device)  # a warp per row
+        else:
+            runtime.launch(kr.sort_rows_serial, out.shape[0], args, self.device)
+
+
 def radius_search(q_points, s_points, q_lengths, s_lengths, radius: float, neighbor_limit: int,
                   checked: bool = False) -> torch.Tensor:
     """Warp implementation of :func:`miretr_fast.ops.radius_search` (validated inputs, or with ``checked`` the
@@ -182,9 +202,12 @@ def radius_search(q_points, s_points, q_lengths, s_lengths, radius: float, neigh
     else:
         out = body = torch.empty((nq, limit), dtype=torch.int64, device=device)
 
+    rows = _RowSort(kernel, nq, device)
+
     def query(grid, vec, qargs):
-        grid.launch_query(kernel, nq, qargs + grid.args(vec) + [r2, limit, wp.int64(ns), body], _QUERY_VARYING,
-                          device)
+        grid.launch_query(kernel, nq, qargs + grid.args(vec) + [r2, limit, wp.int64(ns), body] + rows.args,
+                          _QUERY_VARYING + rows.varying, device)
+        rows.sort(body, limit, ns)
 
     _searched(q_points, s_points, q_lengths, s_lengths, checked, query, radius=radius)
     if body is not out:
@@ -259,8 +282,10 @@ def _radius_on_grid(grid: CellGrid, q_points, q_cloud, ns: int, radius: float, n
     vec = runtime.vec3_dtype(q_points.dtype)
     qargs = [runtime.typed(q_points.contiguous(), vec), q_cloud, _thread_order(grid, self_search, device)]
     r2 = _scalar(q_points.dtype)(radius * radius)
-    runtime.launch(kernel, nq, qargs + grid.args(vec) + [r2, neighbor_limit, wp.int64(ns), out],
+    rows = _RowSort(kernel, nq, device)
+    runtime.launch(kernel, nq, qargs + grid.args(vec) + [r2, neighbor_limit, wp.int64(ns), out] + rows.args,
                    device)
+    rows.sort(out, neighbor_limit, ns)
     return out
 
 

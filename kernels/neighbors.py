@@ -158,6 +158,10 @@ STAGED_SORT_MIN_CAP = 1 << 30
 # The buffered kernel (:func:`_make_radius_buffered`: no register top-k at all, float32, capacities <=
 # STAGE_SIZE) from this capacity; not yet measured on a GPU (bench label "warp-buffered"), so off.
 BUFFERED_MIN_CAP = 1 << 30
+# The two-launch family (:mod:`kernels.radius_rows`: an unsorted scan into the output rows, then a warp sorts
+# each row; float32, capacities 32 and 64) from this capacity; not yet measured on a GPU (bench label
+# "warp-rows"), so off.
+ROWS_MIN_CAP = 1 << 30
 
 
 def _make_insert(cap: int, scalar):
@@ -751,8 +755,14 @@ def _variant(limit: int, scalar, cuda: bool, cut: int) -> tuple:
 
 def radius_select_kernel(limit: int, scalar, cuda: bool = False):
     """radius_select for ``limit``: the unrolled (register) insertion on CUDA up to UNROLL_MAX_CAP, staged
-    from STAGED_MIN_CAP."""
+    from STAGED_MIN_CAP (or a family switched on by BUFFERED_MIN_CAP / ROWS_MIN_CAP; a
+    :func:`kernels.radius_rows.is_rows_kernel` kernel takes a counts array and needs ``sort_rows`` after it)."""
     key = _variant(limit, scalar, cuda, UNROLL_MAX_CAP)
+    if key[2] and ROWS_MIN_CAP <= key[0] and scalar == wp.float32:
+        from . import radius_rows  # noqa: PLC0415 (it imports this module)
+
+        if key[0] in radius_rows.CAPACITIES:
+            return radius_rows.rows_kernel(key[0])
     if key[2] and BUFFERED_MIN_CAP <= key[0] <= STAGE_SIZE and scalar == wp.float32:
         return _BUFFERED[key[0]]
     if key[2] and key[0] >= STAGED_MIN_CAP:

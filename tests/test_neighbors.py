@@ -6,6 +6,7 @@ from scipy.spatial import cKDTree
 
 from helpers import random_stacked_points
 from miretr_fast import ops
+from miretr_fast.kernels import radius_rows as kr
 
 
 def _scipy_radius(q, s, ql, sl, r, limit):
@@ -163,7 +164,7 @@ def _across_faces(dtype, offset: float, r: float, seed: int):
     return (q + offset).to(dtype), pts.to(dtype), torch.arange(q.shape[0]) + 2
 
 
-@pytest.mark.parametrize("variant", ["loop", "unrolled", "staged", "staged-sort", "buffered"])
+@pytest.mark.parametrize("variant", ["loop", "unrolled", "staged", "staged-sort", "buffered", "rows"])
 @pytest.mark.parametrize("dtype,offset", [(torch.float32, 0.0), (torch.float64, 0.0), (torch.float64, 1e6)])
 def test_trimmed_stencil_keeps_neighbours_at_the_reach(monkeypatch, variant, dtype, offset):
     """The radius kernels skip stencil rows and x-neighbour cells whose face gaps reach the radius
@@ -177,10 +178,11 @@ def test_trimmed_stencil_keeps_neighbours_at_the_reach(monkeypatch, variant, dty
     monkeypatch.setattr(kn, "STAGED_MIN_CAP", 0 if variant.startswith("staged") else kn.STAGED_MIN_CAP)
     monkeypatch.setattr(kn, "STAGED_SORT_MIN_CAP", 0 if variant == "staged-sort" else 1 << 30)
     monkeypatch.setattr(kn, "BUFFERED_MIN_CAP", 0 if variant == "buffered" else 1 << 30)
+    monkeypatch.setattr(kn, "ROWS_MIN_CAP", 0 if variant == "rows" else 1 << 30)
     r = 0.1
     q, s, own = _across_faces(dtype, offset, r, seed=3)
     ql, sl = torch.tensor([q.shape[0]]), torch.tensor([s.shape[0]])
-    got = _both_radius(q, s, ql, sl, r, 16)
+    got = _both_radius(q, s, ql, sl, r, 32 if variant == "rows" else 16)  # rows: capacities 32 and 64
     assert (got == own[:, None]).any(1).all()  # every query found its support across the faces
     counts = ops.radius_count(q, s, ql, sl, r, backend="warp")
     assert torch.equal(counts, ops.radius_count(q, s, ql, sl, r, backend="torch"))
@@ -243,7 +245,7 @@ def test_bad_input(backend):
 
 
 @pytest.mark.cuda
-@pytest.mark.parametrize("family", ["direct", "staged", "staged-sort", "buffered"])
+@pytest.mark.parametrize("family", ["direct", "staged", "staged-sort", "buffered", "rows", "rows-r64"])
 @pytest.mark.parametrize("limit", [16, 32, 64])
 def test_cuda_radius_kernel_families(monkeypatch, limit, family):
     """Every radius top-k family on CUDA against the reference: 2-96 candidates per query (buffers that fit,
@@ -253,6 +255,10 @@ def test_cuda_radius_kernel_families(monkeypatch, limit, family):
     monkeypatch.setattr(kn, "STAGED_MIN_CAP", 1 << 30 if family == "direct" else 0)
     monkeypatch.setattr(kn, "STAGED_SORT_MIN_CAP", 0 if family == "staged-sort" else 1 << 30)
     monkeypatch.setattr(kn, "BUFFERED_MIN_CAP", 0 if family == "buffered" else 1 << 30)
+    monkeypatch.setattr(kn, "ROWS_MIN_CAP", 0 if family.startswith("rows") else 1 << 30)
+    monkeypatch.setattr(kr, "MAX_REGISTERS", 64 if family == "rows-r64" else None)
+    if family.startswith("rows"):
+        assert kr.is_rows_kernel(kn.radius_select_kernel(limit, kn.wp.float32, cuda=True)) == (limit > 16)
     g = torch.Generator().manual_seed(11 + limit)
     p = torch.rand(5000, 3, generator=g)
     p[100:140] = p[5]
@@ -262,6 +268,11 @@ def test_cuda_radius_kernel_families(monkeypatch, limit, family):
     assert (counts > kn.STAGE_SIZE).any() and (counts < limit).any()
     got = ops.radius_search(p.cuda(), p.cuda(), lengths.cuda(), lengths.cuda(), 0.16, limit, backend="warp")
     assert torch.equal(got.cpu(), want)
+    # the composed pyramid's path (a self search on a built grid, threads in cell order) takes them too
+    from miretr_fast.bindings import pyramid as bp
+
+    conv = bp._composed(p.cuda(), lengths.cuda(), 1, 0.16 / 2.5, [0.16], [limit])[2][0]
+    assert torch.equal(conv.cpu(), want)
 
 
 @pytest.mark.cuda
@@ -430,7 +441,7 @@ def test_fused_pyramid_paths(lookup, topk, limits):
     assert all(torch.equal(x, y) for x, y in zip(t.neighbors, fused[2]))
 
 
-@pytest.mark.parametrize("family", ["staged", "staged-sort", "buffered"])
+@pytest.mark.parametrize("family", ["staged", "staged-sort", "buffered", "rows"])
 @pytest.mark.parametrize("limit", [16, 64])
 def test_staged_radius_buffer_overflow(monkeypatch, limit, family):
     """The buffering kernels (CUDA's staged one from STAGED_MIN_CAP, here forced on CPU) with far more
@@ -442,8 +453,12 @@ def test_staged_radius_buffer_overflow(monkeypatch, limit, family):
     monkeypatch.setattr(kn, "STAGED_MIN_CAP", 0)
     monkeypatch.setattr(kn, "STAGED_SORT_MIN_CAP", 0 if family == "staged-sort" else 1 << 30)
     monkeypatch.setattr(kn, "BUFFERED_MIN_CAP", 0 if family == "buffered" else 1 << 30)
+    monkeypatch.setattr(kn, "ROWS_MIN_CAP", 0 if family == "rows" else 1 << 30)
+    if family == "rows":
+        limit = max(limit, 32)  # the rows family's capacities are 32 and 64
     kernels = {"staged": kn._STAGED, "staged-sort": kn._STAGED_SORT}
     want = (kn._BUFFERED[kn.capacity(limit)] if family == "buffered"
+            else kr.rows_kernel(kn.capacity(limit)) if family == "rows"
             else kernels[family][(kn.capacity(limit), kn.wp.float32)])
     assert kn.radius_select_kernel(limit, kn.wp.float32) is want
     g = torch.Generator().manual_seed(limit)
@@ -456,7 +471,7 @@ def test_staged_radius_buffer_overflow(monkeypatch, limit, family):
     _both_radius(q, s, torch.tensor([50]), sl, 0.05, limit)
 
 
-@pytest.mark.parametrize("family", ["staged-sort", "buffered"])
+@pytest.mark.parametrize("family", ["staged-sort", "buffered", "rows"])
 @pytest.mark.parametrize("limit", [16, 32, 64])
 def test_sorted_buffer_kernels_match_reference(monkeypatch, limit, family):
     """STAGED_SORT_MIN_CAP / BUFFERED_MIN_CAP: queries whose candidates all fit the buffer (up to STAGE_SIZE,
@@ -468,6 +483,10 @@ def test_sorted_buffer_kernels_match_reference(monkeypatch, limit, family):
     monkeypatch.setattr(kn, "STAGED_MIN_CAP", 0)
     monkeypatch.setattr(kn, "STAGED_SORT_MIN_CAP", 0 if family == "staged-sort" else 1 << 30)
     monkeypatch.setattr(kn, "BUFFERED_MIN_CAP", 0 if family == "buffered" else 1 << 30)
+    monkeypatch.setattr(kn, "ROWS_MIN_CAP", 0 if family == "rows" else 1 << 30)
+    if family == "rows":
+        limit = {16: 20, 32: 32, 64: 64}[limit]  # capacities 32 and 64 (20: a limit below the capacity)
+        assert kr.is_rows_kernel(kn.radius_select_kernel(limit, kn.wp.float32))
     g = torch.Generator().manual_seed(7 + limit)
     p = torch.rand(500, 3, generator=g)
     p[100:120] = p[5]
@@ -478,3 +497,8 @@ def test_sorted_buffer_kernels_match_reference(monkeypatch, limit, family):
     assert limit == kn.STAGE_SIZE or ((counts > limit) & fits).any()  # sorted buffers longer than the limit
     _both_radius(p, p, lengths, lengths, 0.35, limit)
     _both_radius(p.double(), p.double(), lengths, lengths, 0.35, limit)
+    # the composed pyramid's self search on a built grid (threads in cell order) takes the same kernel
+    from miretr_fast.bindings import pyramid as bp
+
+    conv = bp._composed(p, lengths, 1, 0.35 / 2.5, [0.35], [limit])[2][0]
+    assert torch.equal(conv, ops.radius_search(p, p, lengths, lengths, 0.35, limit, backend="torch"))
