@@ -41,9 +41,11 @@ def _backends(device):
 
 
 def _inlier_backends(device):
-    # the register-blocked kernels (4 and 8 poses per thread) and the streamed one beside the default
-    cuda = ("torch", "warp", "warp-stream", "warp-stream1", "warp-stream1-b128", "warp-stream1-direct",
-            "warp-stream1-r48", "warp-wide", "warp-x4", "warp-legacy")
+    # the default (from 10k poses on CUDA the one-quad streamed kernel, "warp-stream1") beside its variants
+    # still to measure and the wide kernel; "warp-stream", "warp-x4" and "warp-legacy" lost at every size of
+    # runs 12-15 and are left out (their labels still work)
+    cuda = ("torch", "warp", "warp-stream1-b128", "warp-stream1-direct", "warp-stream1-r48",
+            "warp-stream1-pingpong", "warp-wide")
     return cuda if device == "cuda" else ("torch", "warp")
 
 
@@ -64,7 +66,8 @@ def _binding_settings(settings: dict):
 # bench labels of kernel variants: inlier counting with 4 poses per thread ("warp-x4"), 8 ("warp-wide", from
 # 50k poses) or streamed poses over correspondences held in registers at every size, two quads per thread
 # ("warp-stream") or one ("warp-stream1", the default from 10k poses; "-b128": 128-thread blocks; "-direct":
-# without the read-ahead of the next pose, 56 registers, 128-thread blocks; "-r48": capped at 48), and the
+# without the read-ahead of the next pose, 56 registers, 128-thread blocks; "-r48": capped at 48; "-pingpong":
+# the read-ahead unrolled by two poses), and the
 # split ADD with one pose pair per thread ("warp-x1") or in 128-thread blocks ("warp-add-b128"), and the one-launch
 # ADD (kernels.pairwise_add: "warp-add-fused", "-b128")
 VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False}, "warp-stream": {"STREAMED": True, "STREAM_QUADS": 2},
@@ -72,6 +75,7 @@ VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False}, "warp-stream": {"STRE
             "warp-stream1-b128": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_LANES": 128},
             "warp-stream1-direct": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": False,
                                     "STREAM_LANES": 128},
+            "warp-stream1-pingpong": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "pingpong"},
             "warp-stream1-r48": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": False,
                                  "STREAM_LANES": 128, "STREAM_MAX_REGISTERS": 48},
             "warp-wide": {"STREAMED": False}, "warp-x1": {"ADD_PAIRS_PER_THREAD": 1},

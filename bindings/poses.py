@@ -56,7 +56,8 @@ STREAMED = None
 STREAM_MIN_POSES_CUDA = 10_000
 STREAM_QUADS = 1
 # Load the next pose's rows during this pose's tests (one quad per thread; False: load at use, 12 fewer
-# registers).
+# registers; "pingpong": unrolled by two poses, no per-pose register copy; byte-wise masks, P % 4 != 0, then
+# take the plain read-ahead kernel).
 STREAM_READ_AHEAD = True
 # Register cap of the one-quad kernel without read-ahead: None (56 registers) or 48 (spills a little); the
 # built combinations: kernels.inliers_streamed.STREAMED_KERNELS.
@@ -162,6 +163,8 @@ def _count_blocked(rot, trans, src, ref, tau: float, return_mask: bool, check: b
     chunks = -(-quads // chunk_quads)
     counts = (torch.zeros if chunks > 1 else torch.empty)(c, dtype=torch.int64, device=device)
     words, bytes_, mask, packed = _mask_views(c, p, return_mask, device)
+    if STREAM_READ_AHEAD == "pingpong" and return_mask and not packed:
+        kernel = ks.STREAMED_KERNELS[(1, True, None)]  # the ping-pong kernel stores packed words only
     flags = torch.zeros(8, dtype=torch.int32, device=device) if check else _placeholder(device, torch.int32)
     runtime.launch(
         kernel, (-(-c // poses_per_block) * chunks, lanes),
@@ -215,6 +218,8 @@ def _count_streamed(rot, trans, src, ref, tau: float, return_mask: bool, check: 
                          f"{STREAM_READ_AHEAD}, STREAM_MAX_REGISTERS={STREAM_MAX_REGISTERS} "
                          f"(built: {sorted(ks.STREAMED_KERNELS, key=str)})")
     words, bytes_, mask, packed = _mask_views(c, p, return_mask, device)
+    if STREAM_READ_AHEAD == "pingpong" and return_mask and not packed:
+        kernel = ks.STREAMED_KERNELS[(1, True, None)]  # the ping-pong kernel stores packed words only
     flags = torch.zeros(8, dtype=torch.int32, device=device) if check else _placeholder(device, torch.int32)
     rot, trans = rot.detach(), trans.detach()
     rows = torch.cat((rot, trans.unsqueeze(-1)), dim=-1)  # (C, 3, 4): pose rows (R_k., t_k), 16-byte aligned

@@ -12,8 +12,9 @@ pose's count with one integer atomic (skipped when zero; integer atomics keep th
 
 The kernel is bound by the warps resident per SM (H100 runs 14-15): one quad per thread (63 registers, 32
 warps per SM) beats two (95 registers) and a pose-pair variant (80 registers), so one quad is the binding's
-default; ``count_inliers_streamed1_direct`` (no read-ahead, 56 registers) and ``_r48`` (capped at 48) are
-variants still to measure.
+default; ``count_inliers_streamed1_direct`` (no read-ahead, 56 registers), ``_r48`` (capped at 48) and
+``_pingpong`` (the read-ahead unrolled by two poses: no per-pose copy of the 12 row registers; capped at 64
+registers) are variants still to measure.
 
 Slots past the cloud read a clamped real correspondence and ref = +inf: their residual is +inf (never an
 inlier) with no per-test bounds check. The fused input check (``check``) looks at the real points only.
@@ -144,6 +145,96 @@ def load_quad(src: wp.array(dtype=Any), ref: wp.array(dtype=Any), q: int, num_po
     return x0, x1, x2, x3, y0, y1, y2, y3, nvalid
 
 
+@wp.func
+def count_pose(p0: wp.vec4f, p1: wp.vec4f, p2: wp.vec4f, x0: wp.vec3f, x1: wp.vec3f, x2: wp.vec3f, x3: wp.vec3f,
+               y0: wp.vec3f, y1: wp.vec3f, y2: wp.vec3f, y3: wp.vec3f, neg_tau_sq: wp.float32, c: int,
+               store: bool, word: wp.int64, floor: int, mask_words: wp.array(dtype=wp.int32),
+               counts: wp.array(dtype=wp.int64)):
+    """One pose of the ping-pong kernel: the quad's mask word (a packed 32-bit store at ``word``), the warp
+    sum, and the warp's atomic add to the pose's count."""
+    w = inlier_word(p0, p1, p2, x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq)
+    if store:
+        store_word(mask_words, word, w)
+    s = warp_sum_i32(popcount_u32(w))
+    if s > floor:
+        wp.atomic_add(counts, c, wp.int64(s))
+
+
+def _pingpong_kernel(max_registers: int | None = None):
+    """The one-quad kernel with the read-ahead unrolled by two poses: the rows of pose c + 1 load into the
+    second register set while pose c is tested from the first, then the roles swap, so no loop-carried copy
+    of the 12 row registers is needed (the plain read-ahead moves them every pose). Packed masks only (P % 4
+    == 0) or none: the binding takes the plain kernel for byte-wise masks. Uncapped, ptxas sm_90 gives it 95
+    registers (it interleaves the two poses' tests), where 95-register kernels lost in runs 14-15, so it is
+    capped at 64 (a 72-byte spill)."""
+
+    @wp.kernel(module="unique", enable_backward=False, cuda_max_registers=max_registers)
+    def count_inliers_streamed1_pingpong(
+        rot: wp.array(dtype=wp.mat33f),
+        trans: wp.array(dtype=wp.vec3f),
+        rows: wp.array(dtype=wp.vec4f),
+        src: wp.array(dtype=wp.vec3f),
+        ref: wp.array(dtype=wp.vec3f),
+        neg_tau_sq: wp.float32,
+        far: wp.vec3f,
+        num_poses: int,
+        num_points: int,
+        threads_per_group: int,
+        poses_per_group: int,
+        warp_width: int,
+        write_mask: int,
+        packed: int,
+        check: int,
+        mask_words: wp.array(dtype=wp.int32),
+        mask_bytes: wp.array(dtype=wp.bool),
+        counts: wp.array(dtype=wp.int64),
+        flags: wp.array(dtype=wp.int32),
+    ):
+        tid = wp.tid()
+        g = tid // threads_per_group
+        i = tid - g * threads_per_group
+        num_quads = (num_points + 3) // 4
+        check_points = int(0)
+        if check != 0 and g == 0:
+            check_points = 1
+        x0, x1, x2, x3, y0, y1, y2, y3, _nvalid = load_quad(src, ref, i, num_points, far, check_points, flags)
+        store = write_mask != 0 and packed != 0 and i < num_quads
+        c_begin = g * poses_per_group
+        c_end = wp.min(c_begin + poses_per_group, num_poses)
+        if check != 0 and i < poses_per_group and c_begin + i < c_end:
+            if not wp.isfinite(rot[c_begin + i]):
+                flags[0] = 1
+            if not wp.isfinite(trans[c_begin + i]):
+                flags[1] = 1
+        words_per_pose = wp.int64(num_points // 4)
+        word = wp.int64(c_begin) * words_per_pose + wp.int64(i)
+        floor = int(2147483647)  # the warp's first lane adds its warp's count when positive
+        if i % warp_width == 0:
+            floor = 0
+        last_row = 3 * (c_end - 1)  # every group has a pose (groups = ceil(C / poses_per_group))
+        a0 = pose_row(rows, 3 * c_begin)
+        a1 = pose_row(rows, 3 * c_begin + 1)
+        a2 = pose_row(rows, 3 * c_begin + 2)
+        for c in range(c_begin, c_end, 2):
+            nxt = wp.min(3 * (c + 1), last_row)
+            b0 = pose_row(rows, nxt)
+            b1 = pose_row(rows, nxt + 1)
+            b2 = pose_row(rows, nxt + 2)
+            count_pose(a0, a1, a2, x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq, c, store, word, floor, mask_words,
+                       counts)
+            word += words_per_pose
+            if c + 1 < c_end:  # group-uniform
+                nxt = wp.min(3 * (c + 2), last_row)
+                a0 = pose_row(rows, nxt)
+                a1 = pose_row(rows, nxt + 1)
+                a2 = pose_row(rows, nxt + 2)
+                count_pose(b0, b1, b2, x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq, c + 1, store, word, floor,
+                           mask_words, counts)
+                word += words_per_pose
+
+    return count_inliers_streamed1_pingpong
+
+
 def _streamed_kernel(quads: int, read_ahead: bool = True, max_registers: int | None = None):
     """The streamed counting kernel with ``quads`` (1 or 2) correspondence quads per thread: 2 amortises each
     pose's loads and warp sum over 8 tests, 1 holds half the registers (more resident warps). ``read_ahead``
@@ -251,8 +342,10 @@ count_inliers_streamed = _streamed_kernel(2)
 count_inliers_streamed1 = _streamed_kernel(1)
 count_inliers_streamed1_direct = _streamed_kernel(1, read_ahead=False)
 count_inliers_streamed1_r48 = _streamed_kernel(1, read_ahead=False, max_registers=48)
-#: The streamed kernels by (quads per thread, read-ahead, register cap).
+count_inliers_streamed1_pingpong = _pingpong_kernel(64)
+#: The streamed kernels by (quads per thread, read-ahead (False, True or "pingpong"), register cap).
 STREAMED_KERNELS = {
+    (1, "pingpong", None): count_inliers_streamed1_pingpong,
     (2, True, None): count_inliers_streamed,
     (1, True, None): count_inliers_streamed1,
     (1, False, None): count_inliers_streamed1_direct,

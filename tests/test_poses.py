@@ -430,7 +430,7 @@ def test_cuda_count_inliers_wide_matches_blocked_and_legacy(p, monkeypatch):
 # the streamed counting kernels (kernels.inliers_streamed.STREAMED_KERNELS) by the bindings' switches:
 # (STREAM_QUADS, STREAM_READ_AHEAD, STREAM_MAX_REGISTERS)
 STREAMED_VARIANTS = {"2": (2, True, None), "1": (1, True, None), "1-direct": (1, False, None),
-                     "1-r48": (1, False, 48)}
+                     "1-r48": (1, False, 48), "1-pingpong": (1, "pingpong", None)}
 
 
 def _streamed(fn, monkeypatch, target_threads=None, variant="2"):
