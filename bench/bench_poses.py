@@ -115,7 +115,7 @@ def _add_params():
     # ADD-S is O(C^2 P^2): CUDA only (on CPU it would take minutes per call)
     return [(b, d, s) for s in (False, True) for d in device_params(cpu_ok=not s)
             for b in _backends(d) + (("warp-x1", "warp-add-b128", "warp-add-fused", "warp-add-fused-b128")
-                                     if d == "cuda" and not s else ("warp-add-fused",) if not s else ())]
+                                     if d == "cuda" and not s else ())]
 
 
 @pytest.mark.parametrize("backend,device,symmetric", _add_params())

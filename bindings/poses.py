@@ -25,9 +25,11 @@ ADD_PAIRS_PER_THREAD = 4
 # 96 registers pose_add_split4 fits 2 blocks of 256 (16 warps) or 5 of 128 (20 warps) per SM).
 ADD_BLOCK_DIM = 256
 # Pairwise ADD in one launch (kernels.pairwise_add: a warp per 4 pairs, the points over its lanes, a warp
-# shuffle sum; no partial sums, no mean kernel) on CUDA, and 4 pairs per thread on the CPU (bench label
-# "warp-add-fused"; not measured on a GPU yet).
-ADD_FUSED = False
+# shuffle sum; no partial sums, no mean kernel) on CUDA, and 4 upper-triangle pairs per thread on the CPU.
+# None (auto): on the CPU (2-core Xeon, 256 poses x 2048 points: 268 vs 543 ms for the thread-per-pair
+# kernel over all C^2 pairs), not on CUDA until a GPU measures it (bench label "warp-add-fused"); True / False:
+# on every device / never.
+ADD_FUSED = None
 # Threads per block on CUDA for the strided per-block loops, and correspondences per inlier-counting block.
 INLIER_LANES = 256
 INLIER_CHUNK = 4096
@@ -327,7 +329,8 @@ def _distance(rot_a, trans_a, rot_b, trans_b, points, symmetric: bool, pairwise:
     out = torch.empty(n, dtype=points.dtype, device=device)
     poses = [m3(rot_a.detach()), v3(trans_a.detach()), m3(rot_b.detach()), v3(trans_b.detach()),
              v3(points.detach()), int(pairwise), c]
-    if not symmetric and pairwise and ADD_FUSED:
+    fused = ADD_FUSED if ADD_FUSED is not None else device.type == "cpu"
+    if not symmetric and pairwise and fused:
         width = 32 if device.type == "cuda" else 1
         warps = max(-(-(c * (c - 1) // 2) // kpa.PAIRS_PER_WARP), -(-c // width))
         runtime.launch(kpa.pose_add_warp4, warps * width,

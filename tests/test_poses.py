@@ -265,13 +265,14 @@ def test_refine_padded_form_and_bad_input():
 @pytest.mark.parametrize("num_poses", [1, 2, 3, 9, 70])
 @pytest.mark.parametrize("num_points", [1, 37, 203])
 def test_fused_add_matches_thread_per_pair(num_poses, num_points, monkeypatch):
-    """The one-launch ADD (kernels.pairwise_add, a thread per 4 upper-triangle pairs on the CPU) against the
-    thread-per-pair kernel: every (a, b), with a pair count that is not a multiple of 4 (1, 3, 36, 2415 pairs)
+    """The one-launch ADD (kernels.pairwise_add, a thread per 4 upper-triangle pairs on the CPU, where it is
+    the default) against the thread-per-pair kernel: every (a, b), with a pair count that is not a multiple of 4 (1, 3, 36, 2415 pairs)
     and fewer pair groups than poses (2 and 3 poses: the zero diagonal still written), exactly symmetric."""
     from miretr_fast.bindings import poses as binding
 
     rot, trans = _poses(num_poses, 13)
     pts = torch.randn(num_points, 3, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
+    monkeypatch.setattr(binding, "ADD_FUSED", False)
     want = ops.pairwise_add(rot, trans, pts, backend="warp")
     monkeypatch.setattr(binding, "ADD_FUSED", True)
     got = ops.pairwise_add(rot, trans, pts, backend="warp")
@@ -543,6 +544,7 @@ def test_add_kernels_match_the_legacy_block_kernel(symmetric, num_points, monkey
     rot, trans = _poses(6, 3)
     pts = torch.randn(num_points, 3, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
     new = ops.pairwise_add(rot, trans, pts, symmetric=symmetric, backend="warp")
+    monkeypatch.setattr(binding, "ADD_FUSED", False)  # the split kernels, CUDA's path of ADD so far
     monkeypatch.setattr(binding, "SPLIT_ADD_ON_CPU", True)  # the CUDA path of ADD (points split over threads)
     split = ops.pairwise_add(rot, trans, pts, symmetric=symmetric, backend="warp")
     monkeypatch.setattr(binding, "LEGACY", True)
@@ -560,6 +562,7 @@ def test_split_add_upper_triangle(num_poses, monkeypatch):
 
     rot, trans = _poses(num_poses, 11)
     pts = torch.randn(150, 3, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    monkeypatch.setattr(binding, "ADD_FUSED", False)  # the thread-per-pair kernel, then the split ones
     want = ops.pairwise_add(rot, trans, pts, backend="warp")
     monkeypatch.setattr(binding, "SPLIT_ADD_ON_CPU", True)
     got = ops.pairwise_add(rot, trans, pts, backend="warp")
