@@ -146,6 +146,27 @@ def load_quad(src: wp.array(dtype=Any), ref: wp.array(dtype=Any), q: int, num_po
 
 
 @wp.func
+def check_group_pose(rot: wp.array(dtype=wp.mat33f), trans: wp.array(dtype=wp.vec3f), c: int, mine: bool,
+                     flags: wp.array(dtype=wp.int32)):
+    """The fused input check of the group's poses: thread i of a group looks at its pose c_begin + i (``mine``
+    when that is one of the group's); non-finite R -> flags[0], t -> flags[1]."""
+    if mine:
+        if not wp.isfinite(rot[c]):
+            flags[0] = 1
+        if not wp.isfinite(trans[c]):
+            flags[1] = 1
+
+
+@wp.func
+def count_floor(i: int, warp_width: int):
+    """The warp sum a thread adds to a pose's count when above it: 0 for a warp's first lane (its warp's count
+    when positive), never for the others (one compare per pose)."""
+    if i % warp_width == 0:
+        return 0
+    return 2147483647
+
+
+@wp.func
 def count_pose(p0: wp.vec4f, p1: wp.vec4f, p2: wp.vec4f, x0: wp.vec3f, x1: wp.vec3f, x2: wp.vec3f, x3: wp.vec3f,
                y0: wp.vec3f, y1: wp.vec3f, y2: wp.vec3f, y3: wp.vec3f, neg_tau_sq: wp.float32, c: int,
                store: bool, word: wp.int64, floor: int, mask_words: wp.array(dtype=wp.int32),
@@ -201,16 +222,11 @@ def _pingpong_kernel(max_registers: int | None = None):
         store = write_mask != 0 and packed != 0 and i < num_quads
         c_begin = g * poses_per_group
         c_end = wp.min(c_begin + poses_per_group, num_poses)
-        if check != 0 and i < poses_per_group and c_begin + i < c_end:
-            if not wp.isfinite(rot[c_begin + i]):
-                flags[0] = 1
-            if not wp.isfinite(trans[c_begin + i]):
-                flags[1] = 1
+        if check != 0:
+            check_group_pose(rot, trans, c_begin + i, i < poses_per_group and c_begin + i < c_end, flags)
         words_per_pose = wp.int64(num_points // 4)
         word = wp.int64(c_begin) * words_per_pose + wp.int64(i)
-        floor = int(2147483647)  # the warp's first lane adds its warp's count when positive
-        if i % warp_width == 0:
-            floor = 0
+        floor = count_floor(i, warp_width)
         last_row = 3 * (c_end - 1)  # every group has a pose (groups = ceil(C / poses_per_group))
         a0 = pose_row(rows, 3 * c_begin)
         a1 = pose_row(rows, 3 * c_begin + 1)
@@ -280,18 +296,12 @@ def _streamed_kernel(quads: int, read_ahead: bool = True, max_registers: int | N
             store_b = write_mask != 0 and qb < num_quads
         c_begin = g * poses_per_group
         c_end = wp.min(c_begin + poses_per_group, num_poses)
-        if check != 0 and i < poses_per_group and c_begin + i < c_end:
-            if not wp.isfinite(rot[c_begin + i]):
-                flags[0] = 1
-            if not wp.isfinite(trans[c_begin + i]):
-                flags[1] = 1
+        if check != 0:
+            check_group_pose(rot, trans, c_begin + i, i < poses_per_group and c_begin + i < c_end, flags)
         words_per_pose = wp.int64(num_points // 4)
         word_a = wp.int64(c_begin) * words_per_pose + wp.int64(qa)
         word_b = word_a + wp.int64(threads_per_group)
-        # a warp's first lane adds its warp's count when positive; the others never (one compare per pose)
-        floor = int(2147483647)
-        if i % warp_width == 0:
-            floor = 0
+        floor = count_floor(i, warp_width)
         last_row = 3 * (c_end - 1)  # every group has a pose (groups = ceil(C / poses_per_group))
         if wp.static(read_ahead):
             # the next pose's rows are loaded one iteration ahead (their L2 latency overlaps this pose's tests)

@@ -14,7 +14,7 @@ from typing import Any
 
 import warp as wp
 
-from miretr_fast.kernels.poses import affine_length, tri_pair
+from miretr_fast.kernels.poses import affine_length, pair_deltas4, tri_pair
 
 wp.set_module_options({"enable_backward": False})
 
@@ -57,6 +57,14 @@ def lane_sum(s: Any):
     return (s[0] + s[1]) + (s[2] + s[3])
 
 
+@wp.func
+def store_mirrored(out: wp.array(dtype=Any), k: int, num_poses: int, value: Any):
+    """out[a * C + b] = out[b * C + a] = value for upper-triangle pair k = (a, b)."""
+    a, b = tri_pair(k, num_poses)
+    out[a * num_poses + b] = value
+    out[b * num_poses + a] = value
+
+
 @wp.kernel
 def pose_add_warp4(
     rot: wp.array(dtype=Any),
@@ -80,18 +88,7 @@ def pose_add_warp4(
     if k0 >= num_pairs:  # warp-uniform: the whole warp leaves (or none of it), the shuffles see every lane
         return
     last = num_pairs - 1
-    a0, b0 = tri_pair(k0, num_poses)
-    a1, b1 = tri_pair(wp.min(k0 + 1, last), num_poses)
-    a2, b2 = tri_pair(wp.min(k0 + 2, last), num_poses)
-    a3, b3 = tri_pair(wp.min(k0 + 3, last), num_poses)
-    dr0 = rot[a0] - rot[b0]
-    dr1 = rot[a1] - rot[b1]
-    dr2 = rot[a2] - rot[b2]
-    dr3 = rot[a3] - rot[b3]
-    dt0 = trans[a0] - trans[b0]
-    dt1 = trans[a1] - trans[b1]
-    dt2 = trans[a2] - trans[b2]
-    dt3 = trans[a3] - trans[b3]
+    dr0, dt0, dr1, dt1, dr2, dt2, dr3, dt3 = pair_deltas4(rot, trans, k0, last, num_poses)
     n = points.shape[0]
     step = 4 * warp_width
     full = n - n % step
@@ -124,14 +121,10 @@ def pose_add_warp4(
     m2 = warp_sum(lane_sum(s2)) / count
     m3 = warp_sum(lane_sum(s3)) / count
     if lane == 0:
-        out[a0 * num_poses + b0] = m0
-        out[b0 * num_poses + a0] = m0
+        store_mirrored(out, k0, num_poses, m0)
         if k0 + 1 <= last:
-            out[a1 * num_poses + b1] = m1
-            out[b1 * num_poses + a1] = m1
+            store_mirrored(out, k0 + 1, num_poses, m1)
         if k0 + 2 <= last:
-            out[a2 * num_poses + b2] = m2
-            out[b2 * num_poses + a2] = m2
+            store_mirrored(out, k0 + 2, num_poses, m2)
         if k0 + 3 <= last:
-            out[a3 * num_poses + b3] = m3
-            out[b3 * num_poses + a3] = m3
+            store_mirrored(out, k0 + 3, num_poses, m3)

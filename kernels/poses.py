@@ -216,6 +216,23 @@ def pose_add_split(
 
 
 @wp.func
+def pair_delta(rot: wp.array(dtype=Any), trans: wp.array(dtype=Any), k: int, num_poses: int):
+    """(R_a - R_b, t_a - t_b) of upper-triangle pair k (:func:`tri_pair`)."""
+    a, b = tri_pair(k, num_poses)
+    return rot[a] - rot[b], trans[a] - trans[b]
+
+
+@wp.func
+def pair_deltas4(rot: wp.array(dtype=Any), trans: wp.array(dtype=Any), k0: int, last: int, num_poses: int):
+    """:func:`pair_delta` of the upper-triangle pairs k0 .. k0 + 3, indices past ``last`` clamped to it."""
+    dr0, dt0 = pair_delta(rot, trans, wp.min(k0, last), num_poses)
+    dr1, dt1 = pair_delta(rot, trans, wp.min(k0 + 1, last), num_poses)
+    dr2, dt2 = pair_delta(rot, trans, wp.min(k0 + 2, last), num_poses)
+    dr3, dt3 = pair_delta(rot, trans, wp.min(k0 + 3, last), num_poses)
+    return dr0, dt0, dr1, dt1, dr2, dt2, dr3, dt3
+
+
+@wp.func
 def affine_length(dr: Any, dt: Any, x: Any):
     """|dr x + dt|, each component as ``dt_i + dr_i0 x_0 + dr_i1 x_1 + dr_i2 x_2`` (three FMAs)."""
     d = type(dt)(dt[0] + dr[0, 0] * x[0] + dr[0, 1] * x[1] + dr[0, 2] * x[2],
@@ -240,18 +257,7 @@ def pose_add_split4(
     g, j = wp.tid()
     k0 = 4 * j
     last = num_pairs - 1
-    a0, b0 = tri_pair(wp.min(k0, last), num_poses)
-    a1, b1 = tri_pair(wp.min(k0 + 1, last), num_poses)
-    a2, b2 = tri_pair(wp.min(k0 + 2, last), num_poses)
-    a3, b3 = tri_pair(wp.min(k0 + 3, last), num_poses)
-    dr0 = rot[a0] - rot[b0]
-    dr1 = rot[a1] - rot[b1]
-    dr2 = rot[a2] - rot[b2]
-    dr3 = rot[a3] - rot[b3]
-    dt0 = trans[a0] - trans[b0]
-    dt1 = trans[a1] - trans[b1]
-    dt2 = trans[a2] - trans[b2]
-    dt3 = trans[a3] - trans[b3]
+    dr0, dt0, dr1, dt1, dr2, dt2, dr3, dt3 = pair_deltas4(rot, trans, k0, last, num_poses)
     p0 = g * ADD_POINTS_PER_THREAD
     p1 = wp.min(p0 + ADD_POINTS_PER_THREAD, points.shape[0])
     zero = type(dt0[0])(0.0)
