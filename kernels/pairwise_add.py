@@ -14,7 +14,7 @@ from typing import Any
 
 import warp as wp
 
-from miretr_fast.kernels.poses import affine_length, pair_deltas4, tri_pair
+from miretr_fast.kernels.poses import add_lengths1, add_lengths4, pair_deltas4, tri_pair
 
 wp.set_module_options({"enable_backward": False})
 
@@ -101,20 +101,10 @@ def pose_add_warp4(
         x1 = points[p + warp_width]
         x2 = points[p + 2 * warp_width]
         x3 = points[p + 3 * warp_width]
-        s0 += wp.vector(affine_length(dr0, dt0, x0), affine_length(dr0, dt0, x1), affine_length(dr0, dt0, x2),
-                        affine_length(dr0, dt0, x3))
-        s1 += wp.vector(affine_length(dr1, dt1, x0), affine_length(dr1, dt1, x1), affine_length(dr1, dt1, x2),
-                        affine_length(dr1, dt1, x3))
-        s2 += wp.vector(affine_length(dr2, dt2, x0), affine_length(dr2, dt2, x1), affine_length(dr2, dt2, x2),
-                        affine_length(dr2, dt2, x3))
-        s3 += wp.vector(affine_length(dr3, dt3, x0), affine_length(dr3, dt3, x1), affine_length(dr3, dt3, x2),
-                        affine_length(dr3, dt3, x3))
+        s0, s1, s2, s3 = add_lengths4(s0, s1, s2, s3, dr0, dt0, dr1, dt1, dr2, dt2, dr3, dt3, x0, x1, x2, x3)
     for p in range(full + lane, n, warp_width):
         x = points[p]
-        s0 += wp.vector(affine_length(dr0, dt0, x), zero, zero, zero)
-        s1 += wp.vector(affine_length(dr1, dt1, x), zero, zero, zero)
-        s2 += wp.vector(affine_length(dr2, dt2, x), zero, zero, zero)
-        s3 += wp.vector(affine_length(dr3, dt3, x), zero, zero, zero)
+        s0, s1, s2, s3 = add_lengths1(s0, s1, s2, s3, dr0, dt0, dr1, dt1, dr2, dt2, dr3, dt3, x)
     count = type(zero)(n)
     m0 = warp_sum(lane_sum(s0)) / count
     m1 = warp_sum(lane_sum(s1)) / count

@@ -241,6 +241,30 @@ def affine_length(dr: Any, dt: Any, x: Any):
     return fast_length(d)
 
 
+@wp.func
+def add_lengths4(s0: Any, s1: Any, s2: Any, s3: Any, dr0: Any, dt0: Any, dr1: Any, dt1: Any, dr2: Any, dt2: Any,
+                 dr3: Any, dt3: Any, x0: Any, x1: Any, x2: Any, x3: Any):
+    """Pair i's running sums s_i (a 4-vector: points p = 0, 1, 2, 3 mod 4) plus |dr_i x_j + dt_i| in slot j,
+    for the 4 pairs and 4 points (every point serves 4 pairs)."""
+    return (s0 + wp.vector(affine_length(dr0, dt0, x0), affine_length(dr0, dt0, x1), affine_length(dr0, dt0, x2),
+                           affine_length(dr0, dt0, x3)),
+            s1 + wp.vector(affine_length(dr1, dt1, x0), affine_length(dr1, dt1, x1), affine_length(dr1, dt1, x2),
+                           affine_length(dr1, dt1, x3)),
+            s2 + wp.vector(affine_length(dr2, dt2, x0), affine_length(dr2, dt2, x1), affine_length(dr2, dt2, x2),
+                           affine_length(dr2, dt2, x3)),
+            s3 + wp.vector(affine_length(dr3, dt3, x0), affine_length(dr3, dt3, x1), affine_length(dr3, dt3, x2),
+                           affine_length(dr3, dt3, x3)))
+
+
+@wp.func
+def add_lengths1(s0: Any, s1: Any, s2: Any, s3: Any, dr0: Any, dt0: Any, dr1: Any, dt1: Any, dr2: Any, dt2: Any,
+                 dr3: Any, dt3: Any, x: Any):
+    """:func:`add_lengths4` for one point (a tail), added to slot 0."""
+    z = type(dt0[0])(0.0)
+    return (s0 + wp.vector(affine_length(dr0, dt0, x), z, z, z), s1 + wp.vector(affine_length(dr1, dt1, x), z, z, z),
+            s2 + wp.vector(affine_length(dr2, dt2, x), z, z, z), s3 + wp.vector(affine_length(dr3, dt3, x), z, z, z))
+
+
 @wp.kernel
 def pose_add_split4(
     rot: wp.array(dtype=Any),
@@ -271,20 +295,10 @@ def pose_add_split4(
         x1 = points[p + 1]
         x2 = points[p + 2]
         x3 = points[p + 3]
-        s0 += wp.vector(affine_length(dr0, dt0, x0), affine_length(dr0, dt0, x1), affine_length(dr0, dt0, x2),
-                        affine_length(dr0, dt0, x3))
-        s1 += wp.vector(affine_length(dr1, dt1, x0), affine_length(dr1, dt1, x1), affine_length(dr1, dt1, x2),
-                        affine_length(dr1, dt1, x3))
-        s2 += wp.vector(affine_length(dr2, dt2, x0), affine_length(dr2, dt2, x1), affine_length(dr2, dt2, x2),
-                        affine_length(dr2, dt2, x3))
-        s3 += wp.vector(affine_length(dr3, dt3, x0), affine_length(dr3, dt3, x1), affine_length(dr3, dt3, x2),
-                        affine_length(dr3, dt3, x3))
+        s0, s1, s2, s3 = add_lengths4(s0, s1, s2, s3, dr0, dt0, dr1, dt1, dr2, dt2, dr3, dt3, x0, x1, x2, x3)
     for p in range(q4, p1):
         x = points[p]
-        s0 += wp.vector(affine_length(dr0, dt0, x), zero, zero, zero)
-        s1 += wp.vector(affine_length(dr1, dt1, x), zero, zero, zero)
-        s2 += wp.vector(affine_length(dr2, dt2, x), zero, zero, zero)
-        s3 += wp.vector(affine_length(dr3, dt3, x), zero, zero, zero)
+        s0, s1, s2, s3 = add_lengths1(s0, s1, s2, s3, dr0, dt0, dr1, dt1, dr2, dt2, dr3, dt3, x)
     partial[g, wp.min(k0, last)] = (s0[0] + s0[1]) + (s0[2] + s0[3])
     if k0 + 1 <= last:
         partial[g, k0 + 1] = (s1[0] + s1[1]) + (s1[2] + s1[3])
