@@ -26,8 +26,8 @@ ADD_PAIRS_PER_THREAD = 4
 ADD_BLOCK_DIM = 256
 # Pairwise ADD in one launch (kernels.pairwise_add: a warp per 4 pairs, the points over its lanes, a warp
 # shuffle sum; no partial sums, no mean kernel) on CUDA, and 4 upper-triangle pairs per thread on the CPU.
-# None (auto): on the CPU (2-core Xeon, 256 poses x 2048 points: 268 vs 543 ms for the thread-per-pair
-# kernel over all C^2 pairs), not on CUDA until a GPU measures it (bench label "warp-add-fused"); True / False:
+# None (auto): on the CPU (2-core Xeon, 256 poses x 2048 points: 278 ms in bench_poses, against ~543 ms for
+# the thread-per-pair kernel over all C^2 pairs), not on CUDA until a GPU measures it (bench label "warp-add-fused"); True / False:
 # on every device / never.
 ADD_FUSED = None
 # Threads per block on CUDA for the strided per-block loops, and correspondences per inlier-counting block.
@@ -214,14 +214,15 @@ def _count_streamed(rot, trans, src, ref, tau: float, return_mask: bool, check: 
     per_group, poses, warp_width = stream_layout(c, p, device)
     groups = -(-c // poses)
     counts = torch.zeros(c, dtype=torch.int64, device=device)
-    kernel = ks.STREAMED_KERNELS.get((STREAM_QUADS, STREAM_READ_AHEAD, STREAM_MAX_REGISTERS))
+    words, bytes_, mask, packed = _mask_views(c, p, return_mask, device)
+    read_ahead = STREAM_READ_AHEAD
+    if read_ahead == "pingpong" and return_mask and not packed:
+        read_ahead = True  # the ping-pong kernel stores packed words only
+    kernel = ks.STREAMED_KERNELS.get((STREAM_QUADS, read_ahead, STREAM_MAX_REGISTERS))
     if kernel is None:
         raise ValueError(f"no streamed counting kernel for STREAM_QUADS={STREAM_QUADS}, STREAM_READ_AHEAD="
-                         f"{STREAM_READ_AHEAD}, STREAM_MAX_REGISTERS={STREAM_MAX_REGISTERS} "
+                         f"{read_ahead}, STREAM_MAX_REGISTERS={STREAM_MAX_REGISTERS} "
                          f"(built: {sorted(ks.STREAMED_KERNELS, key=str)})")
-    words, bytes_, mask, packed = _mask_views(c, p, return_mask, device)
-    if STREAM_READ_AHEAD == "pingpong" and return_mask and not packed:
-        kernel = ks.STREAMED_KERNELS[(1, True, None)]  # the ping-pong kernel stores packed words only
     flags = torch.zeros(8, dtype=torch.int32, device=device) if check else _placeholder(device, torch.int32)
     rot, trans = rot.detach(), trans.detach()
     rows = torch.cat((rot, trans.unsqueeze(-1)), dim=-1)  # (C, 3, 4): pose rows (R_k., t_k), 16-byte aligned
@@ -332,10 +333,10 @@ def _distance(rot_a, trans_a, rot_b, trans_b, points, symmetric: bool, pairwise:
     fused = ADD_FUSED if ADD_FUSED is not None else device.type == "cpu"
     if not symmetric and pairwise and fused:
         width = 32 if device.type == "cuda" else 1
-        warps = max(-(-(c * (c - 1) // 2) // kpa.PAIRS_PER_WARP), -(-c // width))
-        runtime.launch(kpa.pose_add_warp4, warps * width,
-                       [poses[0], poses[1], poses[4], c, c * (c - 1) // 2, width, a(out)], device,
-                       block_dim=ADD_BLOCK_DIM)
+        tri = c * (c - 1) // 2
+        warps = max(-(-tri // kpa.PAIRS_PER_WARP), -(-c // width))  # every diagonal entry has a thread
+        runtime.launch(kpa.pose_add_warp4, warps * width, [poses[0], poses[1], poses[4], c, tri, width, a(out)],
+                       device, block_dim=ADD_BLOCK_DIM)
     elif not symmetric and device.type == "cpu" and not SPLIT_ADD_ON_CPU:
         runtime.launch(k.pose_add, n, poses + [a(out)], device)  # a serial CPU launch: one pass per pair
     elif not symmetric and pairwise:

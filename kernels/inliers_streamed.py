@@ -181,81 +181,22 @@ def count_pose(p0: wp.vec4f, p1: wp.vec4f, p2: wp.vec4f, x0: wp.vec3f, x1: wp.ve
         wp.atomic_add(counts, c, wp.int64(s))
 
 
-def _pingpong_kernel(max_registers: int | None = None):
-    """The one-quad kernel with the read-ahead unrolled by two poses: the rows of pose c + 1 load into the
-    second register set while pose c is tested from the first, then the roles swap, so no loop-carried copy
-    of the 12 row registers is needed (the plain read-ahead moves them every pose). Packed masks only (P % 4
-    == 0) or none: the binding takes the plain kernel for byte-wise masks. Uncapped, ptxas sm_90 gives it 95
-    registers (it interleaves the two poses' tests), where 95-register kernels lost in runs 14-15, so it is
-    capped at 64 (a 72-byte spill)."""
-
-    @wp.kernel(module="unique", enable_backward=False, cuda_max_registers=max_registers)
-    def count_inliers_streamed1_pingpong(
-        rot: wp.array(dtype=wp.mat33f),
-        trans: wp.array(dtype=wp.vec3f),
-        rows: wp.array(dtype=wp.vec4f),
-        src: wp.array(dtype=wp.vec3f),
-        ref: wp.array(dtype=wp.vec3f),
-        neg_tau_sq: wp.float32,
-        far: wp.vec3f,
-        num_poses: int,
-        num_points: int,
-        threads_per_group: int,
-        poses_per_group: int,
-        warp_width: int,
-        write_mask: int,
-        packed: int,
-        check: int,
-        mask_words: wp.array(dtype=wp.int32),
-        mask_bytes: wp.array(dtype=wp.bool),
-        counts: wp.array(dtype=wp.int64),
-        flags: wp.array(dtype=wp.int32),
-    ):
-        tid = wp.tid()
-        g = tid // threads_per_group
-        i = tid - g * threads_per_group
-        num_quads = (num_points + 3) // 4
-        check_points = int(0)
-        if check != 0 and g == 0:
-            check_points = 1
-        x0, x1, x2, x3, y0, y1, y2, y3, _nvalid = load_quad(src, ref, i, num_points, far, check_points, flags)
-        store = write_mask != 0 and packed != 0 and i < num_quads
-        c_begin = g * poses_per_group
-        c_end = wp.min(c_begin + poses_per_group, num_poses)
-        if check != 0:
-            check_group_pose(rot, trans, c_begin + i, i < poses_per_group and c_begin + i < c_end, flags)
-        words_per_pose = wp.int64(num_points // 4)
-        word = wp.int64(c_begin) * words_per_pose + wp.int64(i)
-        floor = count_floor(i, warp_width)
-        last_row = 3 * (c_end - 1)  # every group has a pose (groups = ceil(C / poses_per_group))
-        a0 = pose_row(rows, 3 * c_begin)
-        a1 = pose_row(rows, 3 * c_begin + 1)
-        a2 = pose_row(rows, 3 * c_begin + 2)
-        for c in range(c_begin, c_end, 2):
-            nxt = wp.min(3 * (c + 1), last_row)
-            b0 = pose_row(rows, nxt)
-            b1 = pose_row(rows, nxt + 1)
-            b2 = pose_row(rows, nxt + 2)
-            count_pose(a0, a1, a2, x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq, c, store, word, floor, mask_words,
-                       counts)
-            word += words_per_pose
-            if c + 1 < c_end:  # group-uniform
-                nxt = wp.min(3 * (c + 2), last_row)
-                a0 = pose_row(rows, nxt)
-                a1 = pose_row(rows, nxt + 1)
-                a2 = pose_row(rows, nxt + 2)
-                count_pose(b0, b1, b2, x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq, c + 1, store, word, floor,
-                           mask_words, counts)
-                word += words_per_pose
-
-    return count_inliers_streamed1_pingpong
-
-
-def _streamed_kernel(quads: int, read_ahead: bool = True, max_registers: int | None = None):
+def _streamed_kernel(quads: int, read_ahead: bool | str = True, max_registers: int | None = None):
     """The streamed counting kernel with ``quads`` (1 or 2) correspondence quads per thread: 2 amortises each
     pose's loads and warp sum over 8 tests, 1 holds half the registers (more resident warps). ``read_ahead``
     loads the next pose's rows during this pose's tests (12 more registers); ``max_registers`` caps the
-    registers per thread on CUDA (more resident warps)."""
+    registers per thread on CUDA (more resident warps).
+
+    ``read_ahead="pingpong"`` (one quad) unrolls the read-ahead by two poses: the rows of pose c + 1 load into
+    the second register set while pose c is tested from the first, then the roles swap, so no loop-carried
+    copy of the 12 row registers is needed (the plain read-ahead moves them every pose). Packed masks only
+    (P % 4 == 0) or none: the binding takes the plain kernel for byte-wise masks. Uncapped, ptxas sm_90 gives
+    it 95 registers (it interleaves the two poses' tests), where 95-register kernels lost in runs 14-15, so it
+    is built capped at 64 (a 68-byte spill)."""
+    pingpong = read_ahead == "pingpong"
+    ahead = read_ahead is True
+    if pingpong and quads != 1:
+        raise ValueError("the ping-pong read-ahead is built for one quad per thread")
 
     @wp.kernel(module="unique", enable_backward=False, cuda_max_registers=max_registers)
     def count_inliers_streamed(
@@ -303,14 +244,33 @@ def _streamed_kernel(quads: int, read_ahead: bool = True, max_registers: int | N
         word_b = word_a + wp.int64(threads_per_group)
         floor = count_floor(i, warp_width)
         last_row = 3 * (c_end - 1)  # every group has a pose (groups = ceil(C / poses_per_group))
-        if wp.static(read_ahead):
+        if wp.static(ahead or pingpong):
             # the next pose's rows are loaded one iteration ahead (their L2 latency overlaps this pose's tests)
             r0 = pose_row(rows, 3 * c_begin)
             r1 = pose_row(rows, 3 * c_begin + 1)
             r2 = pose_row(rows, 3 * c_begin + 2)
         packed_mask = write_mask != 0 and packed != 0
+        if wp.static(pingpong):
+            store = store_a and packed_mask
+            for c in range(c_begin, c_end, 2):
+                nxt = wp.min(3 * (c + 1), last_row)
+                b0 = pose_row(rows, nxt)
+                b1 = pose_row(rows, nxt + 1)
+                b2 = pose_row(rows, nxt + 2)
+                count_pose(r0, r1, r2, xa0, xa1, xa2, xa3, ya0, ya1, ya2, ya3, neg_tau_sq, c, store, word_a, floor,
+                           mask_words, counts)
+                word_a += words_per_pose
+                if c + 1 < c_end:  # group-uniform
+                    nxt = wp.min(3 * (c + 2), last_row)
+                    r0 = pose_row(rows, nxt)
+                    r1 = pose_row(rows, nxt + 1)
+                    r2 = pose_row(rows, nxt + 2)
+                    count_pose(b0, b1, b2, xa0, xa1, xa2, xa3, ya0, ya1, ya2, ya3, neg_tau_sq, c + 1, store, word_a,
+                               floor, mask_words, counts)
+                    word_a += words_per_pose
+            return
         for c in range(c_begin, c_end):
-            if wp.static(read_ahead):
+            if wp.static(ahead):
                 p0 = r0
                 p1 = r1
                 p2 = r2
@@ -352,7 +312,7 @@ count_inliers_streamed = _streamed_kernel(2)
 count_inliers_streamed1 = _streamed_kernel(1)
 count_inliers_streamed1_direct = _streamed_kernel(1, read_ahead=False)
 count_inliers_streamed1_r48 = _streamed_kernel(1, read_ahead=False, max_registers=48)
-count_inliers_streamed1_pingpong = _pingpong_kernel(64)
+count_inliers_streamed1_pingpong = _streamed_kernel(1, read_ahead="pingpong", max_registers=64)
 #: The streamed kernels by (quads per thread, read-ahead (False, True or "pingpong"), register cap).
 STREAMED_KERNELS = {
     (1, "pingpong", None): count_inliers_streamed1_pingpong,

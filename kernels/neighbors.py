@@ -305,11 +305,8 @@ def _make_radius(cap: int, scalar, unrolled: bool, staged: bool = False, sort_bu
                                 else:
                                     out[qi, p] = pad
                             direct = True
-                        else:
-                            for e in range(buffered):
-                                dd, ii = insert_sorted(dd, ii, sd[e], si[e])
                         first = False
-                    else:
+                    if not direct:
                         for e in range(buffered):  # all lanes of a warp insert together (the STAGE_SIZE comment)
                             dd, ii = insert_sorted(dd, ii, sd[e], si[e])
         else:

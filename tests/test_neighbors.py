@@ -164,6 +164,21 @@ def _across_faces(dtype, offset: float, r: float, seed: int):
     return (q + offset).to(dtype), pts.to(dtype), torch.arange(q.shape[0]) + 2
 
 
+def _radius_family(monkeypatch, family: str) -> None:
+    """Select a radius top-k kernel family by the kernels.neighbors switches: "loop" (the CPU default's
+    shifting insertion), "unrolled" / "direct" (the register insertion in the scan), "staged", "staged-sort",
+    "buffered", "rows" or "rows-r64" (kernels.radius_rows, its scan capped at 64 registers); on the CPU every
+    family but "loop" runs the kernels CUDA would."""
+    from miretr_fast.kernels import neighbors as kn
+
+    monkeypatch.setattr(kn, "UNROLL_ON_CPU", family != "loop")
+    monkeypatch.setattr(kn, "STAGED_MIN_CAP", 0 if family.startswith("staged") else 1 << 30)
+    monkeypatch.setattr(kn, "STAGED_SORT_MIN_CAP", 0 if family == "staged-sort" else 1 << 30)
+    monkeypatch.setattr(kn, "BUFFERED_MIN_CAP", 0 if family == "buffered" else 1 << 30)
+    monkeypatch.setattr(kn, "ROWS_MIN_CAP", 0 if family.startswith("rows") else 1 << 30)
+    monkeypatch.setattr(kr, "MAX_REGISTERS", 64 if family == "rows-r64" else None)
+
+
 @pytest.mark.parametrize("variant", ["loop", "unrolled", "staged", "staged-sort", "buffered", "rows"])
 @pytest.mark.parametrize("dtype,offset", [(torch.float32, 0.0), (torch.float64, 0.0), (torch.float64, 1e6)])
 def test_trimmed_stencil_keeps_neighbours_at_the_reach(monkeypatch, variant, dtype, offset):
@@ -172,13 +187,8 @@ def test_trimmed_stencil_keeps_neighbours_at_the_reach(monkeypatch, variant, dty
     are still found, as the reference finds them, by the search (each top-k variant), the counts and the fused
     pyramid kernel (a reach cut by 5e-5 relative fails this test)."""
     from miretr_fast.bindings import pyramid as bp
-    from miretr_fast.kernels import neighbors as kn
 
-    monkeypatch.setattr(kn, "UNROLL_ON_CPU", variant != "loop")
-    monkeypatch.setattr(kn, "STAGED_MIN_CAP", 0 if variant.startswith("staged") else kn.STAGED_MIN_CAP)
-    monkeypatch.setattr(kn, "STAGED_SORT_MIN_CAP", 0 if variant == "staged-sort" else 1 << 30)
-    monkeypatch.setattr(kn, "BUFFERED_MIN_CAP", 0 if variant == "buffered" else 1 << 30)
-    monkeypatch.setattr(kn, "ROWS_MIN_CAP", 0 if variant == "rows" else 1 << 30)
+    _radius_family(monkeypatch, variant)
     r = 0.1
     q, s, own = _across_faces(dtype, offset, r, seed=3)
     ql, sl = torch.tensor([q.shape[0]]), torch.tensor([s.shape[0]])
@@ -252,11 +262,7 @@ def test_cuda_radius_kernel_families(monkeypatch, limit, family):
     overflow, and more or fewer candidates than the limit), duplicated points (ties by index)."""
     from miretr_fast.kernels import neighbors as kn
 
-    monkeypatch.setattr(kn, "STAGED_MIN_CAP", 1 << 30 if family == "direct" else 0)
-    monkeypatch.setattr(kn, "STAGED_SORT_MIN_CAP", 0 if family == "staged-sort" else 1 << 30)
-    monkeypatch.setattr(kn, "BUFFERED_MIN_CAP", 0 if family == "buffered" else 1 << 30)
-    monkeypatch.setattr(kn, "ROWS_MIN_CAP", 0 if family.startswith("rows") else 1 << 30)
-    monkeypatch.setattr(kr, "MAX_REGISTERS", 64 if family == "rows-r64" else None)
+    _radius_family(monkeypatch, family)
     if family.startswith("rows"):
         assert kr.is_rows_kernel(kn.radius_select_kernel(limit, kn.wp.float32, cuda=True)) == (limit > 16)
     g = torch.Generator().manual_seed(11 + limit)
@@ -449,11 +455,7 @@ def test_staged_radius_buffer_overflow(monkeypatch, limit, family):
     resumes (staged), or the query scans again with insertion (buffered); results exact."""
     from miretr_fast.kernels import neighbors as kn
 
-    monkeypatch.setattr(kn, "UNROLL_ON_CPU", True)
-    monkeypatch.setattr(kn, "STAGED_MIN_CAP", 0)
-    monkeypatch.setattr(kn, "STAGED_SORT_MIN_CAP", 0 if family == "staged-sort" else 1 << 30)
-    monkeypatch.setattr(kn, "BUFFERED_MIN_CAP", 0 if family == "buffered" else 1 << 30)
-    monkeypatch.setattr(kn, "ROWS_MIN_CAP", 0 if family == "rows" else 1 << 30)
+    _radius_family(monkeypatch, family)
     if family == "rows":
         limit = max(limit, 32)  # the rows family's capacities are 32 and 64
     kernels = {"staged": kn._STAGED, "staged-sort": kn._STAGED_SORT}
@@ -479,11 +481,7 @@ def test_sorted_buffer_kernels_match_reference(monkeypatch, limit, family):
     top-k (staged-sort) or a second, inserting scan (buffered); exact, ties by index (duplicated points)."""
     from miretr_fast.kernels import neighbors as kn
 
-    monkeypatch.setattr(kn, "UNROLL_ON_CPU", True)
-    monkeypatch.setattr(kn, "STAGED_MIN_CAP", 0)
-    monkeypatch.setattr(kn, "STAGED_SORT_MIN_CAP", 0 if family == "staged-sort" else 1 << 30)
-    monkeypatch.setattr(kn, "BUFFERED_MIN_CAP", 0 if family == "buffered" else 1 << 30)
-    monkeypatch.setattr(kn, "ROWS_MIN_CAP", 0 if family == "rows" else 1 << 30)
+    _radius_family(monkeypatch, family)
     if family == "rows":
         limit = {16: 20, 32: 32, 64: 64}[limit]  # capacities 32 and 64 (20: a limit below the capacity)
         assert kr.is_rows_kernel(kn.radius_select_kernel(limit, kn.wp.float32))
