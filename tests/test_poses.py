@@ -262,6 +262,17 @@ def test_refine_padded_form_and_bad_input():
         ops.refine_poses(r0[:6], t0[:6], pad[0], pad[1], -pad[2], None, 0.1)
 
 
+def _assert_pairwise_add_matches(rot, trans, pts, want):
+    """The warp pairwise ADD under the current kernel switches against ``want`` (float64 inputs): equal to
+    1e-12, exactly symmetric, zero diagonal, and its float32 run within float32 tolerance. Returns it."""
+    got = ops.pairwise_add(rot, trans, pts, backend="warp")
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+    assert torch.equal(got, got.T) and torch.equal(got.diagonal(), torch.zeros(rot.shape[0], dtype=got.dtype))
+    got32 = ops.pairwise_add(rot.float(), trans.float(), pts.float(), backend="warp")
+    torch.testing.assert_close(got32, want.float(), rtol=1e-5, atol=1e-6)
+    return got
+
+
 @pytest.mark.parametrize("num_poses", [1, 2, 3, 9, 70])
 @pytest.mark.parametrize("num_points", [1, 37, 203])
 def test_fused_add_matches_thread_per_pair(num_poses, num_points, monkeypatch):
@@ -275,11 +286,7 @@ def test_fused_add_matches_thread_per_pair(num_poses, num_points, monkeypatch):
     monkeypatch.setattr(binding, "ADD_FUSED", False)
     want = ops.pairwise_add(rot, trans, pts, backend="warp")
     monkeypatch.setattr(binding, "ADD_FUSED", True)
-    got = ops.pairwise_add(rot, trans, pts, backend="warp")
-    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
-    assert torch.equal(got, got.T) and torch.equal(got.diagonal(), torch.zeros(num_poses, dtype=got.dtype))
-    got32 = ops.pairwise_add(rot.float(), trans.float(), pts.float(), backend="warp")
-    torch.testing.assert_close(got32, want.float(), rtol=1e-5, atol=1e-6)
+    got = _assert_pairwise_add_matches(rot, trans, pts, want)
     if num_poses > 1:  # against the float64 definition, independent of both kernels
         posed = torch.einsum("cij,pj->cpi", rot, pts) + trans[:, None]
         ref = (posed[:, None] - posed[None]).norm(dim=-1).mean(-1)
@@ -565,11 +572,7 @@ def test_split_add_upper_triangle(num_poses, monkeypatch):
     monkeypatch.setattr(binding, "ADD_FUSED", False)  # the thread-per-pair kernel, then the split ones
     want = ops.pairwise_add(rot, trans, pts, backend="warp")
     monkeypatch.setattr(binding, "SPLIT_ADD_ON_CPU", True)
-    got = ops.pairwise_add(rot, trans, pts, backend="warp")
-    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
-    assert torch.equal(got, got.T) and torch.equal(got.diagonal(), torch.zeros(num_poses, dtype=got.dtype))
-    got32 = ops.pairwise_add(rot.float(), trans.float(), pts.float(), backend="warp")
-    torch.testing.assert_close(got32, want.float(), rtol=1e-5, atol=1e-6)
+    got = _assert_pairwise_add_matches(rot, trans, pts, want)
     # the thread-per-pair split kernel (one pair per thread instead of 4) gives the same matrix
     monkeypatch.setattr(binding, "ADD_PAIRS_PER_THREAD", 1)
     one = ops.pairwise_add(rot, trans, pts, backend="warp")
