@@ -2,6 +2,8 @@
 and Warp operations such a call is made of, on one device (CUDA on the GPU machine):
 
     python tools/profile_host_lines.py [--device cuda] [--points 100000] [--stage radius|knn]
+    python tools/profile_host_lines.py --stage forward   # the model forward of the pipeline benchmark's scene:
+                                                         # the KPConv / attention bindings and the transformer
 
 Needs ``line_profiler`` (the GPU machine: ``pip install --no-deps .whl/line_profiler*``); without it only
 the unit costs and the throughput are printed. Throughput = calls issued back to back, one sync at the end
@@ -36,8 +38,10 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--points", type=int, default=100_000)
-    p.add_argument("--stage", default="radius", choices=["radius", "knn"])
+    p.add_argument("--stage", default="radius", choices=["radius", "knn", "forward"])
     args = p.parse_args(argv)
+    if args.stage == "forward":
+        return _forward_lines(args.device)
     from bench.bench_neighbors import VOXEL, cloud_pair  # noqa: PLC0415
     from miretr_fast import ops  # noqa: PLC0415
     from miretr_fast.bindings import grid_build, neighbors, runtime  # noqa: PLC0415
@@ -101,6 +105,42 @@ def main(argv=None) -> None:
                       op_neighbors.radius_search, op_neighbors.knn, op_neighbors._checked, runtime.launch)
     lp.enable()
     for _ in range(300):
+        call()
+    sync()
+    lp.disable()
+    lp.print_stats(output_unit=1e-6, stripzeros=True)
+
+
+def _forward_lines(device: str) -> None:
+    """Wall time of the warp-backend model forward, then its per-line host time in the Warp bindings and the
+    transformer (where a host-bound forward spends its time)."""
+    import miretr_fast  # noqa: PLC0415
+    from bench import bench_pipeline  # noqa: PLC0415
+    from miretr_fast.bindings import attention, kpconv, runtime  # noqa: PLC0415
+    from miretr_fast.model import transformer  # noqa: PLC0415
+    from miretr_fast.nn import blocks  # noqa: PLC0415
+
+    dev = torch.device(device)
+    sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
+    st = bench_pipeline._state(device)
+    fn = bench_pipeline._stage_fn("forward", st)
+
+    def call():
+        with miretr_fast.use_backend("warp"), torch.no_grad():
+            fn()
+    print(f"forward (bin scene) on {torch.cuda.get_device_name() if dev.type == 'cuda' else 'cpu'}: "
+          f"throughput {_per_call_us(call, sync, n=20):.1f} us/call")
+    try:
+        from line_profiler import LineProfiler  # noqa: PLC0415
+    except ImportError:
+        print("line_profiler not installed: no per-line view")
+        return
+    lp = LineProfiler(kpconv.KPConvFunction.forward, kpconv._neighbor_scale, kpconv._aggregate_chunk,
+                      attention.MaskedLocalAttentionFunction.forward, attention.keep_flags, runtime.launch,
+                      runtime._pack_one, transformer.LocalRPEAttention.forward, transformer.CrossAttention.forward,
+                      transformer.InstanceAwareGeometricTransformer.forward, blocks.ResnetBottleneckBlock.forward)
+    lp.enable()
+    for _ in range(10):
         call()
     sync()
     lp.disable()

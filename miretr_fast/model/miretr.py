@@ -228,13 +228,12 @@ class MIRETR(nn.Module):
             geodesic = ops.geodesic_distances(ref_nodes, lens[3][:1], ref_knn, tc.geodesic_radius,
                                               tc.geodesic_steps)
 
+        # both clouds' embeddings in one pass over the stacked kNN (ops.knn pads it with n + m; the clouds' graphs
+        # never join)
         with torch.autocast(pts[0].device.type, enabled=False):  # embeddings stay float32 (op inputs)
-            ref_rde = self.embedding.distance_embedding(ref_nodes, ref_knn)
-            ref_emb = ref_rde + self.embedding.angle_embedding(ref_nodes, ref_knn)
-            src_emb = self.embedding(src_nodes, src_knn)
+            rde, emb = self.embedding.embed(nodes, sp_knn)
             geo_emb = self.geodesic_embedding(geodesic)
-        t = self.transformer(feats_s3[:n], feats_s3[n:], ref_knn, src_knn, ref_emb, src_emb, ref_rde + geo_emb,
-                             geo_emb)
+        t = self.transformer(feats_s3, n, sp_knn, emb, rde[:n] + geo_emb, geo_emb)
         out = {
             "ref_node_feats": t["ref_feats"].to(nodes.dtype), "src_node_feats": t["src_feats"].to(nodes.dtype),
             "ref_nodes": ref_nodes, "src_nodes": src_nodes, "ref_points": ref_points, "src_points": src_points,

@@ -118,11 +118,17 @@ def masks_from_logits(logits: torch.Tensor, valid: torch.Tensor, threshold: floa
 class InstanceAwareGeometricTransformer(nn.Module):
     """in_proj -> N_t x [geometric encoding, cross-attention, instance masking] -> out_proj.
 
+    The two clouds travel stacked (scene rows first), so every layer whose weights both sides share -- the
+    input and output projections and each geometric encoding block with its feed-forward -- runs once over
+    both: half the launches of running the clouds one after the other, the same math (the kNN graphs never
+    join the clouds). Cross-attention and the masking blocks take the scene / model rows as slices.
+
     Forward (one scene/model pair):
-        ref_feats (N, in_dim), src_feats (M, in_dim): stage-3 backbone features (ref = scene, src = model);
-        ref_knn (N, k), src_knn (M, k): kNN of each cloud's superpoints, padded with N / M;
-        ref_embedding (N, k, d), src_embedding (M, k, d): geometric structure embeddings over those pairs;
-        mask_embedding (N, k, d): relative term of the masking blocks' attention (rde + g);
+        feats (N + M, in_dim): stage-3 backbone features, scene (ref) rows first, then the model's (src);
+        num_ref: N;
+        knn (N + M, k): each cloud's superpoint kNN in stacked indices, padded with N + M;
+        embedding (N + M, k, d): geometric structure embeddings over those pairs;
+        mask_embedding (N, k, d): relative term of the masking blocks' attention (rde + g) of the scene pairs;
         geo_embedding (N, k, d): geodesic distance embedding g of the scene pairs (mask head input).
     Returns a dict: ``ref_feats`` (N, out_dim), ``src_feats`` (M, out_dim), ``mask_logits`` (list of N_t
     (N, k) tensors, differentiable), ``masks`` (list of N_t (N, k) bool, detached, the attend-masks produced by
@@ -143,18 +149,22 @@ class InstanceAwareGeometricTransformer(nn.Module):
         self.mask_ffn = nn.ModuleList([FeedForward(d, cfg.ffn_dim, p) for _ in range(cfg.num_modules)])
         self.mask_head = MaskHead(d)
 
-    def forward(self, ref_feats, src_feats, ref_knn, src_knn, ref_embedding, src_embedding, mask_embedding,
-                geo_embedding):
-        n, m = ref_feats.shape[0], src_feats.shape[0]
+    def forward(self, feats, num_ref: int, knn, embedding, mask_embedding, geo_embedding):
+        n, total = int(num_ref), feats.shape[0]
+        if not 0 <= n <= total or knn.shape[0] != total or embedding.shape[:2] != knn.shape:
+            raise ValueError(f"feats ({total} rows), knn {tuple(knn.shape)} and embedding "
+                             f"{tuple(embedding.shape)} must stack the same N + M superpoints, num_ref={n}")
+        ref_knn = torch.where(knn[:n] < n, knn[:n], n)  # the scene's own indices, padded with N
         ref_valid = ref_knn < n
-        ref = self.in_proj(ref_feats)
-        src = self.in_proj(src_feats)
+        model_rows_open = torch.ones((total - n, knn.shape[1]), dtype=torch.bool, device=knn.device)
+        x = self.in_proj(feats)
         mask = None  # M_(0): all zeros, i.e. attend to every valid neighbour
         mask_logits, masks = [], []
         for t in range(len(self.self_attn)):
             # geometric encoding (shared weights for both clouds, mask on the scene side only)
-            ref = self.self_ffn[t](self.self_attn[t](ref, ref_knn, ref_embedding, mask))
-            src = self.self_ffn[t](self.self_attn[t](src, src_knn, src_embedding, None))
+            stacked_mask = None if mask is None else torch.cat([mask, model_rows_open])
+            x = self.self_ffn[t](self.self_attn[t](x, knn, embedding, stacked_mask))
+            ref, src = x[:n], x[n:]
             # cross-attention: ref first, then src attends to the updated ref
             ref = self.cross_ffn[t](self.cross_attn[t](ref, src))
             src = self.cross_ffn[t](self.cross_attn[t](src, ref))
@@ -165,5 +175,6 @@ class InstanceAwareGeometricTransformer(nn.Module):
             mask = masks_from_logits(logits, ref_valid, self.threshold)
             mask_logits.append(logits)
             masks.append(mask)
-        return {"ref_feats": self.out_proj(ref), "src_feats": self.out_proj(src),
-                "mask_logits": mask_logits, "masks": masks}
+            x = torch.cat([ref, src])
+        out = self.out_proj(x)
+        return {"ref_feats": out[:n], "src_feats": out[n:], "mask_logits": mask_logits, "masks": masks}

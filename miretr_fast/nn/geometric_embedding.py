@@ -21,13 +21,33 @@ from torch import nn
 from ..ops import _validate as check
 
 
+_SE_TABLES: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
+
+
+def _sinusoid_table(dim: int, dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """(freq (dim,), phase (dim,)) with ``SE(x) = sin(x * freq + phase)``: each frequency twice, the phase
+    alternating 0 and pi/2 (cos(a) = sin(a + pi/2)). Built in float64 once per (dim, dtype, device), outside
+    inference mode so the cached tensors can be saved for a backward later."""
+    key = (dim, dtype, device)
+    table = _SE_TABLES.get(key)
+    if table is None:
+        with torch.inference_mode(False):
+            freq = torch.exp(torch.arange(0, dim, 2, dtype=torch.float64) * (-math.log(10000.0) / dim))
+            phase = torch.tensor([0.0, math.pi / 2], dtype=torch.float64).repeat(dim // 2)
+            table = (freq.repeat_interleave(2).to(device=device, dtype=dtype), phase.to(device=device, dtype=dtype))
+        _SE_TABLES[key] = table
+    return table
+
+
 def sinusoidal_embedding(x: torch.Tensor, dim: int) -> torch.Tensor:
-    """(..., ) -> (..., dim) interleaved sin/cos embedding (dim even), base 10000."""
+    """(..., ) -> (..., dim) interleaved sin/cos embedding (dim even), base 10000.
+
+    One fused multiply-add and one sine over a cached frequency / phase table (cos as a phase-shifted sine:
+    the same values to float rounding of the phase sum) instead of separate sin, cos, stack and flatten."""
     if dim < 2 or dim % 2:
         raise ValueError(f"embedding dim must be an even number >= 2, got {dim}")
-    freq = torch.exp(torch.arange(0, dim, 2, dtype=x.dtype, device=x.device) * (-math.log(10000.0) / dim))
-    omega = x[..., None] * freq  # (..., dim/2)
-    return torch.stack([torch.sin(omega), torch.cos(omega)], dim=-1).flatten(-2)
+    freq, phase = _sinusoid_table(dim, x.dtype, x.device)
+    return torch.sin(torch.addcmul(phase, x[..., None], freq))
 
 
 def _check_pairs(points: torch.Tensor, neighbor_idx: torch.Tensor) -> None:
@@ -84,37 +104,55 @@ class GeometricStructureEmbedding(nn.Module):
     def distance_embedding(self, points: torch.Tensor, neighbor_idx: torch.Tensor) -> torch.Tensor:
         """(N, K, d) rde for the listed pairs; 0 at padded slots."""
         _check_pairs(points, neighbor_idx)
-        n = points.shape[0]
-        pad = torch.cat([points, points.new_zeros((1, 3))])
-        dist = (pad[neighbor_idx] - points[:, None, :]).square().sum(-1).sqrt()  # (N, K)
-        rde = self.rde_proj(sinusoidal_embedding(dist / self.sigma_d, self.hidden_dim))
-        return rde * (neighbor_idx < n)[..., None].to(rde.dtype)
+        _, _, anchor = self._anchors(points, neighbor_idx)
+        return self._rde(anchor, neighbor_idx, points.shape[0])
 
     def angle_embedding(self, points: torch.Tensor, neighbor_idx: torch.Tensor) -> torch.Tensor:
         """(N, K, d) rae for the listed pairs (authors' variant); 0 at padded slots and where neighbour j has no
         reference neighbour."""
         _check_pairs(points, neighbor_idx)
-        n = points.shape[0]
-        pad = torch.cat([points, points.new_zeros((1, 3))])
-        ref = torch.cat([reference_neighbors(neighbor_idx, self.angle_k),
-                         neighbor_idx.new_full((1, self.angle_k), n)])  # (N + 1, angle_k)
-        anchor = pad[neighbor_idx] - points[:, None, :]  # p_j - p_i, (N, K, 3)
-        best = None
-        for r in range(self.angle_k):  # running max keeps the peak at (N, K, d), not (N, K, angle_k, d)
-            ref_j = ref[neighbor_idx, r]  # (N, K)
-            vec = pad[ref_j] - pad[neighbor_idx]  # p_r(j) - p_j
-            sin = torch.linalg.norm(torch.cross(vec, anchor, dim=-1), dim=-1)
-            cos = (vec * anchor).sum(-1)
-            angle = torch.atan2(sin, cos)
-            emb = self.rae_proj(sinusoidal_embedding(angle * self.factor_a, self.hidden_dim))
-            emb = emb.masked_fill((ref_j >= n)[..., None], float("-inf"))
-            best = emb if best is None else torch.maximum(best, emb)
-        ok = torch.isfinite(best[..., :1]) & (neighbor_idx < n)[..., None]
-        return torch.where(ok, best, torch.zeros_like(best))
+        return self._rae(*self._anchors(points, neighbor_idx), neighbor_idx)
+
+    def embed(self, points: torch.Tensor, neighbor_idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(rde, rde + rae)``, both (N, K, d), sharing one gather of the neighbours (the model needs the
+        scene's rde on its own for the masking blocks)."""
+        _check_pairs(points, neighbor_idx)
+        pad, p_j, anchor = self._anchors(points, neighbor_idx)
+        rde = self._rde(anchor, neighbor_idx, points.shape[0])
+        return rde, rde + self._rae(pad, p_j, anchor, neighbor_idx)
 
     def forward(self, points: torch.Tensor, neighbor_idx: torch.Tensor) -> torch.Tensor:
         """points (N, 3) float, neighbor_idx (N, K) int64 padded with N -> (N, K, hidden_dim)."""
-        return self.distance_embedding(points, neighbor_idx) + self.angle_embedding(points, neighbor_idx)
+        return self.embed(points, neighbor_idx)[1]
+
+    @staticmethod
+    def _anchors(points, neighbor_idx):
+        """(points padded with a zero row (N + 1, 3), p_j (N, K, 3), p_j - p_i (N, K, 3))."""
+        pad = torch.cat([points, points.new_zeros((1, 3))])
+        p_j = pad[neighbor_idx]
+        return pad, p_j, p_j - points[:, None, :]
+
+    def _rde(self, anchor, neighbor_idx, n: int) -> torch.Tensor:
+        dist = torch.linalg.vector_norm(anchor, dim=-1)  # (N, K)
+        rde = self.rde_proj(sinusoidal_embedding(dist / self.sigma_d, self.hidden_dim))
+        return rde.masked_fill((neighbor_idx >= n)[..., None], 0.0)
+
+    def _rae(self, pad, p_j, anchor, neighbor_idx) -> torch.Tensor:
+        n = pad.shape[0] - 1
+        ref = torch.cat([reference_neighbors(neighbor_idx, self.angle_k),
+                         neighbor_idx.new_full((1, self.angle_k), n)])[neighbor_idx]  # (N, K, angle_k)
+        vec = pad[ref] - p_j[:, :, None, :]  # p_r(j) - p_j for every reference r at once
+        anchor = anchor[:, :, None, :].expand_as(vec)
+        angle = torch.atan2(torch.linalg.vector_norm(torch.linalg.cross(vec, anchor), dim=-1),
+                            (vec * anchor).sum(-1)) * self.factor_a  # (N, K, angle_k)
+        no_ref = (ref >= n)[..., None]
+        best = None
+        for r in range(self.angle_k):  # running max keeps the peak at (N, K, d), not (N, K, angle_k, d)
+            emb = self.rae_proj(sinusoidal_embedding(angle[:, :, r], self.hidden_dim))
+            emb = emb.masked_fill(no_ref[:, :, r], float("-inf"))
+            best = emb if best is None else torch.maximum(best, emb)
+        ok = torch.isfinite(best[..., :1]) & (neighbor_idx < n)[..., None]
+        return torch.where(ok, best, torch.zeros_like(best))
 
 
 def fill_unreachable(geodesic: torch.Tensor) -> torch.Tensor:
