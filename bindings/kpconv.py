@@ -71,7 +71,7 @@ def _chunk_rows(m: int, kk: int, c: int, dtype: torch.dtype, device: torch.devic
     if m == 0:
         return 0
     budget = CUDA_CHUNK_BYTES if device is not None and device.type == "cuda" else CHUNK_BYTES
-    total = m * kk * c * torch.empty((), dtype=dtype).element_size()
+    total = m * kk * c * dtype.itemsize
     chunks = min(m, max(1, -(-total // max(1, int(budget)))))
     return -(-m // chunks)
 

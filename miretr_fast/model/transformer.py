@@ -93,18 +93,33 @@ class CrossAttention(nn.Module):
 
 
 class MaskHead(nn.Module):
-    """Shared instance-mask head: ``logit_ij = MLP([y'_j - y'_i ; g_ij])`` with ``y' = LN(W y)``."""
+    """Shared instance-mask head: ``logit_ij = MLP([y'_j - y'_i ; g_ij])`` with ``y' = LN(W y)``.
+
+    The first MLP layer is applied as ``W_a (y'_j - y'_i) + (W_g g_ij + b)``, the two halves of its weight:
+    the same affine map as on the concatenation, without building the (N, k, 2d) concatenation. The geodesic
+    half is the same for every masking block (one shared head, one g), so :meth:`geodesic_term` computes it
+    once per forward and :meth:`forward` takes it.
+    """
 
     def __init__(self, d: int):
         super().__init__()
+        self.d = d
         self.out_proj = nn.Sequential(nn.Linear(d, d), nn.LayerNorm(d))
         self.mlp = nn.Sequential(nn.Linear(2 * d, d), nn.LayerNorm(d), nn.ReLU(), nn.Linear(d, 1))
 
-    def forward(self, y, neighbor_idx, geo_embedding):
+    def geodesic_term(self, geo_embedding: torch.Tensor) -> torch.Tensor:
+        """(N, k, d) -> (N, k, d): ``W_g g + b`` of the first MLP layer."""
+        first = self.mlp[0]
+        return F.linear(geo_embedding, first.weight[:, self.d:], first.bias)
+
+    def forward(self, y, neighbor_idx, geo_term):
+        """y (N, d), neighbor_idx (N, k) padded with N, geo_term (N, k, d) from :meth:`geodesic_term` ->
+        logits (N, k)."""
         y = self.out_proj(y)
         y_pad = torch.cat([y, y.new_zeros(1, y.shape[1])], 0)  # padded slots gather zeros (ignored later)
         diff = gather_rows(y_pad, neighbor_idx) - y[:, None, :]
-        return self.mlp(torch.cat([diff, geo_embedding], dim=-1)).squeeze(-1)
+        hidden = F.linear(diff, self.mlp[0].weight[:, :self.d]) + geo_term
+        return self.mlp[1:](hidden).squeeze(-1)
 
 
 def masks_from_logits(logits: torch.Tensor, valid: torch.Tensor, threshold: float) -> torch.Tensor:
@@ -159,6 +174,7 @@ class InstanceAwareGeometricTransformer(nn.Module):
         model_rows_open = torch.ones((total - n, knn.shape[1]), dtype=torch.bool, device=knn.device)
         x = self.in_proj(feats)
         mask = None  # M_(0): all zeros, i.e. attend to every valid neighbour
+        geo_term = self.mask_head.geodesic_term(geo_embedding)
         mask_logits, masks = [], []
         for t in range(len(self.self_attn)):
             # geometric encoding (shared weights for both clouds, mask on the scene side only)
@@ -170,7 +186,7 @@ class InstanceAwareGeometricTransformer(nn.Module):
             src = self.cross_ffn[t](self.cross_attn[t](src, ref))
             # instance masking (scene only); y is not written back into ref
             y = self.mask_ffn[t](self.mask_attn[t](ref, ref_knn, mask_embedding, mask))
-            logits = self.mask_head(y, ref_knn, geo_embedding).to(geo_embedding.dtype)  # up from autocast's half
+            logits = self.mask_head(y, ref_knn, geo_term).to(geo_embedding.dtype)  # up from autocast's half
             logits = logits.masked_fill(~ref_valid, 0.0)
             mask = masks_from_logits(logits, ref_valid, self.threshold)
             mask_logits.append(logits)
