@@ -16,9 +16,19 @@ from miretr_fast.kernels import attention as kern
 from . import runtime
 
 
-def _dummy(like: torch.Tensor, dims: int) -> torch.Tensor:
-    """A 1-element tensor standing in for an absent optional input (never read by the kernels)."""
-    return torch.zeros((1,) * dims, dtype=like.dtype, device=like.device)
+_dummies: dict[tuple, torch.Tensor] = {}
+
+
+def _dummy(like: torch.Tensor, dims: int, dtype: torch.dtype | None = None) -> torch.Tensor:
+    """A 1-element tensor on ``like``'s device (of ``like``'s dtype unless ``dtype``) standing in for an absent
+    optional input or output: a flag argument switches its use off, so no kernel reads or writes it. Made once
+    per (dtype, device, dims) instead of allocated every call."""
+    key = (dtype or like.dtype, like.device, dims)
+    t = _dummies.get(key)
+    if t is None:
+        with torch.inference_mode(False):
+            t = _dummies[key] = torch.zeros((1,) * dims, dtype=key[0], device=like.device)
+    return t
 
 
 def _scalar(dtype: torch.dtype, x: float):
@@ -30,7 +40,7 @@ def keep_flags(neighbor_idx: torch.Tensor, num_keys: int, mask: torch.Tensor | N
     """(N, K) int32 keep flags (see :func:`miretr_fast.reference.attention.keep_slots`)."""
     n, kk = neighbor_idx.shape
     keep = torch.empty((n, kk), dtype=torch.int32, device=neighbor_idx.device)
-    mask_t = mask.contiguous() if mask is not None else torch.ones((1, 1), dtype=torch.bool, device=keep.device)
+    mask_t = mask.contiguous() if mask is not None else _dummy(keep, 2, torch.bool)
     runtime.launch(
         kern.row_keep, n,
         [neighbor_idx, mask_t, int(mask is not None), num_keys,

@@ -95,10 +95,11 @@ class CrossAttention(nn.Module):
 class MaskHead(nn.Module):
     """Shared instance-mask head: ``logit_ij = MLP([y'_j - y'_i ; g_ij])`` with ``y' = LN(W y)``.
 
-    The first MLP layer is applied as ``W_a (y'_j - y'_i) + (W_g g_ij + b)``, the two halves of its weight:
-    the same affine map as on the concatenation, without building the (N, k, 2d) concatenation. The geodesic
-    half is the same for every masking block (one shared head, one g), so :meth:`geodesic_term` computes it
-    once per forward and :meth:`forward` takes it.
+    The first MLP layer is affine, so on the concatenation it equals ``W_a y'_j - W_a y'_i + (W_g g_ij + b)``
+    with ``W_a``, ``W_g`` the two halves of its weight: ``W_a`` is applied to the N rows of ``y'`` before the
+    gather instead of to the N x k differences, and no (N, k, 2d) concatenation is built. The geodesic half is
+    the same for every masking block (one shared head, one g), so :meth:`geodesic_term` computes it once per
+    forward and :meth:`forward` takes it.
     """
 
     def __init__(self, d: int):
@@ -115,11 +116,10 @@ class MaskHead(nn.Module):
     def forward(self, y, neighbor_idx, geo_term):
         """y (N, d), neighbor_idx (N, k) padded with N, geo_term (N, k, d) from :meth:`geodesic_term` ->
         logits (N, k)."""
-        y = self.out_proj(y)
-        y_pad = torch.cat([y, y.new_zeros(1, y.shape[1])], 0)  # padded slots gather zeros (ignored later)
-        diff = gather_rows(y_pad, neighbor_idx) - y[:, None, :]
-        hidden = F.linear(diff, self.mlp[0].weight[:, :self.d]) + geo_term
-        return self.mlp[1:](hidden).squeeze(-1)
+        z = F.linear(self.out_proj(y), self.mlp[0].weight[:, :self.d])  # W_a y', (N, d)
+        z_pad = torch.cat([z, z.new_zeros(1, z.shape[1])], 0)  # a padded slot's y'_j is 0 (ignored later)
+        hidden = (gather_rows(z_pad, neighbor_idx) - z[:, None, :]) + geo_term
+        return self.mlp[3](F.relu(self.mlp[1](hidden))).squeeze(-1)  # LN, ReLU, Linear(d, 1)
 
 
 def masks_from_logits(logits: torch.Tensor, valid: torch.Tensor, threshold: float) -> torch.Tensor:
