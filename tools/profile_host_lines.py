@@ -93,18 +93,24 @@ def main(argv=None) -> None:
     for name, fn in units.items():
         print(f"    {name:34s} {_per_call_us(fn, sync, n=2000):7.2f}")
 
+    from miretr_fast.ops import neighbors as op_neighbors  # noqa: PLC0415
+
+    _print_lines(call, sync, 300, grid_build.build_grid, grid_build.PendingChecks.__init__,
+                 grid_build.PendingChecks.finish, neighbors.radius_search, neighbors.knn, neighbors._searched,
+                 neighbors._grid_and_queries, op_neighbors.radius_search, op_neighbors.knn, op_neighbors._checked,
+                 runtime.launch)
+
+
+def _print_lines(call, sync, calls: int, *functions) -> None:
+    """Per-line host time of ``functions`` over ``calls`` calls of ``call`` (line_profiler, if installed)."""
     try:
         from line_profiler import LineProfiler  # noqa: PLC0415
     except ImportError:
         print("line_profiler not installed: no per-line view")
         return
-    from miretr_fast.ops import neighbors as op_neighbors  # noqa: PLC0415
-
-    lp = LineProfiler(grid_build.build_grid, grid_build.PendingChecks.__init__, grid_build.PendingChecks.finish,
-                      neighbors.radius_search, neighbors.knn, neighbors._searched, neighbors._grid_and_queries,
-                      op_neighbors.radius_search, op_neighbors.knn, op_neighbors._checked, runtime.launch)
+    lp = LineProfiler(*functions)
     lp.enable()
-    for _ in range(300):
+    for _ in range(calls):
         call()
     sync()
     lp.disable()
@@ -130,21 +136,10 @@ def _forward_lines(device: str) -> None:
             fn()
     print(f"forward (bin scene) on {torch.cuda.get_device_name() if dev.type == 'cuda' else 'cpu'}: "
           f"throughput {_per_call_us(call, sync, n=20):.1f} us/call")
-    try:
-        from line_profiler import LineProfiler  # noqa: PLC0415
-    except ImportError:
-        print("line_profiler not installed: no per-line view")
-        return
-    lp = LineProfiler(kpconv.KPConvFunction.forward, kpconv._neighbor_scale, kpconv._aggregate_chunk,
-                      attention.MaskedLocalAttentionFunction.forward, attention.keep_flags, runtime.launch,
-                      runtime._pack_one, transformer.LocalRPEAttention.forward, transformer.CrossAttention.forward,
-                      transformer.InstanceAwareGeometricTransformer.forward, blocks.ResnetBottleneckBlock.forward)
-    lp.enable()
-    for _ in range(10):
-        call()
-    sync()
-    lp.disable()
-    lp.print_stats(output_unit=1e-6, stripzeros=True)
+    _print_lines(call, sync, 10, kpconv.KPConvFunction.forward, kpconv._neighbor_scale, kpconv._aggregate_chunk,
+                 attention.MaskedLocalAttentionFunction.forward, attention.keep_flags, runtime.launch,
+                 runtime._pack_one, transformer.LocalRPEAttention.forward, transformer.CrossAttention.forward,
+                 transformer.InstanceAwareGeometricTransformer.forward, blocks.ResnetBottleneckBlock.forward)
 
 
 if __name__ == "__main__":
