@@ -84,7 +84,7 @@ def _chunks(m: int, rows: int):
 def _neighbor_scale(neighbor_idx: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
     """(M,) 1 / max(1, number of valid neighbours whose feature row sums to > 0)."""
     m, s = neighbor_idx.shape[0], features.shape[0]
-    positive = (features.detach().sum(dim=1) > 0).to(torch.uint8)
+    positive = (features.sum(dim=1) > 0).to(torch.uint8)
     scale = torch.empty(m, dtype=features.dtype, device=features.device)
     runtime.launch(
         k.neighbor_scale, m,
@@ -140,17 +140,17 @@ class KPConvFunction(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, q_points, s_points, neighbor_idx, features, kernel_points, weights, sigma: float):
+        # autograd.Function.forward runs without grad recording: no detach needed
         kk, c_in, c_out = weights.shape
         m = q_points.shape[0]
-        feats = features.detach()
-        scale = _neighbor_scale(neighbor_idx, feats)
-        geo = _Geometry(q_points, s_points, neighbor_idx, kernel_points, sigma, feats.dtype)
-        w2 = weights.detach().reshape(kk * c_in, c_out)
-        out = torch.empty((m, c_out), dtype=feats.dtype, device=feats.device)
-        rows = _chunk_rows(m, kk, c_in, feats.dtype, feats.device)
-        buf = torch.empty((rows, kk, c_in), dtype=feats.dtype, device=feats.device)
+        scale = _neighbor_scale(neighbor_idx, features)
+        geo = _Geometry(q_points, s_points, neighbor_idx, kernel_points, sigma, features.dtype)
+        w2 = weights.reshape(kk * c_in, c_out)
+        out = torch.empty((m, c_out), dtype=features.dtype, device=features.device)
+        rows = _chunk_rows(m, kk, c_in, features.dtype, features.device)
+        buf = torch.empty((rows, kk, c_in), dtype=features.dtype, device=features.device)
         for q0, q1 in _chunks(m, rows):
-            _aggregate_chunk(geo, feats, scale, q0, q1, buf)
+            _aggregate_chunk(geo, features, scale, q0, q1, buf)
             torch.mm(buf[: q1 - q0].view(q1 - q0, kk * c_in), w2, out=out[q0:q1])
         ctx.sigma = sigma
         # scratch owned by this node, not a saved tensor (the backward overwrites it, which would trip the

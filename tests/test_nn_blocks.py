@@ -99,6 +99,29 @@ def test_group_norm_normalises_each_group_over_points():
         mnn.GroupNorm(32, 48)
 
 
+def test_group_norm_equals_torch_group_norm_on_the_transposed_layout():
+    """The batch-norm formulation against nn.GroupNorm on (1, C, N), float64: values, contiguity, gradients
+    of the input and of both affine parameters."""
+    g = torch.Generator().manual_seed(3)
+    gn = mnn.GroupNorm(8, 32).double()
+    with torch.no_grad():
+        gn.norm.weight.copy_(torch.rand(32, generator=g, dtype=torch.float64) + 0.5)
+        gn.norm.bias.copy_(torch.randn(32, generator=g, dtype=torch.float64))
+    x = (torch.randn(70, 32, generator=g, dtype=torch.float64) * 2 + 1).requires_grad_(True)
+    x_ref = x.detach().clone().requires_grad_(True)
+    y = gn(x)
+    want = gn.norm(x_ref.t().unsqueeze(0)).squeeze(0).t()
+    assert y.is_contiguous()
+    torch.testing.assert_close(y, want, rtol=1e-12, atol=1e-12)
+    grad = torch.randn(70, 32, generator=g, dtype=torch.float64)
+    y.backward(grad)
+    grads = (x.grad.clone(), gn.norm.weight.grad.clone(), gn.norm.bias.grad.clone())
+    gn.zero_grad()
+    want.backward(grad)
+    for got, ref in zip(grads, (x_ref.grad, gn.norm.weight.grad, gn.norm.bias.grad)):
+        torch.testing.assert_close(got, ref, rtol=1e-11, atol=1e-11)
+
+
 def test_unary_block_has_no_bias_and_leaky_relu():
     block = mnn.UnaryBlock(6, 32)
     assert block.mlp.bias is None

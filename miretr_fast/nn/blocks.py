@@ -18,7 +18,15 @@ NEGATIVE_SLOPE = 0.1
 
 
 class GroupNorm(nn.Module):
-    """GroupNorm over point features: (N, C) is normalised as the authors' (1, C, N)."""
+    """GroupNorm over point features: (N, C) is normalised as the authors' (1, C, N).
+
+    Computed as a batch norm of the contiguous view (N, G, C / G) with batch statistics -- per group, the mean
+    and biased variance over all N points and the group's channels, exactly GroupNorm's -- then the
+    per-channel affine. ``nn.GroupNorm`` on the transposed (1, C, N) view first copies it to contiguous memory
+    and hands back a transposed result that the next KPConv copies again; this takes neither copy. The
+    parameters stay those of the wrapped ``nn.GroupNorm`` (``norm.weight``, ``norm.bias``), so checkpoints
+    are unchanged. Input (N, C) float, output (N, C) contiguous.
+    """
 
     def __init__(self, num_groups: int, num_channels: int):
         super().__init__()
@@ -27,7 +35,12 @@ class GroupNorm(nn.Module):
         self.norm = nn.GroupNorm(num_groups, num_channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.norm(x.t().unsqueeze(0)).squeeze(0).t()
+        n, c = x.shape
+        g = self.norm.num_groups
+        # torch.batch_norm, not F.batch_norm: that refuses a single value per channel, which GroupNorm allows
+        y = torch.batch_norm(x.reshape(n, g, c // g), None, None, None, None, True, 0.0, self.norm.eps,
+                             torch.backends.cudnn.enabled).view(n, c)
+        return torch.addcmul(self.norm.bias, y, self.norm.weight)
 
 
 class UnaryBlock(nn.Module):
