@@ -160,8 +160,8 @@ STAGED_SORT_MIN_CAP = 1 << 30
 BUFFERED_MIN_CAP = 1 << 30
 # The two-launch family (:mod:`kernels.radius_rows`: an unsorted scan into the output rows, then a warp sorts
 # each row; float32, capacities 32 and 64) from this capacity; not yet measured on a GPU (bench label
-# "warp-rows"), so off.
-ROWS_MIN_CAP = 1 << 30
+# "warp-rows"), so off. MIRETR_FAST_ROWS_MIN_CAP sets it for a whole process (a GPU run's pyramid A/B).
+ROWS_MIN_CAP = int(os.environ.get("MIRETR_FAST_ROWS_MIN_CAP", str(1 << 30)))
 
 
 def _make_insert(cap: int, scalar):
