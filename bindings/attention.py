@@ -16,19 +16,10 @@ from miretr_fast.kernels import attention as kern
 from . import runtime
 
 
-_dummies: dict[tuple, torch.Tensor] = {}
-
-
 def _dummy(like: torch.Tensor, dims: int, dtype: torch.dtype | None = None) -> torch.Tensor:
-    """A 1-element tensor on ``like``'s device (of ``like``'s dtype unless ``dtype``) standing in for an absent
-    optional input or output: a flag argument switches its use off, so no kernel reads or writes it. Made once
-    per (dtype, device, dims) instead of allocated every call."""
-    key = (dtype or like.dtype, like.device, dims)
-    t = _dummies.get(key)
-    if t is None:
-        with torch.inference_mode(False):
-            t = _dummies[key] = torch.zeros((1,) * dims, dtype=key[0], device=like.device)
-    return t
+    """A rank-``dims`` stand-in on ``like``'s device (of ``like``'s dtype unless ``dtype``) for an absent
+    optional input or output (:func:`runtime.placeholder`)."""
+    return runtime.placeholder(like.device, dtype or like.dtype, (1,) * dims)
 
 
 def _scalar(dtype: torch.dtype, x: float):

@@ -128,15 +128,8 @@ def _count_legacy(rot, trans, src, ref, tau: float, return_mask: bool = False):
     return (counts, mask) if return_mask else counts
 
 
-_placeholders: dict = {}
-
-
 def _placeholder(device: torch.device, dtype: torch.dtype) -> torch.Tensor:
-    key = (device, dtype)
-    t = _placeholders.get(key)
-    if t is None:
-        t = _placeholders[key] = torch.zeros(4, dtype=dtype, device=device)
-    return t
+    return runtime.placeholder(device, dtype, (4,))
 
 
 def _count_blocked(rot, trans, src, ref, tau: float, return_mask: bool, check: bool):

@@ -58,7 +58,6 @@ _FLAG_MESSAGES = (
     (k.FLAG_W_NEG, "weights must be non-negative"),
     (k.FLAG_LEN_NEG, "lengths must be non-negative"),
 )
-_dummy_cum: dict = {}
 
 
 def group_for(device: torch.device) -> int:
@@ -69,10 +68,7 @@ def segments(lengths: torch.Tensor | None, stride: int, device: torch.device):
     """Kernel segment description: (inclusive prefix sum of ``lengths`` (C,) int64, 0) for the stacked form, or
     (a 1-element dummy, stride) for the padded form: one cumsum launch at most, no host sync."""
     if lengths is None:
-        dummy = _dummy_cum.get(device)
-        if dummy is None:
-            dummy = _dummy_cum[device] = torch.zeros(1, dtype=torch.int64, device=device)
-        return dummy, stride
+        return runtime.placeholder(device, torch.int64), stride
     return torch.cumsum(lengths, 0), 0
 
 

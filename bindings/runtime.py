@@ -10,6 +10,7 @@
 * :func:`wp_array` is a zero-copy view of a torch tensor (``wp.from_torch``); all memory the bindings use
   is allocated by torch, so torch's caching allocator reuses it and ``torch.cuda.max_memory_allocated``
   accounts for it.
+* :func:`placeholder` is the one cached stand-in tensor for absent optional kernel arguments.
 * :func:`precompile` builds every kernel module for a device ahead of time (``miretr-fast info --warmup``).
 """
 from __future__ import annotations
@@ -138,6 +139,21 @@ def wp_array(t: torch.Tensor, dtype=None) -> wp.array:
     if dtype is None:
         dtype = _WP_DTYPES[t.dtype]
     return wp.from_torch(t, dtype=dtype, requires_grad=False)
+
+
+_placeholders: dict[tuple, torch.Tensor] = {}
+
+
+def placeholder(device: torch.device, dtype: torch.dtype, shape: tuple[int, ...] = (1,)) -> torch.Tensor:
+    """A zero tensor of ``shape`` standing in for an absent optional kernel argument (a flag argument switches
+    its use off, so no kernel reads or writes it): made once per (device, dtype, shape), not allocated every
+    call, and outside inference mode so that it can meet autograd later."""
+    key = (device, dtype, shape)
+    t = _placeholders.get(key)
+    if t is None:
+        with torch.inference_mode(False):
+            t = _placeholders[key] = torch.zeros(shape, dtype=dtype, device=device)
+    return t
 
 
 class Typed:
