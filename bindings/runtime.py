@@ -28,6 +28,7 @@ import warp as wp
 from miretr_fast.ops._dispatch import BackendError
 
 _initialized = False
+_cpu_ok = False  # Warp can compile and run CPU kernels (its bundled clang is present); set by ensure_init
 _array_t = wp.types.array_t if hasattr(wp.types, 'array_t') else wp._src.types.array_t
 _streams: dict[tuple[int, int], wp.Stream] = {}
 
@@ -43,7 +44,7 @@ _WP_DTYPES = {
 
 def ensure_init() -> None:
     """Initialise Warp once, quietly, with the project's kernel cache location."""
-    global _initialized
+    global _initialized, _cpu_ok
     if _initialized:
         return
     if not os.environ.get("MIRETR_FAST_VERBOSE"):
@@ -52,6 +53,7 @@ def ensure_init() -> None:
     if cache:
         wp.config.kernel_cache_dir = cache
     wp.init()
+    _cpu_ok = bool(wp.is_cpu_available())
     _initialized = True
 
 
@@ -72,10 +74,13 @@ def cuda_available() -> bool:
 
 
 def check_device(device: torch.device) -> None:
-    if device.type == "cpu" and _initialized:
+    if device.type == "cpu" and _cpu_ok:
         return
     ensure_init()
     if device.type == "cpu":
+        if not _cpu_ok:
+            raise BackendError("backend 'warp' cannot run on the CPU here: this Warp install has no CPU compiler "
+                               "(warp-clang); use backend 'torch' for CPU tensors")
         return
     if device.type == "cuda":
         if not _cuda_ok and not cuda_available():

@@ -85,3 +85,19 @@ def test_backend_available_reports_devices():
     assert not ops.backend_available("warp", "meta")
     with pytest.raises(ValueError, match="backend"):
         ops.backend_available("numpy", "cpu")
+
+
+def test_warp_without_a_cpu_compiler_refuses_cpu_tensors(monkeypatch):
+    """A Warp install without its CPU compiler (warp-clang, as on a machine packed for CUDA only) must give a clear
+    BackendError for CPU tensors instead of a kernel build failure, and report the CPU as unavailable."""
+    from miretr_fast.bindings import runtime
+
+    runtime.ensure_init()
+    monkeypatch.setattr(runtime, "_cpu_ok", False)
+    assert not ops.backend_available("warp", "cpu")
+    assert ops.backend_available("torch", "cpu")
+    points = torch.rand(20, 3)
+    with pytest.raises(ops.BackendError, match="no CPU compiler"):
+        ops.knn(points, points, 2, backend="warp")
+    monkeypatch.setattr(runtime, "_cpu_ok", True)
+    assert ops.backend_available("warp", "cpu")

@@ -99,3 +99,24 @@ def test_train_command_init_weights_and_time_limit(tmp_path, capsys):
     assert not (tmp_path / "a" / "last.pt").exists()  # a zero time limit trains nothing
     assert main(args + ["--init-weights", str(tmp_path / "init.pt"), "--resume", str(tmp_path / "init.pt")]) != 0
     assert "exclusive" in capsys.readouterr().err
+
+
+def test_train_command_workers_collate_with_warp_on_cpu(tmp_path, monkeypatch):
+    """DataLoader workers collate on the CPU with Warp's CPU kernels when they are available (the torch reference's
+    brute-force neighbour search is ~60x slower there), and training through forked workers completes."""
+    from miretr_fast.cli import main
+    from miretr_fast.data import collate as collate_module
+
+    backends = []
+    original = collate_module.Collate
+
+    def recording(config, device=None, backend=None, **kwargs):
+        backends.append((str(device), backend))
+        return original(config, device=device, backend=backend, **kwargs)
+
+    monkeypatch.setattr(collate_module, "Collate", recording)
+    rc = main(["train", "--config", "tiny", "--protocol", "complete", "--epochs", "1", "--steps-per-epoch", "1",
+               "--train-scenes", "1", "--val-scenes", "0", "--workers", "1", "--no-progress", "--device", "cpu",
+               "--out", str(tmp_path)])
+    assert rc == 0 and (tmp_path / "last.pt").exists()
+    assert backends == [("cpu", "warp")]

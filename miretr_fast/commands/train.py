@@ -48,6 +48,7 @@ def run(args: argparse.Namespace) -> int:
     from miretr_fast.data.config import DataConfig
     from miretr_fast.data.dataset import SyntheticSceneDataset
     from miretr_fast.model import get_config
+    from miretr_fast.ops import backend_available
     from miretr_fast.train import RegistrationValidation, Trainer, init_distributed
 
     cfg = get_config(args.config)
@@ -70,14 +71,16 @@ def run(args: argparse.Namespace) -> int:
     data_cfg = DataConfig()
     if abs(data_cfg.voxel_size - cfg.voxel_size) > 1e-12:
         raise ValueError(f"config {args.config!r} has voxel_size {cfg.voxel_size}, the data {data_cfg.voxel_size}")
-    # Without workers, scenes are ray cast and collated (pyramid + ground truth) on the training device; worker
-    # processes stay on the CPU with the torch backend (no CUDA or Warp state in forked workers).
+    # Without workers, scenes are ray cast and collated (pyramid + ground truth) on the training device. Worker
+    # processes stay on the CPU (no CUDA in forked workers) with Warp's CPU kernels where this install has
+    # them (a collated bin scene: ~0.4 s against ~30 s for the brute-force torch reference), else torch.
     data_device = "cpu" if args.workers else str(device)
+    worker_backend = "warp" if backend_available("warp", "cpu") else "torch"
     train_ds = SyntheticSceneDataset(protocol, "train", args.train_scenes, base_seed=cfg.train.seed * 1000,
                                      config=data_cfg, device=data_device, cache_dir=args.cache_dir)
     val_ds = SyntheticSceneDataset(protocol, "val", args.val_scenes, base_seed=10_000_000, config=data_cfg,
                                    device=data_device, cache_dir=args.cache_dir)
-    collate = Collate(data_cfg, device=data_device, backend="torch" if args.workers else None)
+    collate = Collate(data_cfg, device=data_device, backend=worker_backend if args.workers else None)
     sampler = DistributedSampler(train_ds, world, rank, shuffle=True, seed=cfg.train.seed) if world > 1 else None
     val_sampler = DistributedSampler(val_ds, world, rank, shuffle=False) if world > 1 else None
     train_dl = DataLoader(train_ds, batch_size=1, shuffle=sampler is None, sampler=sampler, collate_fn=collate,
