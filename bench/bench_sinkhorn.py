@@ -1,8 +1,9 @@
 """log_sinkhorn: torch reference vs Warp, B = 16/128/512 matrices of (S+1) x (S+1), S = 64/128/256, 100
 iterations, forward and forward+backward, with peak memory. CPU runs only the small cases. ``warp`` is the
-default ("auto": the staged kernels for lines up to 320, else shift-smem + sliced) kernel selection; on
-CUDA every family of ``bindings.sinkhorn.FAMILIES`` runs too, as backend ``warp-<family>``, for A/B
-(bench/sweep_sinkhorn.py prints them all as one table)."""
+default: on CUDA the "auto" kernel selection (the staged kernels for lines up to 320, else shift-smem +
+sliced), on the CPU the scaling form of ``bindings.sinkhorn_scaled``, beside ``warp-kernels`` (the Warp kernels
+on the CPU, ``bindings.sinkhorn.CPU_SCALED = False``); on CUDA every family of ``bindings.sinkhorn.FAMILIES``
+runs too, as backend ``warp-<family>``, for A/B (bench/sweep_sinkhorn.py prints them all as one table)."""
 import contextlib
 
 import pytest
@@ -13,7 +14,7 @@ from miretr_fast import ops
 from miretr_fast.bindings import sinkhorn as bind
 
 ITERS = 100
-CASES = [(16, 64, True), (16, 128, True), (16, 256, False), (128, 64, False), (128, 128, False),
+CASES = [(16, 64, True), (16, 128, True), (16, 256, True), (128, 64, False), (128, 128, False),
          (128, 256, False), (512, 64, False), (512, 128, False), (512, 256, False)]  # (B, S, runs on CPU)
 if QUICK:
     CASES = [(16, 64, True), (128, 256, False)]
@@ -37,21 +38,25 @@ def _params():
     out = []
     for b, s, cpu_ok in CASES:
         for device in device_params(cpu_ok):
-            for backend in ("torch", "warp") + (tuple(f"warp-{f}" for f in bind.FAMILIES) if device == "cuda" else ()):
+            extra = tuple(f"warp-{f}" for f in bind.FAMILIES) if device == "cuda" else ("warp-kernels",)
+            for backend in ("torch", "warp") + extra:
                 out.append(pytest.param(backend, b, s, device, id=f"{backend}-B{b}-S{s}-{device}"))
     return out
 
 
 @contextlib.contextmanager
 def kernel_family(backend: str):
-    """``warp-<family>``: the warp backend with that kernel family (bindings.sinkhorn.FAMILY)."""
-    old = bind.FAMILY
-    if backend.startswith("warp-"):
+    """``warp-<family>``: the warp backend with that kernel family (bindings.sinkhorn.FAMILY);
+    ``warp-kernels``: the warp backend's kernels on the CPU instead of the scaling form."""
+    old, old_scaled = bind.FAMILY, bind.CPU_SCALED
+    if backend == "warp-kernels":
+        bind.CPU_SCALED = False
+    elif backend.startswith("warp-"):
         bind.FAMILY = backend[len("warp-"):]
     try:
         yield "warp" if backend.startswith("warp") else backend
     finally:
-        bind.FAMILY = old
+        bind.FAMILY, bind.CPU_SCALED = old, old_scaled
 
 
 @pytest.mark.parametrize("backend, b, s, device", _params())

@@ -26,6 +26,7 @@ from torch.autograd.function import once_differentiable
 from miretr_fast.kernels import sinkhorn as k
 from miretr_fast.kernels import sinkhorn_staged as ks
 from . import runtime
+from . import sinkhorn_scaled as scaled
 
 
 # Kernel family (module flag, for A/B runs and fallback); see FAMILIES. "auto" (default) picks by size, from the
@@ -223,8 +224,15 @@ class LogSinkhornFunction(torch.autograd.Function):
                 None, None, None)
 
 
+#: CPU tensors take the scaling form of :mod:`bindings.sinkhorn_scaled` (BLAS matrix-vector products on all
+#: cores) unless a matrix's score range is too wide for it; False runs the Warp kernels on the CPU too.
+CPU_SCALED = True
+
+
 def log_sinkhorn(scores: torch.Tensor, alpha: torch.Tensor, num_iters: int, row_mask: torch.Tensor,
                  col_mask: torch.Tensor) -> torch.Tensor:
     """Warp implementation of :func:`miretr_fast.ops.log_sinkhorn` (validated inputs)."""
+    if CPU_SCALED and scores.device.type == "cpu" and scaled.applicable(scores, alpha, row_mask, col_mask):
+        return scaled.log_sinkhorn(scores, alpha, num_iters, row_mask.contiguous(), col_mask.contiguous())
     return LogSinkhornFunction.apply(scores.contiguous(), alpha, num_iters, row_mask.contiguous(),
                                      col_mask.contiguous())

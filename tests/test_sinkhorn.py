@@ -8,6 +8,7 @@ import torch
 from scipy.special import logsumexp
 
 from miretr_fast import ops
+from miretr_fast.bindings import sinkhorn as bind
 from miretr_fast.kernels import sinkhorn as ksink
 from miretr_fast.nn.optimal_transport import LearnableLogOptimalTransport
 from miretr_fast.reference.sinkhorn import FILL
@@ -55,10 +56,25 @@ ALL_FAMILIES = ["lines", "sliced", "sliced512", "serial", "shift", "shift512", "
                 "staged"]
 
 
+@pytest.fixture(params=["kernels", "scaled"])
+def cpu_path(request, monkeypatch):
+    """Both CPU paths of the warp backend: the Warp kernels, and the scaling form of bindings.sinkhorn_scaled
+    (the default for CPU tensors whose score range allows it)."""
+    monkeypatch.setattr(bind, "CPU_SCALED", request.param == "scaled")
+    return request.param
+
+
+@pytest.fixture
+def kernels_on_cpu(monkeypatch):
+    """Tests of the Warp kernels themselves run them on the CPU, not the scaling form."""
+    monkeypatch.setattr(bind, "CPU_SCALED", False)
+
+
 def test_fill_constant_agrees():
     assert float(ksink.FILL) == FILL and FILL <= -1e4
 
 
+@pytest.mark.usefixtures("cpu_path")
 @pytest.mark.parametrize("shape", [(1, 1, 1), (1, 5, 3), (3, 4, 9), (2, 16, 11)])
 @pytest.mark.parametrize("masked", [False, True])
 def test_numpy_oracle_float64(shape, masked):
@@ -71,6 +87,7 @@ def test_numpy_oracle_float64(shape, masked):
         np.testing.assert_allclose(out.numpy(), want, rtol=1e-10, atol=1e-10)
 
 
+@pytest.mark.usefixtures("cpu_path")
 @pytest.mark.parametrize("shape", [(1, 7, 7), (4, 13, 6), (3, 1, 20), (2, 33, 40)])
 def test_parity_float32_forward_and_grads(shape):
     g = torch.Generator().manual_seed(shape[1] * 7 + shape[2])
@@ -92,9 +109,9 @@ def test_parity_float32_forward_and_grads(shape):
     assert torch.isfinite(gs2).all()
 
 
+@pytest.mark.usefixtures("kernels_on_cpu")
 def test_transposed_row_source_path(monkeypatch):
     """The CUDA layout (rows read from a transposed copy) run on CPU gives the same results bit for bit."""
-    from miretr_fast.bindings import sinkhorn as bind
 
     g = torch.Generator().manual_seed(12)
     scores = torch.randn((3, 9, 14), generator=g, dtype=torch.float64)
@@ -122,11 +139,11 @@ def _warp_run(scores, alpha, iters, rm, cm, grad):
     return out.detach(), s.grad, a.grad
 
 
+@pytest.mark.usefixtures("kernels_on_cpu")
 @pytest.mark.parametrize("layout", [set(), {"cpu"}], ids=["direct", "transposed"])
 def test_kernel_families_agree(monkeypatch, layout):
     """The kernel families (bindings.sinkhorn.FAMILY: lines = default, sliced, serial) agree on CPU,
     forward and gradients, with a fully padded matrix among real ones."""
-    from miretr_fast.bindings import sinkhorn as bind
 
     monkeypatch.setattr(bind, "TRANSPOSED_ROWS", layout)
     g = torch.Generator().manual_seed(13)
@@ -146,7 +163,7 @@ def test_kernel_families_agree(monkeypatch, layout):
 def test_default_family_is_auto():
     """Default: the staged kernels while their dual tiles hold the lines, above shift-smem forward + sliced
     backward."""
-    from miretr_fast.bindings import sinkhorn as bind
+
     from miretr_fast.kernels import sinkhorn_staged as kstaged
 
     cap = int(kstaged.STAGED_LINES)
@@ -157,10 +174,10 @@ def test_default_family_is_auto():
     assert bind._family(False, cap, 20) == "shift-smem" and bind._family(True, 20, cap) == "sliced"
 
 
+@pytest.mark.usefixtures("kernels_on_cpu")
 def test_shift_fallback_and_staging(monkeypatch):
     """shift kernels: extreme scores (the shifted sum leaves its window, exact per-line fallback), fully padded
     matrices and partly staged fp32 rows (budget shrunk to 5 of 23 rows) against the torch reference."""
-    from miretr_fast.bindings import sinkhorn as bind
 
     monkeypatch.setattr(bind, "STAGE_ON_CPU", True)
     monkeypatch.setattr(bind, "STAGE_FLOATS", 5 * 17)
@@ -182,7 +199,7 @@ def _cooperative_cpu_blocks(monkeypatch, family: str, threads: int, stage_floats
     import warp as wp
 
     from miretr_fast.bindings import runtime
-    from miretr_fast.bindings import sinkhorn as bind
+
 
     runtime.ensure_init()
     assert hasattr(wp.config, "enable_cpu_blocks"), "the pinned Warp (1.19) has cooperative CPU blocks"
@@ -194,6 +211,7 @@ def _cooperative_cpu_blocks(monkeypatch, family: str, threads: int, stage_floats
     monkeypatch.setattr(bind, "STAGE_FLOATS", stage_floats)
 
 
+@pytest.mark.usefixtures("kernels_on_cpu")
 @pytest.mark.parametrize("family", ALL_FAMILIES)
 def test_cooperative_blocks_on_cpu(monkeypatch, family):
     """The CUDA block structure on CPU: Warp's cooperative CPU blocks (fibers, real barriers and shared
@@ -222,6 +240,7 @@ def test_cooperative_blocks_on_cpu(monkeypatch, family):
                                    rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.usefixtures("kernels_on_cpu")
 @pytest.mark.parametrize("scale", [1.0, 300.0])
 def test_staged_sliced_rows_cooperative(monkeypatch, scale):
     """The staged family's CUDA layout on cooperative CPU blocks (64 threads): fp32 rows 0..7 staged, the
@@ -234,7 +253,7 @@ def test_staged_sliced_rows_cooperative(monkeypatch, scale):
     rm, cm = random_masks(3, 22, 18, g, p=0.8)
     cm[1] = False
     grad = torch.randn((3, 23, 19), generator=g, dtype=torch.float64)
-    from miretr_fast.bindings import sinkhorn as bind
+
 
     # the staged partial-sum tile has STAGED_PARTS - 1 lane slots: wider CPU blocks are capped
     monkeypatch.setattr(bind, "CPU_BLOCK_DIM", 1024)
@@ -255,6 +274,7 @@ def test_staged_sliced_rows_cooperative(monkeypatch, scale):
     torch.testing.assert_close(got[2].double(), want_a.grad, rtol=1e-4, atol=1e-3)
 
 
+@pytest.mark.usefixtures("cpu_path")
 def test_gradcheck_float64_warp():
     g = torch.Generator().manual_seed(3)
     scores = torch.randn((2, 3, 4), generator=g, dtype=torch.float64, requires_grad=True)
@@ -265,6 +285,7 @@ def test_gradcheck_float64_warp():
     assert torch.autograd.gradcheck(fn, (scores, alpha), eps=1e-6, atol=1e-6)
 
 
+@pytest.mark.usefixtures("cpu_path")
 def test_grads_float64_match_reference_autograd_exactly():
     g = torch.Generator().manual_seed(4)
     scores = torch.randn((3, 6, 5), generator=g, dtype=torch.float64) * 4
@@ -280,6 +301,7 @@ def test_grads_float64_match_reference_autograd_exactly():
     torch.testing.assert_close(grads[1][1], grads[0][1], rtol=1e-9, atol=1e-10)
 
 
+@pytest.mark.usefixtures("cpu_path")
 @pytest.mark.parametrize("backend", ["torch", "warp"])
 def test_marginals_after_convergence(backend):
     g = torch.Generator().manual_seed(5)
@@ -299,6 +321,7 @@ def test_marginals_after_convergence(backend):
         assert (p[k][~rows] == 0).all() and (p[k][:, ~cols] == 0).all()
 
 
+@pytest.mark.usefixtures("cpu_path")
 def test_masked_entries_are_fill_and_ignored():
     g = torch.Generator().manual_seed(6)
     scores = torch.randn((2, 6, 5), generator=g)
@@ -317,6 +340,7 @@ def test_masked_entries_are_fill_and_ignored():
         torch.testing.assert_close(out[0, [0, 1, 2, 3, 6]], crop[0], rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.usefixtures("cpu_path")
 @pytest.mark.parametrize("which", ["rows", "cols", "both"])
 def test_fully_padded_matrix(which):
     g = torch.Generator().manual_seed(7)
@@ -343,6 +367,7 @@ def test_fully_padded_matrix(which):
     torch.testing.assert_close(results[1][1], results[0][1])
 
 
+@pytest.mark.usefixtures("cpu_path")
 @pytest.mark.parametrize("shape", [(2, 0, 3), (2, 3, 0), (0, 4, 4), (1, 0, 0)])
 def test_empty_dimensions(shape):
     scores = torch.randn(shape, requires_grad=True)
@@ -354,6 +379,7 @@ def test_empty_dimensions(shape):
         assert scores.grad is None or (scores.grad == 0).all()
 
 
+@pytest.mark.usefixtures("cpu_path")
 @pytest.mark.parametrize("scale", [1e2, 1e4])
 def test_extreme_scores(scale):
     g = torch.Generator().manual_seed(8)
@@ -374,6 +400,7 @@ def test_extreme_scores(scale):
                                    rtol=1e-3, atol=1e-3)
 
 
+@pytest.mark.usefixtures("cpu_path")
 def test_alpha_float_equals_tensor_and_alpha_gradient():
     g = torch.Generator().manual_seed(9)
     scores = torch.randn((2, 4, 6), generator=g, dtype=torch.float64)
@@ -390,6 +417,7 @@ def test_alpha_float_equals_tensor_and_alpha_gradient():
         torch.testing.assert_close(ops.log_sinkhorn(scores, a1, 8, backend=be), out_t.detach())
 
 
+@pytest.mark.usefixtures("cpu_path")
 def test_no_grad_path_matches_grad_path_and_is_deterministic():
     g = torch.Generator().manual_seed(10)
     scores = torch.randn((3, 10, 12), generator=g)
@@ -405,6 +433,7 @@ def test_no_grad_path_matches_grad_path_and_is_deterministic():
     assert torch.equal(g1, g2)
 
 
+@pytest.mark.usefixtures("cpu_path")
 def test_module_learns_alpha():
     mod = LearnableLogOptimalTransport(num_iters=10, alpha_init=1.0).double()
     assert isinstance(mod.alpha, torch.nn.Parameter) and float(mod.alpha.detach()) == 1.0
@@ -457,7 +486,6 @@ def test_cuda_parity(shape, family, monkeypatch):
     """Warp on CUDA (multi-thread blocks, real barriers) against the torch reference, fp32 and fp64, for
     every kernel family (lines = the default: a warp per line, lines longer than 256 in several chunks;
     sliced: 1100 rows > 1024 threads run in chunks; serial)."""
-    from miretr_fast.bindings import sinkhorn as bind
 
     monkeypatch.setattr(bind, "FAMILY", family)
     g = torch.Generator().manual_seed(11)
