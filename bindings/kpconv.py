@@ -50,6 +50,7 @@ from miretr_fast.kernels import kpconv as k
 from miretr_fast.reference.kpconv import max_pool, nearest_upsample  # noqa: F401  (re-exported, see above)
 from . import runtime
 from .batching import sort_pairs
+from .kpconv_blas import KPConvBlasFunction
 
 #: Size in bytes of the per-chunk (rows, K, C_in) buffer the queries are processed in (see module docstring):
 #: on the CPU, and on CUDA.
@@ -201,9 +202,15 @@ class KPConvFunction(torch.autograd.Function):
         return None, None, None, grad_features, None, grad_weights, None
 
 
+#: CPU tensors take the chunked BLAS form of :mod:`bindings.kpconv_blas` (vectorised, all cores) instead of the
+#: one-thread Warp kernels; False runs the kernels on the CPU too.
+CPU_BLAS = True
+
+
 def kpconv(q_points, s_points, neighbor_idx, features, kernel_points, weights, sigma: float):
     """Warp implementation of :func:`miretr_fast.ops.kpconv` (validated inputs)."""
-    return KPConvFunction.apply(
+    fn = KPConvBlasFunction if CPU_BLAS and features.device.type == "cpu" else KPConvFunction
+    return fn.apply(
         q_points.detach().contiguous(), s_points.detach().contiguous(), neighbor_idx.contiguous(),
         features.contiguous(), kernel_points.detach().contiguous(), weights.contiguous(), sigma,
     )

@@ -6,6 +6,22 @@ import pytest
 import torch
 
 from miretr_fast import ops
+from miretr_fast.bindings import kpconv as binding
+from miretr_fast.bindings import kpconv_blas
+
+
+@pytest.fixture(params=["kernels", "blas"])
+def cpu_path(request, monkeypatch):
+    """Both CPU paths of the warp backend's kpconv: the Warp kernels, and the chunked BLAS form of
+    bindings.kpconv_blas (the default for CPU tensors)."""
+    monkeypatch.setattr(binding, "CPU_BLAS", request.param == "blas")
+    return request.param
+
+
+@pytest.fixture
+def kernels_on_cpu(monkeypatch):
+    """Tests of the Warp kernels themselves (their chunking, buffer reuse) run them on the CPU."""
+    monkeypatch.setattr(binding, "CPU_BLAS", False)
 
 
 def radius_neighbors(q: torch.Tensor, s: torch.Tensor, radius: float, limit: int) -> torch.Tensor:
@@ -67,6 +83,7 @@ def assert_rel_close(actual, expected, rel=1e-5):
     torch.testing.assert_close(actual, expected, rtol=rel, atol=rel * max(scale, 1e-12))
 
 
+@pytest.mark.usefixtures("cpu_path")
 @pytest.mark.parametrize("backend", ["torch", "warp"])
 @pytest.mark.parametrize("c_in", [1, 6])
 def test_matches_numpy_oracle(backend, c_in):
@@ -78,6 +95,7 @@ def test_matches_numpy_oracle(backend, c_in):
     torch.testing.assert_close(out, expected, rtol=1e-10, atol=1e-10)
 
 
+@pytest.mark.usefixtures("cpu_path")
 @pytest.mark.parametrize("c_in,c_out", [(1, 8), (6, 5), (32, 32)])
 def test_parity_forward_and_gradients_float32(c_in, c_out):
     case = make_case(m=60, s=70, h=16, c_in=c_in, c_out=c_out, seed=c_in)
@@ -88,6 +106,7 @@ def test_parity_forward_and_gradients_float32(c_in, c_out):
         assert_rel_close(a, b)
 
 
+@pytest.mark.usefixtures("cpu_path")
 def test_parity_far_from_origin_and_random_indices():
     """Coordinates near 1e3 and arbitrary (repeated, unsorted, partly padded) neighbour slots."""
     q, sp, _, f, kp, w, sigma = make_case(m=30, s=25, h=10, offset=1000.0, seed=5)
@@ -100,6 +119,7 @@ def test_parity_far_from_origin_and_random_indices():
         assert_rel_close(a, b)  # needs (s - q) - k in the kernel: s - (q + k) loses ~1e-4 at 1e3
 
 
+@pytest.mark.usefixtures("cpu_path")
 @pytest.mark.parametrize("backend", ["torch", "warp"])
 def test_gradcheck_float64(backend):
     q, sp, idx, f, kp, w, sigma = make_case(m=8, s=10, h=6, k=4, c_in=5, c_out=3, dtype=torch.float64, seed=2)
@@ -109,6 +129,7 @@ def test_gradcheck_float64(backend):
     assert torch.autograd.gradcheck(fn, (f, w), eps=1e-6, atol=1e-8)
 
 
+@pytest.mark.usefixtures("cpu_path")
 def test_padding_contributes_nothing_and_empty_neighborhoods():
     q, sp, idx, f, kp, w, sigma = make_case(m=10, s=15, h=6, seed=7)
     n_s = sp.shape[0]
@@ -128,6 +149,7 @@ def test_padding_contributes_nothing_and_empty_neighborhoods():
         assert torch.all(gf[~used] == 0)
 
 
+@pytest.mark.usefixtures("cpu_path")
 def test_count_rule_uses_positive_row_sums():
     """All neighbours with non-positive row sums -> divide by 1, i.e. the plain sum."""
     q, sp, idx, f, kp, w, sigma = make_case(m=6, s=12, h=5, dtype=torch.float64, seed=8)
@@ -144,6 +166,7 @@ def test_count_rule_uses_positive_row_sums():
         torch.testing.assert_close(out * counts[:, None], unnormalised)
 
 
+@pytest.mark.usefixtures("cpu_path")
 @pytest.mark.parametrize("backend", ["torch", "warp"])
 def test_empty_shapes(backend):
     q, sp, idx, f, kp, w, sigma = make_case(m=5, s=6, h=4, seed=9)
@@ -156,6 +179,7 @@ def test_empty_shapes(backend):
     assert out.shape == (5, w.shape[2]) and torch.all(out == 0)
 
 
+@pytest.mark.usefixtures("cpu_path")
 def test_warp_backward_is_deterministic():
     case = make_case(m=50, s=20, h=16, c_in=7, seed=10)  # many queries per support
     a = run("warp", *case)
@@ -164,11 +188,10 @@ def test_warp_backward_is_deterministic():
         assert torch.equal(x, y)
 
 
+@pytest.mark.usefixtures("kernels_on_cpu")
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_warp_chunked_matches_unchunked_and_is_deterministic(monkeypatch, dtype):
     """Tiny chunks (1 query; 7 queries, the last chunk short) agree with one chunk and with the reference."""
-    from miretr_fast.bindings import kpconv as binding
-
     q, sp, _, f, kp, w, sigma = make_case(m=60, s=25, h=10, c_in=6, c_out=5, dtype=dtype, seed=14)
     idx = torch.randint(0, sp.shape[0] + 1, (60, 10), generator=torch.Generator().manual_seed(15))
     idx[5] = sp.shape[0]  # an all-padding query
@@ -200,11 +223,10 @@ def test_warp_chunked_matches_unchunked_and_is_deterministic(monkeypatch, dtype)
         assert_rel_close(gw, gw_ref, rel=max(tol, 1e-10))
 
 
+@pytest.mark.usefixtures("kernels_on_cpu")
 @pytest.mark.parametrize("chunk_bytes", [1, 1 << 40])
 def test_warp_second_backward_through_one_graph(monkeypatch, chunk_bytes):
     """The backward reuses the forward's buffer (last chunk's aggregate) once; a second backward recomputes."""
-    from miretr_fast.bindings import kpconv as binding
-
     monkeypatch.setattr(binding, "CHUNK_BYTES", chunk_bytes)
     q, sp, idx, f, kp, w, sigma = make_case(m=30, s=25, h=10, seed=16)
     f.requires_grad_(True)
@@ -219,9 +241,8 @@ def test_warp_second_backward_through_one_graph(monkeypatch, chunk_bytes):
         assert_rel_close(a, r)
 
 
+@pytest.mark.usefixtures("kernels_on_cpu")
 def test_gradcheck_float64_one_query_chunks(monkeypatch):
-    from miretr_fast.bindings import kpconv as binding
-
     monkeypatch.setattr(binding, "CHUNK_BYTES", 1)
     q, sp, idx, f, kp, w, sigma = make_case(m=8, s=10, h=6, k=4, c_in=5, c_out=3, dtype=torch.float64, seed=2)
     f.requires_grad_(True)
@@ -230,6 +251,7 @@ def test_gradcheck_float64_one_query_chunks(monkeypatch):
     assert torch.autograd.gradcheck(fn, (f, w), eps=1e-6, atol=1e-8)
 
 
+@pytest.mark.usefixtures("cpu_path")
 def test_no_gradient_to_coordinates():
     q, sp, idx, f, kp, w, sigma = make_case(m=5, s=6, h=4, seed=11)
     q.requires_grad_(True)
@@ -304,8 +326,6 @@ def test_max_pool_and_upsample(backend):
 
 
 def test_chunk_budget_follows_the_device(monkeypatch):
-    from miretr_fast.bindings import kpconv as binding
-
     monkeypatch.setattr(binding, "CHUNK_BYTES", 15 * 6 * 4 * 7)  # 7 float32 rows of K = 15, C = 6
     monkeypatch.setattr(binding, "CUDA_CHUNK_BYTES", 15 * 6 * 4 * 20)
     assert binding._chunk_rows(60, 15, 6, torch.float32) == 7
@@ -317,8 +337,6 @@ def test_chunk_budget_follows_the_device(monkeypatch):
 @pytest.mark.parametrize("cuda_chunk_bytes", [None, 15 * 32 * 4 * 37])  # default; ~37 rows per chunk
 @pytest.mark.parametrize("c_in,c_out", [(1, 64), (32, 32), (130, 17)])
 def test_cuda_parity(c_in, c_out, cuda_chunk_bytes, monkeypatch):
-    from miretr_fast.bindings import kpconv as binding
-
     if cuda_chunk_bytes is not None:
         monkeypatch.setattr(binding, "CUDA_CHUNK_BYTES", cuda_chunk_bytes)
     case = make_case(m=300, s=400, h=30, c_in=c_in, c_out=c_out, radius=0.25, seed=c_in)
@@ -332,3 +350,45 @@ def test_cuda_parity(c_in, c_out, cuda_chunk_bytes, monkeypatch):
     again = run("warp", *cuda_case)
     for x, y in zip(got, again):
         assert torch.equal(x, y)  # deterministic on CUDA too (no float atomics)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_blas_chunks_agree_with_one_chunk_and_the_reference(monkeypatch, dtype):
+    """The BLAS CPU path in chunks of 1 and 7 queries (the last one short) gives the one-chunk result to
+    rounding, the reference's values and gradients, and the same bits on a repeat."""
+    monkeypatch.setattr(binding, "CPU_BLAS", True)
+    q, sp, _, f, kp, w, sigma = make_case(m=60, s=25, h=10, c_in=6, c_out=5, dtype=dtype, seed=18)
+    idx = torch.randint(0, sp.shape[0] + 1, (60, 10), generator=torch.Generator().manual_seed(19))
+    idx[5] = sp.shape[0]  # an all-padding query
+    idx[6, :4] = 3  # a support named several times by one query
+    case = (q, sp, idx, f, kp, w, sigma)
+    ref = run("torch", *case)
+    monkeypatch.setattr(kpconv_blas, "CHUNK_BYTES", 1 << 40)
+    whole = run("warp", *case)
+    itemsize = torch.empty((), dtype=dtype).element_size()
+    per_query = 10 * 15 * itemsize  # the H x K influences, the largest per-query temporary here
+    assert kpconv_blas._rows_per_chunk(60, 10, 15, 6, itemsize) == 60
+    tol = 1e-5 if dtype == torch.float32 else 1e-12
+    for chunk_bytes, rows in ((1, 1), (7 * per_query, 7)):
+        monkeypatch.setattr(kpconv_blas, "CHUNK_BYTES", chunk_bytes)
+        assert kpconv_blas._rows_per_chunk(60, 10, 15, 6, itemsize) == rows
+        got, again = run("warp", *case), run("warp", *case)
+        for a, b, r, x in zip(got, whole, ref, again):
+            assert float(r.abs().max()) > 0
+            assert_rel_close(a, b, rel=tol)
+            assert_rel_close(a, r, rel=max(tol, 1e-10))
+            assert torch.equal(a, x)
+    fr = f.clone().requires_grad_(True)
+    (gf,) = torch.autograd.grad(ops.kpconv(q, sp, idx, fr, kp, w, sigma, backend="warp").sum(), fr)
+    (gf_ref,) = torch.autograd.grad(ops.kpconv(q, sp, idx, fr, kp, w, sigma, backend="torch").sum(), fr)
+    assert_rel_close(gf, gf_ref, rel=max(tol, 1e-10))
+
+
+def test_blas_gradcheck_float64_one_query_chunks(monkeypatch):
+    monkeypatch.setattr(binding, "CPU_BLAS", True)
+    monkeypatch.setattr(kpconv_blas, "CHUNK_BYTES", 1)
+    q, sp, idx, f, kp, w, sigma = make_case(m=8, s=10, h=6, k=4, c_in=5, c_out=3, dtype=torch.float64, seed=3)
+    f.requires_grad_(True)
+    w.requires_grad_(True)
+    fn = lambda f_, w_: ops.kpconv(q, sp, idx, f_, kp, w_, sigma, backend="warp")  # noqa: E731
+    assert torch.autograd.gradcheck(fn, (f, w), eps=1e-6, atol=1e-8)
