@@ -78,6 +78,10 @@ class _Problem:
         self.nu = torch.where(cols, torch.exp(log_nu), 0.0)
         self.inv_mu = torch.where(rows, 1.0 / torch.where(rows, self.mu, 1.0), 0.0)
         self.inv_nu = torch.where(cols, 1.0 / torch.where(cols, self.nu, 1.0), 0.0)
+        # added to the denominators of rows/columns outside the iteration, whose products are 0 and whose
+        # marginals are 0: their scalings come out 0 without a select per half-step
+        self.row_pad = (~rows).double()
+        self.col_pad = (~cols).double()
         self.log_total = log_total
 
     def k_times(self, v: torch.Tensor) -> torch.Tensor:
@@ -88,13 +92,13 @@ class _Problem:
         """(B, M+1) -> (B, N+1): K^T u."""
         return torch.bmm(u.unsqueeze(1), self.K).squeeze(1)
 
-    def row_update(self, v: torch.Tensor) -> torch.Tensor:
-        kv = self.k_times(v)
-        return torch.where(self.rows, self.mu / torch.where(self.rows, kv, 1.0), 0.0)
+    def row_update(self, v: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+        """U = mu / (K v), 0 outside the iteration; written to ``out`` when given."""
+        return torch.div(self.mu, self.k_times(v).add_(self.row_pad), out=out)
 
-    def col_update(self, u: torch.Tensor) -> torch.Tensor:
-        ku = self.kt_times(u)
-        return torch.where(self.cols, self.nu / torch.where(self.cols, ku, 1.0), 0.0)
+    def col_update(self, u: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+        """V = nu / (K^T u), 0 outside the iteration."""
+        return torch.div(self.nu, self.kt_times(u).add_(self.col_pad), out=out)
 
 
 def forward(scores, alpha, num_iters: int, row_mask, col_mask, store: bool):
@@ -108,11 +112,8 @@ def forward(scores, alpha, num_iters: int, row_mask, col_mask, store: bool):
         vs = torch.empty((b, num_iters + 1, n1), dtype=torch.float64)
         vs[:, 0] = v
     for t in range(num_iters):
-        u = p.row_update(v)
-        v = p.col_update(u)
-        if store:
-            us[:, t] = u
-            vs[:, t + 1] = v
+        u = p.row_update(v, us[:, t] if store else None)
+        v = p.col_update(u, vs[:, t + 1] if store else None)
     # log of the valid rows/columns only (the others hold 0 scalings and are FILL in the output)
     log_u = torch.log(torch.where(p.rows, u, 1.0)) - p.r
     log_v = torch.log(torch.where(p.cols, v, 1.0)) - p.c
@@ -126,18 +127,19 @@ def backward(scores, alpha, num_iters: int, row_mask, col_mask, us, vs, grad_out
     p = _Problem(scores, alpha, row_mask, col_mask)
     b, m1, n1 = p.K.shape
     g = torch.where(p.valid_out, grad_out.double(), 0.0)
-    gu, gv = g.sum(2), g.sum(1)
+    gu_out, gv = g.sum(2), g.sum(1)  # the output's direct dependence on u_T and v_T
+    # rank-one factors of d Z: (U_t, V_t g_v / nu) in the even slots, (U_t g_u / mu, V_{t-1}) in the odd ones
     left = torch.empty((b, 2 * num_iters, m1), dtype=torch.float64)
     right = torch.empty((b, 2 * num_iters, n1), dtype=torch.float64)
+    left[:, 0::2] = us
+    right[:, 1::2] = vs[:, :num_iters]
     for t in range(num_iters - 1, -1, -1):  # iteration t + 1 of the forward: u = us[:, t], v = vs[:, t + 1]
         u = us[:, t]
-        col_term = vs[:, t + 1] * gv * p.inv_nu
-        gu = gu - u * p.k_times(col_term)
-        row_term = u * gu * p.inv_mu
-        left[:, 2 * t], right[:, 2 * t] = u, col_term
-        left[:, 2 * t + 1], right[:, 2 * t + 1] = row_term, vs[:, t]
-        gv = -vs[:, t] * p.kt_times(row_term)
-        gu = torch.zeros_like(gu)
+        col_term = torch.mul(vs[:, t + 1], gv, out=right[:, 2 * t]).mul_(p.inv_nu)
+        through_v = p.k_times(col_term).mul_(u)  # what u_t reaches the output through v_t, negated
+        gu = gu_out - through_v if t == num_iters - 1 else through_v.neg_()
+        row_term = torch.mul(u, gu, out=left[:, 2 * t + 1]).mul_(p.inv_mu)
+        gv = p.kt_times(row_term).mul_(vs[:, t]).neg_()
     dz = g - p.K * torch.bmm(left.transpose(1, 2), right)
     dz = torch.where(p.valid_out, dz, 0.0)
     m, n = m1 - 1, n1 - 1
