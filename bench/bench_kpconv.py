@@ -1,11 +1,16 @@
 """kpconv: torch reference vs Warp, forward and forward+backward, at the backbone stage shapes of a ~30k-point
 scene (see :mod:`miretr_fast.quickbench.kpconv`), CPU and CUDA, with peak memory.
 
-Stages 0-1 (~31k and ~8k queries) run on CUDA only; CPU keeps stages 2-3 so the CPU run stays near a minute.
+``warp`` is the warp backend as shipped: on CUDA its kernels, on the CPU the chunked BLAS form of
+``bindings.kpconv_blas``, beside ``warp-kernels`` (the Warp kernels on the CPU, ``bindings.kpconv.CPU_BLAS =
+False``).
 """
+import contextlib
+
 import pytest
 
 from bench.harness import DEVICES, measure
+from miretr_fast.bindings import kpconv as binding
 from miretr_fast.quickbench.kpconv import STAGE_CASES, _stage_points, make_call
 
 
@@ -13,17 +18,27 @@ def _params():
     out = []
     for name, stage, c_in, c_out in STAGE_CASES:
         for device in DEVICES:
-            if device == "cpu" and stage < 2:
-                continue
-            out.append(pytest.param(stage, c_in, c_out, device, id=f"{name.replace(' ', '-')}-{c_in}-{device}"))
+            for backend in ("torch", "warp") + (("warp-kernels",) if device == "cpu" else ()):
+                out.append(pytest.param(stage, c_in, c_out, device, backend,
+                                        id=f"{name.replace(' ', '-')}-{c_in}-{device}-{backend}"))
     return out
 
 
+@contextlib.contextmanager
+def cpu_path(backend: str):
+    old = binding.CPU_BLAS
+    binding.CPU_BLAS = backend != "warp-kernels"
+    try:
+        yield "warp" if backend.startswith("warp") else backend
+    finally:
+        binding.CPU_BLAS = old
+
+
 @pytest.mark.parametrize("mode", ["fwd", "fwd+bwd"])
-@pytest.mark.parametrize("backend", ["torch", "warp"])
-@pytest.mark.parametrize("stage,c_in,c_out,device", _params())
+@pytest.mark.parametrize("stage,c_in,c_out,device,backend", _params())
 def test_kpconv(benchmark, stage, c_in, c_out, device, backend, mode):
-    fn = make_call(stage, c_in, c_out, device, backend, backward=mode == "fwd+bwd")
-    m = _stage_points()[stage].shape[0]
-    measure(benchmark, fn, op=f"kpconv {mode}", case=f"stage {stage} M=S={m:,} {c_in}->{c_out}",
-            backend=backend, device=device)
+    with cpu_path(backend) as op_backend:
+        fn = make_call(stage, c_in, c_out, device, op_backend, backward=mode == "fwd+bwd")
+        m = _stage_points()[stage].shape[0]
+        measure(benchmark, fn, op=f"kpconv {mode}", case=f"stage {stage} M=S={m:,} {c_in}->{c_out}",
+                backend=backend, device=device)
