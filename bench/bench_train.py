@@ -38,7 +38,8 @@ def _params():
 @pytest.mark.parametrize("backend,device", _params())
 def test_train_step(benchmark, backend, device):
     if device == "cpu" and not QUICK:
-        pytest.skip("a full-size training step on the CPU takes minutes (MIRETR_BENCH_QUICK=1 runs config tiny)")
+        pytest.skip("a full-size training step on the CPU takes ~10 s with warp and far longer with the torch "
+                    "reference (MIRETR_BENCH_QUICK=1 runs config tiny)")
     from miretr_fast.model import get_config
     from miretr_fast.train import Trainer
 
