@@ -49,9 +49,9 @@ def applicable(scores: torch.Tensor, alpha: torch.Tensor, row_mask: torch.Tensor
     lo = torch.where(valid, scores, torch.inf).amin((1, 2))
     hi = torch.where(valid, scores, -torch.inf).amax((1, 2))
     has = valid.flatten(1).any(1)
-    a = float(alpha.detach())
-    rng = torch.maximum(hi, torch.full_like(hi, a)) - torch.minimum(lo, torch.full_like(lo, a))
-    return bool((~has | (rng <= MAX_RANGE)).all())
+    a = alpha.detach().to(scores.dtype)
+    rng = torch.maximum(hi, a) - torch.minimum(lo, a)
+    return (~has | (rng <= MAX_RANGE)).all().tolist()  # tolist: a plain read, no dispatched op
 
 
 class _Problem:
