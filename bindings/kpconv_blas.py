@@ -20,6 +20,7 @@ differences, the positive-row neighbour count); sums are grouped differently, so
 from __future__ import annotations
 
 import torch
+from torch.autograd.function import once_differentiable
 
 #: Bytes of the largest per-chunk temporary.
 CHUNK_BYTES = 8 << 20
@@ -87,6 +88,7 @@ class KPConvBlasFunction(torch.autograd.Function):
         return out
 
     @staticmethod
+    @once_differentiable  # the backward's torch ops use detached inputs: no second derivative through them
     def backward(ctx, grad_out):
         q_points, s_points, neighbor_idx, features, kernel_points, weights = ctx.saved_tensors
         layer = _Layer(q_points, s_points, neighbor_idx, features.detach(), kernel_points, weights.detach(),
