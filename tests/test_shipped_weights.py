@@ -1,0 +1,46 @@
+"""The shipped weights (miretr_fast/weights/<config>.pt): format, size, and that they register a held-out scene."""
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from miretr_fast.model import MIRETR, get_config
+from miretr_fast.pipeline import load_model
+from miretr_fast.pipeline.register import shipped_weights
+
+
+def test_complete_weights_format_and_size():
+    path = shipped_weights("complete")
+    assert path is not None, "miretr_fast/weights/complete.pt is not in the package"
+    assert path.stat().st_size <= 25_000_000
+    raw = torch.load(path, map_location="cpu", weights_only=False)
+    assert raw["config"]["name"] == "complete"
+    floats = [v for v in raw["state_dict"].values() if v.is_floating_point()]
+    assert floats and all(v.dtype == torch.float16 for v in floats)
+    assert set(raw["state_dict"]) == set(MIRETR(get_config("complete")).state_dict())
+    model, info = load_model("complete", device="cpu", warn=False)
+    assert info["trained"] and all(torch.isfinite(p).all() for p in model.parameters())
+
+
+def test_complete_weights_register_a_held_out_scene(tmp_path):
+    """Seed 20000000 of the test families (an elbow part, 12 instances): the weights find most instances and
+    report no wrong pose (11 of 12, all correct, when shipped)."""
+    from miretr_fast.cli import main
+
+    out = tmp_path / "eval.json"
+    assert main(["evaluate", "--config", "complete", "--split", "test", "--scenes", "1", "--device", "cpu",
+                 "--out", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert result["trained"]
+    scene = result["scenes"][0]
+    assert scene["gt"] == 12
+    assert scene["recall"] >= 0.75 and scene["precision"] >= 0.9, scene
+
+
+@pytest.mark.parametrize("config", ["bin"])
+def test_configs_without_shipped_weights_say_so(config):
+    assert shipped_weights(config) is None
+    with pytest.warns(UserWarning, match=f"no trained weights for config {config}"):
+        load_model(config, device="cpu")
