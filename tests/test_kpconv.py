@@ -188,15 +188,22 @@ def test_warp_backward_is_deterministic():
         assert torch.equal(x, y)
 
 
+def chunk_case(dtype, seed):
+    """60 queries with random indices (padding included), an all-padding query and a support named several
+    times by one query: the case the chunking tests cut into pieces."""
+    q, sp, _, f, kp, w, sigma = make_case(m=60, s=25, h=10, c_in=6, c_out=5, dtype=dtype, seed=seed)
+    idx = torch.randint(0, sp.shape[0] + 1, (60, 10), generator=torch.Generator().manual_seed(seed + 1))
+    idx[5] = sp.shape[0]  # an all-padding query
+    idx[6, :4] = 3  # a support named several times by one query
+    return q, sp, idx, f, kp, w, sigma
+
+
 @pytest.mark.usefixtures("kernels_on_cpu")
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_warp_chunked_matches_unchunked_and_is_deterministic(monkeypatch, dtype):
     """Tiny chunks (1 query; 7 queries, the last chunk short) agree with one chunk and with the reference."""
-    q, sp, _, f, kp, w, sigma = make_case(m=60, s=25, h=10, c_in=6, c_out=5, dtype=dtype, seed=14)
-    idx = torch.randint(0, sp.shape[0] + 1, (60, 10), generator=torch.Generator().manual_seed(15))
-    idx[5] = sp.shape[0]  # an all-padding query
-    idx[6, :4] = 3  # a support named several times by one query
-    case = (q, sp, idx, f, kp, w, sigma)
+    case = chunk_case(dtype, 14)
+    q, sp, idx, f, kp, w, sigma = case
     ref = run("torch", *case)
     monkeypatch.setattr(binding, "CHUNK_BYTES", 1 << 40)
     assert binding._chunk_rows(60, 15, 6, dtype) == 60
@@ -241,9 +248,11 @@ def test_warp_second_backward_through_one_graph(monkeypatch, chunk_bytes):
         assert_rel_close(a, r)
 
 
-@pytest.mark.usefixtures("kernels_on_cpu")
-def test_gradcheck_float64_one_query_chunks(monkeypatch):
-    monkeypatch.setattr(binding, "CHUNK_BYTES", 1)
+@pytest.mark.parametrize("blas", [False, True], ids=["kernels", "blas"])
+def test_gradcheck_float64_one_query_chunks(monkeypatch, blas):
+    """Both CPU paths, one query per chunk."""
+    monkeypatch.setattr(binding, "CPU_BLAS", blas)
+    monkeypatch.setattr(kpconv_blas if blas else binding, "CHUNK_BYTES", 1)
     q, sp, idx, f, kp, w, sigma = make_case(m=8, s=10, h=6, k=4, c_in=5, c_out=3, dtype=torch.float64, seed=2)
     f.requires_grad_(True)
     w.requires_grad_(True)
@@ -357,11 +366,8 @@ def test_blas_chunks_agree_with_one_chunk_and_the_reference(monkeypatch, dtype):
     """The BLAS CPU path in chunks of 1 and 7 queries (the last one short) gives the one-chunk result to
     rounding, the reference's values and gradients, and the same bits on a repeat."""
     monkeypatch.setattr(binding, "CPU_BLAS", True)
-    q, sp, _, f, kp, w, sigma = make_case(m=60, s=25, h=10, c_in=6, c_out=5, dtype=dtype, seed=18)
-    idx = torch.randint(0, sp.shape[0] + 1, (60, 10), generator=torch.Generator().manual_seed(19))
-    idx[5] = sp.shape[0]  # an all-padding query
-    idx[6, :4] = 3  # a support named several times by one query
-    case = (q, sp, idx, f, kp, w, sigma)
+    case = chunk_case(dtype, 18)
+    q, sp, idx, f, kp, w, sigma = case
     ref = run("torch", *case)
     monkeypatch.setattr(kpconv_blas, "CHUNK_BYTES", 1 << 40)
     whole = run("warp", *case)
@@ -382,13 +388,3 @@ def test_blas_chunks_agree_with_one_chunk_and_the_reference(monkeypatch, dtype):
     (gf,) = torch.autograd.grad(ops.kpconv(q, sp, idx, fr, kp, w, sigma, backend="warp").sum(), fr)
     (gf_ref,) = torch.autograd.grad(ops.kpconv(q, sp, idx, fr, kp, w, sigma, backend="torch").sum(), fr)
     assert_rel_close(gf, gf_ref, rel=max(tol, 1e-10))
-
-
-def test_blas_gradcheck_float64_one_query_chunks(monkeypatch):
-    monkeypatch.setattr(binding, "CPU_BLAS", True)
-    monkeypatch.setattr(kpconv_blas, "CHUNK_BYTES", 1)
-    q, sp, idx, f, kp, w, sigma = make_case(m=8, s=10, h=6, k=4, c_in=5, c_out=3, dtype=torch.float64, seed=3)
-    f.requires_grad_(True)
-    w.requires_grad_(True)
-    fn = lambda f_, w_: ops.kpconv(q, sp, idx, f_, kp, w_, sigma, backend="warp")  # noqa: E731
-    assert torch.autograd.gradcheck(fn, (f, w), eps=1e-6, atol=1e-8)
