@@ -22,6 +22,8 @@ from __future__ import annotations
 import torch
 from torch.autograd.function import once_differentiable
 
+from miretr_fast.reference.kpconv import neighbor_count
+
 #: Bytes of the largest per-chunk temporary.
 CHUNK_BYTES = 8 << 20
 
@@ -46,8 +48,7 @@ class _Layer:
         # index S (padding) reads a zero feature row and an arbitrary finite support point
         self.s = torch.cat([s_points, s_points.new_zeros((1, 3))])
         self.f = torch.cat([features, zero])
-        positive = torch.cat([features.sum(1) > 0, torch.zeros(1, dtype=torch.bool)])
-        self.scale = 1.0 / positive[neighbor_idx].sum(1).clamp(min=1).to(features.dtype)
+        self.scale = 1.0 / neighbor_count(features, neighbor_idx).to(features.dtype)
         self.w2 = weights.reshape(k * c_in, c_out)
         m, h = neighbor_idx.shape
         self.rows = _rows_per_chunk(m, h, k, c_in, features.element_size())

@@ -23,6 +23,13 @@ def positive_rows(features: torch.Tensor) -> torch.Tensor:
     return features.detach().sum(dim=1) > 0
 
 
+def neighbor_count(features: torch.Tensor, neighbor_idx: torch.Tensor) -> torch.Tensor:
+    """(M,) int64: per query, the valid neighbours (index < S) whose feature row sums to > 0, at least 1 (the
+    authors' normaliser of the aggregate)."""
+    positive = torch.cat([positive_rows(features), torch.zeros(1, dtype=torch.bool, device=features.device)])
+    return positive[neighbor_idx].sum(dim=1).clamp(min=1)
+
+
 def kpconv(q_points, s_points, neighbor_idx, features, kernel_points, weights, sigma: float):
     """See :func:`miretr_fast.ops.kpconv`."""
     num_supports = s_points.shape[0]
@@ -40,9 +47,7 @@ def kpconv(q_points, s_points, neighbor_idx, features, kernel_points, weights, s
     neighbor_feats = gather_rows(_pad_zero_row(features), neighbor_idx)  # (M, H, C_in)
     agg = influence.transpose(1, 2) @ neighbor_feats  # (M, K, C_in)
     out = (agg.permute(1, 0, 2) @ weights).sum(dim=0)  # (K, M, C_out) -> (M, C_out)
-    positive = torch.cat([positive_rows(features), positive_rows(features).new_zeros(1)])
-    count = positive[neighbor_idx].sum(dim=1).clamp(min=1).to(out.dtype)
-    return out / count[:, None]
+    return out / neighbor_count(features, neighbor_idx).to(out.dtype)[:, None]
 
 
 def max_pool(features: torch.Tensor, neighbor_idx: torch.Tensor) -> torch.Tensor:
