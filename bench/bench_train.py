@@ -9,6 +9,7 @@ config) or tiny under MIRETR_BENCH_QUICK=1. Peak memory is the step's growth ove
 """
 from __future__ import annotations
 
+import contextlib
 import functools
 
 import pytest
@@ -31,21 +32,39 @@ def _batch(device: str):
 
 def _params():
     """(backend, device) cases; ``warp+bf16`` (the trainer's ``--amp``, bf16 autocast of the dense layers) is
-    CUDA-only."""
-    return [(b, d) for d in DEVICES for b in ("torch", "warp", "warp+bf16") if b != "warp+bf16" or d == "cuda"]
+    CUDA-only; ``warp-kernels`` (CPU only) is the warp backend with its Warp kernels instead of the BLAS CPU
+    paths of Sinkhorn and KPConv (``bindings.sinkhorn.CPU_SCALED``, ``bindings.kpconv.CPU_BLAS``)."""
+    extra = {"cuda": ("warp+bf16",), "cpu": ("warp-kernels",)}
+    return [(b, d) for d in DEVICES for b in ("torch", "warp") + extra.get(d, ())]
+
+
+@contextlib.contextmanager
+def _cpu_kernels(on: bool):
+    from miretr_fast.bindings import kpconv, sinkhorn
+
+    old = sinkhorn.CPU_SCALED, kpconv.CPU_BLAS
+    if on:
+        sinkhorn.CPU_SCALED = kpconv.CPU_BLAS = False
+    try:
+        yield
+    finally:
+        sinkhorn.CPU_SCALED, kpconv.CPU_BLAS = old
 
 
 @pytest.mark.parametrize("backend,device", _params())
 def test_train_step(benchmark, backend, device):
-    if device == "cpu" and not QUICK:
-        pytest.skip("a full-size training step on the CPU takes ~10 s with warp and far longer with the torch "
-                    "reference (MIRETR_BENCH_QUICK=1 runs config tiny)")
+    if device == "cpu" and backend == "torch" and not QUICK:
+        pytest.skip("the torch reference's full-size training step takes ~50 s on a 2-core CPU (complete scene), "
+                    "too long for this suite (MIRETR_BENCH_QUICK=1 runs config tiny)")
     from miretr_fast.model import get_config
     from miretr_fast.train import Trainer
 
     batch, n_scene = _batch(device)
     cfg = get_config(CONFIG)
     cfg.train.amp = backend == "warp+bf16"
-    trainer = Trainer(cfg, [], device=device, backend=backend.split("+")[0], progress=False)
-    measure(benchmark, lambda: trainer.train_step(batch), op="training step (fwd+bwd+Adam)",
-            case=f"bin scene {n_scene:,} points, config {CONFIG}", backend=backend, device=device, rounds=5)
+    trainer = Trainer(cfg, [], device=device, backend="warp" if backend.startswith("warp") else backend,
+                      progress=False)
+    with _cpu_kernels(backend == "warp-kernels"):
+        measure(benchmark, lambda: trainer.train_step(batch), op="training step (fwd+bwd+Adam)",
+                case=f"bin scene {n_scene:,} points, config {CONFIG}", backend=backend, device=device,
+                rounds=2 if device == "cpu" and not QUICK else 5)
