@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 
 import torch
+from torch.autograd.function import once_differentiable
 import warp as wp
 
 from miretr_fast.kernels import attention as kern
@@ -93,6 +94,7 @@ class MaskedLocalAttentionFunction(torch.autograd.Function):
         return out
 
     @staticmethod
+    @once_differentiable  # the backward launches Warp kernels: no graph for a second derivative
     def backward(ctx, grad_out, grad_weights=None):
         q, k, v, neighbor_idx, rel, bias, keep, lse, out, weights = ctx.saved_tensors
         n, h, d = q.shape

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 
 import torch
+from torch.autograd.function import once_differentiable
 import warp as wp
 
 from miretr_fast.kernels import grid_subsample as k
@@ -212,6 +213,7 @@ class GridSubsampleFunction(torch.autograd.Function):
         return out, out_lengths
 
     @staticmethod
+    @once_differentiable  # the backward launches Warp kernels: no graph for a second derivative
     def backward(ctx, grad_out: torch.Tensor, _grad_lengths):
         inverse, counts = ctx.saved_tensors
         grad_out = grad_out.contiguous()

@@ -44,6 +44,7 @@ backend runs the reference implementations for them.
 from __future__ import annotations
 
 import torch
+from torch.autograd.function import once_differentiable
 import warp as wp
 
 from miretr_fast.kernels import kpconv as k
@@ -162,6 +163,7 @@ class KPConvFunction(torch.autograd.Function):
         return out
 
     @staticmethod
+    @once_differentiable  # the backward launches Warp kernels: no graph for a second derivative
     def backward(ctx, grad_out):
         q_points, s_points, neighbor_idx, features, kernel_points, weights, scale = ctx.saved_tensors
         buf = ctx.buf

@@ -8,6 +8,7 @@ the padded form). ``LEGACY = True`` selects the previous kernels.
 from __future__ import annotations
 
 import torch
+from torch.autograd.function import once_differentiable
 import warp as wp
 
 from miretr_fast.kernels import procrustes as k
@@ -138,6 +139,7 @@ class WeightedProcrustesFunction(torch.autograd.Function):
         return rot, trans, valid
 
     @staticmethod
+    @once_differentiable  # the backward launches Warp kernels: no graph for a second derivative
     def backward(ctx, grad_rot, grad_trans, _grad_valid):
         src, ref, weights, cum, rot, u, s, v, xm, ym, wsum = ctx.saved_tensors
         c = rot.shape[0]
@@ -195,6 +197,7 @@ class LegacyWeightedProcrustesFunction(torch.autograd.Function):
         return rot, trans, valid
 
     @staticmethod
+    @once_differentiable  # the backward launches Warp kernels: no graph for a second derivative
     def backward(ctx, grad_rot, grad_trans, _grad_valid):
         src, ref, weights, offsets, rot, u, s, v, xm, ym, wsum = ctx.saved_tensors
         c = rot.shape[0]

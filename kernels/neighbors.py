@@ -32,6 +32,7 @@ The kernels are built per (capacity, scalar type), each in its own Warp module (
 coordinate differences in the points' dtype with FMA contraction off, exactly the sequence the torch reference
 computes, so the two agree bit for bit.
 """
+import functools
 import os
 from typing import Any
 
@@ -716,25 +717,31 @@ def _make_multi(cap: int, scalar, unrolled: bool):
     return multi_radius_select
 
 
-_RADIUS: dict = {}
-_STAGED: dict = {}
-_STAGED_SORT: dict = {}
-_BUFFERED: dict = {}
-_KNN: dict = {}
-_MULTI: dict = {}
-for _cap in CAPACITIES:
-    for _s in (wp.float32, wp.float64):
-        for _u in (False, True):
-            if not _u or _cap <= UNROLL_MAX_CAP:
-                _RADIUS[(_cap, _s, _u)] = _make_radius(_cap, _s, _u)
-                if _u:
-                    _STAGED[(_cap, _s)] = _make_radius(_cap, _s, True, staged=True)
-                    _STAGED_SORT[(_cap, _s)] = _make_radius(_cap, _s, True, staged=True, sort_buffer=True)
-                if _u and _cap <= STAGE_SIZE and _s == wp.float32:
-                    _BUFFERED[_cap] = _make_radius_buffered(_cap)
-                _MULTI[(_cap, _s, _u)] = _make_multi(_cap, _s, _u)
-            if not _u or _cap <= KNN_UNROLL_MAX_CAP:
-                _KNN[(_cap, _s, _u)] = _make_knn(_cap, _s, _u)
+# Each (capacity, scalar, variant) kernel is built on first use: building all of them at import took ~1.4 s of
+# every process's start-up (each is its own Warp module, so building one never changes another's hash).
+@functools.cache
+def _radius(cap: int, scalar, unrolled: bool):
+    return _make_radius(cap, scalar, unrolled)
+
+
+@functools.cache
+def _staged(cap: int, scalar, sort_buffer: bool = False):
+    return _make_radius(cap, scalar, True, staged=True, sort_buffer=sort_buffer)
+
+
+@functools.cache
+def _buffered(cap: int):
+    return _make_radius_buffered(cap)
+
+
+@functools.cache
+def _knn(cap: int, scalar, unrolled: bool):
+    return _make_knn(cap, scalar, unrolled)
+
+
+@functools.cache
+def _multi(cap: int, scalar, unrolled: bool):
+    return _make_multi(cap, scalar, unrolled)
 
 
 def capacity(limit: int) -> int:
@@ -761,15 +768,15 @@ def radius_select_kernel(limit: int, scalar, cuda: bool = False):
         if key[0] in radius_rows.CAPACITIES:
             return radius_rows.rows_kernel(key[0])
     if key[2] and BUFFERED_MIN_CAP <= key[0] <= STAGE_SIZE and scalar == wp.float32:
-        return _BUFFERED[key[0]]
+        return _buffered(key[0])
     if key[2] and key[0] >= STAGED_MIN_CAP:
-        return (_STAGED_SORT if key[0] >= STAGED_SORT_MIN_CAP else _STAGED)[key[:2]]
-    return _RADIUS[key]
+        return _staged(key[0], key[1], sort_buffer=key[0] >= STAGED_SORT_MIN_CAP)
+    return _radius(*key)
 
 
 def knn_select_kernel(k: int, scalar, cuda: bool = False):
-    return _KNN[_variant(k, scalar, cuda, KNN_UNROLL_MAX_CAP)]
+    return _knn(*_variant(k, scalar, cuda, KNN_UNROLL_MAX_CAP))
 
 
 def multi_radius_select_kernel(limit: int, scalar, cuda: bool = False):
-    return _MULTI[_variant(limit, scalar, cuda, UNROLL_MAX_CAP)]
+    return _multi(*_variant(limit, scalar, cuda, UNROLL_MAX_CAP))

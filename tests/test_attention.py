@@ -191,3 +191,13 @@ def test_cuda_parity(opts):
         outs[device] = [out, w] + [t.grad for t in ins if t is not None and t.is_floating_point()]
     for a, b in zip(outs["cpu"], outs["cuda"]):
         torch.testing.assert_close(b.cpu(), a, rtol=1e-4, atol=1e-4)
+
+
+def test_warp_double_backward_raises():
+    """The Warp backward is not itself differentiable: a second derivative raises instead of being zero."""
+    q, k, v, nbr, rel, bias, msk = make_inputs()
+    q.requires_grad_(True)
+    out = ops.masked_local_attention(q, k, v, nbr, rel, bias, msk, backend="warp")
+    (gq,) = torch.autograd.grad(out.square().sum(), q, create_graph=True)
+    with pytest.raises(RuntimeError, match="once_differentiable"):
+        gq.sum().backward()

@@ -226,3 +226,13 @@ def test_cuda_adversarial_and_gradients():
     q = pts.clone().requires_grad_(True)
     ops.grid_subsample(q, lens, 1e-9, backend="torch")[0].sum().backward()
     torch.testing.assert_close(p.grad.cpu(), q.grad)
+
+
+def test_warp_double_backward_raises():
+    """The Warp backward is not itself differentiable: a second derivative raises instead of being zero."""
+    pts, lens = random_stacked_points([70, 30], 1.0, 0.0)
+    p = pts.clone().requires_grad_(True)
+    out, _ = ops.grid_subsample(p, lens, 0.1, backend="warp")
+    (gp,) = torch.autograd.grad(out.square().sum(), p, create_graph=True)
+    with pytest.raises(RuntimeError, match="once_differentiable"):
+        gp.sum().backward()

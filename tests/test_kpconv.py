@@ -388,3 +388,14 @@ def test_blas_chunks_agree_with_one_chunk_and_the_reference(monkeypatch, dtype):
     (gf,) = torch.autograd.grad(ops.kpconv(q, sp, idx, fr, kp, w, sigma, backend="warp").sum(), fr)
     (gf_ref,) = torch.autograd.grad(ops.kpconv(q, sp, idx, fr, kp, w, sigma, backend="torch").sum(), fr)
     assert_rel_close(gf, gf_ref, rel=max(tol, 1e-10))
+
+
+def test_warp_double_backward_raises(cpu_path):
+    """Both CPU paths' backwards are not themselves differentiable: asking for a second derivative must
+    raise, not silently drop the second-order term."""
+    q, sp, idx, f, kp, w, sigma = make_case()
+    f.requires_grad_(True)
+    (gf,) = torch.autograd.grad(ops.kpconv(q, sp, idx, f, kp, w, sigma, backend="warp").square().sum(), f,
+                                create_graph=True)
+    with pytest.raises(RuntimeError, match="once_differentiable"):
+        gf.sum().backward()

@@ -458,10 +458,10 @@ def test_staged_radius_buffer_overflow(monkeypatch, limit, family):
     _radius_family(monkeypatch, family)
     if family == "rows":
         limit = max(limit, 32)  # the rows family's capacities are 32 and 64
-    kernels = {"staged": kn._STAGED, "staged-sort": kn._STAGED_SORT}
-    want = (kn._BUFFERED[kn.capacity(limit)] if family == "buffered"
-            else kr.rows_kernel(kn.capacity(limit)) if family == "rows"
-            else kernels[family][(kn.capacity(limit), kn.wp.float32)])
+    cap = kn.capacity(limit)
+    want = (kn._buffered(cap) if family == "buffered"
+            else kr.rows_kernel(cap) if family == "rows"
+            else kn._staged(cap, kn.wp.float32, sort_buffer=family == "staged-sort"))
     assert kn.radius_select_kernel(limit, kn.wp.float32) is want
     g = torch.Generator().manual_seed(limit)
     s = torch.cat([torch.rand(300, 3, generator=g) * 0.01, torch.rand(200, 3, generator=g)])

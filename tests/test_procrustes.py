@@ -405,3 +405,12 @@ def test_cuda_grads_padded_form():
     got = torch.autograd.grad(r.sum() + t.sum(), dev)
     for a, b in zip(want, got):
         assert (a - b.cpu()).abs().max() < 1e-9 * max(1.0, float(a.abs().max()))
+
+
+def test_warp_double_backward_raises():
+    """The Warp backward is not itself differentiable: a second derivative raises instead of being zero."""
+    (src, ref, w), lengths = _grad_inputs()
+    rot, trans = ops.weighted_procrustes(src, ref, w, lengths, backend="warp")
+    (gs,) = torch.autograd.grad(rot.square().sum() + trans.square().sum(), src, create_graph=True)
+    with pytest.raises(RuntimeError, match="once_differentiable"):
+        gs.sum().backward()
