@@ -160,9 +160,10 @@ STAGED_SORT_MIN_CAP = 1 << 30
 # STAGE_SIZE) from this capacity; not yet measured on a GPU (bench label "warp-buffered"), so off.
 BUFFERED_MIN_CAP = 1 << 30
 # The two-launch family (:mod:`kernels.radius_rows`: an unsorted scan into the output rows, then a warp sorts
-# each row; float32, capacities 32 and 64) from this capacity; not yet measured on a GPU (bench label
-# "warp-rows"), so off. MIRETR_FAST_ROWS_MIN_CAP sets it for a whole process (a GPU run's pyramid A/B).
-ROWS_MIN_CAP = int(os.environ.get("MIRETR_FAST_ROWS_MIN_CAP", str(1 << 30)))
+# each row; float32, capacities 32 and 64) from this capacity. H100, run 16 (100k points, side by side): at
+# limit 64 0.426 ms against the register kernel's 0.570 and HashGrid's 0.512; at limit 32 it loses (0.524 vs
+# 0.448), so it serves capacity 64 only. MIRETR_FAST_ROWS_MIN_CAP sets it for a whole process.
+ROWS_MIN_CAP = int(os.environ.get("MIRETR_FAST_ROWS_MIN_CAP", "64"))
 
 
 def _make_insert(cap: int, scalar):
