@@ -100,11 +100,24 @@ def m_pyr(pyr):
 STAGES = ["pyramid", "backbone", "forward", "candidates", "ot", "selection", "register"]
 
 
+#: model-code variants (same math), timed beside the defaults where they matter: ``-gn-channels`` computes the
+#: GroupNorm statistics per channel (miretr_fast.nn.blocks.GROUP_NORM_STATS); CUDA only.
+VARIANTS = {"gn-channels": ("GROUP_NORM_STATS", "channels")}
+VARIANT_STAGES = ("backbone", "forward", "register")
+
+
 @pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("backend", ["torch", "warp"])
+@pytest.mark.parametrize("backend", ["torch", "warp"] + [f"{b}-{v}" for v in VARIANTS for b in ("torch", "warp")])
 @pytest.mark.parametrize("stage", STAGES)
-def test_pipeline_stage(benchmark, stage, backend, device):
-    if device == "cpu" and backend == "torch" and stage in ("pyramid", "register"):
+def test_pipeline_stage(benchmark, stage, backend, device, monkeypatch):
+    base, _, variant = backend.partition("-")
+    if variant:
+        if device == "cpu" or stage not in VARIANT_STAGES:
+            pytest.skip("model-code variants are timed on CUDA for the model's stages")
+        from miretr_fast.nn import blocks
+
+        monkeypatch.setattr(blocks, *VARIANTS[variant])
+    if device == "cpu" and base == "torch" and stage in ("pyramid", "register"):
         pytest.skip("the CPU brute-force torch pyramid of a 22k-point scene takes minutes")
     if device == "cpu" and not QUICK and stage in ("forward", "register", "ot"):
         pytest.skip("minutes per round on the CPU at the bin config: run with MIRETR_BENCH_QUICK=1 or on CUDA")
@@ -112,7 +125,7 @@ def test_pipeline_stage(benchmark, stage, backend, device):
     fn = _stage_fn(stage, st)
 
     def run():
-        with miretr_fast.use_backend(backend), torch.no_grad():
+        with miretr_fast.use_backend(base), torch.no_grad():
             return fn()
 
     measure(benchmark, run, op="pipeline", case=f"{stage}: {CASE}", backend=backend, device=device,

@@ -88,7 +88,16 @@ def test_kpconv_module_buffer_init_and_forward():
     assert torch.equal(reloaded.kernel_points, conv.kernel_points)
 
 
-def test_group_norm_normalises_each_group_over_points():
+@pytest.fixture(params=["batch_norm", "channels"])
+def group_norm_stats(request, monkeypatch):
+    """Both ways GroupNorm computes its statistics (miretr_fast.nn.blocks.GROUP_NORM_STATS)."""
+    from miretr_fast.nn import blocks
+
+    monkeypatch.setattr(blocks, "GROUP_NORM_STATS", request.param)
+    return request.param
+
+
+def test_group_norm_normalises_each_group_over_points(group_norm_stats):
     gn = mnn.GroupNorm(4, 8)
     x = torch.randn(50, 8) * 3 + 2
     y = gn(x)
@@ -99,21 +108,22 @@ def test_group_norm_normalises_each_group_over_points():
         mnn.GroupNorm(32, 48)
 
 
-def test_group_norm_equals_torch_group_norm_on_the_transposed_layout():
-    """The batch-norm formulation against nn.GroupNorm on (1, C, N), float64: values, contiguity, gradients
-    of the input and of both affine parameters."""
+@pytest.mark.parametrize("n", [70, 1])
+def test_group_norm_equals_torch_group_norm_on_the_transposed_layout(group_norm_stats, n):
+    """Both formulations against nn.GroupNorm on (1, C, N), float64: values, contiguity, gradients of the
+    input and of both affine parameters; also for a single point (each group's values are its channels)."""
     g = torch.Generator().manual_seed(3)
     gn = mnn.GroupNorm(8, 32).double()
     with torch.no_grad():
         gn.norm.weight.copy_(torch.rand(32, generator=g, dtype=torch.float64) + 0.5)
         gn.norm.bias.copy_(torch.randn(32, generator=g, dtype=torch.float64))
-    x = (torch.randn(70, 32, generator=g, dtype=torch.float64) * 2 + 1).requires_grad_(True)
+    x = (torch.randn(n, 32, generator=g, dtype=torch.float64) * 2 + 1).requires_grad_(True)
     x_ref = x.detach().clone().requires_grad_(True)
     y = gn(x)
     want = gn.norm(x_ref.t().unsqueeze(0)).squeeze(0).t()
     assert y.is_contiguous()
     torch.testing.assert_close(y, want, rtol=1e-12, atol=1e-12)
-    grad = torch.randn(70, 32, generator=g, dtype=torch.float64)
+    grad = torch.randn(n, 32, generator=g, dtype=torch.float64)
     y.backward(grad)
     grads = (x.grad.clone(), gn.norm.weight.grad.clone(), gn.norm.bias.grad.clone())
     gn.zero_grad()

@@ -8,6 +8,8 @@ stage l, supports = stage l + 1), all padded with the support count.
 """
 from __future__ import annotations
 
+import os
+
 import torch
 from torch import nn
 
@@ -17,15 +19,23 @@ from .kpconv import KPConv
 NEGATIVE_SLOPE = 0.1
 
 
+#: How :class:`GroupNorm` computes its statistics (same math, different kernels; env MIRETR_FAST_GROUP_NORM):
+#: ``"batch_norm"`` -- one batch norm of the (N, G, C / G) view (one op; on CUDA torch's batch-norm statistics
+#: kernel runs one block per group over strided rows: 5 ms of GPU time per bin-scene forward on an H100, run
+#: 16); ``"channels"`` -- per-channel mean and variance over the points (one coalesced column reduction),
+#: combined per group by the law of total variance, then one fused multiply-add.
+GROUP_NORM_STATS = os.environ.get("MIRETR_FAST_GROUP_NORM", "batch_norm")
+
+
 class GroupNorm(nn.Module):
     """GroupNorm over point features: (N, C) is normalised as the authors' (1, C, N).
 
-    Computed as a batch norm of the contiguous view (N, G, C / G) with batch statistics -- per group, the mean
-    and biased variance over all N points and the group's channels, exactly GroupNorm's -- then the
-    per-channel affine. ``nn.GroupNorm`` on the transposed (1, C, N) view first copies it to contiguous memory
-    and hands back a transposed result that the next KPConv copies again; this takes neither copy. The
-    parameters stay those of the wrapped ``nn.GroupNorm`` (``norm.weight``, ``norm.bias``), so checkpoints
-    are unchanged. Input (N, C) float, output (N, C) contiguous.
+    Per group, the mean and biased variance over all N points and the group's channels, exactly GroupNorm's,
+    then the per-channel affine, computed on the (N, C) layout as :data:`GROUP_NORM_STATS` says.
+    ``nn.GroupNorm`` on the transposed (1, C, N) view first copies it to contiguous memory and hands back a
+    transposed result that the next KPConv copies again; neither form here takes those copies. The parameters
+    stay those of the wrapped ``nn.GroupNorm`` (``norm.weight``, ``norm.bias``), so checkpoints are unchanged.
+    Input (N, C) float, output (N, C) contiguous.
     """
 
     def __init__(self, num_groups: int, num_channels: int):
@@ -37,6 +47,13 @@ class GroupNorm(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         n, c = x.shape
         g = self.norm.num_groups
+        if GROUP_NORM_STATS == "channels" and n > 0:
+            var_c, mean_c = torch.var_mean(x, 0, correction=0)  # (C,) each
+            spread, mean = torch.var_mean(mean_c.view(g, c // g), 1, correction=0, keepdim=True)
+            var = var_c.view(g, c // g).mean(1, keepdim=True).add_(spread)  # (G, 1): within + between channels
+            scale = self.norm.weight.view(g, c // g) * var.add_(self.norm.eps).rsqrt_()
+            shift = torch.addcmul(self.norm.bias.view(g, c // g), mean, scale, value=-1.0)
+            return torch.addcmul(shift.view(c), x, scale.view(c))
         # torch.batch_norm, not F.batch_norm: that refuses a single value per channel, which GroupNorm allows
         y = torch.batch_norm(x.reshape(n, g, c // g), None, None, None, None, True, 0.0, self.norm.eps,
                              torch.backends.cudnn.enabled).view(n, c)
