@@ -500,3 +500,18 @@ def test_sorted_buffer_kernels_match_reference(monkeypatch, limit, family):
 
     conv = bp._composed(p, lengths, 1, 0.35 / 2.5, [0.35], [limit])[2][0]
     assert torch.equal(conv, ops.radius_search(p, p, lengths, lengths, 0.35, limit, backend="torch"))
+
+
+def test_default_radius_family_per_capacity():
+    """The defaults measured on the H100 (bench/RESULTS.md, run 16): on CUDA, float32, the rows family serves
+    capacity 64 and the register kernels 16 and 32; float64 and CPU launches never take the rows family."""
+    from miretr_fast.kernels import neighbors as kn
+
+    assert kn.ROWS_MIN_CAP == 64
+    f32, f64 = kn.wp.float32, kn.wp.float64
+    assert kr.is_rows_kernel(kn.radius_select_kernel(64, f32, cuda=True))
+    assert kr.is_rows_kernel(kn.radius_select_kernel(40, f32, cuda=True))  # capacity 64
+    assert not kr.is_rows_kernel(kn.radius_select_kernel(32, f32, cuda=True))
+    assert not kr.is_rows_kernel(kn.radius_select_kernel(16, f32, cuda=True))
+    assert not kr.is_rows_kernel(kn.radius_select_kernel(64, f64, cuda=True))
+    assert not kr.is_rows_kernel(kn.radius_select_kernel(64, f32, cuda=False))
