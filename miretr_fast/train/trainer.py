@@ -119,9 +119,11 @@ class Trainer:
             self.net = torch.nn.parallel.DistributedDataParallel(self.model, device_ids=ids,
                                                                  find_unused_parameters=True)
         self.loss_fn = MIRETRLoss(config.loss)
-        # fused on CUDA: one kernel for all parameters instead of a multi-tensor launch per operation
+        # fused: on CUDA one kernel for all parameters instead of a multi-tensor launch per operation; on the CPU
+        # one pass per parameter instead of ~10 (bin model, 11.9M parameters, 2-core EPYC: ~50-70 ms per step
+        # against ~210-810 ms for the per-parameter loop, measured side by side under load)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.tc.lr, weight_decay=self.tc.weight_decay,
-                                          fused=self.device.type == "cuda" or None)
+                                          fused=self.device.type in ("cuda", "cpu") or None)
         self.scheduler = torch.optim.lr_scheduler.ExponentialLR(self.optimizer, gamma=self.tc.lr_gamma)
         self.train_data, self.val_data, self.val_metrics_fn = train_data, val_data, val_metrics_fn
         self.out_dir = Path(out_dir) if out_dir is not None else None
