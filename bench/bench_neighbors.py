@@ -7,8 +7,9 @@ search, "warp-staged" / "warp-direct" the staged / in-scan insertion at every ca
 (``kernels.neighbors.STAGED_MIN_CAP``), "warp-staged-sort" the staged kernel that sorts a buffer holding all
 of a query's candidates (``STAGED_SORT_MIN_CAP``), "warp-buffered" the kernel without a register top-k (a
 local buffer sorted at the end, capacities up to 64, ``BUFFERED_MIN_CAP``), "warp-rows" / "-r64" the two-launch
-family (an unsorted scan into the output rows, a warp sorts each row: ``kernels.radius_rows``, ``ROWS_MIN_CAP``;
-the scan with 80 registers or capped at 64)."""
+family at capacities 32 and 64 (an unsorted scan into the output rows, a warp sorts each row:
+``kernels.radius_rows``, ``ROWS_MIN_CAP``, the default at 64 since run 16; the scan with 80 registers or capped
+at 64)."""
 import contextlib
 
 import numpy as np
@@ -107,10 +108,13 @@ BACKENDS = ["torch", "warp", "warp-staged", "warp-staged-sort", "warp-buffered",
 KNN_BACKENDS = ["torch", "warp", "warp-loop", "scipy", "pykeops"]  # HashGrid: the radius search's peer
 
 
-_VARIANTS = {"warp-loop": {"UNROLL_MAX_CAP": 0, "KNN_UNROLL_MAX_CAP": 0}, "warp-staged": {"STAGED_MIN_CAP": 0},
-             "warp-staged-sort": {"STAGED_MIN_CAP": 0, "STAGED_SORT_MIN_CAP": 0},
-             "warp-buffered": {"BUFFERED_MIN_CAP": 0},
-             "warp-direct": {"STAGED_MIN_CAP": 1 << 30},
+# "warp" is the default (direct register kernel at capacity 16, staged at 32, rows at 64 since run 16); every
+# label but the rows ones switches the rows family off, so it times its own family at every capacity
+_VARIANTS = {"warp-loop": {"UNROLL_MAX_CAP": 0, "KNN_UNROLL_MAX_CAP": 0, "ROWS_MIN_CAP": 1 << 30},
+             "warp-staged": {"STAGED_MIN_CAP": 0, "ROWS_MIN_CAP": 1 << 30},
+             "warp-staged-sort": {"STAGED_MIN_CAP": 0, "STAGED_SORT_MIN_CAP": 0, "ROWS_MIN_CAP": 1 << 30},
+             "warp-buffered": {"BUFFERED_MIN_CAP": 0, "ROWS_MIN_CAP": 1 << 30},
+             "warp-direct": {"STAGED_MIN_CAP": 1 << 30, "ROWS_MIN_CAP": 1 << 30},
              "warp-rows": {"ROWS_MIN_CAP": 0}, "warp-rows-r64": {"ROWS_MIN_CAP": 0, "radius_rows.MAX_REGISTERS": 64}}
 
 
