@@ -2,6 +2,9 @@
 from __future__ import annotations
 
 import math
+import os
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -186,3 +189,12 @@ def test_strided_block_shortcut_is_max_pool():
     assert isinstance(mnn.ResnetBottleneckBlock(32, 128, 0.1, 0.1).unary1, torch.nn.Identity)  # in == out / 4
     with pytest.raises(ValueError, match="divisible by 4"):
         mnn.ResnetBottleneckBlock(32, 130, 0.1, 0.1)
+
+
+def test_group_norm_stats_env_rejects_unknown_values():
+    """A mistyped MIRETR_FAST_GROUP_NORM fails at import with a clear message instead of silently falling back."""
+    env = dict(os.environ, MIRETR_FAST_GROUP_NORM="chanels")
+    res = subprocess.run([sys.executable, "-c", "import miretr_fast.nn.blocks"], env=env, capture_output=True,
+                         text=True, timeout=120)
+    assert res.returncode != 0
+    assert "MIRETR_FAST_GROUP_NORM='chanels'" in res.stderr

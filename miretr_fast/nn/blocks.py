@@ -21,10 +21,12 @@ NEGATIVE_SLOPE = 0.1
 
 #: How :class:`GroupNorm` computes its statistics (same math, different kernels; env MIRETR_FAST_GROUP_NORM):
 #: ``"batch_norm"`` -- one batch norm of the (N, G, C / G) view (one op; on CUDA torch's batch-norm statistics
-#: kernel runs one block per group over strided rows: 5 ms of GPU time per bin-scene forward on an H100, run
-#: 16); ``"channels"`` -- per-channel mean and variance over the points (one coalesced column reduction),
+#: kernel runs one block per group over strided rows: 5 ms of GPU time per bin-scene register call on an H100,
+#: run 16); ``"channels"`` -- per-channel mean and variance over the points (one coalesced column reduction),
 #: combined per group by the law of total variance, then one fused multiply-add.
 GROUP_NORM_STATS = os.environ.get("MIRETR_FAST_GROUP_NORM", "batch_norm")
+if GROUP_NORM_STATS not in ("batch_norm", "channels"):
+    raise ValueError(f"MIRETR_FAST_GROUP_NORM={GROUP_NORM_STATS!r}: expected 'batch_norm' or 'channels'")
 
 
 class GroupNorm(nn.Module):
