@@ -5,12 +5,9 @@ scene (see :mod:`miretr_fast.quickbench.kpconv`), CPU and CUDA, with peak memory
 ``bindings.kpconv_blas``, beside ``warp-kernels`` (the Warp kernels on the CPU, ``bindings.kpconv.CPU_BLAS =
 False``).
 """
-import contextlib
-
 import pytest
 
-from bench.harness import DEVICES, measure
-from miretr_fast.bindings import kpconv as binding
+from bench.harness import DEVICES, measure, warp_kernels_on_cpu
 from miretr_fast.quickbench.kpconv import STAGE_CASES, _stage_points, make_call
 
 
@@ -24,21 +21,12 @@ def _params():
     return out
 
 
-@contextlib.contextmanager
-def cpu_path(backend: str):
-    old = binding.CPU_BLAS
-    binding.CPU_BLAS = backend != "warp-kernels"
-    try:
-        yield "warp" if backend.startswith("warp") else backend
-    finally:
-        binding.CPU_BLAS = old
-
-
 @pytest.mark.parametrize("mode", ["fwd", "fwd+bwd"])
 @pytest.mark.parametrize("stage,c_in,c_out,device,backend", _params())
 def test_kpconv(benchmark, stage, c_in, c_out, device, backend, mode):
-    with cpu_path(backend) as op_backend:
-        fn = make_call(stage, c_in, c_out, device, op_backend, backward=mode == "fwd+bwd")
+    with warp_kernels_on_cpu(backend == "warp-kernels"):
+        fn = make_call(stage, c_in, c_out, device, "warp" if backend.startswith("warp") else backend,
+                       backward=mode == "fwd+bwd")
         m = _stage_points()[stage].shape[0]
         measure(benchmark, fn, op=f"kpconv {mode}", case=f"stage {stage} M=S={m:,} {c_in}->{c_out}",
                 backend=backend, device=device)

@@ -106,14 +106,23 @@ VARIANTS = {"gn-channels": ("GROUP_NORM_STATS", "channels")}
 VARIANT_STAGES = ("backbone", "forward", "register")
 
 
-@pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("backend", ["torch", "warp"] + [f"{b}-{v}" for v in VARIANTS for b in ("torch", "warp")])
-@pytest.mark.parametrize("stage", STAGES)
+def _params():
+    """(stage, backend, device): the defaults everywhere; the model-code variants on CUDA, for the model's
+    stages."""
+    out = []
+    for device in DEVICES:
+        for stage in STAGES:
+            backends = ["torch", "warp"]
+            if device != "cpu" and stage in VARIANT_STAGES:
+                backends += [f"{b}-{v}" for v in VARIANTS for b in ("torch", "warp")]
+            out += [pytest.param(stage, b, device, id=f"{stage}-{b}-{device}") for b in backends]
+    return out
+
+
+@pytest.mark.parametrize("stage,backend,device", _params())
 def test_pipeline_stage(benchmark, stage, backend, device, monkeypatch):
     base, _, variant = backend.partition("-")
     if variant:
-        if device == "cpu" or stage not in VARIANT_STAGES:
-            pytest.skip("model-code variants are timed on CUDA for the model's stages")
         from miretr_fast.nn import blocks
 
         monkeypatch.setattr(blocks, *VARIANTS[variant])

@@ -9,7 +9,7 @@ import contextlib
 import pytest
 import torch
 
-from bench.harness import QUICK, device_params, measure
+from bench.harness import QUICK, device_params, measure, warp_kernels_on_cpu
 from miretr_fast import ops
 from miretr_fast.bindings import sinkhorn as bind
 
@@ -48,15 +48,14 @@ def _params():
 def kernel_family(backend: str):
     """``warp-<family>``: the warp backend with that kernel family (bindings.sinkhorn.FAMILY);
     ``warp-kernels``: the warp backend's kernels on the CPU instead of the scaling form."""
-    old, old_scaled = bind.FAMILY, bind.CPU_SCALED
-    if backend == "warp-kernels":
-        bind.CPU_SCALED = False
-    elif backend.startswith("warp-"):
+    old = bind.FAMILY
+    if backend.startswith("warp-") and backend != "warp-kernels":
         bind.FAMILY = backend[len("warp-"):]
     try:
-        yield "warp" if backend.startswith("warp") else backend
+        with warp_kernels_on_cpu(backend == "warp-kernels"):
+            yield "warp" if backend.startswith("warp") else backend
     finally:
-        bind.FAMILY, bind.CPU_SCALED = old, old_scaled
+        bind.FAMILY = old
 
 
 @pytest.mark.parametrize("backend, b, s, device", _params())

@@ -9,13 +9,12 @@ config) or tiny under MIRETR_BENCH_QUICK=1. Peak memory is the step's growth ove
 """
 from __future__ import annotations
 
-import contextlib
 import functools
 
 import pytest
 
 import miretr_fast
-from bench.harness import DEVICES, QUICK, measure
+from bench.harness import DEVICES, QUICK, measure, warp_kernels_on_cpu
 
 CONFIG = "tiny" if QUICK else "bin"
 
@@ -35,27 +34,14 @@ def _params():
     CUDA-only; ``warp-kernels`` (CPU only) is the warp backend with its Warp kernels instead of the BLAS CPU
     paths of Sinkhorn and KPConv (``bindings.sinkhorn.CPU_SCALED``, ``bindings.kpconv.CPU_BLAS``)."""
     extra = {"cuda": ("warp+bf16",), "cpu": ("warp-kernels",)}
-    return [(b, d) for d in DEVICES for b in ("torch", "warp") + extra.get(d, ())]
-
-
-@contextlib.contextmanager
-def _cpu_kernels(on: bool):
-    from miretr_fast.bindings import kpconv, sinkhorn
-
-    old = sinkhorn.CPU_SCALED, kpconv.CPU_BLAS
-    if on:
-        sinkhorn.CPU_SCALED = kpconv.CPU_BLAS = False
-    try:
-        yield
-    finally:
-        sinkhorn.CPU_SCALED, kpconv.CPU_BLAS = old
+    cases = [(b, d) for d in DEVICES for b in ("torch", "warp") + extra.get(d, ())]
+    # the torch reference's full-size step takes ~50 s on a 2-core CPU, too long for this suite; under
+    # MIRETR_BENCH_QUICK=1 (config tiny) it runs
+    return [(b, d) for b, d in cases if QUICK or (b, d) != ("torch", "cpu")]
 
 
 @pytest.mark.parametrize("backend,device", _params())
 def test_train_step(benchmark, backend, device):
-    if device == "cpu" and backend == "torch" and not QUICK:
-        pytest.skip("the torch reference's full-size training step takes ~50 s on a 2-core CPU (complete scene), "
-                    "too long for this suite (MIRETR_BENCH_QUICK=1 runs config tiny)")
     from miretr_fast.model import get_config
     from miretr_fast.train import Trainer
 
@@ -64,7 +50,7 @@ def test_train_step(benchmark, backend, device):
     cfg.train.amp = backend == "warp+bf16"
     trainer = Trainer(cfg, [], device=device, backend="warp" if backend.startswith("warp") else backend,
                       progress=False)
-    with _cpu_kernels(backend == "warp-kernels"):
+    with warp_kernels_on_cpu(backend == "warp-kernels"):
         measure(benchmark, lambda: trainer.train_step(batch), op="training step (fwd+bwd+Adam)",
                 case=f"bin scene {n_scene:,} points, config {CONFIG}", backend=backend, device=device,
                 rounds=2 if device == "cpu" and not QUICK else 5)

@@ -9,6 +9,7 @@ and stores op/case/backend/device/peak memory in ``benchmark.extra_info`` for :m
 """
 from __future__ import annotations
 
+import contextlib
 import os
 from typing import Callable
 
@@ -36,6 +37,22 @@ QUICK = os.environ.get("MIRETR_BENCH_QUICK") == "1"
 def device_params(cpu_ok: bool = True):
     """pytest params for the devices present; CPU can be excluded for sizes too large for it."""
     return [d for d in DEVICES if cpu_ok or d != "cpu"]
+
+
+@contextlib.contextmanager
+def warp_kernels_on_cpu(on: bool = True):
+    """While active (``on``), the warp backend runs its Warp kernels on CPU tensors instead of the BLAS CPU paths
+    of Sinkhorn and KPConv (``bindings.sinkhorn.CPU_SCALED``, ``bindings.kpconv.CPU_BLAS``): the benches'
+    ``warp-kernels`` rows."""
+    from miretr_fast.bindings import kpconv, sinkhorn
+
+    old = sinkhorn.CPU_SCALED, kpconv.CPU_BLAS
+    if on:
+        sinkhorn.CPU_SCALED = kpconv.CPU_BLAS = False
+    try:
+        yield
+    finally:
+        sinkhorn.CPU_SCALED, kpconv.CPU_BLAS = old
 
 
 def sync(device: str) -> None:

@@ -27,9 +27,9 @@ Query order. ``q_order`` (int32, empty = identity) maps thread t to the query it
 neighbouring points in cell order and scan the same cells (coherent loads, similar loop lengths on CUDA); each
 query still reads its own point and cloud and writes its own output row.
 
-The kernels are built per (capacity, scalar type), each in its own Warp module (``radius_select_kernel``,
-``knn_select_kernel``, ``multi_radius_select_kernel`` pick one): a call compiles only the capacity it needs. Squared distances are ``dx*dx + dy*dy + dz*dz`` of
-coordinate differences in the points' dtype with FMA contraction off, exactly the sequence the torch reference
+The kernels are built on first use, per (capacity, scalar type), each in its own Warp module
+(``radius_select_kernel``, ``knn_select_kernel``, ``multi_radius_select_kernel`` pick one): a call compiles only
+the capacity it needs. Squared distances are ``dx*dx + dy*dy + dz*dz`` of coordinate differences in the points' dtype with FMA contraction off, exactly the sequence the torch reference
 computes, so the two agree bit for bit.
 """
 import functools
@@ -189,6 +189,7 @@ def _make_insert(cap: int, scalar):
     return insert_sorted
 
 
+@functools.cache  # built on first use: building every variant at import took ~1.4 s per process
 def _make_radius(cap: int, scalar, unrolled: bool, staged: bool = False, sort_buffer: bool = False):
     """radius_select for one capacity and scalar type: the shifting-loop or the unrolled insertion inside the
     cell scan (written out: as a function call it costs registers, ptxas sm_90), or with ``staged`` (unrolled
@@ -376,6 +377,7 @@ def entry_key(d2: wp.float32, idx: wp.int32) -> wp.uint64:
     ...
 
 
+@functools.cache
 def _make_radius_buffered(cap: int):
     """float32 radius_select without a register top-k, for capacities up to STAGE_SIZE: in-range candidates
     are appended to a local-memory buffer of (d2, index) keys (:func:`entry_key`, one 8-byte store) during the
@@ -479,6 +481,7 @@ def _make_radius_buffered(cap: int):
     return radius_select
 
 
+@functools.cache
 def _make_knn(cap: int, scalar, unrolled: bool):
     vec3 = wp.types.vector(3, scalar)
     dvec = wp.types.vector(length=cap, dtype=scalar)
@@ -606,6 +609,7 @@ def _make_knn(cap: int, scalar, unrolled: bool):
     return knn_select
 
 
+@functools.cache
 def _make_multi(cap: int, scalar, unrolled: bool):
     """Capped radius search of several query sets against one multi-stage grid (see
     :mod:`miretr_fast.kernels.cell_grid`, flat layout) in one launch: the pyramid's conv, pooling and
@@ -718,33 +722,6 @@ def _make_multi(cap: int, scalar, unrolled: bool):
     return multi_radius_select
 
 
-# Each (capacity, scalar, variant) kernel is built on first use: building all of them at import took ~1.4 s of
-# every process's start-up (each is its own Warp module, so building one never changes another's hash).
-@functools.cache
-def _radius(cap: int, scalar, unrolled: bool):
-    return _make_radius(cap, scalar, unrolled)
-
-
-@functools.cache
-def _staged(cap: int, scalar, sort_buffer: bool = False):
-    return _make_radius(cap, scalar, True, staged=True, sort_buffer=sort_buffer)
-
-
-@functools.cache
-def _buffered(cap: int):
-    return _make_radius_buffered(cap)
-
-
-@functools.cache
-def _knn(cap: int, scalar, unrolled: bool):
-    return _make_knn(cap, scalar, unrolled)
-
-
-@functools.cache
-def _multi(cap: int, scalar, unrolled: bool):
-    return _make_multi(cap, scalar, unrolled)
-
-
 def capacity(limit: int) -> int:
     """The smallest compiled capacity >= limit (ValueError above the largest)."""
     for cap in CAPACITIES:
@@ -769,15 +746,15 @@ def radius_select_kernel(limit: int, scalar, cuda: bool = False):
         if key[0] in radius_rows.CAPACITIES:
             return radius_rows.rows_kernel(key[0])
     if key[2] and BUFFERED_MIN_CAP <= key[0] <= STAGE_SIZE and scalar == wp.float32:
-        return _buffered(key[0])
+        return _make_radius_buffered(key[0])
     if key[2] and key[0] >= STAGED_MIN_CAP:
-        return _staged(key[0], key[1], sort_buffer=key[0] >= STAGED_SORT_MIN_CAP)
-    return _radius(*key)
+        return _make_radius(key[0], key[1], True, staged=True, sort_buffer=key[0] >= STAGED_SORT_MIN_CAP)
+    return _make_radius(*key)
 
 
 def knn_select_kernel(k: int, scalar, cuda: bool = False):
-    return _knn(*_variant(k, scalar, cuda, KNN_UNROLL_MAX_CAP))
+    return _make_knn(*_variant(k, scalar, cuda, KNN_UNROLL_MAX_CAP))
 
 
 def multi_radius_select_kernel(limit: int, scalar, cuda: bool = False):
-    return _multi(*_variant(limit, scalar, cuda, UNROLL_MAX_CAP))
+    return _make_multi(*_variant(limit, scalar, cuda, UNROLL_MAX_CAP))

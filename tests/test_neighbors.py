@@ -459,9 +459,9 @@ def test_staged_radius_buffer_overflow(monkeypatch, limit, family):
     if family == "rows":
         limit = max(limit, 32)  # the rows family's capacities are 32 and 64
     cap = kn.capacity(limit)
-    want = (kn._buffered(cap) if family == "buffered"
+    want = (kn._make_radius_buffered(cap) if family == "buffered"
             else kr.rows_kernel(cap) if family == "rows"
-            else kn._staged(cap, kn.wp.float32, sort_buffer=family == "staged-sort"))
+            else kn._make_radius(cap, kn.wp.float32, True, staged=True, sort_buffer=family == "staged-sort"))
     assert kn.radius_select_kernel(limit, kn.wp.float32) is want
     g = torch.Generator().manual_seed(limit)
     s = torch.cat([torch.rand(300, 3, generator=g) * 0.01, torch.rand(200, 3, generator=g)])
