@@ -41,11 +41,10 @@ def _backends(device):
 
 
 def _inlier_backends(device):
-    # the default (from 10k poses on CUDA the one-quad streamed kernel, "warp-stream1") beside its variants
-    # still to measure and the wide kernel; "warp-stream", "warp-x4" and "warp-legacy" lost at every size of
-    # runs 12-15 and are left out (their labels still work)
-    cuda = ("torch", "warp", "warp-stream1-b128", "warp-stream1-direct", "warp-stream1-r48",
-            "warp-stream1-pingpong", "warp-wide")
+    # the default (from 10k poses on CUDA the one-quad streamed kernel, "warp-stream1") beside its best variant
+    # (run 16) and the tensor-core kernels; the other streamed variants, "warp-wide", "warp-x4" and
+    # "warp-legacy" lost at every size of runs 12-16 and are left out (their labels still work)
+    cuda = ("torch", "warp", "warp-stream1-b128", "warp-mma", "warp-mma-m1", "warp-mma-t4k", "warp-mma-emulated")
     return cuda if device == "cuda" else ("torch", "warp")
 
 
@@ -69,7 +68,9 @@ def _binding_settings(settings: dict):
 # without the read-ahead of the next pose, 56 registers, 128-thread blocks; "-r48": capped at 48; "-pingpong":
 # the read-ahead unrolled by two poses), and the
 # split ADD with one pose pair per thread ("warp-x1") or in 128-thread blocks ("warp-add-b128"), and the one-launch
-# ADD (kernels.pairwise_add: "warp-add-fused", "-b128")
+# ADD (kernels.pairwise_add: "warp-add-fused", "-b128"); inlier counting on the tensor cores
+# (kernels.inliers_mma: "warp-mma", two 16-pose tiles per warp; "-m1": one; "-t4k": about 4096 warps, fewer
+# chunks; "-emulated": the MMA elements computed by FMAs, the same layout)
 VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False}, "warp-stream": {"STREAMED": True, "STREAM_QUADS": 2},
             "warp-stream1": {"STREAMED": True, "STREAM_QUADS": 1},
             "warp-stream1-b128": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_LANES": 128},
@@ -78,7 +79,10 @@ VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False}, "warp-stream": {"STRE
             "warp-stream1-pingpong": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "pingpong"},
             "warp-stream1-r48": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": False,
                                  "STREAM_LANES": 128, "STREAM_MAX_REGISTERS": 48},
-            "warp-wide": {"STREAMED": False}, "warp-x1": {"ADD_PAIRS_PER_THREAD": 1},
+            "warp-wide": {"STREAMED": False},
+            "warp-mma": {"MMA": True}, "warp-mma-m1": {"MMA": True, "MMA_M_TILES": 1},
+            "warp-mma-t4k": {"MMA": True, "MMA_TARGET_WARPS": 4096},
+            "warp-mma-emulated": {"MMA": True, "MMA_EMULATE": True}, "warp-x1": {"ADD_PAIRS_PER_THREAD": 1},
             "warp-add-b128": {"ADD_BLOCK_DIM": 128}, "warp-add-fused": {"ADD_FUSED": True},
             "warp-add-fused-b128": {"ADD_FUSED": True, "ADD_BLOCK_DIM": 128}}
 

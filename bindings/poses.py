@@ -8,7 +8,7 @@ from __future__ import annotations
 import torch
 import warp as wp
 
-from miretr_fast.kernels import inliers_streamed as ks, pairwise_add as kpa, poses as k
+from miretr_fast.kernels import inliers_mma as km, inliers_streamed as ks, pairwise_add as kpa, poses as k
 from . import runtime
 from .batching import offsets as segment_offsets
 from . import procrustes as _procrustes
@@ -67,6 +67,19 @@ STREAM_MAX_REGISTERS = None
 STREAM_LANES = 256
 STREAM_TARGET_THREADS = 1 << 20
 STREAM_MAX_POSES = 64
+# Counting on the tensor cores (kernels.inliers_mma: the residuals as 3xTF32 MMAs), float32: None (auto)
+# takes it on CUDA from MMA_MIN_POSES_CUDA poses; True on every device and size (the CPU runs the emulated
+# build, which computes the MMA elements directly); False never. MMA_M_TILES 16-pose tiles per warp (2: 96
+# registers, each correspondence fragment serves 32 poses; 1: 64 registers); MMA_EMULATE takes the emulated
+# build on CUDA too (isolates the MMA fragments from the rest). Enough correspondence chunks for about
+# MMA_TARGET_WARPS warps (one integer atomic per pose row and chunk): at 96 registers an H100 SM holds 20
+# warps, so 100k poses in one chunk (3125 warps) would leave a ragged second wave; 6 chunks make ~7 waves.
+MMA = False
+MMA_MIN_POSES_CUDA = 10_000
+MMA_M_TILES = 2
+MMA_EMULATE = False
+MMA_TARGET_WARPS = 16384
+MMA_LANES = 128
 DISTANCE_LANES = 64
 REFINE_LANES = 32
 
@@ -143,6 +156,8 @@ def _count_blocked(rot, trans, src, ref, tau: float, return_mask: bool, check: b
             checks.raise_if_bad()
         counts = torch.zeros(c, dtype=torch.int64, device=device)
         return (counts, torch.zeros((c, p), dtype=torch.bool, device=device)) if return_mask else counts
+    if src.dtype == torch.float32 and (MMA or (MMA is None and device.type == "cuda" and c >= MMA_MIN_POSES_CUDA)):
+        return _count_mma(rot, trans, src, ref, tau, return_mask, check)
     if src.dtype == torch.float32 and (STREAMED or (STREAMED is None and device.type == "cuda"
                                                     and c >= STREAM_MIN_POSES_CUDA)):
         return _count_streamed(rot, trans, src, ref, tau, return_mask, check)
@@ -226,6 +241,44 @@ def _count_streamed(rot, trans, src, ref, tau: float, return_mask: bool, check: 
          wp.float32(-tau * tau), far, c, p, per_group, poses, warp_width, int(return_mask), packed, int(check),
          words, bytes_, counts, flags],
         device, block_dim=lanes_for(device, STREAM_LANES),
+    )
+    if check:
+        _raise_count_flags(flags)
+    return (counts, mask) if return_mask else counts
+
+
+def mma_layout(c: int, p: int) -> tuple[int, int, int]:
+    """(pose blocks, correspondence groups per chunk, chunks) of the tensor-core counting kernel for C poses
+    over P correspondences: blocks of 16 * MMA_M_TILES poses, groups of 32 correspondences, and enough chunks
+    (at most one per group) for about MMA_TARGET_WARPS warps."""
+    pose_blocks = -(-c // (16 * MMA_M_TILES))
+    groups = -(-p // km.GROUP)
+    wanted = max(1, min(groups, -(-MMA_TARGET_WARPS // pose_blocks)))
+    per_chunk = -(-groups // wanted)
+    return pose_blocks, per_chunk, -(-groups // per_chunk)
+
+
+def _count_mma(rot, trans, src, ref, tau: float, return_mask: bool, check: bool):
+    device, c, p = src.device, rot.shape[0], src.shape[0]
+    kernel = km.MMA_KERNELS.get((MMA_M_TILES, MMA_EMULATE or device.type != "cuda"))
+    if kernel is None:
+        raise ValueError(f"no tensor-core counting kernel for MMA_M_TILES={MMA_M_TILES} (built: 1, 2)")
+    pose_blocks, per_chunk, chunks = mma_layout(c, p)
+    counts = torch.zeros(c, dtype=torch.int64, device=device)
+    words, bytes_, mask, mode = _placeholder(device, torch.int64), _placeholder(device, torch.bool), None, 0
+    if return_mask:
+        mask = torch.empty((c, p), dtype=torch.bool, device=device)
+        if p % 8 == 0:  # rows of whole 64-bit words: one store per lane, row and group
+            words, mode = mask.view(torch.int64).view(-1), 1
+        else:
+            bytes_, mode = mask.view(-1), 2
+    flags = torch.zeros(8, dtype=torch.int32, device=device) if check else _placeholder(device, torch.int32)
+    runtime.launch(
+        kernel, chunks * pose_blocks * 32,
+        [m3(rot.detach()), v3(trans.detach()), a(src.detach().reshape(-1)), a(ref.detach().reshape(-1)),
+         wp.float32(-tau * tau), c, p, pose_blocks, per_chunk, 32 if device.type == "cuda" else 1,
+         int(return_mask), mode, int(check), words, bytes_, counts, flags],
+        device, block_dim=lanes_for(device, MMA_LANES),
     )
     if check:
         _raise_count_flags(flags)

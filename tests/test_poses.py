@@ -349,15 +349,15 @@ def test_count_inliers_mask_packed_and_byte_paths(p):
 
 
 def _with_blocked(fn):
-    """Runs ``fn`` with the 4-poses-per-thread counting kernel instead of the wide or streamed one."""
+    """Runs ``fn`` with the 4-poses-per-thread counting kernel instead of the wide, streamed or MMA one."""
     from miretr_fast.bindings import poses as bpo
 
-    old = bpo.WIDE, bpo.STREAMED
-    bpo.WIDE, bpo.STREAMED = False, False
+    old = bpo.WIDE, bpo.STREAMED, bpo.MMA
+    bpo.WIDE, bpo.STREAMED, bpo.MMA = False, False, False
     try:
         return fn()
     finally:
-        bpo.WIDE, bpo.STREAMED = old
+        bpo.WIDE, bpo.STREAMED, bpo.MMA = old
 
 
 @pytest.mark.parametrize("c,p", [(1, 5), (7, 4), (8, 1023), (9, 1020), (17, 1024), (20, 2051)])
