@@ -8,7 +8,7 @@ from __future__ import annotations
 import torch
 import warp as wp
 
-from miretr_fast.kernels import inliers_mma as km, inliers_streamed as ks, pairwise_add as kpa, poses as k
+from miretr_fast.kernels import add_tiled as kat, inliers_mma as km, inliers_streamed as ks, pairwise_add as kpa, poses as k
 from . import runtime
 from .batching import offsets as segment_offsets
 from . import procrustes as _procrustes
@@ -30,6 +30,11 @@ ADD_BLOCK_DIM = 256
 # the thread-per-pair kernel over all C^2 pairs), not on CUDA until a GPU measures it (bench label "warp-add-fused"); True / False:
 # on every device / never.
 ADD_FUSED = None
+# Pairwise ADD from posed points in 32 x 32 pose tiles (kernels.add_tiled: q_a(p) - q_b(p), 3 subtractions per
+# pair and point instead of 9 FMAs), float32: True on every device, False never (bench label "warp-add-tiled",
+# not measured yet); model-point chunks for about ADD_TILED_TARGET_BLOCKS blocks of 256 threads.
+ADD_TILED = False
+ADD_TILED_TARGET_BLOCKS = 528
 # Threads per block on CUDA for the strided per-block loops, and correspondences per inlier-counting block.
 INLIER_LANES = 256
 INLIER_CHUNK = 4096
@@ -377,7 +382,9 @@ def _distance(rot_a, trans_a, rot_b, trans_b, points, symmetric: bool, pairwise:
     poses = [m3(rot_a.detach()), v3(trans_a.detach()), m3(rot_b.detach()), v3(trans_b.detach()),
              v3(points.detach()), int(pairwise), c]
     fused = ADD_FUSED if ADD_FUSED is not None else device.type == "cpu"
-    if not symmetric and pairwise and fused:
+    if not symmetric and pairwise and ADD_TILED and points.dtype == torch.float32:
+        _pairwise_add_tiled(rot_a, trans_a, points, out)
+    elif not symmetric and pairwise and fused:
         width = 32 if device.type == "cuda" else 1
         tri = c * (c - 1) // 2
         warps = max(-(-tri // kpa.PAIRS_PER_WARP), -(-c // width))  # every diagonal entry has a thread
@@ -410,6 +417,30 @@ def _distance(rot_a, trans_a, rot_b, trans_b, points, symmetric: bool, pairwise:
         runtime.launch(k.pose_add_s, (n, groups), poses + [groups, a(partial)], device)
         runtime.launch(k.mean_rows, n, [a(partial), p, a(out)], device)
     return out.view(c, c) if pairwise else out
+
+
+def add_tiled_layout(c: int, p: int) -> tuple[int, int, int]:
+    """(tile rows, model points per chunk, chunks) of the tiled pairwise ADD for C poses and P model points:
+    32-pose tiles, and enough chunks (each at least 32 points) for about ADD_TILED_TARGET_BLOCKS blocks."""
+    tiles = -(-c // kat.TILE)
+    wanted = max(1, min(-(-p // 32), -(-ADD_TILED_TARGET_BLOCKS // (tiles * (tiles + 1) // 2))))
+    per_chunk = -(-p // wanted)
+    return tiles, per_chunk, -(-p // per_chunk)
+
+
+def _pairwise_add_tiled(rot, trans, points, out):
+    c, p, device = rot.shape[0], points.shape[0], points.device
+    tiles, per_chunk, chunks = add_tiled_layout(c, p)
+    tri = c * (c - 1) // 2
+    partial = torch.empty((chunks, max(tri, 1)), dtype=torch.float32, device=device)
+    if tri > 0:
+        posed = torch.empty((p * c, 4), dtype=torch.float32, device=device)  # (P, C) vec4: 8 MB at 256 x 2048
+        wposed = runtime.typed(posed, wp.vec4f)
+        runtime.launch(kat.posed_points_by_point, p * c, [m3(rot.detach()), v3(trans.detach()),
+                                                          v3(points.detach()), c, wposed], device)
+        runtime.launch(kat.pose_add_tiles, chunks * (tiles * (tiles + 1) // 2) * kat.TILE_THREADS,
+                       [wposed, c, p, tiles, per_chunk, a(partial)], device, block_dim=kat.TILE_THREADS)
+    runtime.launch(k.mean_columns_mirrored, c * c, [a(partial), p, c, wp.float32(0.0), a(out)], device)
 
 
 def _distance_legacy(rot_a, trans_a, rot_b, trans_b, points, symmetric: bool, pairwise: bool):

@@ -293,14 +293,45 @@ def test_fused_add_matches_thread_per_pair(num_poses, num_points, monkeypatch):
         torch.testing.assert_close(got, ref, rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.parametrize("num_poses,num_points,target", [(1, 10, None), (2, 5, None), (9, 150, None), (33, 70, None),
+                                                         (64, 1000, 1), (100, 2048, None), (70, 203, 3)])
+def test_tiled_add_matches_float64(num_poses, num_points, target, monkeypatch):
+    """The tiled ADD from posed points (kernels.add_tiled, float32): C not a multiple of the 32-pose tile (a
+    partial last tile row), one or several point chunks (target 1: one chunk; else up to one per 32 points),
+    exactly symmetric with a zero diagonal, against the float64 definition."""
+    from miretr_fast.bindings import poses as binding
+
+    rot, trans = _poses(num_poses, 14)
+    pts = torch.randn(num_points, 3, generator=torch.Generator().manual_seed(6), dtype=torch.float64)
+    monkeypatch.setattr(binding, "ADD_TILED", True)
+    if target is not None:
+        monkeypatch.setattr(binding, "ADD_TILED_TARGET_BLOCKS", target)
+    got = ops.pairwise_add(rot.float(), trans.float(), pts.float(), backend="warp")
+    assert got.dtype == torch.float32 and got.shape == (num_poses, num_poses)
+    assert torch.equal(got, got.T) and torch.equal(got.diagonal(), torch.zeros(num_poses))
+    posed = torch.einsum("cij,pj->cpi", rot, pts) + trans[:, None]
+    want = (posed[:, None] - posed[None]).norm(dim=-1).mean(-1)
+    torch.testing.assert_close(got.double(), want, rtol=1e-5, atol=1e-6)
+
+
+def test_tiled_add_layout(monkeypatch):
+    from miretr_fast.bindings import poses as binding
+
+    monkeypatch.setattr(binding, "ADD_TILED_TARGET_BLOCKS", 528)
+    assert binding.add_tiled_layout(256, 2048) == (8, 137, 15)  # 36 tiles x 15 chunks (the last short)
+    assert binding.add_tiled_layout(1000, 2048) == (32, 2048, 1)  # 528 tiles: one chunk
+    assert binding.add_tiled_layout(3, 40) == (1, 20, 2)  # at least 32 points per chunk (2 chunks of 20)
+
+
 # ---------------------------------------------------------------- CUDA
 
 @pytest.mark.cuda
-@pytest.mark.parametrize("fused_add", [False, True])
-def test_cuda_pose_kernels_match_reference(fused_add, monkeypatch):
+@pytest.mark.parametrize("fused_add,tiled_add", [(False, False), (True, False), (False, True)])
+def test_cuda_pose_kernels_match_reference(fused_add, tiled_add, monkeypatch):
     from miretr_fast.bindings import poses as binding
 
     monkeypatch.setattr(binding, "ADD_FUSED", fused_add)
+    monkeypatch.setattr(binding, "ADD_TILED", tiled_add)
     rot, trans, src, ref = _inlier_case(c=300, p=20000, seed=12)
     a = ops.count_inliers(rot, trans, src, ref, 0.1, return_mask=True, backend="torch")
     b = ops.count_inliers(rot.cuda(), trans.cuda(), src.cuda(), ref.cuda(), 0.1, return_mask=True, backend="warp")
