@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import functools
 
+import importlib
+
 import pytest
 import torch
 
@@ -100,9 +102,11 @@ def m_pyr(pyr):
 STAGES = ["pyramid", "backbone", "forward", "candidates", "ot", "selection", "register"]
 
 
-#: model-code variants (same math), timed beside the defaults where they matter: ``-gn-channels`` computes the
-#: GroupNorm statistics per channel (miretr_fast.nn.blocks.GROUP_NORM_STATS); CUDA only.
-VARIANTS = {"gn-channels": ("GROUP_NORM_STATS", "channels")}
+#: model-code variants (same math), timed beside the defaults where they matter, as (module, switch, value, backends):
+#: ``-gn-channels`` computes the GroupNorm statistics per channel (miretr_fast.nn.blocks.GROUP_NORM_STATS);
+#: ``-gn-kernels`` runs ops.group_norm's Warp kernels (statistics, fused normalise + LeakyReLU); CUDA only.
+VARIANTS = {"gn-channels": ("miretr_fast.nn.blocks", "GROUP_NORM_STATS", "channels", ("torch", "warp")),
+            "gn-kernels": ("miretr_fast.bindings.group_norm", "KERNELS", True, ("warp",))}
 VARIANT_STAGES = ("backbone", "forward", "register")
 
 
@@ -114,7 +118,7 @@ def _params():
         for stage in STAGES:
             backends = ["torch", "warp"]
             if device != "cpu" and stage in VARIANT_STAGES:
-                backends += [f"{b}-{v}" for v in VARIANTS for b in ("torch", "warp")]
+                backends += [f"{b}-{v}" for v, spec in VARIANTS.items() for b in spec[3]]
             out += [pytest.param(stage, b, device, id=f"{stage}-{b}-{device}") for b in backends]
     return out
 
@@ -123,9 +127,8 @@ def _params():
 def test_pipeline_stage(benchmark, stage, backend, device, monkeypatch):
     base, _, variant = backend.partition("-")
     if variant:
-        from miretr_fast.nn import blocks
-
-        monkeypatch.setattr(blocks, *VARIANTS[variant])
+        module, switch, value, _ = VARIANTS[variant]
+        monkeypatch.setattr(importlib.import_module(module), switch, value)
     if device == "cpu" and base == "torch" and stage in ("pyramid", "register"):
         pytest.skip("the CPU brute-force torch pyramid of a 22k-point scene takes minutes")
     if device == "cpu" and not QUICK and stage in ("forward", "register", "ot"):

@@ -32,8 +32,9 @@ def _batch(device: str):
 def _params():
     """(backend, device) cases; ``warp+bf16`` (the trainer's ``--amp``, bf16 autocast of the dense layers) is
     CUDA-only; ``warp-kernels`` (CPU only) is the warp backend with its Warp kernels instead of the BLAS CPU
-    paths of Sinkhorn and KPConv (``bindings.sinkhorn.CPU_SCALED``, ``bindings.kpconv.CPU_BLAS``)."""
-    extra = {"cuda": ("warp+bf16",), "cpu": ("warp-kernels",)}
+    paths of Sinkhorn and KPConv (``bindings.sinkhorn.CPU_SCALED``, ``bindings.kpconv.CPU_BLAS``);
+    ``warp-gn-kernels`` (CUDA) runs ops.group_norm's Warp kernels (``bindings.group_norm.KERNELS``)."""
+    extra = {"cuda": ("warp+bf16", "warp-gn-kernels"), "cpu": ("warp-kernels",)}
     cases = [(b, d) for d in DEVICES for b in ("torch", "warp") + extra.get(d, ())]
     # the torch reference's full-size step takes ~50 s on a 2-core CPU, too long for this suite; under
     # MIRETR_BENCH_QUICK=1 (config tiny) it runs
@@ -41,10 +42,14 @@ def _params():
 
 
 @pytest.mark.parametrize("backend,device", _params())
-def test_train_step(benchmark, backend, device):
+def test_train_step(benchmark, backend, device, monkeypatch):
     from miretr_fast.model import get_config
     from miretr_fast.train import Trainer
 
+    if backend == "warp-gn-kernels":
+        from miretr_fast.bindings import group_norm
+
+        monkeypatch.setattr(group_norm, "KERNELS", True)
     batch, n_scene = _batch(device)
     cfg = get_config(CONFIG)
     cfg.train.amp = backend == "warp+bf16"

@@ -183,7 +183,10 @@ def test_strided_block_shortcut_is_max_pool():
     x = torch.randn((fine.shape[0], 64), dtype=torch.float64)
     idx = st["subsampling"][0]
     out = block(x, coarse, fine, idx)
-    main = block.unary2(block.act(block.norm_conv(block.conv(block.unary1(x), coarse, fine, idx))))
+    conv = block.conv(block.unary1(x), coarse, fine, idx)
+    gn = block.norm_conv.norm  # the norm's LeakyReLU is fused: apply both by hand with torch's GroupNorm
+    main = block.unary2(torch.nn.functional.leaky_relu(
+        torch.nn.functional.group_norm(conv.T[None], gn.num_groups, gn.weight, gn.bias, gn.eps)[0].T, 0.1))
     expected = torch.nn.functional.leaky_relu(main + block.shortcut(ops.max_pool(x, idx)), 0.1)
     torch.testing.assert_close(out, expected)
     assert isinstance(mnn.ResnetBottleneckBlock(32, 128, 0.1, 0.1).unary1, torch.nn.Identity)  # in == out / 4

@@ -1,5 +1,6 @@
 """KPConv-FPN building blocks (released-code-notes, section 3): unary, simple, bottleneck and strided
-bottleneck blocks, and nearest upsampling. GroupNorm(32) and LeakyReLU(0.1) throughout, no biases.
+bottleneck blocks, and nearest upsampling. GroupNorm(32) and LeakyReLU(0.1) throughout (one
+:func:`miretr_fast.ops.group_norm` call where the activation follows the norm), no biases.
 
 Point features are (N, C) tensors of a stacked batch. Blocks take the pyramid's neighbour tensors as
 :func:`miretr_fast.ops.precompute_pyramid` lays them out per stage: ``neighbors[l]`` (conv, queries = supports
@@ -30,21 +31,23 @@ if GROUP_NORM_STATS not in ("batch_norm", "channels"):
 
 
 class GroupNorm(nn.Module):
-    """GroupNorm over point features: (N, C) is normalised as the authors' (1, C, N).
+    """GroupNorm over point features: (N, C) is normalised as the authors' (1, C, N), optionally followed by
+    LeakyReLU (``negative_slope``; fused into the Warp kernels of :func:`miretr_fast.ops.group_norm`).
 
     Per group, the mean and biased variance over all N points and the group's channels, exactly GroupNorm's,
-    then the per-channel affine, computed on the (N, C) layout as :data:`GROUP_NORM_STATS` says.
-    ``nn.GroupNorm`` on the transposed (1, C, N) view first copies it to contiguous memory and hands back a
-    transposed result that the next KPConv copies again; neither form here takes those copies. The parameters
-    stay those of the wrapped ``nn.GroupNorm`` (``norm.weight``, ``norm.bias``), so checkpoints are unchanged.
-    Input (N, C) float, output (N, C) contiguous.
+    then the per-channel affine, on the (N, C) layout: ``nn.GroupNorm`` on the transposed (1, C, N) view first
+    copies it to contiguous memory and hands back a transposed result that the next KPConv copies again.
+    :data:`GROUP_NORM_STATS` = ``"channels"`` computes the statistics per channel in torch instead of calling
+    the op. The parameters stay those of the wrapped ``nn.GroupNorm`` (``norm.weight``, ``norm.bias``), so
+    checkpoints are unchanged. Input (N, C) float, output (N, C) contiguous.
     """
 
-    def __init__(self, num_groups: int, num_channels: int):
+    def __init__(self, num_groups: int, num_channels: int, negative_slope: float | None = None):
         super().__init__()
         if num_channels % num_groups != 0:
             raise ValueError(f"num_channels={num_channels} must be divisible by num_groups={num_groups}")
         self.norm = nn.GroupNorm(num_groups, num_channels)
+        self.negative_slope = negative_slope
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         n, c = x.shape
@@ -55,11 +58,9 @@ class GroupNorm(nn.Module):
             var = var_c.view(g, c // g).mean(1, keepdim=True).add_(spread)  # (G, 1): within + between channels
             scale = self.norm.weight.view(g, c // g) * var.add_(self.norm.eps).rsqrt_()
             shift = torch.addcmul(self.norm.bias.view(g, c // g), mean, scale, value=-1.0)
-            return torch.addcmul(shift.view(c), x, scale.view(c))
-        # torch.batch_norm, not F.batch_norm: that refuses a single value per channel, which GroupNorm allows
-        y = torch.batch_norm(x.reshape(n, g, c // g), None, None, None, None, True, 0.0, self.norm.eps,
-                             torch.backends.cudnn.enabled).view(n, c)
-        return torch.addcmul(self.norm.bias, y, self.norm.weight)
+            y = torch.addcmul(shift.view(c), x, scale.view(c))
+            return y if self.negative_slope is None else nn.functional.leaky_relu(y, self.negative_slope)
+        return ops.group_norm(x, self.norm.weight, self.norm.bias, g, self.norm.eps, self.negative_slope)
 
 
 class UnaryBlock(nn.Module):
@@ -69,8 +70,9 @@ class UnaryBlock(nn.Module):
                  bias: bool = False):
         super().__init__()
         self.mlp = nn.Linear(in_channels, out_channels, bias=bias)
-        self.norm = GroupNorm(group_norm, out_channels) if group_norm else nn.Identity()
-        self.act = nn.LeakyReLU(NEGATIVE_SLOPE) if has_relu else nn.Identity()
+        slope = NEGATIVE_SLOPE if has_relu else None
+        self.norm = GroupNorm(group_norm, out_channels, slope) if group_norm else nn.Identity()
+        self.act = nn.LeakyReLU(NEGATIVE_SLOPE) if has_relu and not group_norm else nn.Identity()  # else fused
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.act(self.norm(self.mlp(x)))
@@ -86,11 +88,10 @@ class SimpleBlock(nn.Module):
                  kernel_size: int = 15, seed: int = 0):
         super().__init__()
         self.conv = KPConv(in_channels, out_channels, radius, sigma, kernel_size, seed=seed)
-        self.norm = GroupNorm(group_norm, out_channels)
-        self.act = nn.LeakyReLU(NEGATIVE_SLOPE)
+        self.norm = GroupNorm(group_norm, out_channels, NEGATIVE_SLOPE)  # LeakyReLU fused
 
     def forward(self, features, q_points, s_points, neighbor_idx):
-        return self.act(self.norm(self.conv(features, q_points, s_points, neighbor_idx)))
+        return self.norm(self.conv(features, q_points, s_points, neighbor_idx))
 
 
 class ResnetBottleneckBlock(nn.Module):
@@ -114,7 +115,7 @@ class ResnetBottleneckBlock(nn.Module):
         self.strided = bool(strided)
         self.unary1 = UnaryBlock(in_channels, mid, group_norm) if in_channels != mid else nn.Identity()
         self.conv = KPConv(mid, mid, radius, sigma, kernel_size, seed=seed)
-        self.norm_conv = GroupNorm(group_norm, mid)
+        self.norm_conv = GroupNorm(group_norm, mid, NEGATIVE_SLOPE)  # LeakyReLU fused
         self.unary2 = UnaryBlock(mid, out_channels, group_norm, has_relu=False)
         self.shortcut = (UnaryBlock(in_channels, out_channels, group_norm, has_relu=False)
                          if in_channels != out_channels else nn.Identity())
@@ -122,7 +123,7 @@ class ResnetBottleneckBlock(nn.Module):
 
     def forward(self, features, q_points, s_points, neighbor_idx):
         x = self.unary1(features)
-        x = self.act(self.norm_conv(self.conv(x, q_points, s_points, neighbor_idx)))
+        x = self.norm_conv(self.conv(x, q_points, s_points, neighbor_idx))
         x = self.unary2(x)
         shortcut = ops.max_pool(features, neighbor_idx) if self.strided else features
         return self.act(x + self.shortcut(shortcut))

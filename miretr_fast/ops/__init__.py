@@ -8,6 +8,7 @@ from ._validate import trusted_inputs
 from .attention import masked_local_attention
 from .geodesic import geodesic_distances
 from .grid_subsample import grid_subsample
+from .group_norm import group_norm
 from .neighbors import knn, radius_count, radius_search  # noqa: I001
 from .partition import point_to_node_partition
 from .pyramid import Pyramid, calibrate_neighbor_limits, precompute_pyramid
@@ -25,6 +26,7 @@ __all__ = [
     "use_backend",
     "trusted_inputs",
     "grid_subsample",
+    "group_norm",
     "radius_search", "radius_count", "knn", "point_to_node_partition",
     "Pyramid", "precompute_pyramid", "calibrate_neighbor_limits",
     "masked_local_attention",

@@ -1,0 +1,90 @@
+"""``group_norm`` on Warp (inputs validated by :func:`miretr_fast.ops.group_norm`): the statistics over chunks
+x groups threads, a fixed-order merge, and one fused normalise + affine + LeakyReLU pass
+(:mod:`miretr_fast.kernels.group_norm`); the backward is the closed-form GroupNorm gradient in torch ops from the
+saved per-group mean and 1 / std.
+
+``KERNELS`` picks the path: None (auto) the Warp kernels on CUDA and the torch reference on the CPU (Warp's CPU
+kernels are serial, torch's batch norm is not); True / False: the kernels / the reference everywhere. Until a
+GPU measures the kernels (bench labels ``warp-gn-kernels``) the default is False.
+"""
+from __future__ import annotations
+
+import torch
+from torch.autograd.function import once_differentiable
+
+from miretr_fast.kernels import group_norm as k
+from miretr_fast.reference.group_norm import group_norm as _reference
+from . import runtime
+
+KERNELS = False
+#: Elements of one group a statistics thread sums (chunks = rows / (this / group size), at most MAX_CHUNKS).
+ELEMENTS_PER_THREAD = 256
+MAX_CHUNKS = 256
+
+
+def _scalar(x: float, dtype: torch.dtype):
+    import warp as wp  # noqa: PLC0415
+
+    return (wp.float64 if dtype == torch.float64 else wp.float32)(x)
+
+
+def chunk_rows(n: int, group_size: int) -> int:
+    """Rows per statistics chunk for N rows and groups of ``group_size`` channels."""
+    rows = max(1, ELEMENTS_PER_THREAD // group_size)
+    return max(rows, -(-n // MAX_CHUNKS))
+
+
+def statistics(x: torch.Tensor, num_groups: int, eps: float) -> torch.Tensor:
+    """(G, 2): per group (mean, 1 / sqrt(var + eps)) of (N, C) x, N >= 1, two launches."""
+    n, c = x.shape
+    group_size = c // num_groups
+    rows = chunk_rows(n, group_size)
+    chunks = -(-n // rows)
+    partial = torch.empty((chunks, num_groups, 3), dtype=x.dtype, device=x.device)
+    stats = torch.empty((num_groups, 2), dtype=x.dtype, device=x.device)
+    runtime.launch(k.group_partials, (chunks, num_groups), [x, group_size, rows, partial], x.device)
+    runtime.launch(k.group_stats, num_groups, [partial, _scalar(eps, x.dtype), stats], x.device)
+    return stats
+
+
+class GroupNormFunction(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, weight, bias, num_groups: int, eps: float, negative_slope):
+        x = x.contiguous()
+        stats = statistics(x.detach(), num_groups, eps)
+        y = torch.empty_like(x)
+        runtime.launch(k.group_apply, x.shape,
+                       [x.detach(), stats, weight.detach().contiguous(), bias.detach().contiguous(),
+                        x.shape[1] // num_groups, int(negative_slope is not None),
+                        _scalar(negative_slope or 0.0, x.dtype), y], x.device)
+        ctx.save_for_backward(x, weight, bias, stats)
+        ctx.num_groups, ctx.negative_slope = num_groups, negative_slope
+        return y
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, dy):
+        x, weight, bias, stats = ctx.saved_tensors
+        n, c = x.shape
+        g = ctx.num_groups
+        xhat = ((x.view(n, g, c // g) - stats[:, :1]) * stats[:, 1:]).view(n, c)
+        if ctx.negative_slope is not None:
+            dy = torch.where(torch.addcmul(bias, xhat, weight) > 0, dy, dy * ctx.negative_slope)
+        d_bias = dy.sum(0) if ctx.needs_input_grad[2] else None
+        d_weight = (dy * xhat).sum(0) if ctx.needs_input_grad[1] else None
+        d_x = None
+        if ctx.needs_input_grad[0]:
+            d_xhat = (dy * weight).view(n, g, c // g)
+            xh = xhat.view(n, g, c // g)
+            d_x = (d_xhat - d_xhat.mean((0, 2), keepdim=True)
+                   - xh * (d_xhat * xh).mean((0, 2), keepdim=True)) * stats[:, 1:]
+            d_x = d_x.view(n, c)
+        return d_x, d_weight, d_bias, None, None, None
+
+
+def group_norm(x, weight, bias, num_groups: int, eps: float, negative_slope):
+    """(N, C) GroupNorm (+ LeakyReLU); see :func:`miretr_fast.ops.group_norm`."""
+    kernels = KERNELS if KERNELS is not None else x.device.type == "cuda"
+    if not kernels:
+        return _reference(x, weight, bias, num_groups, eps, negative_slope)
+    return GroupNormFunction.apply(x, weight, bias, num_groups, eps, negative_slope)

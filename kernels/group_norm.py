@@ -1,0 +1,71 @@
+"""GroupNorm (+ LeakyReLU) over point features (N, C), C = G groups of Cg channels, in three launches.
+
+* ``group_partials``: thread (chunk, g) sums the group's Cg channels over the chunk's rows, shifted by the
+  chunk's first value (so the squares do not cancel), into (count, mean, M2) (the lanes of a warp, 32
+  consecutive groups, read one row's consecutive channels: coalesced).
+* ``group_stats``: thread g merges the chunks in order (Chan et al.'s pairwise update: deterministic) into the
+  group's mean and 1 / sqrt(var + eps), var biased (GroupNorm's).
+* ``group_apply``: thread (i, c): y = (x - mean_g) rstd_g w_c + b_c, then LeakyReLU(slope) when ``act``.
+
+torch's GroupNorm on this layout runs a batch norm with one block per group (32 blocks for the whole GPU);
+here the statistics spread over chunks x groups threads. Generic over float32 / float64.
+"""
+from typing import Any
+
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+
+@wp.kernel
+def group_partials(x: wp.array2d(dtype=Any), group_size: int, rows_per_chunk: int, partial: wp.array3d(dtype=Any)):
+    """partial[chunk, g] = (count, mean, M2) of x[rows of chunk, g * Cg : (g + 1) * Cg]; dim = (chunks, G)."""
+    chunk, g = wp.tid()
+    n = x.shape[0]
+    r0 = chunk * rows_per_chunk
+    r1 = wp.min(r0 + rows_per_chunk, n)
+    c0 = g * group_size
+    shift = x[r0, c0]
+    zero = shift - shift
+    s1 = zero
+    s2 = zero
+    for r in range(r0, r1):
+        for c in range(c0, c0 + group_size):
+            d = x[r, c] - shift
+            s1 += d
+            s2 += d * d
+    count = type(zero)(float((r1 - r0) * group_size))
+    m = s1 / count
+    partial[chunk, g, 0] = count
+    partial[chunk, g, 1] = shift + m
+    partial[chunk, g, 2] = wp.max(s2 - s1 * m, zero)
+
+
+@wp.kernel
+def group_stats(partial: wp.array3d(dtype=Any), eps: Any, stats: wp.array2d(dtype=Any)):
+    """stats[g] = (mean, 1 / sqrt(var + eps)) from the chunks' (count, mean, M2), merged in chunk order."""
+    g = wp.tid()
+    n = partial[0, g, 0]
+    mean = partial[0, g, 1]
+    m2 = partial[0, g, 2]
+    for chunk in range(1, partial.shape[0]):
+        nb = partial[chunk, g, 0]
+        delta = partial[chunk, g, 1] - mean
+        total = n + nb
+        mean += delta * (nb / total)
+        m2 += partial[chunk, g, 2] + delta * delta * (n * nb / total)
+        n = total
+    stats[g, 0] = mean
+    stats[g, 1] = type(eps)(1.0) / wp.sqrt(m2 / n + eps)
+
+
+@wp.kernel
+def group_apply(x: wp.array2d(dtype=Any), stats: wp.array2d(dtype=Any), weight: wp.array(dtype=Any),
+                bias: wp.array(dtype=Any), group_size: int, act: int, slope: Any, y: wp.array2d(dtype=Any)):
+    """y = (x - mean_g) rstd_g w_c + b_c (LeakyReLU(slope) when act); dim = (N, C)."""
+    i, c = wp.tid()
+    g = c // group_size
+    v = (x[i, c] - stats[g, 0]) * stats[g, 1] * weight[c] + bias[c]
+    if act != 0 and v < type(v)(0.0):
+        v = v * slope
+    y[i, c] = v
