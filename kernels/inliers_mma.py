@@ -60,6 +60,7 @@ def split_tf32(x: wp.float32) -> wp.vec2ui:
 
 @wp.func_native("""
 #if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 800
+__syncwarp();  // .aligned: the lanes reconverge after the per-lane loads and tail branches
 float d0 = c.c[0], d1 = c.c[1], d2 = c.c[2], d3 = c.c[3];
 asm("mma.sync.aligned.m16n8k4.row.col.f32.tf32.tf32.f32 {%0,%1,%2,%3}, {%4,%5}, {%6}, {%0,%1,%2,%3};"
     : "+f"(d0), "+f"(d1), "+f"(d2), "+f"(d3) : "r"(a.c[2]), "r"(a.c[3]), "r"(b.c[0]));
