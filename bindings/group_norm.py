@@ -57,7 +57,7 @@ class GroupNormFunction(torch.autograd.Function):
                        [x.detach(), stats, weight.detach().contiguous(), bias.detach().contiguous(),
                         x.shape[1] // num_groups, int(negative_slope is not None),
                         _scalar(negative_slope or 0.0, x.dtype), y], x.device)
-        ctx.save_for_backward(x, weight, bias, stats)
+        ctx.save_for_backward(x, weight.detach().contiguous(), bias.detach().contiguous(), stats)
         ctx.num_groups, ctx.negative_slope = num_groups, negative_slope
         return y
 
@@ -66,20 +66,29 @@ class GroupNormFunction(torch.autograd.Function):
     def backward(ctx, dy):
         x, weight, bias, stats = ctx.saved_tensors
         n, c = x.shape
-        g = ctx.num_groups
-        xhat = ((x.view(n, g, c // g) - stats[:, :1]) * stats[:, 1:]).view(n, c)
-        if ctx.negative_slope is not None:
-            dy = torch.where(torch.addcmul(bias, xhat, weight) > 0, dy, dy * ctx.negative_slope)
-        d_bias = dy.sum(0) if ctx.needs_input_grad[2] else None
-        d_weight = (dy * xhat).sum(0) if ctx.needs_input_grad[1] else None
+        g, slope = ctx.num_groups, ctx.negative_slope
+        dy = dy.contiguous()
+        group_size = c // g
+        act, wslope = int(slope is not None), _scalar(slope or 0.0, x.dtype)
+        rows = chunk_rows(n, 1)  # per-channel sums: ELEMENTS_PER_THREAD rows per thread, at most MAX_CHUNKS
+        chunks = -(-n // rows)
+        partial = torch.empty((chunks, c, 2), dtype=x.dtype, device=x.device)
+        d_bias = torch.empty(c, dtype=x.dtype, device=x.device)
+        d_weight = torch.empty(c, dtype=x.dtype, device=x.device)
+        runtime.launch(k.channel_grad_partials, (chunks, c),
+                       [x, dy, stats, weight, bias, group_size, act, wslope, rows, partial], x.device)
+        runtime.launch(k.channel_grads, c, [partial, d_bias, d_weight], x.device)
         d_x = None
         if ctx.needs_input_grad[0]:
-            d_xhat = (dy * weight).view(n, g, c // g)
-            xh = xhat.view(n, g, c // g)
-            d_x = (d_xhat - d_xhat.mean((0, 2), keepdim=True)
-                   - xh * (d_xhat * xh).mean((0, 2), keepdim=True)) * stats[:, 1:]
-            d_x = d_x.view(n, c)
-        return d_x, d_weight, d_bias, None, None, None
+            coefs = torch.empty((g, 2), dtype=x.dtype, device=x.device)
+            runtime.launch(k.group_grad_sums, g,
+                           [d_bias, d_weight, weight, group_size, _scalar(float(n * group_size), x.dtype), coefs],
+                           x.device)
+            d_x = torch.empty_like(x)
+            runtime.launch(k.group_input_grad, (n, c),
+                           [x, dy, stats, weight, bias, coefs, group_size, act, wslope, d_x], x.device)
+        return (d_x, d_weight if ctx.needs_input_grad[1] else None, d_bias if ctx.needs_input_grad[2] else None,
+                None, None, None)
 
 
 def group_norm(x, weight, bias, num_groups: int, eps: float, negative_slope):

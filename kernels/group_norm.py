@@ -69,3 +69,82 @@ def group_apply(x: wp.array2d(dtype=Any), stats: wp.array2d(dtype=Any), weight: 
     if act != 0 and v < type(v)(0.0):
         v = v * slope
     y[i, c] = v
+
+
+@wp.func
+def normalized(x: Any, stats: wp.array2d(dtype=Any), g: int):
+    return (x - stats[g, 0]) * stats[g, 1]
+
+
+@wp.func
+def activation_grad(dy: Any, xhat: Any, w: Any, b: Any, act: int, slope: Any):
+    """dy through LeakyReLU(slope) at the pre-activation xhat w + b (when act)."""
+    if act != 0 and xhat * w + b <= type(dy)(0.0):
+        return dy * slope
+    return dy
+
+
+@wp.kernel
+def channel_grad_partials(x: wp.array2d(dtype=Any), dy: wp.array2d(dtype=Any), stats: wp.array2d(dtype=Any),
+                          weight: wp.array(dtype=Any), bias: wp.array(dtype=Any), group_size: int, act: int,
+                          slope: Any, rows_per_chunk: int, partial: wp.array3d(dtype=Any)):
+    """Backward, part 1: partial[chunk, c] = (sum of g, sum of g xhat) over the chunk's rows, g = dy through
+    the activation; dim = (chunks, C)."""
+    chunk, c = wp.tid()
+    r0 = chunk * rows_per_chunk
+    r1 = wp.min(r0 + rows_per_chunk, x.shape[0])
+    grp = c // group_size
+    w = weight[c]
+    b = bias[c]
+    zero = w - w
+    s_dy = zero
+    s_dy_xhat = zero
+    for r in range(r0, r1):
+        xhat = normalized(x[r, c], stats, grp)
+        gr = activation_grad(dy[r, c], xhat, w, b, act, slope)
+        s_dy += gr
+        s_dy_xhat += gr * xhat
+    partial[chunk, c, 0] = s_dy
+    partial[chunk, c, 1] = s_dy_xhat
+
+
+@wp.kernel
+def channel_grads(partial: wp.array3d(dtype=Any), d_bias: wp.array(dtype=Any), d_weight: wp.array(dtype=Any)):
+    """Backward, part 2: d bias_c, d weight_c = the chunks' partial sums, added in chunk order; dim = C."""
+    c = wp.tid()
+    s0 = partial[0, c, 0]
+    s1 = partial[0, c, 1]
+    for chunk in range(1, partial.shape[0]):
+        s0 += partial[chunk, c, 0]
+        s1 += partial[chunk, c, 1]
+    d_bias[c] = s0
+    d_weight[c] = s1
+
+
+@wp.kernel
+def group_grad_sums(d_bias: wp.array(dtype=Any), d_weight: wp.array(dtype=Any), weight: wp.array(dtype=Any),
+                    group_size: int, count: Any, coefs: wp.array2d(dtype=Any)):
+    """Backward, part 3: per group the means over its N * Cg elements of d xhat = g w and of d xhat * xhat,
+    from the channel sums (sum_c w_c d bias_c, sum_c w_c d weight_c); dim = G."""
+    g = wp.tid()
+    c0 = g * group_size
+    s1 = weight[c0] * d_bias[c0]
+    s2 = weight[c0] * d_weight[c0]
+    for c in range(c0 + 1, c0 + group_size):
+        s1 += weight[c] * d_bias[c]
+        s2 += weight[c] * d_weight[c]
+    coefs[g, 0] = s1 / count
+    coefs[g, 1] = s2 / count
+
+
+@wp.kernel
+def group_input_grad(x: wp.array2d(dtype=Any), dy: wp.array2d(dtype=Any), stats: wp.array2d(dtype=Any),
+                     weight: wp.array(dtype=Any), bias: wp.array(dtype=Any), coefs: wp.array2d(dtype=Any),
+                     group_size: int, act: int, slope: Any, dx: wp.array2d(dtype=Any)):
+    """Backward, part 4: dx = rstd (g w - mean(g w) - xhat mean(g w xhat)); dim = (N, C)."""
+    i, c = wp.tid()
+    grp = c // group_size
+    w = weight[c]
+    xhat = normalized(x[i, c], stats, grp)
+    gr = activation_grad(dy[i, c], xhat, w, bias[c], act, slope)
+    dx[i, c] = (gr * w - coefs[grp, 0] - xhat * coefs[grp, 1]) * stats[grp, 1]
