@@ -1,7 +1,9 @@
-"""``group_norm`` on Warp (inputs validated by :func:`miretr_fast.ops.group_norm`): the statistics over chunks
-x groups threads, a fixed-order merge, and one fused normalise + affine + LeakyReLU pass
-(:mod:`miretr_fast.kernels.group_norm`); the backward is the closed-form GroupNorm gradient in torch ops from the
-saved per-group mean and 1 / std.
+"""``group_norm`` on Warp (inputs validated by :func:`miretr_fast.ops.group_norm`): the statistics over
+chunks x groups threads, a fixed-order merge, and one fused normalise + affine + LeakyReLU pass
+(:mod:`miretr_fast.kernels.group_norm`). The backward (four launches, deterministic: no float atomics) sums
+d bias and d weight per channel over row chunks, derives the per-group means of d xhat and d xhat * xhat from
+them (sum_c w_c d bias_c, sum_c w_c d weight_c) and writes dx in one pass, from the saved per-group mean and
+1 / std and the recomputed pre-activation.
 
 ``KERNELS`` picks the path: None (auto) the Warp kernels on CUDA and the torch reference on the CPU (Warp's CPU
 kernels are serial, torch's batch norm is not); True / False: the kernels / the reference everywhere. Until a
