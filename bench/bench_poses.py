@@ -71,7 +71,8 @@ def _binding_settings(settings: dict):
 # ADD (kernels.pairwise_add: "warp-add-fused", "-b128"); inlier counting on the tensor cores
 # (kernels.inliers_mma: "warp-mma", two 16-pose tiles per warp; "-m1": one; "-t4k": about 4096 warps, fewer
 # chunks; "-emulated": the MMA elements computed by FMAs, the same layout), and the tiled ADD from posed points
-# (kernels.add_tiled: "warp-add-tiled", about 528 blocks; "-t1k": 1056; "-t264": 264); "warp-x1" and
+# (kernels.add_tiled: "warp-add-tiled", about 528 blocks; "-t1k": 1056; "-t264": 264; "-tri": the upper-triangle
+# partial sums and the mirrored mean); "warp-x1" and
 # "warp-add-b128" lost in runs 15-16 and are left out (their labels still work)
 VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False}, "warp-stream": {"STREAMED": True, "STREAM_QUADS": 2},
             "warp-stream1": {"STREAMED": True, "STREAM_QUADS": 1},
@@ -89,7 +90,8 @@ VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False}, "warp-stream": {"STRE
             "warp-add-fused-b128": {"ADD_FUSED": True, "ADD_BLOCK_DIM": 128},
             "warp-add-tiled": {"ADD_TILED": True},
             "warp-add-tiled-t1k": {"ADD_TILED": True, "ADD_TILED_TARGET_BLOCKS": 1056},
-            "warp-add-tiled-t264": {"ADD_TILED": True, "ADD_TILED_TARGET_BLOCKS": 264}}
+            "warp-add-tiled-t264": {"ADD_TILED": True, "ADD_TILED_TARGET_BLOCKS": 264},
+            "warp-add-tiled-tri": {"ADD_TILED": True, "ADD_TILED_FULL": False}}
 
 
 def _variant_call(backend, fn):
@@ -124,7 +126,7 @@ def _add_params():
     # ADD-S is O(C^2 P^2): CUDA only (on CPU it would take minutes per call)
     return [(b, d, s) for s in (False, True) for d in device_params(cpu_ok=not s)
             for b in _backends(d) + (("warp-add-fused-b128", "warp-add-tiled", "warp-add-tiled-t1k",
-                                      "warp-add-tiled-t264") if d == "cuda" and not s else ())]
+                                      "warp-add-tiled-t264", "warp-add-tiled-tri") if d == "cuda" and not s else ())]
 
 
 @pytest.mark.parametrize("backend,device,symmetric", _add_params())

@@ -35,6 +35,10 @@ ADD_FUSED = None
 # not measured yet); model-point chunks for about ADD_TILED_TARGET_BLOCKS blocks of 256 threads.
 ADD_TILED = False
 ADD_TILED_TARGET_BLOCKS = 528
+# The tiled ADD's partial sums as the (C, C) matrix (True: both (a, b) and (b, a) written, read back coalesced
+# by kernels.poses.mean_columns) or the upper triangle (False: kernels.poses.mean_columns_mirrored, half its
+# reads strided); bench label "warp-add-tiled-tri" for False.
+ADD_TILED_FULL = True
 # Threads per block on CUDA for the strided per-block loops, and correspondences per inlier-counting block.
 INLIER_LANES = 256
 INLIER_CHUNK = 4096
@@ -432,15 +436,19 @@ def _pairwise_add_tiled(rot, trans, points, out):
     c, p, device = rot.shape[0], points.shape[0], points.device
     tiles, per_chunk, chunks = add_tiled_layout(c, p)
     tri = c * (c - 1) // 2
-    partial = torch.empty((chunks, max(tri, 1)), dtype=torch.float32, device=device)
+    full = ADD_TILED_FULL and tri > 0
+    partial = torch.empty((chunks, c * c if full else max(tri, 1)), dtype=torch.float32, device=device)
     if tri > 0:
         posed = torch.empty((p * c, 4), dtype=torch.float32, device=device)  # (P, C) vec4: 8 MB at 256 x 2048
         wposed = runtime.typed(posed, wp.vec4f)
         runtime.launch(kat.posed_points_by_point, p * c, [m3(rot.detach()), v3(trans.detach()),
                                                           v3(points.detach()), c, wposed], device)
         runtime.launch(kat.pose_add_tiles, chunks * (tiles * (tiles + 1) // 2) * kat.TILE_THREADS,
-                       [wposed, c, p, tiles, per_chunk, a(partial)], device, block_dim=kat.TILE_THREADS)
-    runtime.launch(k.mean_columns_mirrored, c * c, [a(partial), p, c, wp.float32(0.0), a(out)], device)
+                       [wposed, c, p, tiles, per_chunk, int(full), a(partial)], device, block_dim=kat.TILE_THREADS)
+    if full:
+        runtime.launch(k.mean_columns, c * c, [a(partial), p, a(out)], device)
+    else:
+        runtime.launch(k.mean_columns_mirrored, c * c, [a(partial), p, c, wp.float32(0.0), a(out)], device)
 
 
 def _distance_legacy(rot_a, trans_a, rot_b, trans_b, points, symmetric: bool, pairwise: bool):

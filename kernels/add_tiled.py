@@ -12,8 +12,10 @@ tile (I <= J) of 32 x 32 poses and one chunk of the model points; thread t owns 
 + 16} and b in {32 J + t // 16, + 16} (4 pairs), so the 16 lanes of a half-warp read 16 consecutive poses of
 the point's row and the other operand is a broadcast. The tile's 64 posed points per model point stay in L1
 for the block's 8 warps. Each pair (a < b) writes its chunk's sum to ``partial[chunk, tri(a, b)]`` (pairs
-a >= b of the diagonal tiles and poses past C are skipped); ``kernels.poses.mean_columns_mirrored`` then adds
-the chunks in order (deterministic), divides by P and fills both halves and the zero diagonal.
+a >= b of the diagonal tiles and poses past C are skipped), and ``kernels.poses.mean_columns_mirrored`` adds
+the chunks in order (deterministic), divides by P and fills both halves and the zero diagonal; or (``full``)
+to both ``partial[chunk, a * C + b]`` and ``[chunk, b * C + a]`` with zeros on the diagonal, and
+``kernels.poses.mean_columns`` reads the chunks back coalesced (the mirrored read is strided for a > b).
 
 float32 (the length is :func:`~miretr_fast.kernels.intrinsics.fast_length`, one MUFU op on CUDA); the CPU runs
 the same kernels (tests).
@@ -71,14 +73,23 @@ def is_pair(a: int, b: int, last: int):
 
 
 @wp.func
-def store_pair(partial: wp.array2d(dtype=wp.float32), chunk: int, a: int, b: int, num_poses: int, s: wp.float32):
+def store_pair(partial: wp.array2d(dtype=wp.float32), chunk: int, a: int, b: int, num_poses: int, full: int,
+               s: wp.float32):
+    """The chunk's sum of pair (a, b): at tri(a, b) (``full`` 0), or at a * C + b and b * C + a with zeros on
+    the diagonal (``full`` 1: the (C, C) layout, read back coalesced)."""
     if is_pair(a, b, num_poses - 1):
-        partial[chunk, tri_start(a, num_poses) + b - a - 1] = s
+        if full != 0:
+            partial[chunk, a * num_poses + b] = s
+            partial[chunk, b * num_poses + a] = s
+        else:
+            partial[chunk, tri_start(a, num_poses) + b - a - 1] = s
+    elif full != 0 and a == b and a < num_poses:
+        partial[chunk, a * num_poses + a] = wp.float32(0.0)
 
 
 @wp.kernel
 def pose_add_tiles(posed: wp.array(dtype=wp.vec4f), num_poses: int, num_points: int, tiles: int,
-                   chunk_points: int, partial: wp.array2d(dtype=wp.float32)):
+                   chunk_points: int, full: int, partial: wp.array2d(dtype=wp.float32)):
     """partial[chunk, tri(a, b)] = sum over the chunk's model points of |q_a(p) - q_b(p)| (module docstring)."""
     tid = wp.tid()
     block = tid // TILE_THREADS
@@ -92,6 +103,9 @@ def pose_add_tiles(posed: wp.array(dtype=wp.vec4f), num_poses: int, num_points: 
     b1 = b0 + 16
     last = num_poses - 1
     if not (is_pair(a0, b0, last) or is_pair(a0, b1, last) or is_pair(a1, b0, last) or is_pair(a1, b1, last)):
+        if full != 0:  # the diagonal entries of a full layout still need their zeros
+            store_pair(partial, chunk, a0, b0, num_poses, full, wp.float32(0.0))
+            store_pair(partial, chunk, a1, b1, num_poses, full, wp.float32(0.0))
         return  # none of the thread's 4 pose pairs is an upper-triangle pair
     ia0 = wp.min(a0, last)
     ia1 = wp.min(a1, last)
@@ -113,7 +127,7 @@ def pose_add_tiles(posed: wp.array(dtype=wp.vec4f), num_poses: int, num_points: 
         s01 += fast_length(qa0 - qb1)
         s10 += fast_length(qa1 - qb0)
         s11 += fast_length(qa1 - qb1)
-    store_pair(partial, chunk, a0, b0, num_poses, s00)
-    store_pair(partial, chunk, a0, b1, num_poses, s01)
-    store_pair(partial, chunk, a1, b0, num_poses, s10)
-    store_pair(partial, chunk, a1, b1, num_poses, s11)
+    store_pair(partial, chunk, a0, b0, num_poses, full, s00)
+    store_pair(partial, chunk, a0, b1, num_poses, full, s01)
+    store_pair(partial, chunk, a1, b0, num_poses, full, s10)
+    store_pair(partial, chunk, a1, b1, num_poses, full, s11)

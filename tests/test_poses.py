@@ -293,17 +293,20 @@ def test_fused_add_matches_thread_per_pair(num_poses, num_points, monkeypatch):
         torch.testing.assert_close(got, ref, rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.parametrize("full", [True, False])
 @pytest.mark.parametrize("num_poses,num_points,target", [(1, 10, None), (2, 5, None), (9, 150, None), (33, 70, None),
                                                          (64, 1000, 1), (100, 2048, None), (70, 203, 3)])
-def test_tiled_add_matches_float64(num_poses, num_points, target, monkeypatch):
+def test_tiled_add_matches_float64(num_poses, num_points, target, full, monkeypatch):
     """The tiled ADD from posed points (kernels.add_tiled, float32): C not a multiple of the 32-pose tile (a
     partial last tile row), one or several point chunks (target 1: one chunk; else up to one per 32 points),
-    exactly symmetric with a zero diagonal, against the float64 definition."""
+    the (C, C) or the upper-triangle partial sums, exactly symmetric with a zero diagonal, against the float64
+    definition."""
     from miretr_fast.bindings import poses as binding
 
     rot, trans = _poses(num_poses, 14)
     pts = torch.randn(num_points, 3, generator=torch.Generator().manual_seed(6), dtype=torch.float64)
     monkeypatch.setattr(binding, "ADD_TILED", True)
+    monkeypatch.setattr(binding, "ADD_TILED_FULL", full)
     if target is not None:
         monkeypatch.setattr(binding, "ADD_TILED_TARGET_BLOCKS", target)
     got = ops.pairwise_add(rot.float(), trans.float(), pts.float(), backend="warp")
