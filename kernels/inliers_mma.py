@@ -13,7 +13,7 @@ inlier) and pack sign bits, so the issue slots per test drop ~2.5x against the F
 (:mod:`miretr_fast.kernels.inliers_streamed`): this kernel is bound by the tensor pipe and the mask stores.
 
 Layout (``dim = chunks * pose_blocks * 32``, 1D, whole warps): warp ``w`` takes pose block ``w % pose_blocks``
-(``M_TILES`` tiles of 16 poses) and the correspondence groups of chunk ``w // pose_blocks``; a group is 32
+(``m_tiles`` tiles of 16 poses, 1 or 2) and the correspondence groups of chunk ``w // pose_blocks``; a group is 32
 correspondences, four 8-column tiles. Lane = 4 * gid + tig (the PTX fragment roles): the lane holds, for each
 16-pose tile, the A fragments of poses gid and gid + 8 at column tig (R row entries, or t for tig = 3), loaded
 once. Tile ``j`` of a group maps its accumulator column 2 * tig + e to correspondence 8 * tig + 2 * j + e, so
