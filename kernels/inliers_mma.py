@@ -257,6 +257,16 @@ def insert_pair(word: wp.uint32, pair: wp.uint32, j: int):
 
 
 @wp.func
+def add_tile_pairs(lo0: wp.uint32, hi0: wp.uint32, lo1: wp.uint32, hi1: wp.uint32, q0: wp.uint32, q1: wp.uint32,
+                   j: int):
+    """Tile j's sign pairs of a pose tile's rows gid (q0) and gid + 8 (q1) into their 64-bit rows (lo, hi
+    halves): tiles 0, 1 fill the low halves, 2, 3 the high ones."""
+    if j < 2:
+        return insert_pair(lo0, q0, j), hi0, insert_pair(lo1, q1, j), hi1
+    return lo0, insert_pair(hi0, q0, j), lo1, insert_pair(hi1, q1, j)
+
+
+@wp.func
 def store_row(p: int, k_start: int, lo: wp.uint32, hi: wp.uint32, num_poses: int, num_points: int, mask_mode: int,
               mask_words: wp.array(dtype=wp.int64), mask_bytes: wp.array(dtype=wp.bool)):
     """Mask bytes k_start .. k_start + 7 of row p (those inside the mask): one 64-bit store when P % 8 == 0
@@ -345,24 +355,14 @@ def _mma_kernel(m_tiles: int, emulate: bool):
                     q00, q01 = tile_rows_emulated(rot, trans, src, ref, p0, k0, num_poses, num_points, neg_tau_sq)
                 else:
                     q00, q01 = tile_rows(a00, a01, a02, b, s0, s1, neg_tau_sq)
-                if j < 2:
-                    lo00 = insert_pair(lo00, q00, j)
-                    lo01 = insert_pair(lo01, q01, j)
-                else:
-                    hi00 = insert_pair(hi00, q00, j)
-                    hi01 = insert_pair(hi01, q01, j)
+                lo00, hi00, lo01, hi01 = add_tile_pairs(lo00, hi00, lo01, hi01, q00, q01, j)
                 if wp.static(m_tiles == 2):
                     if wp.static(emulate):
                         q10, q11 = tile_rows_emulated(rot, trans, src, ref, p1, k0, num_poses, num_points,
                                                       neg_tau_sq)
                     else:
                         q10, q11 = tile_rows(a10, a11, a12, b, s0, s1, neg_tau_sq)
-                    if j < 2:
-                        lo10 = insert_pair(lo10, q10, j)
-                        lo11 = insert_pair(lo11, q11, j)
-                    else:
-                        hi10 = insert_pair(hi10, q10, j)
-                        hi11 = insert_pair(hi11, q11, j)
+                    lo10, hi10, lo11, hi11 = add_tile_pairs(lo10, hi10, lo11, hi11, q10, q11, j)
             n00 += popcount_u32(lo00) + popcount_u32(hi00)
             n01 += popcount_u32(lo01) + popcount_u32(hi01)
             k_start = base + 8 * tig
