@@ -8,7 +8,8 @@ from __future__ import annotations
 import torch
 import warp as wp
 
-from miretr_fast.kernels import add_tiled as kat, inliers_mma as km, inliers_streamed as ks, pairwise_add as kpa, poses as k
+from miretr_fast.kernels import add_tiled as kat, inliers_mma as km, inliers_streamed as ks, pairwise_add as kpa
+from miretr_fast.kernels import poses as k
 from . import runtime
 from .batching import offsets as segment_offsets
 from . import procrustes as _procrustes
