@@ -27,8 +27,9 @@ counted. The fused input check (``check``) looks at the loaded pose values in ev
 correspondence values in the warps of pose block 0 (together they cover every input value once).
 
 CUDA only (sm_80+), float32. The ``emulate`` build replaces the three MMAs of a tile by the same four
-accumulator elements computed directly in FP32 from the arrays; everything else (the index mapping, mask
-packing, stores, counts and checks) is the same code, so the CPU tests run it. On the CPU ``warp_width`` is 1
+accumulator elements computed from the arrays with the same TF32 split and product order (in FP32 sums: the
+tensor cores' internal accumulation may round differently); everything else (the index mapping, mask packing,
+stores, counts and checks) is the same code, so the CPU tests run it, numerics included. On the CPU ``warp_width`` is 1
 (no shuffles: every thread adds its own counts).
 """
 import warp as wp
@@ -219,10 +220,68 @@ def tile_rows(a0: wp.vec4ui, a1: wp.vec4ui, a2: wp.vec4ui, b: wp.vec2ui, s0: wp.
     return sign_pair(e[0], e[1]), sign_pair(e[2], e[3])
 
 
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+wp::uint32 u = __float_as_uint(x);
+#else
+wp::uint32 u;
+__builtin_memcpy(&u, &x, 4);
+#endif
+wp::uint32 b = (u + 0x1000u) & 0xFFFFE000u;  // round to nearest, ties away, to 10 mantissa bits (cvt.rna)
+float big;
+#if defined(__CUDA_ARCH__)
+big = __uint_as_float(b);
+#else
+__builtin_memcpy(&big, &b, 4);
+#endif
+float rest = x - big;
+#if defined(__CUDA_ARCH__)
+wp::uint32 v = __float_as_uint(rest);
+#else
+wp::uint32 v;
+__builtin_memcpy(&v, &rest, 4);
+#endif
+v = (v + 0x1000u) & 0xFFFFE000u;
+float small;
+#if defined(__CUDA_ARCH__)
+small = __uint_as_float(v);
+#else
+__builtin_memcpy(&small, &v, 4);
+#endif
+return wp::vec2f(big, small);
+""")
+def split_tf32_values(x: wp.float32) -> wp.vec2f:
+    """:func:`split_tf32` as float values (big, small), in portable code: the emulated build's operands."""
+    ...
+
+
 @wp.func
-def residual_direct(rot: wp.array(dtype=wp.mat33f), trans: wp.array(dtype=wp.vec3f), src: wp.array(dtype=wp.float32),
-                    ref: wp.array(dtype=wp.float32), p: int, k: int, num_poses: int, num_points: int):
-    """The emulated accumulator element (p, k): R_p x_k + t_p - y_k in FP32 (R, t = 0 past C; -inf past P)."""
+def product_3xtf32(a: wp.float32, b: wp.float32):
+    """(small a * big b, big a * small b, big a * big b): the three MMA products of one operand pair."""
+    sa = split_tf32_values(a)
+    sb = split_tf32_values(b)
+    return sa[1] * sb[0], sa[0] * sb[1], sa[0] * sb[0]
+
+
+@wp.func
+def component_3xtf32(r0: wp.float32, r1: wp.float32, r2: wp.float32, t: wp.float32, x: wp.vec3f, seed: wp.float32):
+    """One residual component as the MMAs form it: seed + the small*big products, + the big*small ones, + the
+    big*big ones (each a 4-term sum over [R_c., t_c] . [x, 1])."""
+    p0 = product_3xtf32(r0, x[0])
+    p1 = product_3xtf32(r1, x[1])
+    p2 = product_3xtf32(r2, x[2])
+    p3 = product_3xtf32(t, wp.float32(1.0))
+    d = seed + (p0[0] + p1[0] + p2[0] + p3[0])
+    d = d + (p0[1] + p1[1] + p2[1] + p3[1])
+    return d + (p0[2] + p1[2] + p2[2] + p3[2])
+
+
+@wp.func
+def residual_emulated(rot: wp.array(dtype=wp.mat33f), trans: wp.array(dtype=wp.vec3f),
+                      src: wp.array(dtype=wp.float32), ref: wp.array(dtype=wp.float32), p: int, k: int,
+                      num_poses: int, num_points: int):
+    """The accumulator element (p, k) as the MMAs compute it: R_p x_k + t_p - y_k with 3xTF32 products (R, t =
+    0 past C; -inf past P)."""
     if k >= num_points:
         inf = wp.float32(wp.inf)
         return wp.vec3f(-inf, -inf, -inf)
@@ -230,18 +289,23 @@ def residual_direct(rot: wp.array(dtype=wp.mat33f), trans: wp.array(dtype=wp.vec
     y = wp.vec3f(ref[3 * k], ref[3 * k + 1], ref[3 * k + 2])
     if p >= num_poses:
         return -y
-    return rot[p] * x + trans[p] - y
+    r = rot[p]
+    t = trans[p]
+    return wp.vec3f(component_3xtf32(r[0, 0], r[0, 1], r[0, 2], t[0], x, -y[0]),
+                    component_3xtf32(r[1, 0], r[1, 1], r[1, 2], t[1], x, -y[1]),
+                    component_3xtf32(r[2, 0], r[2, 1], r[2, 2], t[2], x, -y[2]))
 
 
 @wp.func
 def tile_rows_emulated(rot: wp.array(dtype=wp.mat33f), trans: wp.array(dtype=wp.vec3f),
                        src: wp.array(dtype=wp.float32), ref: wp.array(dtype=wp.float32), p_lo: int, k0: int,
                        num_poses: int, num_points: int, neg_tau_sq: wp.float32):
-    """:func:`tile_rows` with the accumulator elements (p_lo | p_lo + 8, k0 | k0 + 1) computed directly."""
-    r0 = residual_direct(rot, trans, src, ref, p_lo, k0, num_poses, num_points)
-    r1 = residual_direct(rot, trans, src, ref, p_lo, k0 + 1, num_poses, num_points)
-    r2 = residual_direct(rot, trans, src, ref, p_lo + 8, k0, num_poses, num_points)
-    r3 = residual_direct(rot, trans, src, ref, p_lo + 8, k0 + 1, num_poses, num_points)
+    """:func:`tile_rows` with the accumulator elements (p_lo | p_lo + 8, k0 | k0 + 1) computed by
+    :func:`residual_emulated`."""
+    r0 = residual_emulated(rot, trans, src, ref, p_lo, k0, num_poses, num_points)
+    r1 = residual_emulated(rot, trans, src, ref, p_lo, k0 + 1, num_poses, num_points)
+    r2 = residual_emulated(rot, trans, src, ref, p_lo + 8, k0, num_poses, num_points)
+    r3 = residual_emulated(rot, trans, src, ref, p_lo + 8, k0 + 1, num_poses, num_points)
     e = excess4(wp.vec4f(r0[0], r1[0], r2[0], r3[0]), wp.vec4f(r0[1], r1[1], r2[1], r3[1]),
                 wp.vec4f(r0[2], r1[2], r2[2], r3[2]), neg_tau_sq)
     return sign_pair(e[0], e[1]), sign_pair(e[2], e[3])

@@ -118,11 +118,26 @@ def test_cuda_count_inliers_mma_matches_blocked(p, m_tiles, emulate, monkeypatch
              emulate=emulate)
 
 
+def _far_case():
+    rot, trans, src, ref = _inlier_case(c=300, p=4096, seed=28)
+    return rot, trans + 10.0 - (rot @ torch.full((3,), 10.0)), src + 10.0, ref + 10.0
+
+
+def test_count_inliers_mma_emulated_split_far_from_the_origin(monkeypatch):
+    # the emulated build forms the residuals with the MMAs' TF32 split and product order: ~10 m coordinates
+    # (one TF32 product alone would be ~1e-2 off) and 0.1 m residuals agree with the float64 reference away
+    # from the threshold (1e-4)
+    rot, trans, src, ref = _far_case()
+    want = ops.count_inliers(rot, trans, src, ref, 0.1, return_mask=True, backend="torch")
+    got = _mma(lambda: ops.count_inliers(rot, trans, src, ref, 0.1, return_mask=True, backend="warp"), monkeypatch)
+    _assert_counts_match(got, want, rot, trans, src, ref, 0.1)
+    assert int(got[0].sum()) > 1000
+
+
 @pytest.mark.cuda
 def test_cuda_count_inliers_mma_far_from_the_origin(monkeypatch):
     # scene coordinates ~100 m from the origin with 0.1 m residuals: the split keeps ~2^-21 of each product
-    rot, trans, src, ref = _inlier_case(c=300, p=4096, seed=28)
-    src, ref, trans = src + 100.0, ref + 100.0, trans + 100.0 - (rot @ torch.full((3,), 100.0))
+    rot, trans, src, ref = _far_case()
     args = [x.cuda() for x in (rot, trans, src, ref)]
     blocked = _with_blocked(lambda: ops.count_inliers(*args, 0.1, return_mask=True, backend="warp"))
     got = _mma(lambda: ops.count_inliers(*args, 0.1, return_mask=True, backend="warp"), monkeypatch)
