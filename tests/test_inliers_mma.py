@@ -136,7 +136,7 @@ def test_count_inliers_mma_emulated_split_far_from_the_origin(monkeypatch):
 
 @pytest.mark.cuda
 def test_cuda_count_inliers_mma_far_from_the_origin(monkeypatch):
-    # scene coordinates ~100 m from the origin with 0.1 m residuals: the split keeps ~2^-21 of each product
+    # scene coordinates ~10 m from the origin with 0.1 m residuals: the split keeps ~2^-21 of each product
     rot, trans, src, ref = _far_case()
     args = [x.cuda() for x in (rot, trans, src, ref)]
     blocked = _with_blocked(lambda: ops.count_inliers(*args, 0.1, return_mask=True, backend="warp"))
