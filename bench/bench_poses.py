@@ -70,7 +70,7 @@ def _binding_settings(settings: dict):
 # split ADD with one pose pair per thread ("warp-x1") or in 128-thread blocks ("warp-add-b128"), and the one-launch
 # ADD (kernels.pairwise_add: "warp-add-fused", "-b128"); inlier counting on the tensor cores
 # (kernels.inliers_mma: "warp-mma", two 16-pose tiles per warp; "-m1": one; "-t4k": about 4096 warps, fewer
-# chunks; "-emulated": the MMA elements computed by FMAs, the same layout), and the tiled ADD from posed points
+# chunks; "-emulated": the same layout, the MMA elements computed from the arrays), and the tiled ADD from posed points
 # (kernels.add_tiled: "warp-add-tiled", about 528 blocks; "-t1k": 1056; "-t264": 264; "-tri": the upper-triangle
 # partial sums and the mirrored mean); "warp-x1" and
 # "warp-add-b128" lost in runs 15-16 and are left out (their labels still work)
