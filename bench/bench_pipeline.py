@@ -13,7 +13,6 @@ the weights, except the selection's, which depends on how many candidates surviv
 from __future__ import annotations
 
 import functools
-
 import importlib
 
 import pytest
@@ -103,9 +102,9 @@ STAGES = ["pyramid", "backbone", "forward", "candidates", "ot", "selection", "re
 
 
 #: model-code variants (same math), timed beside the defaults where they matter, as (module, switch, value, backends):
-#: ``-gn-channels`` computes the GroupNorm statistics per channel (miretr_fast.nn.blocks.GROUP_NORM_STATS);
+#: ``-gn-channels`` computes the GroupNorm statistics per channel (miretr_fast.reference.group_norm.STATS);
 #: ``-gn-kernels`` runs ops.group_norm's Warp kernels (statistics, fused normalise + LeakyReLU); CUDA only.
-VARIANTS = {"gn-channels": ("miretr_fast.nn.blocks", "GROUP_NORM_STATS", "channels", ("torch", "warp")),
+VARIANTS = {"gn-channels": ("miretr_fast.reference.group_norm", "STATS", "channels", ("torch", "warp")),
             "gn-kernels": ("miretr_fast.bindings.group_norm", "KERNELS", True, ("warp",))}
 VARIANT_STAGES = ("backbone", "forward", "register")
 

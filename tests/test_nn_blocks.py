@@ -93,10 +93,11 @@ def test_kpconv_module_buffer_init_and_forward():
 
 @pytest.fixture(params=["batch_norm", "channels"])
 def group_norm_stats(request, monkeypatch):
-    """Both ways GroupNorm computes its statistics (miretr_fast.nn.blocks.GROUP_NORM_STATS)."""
-    from miretr_fast.nn import blocks
+    """Both ways the torch reference computes the GroupNorm statistics (miretr_fast.reference.group_norm.STATS;
+    the warp backend's default path on the CPU)."""
+    from miretr_fast.reference import group_norm
 
-    monkeypatch.setattr(blocks, "GROUP_NORM_STATS", request.param)
+    monkeypatch.setattr(group_norm, "STATS", request.param)
     return request.param
 
 
@@ -197,7 +198,7 @@ def test_strided_block_shortcut_is_max_pool():
 def test_group_norm_stats_env_rejects_unknown_values():
     """A mistyped MIRETR_FAST_GROUP_NORM fails at import with a clear message instead of silently falling back."""
     env = dict(os.environ, MIRETR_FAST_GROUP_NORM="chanels")
-    res = subprocess.run([sys.executable, "-c", "import miretr_fast.nn.blocks"], env=env, capture_output=True,
-                         text=True, timeout=120)
+    res = subprocess.run([sys.executable, "-c", "import miretr_fast.reference.group_norm"], env=env,
+                         capture_output=True, text=True, timeout=120)
     assert res.returncode != 0
     assert "MIRETR_FAST_GROUP_NORM='chanels'" in res.stderr

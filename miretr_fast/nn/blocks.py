@@ -9,8 +9,6 @@ stage l, supports = stage l + 1), all padded with the support count.
 """
 from __future__ import annotations
 
-import os
-
 import torch
 from torch import nn
 
@@ -20,26 +18,15 @@ from .kpconv import KPConv
 NEGATIVE_SLOPE = 0.1
 
 
-#: How :class:`GroupNorm` computes its statistics (same math, different kernels; env MIRETR_FAST_GROUP_NORM):
-#: ``"batch_norm"`` -- one batch norm of the (N, G, C / G) view (one op; on CUDA torch's batch-norm statistics
-#: kernel runs one block per group over strided rows: 5 ms of GPU time per bin-scene register call on an H100,
-#: run 16); ``"channels"`` -- per-channel mean and variance over the points (one coalesced column reduction),
-#: combined per group by the law of total variance, then one fused multiply-add.
-GROUP_NORM_STATS = os.environ.get("MIRETR_FAST_GROUP_NORM", "batch_norm")
-if GROUP_NORM_STATS not in ("batch_norm", "channels"):
-    raise ValueError(f"MIRETR_FAST_GROUP_NORM={GROUP_NORM_STATS!r}: expected 'batch_norm' or 'channels'")
-
-
 class GroupNorm(nn.Module):
     """GroupNorm over point features: (N, C) is normalised as the authors' (1, C, N), optionally followed by
     LeakyReLU (``negative_slope``; fused into the Warp kernels of :func:`miretr_fast.ops.group_norm`).
 
     Per group, the mean and biased variance over all N points and the group's channels, exactly GroupNorm's,
     then the per-channel affine, on the (N, C) layout: ``nn.GroupNorm`` on the transposed (1, C, N) view first
-    copies it to contiguous memory and hands back a transposed result that the next KPConv copies again.
-    :data:`GROUP_NORM_STATS` = ``"channels"`` computes the statistics per channel in torch instead of calling
-    the op. The parameters stay those of the wrapped ``nn.GroupNorm`` (``norm.weight``, ``norm.bias``), so
-    checkpoints are unchanged. Input (N, C) float, output (N, C) contiguous.
+    copies it to contiguous memory and hands back a transposed result that the next KPConv copies again. The
+    parameters stay those of the wrapped ``nn.GroupNorm`` (``norm.weight``, ``norm.bias``), so checkpoints are
+    unchanged. Input (N, C) float, output (N, C) contiguous.
     """
 
     def __init__(self, num_groups: int, num_channels: int, negative_slope: float | None = None):
@@ -50,17 +37,8 @@ class GroupNorm(nn.Module):
         self.negative_slope = negative_slope
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        n, c = x.shape
-        g = self.norm.num_groups
-        if GROUP_NORM_STATS == "channels" and n > 0:
-            var_c, mean_c = torch.var_mean(x, 0, correction=0)  # (C,) each
-            spread, mean = torch.var_mean(mean_c.view(g, c // g), 1, correction=0, keepdim=True)
-            var = var_c.view(g, c // g).mean(1, keepdim=True).add_(spread)  # (G, 1): within + between channels
-            scale = self.norm.weight.view(g, c // g) * var.add_(self.norm.eps).rsqrt_()
-            shift = torch.addcmul(self.norm.bias.view(g, c // g), mean, scale, value=-1.0)
-            y = torch.addcmul(shift.view(c), x, scale.view(c))
-            return y if self.negative_slope is None else nn.functional.leaky_relu(y, self.negative_slope)
-        return ops.group_norm(x, self.norm.weight, self.norm.bias, g, self.norm.eps, self.negative_slope)
+        gn = self.norm
+        return ops.group_norm(x, gn.weight, gn.bias, gn.num_groups, gn.eps, self.negative_slope)
 
 
 class UnaryBlock(nn.Module):
