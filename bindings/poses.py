@@ -11,6 +11,7 @@ import warp as wp
 from miretr_fast.kernels import add_tiled as kat, inliers_mma as km, inliers_streamed as ks, pairwise_add as kpa
 from miretr_fast.kernels import poses as k
 from . import runtime
+from .runtime import scalar
 from .batching import offsets as segment_offsets
 from . import procrustes as _procrustes
 from .procrustes import lanes_for, mat33_array, scalar_array, vec3_array
@@ -97,10 +98,6 @@ REFINE_LANES = 32
 m3, v3, a = mat33_array, vec3_array, scalar_array
 
 
-def _scalar(x: float, dtype: torch.dtype):
-    return wp.float64(x) if dtype == torch.float64 else wp.float32(x)
-
-
 class TransformPointsFunction(torch.autograd.Function):
     @staticmethod
     def forward(ctx, rot, trans, points):
@@ -144,7 +141,7 @@ def _count_legacy(rot, trans, src, ref, tau: float, return_mask: bool = False):
         runtime.launch(
             k.count_inliers, (c * chunks, lanes),
             [m3(rot.detach()), v3(trans.detach()), v3(src.detach()), v3(ref.detach()),
-             _scalar(tau * tau, src.dtype), p, INLIER_CHUNK, chunks, int(return_mask),
+             scalar(tau * tau, src.dtype), p, INLIER_CHUNK, chunks, int(return_mask),
              a(mask.view(-1)), a(counts)],
             device, block_dim=lanes,
         )
@@ -188,7 +185,7 @@ def _count_blocked(rot, trans, src, ref, tau: float, return_mask: bool, check: b
     flags = torch.zeros(8, dtype=torch.int32, device=device) if check else _placeholder(device, torch.int32)
     runtime.launch(
         kernel, (-(-c // poses_per_block) * chunks, lanes),
-        [m3(rot.detach()), v3(trans.detach()), v3(src.detach()), v3(ref.detach()), _scalar(tau * tau, src.dtype),
+        [m3(rot.detach()), v3(trans.detach()), v3(src.detach()), v3(ref.detach()), scalar(tau * tau, src.dtype),
          c, p, chunk_quads, chunks, int(return_mask), packed, int(check), words, bytes_, counts, flags],
         device, block_dim=lanes,
     )
@@ -353,7 +350,7 @@ class Checks:
             from miretr_fast.ops.poses import ROTATION_TOL  # noqa: PLC0415
 
             runtime.launch(k.validate_poses, rot.shape[0],
-                           [m3(rot.detach()), v3(trans.detach()), int(rotation), _scalar(ROTATION_TOL, self.dtype),
+                           [m3(rot.detach()), v3(trans.detach()), int(rotation), scalar(ROTATION_TOL, self.dtype),
                             slot, self.flags, a(self.err)], self.device)
         self.messages += [(slot, f"{rot_name} contains NaN or inf"), (slot + 1, f"{trans_name} contains NaN or inf")]
         self.messages.append((slot + 2, lambda: f"{rot_name} must hold rotation matrices (R^T R = I, det R = +1), "
@@ -409,7 +406,7 @@ def _distance(rot_a, trans_a, rot_b, trans_b, points, symmetric: bool, pairwise:
         elif tri > 0:
             runtime.launch(k.pose_add_split, (groups, tri), poses[:5] + [2, c, a(partial)], device,
                            block_dim=ADD_BLOCK_DIM)
-        zero = (wp.float64 if points.dtype == torch.float64 else wp.float32)(0.0)
+        zero = scalar(0.0, points.dtype)
         runtime.launch(k.mean_columns_mirrored, n, [a(partial), p, c, zero, a(out)], device)
     elif not symmetric:
         groups = -(-p // int(k.ADD_POINTS_PER_THREAD))
@@ -487,7 +484,7 @@ def refine_poses(rot, trans, src, ref, weights, lengths, tau: float, num_iters: 
         k.refine_poses, (c, lanes),
         [m3(rot.detach()), v3(trans.detach()), v3(src.detach()), v3(ref.detach()),
          a(weights.detach()), a(segment_offsets(lengths)),
-         _scalar(tau * tau, src.dtype), num_iters, min_inliers, m3(rot_out), v3(trans_out), a(counts)],
+         scalar(tau * tau, src.dtype), num_iters, min_inliers, m3(rot_out), v3(trans_out), a(counts)],
         device, block_dim=lanes,
     )
     return rot_out, trans_out, counts

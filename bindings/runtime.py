@@ -421,6 +421,11 @@ def vec3_dtype(dtype: torch.dtype):
     return wp.vec3d if dtype == torch.float64 else wp.vec3f
 
 
+def scalar(x: float, dtype: torch.dtype):
+    """Kernel argument: the Python number x as the Warp scalar of a torch float dtype."""
+    return wp.float64(x) if dtype == torch.float64 else wp.float32(x)
+
+
 def kernel_modules() -> list[str]:
     """Names of all kernel modules (every module of :mod:`miretr_fast.kernels`)."""
     import miretr_fast.kernels as pkg  # noqa: PLC0415
