@@ -17,17 +17,12 @@ from torch.autograd.function import once_differentiable
 from miretr_fast.kernels import group_norm as k
 from miretr_fast.reference.group_norm import group_norm as _reference
 from . import runtime
+from .runtime import scalar
 
 KERNELS = False
 #: Elements of one group a statistics thread sums (chunks = rows / (this / group size), at most MAX_CHUNKS).
 ELEMENTS_PER_THREAD = 256
 MAX_CHUNKS = 256
-
-
-def _scalar(x: float, dtype: torch.dtype):
-    import warp as wp  # noqa: PLC0415
-
-    return (wp.float64 if dtype == torch.float64 else wp.float32)(x)
 
 
 def chunk_rows(n: int, group_size: int) -> int:
@@ -45,21 +40,20 @@ def statistics(x: torch.Tensor, num_groups: int, eps: float) -> torch.Tensor:
     partial = torch.empty((chunks, num_groups, 3), dtype=x.dtype, device=x.device)
     stats = torch.empty((num_groups, 2), dtype=x.dtype, device=x.device)
     runtime.launch(k.group_partials, (chunks, num_groups), [x, group_size, rows, partial], x.device)
-    runtime.launch(k.group_stats, num_groups, [partial, _scalar(eps, x.dtype), stats], x.device)
+    runtime.launch(k.group_stats, num_groups, [partial, scalar(eps, x.dtype), stats], x.device)
     return stats
 
 
 class GroupNormFunction(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x, weight, bias, num_groups: int, eps: float, negative_slope):
-        x = x.contiguous()
-        stats = statistics(x.detach(), num_groups, eps)
+        x, w, b = x.detach().contiguous(), weight.detach().contiguous(), bias.detach().contiguous()
+        stats = statistics(x, num_groups, eps)
         y = torch.empty_like(x)
         runtime.launch(k.group_apply, x.shape,
-                       [x.detach(), stats, weight.detach().contiguous(), bias.detach().contiguous(),
-                        x.shape[1] // num_groups, int(negative_slope is not None),
-                        _scalar(negative_slope or 0.0, x.dtype), y], x.device)
-        ctx.save_for_backward(x, weight.detach().contiguous(), bias.detach().contiguous(), stats)
+                       [x, stats, w, b, x.shape[1] // num_groups, int(negative_slope is not None),
+                        scalar(negative_slope or 0.0, x.dtype), y], x.device)
+        ctx.save_for_backward(x, w, b, stats)
         ctx.num_groups, ctx.negative_slope = num_groups, negative_slope
         return y
 
@@ -71,7 +65,7 @@ class GroupNormFunction(torch.autograd.Function):
         g, slope = ctx.num_groups, ctx.negative_slope
         dy = dy.contiguous()
         group_size = c // g
-        act, wslope = int(slope is not None), _scalar(slope or 0.0, x.dtype)
+        act, wslope = int(slope is not None), scalar(slope or 0.0, x.dtype)
         rows = chunk_rows(n, 1)  # per-channel sums: ELEMENTS_PER_THREAD rows per thread, at most MAX_CHUNKS
         chunks = -(-n // rows)
         partial = torch.empty((chunks, c, 2), dtype=x.dtype, device=x.device)
@@ -84,7 +78,7 @@ class GroupNormFunction(torch.autograd.Function):
         if ctx.needs_input_grad[0]:
             coefs = torch.empty((g, 2), dtype=x.dtype, device=x.device)
             runtime.launch(k.group_grad_sums, g,
-                           [d_bias, d_weight, weight, group_size, _scalar(float(n * group_size), x.dtype), coefs],
+                           [d_bias, d_weight, weight, group_size, scalar(float(n * group_size), x.dtype), coefs],
                            x.device)
             d_x = torch.empty_like(x)
             runtime.launch(k.group_input_grad, (n, c),

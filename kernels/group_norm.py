@@ -59,21 +59,21 @@ def group_stats(partial: wp.array3d(dtype=Any), eps: Any, stats: wp.array2d(dtyp
     stats[g, 1] = type(eps)(1.0) / wp.sqrt(m2 / n + eps)
 
 
+@wp.func
+def normalized(x: Any, stats: wp.array2d(dtype=Any), g: int):
+    """xhat = (x - mean_g) rstd_g."""
+    return (x - stats[g, 0]) * stats[g, 1]
+
+
 @wp.kernel
 def group_apply(x: wp.array2d(dtype=Any), stats: wp.array2d(dtype=Any), weight: wp.array(dtype=Any),
                 bias: wp.array(dtype=Any), group_size: int, act: int, slope: Any, y: wp.array2d(dtype=Any)):
     """y = (x - mean_g) rstd_g w_c + b_c (LeakyReLU(slope) when act); dim = (N, C)."""
     i, c = wp.tid()
-    g = c // group_size
-    v = (x[i, c] - stats[g, 0]) * stats[g, 1] * weight[c] + bias[c]
+    v = normalized(x[i, c], stats, c // group_size) * weight[c] + bias[c]
     if act != 0 and v < type(v)(0.0):
         v = v * slope
     y[i, c] = v
-
-
-@wp.func
-def normalized(x: Any, stats: wp.array2d(dtype=Any), g: int):
-    return (x - stats[g, 0]) * stats[g, 1]
 
 
 @wp.func
