@@ -284,7 +284,7 @@ def _count_mma(rot, trans, src, ref, tau: float, return_mask: bool, check: bool)
         kernel, chunks * pose_blocks * 32,
         [m3(rot.detach()), v3(trans.detach()), a(src.detach().reshape(-1)), a(ref.detach().reshape(-1)),
          wp.float32(-tau * tau), c, p, pose_blocks, per_chunk, 32 if device.type == "cuda" else 1,
-         int(return_mask), mode, int(check), words, bytes_, counts, flags],
+         mode, int(check), words, bytes_, counts, flags],
         device, block_dim=lanes_for(device, MMA_LANES),
     )
     if check:

@@ -334,7 +334,7 @@ def add_tile_pairs(lo0: wp.uint32, hi0: wp.uint32, lo1: wp.uint32, hi1: wp.uint3
 def store_row(p: int, k_start: int, lo: wp.uint32, hi: wp.uint32, num_poses: int, num_points: int, mask_mode: int,
               mask_words: wp.array(dtype=wp.int64), mask_bytes: wp.array(dtype=wp.bool)):
     """Mask bytes k_start .. k_start + 7 of row p (those inside the mask): one 64-bit store when P % 8 == 0
-    (``mask_mode`` 1), else byte stores (2)."""
+    (``mask_mode`` 1), else byte stores (2); the kernel skips the call without a mask (mode 0)."""
     if p < num_poses and k_start < num_points:
         at = wp.int64(p) * wp.int64(num_points) + wp.int64(k_start)
         if mask_mode == 1:
@@ -372,7 +372,6 @@ def _mma_kernel(m_tiles: int, emulate: bool):
         pose_blocks: int,
         groups_per_chunk: int,
         warp_width: int,
-        write_mask: int,
         mask_mode: int,
         check: int,
         mask_words: wp.array(dtype=wp.int64),
@@ -430,13 +429,13 @@ def _mma_kernel(m_tiles: int, emulate: bool):
             n00 += popcount_u32(lo00) + popcount_u32(hi00)
             n01 += popcount_u32(lo01) + popcount_u32(hi01)
             k_start = base + 8 * tig
-            if write_mask != 0:
+            if mask_mode != 0:
                 store_row(p0, k_start, lo00, hi00, num_poses, num_points, mask_mode, mask_words, mask_bytes)
                 store_row(p0 + 8, k_start, lo01, hi01, num_poses, num_points, mask_mode, mask_words, mask_bytes)
             if wp.static(m_tiles == 2):
                 n10 += popcount_u32(lo10) + popcount_u32(hi10)
                 n11 += popcount_u32(lo11) + popcount_u32(hi11)
-                if write_mask != 0:
+                if mask_mode != 0:
                     store_row(p1, k_start, lo10, hi10, num_poses, num_points, mask_mode, mask_words, mask_bytes)
                     store_row(p1 + 8, k_start, lo11, hi11, num_poses, num_points, mask_mode, mask_words,
                               mask_bytes)
