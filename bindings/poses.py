@@ -80,11 +80,12 @@ STREAM_TARGET_THREADS = 1 << 20
 STREAM_MAX_POSES = 64
 # Counting on the tensor cores (kernels.inliers_mma: the residuals as 3xTF32 MMAs), float32: None (auto)
 # takes it on CUDA from MMA_MIN_POSES_CUDA poses; True on every device and size (the CPU runs the emulated
-# build, which computes the MMA elements directly); False never. MMA_M_TILES 16-pose tiles per warp (2: 96
-# registers, each correspondence fragment serves 32 poses; 1: 64 registers); MMA_EMULATE takes the emulated
-# build on CUDA too (isolates the MMA fragments from the rest). Enough correspondence chunks for about
-# MMA_TARGET_WARPS warps (one integer atomic per pose row and chunk): at 96 registers an H100 SM holds 20
-# warps, so 100k poses in one chunk (3125 warps) would leave a ragged second wave; 6 chunks make ~7 waves.
+# build: the MMA elements computed from the arrays with the same TF32 split); False never. MMA_M_TILES 16-pose
+# tiles per warp (2: 85 registers (ptxas sm_90), each correspondence fragment serves 32 poses; 1: 64);
+# MMA_EMULATE takes the emulated build on CUDA too (isolates the MMA fragments from the rest). Enough
+# correspondence chunks for about MMA_TARGET_WARPS warps (one integer atomic per pose row and chunk): at 85
+# registers an H100 SM holds 5 blocks of 128 threads (20 warps), so 100k poses in one chunk (3125 warps) would
+# leave a ragged second wave; 6 chunks make ~7 waves.
 MMA = False
 MMA_MIN_POSES_CUDA = 10_000
 MMA_M_TILES = 2
