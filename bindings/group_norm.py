@@ -6,8 +6,9 @@ them (sum_c w_c d bias_c, sum_c w_c d weight_c) and writes dx in one pass, from 
 1 / std and the recomputed pre-activation.
 
 ``KERNELS`` picks the path: None (auto) the Warp kernels on CUDA and the torch reference on the CPU (Warp's CPU
-kernels are serial, torch's batch norm is not); True / False: the kernels / the reference everywhere. Until a
-GPU measures the kernels (bench labels ``warp-gn-kernels``) the default is False.
+kernels are serial, torch's batch norm is not); True / False: the kernels / the reference everywhere. The
+default is False: in run 17 (H200) ``register`` took 55.6 ms with the kernels against 54.2 ms without (bench
+label ``warp-gn-kernels``); the call is host-bound, so their GPU-time saving is off its critical path.
 """
 from __future__ import annotations
 

@@ -33,8 +33,9 @@ ADD_BLOCK_DIM = 256
 # on every device / never.
 ADD_FUSED = None
 # Pairwise ADD from posed points in 32 x 32 pose tiles (kernels.add_tiled: q_a(p) - q_b(p), 3 subtractions per
-# pair and point instead of 9 FMAs), float32: True on every device, False never (bench label "warp-add-tiled",
-# not measured yet); model-point chunks for about ADD_TILED_TARGET_BLOCKS blocks of 256 threads.
+# pair and point instead of 9 FMAs), float32: True on every device, False never (bench label "warp-add-tiled";
+# run 17, H200, 256 poses x 2048 points: 0.090 ms of GPU time against 0.068 for "warp-add-fused-b128", so off);
+# model-point chunks for about ADD_TILED_TARGET_BLOCKS blocks of 256 threads.
 ADD_TILED = False
 ADD_TILED_TARGET_BLOCKS = 528
 # The tiled ADD's partial sums as the (C, C) matrix (True: both (a, b) and (b, a) written, read back coalesced
@@ -85,7 +86,8 @@ STREAM_MAX_POSES = 64
 # MMA_EMULATE takes the emulated build on CUDA too (isolates the MMA fragments from the rest). Enough
 # correspondence chunks for about MMA_TARGET_WARPS warps (one integer atomic per pose row and chunk): at 85
 # registers an H100 SM holds 5 blocks of 128 threads (20 warps), so 100k poses in one chunk (3125 warps) would
-# leave a ragged second wave; 6 chunks make ~7 waves.
+# leave a ragged second wave; 6 chunks make ~7 waves. Run 17 (H200, 100k poses x 4096): 0.788 ms of GPU time
+# against 0.391 for the streamed FMA kernel (10k: 0.082 vs 0.054), so off; its CUDA tests pass.
 MMA = False
 MMA_MIN_POSES_CUDA = 10_000
 MMA_M_TILES = 2
