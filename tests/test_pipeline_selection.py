@@ -192,15 +192,19 @@ def test_pipeline_config_defaults_per_protocol():
 
     complete = PipelineConfig.for_model(get_config("complete"))
     binc = PipelineConfig.for_model(get_config("bin"))
+    robi = PipelineConfig.for_model(get_config("robi"))
     assert complete.prune_factor == 0.8 and complete.min_inliers == 15  # whole instances (Scan2CAD-like)
-    assert binc.prune_factor == 0.1 and binc.min_inliers == 30  # partial views (ROBI's values)
-    assert complete.superpoint_per_ref == binc.superpoint_per_ref == 1
-    assert complete.duplicate_threshold == binc.duplicate_threshold == 0.1  # ADD-S duplicate suppression
-    assert complete.min_correspondences == binc.min_correspondences == 30
+    assert robi.prune_factor == 0.1 and robi.min_inliers == 30  # partial views (ROBI's values)
+    assert complete.superpoint_per_ref == binc.superpoint_per_ref == robi.superpoint_per_ref == 1
+    assert complete.duplicate_threshold == robi.duplicate_threshold == 0.1  # ADD-S duplicate suppression
+    assert complete.min_correspondences == robi.min_correspondences == 30
     assert PipelineConfig.for_model(get_config("complete"), prune_factor=0.3).prune_factor == 0.3
-    # complete only: confidence 0.02 and N_c 256 (val sweep, tools/sweep_pipeline.py); bin keeps the authors'
+    # complete: confidence 0.02 and N_c 256; bin: its own val sweep (tools/sweep_pipeline.py); robi: the authors'
     assert complete.confidence == 0.02 and complete.num_correspondences == 256
-    assert binc.confidence == 0.05 and binc.num_correspondences is None and binc.topk == complete.topk == 3
+    assert (binc.confidence, binc.num_correspondences, binc.min_correspondences, binc.min_inliers,
+            binc.prune_factor, binc.duplicate_threshold) == (0.01, 256, 10, 10, 0.4, 0.3)
+    assert robi.confidence == 0.05 and robi.num_correspondences is None and robi.topk == complete.topk == 3
+    assert PipelineConfig.for_model(get_config("bin"), min_inliers=30).min_inliers == 30  # overrides still win
     scan2cad = PipelineConfig.for_model(get_config("scan2cad"))
     assert scan2cad.confidence == 0.05 and scan2cad.num_correspondences is None and scan2cad.prune_factor == 0.8
     # num_correspondences=None (evaluate / demo without --correspondences) keeps the per-config default

@@ -11,16 +11,17 @@ from miretr_fast.pipeline import load_model
 from miretr_fast.pipeline.register import shipped_weights
 
 
-def test_complete_weights_format_and_size():
-    path = shipped_weights("complete")
-    assert path is not None, "miretr_fast/weights/complete.pt is not in the package"
+@pytest.mark.parametrize("config", ["complete", "bin"])
+def test_shipped_weights_format_and_size(config):
+    path = shipped_weights(config)
+    assert path is not None, f"miretr_fast/weights/{config}.pt is not in the package"
     assert path.stat().st_size <= 25_000_000
     raw = torch.load(path, map_location="cpu", weights_only=False)
-    assert raw["config"]["name"] == "complete"
+    assert raw["config"]["name"] == config
     floats = [v for v in raw["state_dict"].values() if v.is_floating_point()]
     assert floats and all(v.dtype == torch.float16 for v in floats)
-    assert set(raw["state_dict"]) == set(MIRETR(get_config("complete")).state_dict())
-    model, info = load_model("complete", device="cpu", warn=False)
+    assert set(raw["state_dict"]) == set(MIRETR(get_config(config)).state_dict())
+    model, info = load_model(config, device="cpu", warn=False)
     assert info["trained"] and all(torch.isfinite(p).all() for p in model.parameters())
 
 
@@ -39,7 +40,23 @@ def test_complete_weights_register_a_held_out_scene(tmp_path):
     assert scene["recall"] >= 0.75 and scene["precision"] >= 0.9, scene
 
 
-@pytest.mark.parametrize("config", ["bin"])
+def test_bin_weights_register_a_held_out_scene(tmp_path):
+    """Seed 20000006 of the test families (a flange, 14 instances in a bin): with the bin config's pipeline
+    settings the weights register 9 of the 14 and report no wrong pose when shipped (the held-out MF is 38 %,
+    README)."""
+    from miretr_fast.cli import main
+
+    out = tmp_path / "eval.json"
+    assert main(["evaluate", "--config", "bin", "--split", "test", "--scenes", "1", "--base-seed", "20000006",
+                 "--device", "cpu", "--out", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert result["trained"]
+    scene = result["scenes"][0]
+    assert scene["gt"] == 14
+    assert scene["recall"] >= 0.5 and scene["precision"] >= 0.8, scene
+
+
+@pytest.mark.parametrize("config", ["robi"])
 def test_configs_without_shipped_weights_say_so(config):
     assert shipped_weights(config) is None
     with pytest.warns(UserWarning, match=f"no trained weights for config {config}"):

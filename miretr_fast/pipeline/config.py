@@ -51,6 +51,27 @@ first, then test; numbers in the commit message):
   scenes, numbers in the commit message).
   ``num_correspondences=None`` passed to :meth:`PipelineConfig.for_model` keeps the per-config default
   (``evaluate`` and ``demo`` pass None without ``--correspondences``); pass 128 for the paper's N_c.
+* ``bin`` (:data:`CONFIG_OVERRIDES`, session 16): confidence > 0.01, N_c = 256, >= 10 correspondences and
+  > 10 inliers per candidate, tau_3 = 0.4, duplicate suppression at ADD-S < 0.3 diameter. With the authors'
+  values the bin weights (step 2,091) found nothing: ``tools/diagnose_recall.py`` on two val scenes showed 9
+  GT instances with a right candidate pose, but candidates carry a median of 11 point correspondences at
+  confidence 0.05, so the 30-correspondence / 30-inlier filters removed every candidate. Swept with
+  ``tools/sweep_pipeline.py`` on the first 8 bin val scenes (seeds 10000000..10000007, 130 GT instances),
+  MR / MP / MF in % (all outputs in ``bench/results/cpu-epyc-2core-s16``)::
+
+      the authors' values (above)                                    5.8 /  13.5 /  8.2
+      confidence 0.01, N_c 256, 10 / 10                             54.6 /  26.9 / 36.1
+      + tau_3 0.4                                                   50.0 /  41.6 / 45.4
+      + tau_3 0.4, duplicates at 0.3 diameter        (adopted)      49.4 /  60.9 / 54.5
+      + tau_3 0.3 or 0.5, duplicates at 0.3 or 0.4                  50.1-46.7 / 57.5-74.8 / 54.3-56.7
+      duplicates at 0.5                                             43.7 /  66.6 / 52.8
+      N_c 384 or 512 instead of 256; 20 / 15 instead of 10 / 10     lower MF (more FP, fewer found)
+
+  The weak point matching leaves several poses per instance (281 poses for 130 GT instances at 10 / 10),
+  mostly shifted or turned copies of one placement, which ADD-S at 0.1 diameter does not merge. 0.3 may merge
+  real neighbours (bin val: 14 of 357 instance pairs below 0.2), which the measured recall includes. Test,
+  measured once after the choice (``miretr-fast evaluate --config bin --split test --scenes 10``, CPU,
+  warp): MR 32.2 %, MP 46.7 %, MF 38.1 %.
 * duplicate suppression (``duplicate_threshold = 0.1``, every config; ``None`` / 0 restores the authors'
   output): after the pruning, a kept instance whose posed model lies within ADD-S < 0.1 * diameter of a
   better-ranked one (by model-point inliers) is dropped (selection step 8). The authors' NMS compares poses by
@@ -87,7 +108,11 @@ from dataclasses import dataclass
 
 COMPLETE_INSTANCE_CONFIGS = ("complete", "scan2cad")  # configs whose instances are seen whole (see for_model)
 # per-config settings swept on the val split (module docstring); scan2cad is not measured and keeps the defaults
-CONFIG_OVERRIDES = {"complete": {"confidence": 0.02, "num_correspondences": 256}}
+CONFIG_OVERRIDES = {
+    "complete": {"confidence": 0.02, "num_correspondences": 256},
+    "bin": {"confidence": 0.01, "num_correspondences": 256, "min_correspondences": 10, "min_inliers": 10,
+            "prune_factor": 0.4, "duplicate_threshold": 0.3},
+}
 
 
 @dataclass
