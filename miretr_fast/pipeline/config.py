@@ -14,7 +14,7 @@ first, then test; numbers in the commit message):
   copies, the global top-128 went to 2-7 of the copies (complete test scenes: 51 of 92 GT instances touched,
   3 of 12 in scene 0) because the copies' best scores differ by ~0.01; one per scene superpoint touches 85.
 * configs whose instances are whole (``complete``, like Scan2CAD's inserted CAD models): tau_3 = 0.8, the
-  authors' Scan2CAD pruning factor (ROBI's 0.1 stays for ``bin`` and ``robi``): a right pose of a whole
+  authors' Scan2CAD pruning factor (ROBI's 0.1 stays for ``robi``; ``bin`` has its own, below): a right pose of a whole
   instance has ~all model points on the scene, the wrong ones (flips, shifted copies) 35-79 % of the best.
   Since that pruning removes the wrong poses, the candidate inlier filter is relaxed from 30 to 15 inliers
   (per 256-point candidate) for these configs: the model's fine correspondences have a low inlier ratio, and
@@ -67,9 +67,9 @@ first, then test; numbers in the commit message):
       duplicates at 0.5                                             43.7 /  66.6 / 52.8
       N_c 384 or 512 instead of 256; 20 / 15 instead of 10 / 10     lower MF (more FP, fewer found)
 
-  The weak point matching leaves several poses per instance (281 poses for 130 GT instances at 10 / 10),
-  mostly shifted or turned copies of one placement, which ADD-S at 0.1 diameter does not merge. 0.3 may merge
-  real neighbours (bin val: 14 of 357 instance pairs below 0.2), which the measured recall includes. Test,
+  The weak point matching leaves many more poses than instances (281 poses for 130 GT instances at 10 / 10;
+  107 with the adopted tau_3 and duplicate threshold). 0.3 can merge real neighbours (in 60 bin scenes, 14 pairs
+  of distinct instances lie closer than 0.2 diameter, see below); the measured recall includes that. Test,
   measured once after the choice (``miretr-fast evaluate --config bin --split test --scenes 10``, CPU,
   warp): MR 32.2 %, MP 46.7 %, MF 38.1 %.
 * duplicate suppression (``duplicate_threshold = 0.1``, every config; ``None`` / 0 restores the authors'
