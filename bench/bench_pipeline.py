@@ -7,8 +7,10 @@ backend: each stage runs on inputs that the previous stages produced once (with 
 timed. ``python -m bench.bench_pipeline [--device cuda] [--config bin]`` prints the per-stage table of one
 ``register`` call per backend instead (the numbers for bench/RESULTS.md; they name the device).
 
-The model is randomly initialised (fixed seed) until trained weights ship: the stage costs do not depend on
-the weights, except the selection's, which depends on how many candidates survive.
+The model carries the shipped weights of the config (``miretr_fast/weights/bin.pt`` since session 16; runs
+up to 17 timed a randomly initialised model, and the bin pipeline defaults then had N_c 128 instead of 256): the
+stage costs do not depend on the weights, except the selection's, which depends on how many candidates
+survive.
 """
 from __future__ import annotations
 
