@@ -14,6 +14,7 @@ survive.
 """
 from __future__ import annotations
 
+import contextlib
 import functools
 import importlib
 
@@ -101,14 +102,18 @@ def m_pyr(pyr):
 
 
 STAGES = ["pyramid", "backbone", "forward", "candidates", "ot", "selection", "register"]
+STAGE_COLUMNS = ("pyramid", "backbone", "transformer", "candidates", "ot", "selection")
 
 
-#: model-code variants (same math), timed beside the defaults where they matter, as (module, switch, value, backends):
-#: ``-gn-channels`` computes the GroupNorm statistics per channel (miretr_fast.reference.group_norm.STATS);
-#: ``-gn-kernels`` runs ops.group_norm's Warp kernels (statistics, fused normalise + LeakyReLU); CUDA only.
-VARIANTS = {"gn-channels": ("miretr_fast.reference.group_norm", "STATS", "channels", ("torch", "warp")),
-            "gn-kernels": ("miretr_fast.bindings.group_norm", "KERNELS", True, ("warp",))}
-VARIANT_STAGES = ("backbone", "forward", "register")
+#: code variants (same math), timed on CUDA beside the defaults where they matter, as (module, switch, value,
+#: backends, stages): ``-gn-channels`` computes the GroupNorm statistics per channel
+#: (miretr_fast.reference.group_norm.STATS); ``-gn-kernels`` runs ops.group_norm's Warp kernels (statistics,
+#: fused normalise + LeakyReLU); ``-no-grad``: ``register`` under torch.no_grad instead of torch.inference_mode
+#: (the default since session 17).
+MODEL_STAGES = ("backbone", "forward", "register")
+VARIANTS = {"gn-channels": ("miretr_fast.reference.group_norm", "STATS", "channels", ("torch", "warp"), MODEL_STAGES),
+            "gn-kernels": ("miretr_fast.bindings.group_norm", "KERNELS", True, ("warp",), MODEL_STAGES),
+            "no-grad": ("miretr_fast.pipeline.register", "INFERENCE_MODE", False, ("torch", "warp"), ("register",))}
 
 
 def _params():
@@ -118,8 +123,8 @@ def _params():
     for device in DEVICES:
         for stage in STAGES:
             backends = ["torch", "warp"]
-            if device != "cpu" and stage in VARIANT_STAGES:
-                backends += [f"{b}-{v}" for v, spec in VARIANTS.items() for b in spec[3]]
+            if device != "cpu":
+                backends += [f"{b}-{v}" for v, spec in VARIANTS.items() for b in spec[3] if stage in spec[4]]
             out += [pytest.param(stage, b, device, id=f"{stage}-{b}-{device}") for b in backends]
     return out
 
@@ -128,7 +133,7 @@ def _params():
 def test_pipeline_stage(benchmark, stage, backend, device, monkeypatch):
     base, _, variant = backend.partition("-")
     if variant:
-        module, switch, value, _ = VARIANTS[variant]
+        module, switch, value, _, _ = VARIANTS[variant]
         monkeypatch.setattr(importlib.import_module(module), switch, value)
     if device == "cpu" and base == "torch" and stage in ("pyramid", "register"):
         pytest.skip("the CPU brute-force torch pyramid of a 22k-point scene takes minutes")
@@ -145,14 +150,37 @@ def test_pipeline_stage(benchmark, stage, backend, device, monkeypatch):
             rounds=3 if device == "cpu" else None)
 
 
+@contextlib.contextmanager
+def _variant(backend: str):
+    """The base backend of a label (``warp-no-grad`` -> ``warp``) with its :data:`VARIANTS` switch set."""
+    base, _, variant = backend.partition("-")
+    if not variant:
+        yield base
+        return
+    module, switch, value, _, _ = VARIANTS[variant]
+    mod = importlib.import_module(module)
+    old = getattr(mod, switch)
+    setattr(mod, switch, value)
+    try:
+        yield base
+    finally:
+        setattr(mod, switch, old)
+
+
 def main(argv=None) -> int:
+    """Per-stage table of ``register`` per backend, the backends interleaved round by round (a drifting host
+    or GPU clock then shifts every backend alike), with the median wall time per call and its ratio to the
+    first backend's."""
     import argparse
+    import statistics
+    import time
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--device", default="cuda" if "cuda" in DEVICES else "cpu")
     p.add_argument("--config", default="bin")
-    p.add_argument("--backends", default="torch,warp")
-    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--backends", default="torch,warp", help="labels: torch, warp, or a VARIANTS label "
+                                                           "such as warp-no-grad")
+    p.add_argument("--repeats", type=int, default=3, help="rounds (each runs every backend once)")
     args = p.parse_args(argv)
     global CONFIG
     CONFIG = args.config
@@ -161,27 +189,38 @@ def main(argv=None) -> int:
     cfg = PipelineConfig.for_model(model.config)
     ref = torch.from_numpy(s.points).to(args.device)
     src = torch.from_numpy(s.model_points).to(args.device)
-    name = torch.cuda.get_device_name() if args.device.startswith("cuda") else "CPU"
+    cuda = args.device.startswith("cuda")
+    sync = torch.cuda.synchronize if cuda else (lambda: None)
+    name = torch.cuda.get_device_name() if cuda else "CPU"
+    labels = args.backends.split(",")
+    walls = {b: [] for b in labels}
+    stages = {b: [] for b in labels}
+    peaks = {}
+    for rnd in range(max(1, args.repeats) + 1):  # round 0 warms up (kernel compilation, allocator)
+        for be in labels:
+            with _variant(be) as base:
+                sync()
+                if cuda:
+                    torch.cuda.reset_peak_memory_stats()
+                t = time.perf_counter()
+                r = register(model, src, ref, cfg, device=args.device, backend=base, voxelize=False,
+                             diameter=float(s.diameter))
+                sync()
+                wall = time.perf_counter() - t
+            if rnd:
+                walls[be].append(wall)
+                stages[be].append(r.timings)
+                peaks[be] = torch.cuda.max_memory_allocated() / 2**20 if cuda else float("nan")
     case = f"bin scene (test split, seed 0, 8 instances), config {args.config}"
-    print(f"| {case} on {name} | " + " | ".join(
-        ["pyramid", "backbone", "transformer", "candidates", "ot", "selection", "total", "peak MiB"]) + " |")
-    print("|---" * 10 + "|")
-    for be in args.backends.split(","):
-        best = None
-        for _ in range(max(1, args.repeats)):
-            if args.device.startswith("cuda"):
-                torch.cuda.synchronize()
-                torch.cuda.reset_peak_memory_stats()
-            r = register(model, src, ref, cfg, device=args.device, backend=be, voxelize=False,
-                         diameter=float(s.diameter))
-            total = sum(r.timings.values())
-            if best is None or total < best[0]:
-                best = (total, dict(r.timings))
-        peak = torch.cuda.max_memory_allocated() / 2**20 if args.device.startswith("cuda") else float("nan")
-        t = best[1]
-        print(f"| {be} | " + " | ".join(f"{t[k] * 1000:.1f} ms" for k in
-                                        ("pyramid", "backbone", "transformer", "candidates", "ot", "selection"))
-              + f" | {best[0] * 1000:.1f} ms | {peak:.0f} |")
+    print(f"| {case} on {name}, median of {args.repeats} interleaved rounds | " + " | ".join(
+        list(STAGE_COLUMNS) + ["wall", f"vs {labels[0]}", "peak MiB"]) + " |")
+    print("|---" * (len(STAGE_COLUMNS) + 4) + "|")
+    ref_wall = statistics.median(walls[labels[0]])
+    for be in labels:
+        med = {k: statistics.median(t[k] for t in stages[be]) for k in STAGE_COLUMNS}
+        wall = statistics.median(walls[be])
+        print(f"| {be} | " + " | ".join(f"{med[k] * 1000:.1f} ms" for k in STAGE_COLUMNS)
+              + f" | {wall * 1000:.1f} ms | {ref_wall / wall:.2f}x | {peaks[be]:.0f} |")
     return 0
 
 

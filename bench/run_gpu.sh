@@ -9,6 +9,8 @@
 #   NO_PROFILE=1 TESTS=tests/test_poses.py BENCHES=poses:40 bash bench/run_gpu.sh   # without the overhead profile
 #   PROFILES="radius:100000 radius@64:100000 hashgrid@64:100000 knn:50000 register add inliers+s:100000" ...
 #                                                           # tools/profile_stages.py, one file each
+#   PROFILE_ARGS="--syncs" ...                              # extra profile_stages.py flags (--syncs: sync sites)
+#   REGISTER_AB="torch,warp,warp-no-grad" ...               # bench_pipeline's interleaved per-stage register table
 #   HOSTLINES="radius:100000" ...  # tools/profile_host_lines.py: throughput, latency, peer, per-line host time
 # Warp must be importable (on the GPU machine: `source .device/pN/install.sh` first). Results land in $OUT:
 # info.txt (versions, device, overhead profile), cuda-tests.log and benches.tgz (b_<name>.json, re-packed after
@@ -51,9 +53,15 @@ for prof in ${PROFILES:-}; do  # PROFILES="radius:100000 knn:50000 register add 
   extra=""; [[ $stage == *+s ]] && { stage=${stage%+s}; extra="--streamed"; }  # inliers+s: the streamed kernel
   [[ $stage == *@* ]] && { extra="--limit ${stage#*@}"; stage=${stage%@*}; }  # radius@64: neighbour limit 64
   file="$OUT/profile-${stage}${extra:+-${extra//[^a-z0-9]/}}${points:+-${prof#*:}}.txt"
-  timeout 120 python3 tools/profile_stages.py --stage "$stage" $points $extra --repeats 10 --rows 25 >"$file" 2>&1
+  timeout 120 python3 tools/profile_stages.py --stage "$stage" $points $extra --repeats 10 --rows 25 ${PROFILE_ARGS:-} >"$file" 2>&1
   grep -m1 "wall" "$file"
 done
+if [ -n "${REGISTER_AB:-}" ]; then  # REGISTER_AB="torch,warp,warp-no-grad": interleaved per-stage register table
+  echo "== register, interleaved"
+  timeout "${REGISTER_AB_LIMIT:-150}" python3 -m bench.bench_pipeline --device cuda --backends "$REGISTER_AB" \
+    --repeats "${REGISTER_AB_ROUNDS:-10}" >"$OUT/register-ab.md" 2>&1
+  cat "$OUT/register-ab.md"
+fi
 echo "== benchmarks"
 for item in ${BENCHES:-sinkhorn%B128:60 procrustes:60 poses:60 pyramid:25 neighbors.test_radius_search%100000:60 neighbors.test_knn%32:90 grid_subsample:30 data:30 train:60 kpconv:40 attention:90 geodesic:30 pipeline:90}; do
   # item = FILE[.TEST][%KEXPR]:SECONDS, e.g. neighbors.test_knn%32:60 (a + in KEXPR reads as ' or ')

@@ -77,6 +77,44 @@ def _callable(stage: str, device: str, backend: str, points: int, limit: int = 1
     return lambda: trainer.train_step(batch)
 
 
+SYNC_CALLS = ("cudaStreamSynchronize", "cudaDeviceSynchronize", "cudaMemcpyAsync", "cudaMemcpy")
+REPO_DIRS = ("miretr_fast/", "bindings/", "kernels/", "bench/")
+
+
+def _is_repo(frame: str) -> bool:
+    return any(frame.startswith(d) or "/" + d in frame for d in REPO_DIRS) and ".py(" in frame
+
+
+def _repo_frame(event) -> str:
+    """The two innermost repository functions above ``event`` (the profiler's Python function events, or a
+    frame stack where the torch version records one), e.g. ``selection.py(86): _indices < (173): _select``."""
+    found = []
+    e = event
+    while e is not None and len(found) < 2:
+        frames = list(e.stack or ()) or [e.name]
+        for frame in frames:
+            if _is_repo(frame) and len(found) < 2:
+                found.append(frame.rsplit("main/", 1)[-1])
+        e = e.cpu_parent
+    return " < ".join(found) or "?"
+
+
+def sync_sites(events, rows: int) -> str:
+    """Markdown table: per (runtime call, source line), the count and the host milliseconds inside."""
+    acc = {}
+    for e in events:
+        if e.name in SYNC_CALLS:
+            key = (e.name, _repo_frame(e))
+            n, ms = acc.get(key, (0, 0.0))
+            acc[key] = (n + 1, ms + e.time_range.elapsed_us() / 1e3)
+    lines = ["| call | source | count | host ms |", "|---|---|---:|---:|"]
+    for (name, frame), (n, ms) in sorted(acc.items(), key=lambda kv: -kv[1][1])[:rows]:
+        lines.append(f"| {name} | {frame} | {n} | {ms:.2f} |")
+    total = sum(ms for _, ms in acc.values())
+    lines.append(f"| all | | {sum(n for n, _ in acc.values())} | {total:.2f} |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -89,6 +127,9 @@ def main(argv=None) -> int:
     p.add_argument("--rows", type=int, default=30)
     p.add_argument("--python", action="store_true",
                    help="also cProfile the calls: Python functions by own time (where host time goes)")
+    p.add_argument("--syncs", action="store_true",
+                   help="also the host synchronisations and copies by the repository line that caused them, "
+                        "with the time the host spent in them (CUDA)")
     args = p.parse_args(argv)
     if args.streamed:
         from miretr_fast.bindings import poses as bpo  # noqa: PLC0415
@@ -121,6 +162,13 @@ def main(argv=None) -> int:
         py.disable()
         print(f"\n## Python functions by own time ({args.repeats} calls, cProfile)\n")
         pstats.Stats(py, stream=sys.stdout).sort_stats("tottime").print_stats(args.rows)
+    if args.syncs and cuda:
+        with profile(activities=activities, with_stack=True) as sprof:
+            for _ in range(args.repeats):
+                run()
+            sync()
+        print(f"\n## host synchronisations and copies by source line (totals over {args.repeats} calls)\n")
+        print(sync_sites(sprof.events(), args.rows))
     events = prof.events()
     kernels = [e for e in events if e.device_type == DeviceType.CUDA]
     gpu_ms = sum(e.time_range.elapsed_us() for e in kernels) / 1e3 / args.repeats

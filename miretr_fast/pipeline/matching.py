@@ -71,5 +71,6 @@ def point_correspondences(log_assignment: torch.Tensor, cand: Candidates, ref_po
     c, a, b = sel.nonzero(as_tuple=True)  # row-major: sorted by candidate
     ri, si = cand.ref_idx[c, a], cand.src_idx[c, b]
     scores = log_assignment[c, a, b].exp()
-    lengths = torch.bincount(c, minlength=len(cand)) if len(cand) else c.new_zeros(0)
+    # a scatter, not bincount: on CUDA bincount reads the maximum back to the host
+    lengths = torch.zeros(len(cand), dtype=torch.int64, device=c.device).scatter_add_(0, c, torch.ones_like(c))
     return PointCorrespondences(c, ri, si, ref_points[ri], src_points[si], scores, lengths)

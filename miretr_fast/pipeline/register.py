@@ -185,12 +185,17 @@ def stage_backends(backend, device) -> dict:
     raise TypeError(f"backend must be None, a name, 'auto' or a dict, got {type(backend).__name__}")
 
 
-@torch.no_grad()
+#: ``register`` runs under ``torch.inference_mode`` (no autograd bookkeeping per op: less host time per op,
+#: which bounds a CUDA registration); False: under ``torch.no_grad``. The returned tensors are then inference
+#: tensors: read them freely, but ``.clone()`` one before using it in autograd.
+INFERENCE_MODE = True
+
+
 def register(model: MIRETR, model_points, scene_points, config: PipelineConfig | None = None, device=None,
              backend: str | None = None, voxelize: bool = True, diameter: float | None = None,
              neighbor_limits=DEFAULT_NEIGHBOR_LIMITS, return_outputs: bool = False) -> Registration:
     """Register every instance of ``model_points`` (M, 3) in ``scene_points`` (N, 3) (metres, the model
-    config's units).
+    config's units). Runs without autograd (:data:`INFERENCE_MODE`).
 
     Args:
         model: a :class:`~miretr_fast.model.MIRETR` (put in eval mode here).
@@ -202,6 +207,13 @@ def register(model: MIRETR, model_points, scene_points, config: PipelineConfig |
         diameter: the model's diameter for NMS (default: that of ``model_points``).
         neighbor_limits: KPConv neighbour limits per stage (the training data's by default).
     """
+    with torch.inference_mode() if INFERENCE_MODE else torch.no_grad():
+        return _register(model, model_points, scene_points, config, device, backend, voxelize, diameter,
+                         neighbor_limits, return_outputs)
+
+
+def _register(model, model_points, scene_points, config, device, backend, voxelize, diameter, neighbor_limits,
+              return_outputs) -> Registration:
     mcfg = model.config
     cfg = config or PipelineConfig.for_model(mcfg)
     device = torch.device(device) if device is not None else next(model.parameters()).device

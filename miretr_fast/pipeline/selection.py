@@ -77,14 +77,22 @@ class Instances:
         return T
 
 
-def _segments(lengths: torch.Tensor) -> torch.Tensor:
-    return torch.repeat_interleave(torch.arange(lengths.numel(), device=lengths.device), lengths)
+def _segments(lengths: torch.Tensor, total: int) -> torch.Tensor:
+    """(total,) segment index of each stacked row; ``total`` = ``lengths.sum()``, given so that CUDA need not
+    read it back."""
+    return torch.repeat_interleave(torch.arange(lengths.numel(), device=lengths.device), lengths, output_size=total)
 
 
-def _keep_segments(keep: torch.Tensor, lengths: torch.Tensor, *arrays):
-    """Drop the segments where ``keep`` is False from stacked arrays."""
-    sel = keep[_segments(lengths)]
-    return (lengths[keep],) + tuple(a[sel] for a in arrays)
+def _indices(keep: torch.Tensor) -> torch.Tensor:
+    """(n,) int64 positions where the bool ``keep`` is True: the one host synchronisation of a filter step;
+    every array of the step is then gathered with it (a boolean index would synchronise once per array)."""
+    return torch.nonzero(keep).squeeze(1)
+
+
+def _keep_segments(kept: torch.Tensor, keep: torch.Tensor, lengths: torch.Tensor, *arrays):
+    """The segments ``kept`` (= ``_indices(keep)``) of stacked arrays, with their lengths."""
+    rows = _indices(keep[_segments(lengths, arrays[0].shape[0])])
+    return (lengths[kept],) + tuple(a[rows] for a in arrays)
 
 
 def greedy_nms(dist: np.ndarray, threshold: float) -> np.ndarray:
@@ -182,7 +190,8 @@ def _select(src, ref, weights, lengths, model_points, scene_points, diameter, cf
 
     # 1. enough correspondences
     keep = lengths >= cfg.min_correspondences
-    counts["enough_correspondences"] = int(keep.sum())
+    kept = _indices(keep)
+    counts["enough_correspondences"] = int(kept.numel())
     if counts["enough_correspondences"] == 0:
         if src.shape[0] < 3:
             return _empty(dtype, device, counts)
@@ -196,32 +205,34 @@ def _select(src, ref, weights, lengths, model_points, scene_points, diameter, cf
         return Instances(R, t, inl, inl.to(dtype) / model_points.shape[0],
                          ops.count_inliers(R, t, src, ref, tau, backend=backend), src, ref,
                          torch.zeros(src.shape[0], dtype=torch.int64, device=device), counts)
-    lengths, src, ref, weights, keys = _keep_segments(keep, lengths, src, ref, weights, keys)
-    ids = ids[keep]
+    lengths, src, ref, weights, keys = _keep_segments(kept, keep, lengths, src, ref, weights, keys)
+    ids = ids[kept]
 
     # 2. Procrustes, inlier filter
     R, t = ops.weighted_procrustes(src, ref, weights, lengths, backend=backend)
     R, t, n_in = ops.refine_poses(R, t, src, ref, weights, lengths, tau, 0, backend=backend)
     keep = n_in > cfg.min_inliers
-    counts["inliers_fit"] = int(keep.sum())
+    kept = _indices(keep)
+    counts["inliers_fit"] = int(kept.numel())
     if rec is not None:
         rec("fit_all", ids, R, t, inliers=n_in.clone())
-    if not bool(keep.any()):
+    if kept.numel() == 0:
         return _empty(dtype, device, counts)
-    R, t, ids = R[keep], t[keep], ids[keep]
-    lengths, src, ref, weights, keys = _keep_segments(keep, lengths, src, ref, weights, keys)
+    R, t, ids = R[kept], t[kept], ids[kept]
+    lengths, src, ref, weights, keys = _keep_segments(kept, keep, lengths, src, ref, weights, keys)
     if rec is not None:
         rec("fit", ids, R, t)
 
     # 3. refinement, inlier filter
     R, t, n_in = ops.refine_poses(R, t, src, ref, weights, lengths, tau, cfg.refine_iters, backend=backend)
     keep = n_in > cfg.min_inliers
-    counts["inliers_refined"] = int(keep.sum())
-    if not bool(keep.any()):
+    kept = _indices(keep)
+    counts["inliers_refined"] = int(kept.numel())
+    if kept.numel() == 0:
         return _empty(dtype, device, counts)
-    R, t, ids = R[keep], t[keep], ids[keep]
-    lengths, src, ref, weights, keys = _keep_segments(keep, lengths, src, ref, weights, keys)
-    seg = _segments(lengths)
+    R, t, ids = R[kept], t[kept], ids[kept]
+    lengths, src, ref, weights, keys = _keep_segments(kept, keep, lengths, src, ref, weights, keys)
+    seg = _segments(lengths, src.shape[0])
     if rec is not None:
         rec("refined", ids, R, t)
 
@@ -235,8 +246,9 @@ def _select(src, ref, weights, lengths, model_points, scene_points, diameter, cf
 
     # 5. NMS by ADD / diameter
     dist = ops.pairwise_add(R, t, model_points, backend=backend) / float(diameter)
-    cluster = torch.from_numpy(greedy_nms(dist.cpu().numpy(), cfg.nms_threshold)).to(device)
-    num_clusters = int(cluster.max()) + 1
+    cluster_np = greedy_nms(dist.cpu().numpy(), cfg.nms_threshold)
+    cluster = torch.from_numpy(cluster_np).to(device)
+    num_clusters = int(cluster_np.max()) + 1
     counts["clusters"] = num_clusters
     leader = torch.zeros(num_clusters, dtype=torch.int64, device=device)
     leader.scatter_reduce_(0, cluster, torch.arange(cluster.numel(), device=device), "amin", include_self=False)
@@ -249,7 +261,9 @@ def _select(src, ref, weights, lengths, model_points, scene_points, diameter, cf
     merged_key = corr_cluster * width + keys
     _, first = _unique_first(merged_key)  # sorted by merged key -> grouped by cluster
     m_src, m_ref, m_w, m_cluster = src[first], ref[first], weights[first], corr_cluster[first]
-    m_len = torch.bincount(m_cluster, minlength=num_clusters)
+    # a scatter, not bincount: on CUDA bincount reads the maximum back to the host
+    m_len = torch.zeros(num_clusters, dtype=torch.int64, device=device).scatter_add_(
+        0, m_cluster, torch.ones_like(m_cluster))
 
     # 6. refit each cluster from its leader
     R, t, _ = ops.refine_poses(R[leader], t[leader], m_src, m_ref, m_w, m_len, tau, cfg.cluster_refine_iters + 1,
@@ -259,13 +273,13 @@ def _select(src, ref, weights, lengths, model_points, scene_points, diameter, cf
     # 7. pruning by model-point inliers
     inl = model_point_inliers(R, t, model_points, scene_points, tau, backend, neighbor_backend)
     keep = inl > cfg.prune_factor * inl.max()
-    counts["kept"] = int(keep.sum())
+    kept = _indices(keep)
+    counts["kept"] = int(kept.numel())
     if rec is not None:
         rec("merged", ids, R, t, inliers=inl.clone())
 
     # 8. duplicate suppression by ADD-S among the kept instances, ranked by model-point inliers (as the output)
-    if cfg.duplicate_threshold and int(keep.sum()) > 1:
-        kept = torch.nonzero(keep).flatten()
+    if cfg.duplicate_threshold and kept.numel() > 1:
         kept = kept[torch.sort(-inl[kept], stable=True).indices]  # best first, the output's order
         pts = model_points
         if pts.shape[0] > DUPLICATE_POINTS:
@@ -275,22 +289,24 @@ def _select(src, ref, weights, lengths, model_points, scene_points, diameter, cf
         d = torch.maximum(d, d.T)  # both posed models cover the other
         dup_cluster = greedy_nms(d.cpu().numpy(), float(cfg.duplicate_threshold))
         leaders = np.unique(dup_cluster, return_index=True)[1]  # the best of each group survives
+        survivors = kept[torch.from_numpy(leaders).to(device)]
         keep = torch.zeros_like(keep)
-        keep[kept[torch.from_numpy(leaders).to(device)]] = True
-    counts["duplicates"] = counts["kept"] - int(keep.sum())
+        keep[survivors] = True
+        kept = torch.sort(survivors).values  # ascending, as _indices(keep) would give them
+    counts["duplicates"] = counts["kept"] - int(kept.numel())
     if rec is not None:
-        rec("deduplicated", ids[keep], R[keep], t[keep], inliers=inl[keep].clone())
-    R, t, inl, votes, ids = R[keep], t[keep], inl[keep], votes[keep], ids[keep]
+        rec("deduplicated", ids[kept], R[kept], t[kept], inliers=inl[kept].clone())
+    R, t, inl, votes, ids = R[kept], t[kept], inl[kept], votes[kept], ids[kept]
     new_id = torch.cumsum(keep.long(), 0) - 1
-    corr_keep = keep[m_cluster]
+    corr_rows = _indices(keep[m_cluster])
     order = torch.sort(-inl, stable=True).indices
     R, t, inl, votes, ids = R[order], t[order], inl[order], votes[order], ids[order]
     rank = torch.empty_like(order)
     rank[order] = torch.arange(order.numel(), device=device)
     if rec is not None:
         rec("kept", ids, R, t, inliers=inl.clone())
-    return Instances(R, t, inl, inl.to(dtype) / model_points.shape[0], votes, m_src[corr_keep], m_ref[corr_keep],
-                     rank[new_id[m_cluster[corr_keep]]], counts)
+    return Instances(R, t, inl, inl.to(dtype) / model_points.shape[0], votes, m_src[corr_rows], m_ref[corr_rows],
+                     rank[new_id[m_cluster[corr_rows]]], counts)
 
 
 def _unique_first(keys: torch.Tensor):
