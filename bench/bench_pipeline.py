@@ -26,7 +26,7 @@ from bench.harness import DEVICES, QUICK, measure
 from miretr_fast import ops
 from miretr_fast.pipeline import PipelineConfig, instance_candidates, load_model, predicted_masks
 from miretr_fast.pipeline.matching import candidate_scores, optimal_transport, point_correspondences
-from miretr_fast.pipeline.register import DEFAULT_NEIGHBOR_LIMITS, register
+from miretr_fast.pipeline.register import DEFAULT_NEIGHBOR_LIMITS, register, superpoint_matching_settings
 from miretr_fast.pipeline.selection import select_instances
 
 CONFIG = "tiny" if QUICK else "bin"
@@ -55,7 +55,7 @@ def _state(device: str):
     with miretr_fast.use_backend("warp"), torch.no_grad():
         pyr = pyr_fn()
         feats0 = pyr.points[0].new_ones((pyr.points[0].shape[0], 1))
-        out = model({"pyramid": pyr})
+        out = model({"pyramid": pyr, "matching": superpoint_matching_settings(cfg, model.config)})
         masks = predicted_masks(out, cfg.mask_threshold)
         cand = instance_candidates(out, out["corr_ref"], out["corr_src"], masks,
                                    model.config.matching.max_candidate_points, cfg.seed)
@@ -72,8 +72,8 @@ def _stage_fn(stage: str, st: dict):
         return st["pyr_fn"]
     if stage == "backbone":
         return lambda: m.backbone(st["feats0"], m_pyr(st["pyr"]))
-    if stage == "forward":  # backbone + transformer
-        return lambda: m({"pyramid": st["pyr"]})
+    if stage == "forward":  # backbone + transformer (and the pipeline's superpoint matching)
+        return lambda: m({"pyramid": st["pyr"], "matching": superpoint_matching_settings(cfg, m.config)})
     if stage == "candidates":
         return lambda: instance_candidates(out, out["corr_ref"], out["corr_src"], st["masks"],
                                            m.config.matching.max_candidate_points, cfg.seed)
@@ -109,11 +109,13 @@ STAGE_COLUMNS = ("pyramid", "backbone", "transformer", "candidates", "ot", "sele
 #: backends, stages): ``-gn-channels`` computes the GroupNorm statistics per channel
 #: (miretr_fast.reference.group_norm.STATS); ``-gn-kernels`` runs ops.group_norm's Warp kernels (statistics,
 #: fused normalise + LeakyReLU); ``-no-grad``: ``register`` under torch.no_grad instead of torch.inference_mode
-#: (the default since session 17).
+#: (the default since session 17); ``-topk``: torch.topk instead of the sort-based selection of
+#: miretr_fast.reference.topk (the default on CUDA since session 17).
 MODEL_STAGES = ("backbone", "forward", "register")
 VARIANTS = {"gn-channels": ("miretr_fast.reference.group_norm", "STATS", "channels", ("torch", "warp"), MODEL_STAGES),
             "gn-kernels": ("miretr_fast.bindings.group_norm", "KERNELS", True, ("warp",), MODEL_STAGES),
-            "no-grad": ("miretr_fast.pipeline.register", "INFERENCE_MODE", False, ("torch", "warp"), ("register",))}
+            "no-grad": ("miretr_fast.pipeline.register", "INFERENCE_MODE", False, ("torch", "warp"), ("register",)),
+            "topk": ("miretr_fast.reference.topk", "SORTED", False, ("warp",), ("forward", "candidates", "register"))}
 
 
 def _params():

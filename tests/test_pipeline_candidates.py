@@ -194,6 +194,7 @@ def test_register_uses_the_capped_superpoint_matching(tiny_model):
     a = tiny_model.register(model, scene, backend="torch", return_outputs=True)
     anchors = a.outputs["candidates"].ref_anchor
     assert anchors.unique().numel() == anchors.numel()  # default: one candidate per scene superpoint
+    assert torch.equal(anchors, a.outputs["model"]["corr_ref"])  # the forward ran the pipeline's matching once
     cfg = PipelineConfig.for_model(tiny_model.config, superpoint_per_ref=None)
     b = tiny_model.register(model, scene, config=cfg, backend="torch", return_outputs=True)
     assert torch.equal(b.outputs["candidates"].ref_anchor, b.outputs["model"]["corr_ref"])  # the model's top-k

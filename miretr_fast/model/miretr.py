@@ -30,7 +30,10 @@ Deviations from the authors' code (see also :mod:`miretr_fast.model.losses`):
 Batch format (a dict; ``batch["pyramid"]`` may instead hold an object or dict with the same lists):
 ``points``, ``lengths``, ``neighbors``, ``subsampling``, ``upsampling`` -- lists over the 4 stages as
 :func:`miretr_fast.ops.precompute_pyramid` returns them, with 2 clouds per stage (scene, then model);
-optional ``features`` (N0, 1) (default: ones); optional ``transforms`` (I, 4, 4) GT poses model -> scene
+optional ``features`` (N0, 1) (default: ones); optional ``matching``, a dict of the superpoint matching's
+``num_correspondences`` (default: the config's N_c) and ``per_ref`` (see
+:func:`~miretr_fast.model.superpoint_matching`; default None, the global top N_c), as the inference pipeline
+sets them; optional ``transforms`` (I, 4, 4) GT poses model -> scene
 (or the collate's ``poses`` list of one pair). When the batch holds the collate's ``gt`` list
 (:func:`miretr_fast.data.collate.collate`), its superpoint correspondences, overlaps and instance labels are
 used; otherwise :func:`~miretr_fast.model.losses.build_targets` derives them from the poses.
@@ -45,6 +48,7 @@ from torch import nn
 from miretr_fast import ops
 from miretr_fast.reference.gather import gather_rows
 from miretr_fast.reference.random_keys import uniform_keys
+from miretr_fast.reference.topk import topk
 from miretr_fast.nn.geometric_embedding import GeodesicEmbedding, GeometricStructureEmbedding
 from miretr_fast.nn.optimal_transport import LearnableLogOptimalTransport
 
@@ -134,7 +138,7 @@ def build_candidates(ref_knn, src_knn, ref_neighbor_masks, ref_patches, src_patc
         width = min(max_points, pidx.shape[1])
         key = uniform_keys(tuple(pidx.shape), generator, pidx.device)
         key = torch.where(pmsk, key, torch.full_like(key, -1.0))
-        top, sel = key.topk(width, dim=1)
+        top, sel = topk(key, width, dim=1)
         ok = top >= 0
         return torch.where(ok, pidx.gather(1, sel), torch.full_like(sel, num_points)), ok
 
@@ -156,7 +160,7 @@ class MIRETR(nn.Module):
         ``ref_point_to_node`` (Nr,), ``src_point_to_node`` (Ns,);
       - ``mask_logits``: list of N_t (N, k) logits; ``masks``: list of N_t (N, k) bool attend-masks
         (``masks[-1]`` at the transformer's threshold); ``geodesic`` (N, k) scene geodesic distances;
-      - ``corr_ref``, ``corr_src``, ``corr_scores``: the top N_c superpoint correspondences;
+      - ``corr_ref``, ``corr_src``, ``corr_scores``: the top N_c superpoint correspondences (``batch["matching"]``);
       - with ``batch["transforms"]``: ``targets`` (:class:`~miretr_fast.model.losses.Targets`),
         ``gt_corr_sel`` (indices of the sampled GT correspondences) and ``candidates`` (dict with
         ``ref_idx``, ``ref_masks``, ``src_idx``, ``src_masks``, ``log_assignment`` (P, A+1, B+1), ``labels``).
@@ -243,9 +247,11 @@ class MIRETR(nn.Module):
             "ref_point_to_node": p2n[:nr], "src_point_to_node": p2n[nr:] - n,
             "mask_logits": t["mask_logits"], "masks": t["masks"], "geodesic": geodesic,
         }
+        match = (batch.get("matching") if isinstance(batch, dict) else None) or {}
         out["corr_ref"], out["corr_src"], out["corr_scores"] = superpoint_matching(
-            out["ref_node_feats"], out["src_node_feats"], cfg.matching.num_correspondences,
-            out["ref_node_masks"], out["src_node_masks"])
+            out["ref_node_feats"], out["src_node_feats"],
+            int(match.get("num_correspondences") or cfg.matching.num_correspondences),
+            out["ref_node_masks"], out["src_node_masks"], per_ref=match.get("per_ref"))
 
         transforms = batch_transforms(batch)
         if transforms is not None:

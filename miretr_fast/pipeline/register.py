@@ -20,7 +20,7 @@ import torch
 
 import miretr_fast
 from miretr_fast import ops
-from miretr_fast.model import MIRETR, MIRETRConfig, get_config, superpoint_matching
+from miretr_fast.model import MIRETR, MIRETRConfig, get_config
 
 from .candidates import instance_candidates, predicted_masks
 from .config import PipelineConfig
@@ -161,6 +161,13 @@ def cloud_diameter(points: torch.Tensor, max_points: int = 4096) -> float:
 BACKEND_STAGES = ("pyramid", "model", "ot", "selection")
 
 
+def superpoint_matching_settings(cfg: PipelineConfig, mcfg: MIRETRConfig) -> dict:
+    """The model batch's ``matching`` entry for the pipeline settings: N_c (the pipeline's, else the model
+    config's) and the per-scene-superpoint cap."""
+    num = cfg.num_correspondences if cfg.num_correspondences is not None else mcfg.matching.num_correspondences
+    return {"num_correspondences": int(num), "per_ref": cfg.superpoint_per_ref}
+
+
 def stage_backends(backend, device) -> dict:
     """Backend per stage group (``pyramid``, ``model`` = backbone + transformer, ``ot``, ``selection``).
 
@@ -241,7 +248,7 @@ def _register(model, model_points, scene_points, config, device, backend, voxeli
         post = model.backbone.register_forward_hook(lambda *a: marks.__setitem__("b1", timer.now()))
         try:
             t0 = timer.now()
-            out = model({"pyramid": pyr})
+            out = model({"pyramid": pyr, "matching": superpoint_matching_settings(cfg, mcfg)})
             t1 = timer.now()
         finally:
             pre.remove()
@@ -254,13 +261,7 @@ def _register(model, model_points, scene_points, config, device, backend, voxeli
         with miretr_fast.use_backend(be["ot"]):
             with timer.stage("candidates"):
                 masks = predicted_masks(out, cfg.mask_threshold)
-                ref_anchor, src_anchor = out["corr_ref"], out["corr_src"]  # the model's global top-N_c
-                if cfg.num_correspondences is not None or cfg.superpoint_per_ref is not None:
-                    num = cfg.num_correspondences if cfg.num_correspondences is not None \
-                        else mcfg.matching.num_correspondences
-                    ref_anchor, src_anchor, _ = superpoint_matching(
-                        out["ref_node_feats"], out["src_node_feats"], int(num), out["ref_node_masks"],
-                        out["src_node_masks"], per_ref=cfg.superpoint_per_ref)
+                ref_anchor, src_anchor = out["corr_ref"], out["corr_src"]  # at the pipeline's matching settings
                 cand = instance_candidates(out, ref_anchor, src_anchor, masks,
                                            mcfg.matching.max_candidate_points, cfg.seed)
             with timer.stage("ot"):
