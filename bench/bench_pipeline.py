@@ -206,7 +206,7 @@ def main(argv=None) -> int:
                     torch.cuda.reset_peak_memory_stats()
                 t = time.perf_counter()
                 r = register(model, src, ref, cfg, device=args.device, backend=base, voxelize=False,
-                             diameter=float(s.diameter))
+                             diameter=float(s.diameter), time_stages=True)
                 sync()
                 wall = time.perf_counter() - t
             if rnd:

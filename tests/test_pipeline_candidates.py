@@ -103,11 +103,12 @@ def tiny_model():
 
 def test_register_end_to_end_and_deterministic(tiny_model):
     model, scene = small_scene()
-    a = tiny_model.register(model, scene, backend="warp")
+    a = tiny_model.register(model, scene, backend="warp", time_stages=True)
     b = tiny_model.register(model, scene, backend="warp")
     assert a.poses.shape == (len(a), 4, 4) and a.scores.shape == (len(a),)
     assert set(a.timings) == {"pyramid", "backbone", "transformer", "candidates", "ot", "selection"}
     assert all(v >= 0 for v in a.timings.values())
+    assert set(b.timings) == {"total"} and b.timings["total"] > 0  # no per-stage synchronisation by default
     assert torch.equal(a.poses, b.poses)
     if len(a):
         R = a.poses[:, :3, :3]

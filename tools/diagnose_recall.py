@@ -70,7 +70,7 @@ def register_capturing_ot(model, item, pcfg, backend, device):
     try:
         res = register_module.register(model, item["model_points"], item["points"], pcfg, device=device,
                                        backend=backend, voxelize=False, diameter=float(item["diameter"]),
-                                       return_outputs=True)
+                                       return_outputs=True, time_stages=True)
     finally:
         register_module.optimal_transport = original
     return res, captured

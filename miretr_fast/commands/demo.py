@@ -73,7 +73,8 @@ def run(args: argparse.Namespace) -> int:
           + (f"; the paper uses {model.config.matching.num_correspondences}: --correspondences "
              f"{model.config.matching.num_correspondences}" if n_c else ""))
     res = register_points(model, scene.model_points, scene.points, pcfg,
-                          device=device, backend=args.backend, voxelize=False, diameter=scene.diameter)
+                          device=device, backend=args.backend, voxelize=False, diameter=scene.diameter,
+                          time_stages=True)
     poses = res.poses.numpy()
     match = metrics.registration_matches(poses, scene.poses, scene.model_points, bool(scene.symmetric),
                                          float(scene.diameter), data_cfg.rte_threshold)

@@ -87,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
         item = ds[i]
         res = register_points(model, item["model_points"], item["points"], pcfg, device=device,
                               backend=args.backend, voxelize=False, diameter=float(item["diameter"]),
-                              return_outputs=True)
+                              return_outputs=True, time_stages=True)
         inst = res.instances
         ir = metrics.inlier_ratio(inst.corr_src, inst.corr_ref, item["poses"], data_cfg.ir_radius)
         p, r = meter.update(res.poses.numpy(), item["poses"], item["model_points"], bool(item["symmetric"]),

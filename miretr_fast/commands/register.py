@@ -50,7 +50,8 @@ def run(args: argparse.Namespace) -> int:
     if not info["trained"]:
         print(f"warning: {info['message']}", file=sys.stderr)
     res = register_points(model, model_m, scene_m, PipelineConfig.for_model(model.config, seed=args.seed),
-                          device=device, backend=args.backend, voxelize=True, diameter=diameter)
+                          device=device, backend=args.backend, voxelize=True, diameter=diameter,
+                          time_stages=True)
     poses = res.poses.numpy().copy()
     poses[:, :3, 3] /= args.scale
     print(f"{len(res)} instance(s) of {args.model} in {args.scene} ({len(scene_pts)} scene points, device "

@@ -97,18 +97,22 @@ def best_device() -> torch.device:
 
 # ---------------------------------------------------------------------------------------------- timing
 class StageTimer:
-    """Wall-clock seconds per stage, synchronising CUDA at the boundaries."""
+    """Wall-clock seconds per stage, synchronising CUDA at the boundaries; when not ``enabled`` it records
+    nothing and never synchronises."""
 
-    def __init__(self, device: torch.device):
-        self.device, self.times = torch.device(device), {}
+    def __init__(self, device: torch.device, enabled: bool = True):
+        self.device, self.times, self.enabled = torch.device(device), {}, bool(enabled)
 
     def now(self) -> float:
-        if self.device.type == "cuda":
+        if self.enabled and self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
         return time.perf_counter()
 
     @contextmanager
     def stage(self, name: str):
+        if not self.enabled:
+            yield
+            return
         t = self.now()
         yield
         self.times[name] = self.times.get(name, 0.0) + self.now() - t
@@ -118,7 +122,8 @@ class StageTimer:
 class Registration:
     """The instances found: ``poses`` (K, 4, 4) float64 CPU model -> scene, best first; ``scores`` (K,) =
     model-point inlier fraction; ``inliers`` (K,) model points with a scene point within r_m; ``votes`` (K,)
-    global-vote inliers; ``timings`` seconds per stage (:data:`STAGES`); ``instances`` the device-side
+    global-vote inliers; ``timings`` seconds per stage (:data:`STAGES`) with ``time_stages``, else only the
+    ``total`` wall time of the call; ``instances`` the device-side
     :class:`Instances`; ``outputs`` (with ``return_outputs``) the model outputs and predicted masks."""
 
     poses: torch.Tensor
@@ -200,7 +205,8 @@ INFERENCE_MODE = True
 
 def register(model: MIRETR, model_points, scene_points, config: PipelineConfig | None = None, device=None,
              backend: str | None = None, voxelize: bool = True, diameter: float | None = None,
-             neighbor_limits=DEFAULT_NEIGHBOR_LIMITS, return_outputs: bool = False) -> Registration:
+             neighbor_limits=DEFAULT_NEIGHBOR_LIMITS, return_outputs: bool = False,
+             time_stages: bool = False) -> Registration:
     """Register every instance of ``model_points`` (M, 3) in ``scene_points`` (N, 3) (metres, the model
     config's units). Runs without autograd (:data:`INFERENCE_MODE`).
 
@@ -213,21 +219,28 @@ def register(model: MIRETR, model_points, scene_points, config: PipelineConfig |
             the synthetic scenes, so the pyramid equals the training collate's).
         diameter: the model's diameter for NMS (default: that of ``model_points``).
         neighbor_limits: KPConv neighbour limits per stage (the training data's by default).
+        time_stages: time every stage of :data:`STAGES` into ``Registration.timings``; on CUDA that
+            synchronises the device at each stage boundary (~12 times), so it is off by default and the
+            timings hold only the ``total``.
     """
+    start = time.perf_counter()
     with torch.inference_mode() if INFERENCE_MODE else torch.no_grad():
-        return _register(model, model_points, scene_points, config, device, backend, voxelize, diameter,
-                         neighbor_limits, return_outputs)
+        reg = _register(model, model_points, scene_points, config, device, backend, voxelize, diameter,
+                        neighbor_limits, return_outputs, time_stages)
+    if not time_stages:
+        reg.timings = {"total": time.perf_counter() - start}  # the results are on the host: nothing in flight
+    return reg
 
 
 def _register(model, model_points, scene_points, config, device, backend, voxelize, diameter, neighbor_limits,
-              return_outputs) -> Registration:
+              return_outputs, time_stages) -> Registration:
     mcfg = model.config
     cfg = config or PipelineConfig.for_model(mcfg)
     device = torch.device(device) if device is not None else next(model.parameters()).device
     model.eval()
     src0 = _cloud(model_points, "model_points", device)
     ref0 = _cloud(scene_points, "scene_points", device)
-    timer = StageTimer(device)
+    timer = StageTimer(device, time_stages)
     v = float(mcfg.voxel_size)
     be = stage_backends(backend, device)
     # _cloud checked the user's clouds (shape, dtype, finite): the ops below need not read them again
@@ -243,18 +256,11 @@ def _register(model, model_points, scene_points, config, device, backend, voxeli
         diameter = cloud_diameter(pts[int(lens[0]):])
 
     with miretr_fast.use_backend(be["model"]):
-        marks = {}
-        pre = model.backbone.register_forward_pre_hook(lambda *a: marks.__setitem__("b0", timer.now()))
-        post = model.backbone.register_forward_hook(lambda *a: marks.__setitem__("b1", timer.now()))
-        try:
-            t0 = timer.now()
-            out = model({"pyramid": pyr, "matching": superpoint_matching_settings(cfg, mcfg)})
-            t1 = timer.now()
-        finally:
-            pre.remove()
-            post.remove()
-        timer.times["backbone"] = marks["b1"] - marks["b0"]
-        timer.times["transformer"] = (t1 - t0) - timer.times["backbone"]
+        batch = {"pyramid": pyr, "matching": superpoint_matching_settings(cfg, mcfg)}
+        if time_stages:
+            out = _timed_forward(model, batch, timer)
+        else:
+            out = model(batch)
 
     # the op inputs below are the model's outputs: no value re-checks (each a host synchronisation on CUDA)
     with ops.trusted_inputs():
@@ -281,6 +287,23 @@ def _register(model, model_points, scene_points, config, device, backend, voxeli
                    "diameter": diameter}
     return Registration(inst.poses.double().cpu(), inst.scores.cpu(), inst.inliers.cpu(), inst.votes.cpu(),
                         {s: timer.times.get(s, 0.0) for s in STAGES}, inst, outputs)
+
+
+def _timed_forward(model: MIRETR, batch: dict, timer: StageTimer) -> dict:
+    """``model(batch)``, its backbone and the rest (``transformer``) timed into ``timer``."""
+    marks = {}
+    pre = model.backbone.register_forward_pre_hook(lambda *a: marks.__setitem__("b0", timer.now()))
+    post = model.backbone.register_forward_hook(lambda *a: marks.__setitem__("b1", timer.now()))
+    try:
+        t0 = timer.now()
+        out = model(batch)
+        t1 = timer.now()
+    finally:
+        pre.remove()
+        post.remove()
+    timer.times["backbone"] = marks["b1"] - marks["b0"]
+    timer.times["transformer"] = (t1 - t0) - timer.times["backbone"]
+    return out
 
 
 def _register_method(self: MIRETR, model_points, scene_points, **kwargs) -> Registration:
