@@ -111,7 +111,7 @@ STAGE_COLUMNS = ("pyramid", "backbone", "transformer", "candidates", "ot", "sele
 #: fused normalise + LeakyReLU); ``-no-grad``: ``register`` under torch.no_grad instead of torch.inference_mode
 #: (the default since session 17); ``-topk``: torch.topk instead of the sort-based selection of
 #: miretr_fast.reference.topk (the default on CUDA since session 17).
-MODEL_STAGES = ("backbone", "forward", "register")
+MODEL_STAGES = ("backbone", "forward")  # run 17 timed the GroupNorm variants in register too: no gain
 VARIANTS = {"gn-channels": ("miretr_fast.reference.group_norm", "STATS", "channels", ("torch", "warp"), MODEL_STAGES),
             "gn-kernels": ("miretr_fast.bindings.group_norm", "KERNELS", True, ("warp",), MODEL_STAGES),
             "no-grad": ("miretr_fast.pipeline.register", "INFERENCE_MODE", False, ("torch", "warp"), ("register",)),
@@ -171,8 +171,9 @@ def _variant(backend: str):
 
 def main(argv=None) -> int:
     """Per-stage table of ``register`` per backend, the backends interleaved round by round (a drifting host
-    or GPU clock then shifts every backend alike), with the median wall time per call and its ratio to the
-    first backend's."""
+    or GPU clock then shifts every backend alike): median stage times (``time_stages=True``), the median wall
+    time of those timed calls and of default calls (no per-stage synchronisation), and the ratio of the
+    first backend's default wall time to each one's."""
     import argparse
     import statistics
     import time
@@ -195,34 +196,38 @@ def main(argv=None) -> int:
     sync = torch.cuda.synchronize if cuda else (lambda: None)
     name = torch.cuda.get_device_name() if cuda else "CPU"
     labels = args.backends.split(",")
-    walls = {b: [] for b in labels}
+    walls = {(b, timed): [] for b in labels for timed in (False, True)}
     stages = {b: [] for b in labels}
     peaks = {}
     for rnd in range(max(1, args.repeats) + 1):  # round 0 warms up (kernel compilation, allocator)
         for be in labels:
-            with _variant(be) as base:
-                sync()
-                if cuda:
-                    torch.cuda.reset_peak_memory_stats()
-                t = time.perf_counter()
-                r = register(model, src, ref, cfg, device=args.device, backend=base, voxelize=False,
-                             diameter=float(s.diameter), time_stages=True)
-                sync()
-                wall = time.perf_counter() - t
-            if rnd:
-                walls[be].append(wall)
-                stages[be].append(r.timings)
-                peaks[be] = torch.cuda.max_memory_allocated() / 2**20 if cuda else float("nan")
+            for timed in (False, True):  # the default call, then with per-stage timing (a sync per stage)
+                with _variant(be) as base:
+                    sync()
+                    if cuda:
+                        torch.cuda.reset_peak_memory_stats()
+                    t = time.perf_counter()
+                    r = register(model, src, ref, cfg, device=args.device, backend=base, voxelize=False,
+                                 diameter=float(s.diameter), time_stages=timed)
+                    sync()
+                    wall = time.perf_counter() - t
+                if rnd:
+                    walls[be, timed].append(wall)
+                    if timed:
+                        stages[be].append(r.timings)
+                    else:
+                        peaks[be] = torch.cuda.max_memory_allocated() / 2**20 if cuda else float("nan")
     case = f"bin scene (test split, seed 0, 8 instances), config {args.config}"
     print(f"| {case} on {name}, median of {args.repeats} interleaved rounds | " + " | ".join(
-        list(STAGE_COLUMNS) + ["wall", f"vs {labels[0]}", "peak MiB"]) + " |")
-    print("|---" * (len(STAGE_COLUMNS) + 4) + "|")
-    ref_wall = statistics.median(walls[labels[0]])
+        list(STAGE_COLUMNS) + ["wall, stages timed", "wall", f"vs {labels[0]}", "peak MiB"]) + " |")
+    print("|---" * (len(STAGE_COLUMNS) + 5) + "|")
+    ref_wall = statistics.median(walls[labels[0], False])
     for be in labels:
         med = {k: statistics.median(t[k] for t in stages[be]) for k in STAGE_COLUMNS}
-        wall = statistics.median(walls[be])
+        wall = statistics.median(walls[be, False])
         print(f"| {be} | " + " | ".join(f"{med[k] * 1000:.1f} ms" for k in STAGE_COLUMNS)
-              + f" | {wall * 1000:.1f} ms | {ref_wall / wall:.2f}x | {peaks[be]:.0f} |")
+              + f" | {statistics.median(walls[be, True]) * 1000:.1f} ms | {wall * 1000:.1f} ms"
+              + f" | {ref_wall / wall:.2f}x | {peaks[be]:.0f} |")
     return 0
 
 
