@@ -109,13 +109,11 @@ STAGE_COLUMNS = ("pyramid", "backbone", "transformer", "candidates", "ot", "sele
 #: backends, stages): ``-gn-channels`` computes the GroupNorm statistics per channel
 #: (miretr_fast.reference.group_norm.STATS); ``-gn-kernels`` runs ops.group_norm's Warp kernels (statistics,
 #: fused normalise + LeakyReLU); ``-no-grad``: ``register`` under torch.no_grad instead of torch.inference_mode
-#: (the default since session 17); ``-topk``: torch.topk instead of the sort-based selection of
-#: miretr_fast.reference.topk (the default on CUDA since session 17).
+#: (the default since session 17).
 MODEL_STAGES = ("backbone", "forward")  # run 17 timed the GroupNorm variants in register too: no gain
 VARIANTS = {"gn-channels": ("miretr_fast.reference.group_norm", "STATS", "channels", ("torch", "warp"), MODEL_STAGES),
             "gn-kernels": ("miretr_fast.bindings.group_norm", "KERNELS", True, ("warp",), MODEL_STAGES),
-            "no-grad": ("miretr_fast.pipeline.register", "INFERENCE_MODE", False, ("torch", "warp"), ("register",)),
-            "topk": ("miretr_fast.reference.topk", "SORTED", False, ("warp",), ("forward", "candidates", "register"))}
+            "no-grad": ("miretr_fast.pipeline.register", "INFERENCE_MODE", False, ("torch", "warp"), ("register",))}
 
 
 def _params():

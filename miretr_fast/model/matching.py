@@ -10,8 +10,6 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from miretr_fast.reference.topk import topk
-
 
 def superpoint_scores(ref_feats: torch.Tensor, src_feats: torch.Tensor) -> torch.Tensor:
     """(N, C), (M, C) -> (N, M) ``exp(-|f_i - f_j|^2)`` of the L2-normalised features, in [exp(-4), 1]."""
@@ -54,9 +52,9 @@ def superpoint_matching(ref_feats: torch.Tensor, src_feats: torch.Tensor, num_co
         width = m
     else:
         width = min(int(per_ref), m)
-        pool, src_of = topk(scores, width, dim=1)  # (N, k) each scene superpoint's best model superpoints
+        pool, src_of = scores.topk(width, dim=1)  # (N, k) each scene superpoint's best model superpoints
         pool, src_of = pool.flatten(), src_of.flatten()
-    top, flat = topk(pool, min(int(num_correspondences), pool.numel()))
+    top, flat = pool.topk(min(int(num_correspondences), pool.numel()))
     kept = int((top >= 0).sum())  # topk is sorted: the kept scores are a prefix (one host read)
     top, flat = top[:kept], flat[:kept]
     src_idx = flat % m if src_of is None else src_of[flat]

@@ -48,7 +48,6 @@ from torch import nn
 from miretr_fast import ops
 from miretr_fast.reference.gather import gather_rows
 from miretr_fast.reference.random_keys import uniform_keys
-from miretr_fast.reference.topk import topk
 from miretr_fast.nn.geometric_embedding import GeodesicEmbedding, GeometricStructureEmbedding
 from miretr_fast.nn.optimal_transport import LearnableLogOptimalTransport
 
@@ -138,7 +137,7 @@ def build_candidates(ref_knn, src_knn, ref_neighbor_masks, ref_patches, src_patc
         width = min(max_points, pidx.shape[1])
         key = uniform_keys(tuple(pidx.shape), generator, pidx.device)
         key = torch.where(pmsk, key, torch.full_like(key, -1.0))
-        top, sel = topk(key, width, dim=1)
+        top, sel = key.topk(width, dim=1)
         ok = top >= 0
         return torch.where(ok, pidx.gather(1, sel), torch.full_like(sel, num_points)), ok
 
