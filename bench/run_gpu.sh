@@ -63,7 +63,7 @@ if [ -n "${REGISTER_AB:-}" ]; then  # REGISTER_AB="torch,warp,warp-no-grad": int
   cat "$OUT/register-ab.md"
 fi
 echo "== benchmarks"
-for item in ${BENCHES:-sinkhorn%B128:60 procrustes:60 poses:60 pyramid:25 neighbors.test_radius_search%100000:60 neighbors.test_knn%32:90 grid_subsample:30 data:30 train:60 kpconv:40 attention:90 geodesic:30 pipeline:90}; do
+for item in ${BENCHES:-sinkhorn%B128:60 procrustes:60 poses:60 matching:30 pyramid:25 neighbors.test_radius_search%100000:60 neighbors.test_knn%32:90 grid_subsample:30 data:30 train:60 kpconv:40 attention:90 geodesic:30 pipeline:90}; do
   # item = FILE[.TEST][%KEXPR]:SECONDS, e.g. neighbors.test_knn%32:60 (a + in KEXPR reads as ' or ')
   spec=${item%:*}; limit=${item##*:}; kexpr=""
   [[ $spec == *%* ]] && { kexpr=${spec#*%}; spec=${spec%%\%*}; }

@@ -13,6 +13,7 @@ from .neighbors import knn, radius_count, radius_search  # noqa: I001
 from .partition import point_to_node_partition
 from .pyramid import Pyramid, calibrate_neighbor_limits, precompute_pyramid
 from .kpconv import kpconv, max_pool, nearest_upsample
+from .matching import mutual_topk
 from .poses import add_metric, count_inliers, pairwise_add, refine_poses, transform_points
 from .procrustes import weighted_procrustes
 from .sinkhorn import log_sinkhorn
@@ -41,4 +42,5 @@ __all__ = [
     "refine_poses",
     "add_metric",
     "log_sinkhorn",
+    "mutual_topk",
 ]

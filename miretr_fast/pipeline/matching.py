@@ -1,8 +1,8 @@
 """Point matching inside the instance candidates (paper section 4.2; released-code-notes section 5).
 
 Scores ``<f_ref, f_src> / sqrt(C)`` of the candidates' fine features, the optimal-transport layer of the model
-(:func:`miretr_fast.ops.log_sinkhorn`, learnable dustbin), then mutual top-k on ``exp(log assignment)`` with a
-confidence threshold -- all candidates in one batch.
+(:func:`miretr_fast.ops.log_sinkhorn`, learnable dustbin), then mutual top-k on the log assignment with a
+confidence threshold (:func:`miretr_fast.ops.mutual_topk`) -- all candidates in one batch.
 """
 from __future__ import annotations
 
@@ -10,6 +10,8 @@ import math
 from dataclasses import dataclass
 
 import torch
+
+from miretr_fast.ops import mutual_topk  # noqa: F401  (re-exported: the pipeline's point matching)
 
 from .candidates import Candidates, pad_gather
 
@@ -24,23 +26,6 @@ def candidate_scores(ref_feats: torch.Tensor, src_feats: torch.Tensor, cand: Can
 def optimal_transport(ot_layer, scores: torch.Tensor, cand: Candidates) -> torch.Tensor:
     """(P, A+1, B+1) log assignment of the model's OT layer (``MIRETR.optimal_transport``) with the masks."""
     return ot_layer(scores, cand.ref_masks, cand.src_masks)
-
-
-def mutual_topk(log_assignment: torch.Tensor, ref_masks: torch.Tensor, src_masks: torch.Tensor, k: int = 3,
-                threshold: float = 0.05) -> torch.Tensor:
-    """(P, A, B) bool: entry (a, b) of a candidate is among the top-k of its row AND of its column of
-    ``exp(log_assignment)`` (dustbins dropped), is above ``threshold``, and both slots are valid."""
-    if k < 1:
-        raise ValueError(f"k must be >= 1, got {k}")
-    p, a1, b1 = log_assignment.shape
-    a, b = a1 - 1, b1 - 1
-    valid = ref_masks[:, :, None] & src_masks[:, None, :]
-    s = torch.where(valid, log_assignment[:, :a, :b].exp(), torch.zeros((), device=log_assignment.device))
-    if a == 0 or b == 0:
-        return valid
-    row = torch.zeros_like(valid).scatter_(2, s.topk(min(k, b), dim=2).indices, True)
-    col = torch.zeros_like(valid).scatter_(1, s.topk(min(k, a), dim=1).indices, True)
-    return row & col & (s > threshold) & valid
 
 
 @dataclass

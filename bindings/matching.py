@@ -1,0 +1,36 @@
+"""``mutual_topk`` on Warp: per-row and per-column top-k by insertion, then the mutual test
+(:mod:`miretr_fast.kernels.mutual_topk`); three launches, no host synchronisation.
+
+Inputs are validated by :func:`miretr_fast.ops.mutual_topk`. Scratch: the (P, A, k) and (P, B, k) top-k
+values and indices (k <= min(A, B) after clamping).
+"""
+from __future__ import annotations
+
+import torch
+import warp as wp
+
+from miretr_fast.kernels import mutual_topk as kern
+from miretr_fast.ops.matching import log_threshold
+from . import runtime
+
+
+def mutual_topk(log_assignment, ref_masks, src_masks, k, threshold):
+    """Warp implementation of :func:`miretr_fast.ops.mutual_topk` (validated inputs)."""
+    la = log_assignment.contiguous()
+    p, a1, b1 = la.shape
+    a, b = a1 - 1, b1 - 1
+    device, dtype = la.device, la.dtype
+    out = torch.zeros((p, a, b), dtype=torch.bool, device=device)
+    if out.numel() == 0:
+        return out
+    rm, sm = ref_masks.contiguous(), src_masks.contiguous()
+    kr, kc = min(k, b), min(k, a)
+    row_val = torch.empty((p, a, kr), dtype=dtype, device=device)
+    row_idx = torch.empty((p, a, kr), dtype=torch.int32, device=device)
+    col_val = torch.empty((p, b, kc), dtype=dtype, device=device)
+    col_idx = torch.empty((p, b, kc), dtype=torch.int32, device=device)
+    runtime.launch(kern.row_topk, (p, a), [la, rm, sm, kr, row_val, row_idx], device)
+    runtime.launch(kern.col_topk, (p, b), [la, rm, sm, kc, col_val, col_idx], device)
+    log_thr = wp.float64(log_threshold(threshold)) if dtype == torch.float64 else wp.float32(log_threshold(threshold))
+    runtime.launch(kern.mutual_select, (p, a), [la, row_idx, col_idx, kr, kc, log_thr, out], device)
+    return out

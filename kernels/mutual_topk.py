@@ -1,0 +1,111 @@
+"""Mutual top-k of a batch of score matrices (the point matching of the instance candidates).
+
+Launched by :mod:`miretr_fast.bindings.matching` on the (P, A+1, B+1) log assignment (dustbins not read), with
+the candidates' (P, A) / (P, B) slot masks:
+
+* ``row_topk``: one thread per row (p, a) walks its valid columns b in increasing order and keeps the k largest
+  ``la[p, a, b]`` in its own slice of ``top_val`` / ``top_idx`` (P, A, k), sorted, by insertion with a strict
+  comparison: among equal values the lower index ranks first. Rows of a masked slot keep index -1.
+* ``col_topk``: the same per column (p, b) over the valid rows a (adjacent threads read adjacent columns: the
+  loads of a warp are coalesced).
+* ``mutual_select``: one thread per row (p, a) writes ``out[p, a, b] = 1`` for each b of its top-k whose
+  column top-k holds a and whose ``la > log_threshold``; ``out`` comes zeroed.
+
+Every output element has one writer: deterministic, no atomics, no host synchronisation.
+"""
+from typing import Any
+
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+
+@wp.func
+def insert_sorted(top_val: wp.array3d(dtype=Any), top_idx: wp.array3d(dtype=wp.int32), p: int, r: int, k: int,
+                  value: Any, index: int):
+    """Insert (value, index) into the descending list top_val[p, r, :k] when it beats the last entry."""
+    pos = k - 1
+    if top_idx[p, r, pos] >= 0 and not (value > top_val[p, r, pos]):
+        return
+    while pos > 0:
+        prev = top_idx[p, r, pos - 1]
+        if prev >= 0 and not (value > top_val[p, r, pos - 1]):
+            break
+        top_val[p, r, pos] = top_val[p, r, pos - 1]
+        top_idx[p, r, pos] = prev
+        pos -= 1
+    top_val[p, r, pos] = value
+    top_idx[p, r, pos] = wp.int32(index)
+
+
+@wp.kernel
+def row_topk(
+    la: wp.array3d(dtype=Any),
+    ref_masks: wp.array2d(dtype=wp.bool),
+    src_masks: wp.array2d(dtype=wp.bool),
+    k: int,
+    top_val: wp.array3d(dtype=Any),
+    top_idx: wp.array3d(dtype=wp.int32),
+):
+    """top_idx[p, a, :k]: the k valid columns of row a with the largest la, best first (-1: fewer)."""
+    p, a = wp.tid()
+    for j in range(k):
+        top_idx[p, a, j] = -1
+    if not ref_masks[p, a]:
+        return
+    for b in range(src_masks.shape[1]):
+        if src_masks[p, b]:
+            insert_sorted(top_val, top_idx, p, a, k, la[p, a, b], b)
+
+
+@wp.kernel
+def col_topk(
+    la: wp.array3d(dtype=Any),
+    ref_masks: wp.array2d(dtype=wp.bool),
+    src_masks: wp.array2d(dtype=wp.bool),
+    k: int,
+    top_val: wp.array3d(dtype=Any),
+    top_idx: wp.array3d(dtype=wp.int32),
+):
+    """top_idx[p, b, :k]: the k valid rows of column b with the largest la, best first (-1: fewer)."""
+    p, b = wp.tid()
+    for j in range(k):
+        top_idx[p, b, j] = -1
+    if not src_masks[p, b]:
+        return
+    for a in range(ref_masks.shape[1]):
+        if ref_masks[p, a]:
+            insert_sorted(top_val, top_idx, p, b, k, la[p, a, b], a)
+
+
+@wp.kernel
+def mutual_select(
+    la: wp.array3d(dtype=Any),
+    row_idx: wp.array3d(dtype=wp.int32),
+    col_idx: wp.array3d(dtype=wp.int32),
+    k_row: int,
+    k_col: int,
+    log_threshold: Any,
+    out: wp.array3d(dtype=wp.bool),
+):
+    """out[p, a, b] = True for b in row a's top-k_row, a in column b's top-k_col and la[p, a, b] >
+    log_threshold."""
+    p, a = wp.tid()
+    for j in range(k_row):
+        b = int(row_idx[p, a, j])
+        if b >= 0:
+            if la[p, a, b] > log_threshold:
+                for i in range(k_col):
+                    if int(col_idx[p, b, i]) == a:
+                        out[p, a, b] = True
+
+
+def _overloads():
+    for scalar in (wp.float32, wp.float64):
+        f3 = wp.array3d(dtype=scalar)
+        for kernel in (row_topk, col_topk):
+            wp.overload(kernel, {"la": f3, "top_val": f3})
+        wp.overload(mutual_select, {"la": f3, "log_threshold": scalar})
+
+
+_overloads()
