@@ -1,5 +1,9 @@
 """mutual_topk: torch reference (two torch.topk) vs Warp (row / column top-k by insertion, then the mutual
-test) on the register pipeline's shape: 256 candidates of 256 x 256 points, k = 3, with the GPU time per call."""
+test) on the register pipeline's shape: 256 candidates of 256 x 256 points, k = 3, with the GPU time per call.
+On CUDA the Warp kernels run as "warp-kernels" (``bindings.matching.CUDA_KERNELS``, off by default until timed:
+"warp" there runs the reference)."""
+import contextlib
+
 import pytest
 import torch
 
@@ -15,10 +19,29 @@ def log_assignment(p: int, n: int, device: str):
     return la.to(device), ones.to(device), ones.clone().to(device)
 
 
-@pytest.mark.parametrize("backend", ["torch", "warp"])
-@pytest.mark.parametrize("p,n", [(256, 256), (64, 128)])
-@pytest.mark.parametrize("device", device_params())
+@contextlib.contextmanager
+def _kernels_on_cuda(on: bool):
+    from miretr_fast.bindings import matching  # noqa: PLC0415
+
+    old, matching.CUDA_KERNELS = matching.CUDA_KERNELS, on or matching.CUDA_KERNELS
+    try:
+        yield
+    finally:
+        matching.CUDA_KERNELS = old
+
+
+def _params():
+    return [(b, p, n, d) for p, n in ((256, 256), (64, 128)) for d in device_params()
+            for b in (("torch", "warp", "warp-kernels") if d == "cuda" else ("torch", "warp"))]
+
+
+@pytest.mark.parametrize("backend,p,n,device", _params())
 def test_mutual_topk(benchmark, device, p, n, backend):
     la, rm, cm = log_assignment(p, n, device)
-    measure(benchmark, lambda: ops.mutual_topk(la, rm, cm, 3, 0.01, backend=backend),
-            op="mutual_topk", case=f"P={p} A=B={n} k=3", backend=backend, device=device, device_time=True)
+    base = backend.split("-")[0]
+
+    def call():
+        with _kernels_on_cuda(backend == "warp-kernels"):
+            return ops.mutual_topk(la, rm, cm, 3, 0.01, backend=base)
+    measure(benchmark, call, op="mutual_topk", case=f"P={p} A=B={n} k=3", backend=backend, device=device,
+            device_time=True)

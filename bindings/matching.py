@@ -11,11 +11,19 @@ import warp as wp
 
 from miretr_fast.kernels import mutual_topk as kern
 from miretr_fast.ops.matching import log_threshold
+from miretr_fast.reference import matching as reference
 from . import runtime
+
+#: Run the kernels on CUDA tensors too. Off until a GPU times them (bench label ``-mutual-kernels``; written in
+#: session 17, when the device machine could not be had): CUDA tensors take the reference's two torch.topk,
+#: which run 19 measured at 2.2 ms of GPU time per registration. CPU tensors always take the kernels.
+CUDA_KERNELS = False
 
 
 def mutual_topk(log_assignment, ref_masks, src_masks, k, threshold):
     """Warp implementation of :func:`miretr_fast.ops.mutual_topk` (validated inputs)."""
+    if log_assignment.is_cuda and not CUDA_KERNELS:
+        return reference.mutual_topk(log_assignment, ref_masks, src_masks, k, threshold)
     la = log_assignment.contiguous()
     p, a1, b1 = la.shape
     a, b = a1 - 1, b1 - 1

@@ -114,7 +114,10 @@ def test_bad_input():
 @pytest.mark.cuda
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 @pytest.mark.parametrize("k", [1, 3])
-def test_cuda_parity(k):
+def test_cuda_parity(k, monkeypatch):
+    from miretr_fast.bindings import matching
+
+    monkeypatch.setattr(matching, "CUDA_KERNELS", True)  # the kernels, not the CUDA fallback to the reference
     la, rm, cm = random_case(64, 256, 256, seed=11 + k)
     la, rm, cm = la.cuda(), rm.cuda(), cm.cuda()
     ref = ops.mutual_topk(la, rm, cm, k, 0.001, backend="torch")
