@@ -37,8 +37,8 @@ def mutual_topk(log_assignment, ref_masks, src_masks, k, threshold):
     row_idx = torch.empty((p, a, kr), dtype=torch.int32, device=device)
     col_val = torch.empty((p, b, kc), dtype=dtype, device=device)
     col_idx = torch.empty((p, b, kc), dtype=torch.int32, device=device)
-    runtime.launch(kern.row_topk, (p, a), [la, rm, sm, kr, row_val, row_idx], device)
-    runtime.launch(kern.col_topk, (p, b), [la, rm, sm, kc, col_val, col_idx], device)
+    runtime.launch(kern.line_topk, (p, a), [la, rm, sm, 1, kr, row_val, row_idx], device)
+    runtime.launch(kern.line_topk, (p, b), [la, sm, rm, 0, kc, col_val, col_idx], device)
     log_thr = wp.float64(log_threshold(threshold)) if dtype == torch.float64 else wp.float32(log_threshold(threshold))
     runtime.launch(kern.mutual_select, (p, a), [la, row_idx, col_idx, kr, kc, log_thr, out], device)
     return out

@@ -3,11 +3,11 @@
 Launched by :mod:`miretr_fast.bindings.matching` on the (P, A+1, B+1) log assignment (dustbins not read), with
 the candidates' (P, A) / (P, B) slot masks:
 
-* ``row_topk``: one thread per row (p, a) walks its valid columns b in increasing order and keeps the k largest
-  ``la[p, a, b]`` in its own slice of ``top_val`` / ``top_idx`` (P, A, k), sorted, by insertion with a strict
-  comparison: among equal values the lower index ranks first. Rows of a masked slot keep index -1.
-* ``col_topk``: the same per column (p, b) over the valid rows a (adjacent threads read adjacent columns: the
-  loads of a warp are coalesced).
+* ``line_topk`` over the rows: one thread per row (p, a) walks its valid columns b in increasing order and keeps
+  the k largest ``la[p, a, b]`` in its own slice of ``top_val`` / ``top_idx`` (P, A, k), sorted, by insertion
+  with a strict comparison: among equal values the lower index ranks first. Rows of a masked slot keep -1.
+* ``line_topk`` over the columns: the same per column (p, b) over the valid rows a (adjacent threads read
+  adjacent columns: the loads of a warp are coalesced).
 * ``mutual_select``: one thread per row (p, a) writes ``out[p, a, b] = 1`` for each b of its top-k whose
   column top-k holds a and whose ``la > log_threshold``; ``out`` comes zeroed.
 
@@ -39,43 +39,29 @@ def insert_sorted(top_val: wp.array3d(dtype=Any), top_idx: wp.array3d(dtype=wp.i
 
 
 @wp.kernel
-def row_topk(
+def line_topk(
     la: wp.array3d(dtype=Any),
-    ref_masks: wp.array2d(dtype=wp.bool),
-    src_masks: wp.array2d(dtype=wp.bool),
+    line_masks: wp.array2d(dtype=wp.bool),
+    other_masks: wp.array2d(dtype=wp.bool),
+    rows: int,
     k: int,
     top_val: wp.array3d(dtype=Any),
     top_idx: wp.array3d(dtype=wp.int32),
 ):
-    """top_idx[p, a, :k]: the k valid columns of row a with the largest la, best first (-1: fewer)."""
-    p, a = wp.tid()
+    """top_idx[p, r, :k]: the k valid entries of line r with the largest la, best first (-1: fewer). Lines
+    are the rows a (``rows`` = 1; ``line_masks`` the row masks, ``other_masks`` the column masks) or the
+    columns b (``rows`` = 0, the masks swapped)."""
+    p, r = wp.tid()
     for j in range(k):
-        top_idx[p, a, j] = -1
-    if not ref_masks[p, a]:
+        top_idx[p, r, j] = -1
+    if not line_masks[p, r]:
         return
-    for b in range(src_masks.shape[1]):
-        if src_masks[p, b]:
-            insert_sorted(top_val, top_idx, p, a, k, la[p, a, b], b)
-
-
-@wp.kernel
-def col_topk(
-    la: wp.array3d(dtype=Any),
-    ref_masks: wp.array2d(dtype=wp.bool),
-    src_masks: wp.array2d(dtype=wp.bool),
-    k: int,
-    top_val: wp.array3d(dtype=Any),
-    top_idx: wp.array3d(dtype=wp.int32),
-):
-    """top_idx[p, b, :k]: the k valid rows of column b with the largest la, best first (-1: fewer)."""
-    p, b = wp.tid()
-    for j in range(k):
-        top_idx[p, b, j] = -1
-    if not src_masks[p, b]:
-        return
-    for a in range(ref_masks.shape[1]):
-        if ref_masks[p, a]:
-            insert_sorted(top_val, top_idx, p, b, k, la[p, a, b], a)
+    for j in range(other_masks.shape[1]):
+        if other_masks[p, j]:
+            if rows != 0:
+                insert_sorted(top_val, top_idx, p, r, k, la[p, r, j], j)
+            else:
+                insert_sorted(top_val, top_idx, p, r, k, la[p, j, r], j)
 
 
 @wp.kernel
@@ -103,8 +89,7 @@ def mutual_select(
 def _overloads():
     for scalar in (wp.float32, wp.float64):
         f3 = wp.array3d(dtype=scalar)
-        for kernel in (row_topk, col_topk):
-            wp.overload(kernel, {"la": f3, "top_val": f3})
+        wp.overload(line_topk, {"la": f3, "top_val": f3})
         wp.overload(mutual_select, {"la": f3, "log_threshold": scalar})
 
 
