@@ -1,7 +1,7 @@
 """mutual_topk: torch reference (two torch.topk) vs Warp (row / column top-k by insertion, then the mutual
 test) on the register pipeline's shape: 256 candidates of 256 x 256 points, k = 3, with the GPU time per call.
-On CUDA the Warp kernels run as "warp-kernels" (``bindings.matching.CUDA_KERNELS``, off by default until timed:
-"warp" there runs the reference)."""
+The Warp kernels run as "warp-kernels" ("warp" is the binding's default, which runs the reference until the
+kernels are timed on CUDA: ``bindings.matching.KERNEL_DEVICES``)."""
 import contextlib
 
 import pytest
@@ -20,19 +20,20 @@ def log_assignment(p: int, n: int, device: str):
 
 
 @contextlib.contextmanager
-def _kernels_on_cuda(on: bool):
+def _kernels(on: bool):
     from miretr_fast.bindings import matching  # noqa: PLC0415
 
-    old, matching.CUDA_KERNELS = matching.CUDA_KERNELS, on or matching.CUDA_KERNELS
+    old = matching.KERNEL_DEVICES
+    matching.KERNEL_DEVICES = {"cpu", "cuda"} if on else old
     try:
         yield
     finally:
-        matching.CUDA_KERNELS = old
+        matching.KERNEL_DEVICES = old
 
 
 def _params():
     return [(b, p, n, d) for p, n in ((256, 256), (64, 128)) for d in device_params()
-            for b in (("torch", "warp", "warp-kernels") if d == "cuda" else ("torch", "warp"))]
+            for b in ("torch", "warp", "warp-kernels")]
 
 
 @pytest.mark.parametrize("backend,p,n,device", _params())
@@ -41,7 +42,7 @@ def test_mutual_topk(benchmark, device, p, n, backend):
     base = backend.split("-")[0]
 
     def call():
-        with _kernels_on_cuda(backend == "warp-kernels"):
+        with _kernels(backend == "warp-kernels"):
             return ops.mutual_topk(la, rm, cm, 3, 0.01, backend=base)
     measure(benchmark, call, op="mutual_topk", case=f"P={p} A=B={n} k=3", backend=backend, device=device,
             device_time=True)

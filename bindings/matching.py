@@ -14,15 +14,17 @@ from miretr_fast.ops.matching import log_threshold
 from miretr_fast.reference import matching as reference
 from . import runtime
 
-#: Run the kernels on CUDA tensors too. Off until a GPU times them (bench label ``-mutual-kernels``; written in
-#: session 17, when the device machine could not be had): CUDA tensors take the reference's two torch.topk,
-#: which run 19 measured at 2.2 ms of GPU time per registration. CPU tensors always take the kernels.
-CUDA_KERNELS = False
+#: Device types whose tensors run the kernels; the others take the reference's two torch.topk. Empty by
+#: default: on CUDA the kernels are not timed yet (written in session 17, when no device machine could be had;
+#: run 19 measured the two torch.topk at 2.2 ms of GPU time per registration; bench labels ``-mutual-kernels``,
+#: ``warp-kernels``), and on the 2-core CPU VM the one-thread kernels lose to torch at the pipeline's shape
+#: (256 x 257 x 257: 217 vs 143 ms; 17 vs 20 ms at 64 x 129 x 129; bench/results/cpu-epyc-2core-s17).
+KERNEL_DEVICES: set[str] = set()
 
 
 def mutual_topk(log_assignment, ref_masks, src_masks, k, threshold):
     """Warp implementation of :func:`miretr_fast.ops.mutual_topk` (validated inputs)."""
-    if log_assignment.is_cuda and not CUDA_KERNELS:
+    if log_assignment.device.type not in KERNEL_DEVICES:
         return reference.mutual_topk(log_assignment, ref_masks, src_masks, k, threshold)
     la = log_assignment.contiguous()
     p, a1, b1 = la.shape

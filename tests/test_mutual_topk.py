@@ -10,6 +10,15 @@ from miretr_fast import ops
 BACKENDS = ["torch", "warp"]
 
 
+@pytest.fixture(autouse=True)
+def warp_runs_the_kernels(monkeypatch):
+    """backend="warp" runs the Warp kernels on every device (by default it takes the reference until they are
+    timed: bindings.matching.KERNEL_DEVICES)."""
+    from miretr_fast.bindings import matching
+
+    monkeypatch.setattr(matching, "KERNEL_DEVICES", {"cpu", "cuda"})
+
+
 def brute_force(la: np.ndarray, rm: np.ndarray, cm: np.ndarray, k: int, threshold: float) -> np.ndarray:
     """(P, A, B) bool by definition: ranks among the valid entries of the row / column (distinct values)."""
     p, a1, b1 = la.shape
@@ -114,13 +123,21 @@ def test_bad_input():
 @pytest.mark.cuda
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 @pytest.mark.parametrize("k", [1, 3])
-def test_cuda_parity(k, monkeypatch):
-    from miretr_fast.bindings import matching
-
-    monkeypatch.setattr(matching, "CUDA_KERNELS", True)  # the kernels, not the CUDA fallback to the reference
+def test_cuda_parity(k):
     la, rm, cm = random_case(64, 256, 256, seed=11 + k)
     la, rm, cm = la.cuda(), rm.cuda(), cm.cuda()
     ref = ops.mutual_topk(la, rm, cm, k, 0.001, backend="torch")
     got = ops.mutual_topk(la, rm, cm, k, 0.001, backend="warp")
     cpu = ops.mutual_topk(la.cpu(), rm.cpu(), cm.cpu(), k, 0.001, backend="warp")
     assert torch.equal(got, ref) and torch.equal(got.cpu(), cpu) and int(ref.sum()) > 0
+
+
+def test_the_default_warp_path_takes_the_reference_until_the_kernels_are_timed(monkeypatch):
+    from miretr_fast.bindings import matching
+
+    monkeypatch.setattr(matching, "KERNEL_DEVICES", set())
+    calls = []
+    monkeypatch.setattr(matching.kern, "line_topk", None)  # a kernel launch would fail
+    monkeypatch.setattr(matching.reference, "mutual_topk", lambda *a: calls.append(a) or "reference")
+    la, rm, cm = random_case(1, 3, 3, seed=2)
+    assert ops.mutual_topk(la, rm, cm, backend="warp") == "reference" and len(calls) == 1
