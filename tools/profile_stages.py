@@ -15,6 +15,7 @@ Python and launch overhead, not by the kernels.
 from __future__ import annotations
 
 import argparse
+import bisect
 import os
 import sys
 import time
@@ -86,8 +87,9 @@ def _is_repo(frame: str) -> bool:
 
 
 def _repo_frame(event) -> str:
-    """The two innermost repository functions above ``event`` (the profiler's Python function events, or a
-    frame stack where the torch version records one), e.g. ``selection.py(86): _indices < (173): _select``."""
+    """The two innermost repository functions above ``event`` in the profiler's tree (its Python function
+    events, or a frame stack where the torch version records one), e.g. ``selection.py(86): _indices <
+    (173): _select``; "" if the event has no such ancestor."""
     found = []
     e = event
     while e is not None and len(found) < 2:
@@ -96,15 +98,48 @@ def _repo_frame(event) -> str:
             if _is_repo(frame) and len(found) < 2:
                 found.append(frame.rsplit("main/", 1)[-1])
         e = e.cpu_parent
-    return " < ".join(found) or "?"
+    return " < ".join(found)
+
+
+class _Enclosing:
+    """The innermost repository function event whose time range holds a given instant, on one thread: the
+    fallback for runtime events (``cudaStreamSynchronize``, ...) that the profiler records outside the tree of
+    Python function events."""
+
+    def __init__(self, events):
+        self.frames = {}
+        for e in events:
+            if _is_repo(e.name):
+                self.frames.setdefault(e.thread, []).append((e.time_range.start, e.time_range.end, e))
+        for spans in self.frames.values():
+            spans.sort(key=lambda s: s[0])
+        self.starts = {t: [s[0] for s in spans] for t, spans in self.frames.items()}
+
+    def __call__(self, event) -> str:
+        spans, starts = self.frames.get(event.thread), self.starts.get(event.thread)
+        if not spans:
+            return "?"
+        t = event.time_range.start
+        i = bisect.bisect_right(starts, t) - 1
+        while i >= 0:  # nested ranges: the latest start before t that still runs at t is the innermost
+            if spans[i][1] >= event.time_range.end:
+                return _repo_frame(spans[i][2]) or "?"
+            i -= 1
+        return "?"
 
 
 def sync_sites(events, rows: int) -> str:
     """Markdown table: per (runtime call, source line), the count and the host milliseconds inside."""
+    events = list(events)
+    enclosing = None
     acc = {}
     for e in events:
         if e.name in SYNC_CALLS:
-            key = (e.name, _repo_frame(e))
+            frame = _repo_frame(e)
+            if not frame:
+                enclosing = enclosing or _Enclosing(events)
+                frame = enclosing(e)
+            key = (e.name, frame)
             n, ms = acc.get(key, (0, 0.0))
             acc[key] = (n + 1, ms + e.time_range.elapsed_us() / 1e3)
     lines = ["| call | source | count | host ms |", "|---|---|---:|---:|"]
