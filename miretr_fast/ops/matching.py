@@ -55,8 +55,3 @@ def mutual_topk(
         raise ValueError("log_assignment contains NaN")
     impl = dispatch(backend, la.device, "matching", "mutual_topk")
     return impl(la.detach(), ref_masks, src_masks, k, float(threshold))
-
-
-def log_threshold(threshold: float) -> float:
-    """``log(threshold)``, ``-inf`` for a threshold <= 0 (every probability passes)."""
-    return math.log(threshold) if threshold > 0 else -math.inf

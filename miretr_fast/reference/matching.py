@@ -1,9 +1,14 @@
 """Reference ``mutual_topk`` (pure torch): ``torch.topk`` along the rows and the columns of the masked scores."""
 from __future__ import annotations
 
+import math
+
 import torch
 
-from miretr_fast.ops.matching import log_threshold
+
+def log_threshold(threshold: float) -> float:
+    """``log(threshold)``, ``-inf`` for a threshold <= 0 (every probability passes)."""
+    return math.log(threshold) if threshold > 0 else -math.inf
 
 
 def mutual_topk(log_assignment: torch.Tensor, ref_masks: torch.Tensor, src_masks: torch.Tensor, k: int,
