@@ -40,7 +40,6 @@ def mutual_topk(log_assignment, ref_masks, src_masks, k, threshold):
     col_idx = torch.empty((p, b, kc), dtype=torch.int32, device=device)
     runtime.launch(kern.line_topk, (p, a), [la, rm, sm, 1, kr, row_val, row_idx], device)
     runtime.launch(kern.line_topk, (p, b), [la, sm, rm, 0, kc, col_val, col_idx], device)
-    log_thr = reference.log_threshold(threshold)
-    log_thr = wp.float64(log_thr) if dtype == torch.float64 else wp.float32(log_thr)
-    runtime.launch(kern.mutual_select, (p, a), [la, row_idx, col_idx, kr, kc, log_thr, out], device)
+    thr = wp.float64(threshold) if dtype == torch.float64 else wp.float32(threshold)
+    runtime.launch(kern.mutual_select, (p, a), [la, row_idx, col_idx, kr, kc, thr, out], device)
     return out

@@ -9,7 +9,7 @@ the candidates' (P, A) / (P, B) slot masks:
 * ``line_topk`` over the columns: the same per column (p, b) over the valid rows a (adjacent threads read
   adjacent columns: the loads of a warp are coalesced).
 * ``mutual_select``: one thread per row (p, a) writes ``out[p, a, b] = 1`` for each b of its top-k whose
-  column top-k holds a and whose ``la > log_threshold``; ``out`` comes zeroed.
+  column top-k holds a and whose probability ``exp(la) > threshold``; ``out`` comes zeroed.
 
 Every output element has one writer: deterministic, no atomics, no host synchronisation.
 """
@@ -71,16 +71,16 @@ def mutual_select(
     col_idx: wp.array3d(dtype=wp.int32),
     k_row: int,
     k_col: int,
-    log_threshold: Any,
+    threshold: Any,
     out: wp.array3d(dtype=wp.bool),
 ):
-    """out[p, a, b] = True for b in row a's top-k_row, a in column b's top-k_col and la[p, a, b] >
-    log_threshold."""
+    """out[p, a, b] = True for b in row a's top-k_row, a in column b's top-k_col and exp(la[p, a, b]) >
+    threshold."""
     p, a = wp.tid()
     for j in range(k_row):
         b = int(row_idx[p, a, j])
         if b >= 0:
-            if la[p, a, b] > log_threshold:
+            if wp.exp(la[p, a, b]) > threshold:
                 for i in range(k_col):
                     if int(col_idx[p, b, i]) == a:
                         out[p, a, b] = True
@@ -90,7 +90,7 @@ def _overloads():
     for scalar in (wp.float32, wp.float64):
         f3 = wp.array3d(dtype=scalar)
         wp.overload(line_topk, {"la": f3, "top_val": f3})
-        wp.overload(mutual_select, {"la": f3, "log_threshold": scalar})
+        wp.overload(mutual_select, {"la": f3, "threshold": scalar})
 
 
 _overloads()

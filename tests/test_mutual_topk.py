@@ -68,7 +68,7 @@ def test_backends_agree_at_candidate_scale(dtype, k):
     assert torch.equal(got, ref) and int(ref.sum()) > 0
 
 
-def test_threshold_is_tested_on_the_log_assignment():
+def test_threshold_is_on_the_match_probability():
     la = torch.full((1, 3, 3), -50.0)
     la[0, 0, 0], la[0, 1, 1] = math.log(0.5), math.log(0.04)
     ones = torch.ones((1, 2), dtype=torch.bool)

@@ -23,9 +23,10 @@ def mutual_topk(
 
     Entry (p, a, b) is selected when slots a and b of candidate p are valid, ``b`` is among the k valid columns
     of row a with the largest ``log_assignment[p, a, b]``, ``a`` is among the k valid rows of column b with the
-    largest, and the match probability ``exp(log_assignment[p, a, b])`` exceeds ``threshold`` (tested as
-    ``log_assignment > log(threshold)`` in its dtype). Equal values: the Warp kernels rank the lower index
-    first; the torch reference (``torch.topk``) may take either.
+    largest, and the match probability ``exp(log_assignment[p, a, b])`` exceeds ``threshold``. Equal values:
+    the Warp kernels rank by the log assignment, the lower index first; the torch reference ranks the
+    probabilities with ``torch.topk``, which may take either (and entries whose probabilities round to the
+    same float tie there).
 
     Args:
         log_assignment: (P, A+1, B+1) float32/float64 (the last row and column, the dustbins, are not read);
