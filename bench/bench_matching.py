@@ -2,12 +2,11 @@
 test) on the register pipeline's shape: 256 candidates of 256 x 256 points, k = 3, with the GPU time per call.
 The Warp kernels run as "warp-kernels" ("warp" is the binding's default, which runs the reference until the
 kernels are timed on CUDA: ``bindings.matching.KERNEL_DEVICES``)."""
-import contextlib
 
 import pytest
 import torch
 
-from bench.harness import device_params, measure
+from bench.harness import device_params, measure, switches
 from miretr_fast import ops
 
 
@@ -19,18 +18,6 @@ def log_assignment(p: int, n: int, device: str):
     return la.to(device), ones.to(device), ones.clone().to(device)
 
 
-@contextlib.contextmanager
-def _kernels(on: bool):
-    from miretr_fast.bindings import matching  # noqa: PLC0415
-
-    old = matching.KERNEL_DEVICES
-    matching.KERNEL_DEVICES = {"cpu", "cuda"} if on else old
-    try:
-        yield
-    finally:
-        matching.KERNEL_DEVICES = old
-
-
 def _params():
     return [(b, p, n, d) for p, n in ((256, 256), (64, 128)) for d in device_params()
             for b in ("torch", "warp", "warp-kernels")]
@@ -39,10 +26,10 @@ def _params():
 @pytest.mark.parametrize("backend,p,n,device", _params())
 def test_mutual_topk(benchmark, device, p, n, backend):
     la, rm, cm = log_assignment(p, n, device)
-    base = backend.split("-")[0]
+    base, kernels = backend.split("-")[0], backend == "warp-kernels"
 
     def call():
-        with _kernels(backend == "warp-kernels"):
+        with switches("miretr_fast.bindings.matching", {"KERNEL_DEVICES": {"cpu", "cuda"}} if kernels else {}):
             return ops.mutual_topk(la, rm, cm, 3, 0.01, backend=base)
     measure(benchmark, call, op="mutual_topk", case=f"P={p} A=B={n} k=3", backend=backend, device=device,
             device_time=True)

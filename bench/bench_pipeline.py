@@ -22,7 +22,7 @@ import pytest
 import torch
 
 import miretr_fast
-from bench.harness import DEVICES, QUICK, measure
+from bench.harness import DEVICES, QUICK, measure, switches
 from miretr_fast import ops
 from miretr_fast.pipeline import PipelineConfig, instance_candidates, load_model, predicted_masks
 from miretr_fast.pipeline.matching import candidate_scores, optimal_transport, point_correspondences
@@ -161,13 +161,8 @@ def _variant(backend: str):
         yield base
         return
     module, switch, value, _, _ = VARIANTS[variant]
-    mod = importlib.import_module(module)
-    old = getattr(mod, switch)
-    setattr(mod, switch, value)
-    try:
+    with switches(module, {switch: value}):
         yield base
-    finally:
-        setattr(mod, switch, old)
 
 
 def main(argv=None) -> int:

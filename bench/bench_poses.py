@@ -11,14 +11,13 @@ with one pose pair per thread as "warp-x1"), and
 ``extra_info["device_ms"]`` is the GPU time per call (profiler kernel durations, no host reads): the number to
 set beside the bounds, while the median latency also pays Python, launch and the one validation read.
 """
-import contextlib
 
 import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
 from bench.bench_procrustes import HBM_BYTES_PER_S, SIZES, backend_call, candidates, roofline_ms
-from bench.harness import device_params, measure
+from bench.harness import device_params, measure, switches
 from miretr_fast import ops
 
 SHARED = 4096
@@ -46,20 +45,6 @@ def _inlier_backends(device):
     # "warp-legacy" lost at every size of runs 12-16 and are left out (their labels still work)
     cuda = ("torch", "warp", "warp-stream1-b128", "warp-mma", "warp-mma-m1", "warp-mma-t4k", "warp-mma-emulated")
     return cuda if device == "cuda" else ("torch", "warp")
-
-
-@contextlib.contextmanager
-def _binding_settings(settings: dict):
-    from miretr_fast.bindings import poses as bpo  # noqa: PLC0415
-
-    old = {name: getattr(bpo, name) for name in settings}
-    for name, value in settings.items():
-        setattr(bpo, name, value)
-    try:
-        yield
-    finally:
-        for name, value in old.items():
-            setattr(bpo, name, value)
 
 
 # bench labels of kernel variants: inlier counting with 4 poses per thread ("warp-x4"), 8 ("warp-wide", from
@@ -97,7 +82,7 @@ VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False}, "warp-stream": {"STRE
 def _variant_call(backend, fn):
     if backend in VARIANTS:
         def call():
-            with _binding_settings(VARIANTS[backend]):
+            with switches("miretr_fast.bindings.poses", VARIANTS[backend]):
                 return fn("warp")
         return call
     return backend_call(backend, fn)

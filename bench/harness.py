@@ -138,6 +138,23 @@ def device_time_ms(fn: Callable[[], object], reps: int = 20) -> float | None:
     return total_us / reps / 1e3 if total_us > 0 else None
 
 
+@contextlib.contextmanager
+def switches(module, settings: dict):
+    """Set module-level switches (``module``: a module or its dotted name; ``settings``: name -> value) for the
+    block and restore them after: how an A/B bench label selects a code variant."""
+    import importlib  # noqa: PLC0415
+
+    mod = importlib.import_module(module) if isinstance(module, str) else module
+    saved = {name: getattr(mod, name) for name in settings}
+    for name, value in settings.items():
+        setattr(mod, name, value)
+    try:
+        yield
+    finally:
+        for name, value in saved.items():
+            setattr(mod, name, value)
+
+
 def measure(benchmark, fn: Callable[[], object], *, op: str, case: str, backend: str, device: str,
             rounds: int | None = None, device_time: bool = False, **extra) -> None:
     """Warm up, record peak memory, then time ``fn`` (synchronised) with pytest-benchmark. ``device_time``:
