@@ -41,9 +41,10 @@ def _backends(device):
 
 def _inlier_backends(device):
     # the default (from 10k poses on CUDA the one-quad streamed kernel, "warp-stream1") beside its best variant
-    # (run 16) and the tensor-core kernels; the other streamed variants, "warp-wide", "warp-x4" and
-    # "warp-legacy" lost at every size of runs 12-16 and are left out (their labels still work)
-    cuda = ("torch", "warp", "warp-stream1-b128", "warp-mma", "warp-mma-m1", "warp-mma-t4k", "warp-mma-emulated")
+    # (run 16) and the staged kernel (kernels.inliers_staged); the tensor-core kernels ("warp-mma*", run 17),
+    # the other streamed variants, "warp-wide", "warp-x4" and "warp-legacy" lost at every size of runs 12-17
+    # and are left out (their labels still work)
+    cuda = ("torch", "warp", "warp-stream1-b128", "warp-staged", "warp-staged-b128", "warp-staged-b64")
     return cuda if device == "cuda" else ("torch", "warp")
 
 
@@ -57,7 +58,9 @@ def _inlier_backends(device):
 # (kernels.inliers_mma: "warp-mma", two 16-pose tiles per warp; "-m1": one; "-t4k": about 4096 warps, fewer
 # chunks; "-emulated": the same layout, the MMA elements computed from the arrays), and the tiled ADD from posed points
 # (kernels.add_tiled: "warp-add-tiled", about 528 blocks; "-t1k": 1056; "-t264": 264; "-tri": the upper-triangle
-# partial sums and the mirrored mean); "warp-x1" and
+# partial sums and the mirrored mean; they lost in run 17), the staged counting kernel (kernels.inliers_staged:
+# "warp-staged", "-b128", "-b64": blocks of 128 / 64 threads) and the quadratic-form ADD ("warp-add-quad",
+# "-b128"); "warp-x1" and
 # "warp-add-b128" lost in runs 15-16 and are left out (their labels still work)
 VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False}, "warp-stream": {"STREAMED": True, "STREAM_QUADS": 2},
             "warp-stream1": {"STREAMED": True, "STREAM_QUADS": 1},
@@ -76,7 +79,13 @@ VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False}, "warp-stream": {"STRE
             "warp-add-tiled": {"ADD_TILED": True},
             "warp-add-tiled-t1k": {"ADD_TILED": True, "ADD_TILED_TARGET_BLOCKS": 1056},
             "warp-add-tiled-t264": {"ADD_TILED": True, "ADD_TILED_TARGET_BLOCKS": 264},
-            "warp-add-tiled-tri": {"ADD_TILED": True, "ADD_TILED_FULL": False}}
+            "warp-add-tiled-tri": {"ADD_TILED": True, "ADD_TILED_FULL": False},
+            "warp-staged": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged"},
+            "warp-staged-b128": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged",
+                                 "STREAM_LANES": 128},
+            "warp-staged-b64": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged",
+                                "STREAM_LANES": 64},
+            "warp-add-quad": {"ADD_QUAD": True}, "warp-add-quad-b128": {"ADD_QUAD": True, "ADD_BLOCK_DIM": 128}}
 
 
 def _variant_call(backend, fn):
@@ -110,8 +119,8 @@ def test_count_inliers(benchmark, backend, c, device):
 def _add_params():
     # ADD-S is O(C^2 P^2): CUDA only (on CPU it would take minutes per call)
     return [(b, d, s) for s in (False, True) for d in device_params(cpu_ok=not s)
-            for b in _backends(d) + (("warp-add-fused-b128", "warp-add-tiled", "warp-add-tiled-t1k",
-                                      "warp-add-tiled-t264", "warp-add-tiled-tri") if d == "cuda" and not s else ())]
+            for b in _backends(d) + (("warp-add-fused-b128", "warp-add-quad", "warp-add-quad-b128")
+                                     if d == "cuda" and not s else ())]
 
 
 @pytest.mark.parametrize("backend,device,symmetric", _add_params())

@@ -8,7 +8,8 @@ from __future__ import annotations
 import torch
 import warp as wp
 
-from miretr_fast.kernels import add_tiled as kat, inliers_mma as km, inliers_streamed as ks, pairwise_add as kpa
+from miretr_fast.kernels import add_tiled as kat, inliers_mma as km, inliers_staged as kst, inliers_streamed as ks
+from miretr_fast.kernels import pairwise_add as kpa
 from miretr_fast.kernels import poses as k
 from . import runtime
 from .runtime import scalar
@@ -32,6 +33,11 @@ ADD_BLOCK_DIM = 256
 # the thread-per-pair kernel over all C^2 pairs), not on CUDA until a GPU measures it (bench label "warp-add-fused"); True / False:
 # on every device / never.
 ADD_FUSED = None
+# The one-launch ADD with each pair's squared distance as a quadratic form in the point (float32:
+# kernels.pairwise_add.pose_add_quad4, 9 FMAs per pair and point instead of 12 ops; bench label
+# "warp-add-quad"): True takes it for float32 on every device (in place of the other pairwise ADD kernels),
+# False never (until a GPU times it).
+ADD_QUAD = False
 # Pairwise ADD from posed points in 32 x 32 pose tiles (kernels.add_tiled: q_a(p) - q_b(p), 3 subtractions per
 # pair and point instead of 9 FMAs), float32: True on every device, False never (bench label "warp-add-tiled";
 # run 17, H200, 256 poses x 2048 points: 0.090 ms of GPU time against 0.068 for "warp-add-fused-b128", so off);
@@ -70,8 +76,9 @@ STREAMED = None
 STREAM_MIN_POSES_CUDA = 10_000
 STREAM_QUADS = 1
 # Load the next pose's rows during this pose's tests (one quad per thread; False: load at use, 12 fewer
-# registers; "pingpong": unrolled by two poses, no per-pose register copy; byte-wise masks, P % 4 != 0, then
-# take the plain read-ahead kernel).
+# registers; "pingpong": unrolled by two poses, no per-pose register copy; "staged": kernels.inliers_staged,
+# the group's poses copied into shared memory per warp and a lean per-pose loop; byte-wise masks, P % 4 != 0,
+# then take the plain read-ahead kernel).
 STREAM_READ_AHEAD = True
 # Register cap of the one-quad kernel without read-ahead: None (56 registers) or 48 (spills a little); the
 # built combinations: kernels.inliers_streamed.STREAMED_KERNELS.
@@ -234,8 +241,10 @@ def _count_streamed(rot, trans, src, ref, tau: float, return_mask: bool, check: 
     counts = torch.zeros(c, dtype=torch.int64, device=device)
     words, bytes_, mask, packed = _mask_views(c, p, return_mask, device)
     read_ahead = STREAM_READ_AHEAD
-    if read_ahead == "pingpong" and return_mask and not packed:
-        read_ahead = True  # the ping-pong kernel stores packed words only
+    if read_ahead in ("pingpong", "staged") and return_mask and not packed:
+        read_ahead = True  # the ping-pong and staged kernels store packed words only
+    if read_ahead == "staged" and STREAM_QUADS == 1:
+        return _count_staged(rot, trans, src, ref, tau, words, mask, counts, check)
     kernel = ks.STREAMED_KERNELS.get((STREAM_QUADS, read_ahead, STREAM_MAX_REGISTERS))
     if kernel is None:
         raise ValueError(f"no streamed counting kernel for STREAM_QUADS={STREAM_QUADS}, STREAM_READ_AHEAD="
@@ -255,6 +264,30 @@ def _count_streamed(rot, trans, src, ref, tau: float, return_mask: bool, check: 
     if check:
         _raise_count_flags(flags)
     return (counts, mask) if return_mask else counts
+
+
+def _count_staged(rot, trans, src, ref, tau: float, words, mask, counts, check: bool):
+    device, c, p = src.device, rot.shape[0], src.shape[0]
+    per_group, poses, warp_width = stream_layout(c, p, device)
+    poses = min(poses, kst.STAGE_POSES)
+    lanes = lanes_for(device, STREAM_LANES)
+    if device.type == "cuda" and lanes > 32 * kst.STAGE_WARPS:
+        raise ValueError(f"the staged counting kernel takes blocks of at most {32 * kst.STAGE_WARPS} threads "
+                         f"(STREAM_LANES={STREAM_LANES})")
+    flags = torch.zeros(8, dtype=torch.int32, device=device) if check else _placeholder(device, torch.int32)
+    rot, trans = rot.detach(), trans.detach()
+    rows = torch.cat((rot, trans.unsqueeze(-1)), dim=-1)  # (C, 3, 4): pose rows (R_k., t_k), 16-byte aligned
+    far = wp.vec3f(float("inf"), float("inf"), float("inf"))
+    runtime.launch(
+        kst.count_inliers_staged, -(-c // poses) * per_group,
+        [m3(rot), v3(trans), runtime.typed(rows.view(-1, 4), wp.vec4f), v3(src.detach()), v3(ref.detach()),
+         wp.float32(-tau * tau), far, c, p, per_group, poses, warp_width, int(mask is not None), int(check),
+         words, counts, flags],
+        device, block_dim=lanes,
+    )
+    if check:
+        _raise_count_flags(flags)
+    return (counts, mask) if mask is not None else counts
 
 
 def mma_layout(c: int, p: int) -> tuple[int, int, int]:
@@ -386,14 +419,16 @@ def _distance(rot_a, trans_a, rot_b, trans_b, points, symmetric: bool, pairwise:
     out = torch.empty(n, dtype=points.dtype, device=device)
     poses = [m3(rot_a.detach()), v3(trans_a.detach()), m3(rot_b.detach()), v3(trans_b.detach()),
              v3(points.detach()), int(pairwise), c]
-    fused = ADD_FUSED if ADD_FUSED is not None else device.type == "cpu"
-    if not symmetric and pairwise and ADD_TILED and points.dtype == torch.float32:
+    quad = ADD_QUAD and points.dtype == torch.float32
+    fused = quad or (ADD_FUSED if ADD_FUSED is not None else device.type == "cpu")
+    if not symmetric and pairwise and ADD_TILED and points.dtype == torch.float32 and not quad:
         _pairwise_add_tiled(rot_a, trans_a, points, out)
     elif not symmetric and pairwise and fused:
         width = 32 if device.type == "cuda" else 1
         tri = c * (c - 1) // 2
         warps = max(-(-tri // kpa.PAIRS_PER_WARP), -(-c // width))  # every diagonal entry has a thread
-        runtime.launch(kpa.pose_add_warp4, warps * width, [poses[0], poses[1], poses[4], c, tri, width, a(out)],
+        kernel = kpa.pose_add_quad4 if quad else kpa.pose_add_warp4
+        runtime.launch(kernel, warps * width, [poses[0], poses[1], poses[4], c, tri, width, a(out)],
                        device, block_dim=ADD_BLOCK_DIM)
     elif not symmetric and device.type == "cpu" and not SPLIT_ADD_ON_CPU:
         runtime.launch(k.pose_add, n, poses + [a(out)], device)  # a serial CPU launch: one pass per pair

@@ -14,6 +14,7 @@ from typing import Any
 
 import warp as wp
 
+from miretr_fast.kernels.intrinsics import sqrt_approx_f32
 from miretr_fast.kernels.poses import add_lengths1, add_lengths4, pair_deltas4, tri_pair
 
 wp.set_module_options({"enable_backward": False})
@@ -110,6 +111,98 @@ def pose_add_warp4(
     m1 = warp_sum(lane_sum(s1)) / count
     m2 = warp_sum(lane_sum(s2)) / count
     m3 = warp_sum(lane_sum(s3)) / count
+    if lane == 0:
+        store_mirrored(out, k0, num_poses, m0)
+        if k0 + 1 <= last:
+            store_mirrored(out, k0 + 1, num_poses, m1)
+        if k0 + 2 <= last:
+            store_mirrored(out, k0 + 2, num_poses, m2)
+        if k0 + 3 <= last:
+            store_mirrored(out, k0 + 3, num_poses, m3)
+
+
+@wp.func
+def quad_form(dr: wp.mat33f, dt: wp.vec3f):
+    """|dr x + dt|^2 as a quadratic polynomial in x: the coefficients of (x0^2, x1^2, x2^2), of (x0 x1, x0 x2,
+    x1 x2), of x, and the constant (M = dr^T dr, v = dr^T dt: x^T M x + 2 v . x + |dt|^2)."""
+    m = wp.transpose(dr) * dr
+    v = wp.transpose(dr) * dt
+    return (wp.vec3f(m[0, 0], m[1, 1], m[2, 2]), wp.vec3f(2.0 * m[0, 1], 2.0 * m[0, 2], 2.0 * m[1, 2]), 2.0 * v,
+            wp.dot(dt, dt))
+
+
+@wp.func
+def quad_length(sq: wp.vec3f, cr: wp.vec3f, li: wp.vec3f, c: wp.float32, x: wp.vec3f, xx: wp.vec3f,
+                xc: wp.vec3f):
+    """|dr x + dt| from :func:`quad_form`'s coefficients and the point's monomials (squares ``xx``, cross
+    products ``xc``): one chain of 9 FMAs and a MUFU sqrt of its magnitude (rounding can take a zero length a
+    hair below 0)."""
+    s = (c + sq[0] * xx[0] + sq[1] * xx[1] + sq[2] * xx[2] + cr[0] * xc[0] + cr[1] * xc[1] + cr[2] * xc[2]
+         + li[0] * x[0] + li[1] * x[1] + li[2] * x[2])
+    return sqrt_approx_f32(wp.abs(s))
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+const float* q = reinterpret_cast<const float*>(points.data) + 3 * i;
+return wp::vec3f(__ldg(q), __ldg(q + 1), __ldg(q + 2));
+#else
+return points.data[i];
+#endif
+""")
+def point_at(points: wp.array(dtype=wp.vec3f), i: int) -> wp.vec3f:
+    """points[i] without the bounds wrap of array indexing (three read-only-cache loads on CUDA)."""
+    ...
+
+
+@wp.kernel(enable_backward=False)
+def pose_add_quad4(
+    rot: wp.array(dtype=wp.mat33f),
+    trans: wp.array(dtype=wp.vec3f),
+    points: wp.array(dtype=wp.vec3f),
+    num_poses: int,
+    num_pairs: int,
+    warp_width: int,
+    out: wp.array(dtype=wp.float32),
+):
+    """:func:`pose_add_warp4` (same layout and launch) for float32 with each pair's |dr x + dt|^2 as a
+    quadratic form in the point (:func:`quad_form`): per pair and point 9 FMAs on the point's monomials,
+    which a lane forms once per point for its 4 pairs, instead of the 12 ops of dr x + dt and its norm.
+    Rounding in the expanded form is relative to the pair's scale (|dr| |x| + |dt|)^2, so a point whose
+    distance is near 0 gets up to ~sqrt(2^-23) of that scale; over a mean of many points the error stays
+    ~1e-6 relative (float32 only; float64 keeps the direct form)."""
+    tid = wp.tid()
+    if tid < num_poses:
+        out[tid * num_poses + tid] = 0.0
+    w = tid // warp_width
+    lane = tid - w * warp_width
+    k0 = PAIRS_PER_WARP * w
+    if k0 >= num_pairs:  # warp-uniform
+        return
+    last = num_pairs - 1
+    dr0, dt0, dr1, dt1, dr2, dt2, dr3, dt3 = pair_deltas4(rot, trans, k0, last, num_poses)
+    sq0, cr0, li0, c0 = quad_form(dr0, dt0)
+    sq1, cr1, li1, c1 = quad_form(dr1, dt1)
+    sq2, cr2, li2, c2 = quad_form(dr2, dt2)
+    sq3, cr3, li3, c3 = quad_form(dr3, dt3)
+    n = points.shape[0]
+    s0 = float(0.0)
+    s1 = float(0.0)
+    s2 = float(0.0)
+    s3 = float(0.0)
+    for p in range(lane, n, warp_width):
+        x = point_at(points, p)
+        xx = wp.cw_mul(x, x)
+        xc = wp.vec3f(x[0] * x[1], x[0] * x[2], x[1] * x[2])
+        s0 += quad_length(sq0, cr0, li0, c0, x, xx, xc)
+        s1 += quad_length(sq1, cr1, li1, c1, x, xx, xc)
+        s2 += quad_length(sq2, cr2, li2, c2, x, xx, xc)
+        s3 += quad_length(sq3, cr3, li3, c3, x, xx, xc)
+    count = float(n)
+    m0 = warp_sum(s0) / count
+    m1 = warp_sum(s1) / count
+    m2 = warp_sum(s2) / count
+    m3 = warp_sum(s3) / count
     if lane == 0:
         store_mirrored(out, k0, num_poses, m0)
         if k0 + 1 <= last:

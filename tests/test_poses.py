@@ -317,6 +317,31 @@ def test_tiled_add_matches_float64(num_poses, num_points, target, full, monkeypa
     torch.testing.assert_close(got.double(), want, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("num_poses,num_points", [(1, 10), (2, 5), (3, 1), (9, 150), (70, 203), (100, 2048)])
+def test_quad_add_matches_float64(num_poses, num_points, monkeypatch):
+    """The quadratic-form ADD (kernels.pairwise_add.pose_add_quad4, float32) against the float64 definition:
+    pair counts that are not a multiple of 4, fewer pair groups than poses (the zero diagonal still written),
+    exactly symmetric; also near-identical poses (tiny ADD: the expanded form's rounding is relative to the
+    pair's own scale) and poses far from the origin; float64 input keeps the direct kernel."""
+    from miretr_fast.bindings import poses as binding
+
+    monkeypatch.setattr(binding, "ADD_QUAD", True)
+    rot, trans = _poses(num_poses, 15)
+    pts = torch.randn(num_points, 3, generator=torch.Generator().manual_seed(7), dtype=torch.float64)
+    near = torch.tensor(Rotation.from_rotvec(1e-3 * np.random.default_rng(3).normal(size=(num_poses, 3)))
+                        .as_matrix()) @ rot[:1]
+    for r, t in ((rot, trans), (near, trans[:1] + 1e-3 * trans), (rot, trans + 50.0)):
+        got = ops.pairwise_add(r.float(), t.float(), pts.float(), backend="warp")
+        assert got.dtype == torch.float32 and got.shape == (num_poses, num_poses)
+        assert torch.equal(got, got.T) and torch.equal(got.diagonal(), torch.zeros(num_poses))
+        posed = torch.einsum("cij,pj->cpi", r.float().double(), pts.float().double()) + t.float().double()[:, None]
+        want = (posed[:, None] - posed[None]).norm(dim=-1).mean(-1)
+        torch.testing.assert_close(got.double(), want, rtol=1e-5, atol=1e-8)
+    quad64 = ops.pairwise_add(rot, trans, pts, backend="warp")  # float64: the direct kernel
+    monkeypatch.setattr(binding, "ADD_QUAD", False)
+    assert torch.equal(quad64, ops.pairwise_add(rot, trans, pts, backend="warp"))
+
+
 def test_tiled_add_layout(monkeypatch):
     from miretr_fast.bindings import poses as binding
 
@@ -329,12 +354,14 @@ def test_tiled_add_layout(monkeypatch):
 # ---------------------------------------------------------------- CUDA
 
 @pytest.mark.cuda
-@pytest.mark.parametrize("fused_add,tiled_add", [(False, False), (True, False), (False, True)])
-def test_cuda_pose_kernels_match_reference(fused_add, tiled_add, monkeypatch):
+@pytest.mark.parametrize("fused_add,tiled_add,quad_add", [(False, False, False), (True, False, False),
+                                                           (False, True, False), (False, False, True)])
+def test_cuda_pose_kernels_match_reference(fused_add, tiled_add, quad_add, monkeypatch):
     from miretr_fast.bindings import poses as binding
 
     monkeypatch.setattr(binding, "ADD_FUSED", fused_add)
     monkeypatch.setattr(binding, "ADD_TILED", tiled_add)
+    monkeypatch.setattr(binding, "ADD_QUAD", quad_add)
     rot, trans, src, ref = _inlier_case(c=300, p=20000, seed=12)
     a = ops.count_inliers(rot, trans, src, ref, 0.1, return_mask=True, backend="torch")
     b = ops.count_inliers(rot.cuda(), trans.cuda(), src.cuda(), ref.cuda(), 0.1, return_mask=True, backend="warp")
@@ -472,7 +499,7 @@ def test_cuda_count_inliers_wide_matches_blocked_and_legacy(p, monkeypatch):
 # the streamed counting kernels (kernels.inliers_streamed.STREAMED_KERNELS) by the bindings' switches:
 # (STREAM_QUADS, STREAM_READ_AHEAD, STREAM_MAX_REGISTERS)
 STREAMED_VARIANTS = {"2": (2, True, None), "1": (1, True, None), "1-direct": (1, False, None),
-                     "1-r48": (1, False, 48), "1-pingpong": (1, "pingpong", None)}
+                     "1-r48": (1, False, 48), "1-pingpong": (1, "pingpong", None), "1-staged": (1, "staged", None)}
 
 
 def _streamed(fn, monkeypatch, target_threads=None, variant="2"):
@@ -554,7 +581,8 @@ def test_count_inliers_streamed_layout_and_bad_input(monkeypatch):
 @pytest.mark.cuda
 @pytest.mark.parametrize("p", [4096, 32640, 70001])
 @pytest.mark.parametrize("target,variant", [(None, "2"), (4096, "2"), (None, "1"), (4096, "1"), (None, "1-direct"),
-                                            (4096, "1-direct"), (None, "1-r48")])
+                                            (4096, "1-direct"), (None, "1-r48"), (None, "1-staged"),
+                                            (4096, "1-staged")])
 def test_cuda_count_inliers_streamed_matches_blocked(p, target, variant, monkeypatch):
     # 1001 poses: one pose per group (default target) or 64 per group with a partial last one (target 4096);
     # 70001 points: byte stores and a partial last quad; warps of 32 lanes sum the counts

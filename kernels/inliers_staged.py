@@ -1,0 +1,152 @@
+"""Staged streamed inlier counting: the streamed kernel with the group's poses staged in shared memory and a
+lean per-pose loop.
+
+The layout is that of :mod:`kernels.inliers_streamed` with one quad per thread (``dim = groups *
+threads_per_group``, a group holds all correspondences and walks ``poses_per_group <= STAGE_POSES`` poses),
+but per warp the group's pose rows are first copied into the warp's slice of shared memory (one coalesced
+copy, then ``__syncwarp``), so each pose is three ``ld.shared.v4`` broadcasts at a running address instead of
+three L1/L2 loads whose latency needed a read-ahead (and its 12 register copies per pose). The rest of the
+per-pose bookkeeping is cut too:
+
+- the mask word goes through a running 64-bit pointer (no index arithmetic, no negative-index wrap);
+- instead of the first lane's atomic per pose, lane ``j`` keeps the warp sum of the ``j``-th pose of each
+  chunk of 32 poses (one compare and select per pose) and the warp adds its 32 counts with one atomic
+  instruction per chunk (integer atomics: deterministic).
+
+Packed masks only (P % 4 == 0) or no mask; the binding takes the read-ahead kernel for byte-wise masks. On the
+CPU ``warp_width`` is 1: a thread is its own warp, reads the pose rows in place and adds its own count.
+"""
+import warp as wp
+
+from miretr_fast.kernels.inliers_streamed import check_group_pose, inlier_word, load_quad, popcount_u32, warp_sum_i32
+
+wp.set_module_options({"enable_backward": False})
+
+#: Most poses a group walks (the binding caps ``poses_per_group`` here) and most warps per block: the shared
+#: slice of a block is STAGE_WARPS * STAGE_POSES * 3 rows of 16 bytes (24 KB).
+STAGE_POSES = 64
+STAGE_WARPS = 8
+
+
+@wp.func_native(f"""
+#if defined(__CUDA_ARCH__)
+__shared__ float4 staged[{STAGE_WARPS * STAGE_POSES * 3}];
+float4* mine = staged + (threadIdx.x >> 5) * {STAGE_POSES * 3};
+const float4* from = reinterpret_cast<const float4*>(rows.data) + first;
+__syncwarp();
+for (int i = lane; i < count; i += 32) mine[i] = __ldg(from + i);
+__syncwarp();
+return (int)__cvta_generic_to_shared(mine);
+#else
+return first;
+#endif
+""")
+def stage_rows(rows: wp.array(dtype=wp.vec4f), first: int, count: int, lane: int) -> int:
+    """Copies rows ``first .. first + count - 1`` (``count <= 3 * STAGE_POSES``) into the calling warp's slice
+    of shared memory and returns the handle of its first row: on CUDA the slice's shared-memory address (every
+    lane of the warp calls it), on the CPU the row index ``first`` (rows are read in place)."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+float4 v;
+asm volatile("ld.shared.v4.f32 {%0, %1, %2, %3}, [%4];"
+             : "=f"(v.x), "=f"(v.y), "=f"(v.z), "=f"(v.w) : "r"(handle + 16 * k));
+return wp::vec4f(v.x, v.y, v.z, v.w);
+#else
+return rows.data[handle + k];
+#endif
+""")
+def staged_row(rows: wp.array(dtype=wp.vec4f), handle: int, k: int) -> wp.vec4f:
+    """Row ``k`` (0, 1, 2: a constant, folded into the load's offset) of the pose at ``handle``."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+return handle + 48;
+#else
+return handle + 3;
+#endif
+""")
+def next_pose(handle: int) -> int:
+    """The handle of the next staged pose (3 rows of 16 bytes on; 3 rows in place on the CPU)."""
+    ...
+
+
+@wp.func_native("return (wp::uint64)(words.data + i);")
+def word_pointer(words: wp.array(dtype=wp.int32), i: wp.int64) -> wp.uint64: ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+asm volatile("st.global.u32 [%0], %1;" :: "l"(ptr), "r"(w) : "memory");
+#else
+*reinterpret_cast<wp::uint32*>(ptr) = w;
+#endif
+""")
+def store_at(ptr: wp.uint64, w: wp.uint32):
+    """Stores the mask word at ``ptr`` (a global-memory address from :func:`word_pointer`)."""
+    ...
+
+
+@wp.kernel(enable_backward=False)
+def count_inliers_staged(
+    rot: wp.array(dtype=wp.mat33f),
+    trans: wp.array(dtype=wp.vec3f),
+    rows: wp.array(dtype=wp.vec4f),
+    src: wp.array(dtype=wp.vec3f),
+    ref: wp.array(dtype=wp.vec3f),
+    neg_tau_sq: wp.float32,
+    far: wp.vec3f,
+    num_poses: int,
+    num_points: int,
+    threads_per_group: int,
+    poses_per_group: int,
+    warp_width: int,
+    write_mask: int,
+    check: int,
+    mask_words: wp.array(dtype=wp.int32),
+    counts: wp.array(dtype=wp.int64),
+    flags: wp.array(dtype=wp.int32),
+):
+    """counts (C,) int64, zeroed, += the inliers of each pose; mask_words (C * P / 4,) int32 (P % 4 == 0) the
+    packed bool mask when ``write_mask``; rows (3 C,) vec4 the poses' rows (R_k., t_k); src, ref (P,) vec3;
+    ``neg_tau_sq`` = -tau^2. Launch with dim = groups * threads_per_group, groups = ceil(C / poses_per_group),
+    ``threads_per_group`` = ceil(P / 4) rounded up to ``warp_width`` (32 on CUDA, 1 on the CPU), blocks of at
+    most STAGE_WARPS warps, ``poses_per_group <= STAGE_POSES``."""
+    tid = wp.tid()
+    g = tid // threads_per_group
+    i = tid - g * threads_per_group
+    lane = i % warp_width
+    num_quads = (num_points + 3) // 4
+    check_points = int(0)
+    if check != 0 and g == 0:
+        check_points = 1
+    x0, x1, x2, x3, y0, y1, y2, y3, nvalid = load_quad(src, ref, i, num_points, far, check_points, flags)
+    c_begin = g * poses_per_group
+    c_end = wp.min(c_begin + poses_per_group, num_poses)
+    if check != 0:
+        check_group_pose(rot, trans, c_begin + i, i < poses_per_group and c_begin + i < c_end, flags)
+    store = write_mask != 0 and i < num_quads
+    ptr = wp.uint64(0)
+    stride = wp.uint64(0)
+    if store:
+        ptr = word_pointer(mask_words, wp.int64(c_begin) * wp.int64(num_quads) + wp.int64(i))
+        stride = wp.uint64(4) * wp.uint64(num_quads)
+    handle = stage_rows(rows, 3 * c_begin, 3 * (c_end - c_begin), lane)
+    for chunk in range(c_begin, c_end, warp_width):
+        mine = int(0)  # the warp sum of pose chunk + lane
+        target = chunk + lane
+        for c in range(chunk, wp.min(chunk + warp_width, c_end)):
+            w = inlier_word(staged_row(rows, handle, 0), staged_row(rows, handle, 1), staged_row(rows, handle, 2),
+                            x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq)
+            handle = next_pose(handle)
+            if store:
+                store_at(ptr, w)
+            ptr += stride  # 0 without a store
+            s = warp_sum_i32(popcount_u32(w))
+            mine = wp.where(c == target, s, mine)
+        if mine > 0:  # only lanes whose pose is in the chunk got a sum
+            wp.atomic_add(counts, target, wp.int64(mine))
