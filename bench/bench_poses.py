@@ -60,7 +60,7 @@ def _inlier_backends(device):
 # (kernels.add_tiled: "warp-add-tiled", about 528 blocks; "-t1k": 1056; "-t264": 264; "-tri": the upper-triangle
 # partial sums and the mirrored mean; they lost in run 17), the staged counting kernel (kernels.inliers_staged:
 # "warp-staged", "-b128", "-b64": blocks of 128 / 64 threads) and the quadratic-form ADD ("warp-add-quad",
-# "-b128"); "warp-x1" and
+# "-b128"; "-mono": the point monomials formed by a first launch); "warp-x1" and
 # "warp-add-b128" lost in runs 15-16 and are left out (their labels still work)
 VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False}, "warp-stream": {"STREAMED": True, "STREAM_QUADS": 2},
             "warp-stream1": {"STREAMED": True, "STREAM_QUADS": 1},
@@ -85,7 +85,8 @@ VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False}, "warp-stream": {"STRE
                                  "STREAM_LANES": 128},
             "warp-staged-b64": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged",
                                 "STREAM_LANES": 64},
-            "warp-add-quad": {"ADD_QUAD": True}, "warp-add-quad-b128": {"ADD_QUAD": True, "ADD_BLOCK_DIM": 128}}
+            "warp-add-quad": {"ADD_QUAD": True}, "warp-add-quad-b128": {"ADD_QUAD": True, "ADD_BLOCK_DIM": 128},
+            "warp-add-quad-mono": {"ADD_QUAD": "monomials"}}
 
 
 def _variant_call(backend, fn):
@@ -119,7 +120,7 @@ def test_count_inliers(benchmark, backend, c, device):
 def _add_params():
     # ADD-S is O(C^2 P^2): CUDA only (on CPU it would take minutes per call)
     return [(b, d, s) for s in (False, True) for d in device_params(cpu_ok=not s)
-            for b in _backends(d) + (("warp-add-fused-b128", "warp-add-quad", "warp-add-quad-b128")
+            for b in _backends(d) + (("warp-add-fused-b128", "warp-add-quad", "warp-add-quad-b128", "warp-add-quad-mono")
                                      if d == "cuda" and not s else ())]
 
 

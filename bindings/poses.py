@@ -36,7 +36,8 @@ ADD_FUSED = None
 # The one-launch ADD with each pair's squared distance as a quadratic form in the point (float32:
 # kernels.pairwise_add.pose_add_quad4, 9 FMAs per pair and point instead of 12 ops; bench label
 # "warp-add-quad"): True takes it for float32 on every device (in place of the other pairwise ADD kernels),
-# False never (until a GPU times it).
+# "monomials" too, with the point monomials formed once by a first launch (kernels.pairwise_add.
+# point_monomials, "warp-add-quad-mono"), False never (until a GPU times it).
 ADD_QUAD = False
 # Pairwise ADD from posed points in 32 x 32 pose tiles (kernels.add_tiled: q_a(p) - q_b(p), 3 subtractions per
 # pair and point instead of 9 FMAs), float32: True on every device, False never (bench label "warp-add-tiled";
@@ -427,9 +428,16 @@ def _distance(rot_a, trans_a, rot_b, trans_b, points, symmetric: bool, pairwise:
         width = 32 if device.type == "cuda" else 1
         tri = c * (c - 1) // 2
         warps = max(-(-tri // kpa.PAIRS_PER_WARP), -(-c // width))  # every diagonal entry has a thread
-        kernel = kpa.pose_add_quad4 if quad else kpa.pose_add_warp4
-        runtime.launch(kernel, warps * width, [poses[0], poses[1], poses[4], c, tri, width, a(out)],
-                       device, block_dim=ADD_BLOCK_DIM)
+        if quad:
+            monomials = torch.empty((2 * p if ADD_QUAD == "monomials" else 1, 4), dtype=torch.float32, device=device)
+            if ADD_QUAD == "monomials" and p > 0:
+                runtime.launch(kpa.point_monomials, p, [poses[4], runtime.typed(monomials, wp.vec4f)], device)
+            kernel = kpa.pose_add_quad4_monomials if ADD_QUAD == "monomials" else kpa.pose_add_quad4
+            runtime.launch(kernel, warps * width, [poses[0], poses[1], poses[4], runtime.typed(monomials, wp.vec4f),
+                                                   c, tri, width, a(out)], device, block_dim=ADD_BLOCK_DIM)
+        else:
+            runtime.launch(kpa.pose_add_warp4, warps * width, [poses[0], poses[1], poses[4], c, tri, width, a(out)],
+                           device, block_dim=ADD_BLOCK_DIM)
     elif not symmetric and device.type == "cpu" and not SPLIT_ADD_ON_CPU:
         runtime.launch(k.pose_add, n, poses + [a(out)], device)  # a serial CPU launch: one pass per pair
     elif not symmetric and pairwise:

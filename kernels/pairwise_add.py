@@ -155,59 +155,116 @@ def point_at(points: wp.array(dtype=wp.vec3f), i: int) -> wp.vec3f:
     ...
 
 
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+return __ldg(reinterpret_cast<const float*>(points.data) + 3 * i + 2);
+#else
+return points.data[i][2];
+#endif
+""")
+def point_z(points: wp.array(dtype=wp.vec3f), i: int) -> wp.float32:
+    """points[i][2] (one read-only-cache load on CUDA)."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+float4 v = __ldg(reinterpret_cast<const float4*>(monomials.data) + i);
+return wp::vec4f(v.x, v.y, v.z, v.w);
+#else
+return monomials.data[i];
+#endif
+""")
+def monomial_row(monomials: wp.array(dtype=wp.vec4f), i: int) -> wp.vec4f:
+    """monomials[i] as one 16-byte read-only-cache load on CUDA."""
+    ...
+
+
 @wp.kernel(enable_backward=False)
-def pose_add_quad4(
-    rot: wp.array(dtype=wp.mat33f),
-    trans: wp.array(dtype=wp.vec3f),
-    points: wp.array(dtype=wp.vec3f),
-    num_poses: int,
-    num_pairs: int,
-    warp_width: int,
-    out: wp.array(dtype=wp.float32),
-):
-    """:func:`pose_add_warp4` (same layout and launch) for float32 with each pair's |dr x + dt|^2 as a
-    quadratic form in the point (:func:`quad_form`): per pair and point 9 FMAs on the point's monomials,
-    which a lane forms once per point for its 4 pairs, instead of the 12 ops of dr x + dt and its norm.
-    Rounding in the expanded form is relative to the pair's scale (|dr| |x| + |dt|)^2, so a point whose
-    distance is near 0 gets up to ~sqrt(2^-23) of that scale; over a mean of many points the error stays
-    ~1e-6 relative (float32 only; float64 keeps the direct form)."""
-    tid = wp.tid()
-    if tid < num_poses:
-        out[tid * num_poses + tid] = 0.0
-    w = tid // warp_width
-    lane = tid - w * warp_width
-    k0 = PAIRS_PER_WARP * w
-    if k0 >= num_pairs:  # warp-uniform
-        return
-    last = num_pairs - 1
-    dr0, dt0, dr1, dt1, dr2, dt2, dr3, dt3 = pair_deltas4(rot, trans, k0, last, num_poses)
-    sq0, cr0, li0, c0 = quad_form(dr0, dt0)
-    sq1, cr1, li1, c1 = quad_form(dr1, dt1)
-    sq2, cr2, li2, c2 = quad_form(dr2, dt2)
-    sq3, cr3, li3, c3 = quad_form(dr3, dt3)
-    n = points.shape[0]
-    s0 = float(0.0)
-    s1 = float(0.0)
-    s2 = float(0.0)
-    s3 = float(0.0)
-    for p in range(lane, n, warp_width):
-        x = point_at(points, p)
-        xx = wp.cw_mul(x, x)
-        xc = wp.vec3f(x[0] * x[1], x[0] * x[2], x[1] * x[2])
-        s0 += quad_length(sq0, cr0, li0, c0, x, xx, xc)
-        s1 += quad_length(sq1, cr1, li1, c1, x, xx, xc)
-        s2 += quad_length(sq2, cr2, li2, c2, x, xx, xc)
-        s3 += quad_length(sq3, cr3, li3, c3, x, xx, xc)
-    count = float(n)
-    m0 = warp_sum(s0) / count
-    m1 = warp_sum(s1) / count
-    m2 = warp_sum(s2) / count
-    m3 = warp_sum(s3) / count
-    if lane == 0:
-        store_mirrored(out, k0, num_poses, m0)
-        if k0 + 1 <= last:
-            store_mirrored(out, k0 + 1, num_poses, m1)
-        if k0 + 2 <= last:
-            store_mirrored(out, k0 + 2, num_poses, m2)
-        if k0 + 3 <= last:
-            store_mirrored(out, k0 + 3, num_poses, m3)
+def point_monomials(points: wp.array(dtype=wp.vec3f), monomials: wp.array(dtype=wp.vec4f)):
+    """monomials (2 P,) vec4: rows 2i, 2i + 1 = (x0^2, x1^2, x2^2, x0 x1), (x0 x2, x1 x2, x0, x1) of point i
+    (x2 is read from the points): the quadratic ADD's per-point inputs, formed once instead of per lane and
+    pair group."""
+    i = wp.tid()
+    x = points[i]
+    monomials[2 * i] = wp.vec4f(x[0] * x[0], x[1] * x[1], x[2] * x[2], x[0] * x[1])
+    monomials[2 * i + 1] = wp.vec4f(x[0] * x[2], x[1] * x[2], x[0], x[1])
+
+
+def _quad_kernel(precomputed: bool):
+    """The quadratic-form ADD kernel: the point monomials formed in the loop (``precomputed`` False: three
+    loads and six multiplies per point) or read from :func:`point_monomials`'s rows (two 16-byte loads and
+    one float)."""
+
+    # capped at 64 registers (ptxas sm_90 gives the precomputed build 72): 32 warps per SM
+    @wp.kernel(module="unique", enable_backward=False, cuda_max_registers=64)
+    def pose_add_quad4(
+        rot: wp.array(dtype=wp.mat33f),
+        trans: wp.array(dtype=wp.vec3f),
+        points: wp.array(dtype=wp.vec3f),
+        monomials: wp.array(dtype=wp.vec4f),
+        num_poses: int,
+        num_pairs: int,
+        warp_width: int,
+        out: wp.array(dtype=wp.float32),
+    ):
+        """:func:`pose_add_warp4` (same layout and launch) for float32 with each pair's |dr x + dt|^2 as a
+        quadratic form in the point (:func:`quad_form`): per pair and point 9 FMAs on the point's monomials,
+        which a lane forms (or reads) once per point for its 4 pairs, instead of the 12 ops of dr x + dt and
+        its norm. Rounding in the expanded form is relative to the pair's scale (|dr| |x| + |dt|)^2, so a
+        point whose distance is near 0 gets up to ~sqrt(2^-23) of that scale; over a mean of many points the
+        error stays ~1e-6 relative (float32 only; float64 keeps the direct form). ``monomials``: (2 P,) rows
+        of :func:`point_monomials` when the kernel is built ``precomputed``, else unused."""
+        tid = wp.tid()
+        if tid < num_poses:
+            out[tid * num_poses + tid] = 0.0
+        w = tid // warp_width
+        lane = tid - w * warp_width
+        k0 = PAIRS_PER_WARP * w
+        if k0 >= num_pairs:  # warp-uniform
+            return
+        last = num_pairs - 1
+        dr0, dt0, dr1, dt1, dr2, dt2, dr3, dt3 = pair_deltas4(rot, trans, k0, last, num_poses)
+        sq0, cr0, li0, c0 = quad_form(dr0, dt0)
+        sq1, cr1, li1, c1 = quad_form(dr1, dt1)
+        sq2, cr2, li2, c2 = quad_form(dr2, dt2)
+        sq3, cr3, li3, c3 = quad_form(dr3, dt3)
+        n = points.shape[0]
+        s0 = float(0.0)
+        s1 = float(0.0)
+        s2 = float(0.0)
+        s3 = float(0.0)
+        for p in range(lane, n, warp_width):
+            if wp.static(precomputed):
+                row0 = monomial_row(monomials, 2 * p)
+                row1 = monomial_row(monomials, 2 * p + 1)
+                x = wp.vec3f(row1[2], row1[3], point_z(points, p))
+                xx = wp.vec3f(row0[0], row0[1], row0[2])
+                xc = wp.vec3f(row0[3], row1[0], row1[1])
+            else:
+                x = point_at(points, p)
+                xx = wp.cw_mul(x, x)
+                xc = wp.vec3f(x[0] * x[1], x[0] * x[2], x[1] * x[2])
+            s0 += quad_length(sq0, cr0, li0, c0, x, xx, xc)
+            s1 += quad_length(sq1, cr1, li1, c1, x, xx, xc)
+            s2 += quad_length(sq2, cr2, li2, c2, x, xx, xc)
+            s3 += quad_length(sq3, cr3, li3, c3, x, xx, xc)
+        count = float(n)
+        m0 = warp_sum(s0) / count
+        m1 = warp_sum(s1) / count
+        m2 = warp_sum(s2) / count
+        m3 = warp_sum(s3) / count
+        if lane == 0:
+            store_mirrored(out, k0, num_poses, m0)
+            if k0 + 1 <= last:
+                store_mirrored(out, k0 + 1, num_poses, m1)
+            if k0 + 2 <= last:
+                store_mirrored(out, k0 + 2, num_poses, m2)
+            if k0 + 3 <= last:
+                store_mirrored(out, k0 + 3, num_poses, m3)
+
+    return pose_add_quad4
+
+
+pose_add_quad4 = _quad_kernel(False)
+pose_add_quad4_monomials = _quad_kernel(True)

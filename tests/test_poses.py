@@ -317,15 +317,16 @@ def test_tiled_add_matches_float64(num_poses, num_points, target, full, monkeypa
     torch.testing.assert_close(got.double(), want, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("mode", [True, "monomials"])
 @pytest.mark.parametrize("num_poses,num_points", [(1, 10), (2, 5), (3, 1), (9, 150), (70, 203), (100, 2048)])
-def test_quad_add_matches_float64(num_poses, num_points, monkeypatch):
+def test_quad_add_matches_float64(num_poses, num_points, mode, monkeypatch):
     """The quadratic-form ADD (kernels.pairwise_add.pose_add_quad4, float32) against the float64 definition:
     pair counts that are not a multiple of 4, fewer pair groups than poses (the zero diagonal still written),
     exactly symmetric; also near-identical poses (tiny ADD: the expanded form's rounding is relative to the
     pair's own scale) and poses far from the origin; float64 input keeps the direct kernel."""
     from miretr_fast.bindings import poses as binding
 
-    monkeypatch.setattr(binding, "ADD_QUAD", True)
+    monkeypatch.setattr(binding, "ADD_QUAD", mode)
     rot, trans = _poses(num_poses, 15)
     pts = torch.randn(num_points, 3, generator=torch.Generator().manual_seed(7), dtype=torch.float64)
     near = torch.tensor(Rotation.from_rotvec(1e-3 * np.random.default_rng(3).normal(size=(num_poses, 3)))
@@ -355,7 +356,8 @@ def test_tiled_add_layout(monkeypatch):
 
 @pytest.mark.cuda
 @pytest.mark.parametrize("fused_add,tiled_add,quad_add", [(False, False, False), (True, False, False),
-                                                           (False, True, False), (False, False, True)])
+                                                           (False, True, False), (False, False, True),
+                                                           (False, False, "monomials")])
 def test_cuda_pose_kernels_match_reference(fused_add, tiled_add, quad_add, monkeypatch):
     from miretr_fast.bindings import poses as binding
 
