@@ -59,8 +59,9 @@ def _inlier_backends(device):
 # chunks; "-emulated": the same layout, the MMA elements computed from the arrays), and the tiled ADD from posed points
 # (kernels.add_tiled: "warp-add-tiled", about 528 blocks; "-t1k": 1056; "-t264": 264; "-tri": the upper-triangle
 # partial sums and the mirrored mean; they lost in run 17), the staged counting kernel (kernels.inliers_staged:
-# "warp-staged", "-b128", "-b64": blocks of 128 / 64 threads) and the quadratic-form ADD ("warp-add-quad",
-# "-b128"; "-mono": the point monomials formed by a first launch); "warp-x1" and
+# "warp-staged", "-b128", "-b64": blocks of 128 / 64 threads) and the quadratic-form ADD ("warp-add-quad", the
+# float32 default since run 21; "-b128"; "-mono": the point monomials formed by a first launch; the split
+# kernels, CUDA's path before: "warp-add-split"); "warp-x1" and
 # "warp-add-b128" lost in runs 15-16 and are left out (their labels still work)
 VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False}, "warp-stream": {"STREAMED": True, "STREAM_QUADS": 2},
             "warp-stream1": {"STREAMED": True, "STREAM_QUADS": 1},
@@ -73,20 +74,22 @@ VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False}, "warp-stream": {"STRE
             "warp-wide": {"STREAMED": False},
             "warp-mma": {"MMA": True}, "warp-mma-m1": {"MMA": True, "MMA_M_TILES": 1},
             "warp-mma-t4k": {"MMA": True, "MMA_TARGET_WARPS": 4096},
-            "warp-mma-emulated": {"MMA": True, "MMA_EMULATE": True}, "warp-x1": {"ADD_PAIRS_PER_THREAD": 1},
-            "warp-add-b128": {"ADD_BLOCK_DIM": 128}, "warp-add-fused": {"ADD_FUSED": True},
-            "warp-add-fused-b128": {"ADD_FUSED": True, "ADD_BLOCK_DIM": 128},
-            "warp-add-tiled": {"ADD_TILED": True},
-            "warp-add-tiled-t1k": {"ADD_TILED": True, "ADD_TILED_TARGET_BLOCKS": 1056},
-            "warp-add-tiled-t264": {"ADD_TILED": True, "ADD_TILED_TARGET_BLOCKS": 264},
-            "warp-add-tiled-tri": {"ADD_TILED": True, "ADD_TILED_FULL": False},
+            "warp-mma-emulated": {"MMA": True, "MMA_EMULATE": True},
+            "warp-x1": {"ADD_QUAD": False, "ADD_PAIRS_PER_THREAD": 1},
+            "warp-add-b128": {"ADD_QUAD": False, "ADD_BLOCK_DIM": 128},
+            "warp-add-fused": {"ADD_QUAD": False, "ADD_FUSED": True},
+            "warp-add-fused-b128": {"ADD_QUAD": False, "ADD_FUSED": True, "ADD_BLOCK_DIM": 128},
+            "warp-add-tiled": {"ADD_QUAD": False, "ADD_TILED": True},
+            "warp-add-tiled-t1k": {"ADD_QUAD": False, "ADD_TILED": True, "ADD_TILED_TARGET_BLOCKS": 1056},
+            "warp-add-tiled-t264": {"ADD_QUAD": False, "ADD_TILED": True, "ADD_TILED_TARGET_BLOCKS": 264},
+            "warp-add-tiled-tri": {"ADD_QUAD": False, "ADD_TILED": True, "ADD_TILED_FULL": False},
             "warp-staged": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged"},
             "warp-staged-b128": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged",
                                  "STREAM_LANES": 128},
             "warp-staged-b64": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged",
                                 "STREAM_LANES": 64},
             "warp-add-quad": {"ADD_QUAD": True}, "warp-add-quad-b128": {"ADD_QUAD": True, "ADD_BLOCK_DIM": 128},
-            "warp-add-quad-mono": {"ADD_QUAD": "monomials"}}
+            "warp-add-quad-mono": {"ADD_QUAD": "monomials"}, "warp-add-split": {"ADD_QUAD": False}}
 
 
 def _variant_call(backend, fn):
@@ -120,8 +123,8 @@ def test_count_inliers(benchmark, backend, c, device):
 def _add_params():
     # ADD-S is O(C^2 P^2): CUDA only (on CPU it would take minutes per call)
     return [(b, d, s) for s in (False, True) for d in device_params(cpu_ok=not s)
-            for b in _backends(d) + (("warp-add-fused-b128", "warp-add-quad", "warp-add-quad-b128", "warp-add-quad-mono")
-                                     if d == "cuda" and not s else ())]
+            for b in _backends(d) + (("warp-add-split", "warp-add-fused-b128", "warp-add-quad-b128",
+                                      "warp-add-quad-mono") if d == "cuda" and not s else ())]
 
 
 @pytest.mark.parametrize("backend,device,symmetric", _add_params())

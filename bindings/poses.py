@@ -35,10 +35,12 @@ ADD_BLOCK_DIM = 256
 ADD_FUSED = None
 # The one-launch ADD with each pair's squared distance as a quadratic form in the point (float32:
 # kernels.pairwise_add.pose_add_quad4, 9 FMAs per pair and point instead of 12 ops; bench label
-# "warp-add-quad"): True takes it for float32 on every device (in place of the other pairwise ADD kernels),
-# "monomials" too, with the point monomials formed once by a first launch (kernels.pairwise_add.
-# point_monomials, "warp-add-quad-mono"), False never (until a GPU times it).
-ADD_QUAD = False
+# "warp-add-quad"): True (the default) takes it for float32 on every device, in place of the other pairwise
+# ADD kernels; "monomials" too, with the point monomials formed once by a first launch (kernels.pairwise_add.
+# point_monomials, "warp-add-quad-mono"); False never. Runs 20-21 (H200, 256 poses x 2048 points, GPU time):
+# 0.0579 / 0.0582 ms against 0.0743 / 0.0741 for the split kernels (the CUDA path before) and 0.068 for
+# "warp-add-fused-b128"; "-mono" 0.0698. 2-core EPYC: 119-161 ms against 286-304 for the 4-pair kernel.
+ADD_QUAD = True
 # Pairwise ADD from posed points in 32 x 32 pose tiles (kernels.add_tiled: q_a(p) - q_b(p), 3 subtractions per
 # pair and point instead of 9 FMAs), float32: True on every device, False never (bench label "warp-add-tiled";
 # run 17, H200, 256 poses x 2048 points: 0.090 ms of GPU time against 0.068 for "warp-add-fused-b128", so off);

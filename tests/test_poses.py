@@ -306,6 +306,7 @@ def test_tiled_add_matches_float64(num_poses, num_points, target, full, monkeypa
     rot, trans = _poses(num_poses, 14)
     pts = torch.randn(num_points, 3, generator=torch.Generator().manual_seed(6), dtype=torch.float64)
     monkeypatch.setattr(binding, "ADD_TILED", True)
+    monkeypatch.setattr(binding, "ADD_QUAD", False)  # the float32 default, which the tiled kernel yields to
     monkeypatch.setattr(binding, "ADD_TILED_FULL", full)
     if target is not None:
         monkeypatch.setattr(binding, "ADD_TILED_TARGET_BLOCKS", target)
