@@ -41,6 +41,9 @@ ADD_FUSED = None
 # 0.0579 / 0.0582 ms against 0.0743 / 0.0741 for the split kernels (the CUDA path before) and 0.068 for
 # "warp-add-fused-b128"; "-mono" 0.0698. 2-core EPYC: 119-161 ms against 286-304 for the 4-pair kernel.
 ADD_QUAD = True
+# Model points per lane and step of the quadratic-form ADD (2: kernels.pairwise_add.pose_add_quad4_pairs, bench
+# label "warp-add-quad-p2"; not yet timed on a GPU).
+ADD_QUAD_POINTS = 1
 # Pairwise ADD from posed points in 32 x 32 pose tiles (kernels.add_tiled: q_a(p) - q_b(p), 3 subtractions per
 # pair and point instead of 9 FMAs), float32: True on every device, False never (bench label "warp-add-tiled";
 # run 17, H200, 256 poses x 2048 points: 0.090 ms of GPU time against 0.068 for "warp-add-fused-b128", so off);
@@ -86,6 +89,11 @@ STREAM_READ_AHEAD = True
 # Register cap of the one-quad kernel without read-ahead: None (56 registers) or 48 (spills a little); the
 # built combinations: kernels.inliers_streamed.STREAMED_KERNELS.
 STREAM_MAX_REGISTERS = None
+# The staged kernel's build (kernels.inliers_staged.STAGED_KERNELS): byte-wise warp sums of the mask words, no
+# popcount per pose (STAGED_SUMS), and poses walked in pairs (STAGED_POSES_PER_STEP 2, with STAGED_SUMS); not
+# yet timed on a GPU.
+STAGED_SUMS = False
+STAGED_POSES_PER_STEP = 1
 STREAM_LANES = 256
 STREAM_TARGET_THREADS = 1 << 20
 STREAM_MAX_POSES = 64
@@ -281,8 +289,12 @@ def _count_staged(rot, trans, src, ref, tau: float, words, mask, counts, check: 
     rot, trans = rot.detach(), trans.detach()
     rows = torch.cat((rot, trans.unsqueeze(-1)), dim=-1)  # (C, 3, 4): pose rows (R_k., t_k), 16-byte aligned
     far = wp.vec3f(float("inf"), float("inf"), float("inf"))
+    kernel = kst.STAGED_KERNELS.get((bool(STAGED_SUMS), STAGED_POSES_PER_STEP))
+    if kernel is None:
+        raise ValueError(f"no staged counting kernel for STAGED_SUMS={STAGED_SUMS}, STAGED_POSES_PER_STEP="
+                         f"{STAGED_POSES_PER_STEP} (built: {sorted(kst.STAGED_KERNELS)})")
     runtime.launch(
-        kst.count_inliers_staged, -(-c // poses) * per_group,
+        kernel, -(-c // poses) * per_group,
         [m3(rot), v3(trans), runtime.typed(rows.view(-1, 4), wp.vec4f), v3(src.detach()), v3(ref.detach()),
          wp.float32(-tau * tau), far, c, p, per_group, poses, warp_width, int(mask is not None), int(check),
          words, counts, flags],
@@ -434,7 +446,8 @@ def _distance(rot_a, trans_a, rot_b, trans_b, points, symmetric: bool, pairwise:
             monomials = torch.empty((2 * p if ADD_QUAD == "monomials" else 1, 4), dtype=torch.float32, device=device)
             if ADD_QUAD == "monomials" and p > 0:
                 runtime.launch(kpa.point_monomials, p, [poses[4], runtime.typed(monomials, wp.vec4f)], device)
-            kernel = kpa.pose_add_quad4_monomials if ADD_QUAD == "monomials" else kpa.pose_add_quad4
+            kernel = (kpa.pose_add_quad4_monomials if ADD_QUAD == "monomials" else
+                      kpa.pose_add_quad4_pairs if ADD_QUAD_POINTS == 2 else kpa.pose_add_quad4)
             runtime.launch(kernel, warps * width, [poses[0], poses[1], poses[4], runtime.typed(monomials, wp.vec4f),
                                                    c, tri, width, a(out)], device, block_dim=ADD_BLOCK_DIM)
         else:

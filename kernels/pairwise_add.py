@@ -191,10 +191,19 @@ def point_monomials(points: wp.array(dtype=wp.vec3f), monomials: wp.array(dtype=
     monomials[2 * i + 1] = wp.vec4f(x[0] * x[2], x[1] * x[2], x[0], x[1])
 
 
-def _quad_kernel(precomputed: bool):
+@wp.func
+def monomials_of(x: wp.vec3f):
+    """(x0^2, x1^2, x2^2) and (x0 x1, x0 x2, x1 x2)."""
+    return wp.cw_mul(x, x), wp.vec3f(x[0] * x[1], x[0] * x[2], x[1] * x[2])
+
+
+def _quad_kernel(precomputed: bool, points_per_step: int = 1):
     """The quadratic-form ADD kernel: the point monomials formed in the loop (``precomputed`` False: three
     loads and six multiplies per point) or read from :func:`point_monomials`'s rows (two 16-byte loads and
-    one float)."""
+    one float); ``points_per_step`` 2 (formed monomials only): a lane takes points p and p + W per step (W =
+    ``warp_width``; half the loop overhead, two independent FMA chains per pair), then a one-point tail."""
+    if points_per_step not in (1, 2) or (points_per_step == 2 and precomputed):
+        raise ValueError("built: one point per step, or two with the monomials formed in the loop")
 
     # capped at 64 registers (ptxas sm_90 gives the precomputed build 72): 32 warps per SM
     @wp.kernel(module="unique", enable_backward=False, cuda_max_registers=64)
@@ -234,7 +243,21 @@ def _quad_kernel(precomputed: bool):
         s1 = float(0.0)
         s2 = float(0.0)
         s3 = float(0.0)
-        for p in range(lane, n, warp_width):
+        tail = lane
+        if wp.static(points_per_step == 2):
+            step = 2 * warp_width
+            full = n - n % step
+            tail = full + lane
+            for p in range(lane, full, step):
+                xa = point_at(points, p)
+                xb = point_at(points, p + warp_width)
+                xxa, xca = monomials_of(xa)
+                xxb, xcb = monomials_of(xb)
+                s0 += quad_length(sq0, cr0, li0, c0, xa, xxa, xca) + quad_length(sq0, cr0, li0, c0, xb, xxb, xcb)
+                s1 += quad_length(sq1, cr1, li1, c1, xa, xxa, xca) + quad_length(sq1, cr1, li1, c1, xb, xxb, xcb)
+                s2 += quad_length(sq2, cr2, li2, c2, xa, xxa, xca) + quad_length(sq2, cr2, li2, c2, xb, xxb, xcb)
+                s3 += quad_length(sq3, cr3, li3, c3, xa, xxa, xca) + quad_length(sq3, cr3, li3, c3, xb, xxb, xcb)
+        for p in range(tail, n, warp_width):
             if wp.static(precomputed):
                 row0 = monomial_row(monomials, 2 * p)
                 row1 = monomial_row(monomials, 2 * p + 1)
@@ -243,8 +266,7 @@ def _quad_kernel(precomputed: bool):
                 xc = wp.vec3f(row0[3], row1[0], row1[1])
             else:
                 x = point_at(points, p)
-                xx = wp.cw_mul(x, x)
-                xc = wp.vec3f(x[0] * x[1], x[0] * x[2], x[1] * x[2])
+                xx, xc = monomials_of(x)
             s0 += quad_length(sq0, cr0, li0, c0, x, xx, xc)
             s1 += quad_length(sq1, cr1, li1, c1, x, xx, xc)
             s2 += quad_length(sq2, cr2, li2, c2, x, xx, xc)
@@ -268,3 +290,4 @@ def _quad_kernel(precomputed: bool):
 
 pose_add_quad4 = _quad_kernel(False)
 pose_add_quad4_monomials = _quad_kernel(True)
+pose_add_quad4_pairs = _quad_kernel(False, points_per_step=2)

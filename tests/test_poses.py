@@ -318,9 +318,9 @@ def test_tiled_add_matches_float64(num_poses, num_points, target, full, monkeypa
     torch.testing.assert_close(got.double(), want, rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize("mode", [True, "monomials"])
+@pytest.mark.parametrize("mode,points_per_step", [(True, 1), ("monomials", 1), (True, 2)])
 @pytest.mark.parametrize("num_poses,num_points", [(1, 10), (2, 5), (3, 1), (9, 150), (70, 203), (100, 2048)])
-def test_quad_add_matches_float64(num_poses, num_points, mode, monkeypatch):
+def test_quad_add_matches_float64(num_poses, num_points, mode, points_per_step, monkeypatch):
     """The quadratic-form ADD (kernels.pairwise_add.pose_add_quad4, float32) against the float64 definition:
     pair counts that are not a multiple of 4, fewer pair groups than poses (the zero diagonal still written),
     exactly symmetric; also near-identical poses (tiny ADD: the expanded form's rounding is relative to the
@@ -328,6 +328,7 @@ def test_quad_add_matches_float64(num_poses, num_points, mode, monkeypatch):
     from miretr_fast.bindings import poses as binding
 
     monkeypatch.setattr(binding, "ADD_QUAD", mode)
+    monkeypatch.setattr(binding, "ADD_QUAD_POINTS", points_per_step)  # 2: a tail on the CPU (W = 1) when P is odd
     rot, trans = _poses(num_poses, 15)
     pts = torch.randn(num_points, 3, generator=torch.Generator().manual_seed(7), dtype=torch.float64)
     near = torch.tensor(Rotation.from_rotvec(1e-3 * np.random.default_rng(3).normal(size=(num_poses, 3)))
@@ -358,10 +359,13 @@ def test_tiled_add_layout(monkeypatch):
 @pytest.mark.cuda
 @pytest.mark.parametrize("fused_add,tiled_add,quad_add", [(False, False, False), (True, False, False),
                                                            (False, True, False), (False, False, True),
-                                                           (False, False, "monomials")])
+                                                           (False, False, "monomials"), (False, False, 2)])
 def test_cuda_pose_kernels_match_reference(fused_add, tiled_add, quad_add, monkeypatch):
     from miretr_fast.bindings import poses as binding
 
+    if quad_add == 2:  # the quadratic form with two points per lane and step
+        monkeypatch.setattr(binding, "ADD_QUAD_POINTS", 2)
+        quad_add = True
     monkeypatch.setattr(binding, "ADD_FUSED", fused_add)
     monkeypatch.setattr(binding, "ADD_TILED", tiled_add)
     monkeypatch.setattr(binding, "ADD_QUAD", quad_add)
@@ -502,7 +506,9 @@ def test_cuda_count_inliers_wide_matches_blocked_and_legacy(p, monkeypatch):
 # the streamed counting kernels (kernels.inliers_streamed.STREAMED_KERNELS) by the bindings' switches:
 # (STREAM_QUADS, STREAM_READ_AHEAD, STREAM_MAX_REGISTERS)
 STREAMED_VARIANTS = {"2": (2, True, None), "1": (1, True, None), "1-direct": (1, False, None),
-                     "1-r48": (1, False, 48), "1-pingpong": (1, "pingpong", None), "1-staged": (1, "staged", None)}
+                     "1-r48": (1, False, 48), "1-pingpong": (1, "pingpong", None), "1-staged": (1, "staged", None),
+                     "1-staged-sums": (1, "staged", None, {"STAGED_SUMS": True}),
+                     "1-staged-sums2": (1, "staged", None, {"STAGED_SUMS": True, "STAGED_POSES_PER_STEP": 2})}
 
 
 def _streamed(fn, monkeypatch, target_threads=None, variant="2"):
@@ -514,6 +520,8 @@ def _streamed(fn, monkeypatch, target_threads=None, variant="2"):
         m.setattr(bpo, "STREAMED", True)
         for name, value in zip(("STREAM_QUADS", "STREAM_READ_AHEAD", "STREAM_MAX_REGISTERS"),
                                STREAMED_VARIANTS[variant]):
+            m.setattr(bpo, name, value)
+        for name, value in (STREAMED_VARIANTS[variant][3:] or ({},))[0].items():  # the staged kernel's build
             m.setattr(bpo, name, value)
         if target_threads is not None:
             m.setattr(bpo, "STREAM_TARGET_THREADS", target_threads)
@@ -565,6 +573,11 @@ def test_count_inliers_streamed_layout_and_bad_input(monkeypatch):
         m.setattr(bpo, "STREAM_READ_AHEAD", False)
         with pytest.raises(ValueError, match="no streamed counting kernel"):
             bpo._count_streamed(rot, trans, src, ref, 0.1, False, False)
+    with monkeypatch.context() as m:  # pairs of poses are built with the shared warp sums only
+        m.setattr(bpo, "STREAM_READ_AHEAD", "staged")
+        m.setattr(bpo, "STAGED_POSES_PER_STEP", 2)
+        with pytest.raises(ValueError, match="no staged counting kernel"):
+            bpo._count_streamed(rot, trans, src, ref, 0.1, False, False)
     bad = src.clone()
     bad[37, 2] = float("nan")  # in the last quad
     for variant in STREAMED_VARIANTS:
@@ -585,7 +598,8 @@ def test_count_inliers_streamed_layout_and_bad_input(monkeypatch):
 @pytest.mark.parametrize("p", [4096, 32640, 70001])
 @pytest.mark.parametrize("target,variant", [(None, "2"), (4096, "2"), (None, "1"), (4096, "1"), (None, "1-direct"),
                                             (4096, "1-direct"), (None, "1-r48"), (None, "1-staged"),
-                                            (4096, "1-staged")])
+                                            (4096, "1-staged"), (4096, "1-staged-sums"), (4096, "1-staged-sums2"),
+                                            (None, "1-staged-sums2")])
 def test_cuda_count_inliers_streamed_matches_blocked(p, target, variant, monkeypatch):
     # 1001 poses: one pose per group (default target) or 64 per group with a partial last one (target 4096);
     # 70001 points: byte stores and a partial last quad; warps of 32 lanes sum the counts
