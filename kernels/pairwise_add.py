@@ -66,6 +66,25 @@ def store_mirrored(out: wp.array(dtype=Any), k: int, num_poses: int, value: Any)
     out[b * num_poses + a] = value
 
 
+@wp.func
+def store_means4(out: wp.array(dtype=Any), k0: int, last: int, num_poses: int, lane: int, count: Any, s0: Any,
+                 s1: Any, s2: Any, s3: Any):
+    """The means of upper-triangle pairs k0 .. k0 + 3 (those <= ``last``) from the lanes' sums s0 .. s3 (a
+    warp sum each; every lane calls it), stored mirrored by the first lane."""
+    m0 = warp_sum(s0) / count
+    m1 = warp_sum(s1) / count
+    m2 = warp_sum(s2) / count
+    m3 = warp_sum(s3) / count
+    if lane == 0:
+        store_mirrored(out, k0, num_poses, m0)
+        if k0 + 1 <= last:
+            store_mirrored(out, k0 + 1, num_poses, m1)
+        if k0 + 2 <= last:
+            store_mirrored(out, k0 + 2, num_poses, m2)
+        if k0 + 3 <= last:
+            store_mirrored(out, k0 + 3, num_poses, m3)
+
+
 @wp.kernel
 def pose_add_warp4(
     rot: wp.array(dtype=Any),
@@ -106,19 +125,8 @@ def pose_add_warp4(
     for p in range(full + lane, n, warp_width):
         x = points[p]
         s0, s1, s2, s3 = add_lengths1(s0, s1, s2, s3, dr0, dt0, dr1, dt1, dr2, dt2, dr3, dt3, x)
-    count = type(zero)(n)
-    m0 = warp_sum(lane_sum(s0)) / count
-    m1 = warp_sum(lane_sum(s1)) / count
-    m2 = warp_sum(lane_sum(s2)) / count
-    m3 = warp_sum(lane_sum(s3)) / count
-    if lane == 0:
-        store_mirrored(out, k0, num_poses, m0)
-        if k0 + 1 <= last:
-            store_mirrored(out, k0 + 1, num_poses, m1)
-        if k0 + 2 <= last:
-            store_mirrored(out, k0 + 2, num_poses, m2)
-        if k0 + 3 <= last:
-            store_mirrored(out, k0 + 3, num_poses, m3)
+    store_means4(out, k0, last, num_poses, lane, type(zero)(n), lane_sum(s0), lane_sum(s1), lane_sum(s2),
+                 lane_sum(s3))
 
 
 @wp.func
@@ -271,19 +279,7 @@ def _quad_kernel(precomputed: bool, points_per_step: int = 1):
             s1 += quad_length(sq1, cr1, li1, c1, x, xx, xc)
             s2 += quad_length(sq2, cr2, li2, c2, x, xx, xc)
             s3 += quad_length(sq3, cr3, li3, c3, x, xx, xc)
-        count = float(n)
-        m0 = warp_sum(s0) / count
-        m1 = warp_sum(s1) / count
-        m2 = warp_sum(s2) / count
-        m3 = warp_sum(s3) / count
-        if lane == 0:
-            store_mirrored(out, k0, num_poses, m0)
-            if k0 + 1 <= last:
-                store_mirrored(out, k0 + 1, num_poses, m1)
-            if k0 + 2 <= last:
-                store_mirrored(out, k0 + 2, num_poses, m2)
-            if k0 + 3 <= last:
-                store_mirrored(out, k0 + 3, num_poses, m3)
+        store_means4(out, k0, last, num_poses, lane, float(n), s0, s1, s2, s3)
 
     return pose_add_quad4
 
