@@ -378,21 +378,18 @@ def test_cuda_pose_kernels_match_reference(fused_add, tiled_add, quad_add, monke
     assert (a[0] - b[0].cpu()).abs().max() <= int((~safe).sum())
     out = ops.transform_points(rot.cuda(), trans.cuda(), src[:500].cuda(), backend="warp")
     torch.testing.assert_close(out.cpu(), ops.transform_points(rot, trans, src[:500], backend="torch"))
-    pts = src[:300]
+    # the torch references of ADD / ADD-S run on the GPU too (on the CPU the 257-pose ADD-S alone took ~100 s)
+    rot, trans, pts = rot.cuda(), trans.cuda(), src[:300].cuda()
     for sym in (False, True):
         for c in (3, 64, 257):  # 257: a pair count not a multiple of 4, a partial last block
             want = ops.pairwise_add(rot[:c], trans[:c], pts, symmetric=sym, backend="torch")
-            got = ops.pairwise_add(rot[:c].cuda(), trans[:c].cuda(), pts.cuda(), symmetric=sym, backend="warp")
-            torch.testing.assert_close(got.cpu(), want, atol=2e-5, rtol=1e-5)
+            got = ops.pairwise_add(rot[:c], trans[:c], pts, symmetric=sym, backend="warp")
+            torch.testing.assert_close(got, want, atol=2e-5, rtol=1e-5)
             if not sym:
                 assert torch.equal(got, got.T) and not got.diagonal().any()
-        want = ops.pairwise_add(rot[:64], trans[:64], pts, symmetric=sym, backend="torch")
-        got = ops.pairwise_add(rot[:64].cuda(), trans[:64].cuda(), pts.cuda(), symmetric=sym, backend="warp")
-        torch.testing.assert_close(got.cpu(), want, atol=2e-5, rtol=1e-5)
         want = ops.add_metric(rot, trans, rot.flip(0), trans.flip(0), pts, symmetric=sym, backend="torch")
-        got = ops.add_metric(*(x.cuda() for x in (rot, trans, rot.flip(0), trans.flip(0), pts)), symmetric=sym,
-                             backend="warp")
-        torch.testing.assert_close(got.cpu(), want, atol=2e-5, rtol=1e-5)
+        got = ops.add_metric(rot, trans, rot.flip(0), trans.flip(0), pts, symmetric=sym, backend="warp")
+        torch.testing.assert_close(got, want, atol=2e-5, rtol=1e-5)
 
 
 @pytest.mark.cuda
@@ -528,12 +525,19 @@ def _streamed(fn, monkeypatch, target_threads=None, variant="2"):
         return fn()
 
 
+def _residuals64(rot, trans, src, ref):
+    """(C, P) float64 |R_c x_p + t_c - y_p| by torch on the tensors' device (an independent reference: on the
+    GPU machine the CUDA tests' 1001 x 70001 residuals take milliseconds, where numpy's einsum took seconds
+    per case and the test limit cut the run short)."""
+    posed = torch.einsum("cij,pj->cpi", rot.double(), src.double()) + trans.double()[:, None]
+    return (posed - ref.double()[None]).norm(dim=-1)
+
+
 def _assert_counts_match(got, want, rot, trans, src, ref, tau):
     """Masks equal away from the threshold (the kernels fold -tau^2 into the norm's FMA chain), counts
     equal to the mask sums and to the reference's up to the entries near the threshold."""
-    res = np.linalg.norm(_np_posed(rot.cpu(), trans.cpu(), src.cpu()) - ref.cpu().double().numpy()[None], axis=-1)
-    safe = torch.from_numpy(np.abs(res - tau) > 1e-4)
-    assert torch.equal(got[1].cpu()[safe], want[1].cpu()[safe])
+    safe = ((_residuals64(rot, trans, src, ref) - tau).abs() > 1e-4).to(got[1].device)
+    assert torch.equal(got[1][safe], want[1].to(got[1].device)[safe])
     assert torch.equal(got[0], got[1].sum(1))
     assert (got[0].cpu() - want[0].cpu()).abs().max() <= int((~safe).sum())
 
