@@ -64,7 +64,8 @@ def _inlier_backends(device):
 # "warp-staged", "-b128", "-b64": blocks of 128 / 64 threads; "warp-staged-sums-b128": byte-wise warp sums,
 # "-sums2-b128": and poses in pairs) and the quadratic-form ADD ("warp-add-quad", the
 # float32 default since run 21; "-b128"; "-mono": the point monomials formed by a first launch; "-p2": two
-# points per lane and step; the split kernels, CUDA's path before: "warp-add-split"); "warp-x1" and
+# points per lane and step; "-shfl", "-shfl-p2": the pairs' forms shuffled from four lanes; the split
+# kernels, CUDA's path before: "warp-add-split"); "warp-x1" and
 # "warp-add-b128" lost in runs 15-16 and are left out (their labels still work)
 VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False}, "warp-stream": {"STREAMED": True, "STREAM_QUADS": 2},
             "warp-stream1": {"STREAMED": True, "STREAM_QUADS": 1},
@@ -97,7 +98,9 @@ VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False}, "warp-stream": {"STRE
                                        "STREAM_LANES": 128, "STAGED_SUMS": True, "STAGED_POSES_PER_STEP": 2},
             "warp-add-quad": {"ADD_QUAD": True}, "warp-add-quad-b128": {"ADD_QUAD": True, "ADD_BLOCK_DIM": 128},
             "warp-add-quad-mono": {"ADD_QUAD": "monomials"}, "warp-add-split": {"ADD_QUAD": False},
-            "warp-add-quad-p2": {"ADD_QUAD": True, "ADD_QUAD_POINTS": 2}}
+            "warp-add-quad-p2": {"ADD_QUAD": True, "ADD_QUAD_POINTS": 2},
+            "warp-add-quad-shfl": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": True},
+            "warp-add-quad-shfl-p2": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": True, "ADD_QUAD_POINTS": 2}}
 
 
 def _variant_call(backend, fn):
@@ -131,8 +134,8 @@ def test_count_inliers(benchmark, backend, c, device):
 def _add_params():
     # ADD-S is O(C^2 P^2): CUDA only (on CPU it would take minutes per call)
     return [(b, d, s) for s in (False, True) for d in device_params(cpu_ok=not s)
-            for b in _backends(d) + (("warp-add-split", "warp-add-fused-b128", "warp-add-quad-p2")
-                                     if d == "cuda" and not s else ())]
+            for b in _backends(d) + (("warp-add-split", "warp-add-fused-b128", "warp-add-quad-p2",
+                                      "warp-add-quad-shfl", "warp-add-quad-shfl-p2") if d == "cuda" and not s else ())]
 
 
 @pytest.mark.parametrize("backend,device,symmetric", _add_params())

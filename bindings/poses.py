@@ -44,6 +44,10 @@ ADD_QUAD = True
 # Model points per lane and step of the quadratic-form ADD (2: kernels.pairwise_add.pose_add_quad4_pairs, bench
 # label "warp-add-quad-p2"; not yet timed on a GPU).
 ADD_QUAD_POINTS = 1
+# Lane j forms pair k0 + j % 4's quadratic form and the warp shuffles it (kernels.pairwise_add.
+# pose_add_quad4_shuffled, "_shuffled_pairs" with ADD_QUAD_POINTS 2; bench labels "warp-add-quad-shfl",
+# "-shfl-p2"; not yet timed on a GPU).
+ADD_QUAD_SHUFFLED = False
 # Pairwise ADD from posed points in 32 x 32 pose tiles (kernels.add_tiled: q_a(p) - q_b(p), 3 subtractions per
 # pair and point instead of 9 FMAs), float32: True on every device, False never (bench label "warp-add-tiled";
 # run 17, H200, 256 poses x 2048 points: 0.090 ms of GPU time against 0.068 for "warp-add-fused-b128", so off);
@@ -447,7 +451,9 @@ def _distance(rot_a, trans_a, rot_b, trans_b, points, symmetric: bool, pairwise:
             if ADD_QUAD == "monomials" and p > 0:
                 runtime.launch(kpa.point_monomials, p, [poses[4], runtime.typed(monomials, wp.vec4f)], device)
             kernel = (kpa.pose_add_quad4_monomials if ADD_QUAD == "monomials" else
-                      kpa.pose_add_quad4_pairs if ADD_QUAD_POINTS == 2 else kpa.pose_add_quad4)
+                      {(1, False): kpa.pose_add_quad4, (2, False): kpa.pose_add_quad4_pairs,
+                       (1, True): kpa.pose_add_quad4_shuffled,
+                       (2, True): kpa.pose_add_quad4_shuffled_pairs}[(ADD_QUAD_POINTS, bool(ADD_QUAD_SHUFFLED))])
             runtime.launch(kernel, warps * width, [poses[0], poses[1], poses[4], runtime.typed(monomials, wp.vec4f),
                                                    c, tri, width, a(out)], device, block_dim=ADD_BLOCK_DIM)
         else:

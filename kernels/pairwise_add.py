@@ -15,7 +15,7 @@ from typing import Any
 import warp as wp
 
 from miretr_fast.kernels.intrinsics import sqrt_approx_f32
-from miretr_fast.kernels.poses import add_lengths1, add_lengths4, pair_deltas4, tri_pair
+from miretr_fast.kernels.poses import add_lengths1, add_lengths4, pair_delta, pair_deltas4, tri_pair
 
 wp.set_module_options({"enable_backward": False})
 
@@ -199,17 +199,56 @@ def point_monomials(points: wp.array(dtype=wp.vec3f), monomials: wp.array(dtype=
     monomials[2 * i + 1] = wp.vec4f(x[0] * x[2], x[1] * x[2], x[0], x[1])
 
 
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+return __shfl_sync(0xffffffffu, x, src);
+#else
+return x;
+#endif
+""")
+def lane_value(x: wp.float32, src: int) -> wp.float32:
+    """x of lane ``src`` of the warp (every lane active); on the CPU, x."""
+    ...
+
+
+@wp.func
+def lane_vec3(v: wp.vec3f, src: int):
+    """v of lane ``src``."""
+    return wp.vec3f(lane_value(v[0], src), lane_value(v[1], src), lane_value(v[2], src))
+
+
+@wp.func
+def pair_quad_form(rot: wp.array(dtype=wp.mat33f), trans: wp.array(dtype=wp.vec3f), k: int, num_poses: int):
+    """:func:`quad_form` of upper-triangle pair k."""
+    dr, dt = pair_delta(rot, trans, k, num_poses)
+    return quad_form(dr, dt)
+
+
+@wp.func
+def warp_pair_form(rot: wp.array(dtype=wp.mat33f), trans: wp.array(dtype=wp.vec3f), k0: int, i: int, last: int,
+                   num_poses: int, warp_width: int, sq: wp.vec3f, cr: wp.vec3f, li: wp.vec3f, c: wp.float32):
+    """The quadratic form of pair k0 + i (clamped to ``last``): on CUDA shuffled from lane i, which formed it
+    (``sq, cr, li, c``: the calling lane's own pair k0 + lane % 4); on the CPU (a thread is its own warp)
+    formed here."""
+    if warp_width == 1:
+        return pair_quad_form(rot, trans, wp.min(k0 + i, last), num_poses)
+    return lane_vec3(sq, i), lane_vec3(cr, i), lane_vec3(li, i), lane_value(c, i)
+
+
 @wp.func
 def monomials_of(x: wp.vec3f):
     """(x0^2, x1^2, x2^2) and (x0 x1, x0 x2, x1 x2)."""
     return wp.cw_mul(x, x), wp.vec3f(x[0] * x[1], x[0] * x[2], x[1] * x[2])
 
 
-def _quad_kernel(precomputed: bool, points_per_step: int = 1):
+def _quad_kernel(precomputed: bool, points_per_step: int = 1, shuffled: bool = False):
     """The quadratic-form ADD kernel: the point monomials formed in the loop (``precomputed`` False: three
     loads and six multiplies per point) or read from :func:`point_monomials`'s rows (two 16-byte loads and
     one float); ``points_per_step`` 2 (formed monomials only): a lane takes points p and p + W per step (W =
-    ``warp_width``; half the loop overhead, two independent FMA chains per pair), then a one-point tail."""
+    ``warp_width``; half the loop overhead, two independent FMA chains per pair), then a one-point tail;
+    ``shuffled``: lane j forms pair k0 + j % 4's quadratic form and the warp shuffles the 40 values, instead of
+    every lane forming all four (~760 PTX instructions before the loop, float64 triangle inversions included,
+    against ~3,800 in it at 2048 points)."""
     if points_per_step not in (1, 2) or (points_per_step == 2 and precomputed):
         raise ValueError("built: one point per step, or two with the monomials formed in the loop")
 
@@ -241,11 +280,18 @@ def _quad_kernel(precomputed: bool, points_per_step: int = 1):
         if k0 >= num_pairs:  # warp-uniform
             return
         last = num_pairs - 1
-        dr0, dt0, dr1, dt1, dr2, dt2, dr3, dt3 = pair_deltas4(rot, trans, k0, last, num_poses)
-        sq0, cr0, li0, c0 = quad_form(dr0, dt0)
-        sq1, cr1, li1, c1 = quad_form(dr1, dt1)
-        sq2, cr2, li2, c2 = quad_form(dr2, dt2)
-        sq3, cr3, li3, c3 = quad_form(dr3, dt3)
+        if wp.static(shuffled):
+            sq, cr, li, c = pair_quad_form(rot, trans, wp.min(k0 + lane % PAIRS_PER_WARP, last), num_poses)
+            sq0, cr0, li0, c0 = warp_pair_form(rot, trans, k0, 0, last, num_poses, warp_width, sq, cr, li, c)
+            sq1, cr1, li1, c1 = warp_pair_form(rot, trans, k0, 1, last, num_poses, warp_width, sq, cr, li, c)
+            sq2, cr2, li2, c2 = warp_pair_form(rot, trans, k0, 2, last, num_poses, warp_width, sq, cr, li, c)
+            sq3, cr3, li3, c3 = warp_pair_form(rot, trans, k0, 3, last, num_poses, warp_width, sq, cr, li, c)
+        else:
+            dr0, dt0, dr1, dt1, dr2, dt2, dr3, dt3 = pair_deltas4(rot, trans, k0, last, num_poses)
+            sq0, cr0, li0, c0 = quad_form(dr0, dt0)
+            sq1, cr1, li1, c1 = quad_form(dr1, dt1)
+            sq2, cr2, li2, c2 = quad_form(dr2, dt2)
+            sq3, cr3, li3, c3 = quad_form(dr3, dt3)
         n = points.shape[0]
         s0 = float(0.0)
         s1 = float(0.0)
@@ -287,3 +333,5 @@ def _quad_kernel(precomputed: bool, points_per_step: int = 1):
 pose_add_quad4 = _quad_kernel(False)
 pose_add_quad4_monomials = _quad_kernel(True)
 pose_add_quad4_pairs = _quad_kernel(False, points_per_step=2)
+pose_add_quad4_shuffled = _quad_kernel(False, shuffled=True)
+pose_add_quad4_shuffled_pairs = _quad_kernel(False, points_per_step=2, shuffled=True)

@@ -318,9 +318,10 @@ def test_tiled_add_matches_float64(num_poses, num_points, target, full, monkeypa
     torch.testing.assert_close(got.double(), want, rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize("mode,points_per_step", [(True, 1), ("monomials", 1), (True, 2)])
+@pytest.mark.parametrize("mode,points_per_step,shuffled", [(True, 1, False), ("monomials", 1, False),
+                                                           (True, 2, False), (True, 1, True), (True, 2, True)])
 @pytest.mark.parametrize("num_poses,num_points", [(1, 10), (2, 5), (3, 1), (9, 150), (70, 203), (100, 2048)])
-def test_quad_add_matches_float64(num_poses, num_points, mode, points_per_step, monkeypatch):
+def test_quad_add_matches_float64(num_poses, num_points, mode, points_per_step, shuffled, monkeypatch):
     """The quadratic-form ADD (kernels.pairwise_add.pose_add_quad4, float32) against the float64 definition:
     pair counts that are not a multiple of 4, fewer pair groups than poses (the zero diagonal still written),
     exactly symmetric; also near-identical poses (tiny ADD: the expanded form's rounding is relative to the
@@ -329,6 +330,7 @@ def test_quad_add_matches_float64(num_poses, num_points, mode, points_per_step, 
 
     monkeypatch.setattr(binding, "ADD_QUAD", mode)
     monkeypatch.setattr(binding, "ADD_QUAD_POINTS", points_per_step)  # 2: a tail on the CPU (W = 1) when P is odd
+    monkeypatch.setattr(binding, "ADD_QUAD_SHUFFLED", shuffled)  # the CPU forms all four pairs in each thread
     rot, trans = _poses(num_poses, 15)
     pts = torch.randn(num_points, 3, generator=torch.Generator().manual_seed(7), dtype=torch.float64)
     near = torch.tensor(Rotation.from_rotvec(1e-3 * np.random.default_rng(3).normal(size=(num_poses, 3)))
@@ -359,12 +361,14 @@ def test_tiled_add_layout(monkeypatch):
 @pytest.mark.cuda
 @pytest.mark.parametrize("fused_add,tiled_add,quad_add", [(False, False, False), (True, False, False),
                                                            (False, True, False), (False, False, True),
-                                                           (False, False, "monomials"), (False, False, 2)])
+                                                           (False, False, "monomials"), (False, False, "p2"),
+                                                           (False, False, "shuffled"), (False, False, "shuffled-p2")])
 def test_cuda_pose_kernels_match_reference(fused_add, tiled_add, quad_add, monkeypatch):
     from miretr_fast.bindings import poses as binding
 
-    if quad_add == 2:  # the quadratic form with two points per lane and step
-        monkeypatch.setattr(binding, "ADD_QUAD_POINTS", 2)
+    if quad_add in ("p2", "shuffled", "shuffled-p2"):  # the quadratic form's other builds
+        monkeypatch.setattr(binding, "ADD_QUAD_POINTS", 2 if quad_add.endswith("p2") else 1)
+        monkeypatch.setattr(binding, "ADD_QUAD_SHUFFLED", quad_add.startswith("shuffled"))
         quad_add = True
     monkeypatch.setattr(binding, "ADD_FUSED", fused_add)
     monkeypatch.setattr(binding, "ADD_TILED", tiled_add)
