@@ -63,7 +63,7 @@ def _inlier_backends(device):
 # partial sums and the mirrored mean; they lost in run 17), the staged counting kernel (kernels.inliers_staged:
 # "warp-staged", "-b128", "-b64": blocks of 128 / 64 threads; "warp-staged-sums-b128": byte-wise warp sums,
 # "-sums2-b128": and poses in pairs) and the quadratic-form ADD ("warp-add-quad", the
-# float32 default since run 21; "-b128"; "-mono": the point monomials formed by a first launch; "-p2": two
+# float32 default since run 21; "-b128"; "-p2": two
 # points per lane and step; "-shfl", "-shfl-p2": the pairs' forms shuffled from four lanes; the split
 # kernels, CUDA's path before: "warp-add-split"); "warp-x1" and
 # "warp-add-b128" lost in runs 15-16 and are left out (their labels still work)
@@ -97,7 +97,7 @@ VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False}, "warp-stream": {"STRE
             "warp-staged-sums2-b128": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged",
                                        "STREAM_LANES": 128, "STAGED_SUMS": True, "STAGED_POSES_PER_STEP": 2},
             "warp-add-quad": {"ADD_QUAD": True}, "warp-add-quad-b128": {"ADD_QUAD": True, "ADD_BLOCK_DIM": 128},
-            "warp-add-quad-mono": {"ADD_QUAD": "monomials"}, "warp-add-split": {"ADD_QUAD": False},
+            "warp-add-split": {"ADD_QUAD": False},
             "warp-add-quad-p2": {"ADD_QUAD": True, "ADD_QUAD_POINTS": 2},
             "warp-add-quad-shfl": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": True},
             "warp-add-quad-shfl-p2": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": True, "ADD_QUAD_POINTS": 2}}

@@ -36,10 +36,9 @@ ADD_FUSED = None
 # The one-launch ADD with each pair's squared distance as a quadratic form in the point (float32:
 # kernels.pairwise_add.pose_add_quad4, 9 FMAs per pair and point instead of 12 ops; bench label
 # "warp-add-quad"): True (the default) takes it for float32 on every device, in place of the other pairwise
-# ADD kernels; "monomials" too, with the point monomials formed once by a first launch (kernels.pairwise_add.
-# point_monomials, "warp-add-quad-mono"); False never. Runs 20-21 (H200, 256 poses x 2048 points, GPU time):
-# 0.0579 / 0.0582 ms against 0.0743 / 0.0741 for the split kernels (the CUDA path before) and 0.068 for
-# "warp-add-fused-b128"; "-mono" 0.0698. 2-core EPYC: 119-161 ms against 286-304 for the 4-pair kernel.
+# ADD kernels; False never. Runs 20-21 (H200, 256 poses x 2048 points, GPU time): 0.0579 / 0.0582 ms against
+# 0.0743 / 0.0741 for the split kernels (the CUDA path before) and 0.068 for "warp-add-fused-b128". 2-core
+# EPYC: 119-161 ms against 286-304 for the 4-pair kernel.
 ADD_QUAD = True
 # Model points per lane and step of the quadratic-form ADD (2: kernels.pairwise_add.pose_add_quad4_pairs, bench
 # label "warp-add-quad-p2"; not yet timed on a GPU).
@@ -249,64 +248,49 @@ def stream_layout(c: int, p: int, device: torch.device) -> tuple[int, int, int]:
     return per_group, max(1, min(STREAM_MAX_POSES, poses)), warp_width
 
 
-def _count_streamed(rot, trans, src, ref, tau: float, return_mask: bool, check: bool):
-    device, c, p = src.device, rot.shape[0], src.shape[0]
-    per_group, poses, warp_width = stream_layout(c, p, device)
-    groups = -(-c // poses)
-    counts = torch.zeros(c, dtype=torch.int64, device=device)
-    words, bytes_, mask, packed = _mask_views(c, p, return_mask, device)
-    read_ahead = STREAM_READ_AHEAD
-    if read_ahead in ("pingpong", "staged") and return_mask and not packed:
-        read_ahead = True  # the ping-pong and staged kernels store packed words only
+def _streamed_kernel(read_ahead, lanes: int, device: torch.device):
+    """The streamed (or, for ``read_ahead`` "staged" with one quad per thread, the staged) counting kernel the
+    switches name, and whether it is a staged one."""
     if read_ahead == "staged" and STREAM_QUADS == 1:
-        return _count_staged(rot, trans, src, ref, tau, words, mask, counts, check)
+        kernel = kst.STAGED_KERNELS.get((bool(STAGED_SUMS), STAGED_POSES_PER_STEP))
+        if kernel is None:
+            raise ValueError(f"no staged counting kernel for STAGED_SUMS={STAGED_SUMS}, STAGED_POSES_PER_STEP="
+                             f"{STAGED_POSES_PER_STEP} (built: {sorted(kst.STAGED_KERNELS)})")
+        if device.type == "cuda" and lanes > 32 * kst.STAGE_WARPS:
+            raise ValueError(f"the staged counting kernel takes blocks of at most {32 * kst.STAGE_WARPS} threads "
+                             f"(STREAM_LANES={STREAM_LANES})")
+        return kernel, True
     kernel = ks.STREAMED_KERNELS.get((STREAM_QUADS, read_ahead, STREAM_MAX_REGISTERS))
     if kernel is None:
         raise ValueError(f"no streamed counting kernel for STREAM_QUADS={STREAM_QUADS}, STREAM_READ_AHEAD="
                          f"{read_ahead}, STREAM_MAX_REGISTERS={STREAM_MAX_REGISTERS} "
                          f"(built: {sorted(ks.STREAMED_KERNELS, key=str)})")
+    return kernel, False
+
+
+def _count_streamed(rot, trans, src, ref, tau: float, return_mask: bool, check: bool):
+    device, c, p = src.device, rot.shape[0], src.shape[0]
+    per_group, poses, warp_width = stream_layout(c, p, device)
+    counts = torch.zeros(c, dtype=torch.int64, device=device)
+    words, bytes_, mask, packed = _mask_views(c, p, return_mask, device)
+    read_ahead = STREAM_READ_AHEAD
+    if read_ahead in ("pingpong", "staged") and return_mask and not packed:
+        read_ahead = True  # the ping-pong and staged kernels store packed words only
+    lanes = lanes_for(device, STREAM_LANES)
+    kernel, staged = _streamed_kernel(read_ahead, lanes, device)
+    if staged:
+        poses = min(poses, kst.STAGE_POSES)  # the poses a warp's slice of shared memory holds
     flags = torch.zeros(8, dtype=torch.int32, device=device) if check else _placeholder(device, torch.int32)
     rot, trans = rot.detach(), trans.detach()
     rows = torch.cat((rot, trans.unsqueeze(-1)), dim=-1)  # (C, 3, 4): pose rows (R_k., t_k), 16-byte aligned
     far = wp.vec3f(float("inf"), float("inf"), float("inf"))  # ref of the slots past the cloud
-    runtime.launch(
-        kernel, groups * per_group,
-        [m3(rot), v3(trans), runtime.typed(rows.view(-1, 4), wp.vec4f), v3(src.detach()), v3(ref.detach()),
-         wp.float32(-tau * tau), far, c, p, per_group, poses, warp_width, int(return_mask), packed, int(check),
-         words, bytes_, counts, flags],
-        device, block_dim=lanes_for(device, STREAM_LANES),
-    )
+    inputs = [m3(rot), v3(trans), runtime.typed(rows.view(-1, 4), wp.vec4f), v3(src.detach()), v3(ref.detach()),
+              wp.float32(-tau * tau), far, c, p, per_group, poses, warp_width, int(return_mask)]
+    outputs = [int(check), words, counts, flags] if staged else [packed, int(check), words, bytes_, counts, flags]
+    runtime.launch(kernel, -(-c // poses) * per_group, inputs + outputs, device, block_dim=lanes)
     if check:
         _raise_count_flags(flags)
     return (counts, mask) if return_mask else counts
-
-
-def _count_staged(rot, trans, src, ref, tau: float, words, mask, counts, check: bool):
-    device, c, p = src.device, rot.shape[0], src.shape[0]
-    per_group, poses, warp_width = stream_layout(c, p, device)
-    poses = min(poses, kst.STAGE_POSES)
-    lanes = lanes_for(device, STREAM_LANES)
-    if device.type == "cuda" and lanes > 32 * kst.STAGE_WARPS:
-        raise ValueError(f"the staged counting kernel takes blocks of at most {32 * kst.STAGE_WARPS} threads "
-                         f"(STREAM_LANES={STREAM_LANES})")
-    flags = torch.zeros(8, dtype=torch.int32, device=device) if check else _placeholder(device, torch.int32)
-    rot, trans = rot.detach(), trans.detach()
-    rows = torch.cat((rot, trans.unsqueeze(-1)), dim=-1)  # (C, 3, 4): pose rows (R_k., t_k), 16-byte aligned
-    far = wp.vec3f(float("inf"), float("inf"), float("inf"))
-    kernel = kst.STAGED_KERNELS.get((bool(STAGED_SUMS), STAGED_POSES_PER_STEP))
-    if kernel is None:
-        raise ValueError(f"no staged counting kernel for STAGED_SUMS={STAGED_SUMS}, STAGED_POSES_PER_STEP="
-                         f"{STAGED_POSES_PER_STEP} (built: {sorted(kst.STAGED_KERNELS)})")
-    runtime.launch(
-        kernel, -(-c // poses) * per_group,
-        [m3(rot), v3(trans), runtime.typed(rows.view(-1, 4), wp.vec4f), v3(src.detach()), v3(ref.detach()),
-         wp.float32(-tau * tau), far, c, p, per_group, poses, warp_width, int(mask is not None), int(check),
-         words, counts, flags],
-        device, block_dim=lanes,
-    )
-    if check:
-        _raise_count_flags(flags)
-    return (counts, mask) if mask is not None else counts
 
 
 def mma_layout(c: int, p: int) -> tuple[int, int, int]:
@@ -446,19 +430,11 @@ def _distance(rot_a, trans_a, rot_b, trans_b, points, symmetric: bool, pairwise:
         width = 32 if device.type == "cuda" else 1
         tri = c * (c - 1) // 2
         warps = max(-(-tri // kpa.PAIRS_PER_WARP), -(-c // width))  # every diagonal entry has a thread
-        if quad:
-            monomials = torch.empty((2 * p if ADD_QUAD == "monomials" else 1, 4), dtype=torch.float32, device=device)
-            if ADD_QUAD == "monomials" and p > 0:
-                runtime.launch(kpa.point_monomials, p, [poses[4], runtime.typed(monomials, wp.vec4f)], device)
-            kernel = (kpa.pose_add_quad4_monomials if ADD_QUAD == "monomials" else
-                      {(1, False): kpa.pose_add_quad4, (2, False): kpa.pose_add_quad4_pairs,
-                       (1, True): kpa.pose_add_quad4_shuffled,
-                       (2, True): kpa.pose_add_quad4_shuffled_pairs}[(ADD_QUAD_POINTS, bool(ADD_QUAD_SHUFFLED))])
-            runtime.launch(kernel, warps * width, [poses[0], poses[1], poses[4], runtime.typed(monomials, wp.vec4f),
-                                                   c, tri, width, a(out)], device, block_dim=ADD_BLOCK_DIM)
-        else:
-            runtime.launch(kpa.pose_add_warp4, warps * width, [poses[0], poses[1], poses[4], c, tri, width, a(out)],
-                           device, block_dim=ADD_BLOCK_DIM)
+        kernel = kpa.QUAD_KERNELS.get((ADD_QUAD_POINTS, bool(ADD_QUAD_SHUFFLED))) if quad else kpa.pose_add_warp4
+        if kernel is None:
+            raise ValueError(f"no quadratic-form ADD kernel for ADD_QUAD_POINTS={ADD_QUAD_POINTS} (built: 1, 2)")
+        runtime.launch(kernel, warps * width, [poses[0], poses[1], poses[4], c, tri, width, a(out)], device,
+                       block_dim=ADD_BLOCK_DIM)
     elif not symmetric and device.type == "cpu" and not SPLIT_ADD_ON_CPU:
         runtime.launch(k.pose_add, n, poses + [a(out)], device)  # a serial CPU launch: one pass per pair
     elif not symmetric and pairwise:

@@ -165,42 +165,6 @@ def point_at(points: wp.array(dtype=wp.vec3f), i: int) -> wp.vec3f:
 
 @wp.func_native("""
 #if defined(__CUDA_ARCH__)
-return __ldg(reinterpret_cast<const float*>(points.data) + 3 * i + 2);
-#else
-return points.data[i][2];
-#endif
-""")
-def point_z(points: wp.array(dtype=wp.vec3f), i: int) -> wp.float32:
-    """points[i][2] (one read-only-cache load on CUDA)."""
-    ...
-
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-float4 v = __ldg(reinterpret_cast<const float4*>(monomials.data) + i);
-return wp::vec4f(v.x, v.y, v.z, v.w);
-#else
-return monomials.data[i];
-#endif
-""")
-def monomial_row(monomials: wp.array(dtype=wp.vec4f), i: int) -> wp.vec4f:
-    """monomials[i] as one 16-byte read-only-cache load on CUDA."""
-    ...
-
-
-@wp.kernel(enable_backward=False)
-def point_monomials(points: wp.array(dtype=wp.vec3f), monomials: wp.array(dtype=wp.vec4f)):
-    """monomials (2 P,) vec4: rows 2i, 2i + 1 = (x0^2, x1^2, x2^2, x0 x1), (x0 x2, x1 x2, x0, x1) of point i
-    (x2 is read from the points): the quadratic ADD's per-point inputs, formed once instead of per lane and
-    pair group."""
-    i = wp.tid()
-    x = points[i]
-    monomials[2 * i] = wp.vec4f(x[0] * x[0], x[1] * x[1], x[2] * x[2], x[0] * x[1])
-    monomials[2 * i + 1] = wp.vec4f(x[0] * x[2], x[1] * x[2], x[0], x[1])
-
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
 return __shfl_sync(0xffffffffu, x, src);
 #else
 return x;
@@ -241,24 +205,22 @@ def monomials_of(x: wp.vec3f):
     return wp.cw_mul(x, x), wp.vec3f(x[0] * x[1], x[0] * x[2], x[1] * x[2])
 
 
-def _quad_kernel(precomputed: bool, points_per_step: int = 1, shuffled: bool = False):
-    """The quadratic-form ADD kernel: the point monomials formed in the loop (``precomputed`` False: three
-    loads and six multiplies per point) or read from :func:`point_monomials`'s rows (two 16-byte loads and
-    one float); ``points_per_step`` 2 (formed monomials only): a lane takes points p and p + W per step (W =
+def _quad_kernel(points_per_step: int = 1, shuffled: bool = False):
+    """The quadratic-form ADD kernel. ``points_per_step`` 2: a lane takes points p and p + W per step (W =
     ``warp_width``; half the loop overhead, two independent FMA chains per pair), then a one-point tail;
     ``shuffled``: lane j forms pair k0 + j % 4's quadratic form and the warp shuffles the 40 values, instead of
     every lane forming all four (~760 PTX instructions before the loop, float64 triangle inversions included,
-    against ~3,800 in it at 2048 points)."""
-    if points_per_step not in (1, 2) or (points_per_step == 2 and precomputed):
-        raise ValueError("built: one point per step, or two with the monomials formed in the loop")
+    against ~3,800 in it at 2048 points). Reading the point monomials from a first launch instead of forming
+    them in the loop lost in runs 20-21 (0.0698 against 0.0579 ms) and was removed."""
+    if points_per_step not in (1, 2):
+        raise ValueError("built: one or two points per step")
 
-    # capped at 64 registers (ptxas sm_90 gives the precomputed build 72): 32 warps per SM
+    # capped at 64 registers (ptxas sm_90: 64 for one point per step; 32 warps per SM)
     @wp.kernel(module="unique", enable_backward=False, cuda_max_registers=64)
     def pose_add_quad4(
         rot: wp.array(dtype=wp.mat33f),
         trans: wp.array(dtype=wp.vec3f),
         points: wp.array(dtype=wp.vec3f),
-        monomials: wp.array(dtype=wp.vec4f),
         num_poses: int,
         num_pairs: int,
         warp_width: int,
@@ -266,11 +228,10 @@ def _quad_kernel(precomputed: bool, points_per_step: int = 1, shuffled: bool = F
     ):
         """:func:`pose_add_warp4` (same layout and launch) for float32 with each pair's |dr x + dt|^2 as a
         quadratic form in the point (:func:`quad_form`): per pair and point 9 FMAs on the point's monomials,
-        which a lane forms (or reads) once per point for its 4 pairs, instead of the 12 ops of dr x + dt and
+        which a lane forms once per point for its 4 pairs, instead of the 12 ops of dr x + dt and
         its norm. Rounding in the expanded form is relative to the pair's scale (|dr| |x| + |dt|)^2, so a
         point whose distance is near 0 gets up to ~sqrt(2^-23) of that scale; over a mean of many points the
-        error stays ~1e-6 relative (float32 only; float64 keeps the direct form). ``monomials``: (2 P,) rows
-        of :func:`point_monomials` when the kernel is built ``precomputed``, else unused."""
+        error stays ~1e-6 relative (float32 only; float64 keeps the direct form)."""
         tid = wp.tid()
         if tid < num_poses:
             out[tid * num_poses + tid] = 0.0
@@ -312,15 +273,8 @@ def _quad_kernel(precomputed: bool, points_per_step: int = 1, shuffled: bool = F
                 s2 += quad_length(sq2, cr2, li2, c2, xa, xxa, xca) + quad_length(sq2, cr2, li2, c2, xb, xxb, xcb)
                 s3 += quad_length(sq3, cr3, li3, c3, xa, xxa, xca) + quad_length(sq3, cr3, li3, c3, xb, xxb, xcb)
         for p in range(tail, n, warp_width):
-            if wp.static(precomputed):
-                row0 = monomial_row(monomials, 2 * p)
-                row1 = monomial_row(monomials, 2 * p + 1)
-                x = wp.vec3f(row1[2], row1[3], point_z(points, p))
-                xx = wp.vec3f(row0[0], row0[1], row0[2])
-                xc = wp.vec3f(row0[3], row1[0], row1[1])
-            else:
-                x = point_at(points, p)
-                xx, xc = monomials_of(x)
+            x = point_at(points, p)
+            xx, xc = monomials_of(x)
             s0 += quad_length(sq0, cr0, li0, c0, x, xx, xc)
             s1 += quad_length(sq1, cr1, li1, c1, x, xx, xc)
             s2 += quad_length(sq2, cr2, li2, c2, x, xx, xc)
@@ -330,8 +284,10 @@ def _quad_kernel(precomputed: bool, points_per_step: int = 1, shuffled: bool = F
     return pose_add_quad4
 
 
-pose_add_quad4 = _quad_kernel(False)
-pose_add_quad4_monomials = _quad_kernel(True)
-pose_add_quad4_pairs = _quad_kernel(False, points_per_step=2)
-pose_add_quad4_shuffled = _quad_kernel(False, shuffled=True)
-pose_add_quad4_shuffled_pairs = _quad_kernel(False, points_per_step=2, shuffled=True)
+pose_add_quad4 = _quad_kernel()
+pose_add_quad4_pairs = _quad_kernel(points_per_step=2)
+pose_add_quad4_shuffled = _quad_kernel(shuffled=True)
+pose_add_quad4_shuffled_pairs = _quad_kernel(points_per_step=2, shuffled=True)
+#: The quadratic-form ADD kernels by (points per step, shuffled).
+QUAD_KERNELS = {(1, False): pose_add_quad4, (2, False): pose_add_quad4_pairs, (1, True): pose_add_quad4_shuffled,
+                (2, True): pose_add_quad4_shuffled_pairs}

@@ -22,6 +22,14 @@ def _np_posed(rot, trans, pts):
     return np.einsum("cij,pj->cpi", rot.double().numpy(), pts.double().numpy()) + trans.double().numpy()[:, None]
 
 
+def _residuals64(rot, trans, src, ref):
+    """(C, P) float64 |R_c x_p + t_c - y_p| by torch on the tensors' device (an independent reference: on the
+    GPU machine the CUDA tests' 1001 x 70001 residuals take milliseconds, where numpy's einsum took seconds
+    per case and the test limit cut the run short)."""
+    posed = torch.einsum("cij,pj->cpi", rot.double(), src.double()) + trans.double()[:, None]
+    return (posed - ref.double()[None]).norm(dim=-1)
+
+
 # ---------------------------------------------------------------- transform_points
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -318,17 +326,16 @@ def test_tiled_add_matches_float64(num_poses, num_points, target, full, monkeypa
     torch.testing.assert_close(got.double(), want, rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize("mode,points_per_step,shuffled", [(True, 1, False), ("monomials", 1, False),
-                                                           (True, 2, False), (True, 1, True), (True, 2, True)])
+@pytest.mark.parametrize("points_per_step,shuffled", [(1, False), (2, False), (1, True), (2, True)])
 @pytest.mark.parametrize("num_poses,num_points", [(1, 10), (2, 5), (3, 1), (9, 150), (70, 203), (100, 2048)])
-def test_quad_add_matches_float64(num_poses, num_points, mode, points_per_step, shuffled, monkeypatch):
+def test_quad_add_matches_float64(num_poses, num_points, points_per_step, shuffled, monkeypatch):
     """The quadratic-form ADD (kernels.pairwise_add.pose_add_quad4, float32) against the float64 definition:
     pair counts that are not a multiple of 4, fewer pair groups than poses (the zero diagonal still written),
     exactly symmetric; also near-identical poses (tiny ADD: the expanded form's rounding is relative to the
     pair's own scale) and poses far from the origin; float64 input keeps the direct kernel."""
     from miretr_fast.bindings import poses as binding
 
-    monkeypatch.setattr(binding, "ADD_QUAD", mode)
+    monkeypatch.setattr(binding, "ADD_QUAD", True)
     monkeypatch.setattr(binding, "ADD_QUAD_POINTS", points_per_step)  # 2: a tail on the CPU (W = 1) when P is odd
     monkeypatch.setattr(binding, "ADD_QUAD_SHUFFLED", shuffled)  # the CPU forms all four pairs in each thread
     rot, trans = _poses(num_poses, 15)
@@ -361,7 +368,7 @@ def test_tiled_add_layout(monkeypatch):
 @pytest.mark.cuda
 @pytest.mark.parametrize("fused_add,tiled_add,quad_add", [(False, False, False), (True, False, False),
                                                            (False, True, False), (False, False, True),
-                                                           (False, False, "monomials"), (False, False, "p2"),
+                                                           (False, False, "p2"),
                                                            (False, False, "shuffled"), (False, False, "shuffled-p2")])
 def test_cuda_pose_kernels_match_reference(fused_add, tiled_add, quad_add, monkeypatch):
     from miretr_fast.bindings import poses as binding
@@ -376,8 +383,7 @@ def test_cuda_pose_kernels_match_reference(fused_add, tiled_add, quad_add, monke
     rot, trans, src, ref = _inlier_case(c=300, p=20000, seed=12)
     a = ops.count_inliers(rot, trans, src, ref, 0.1, return_mask=True, backend="torch")
     b = ops.count_inliers(rot.cuda(), trans.cuda(), src.cuda(), ref.cuda(), 0.1, return_mask=True, backend="warp")
-    res = np.linalg.norm(_np_posed(rot, trans, src) - ref.double().numpy()[None], axis=-1)
-    safe = torch.from_numpy(np.abs(res - 0.1) > 1e-4)
+    safe = (_residuals64(rot, trans, src, ref) - 0.1).abs() > 1e-4
     assert torch.equal(a[1][safe], b[1].cpu()[safe])
     assert (a[0] - b[0].cpu()).abs().max() <= int((~safe).sum())
     out = ops.transform_points(rot.cuda(), trans.cuda(), src[:500].cuda(), backend="warp")
@@ -527,14 +533,6 @@ def _streamed(fn, monkeypatch, target_threads=None, variant="2"):
         if target_threads is not None:
             m.setattr(bpo, "STREAM_TARGET_THREADS", target_threads)
         return fn()
-
-
-def _residuals64(rot, trans, src, ref):
-    """(C, P) float64 |R_c x_p + t_c - y_p| by torch on the tensors' device (an independent reference: on the
-    GPU machine the CUDA tests' 1001 x 70001 residuals take milliseconds, where numpy's einsum took seconds
-    per case and the test limit cut the run short)."""
-    posed = torch.einsum("cij,pj->cpi", rot.double(), src.double()) + trans.double()[:, None]
-    return (posed - ref.double()[None]).norm(dim=-1)
 
 
 def _assert_counts_match(got, want, rot, trans, src, ref, tau):
