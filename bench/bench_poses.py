@@ -40,13 +40,12 @@ def _backends(device):
 
 
 def _inlier_backends(device):
-    # the default (from 10k poses on CUDA the one-quad streamed kernel, "warp-stream1") beside its best variant
-    # (run 16) and the staged kernel (kernels.inliers_staged, the fastest from 10k poses in runs 20-21) with
-    # its byte-wise warp sums and poses in pairs; the tensor-core kernels ("warp-mma*", run 17), the other
-    # streamed variants ("warp-stream1-b128" included: 0.388 ms against the staged kernel's 0.335 at 100k
-    # poses), "warp-wide", "warp-x4" and "warp-legacy" lost at every size of runs 12-21 and are left out
-    # (their labels still work)
-    cuda = ("torch", "warp", "warp-staged-b128", "warp-staged-sums-b128", "warp-staged-sums2-b128")
+    # the default (from 10k poses on CUDA the staged kernel, kernels.inliers_staged, since run 22) beside the
+    # default before it (the one-quad streamed kernel with its read-ahead, "warp-stream1") and the staged
+    # kernel in 256-thread blocks; the tensor-core kernels ("warp-mma*", run 17), the other streamed variants,
+    # "warp-wide", "warp-x4" and "warp-legacy" lost at every size of runs 12-22 and are left out (their labels
+    # still work)
+    cuda = ("torch", "warp", "warp-stream1", "warp-staged")
     return cuda if device == "cuda" else ("torch", "warp")
 
 
@@ -61,15 +60,16 @@ def _inlier_backends(device):
 # chunks; "-emulated": the same layout, the MMA elements computed from the arrays), and the tiled ADD from posed points
 # (kernels.add_tiled: "warp-add-tiled", about 528 blocks; "-t1k": 1056; "-t264": 264; "-tri": the upper-triangle
 # partial sums and the mirrored mean; they lost in run 17), the staged counting kernel (kernels.inliers_staged:
-# "warp-staged", "-b128", "-b64": blocks of 128 / 64 threads; "warp-staged-sums-b128": byte-wise warp sums,
-# "-sums2-b128": and poses in pairs) and the quadratic-form ADD ("warp-add-quad", the
-# float32 default since run 21; "-b128"; "-p2": two
-# points per lane and step; "-shfl", "-shfl-p2": the pairs' forms shuffled from four lanes; the split
-# kernels, CUDA's path before: "warp-add-split"); "warp-x1" and
+# "warp-staged", "-b128", "-b64": blocks of 256 / 128 / 64 threads; the default since run 22 is "-b128") and
+# the quadratic-form ADD (every lane forming all four pairs' forms: "warp-add-quad", the float32 default of
+# runs 21-22; "-b128"; "-p2": two points per lane and step; "-shfl", the default since run 22, "-shfl-p2":
+# the pairs' forms shuffled from four lanes, which store their own means; "-shfl-first": the first lane
+# stores all four, as timed in run 22; the split kernels, CUDA's path before: "warp-add-split"); "warp-x1" and
 # "warp-add-b128" lost in runs 15-16 and are left out (their labels still work)
-VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False}, "warp-stream": {"STREAMED": True, "STREAM_QUADS": 2},
-            "warp-stream1": {"STREAMED": True, "STREAM_QUADS": 1},
-            "warp-stream1-b128": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_LANES": 128},
+VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False},
+            "warp-stream": {"STREAMED": True, "STREAM_QUADS": 2, "STREAM_READ_AHEAD": True},
+            "warp-stream1": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": True},
+            "warp-stream1-b128": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": True, "STREAM_LANES": 128},
             "warp-stream1-direct": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": False,
                                     "STREAM_LANES": 128},
             "warp-stream1-pingpong": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "pingpong"},
@@ -87,18 +87,16 @@ VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False}, "warp-stream": {"STRE
             "warp-add-tiled-t1k": {"ADD_QUAD": False, "ADD_TILED": True, "ADD_TILED_TARGET_BLOCKS": 1056},
             "warp-add-tiled-t264": {"ADD_QUAD": False, "ADD_TILED": True, "ADD_TILED_TARGET_BLOCKS": 264},
             "warp-add-tiled-tri": {"ADD_QUAD": False, "ADD_TILED": True, "ADD_TILED_FULL": False},
-            "warp-staged": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged"},
+            "warp-staged": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged", "STAGED_LANES": 256},
             "warp-staged-b128": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged",
-                                 "STREAM_LANES": 128},
+                                 "STAGED_LANES": 128},
             "warp-staged-b64": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged",
-                                "STREAM_LANES": 64},
-            "warp-staged-sums-b128": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged",
-                                      "STREAM_LANES": 128, "STAGED_SUMS": True},
-            "warp-staged-sums2-b128": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged",
-                                       "STREAM_LANES": 128, "STAGED_SUMS": True, "STAGED_POSES_PER_STEP": 2},
-            "warp-add-quad": {"ADD_QUAD": True}, "warp-add-quad-b128": {"ADD_QUAD": True, "ADD_BLOCK_DIM": 128},
+                                "STAGED_LANES": 64},
+            "warp-add-quad": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": False},
+            "warp-add-quad-b128": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": False, "ADD_BLOCK_DIM": 128},
+            "warp-add-quad-shfl-first": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": "first-lane"},
             "warp-add-split": {"ADD_QUAD": False},
-            "warp-add-quad-p2": {"ADD_QUAD": True, "ADD_QUAD_POINTS": 2},
+            "warp-add-quad-p2": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": False, "ADD_QUAD_POINTS": 2},
             "warp-add-quad-shfl": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": True},
             "warp-add-quad-shfl-p2": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": True, "ADD_QUAD_POINTS": 2}}
 
@@ -134,8 +132,8 @@ def test_count_inliers(benchmark, backend, c, device):
 def _add_params():
     # ADD-S is O(C^2 P^2): CUDA only (on CPU it would take minutes per call)
     return [(b, d, s) for s in (False, True) for d in device_params(cpu_ok=not s)
-            for b in _backends(d) + (("warp-add-split", "warp-add-fused-b128", "warp-add-quad-p2",
-                                      "warp-add-quad-shfl", "warp-add-quad-shfl-p2") if d == "cuda" and not s else ())]
+            for b in _backends(d) + (("warp-add-split", "warp-add-quad", "warp-add-quad-shfl-first",
+                                      "warp-add-quad-shfl-p2") if d == "cuda" and not s else ())]
 
 
 @pytest.mark.parametrize("backend,device,symmetric", _add_params())

@@ -45,8 +45,11 @@ ADD_QUAD = True
 ADD_QUAD_POINTS = 1
 # Lane j forms pair k0 + j % 4's quadratic form and the warp shuffles it (kernels.pairwise_add.
 # pose_add_quad4_shuffled, "_shuffled_pairs" with ADD_QUAD_POINTS 2; bench labels "warp-add-quad-shfl",
-# "-shfl-p2"; not yet timed on a GPU).
-ADD_QUAD_SHUFFLED = False
+# "-shfl-p2"), and lanes 0 .. 3 store their own pair's mean; "first-lane": the first lane inverts and stores
+# all four (label "warp-add-quad-shfl-first"); False: every lane forms all four ("warp-add-quad"). Run 22
+# (H200, 256 poses x 2048 points, GPU time): "first-lane" 0.0537 ms against 0.0575 for False, 0.0554 for
+# "-shfl-p2" and 0.0618 for "-p2".
+ADD_QUAD_SHUFFLED = True
 # Pairwise ADD from posed points in 32 x 32 pose tiles (kernels.add_tiled: q_a(p) - q_b(p), 3 subtractions per
 # pair and point instead of 9 FMAs), float32: True on every device, False never (bench label "warp-add-tiled";
 # run 17, H200, 256 poses x 2048 points: 0.090 ms of GPU time against 0.068 for "warp-add-fused-b128", so off);
@@ -87,16 +90,16 @@ STREAM_QUADS = 1
 # Load the next pose's rows during this pose's tests (one quad per thread; False: load at use, 12 fewer
 # registers; "pingpong": unrolled by two poses, no per-pose register copy; "staged": kernels.inliers_staged,
 # the group's poses copied into shared memory per warp and a lean per-pose loop; byte-wise masks, P % 4 != 0,
-# then take the plain read-ahead kernel).
-STREAM_READ_AHEAD = True
+# then take the plain read-ahead kernel). "staged" is the default since run 22 (H200; its CUDA parity passed):
+# runs 20-22, 100k poses x 4096, GPU time 0.335 ms against 0.397 for the read-ahead kernel, 0.050 against
+# 0.056 at 10k (below STREAM_MIN_POSES_CUDA poses the wide / blocked kernels run).
+STREAM_READ_AHEAD = "staged"
 # Register cap of the one-quad kernel without read-ahead: None (56 registers) or 48 (spills a little); the
 # built combinations: kernels.inliers_streamed.STREAMED_KERNELS.
 STREAM_MAX_REGISTERS = None
-# The staged kernel's build (kernels.inliers_staged.STAGED_KERNELS): byte-wise warp sums of the mask words, no
-# popcount per pose (STAGED_SUMS), and poses walked in pairs (STAGED_POSES_PER_STEP 2, with STAGED_SUMS); not
-# yet timed on a GPU.
-STAGED_SUMS = False
-STAGED_POSES_PER_STEP = 1
+# Threads per block of the staged kernel (runs 20-21, H200, 100k poses x 4096: 128 0.335 ms, 256 0.339, 64
+# 0.360; at most 32 * kernels.inliers_staged.STAGE_WARPS).
+STAGED_LANES = 128
 STREAM_LANES = 256
 STREAM_TARGET_THREADS = 1 << 20
 STREAM_MAX_POSES = 64
@@ -248,24 +251,21 @@ def stream_layout(c: int, p: int, device: torch.device) -> tuple[int, int, int]:
     return per_group, max(1, min(STREAM_MAX_POSES, poses)), warp_width
 
 
-def _streamed_kernel(read_ahead, lanes: int, device: torch.device):
-    """The streamed (or, for ``read_ahead`` "staged" with one quad per thread, the staged) counting kernel the
-    switches name, and whether it is a staged one."""
+def _streamed_kernel(read_ahead, return_mask: bool, device: torch.device):
+    """(kernel, threads per block, staged) of the streamed counting kernel the switches name, or, for
+    ``read_ahead`` "staged" with one quad per thread, of the staged one."""
     if read_ahead == "staged" and STREAM_QUADS == 1:
-        kernel = kst.STAGED_KERNELS.get((bool(STAGED_SUMS), STAGED_POSES_PER_STEP))
-        if kernel is None:
-            raise ValueError(f"no staged counting kernel for STAGED_SUMS={STAGED_SUMS}, STAGED_POSES_PER_STEP="
-                             f"{STAGED_POSES_PER_STEP} (built: {sorted(kst.STAGED_KERNELS)})")
+        lanes = lanes_for(device, STAGED_LANES)
         if device.type == "cuda" and lanes > 32 * kst.STAGE_WARPS:
             raise ValueError(f"the staged counting kernel takes blocks of at most {32 * kst.STAGE_WARPS} threads "
-                             f"(STREAM_LANES={STREAM_LANES})")
-        return kernel, True
+                             f"(STAGED_LANES={STAGED_LANES})")
+        return kst.STAGED_KERNELS[bool(return_mask)], lanes, True
     kernel = ks.STREAMED_KERNELS.get((STREAM_QUADS, read_ahead, STREAM_MAX_REGISTERS))
     if kernel is None:
         raise ValueError(f"no streamed counting kernel for STREAM_QUADS={STREAM_QUADS}, STREAM_READ_AHEAD="
                          f"{read_ahead}, STREAM_MAX_REGISTERS={STREAM_MAX_REGISTERS} "
                          f"(built: {sorted(ks.STREAMED_KERNELS, key=str)})")
-    return kernel, False
+    return kernel, lanes_for(device, STREAM_LANES), False
 
 
 def _count_streamed(rot, trans, src, ref, tau: float, return_mask: bool, check: bool):
@@ -276,8 +276,9 @@ def _count_streamed(rot, trans, src, ref, tau: float, return_mask: bool, check: 
     read_ahead = STREAM_READ_AHEAD
     if read_ahead in ("pingpong", "staged") and return_mask and not packed:
         read_ahead = True  # the ping-pong and staged kernels store packed words only
-    lanes = lanes_for(device, STREAM_LANES)
-    kernel, staged = _streamed_kernel(read_ahead, lanes, device)
+    if read_ahead == "staged" and STREAM_QUADS != 1:
+        read_ahead = True  # the staged kernel holds one quad per thread
+    kernel, lanes, staged = _streamed_kernel(read_ahead, return_mask, device)
     if staged:
         poses = min(poses, kst.STAGE_POSES)  # the poses a warp's slice of shared memory holds
     flags = torch.zeros(8, dtype=torch.int32, device=device) if check else _placeholder(device, torch.int32)
@@ -285,8 +286,9 @@ def _count_streamed(rot, trans, src, ref, tau: float, return_mask: bool, check: 
     rows = torch.cat((rot, trans.unsqueeze(-1)), dim=-1)  # (C, 3, 4): pose rows (R_k., t_k), 16-byte aligned
     far = wp.vec3f(float("inf"), float("inf"), float("inf"))  # ref of the slots past the cloud
     inputs = [m3(rot), v3(trans), runtime.typed(rows.view(-1, 4), wp.vec4f), v3(src.detach()), v3(ref.detach()),
-              wp.float32(-tau * tau), far, c, p, per_group, poses, warp_width, int(return_mask)]
-    outputs = [int(check), words, counts, flags] if staged else [packed, int(check), words, bytes_, counts, flags]
+              wp.float32(-tau * tau), far, c, p, per_group, poses, warp_width]
+    outputs = ([int(check), p, words, counts, flags] if staged
+               else [int(return_mask), packed, int(check), words, bytes_, counts, flags])
     runtime.launch(kernel, -(-c // poses) * per_group, inputs + outputs, device, block_dim=lanes)
     if check:
         _raise_count_flags(flags)
@@ -430,9 +432,11 @@ def _distance(rot_a, trans_a, rot_b, trans_b, points, symmetric: bool, pairwise:
         width = 32 if device.type == "cuda" else 1
         tri = c * (c - 1) // 2
         warps = max(-(-tri // kpa.PAIRS_PER_WARP), -(-c // width))  # every diagonal entry has a thread
-        kernel = kpa.QUAD_KERNELS.get((ADD_QUAD_POINTS, bool(ADD_QUAD_SHUFFLED))) if quad else kpa.pose_add_warp4
+        shuffled = ADD_QUAD_SHUFFLED if isinstance(ADD_QUAD_SHUFFLED, str) else bool(ADD_QUAD_SHUFFLED)
+        kernel = kpa.QUAD_KERNELS.get((ADD_QUAD_POINTS, shuffled)) if quad else kpa.pose_add_warp4
         if kernel is None:
-            raise ValueError(f"no quadratic-form ADD kernel for ADD_QUAD_POINTS={ADD_QUAD_POINTS} (built: 1, 2)")
+            raise ValueError(f"no quadratic-form ADD kernel for ADD_QUAD_POINTS={ADD_QUAD_POINTS}, ADD_QUAD_SHUFFLED="
+                             f"{ADD_QUAD_SHUFFLED!r} (built: {sorted(kpa.QUAD_KERNELS, key=str)})")
         runtime.launch(kernel, warps * width, [poses[0], poses[1], poses[4], c, tri, width, a(out)], device,
                        block_dim=ADD_BLOCK_DIM)
     elif not symmetric and device.type == "cpu" and not SPLIT_ADD_ON_CPU:

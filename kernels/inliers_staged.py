@@ -12,9 +12,12 @@ per-pose bookkeeping is cut too:
 - instead of the first lane's atomic per pose, lane ``j`` keeps the warp sum of the ``j``-th pose of each
   chunk of 32 poses (one compare and select per pose) and the warp adds its 32 counts with one atomic
   instruction per chunk (integer atomics: deterministic);
-- built with ``byte_sums`` (:func:`_staged_kernel`), the warp sum adds the packed mask words themselves
-  (byte i of the sum counts the lanes whose point i is an inlier, at most 32) and a lane adds the four bytes
-  of its pose's sum once per chunk: no popcount per pose; ``poses_per_step`` 2 walks the poses in pairs.
+- a pose's staged rows and its mask word are one multiply-add each from its place in the group, and a build
+  with the mask and one without it (``STAGED_KERNELS[write_mask]``) keep the store out of the loop that has
+  none.
+
+Run 22 (H200) also timed two builds that are gone: byte-wise warp sums of the mask words instead of a popcount
+per pose tied (0.335 ms at 100k poses x 4096), and walking the poses in pairs lost (0.364).
 
 Packed masks only (P % 4 == 0) or no mask; the binding takes the read-ahead kernel for byte-wise masks. On the
 CPU ``warp_width`` is 1: a thread is its own warp, reads the pose rows in place and adds its own count.
@@ -79,6 +82,32 @@ def next_pose(handle: int) -> int:
     ...
 
 
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+return handle + 48 * k;
+#else
+return handle + 3 * k;
+#endif
+""")
+def handle_at(handle: int, k: int) -> int:
+    """The handle of the k-th staged pose after the one at ``handle``."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+wp::uint64 r;
+asm("mad.wide.u32 %0, %1, %2, %3;" : "=l"(r) : "r"(k), "r"(step), "l"(ptr));
+return r;
+#else
+return ptr + (wp::uint64)(unsigned)k * (wp::uint64)(unsigned)step;
+#endif
+""")
+def address_at(ptr: wp.uint64, k: int, step: int) -> wp.uint64:
+    """``ptr + k * step`` bytes (``k * step`` < 2^32: one wide multiply-add)."""
+    ...
+
+
 @wp.func_native("return (wp::uint64)(words.data + i);")
 def word_pointer(words: wp.array(dtype=wp.int32), i: wp.int64) -> wp.uint64: ...
 
@@ -95,25 +124,6 @@ def store_at(ptr: wp.uint64, w: wp.uint32):
     ...
 
 
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-return __reduce_add_sync(0xffffffffu, w);
-#else
-return w;
-#endif
-""")
-def warp_byte_sums(w: wp.uint32) -> wp.uint32:
-    """The lanes' mask words added as 32-bit integers: byte i of the result counts the lanes whose byte i is 1
-    (at most 32: no carry into the next byte). On the CPU (a thread is its own warp), w."""
-    ...
-
-
-@wp.func
-def byte_total(s: wp.uint32):
-    """The sum of the four bytes of s (each at most 32)."""
-    return int((s * wp.uint32(0x01010101)) >> wp.uint32(24))
-
-
 @wp.func
 def staged_word(rows: wp.array(dtype=wp.vec4f), handle: int, x0: wp.vec3f, x1: wp.vec3f, x2: wp.vec3f,
                 x3: wp.vec3f, y0: wp.vec3f, y1: wp.vec3f, y2: wp.vec3f, y3: wp.vec3f, neg_tau_sq: wp.float32):
@@ -122,10 +132,8 @@ def staged_word(rows: wp.array(dtype=wp.vec4f), handle: int, x0: wp.vec3f, x1: w
                        x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq)
 
 
-def _staged_kernel(byte_sums: bool, poses_per_step: int):
-    """The staged counting kernel; ``byte_sums`` and ``poses_per_step`` as in the module docstring."""
-    if poses_per_step not in (1, 2) or (poses_per_step == 2 and not byte_sums):
-        raise ValueError("built: poses_per_step 1, or 2 with byte_sums")
+def _staged_kernel(write_mask: bool):
+    """The staged counting kernel, storing the packed mask (``write_mask``) or not."""
 
     @wp.kernel(module="unique", enable_backward=False)
     def count_inliers_staged(
@@ -141,15 +149,16 @@ def _staged_kernel(byte_sums: bool, poses_per_step: int):
         threads_per_group: int,
         poses_per_group: int,
         warp_width: int,
-        write_mask: int,
         check: int,
+        row_bytes: int,
         mask_words: wp.array(dtype=wp.int32),
         counts: wp.array(dtype=wp.int64),
         flags: wp.array(dtype=wp.int32),
     ):
         """counts (C,) int64, zeroed, += the inliers of each pose; mask_words (C * P / 4,) int32 (P % 4 == 0)
-        the packed bool mask when ``write_mask``; rows (3 C,) vec4 the poses' rows (R_k., t_k); src, ref (P,)
-        vec3; ``neg_tau_sq`` = -tau^2. Launch with dim = groups * threads_per_group, groups = ceil(C /
+        the packed bool mask in the ``write_mask`` build, whose rows are ``row_bytes`` = P bytes apart; rows (3 C,)
+        vec4 the poses' rows (R_k., t_k); src,
+        ref (P,) vec3; ``neg_tau_sq`` = -tau^2. Launch with dim = groups * threads_per_group, groups = ceil(C /
         poses_per_group), ``threads_per_group`` = ceil(P / 4) rounded up to ``warp_width`` (32 on CUDA, 1 on
         the CPU), blocks of at most STAGE_WARPS warps, ``poses_per_group <= STAGE_POSES``."""
         tid = wp.tid()
@@ -164,56 +173,31 @@ def _staged_kernel(byte_sums: bool, poses_per_step: int):
         c_begin = g * poses_per_group
         c_end = wp.min(c_begin + poses_per_group, num_poses)
         if check != 0:
-            check_group_pose(rot, trans, c_begin + i, i < poses_per_group and c_begin + i < c_end, flags)
-        store = write_mask != 0 and i < num_quads
+            check_group_pose(rot, trans, c_begin, c_end, i, threads_per_group, flags)
+        store = i < num_quads
         ptr = wp.uint64(0)
-        stride = wp.uint64(0)
-        if store:
-            ptr = word_pointer(mask_words, wp.int64(c_begin) * wp.int64(num_quads) + wp.int64(i))
-            stride = wp.uint64(4) * wp.uint64(num_quads)
+        if wp.static(write_mask):
+            ptr = word_pointer(mask_words, wp.int64(c_begin) * wp.int64(num_quads) + wp.int64(wp.min(i, num_quads - 1)))
         base = stage_rows(rows, 3 * c_begin, 3 * (c_end - c_begin), lane)
-        handle = base
-        for chunk in range(c_begin, c_end, warp_width):
-            chunk_end = wp.min(chunk + warp_width, c_end)
-            mine = int(0)  # the warp sum of pose chunk + lane
-            if wp.static(byte_sums):
-                target = chunk + lane
-                sums = wp.uint32(0)  # the byte-wise warp sum of pose chunk + lane
-                for c in range(chunk, chunk_end, poses_per_step):
-                    w = staged_word(rows, handle, x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq)
-                    handle = next_pose(handle)
+        # the loop runs on k, the pose's place in the group: its staged rows and its mask word are one
+        # multiply-add each from it (a running pointer and handle cost register copies per pose)
+        for chunk in range(0, c_end - c_begin, warp_width):
+            target = chunk + lane  # lane j keeps the warp sum of the chunk's j-th pose
+            mine = int(0)
+            for k in range(chunk, wp.min(chunk + warp_width, c_end - c_begin)):
+                w = staged_word(rows, handle_at(base, k), x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq)
+                if wp.static(write_mask):
                     if store:
-                        store_at(ptr, w)
-                    ptr += stride  # 0 without a store
-                    sums = wp.where(c == target, warp_byte_sums(w), sums)
-                    if wp.static(poses_per_step == 2):
-                        if c + 1 < chunk_end:  # warp-uniform
-                            w = staged_word(rows, handle, x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq)
-                            handle = next_pose(handle)
-                            if store:
-                                store_at(ptr, w)
-                            ptr += stride
-                            sums = wp.where(c + 1 == target, warp_byte_sums(w), sums)
-                mine = byte_total(sums)
-            else:
-                target = chunk + lane
-                for c in range(chunk, chunk_end):
-                    w = staged_word(rows, handle, x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq)
-                    handle = next_pose(handle)
-                    if store:
-                        store_at(ptr, w)
-                    ptr += stride  # 0 without a store
-                    s = warp_sum_i32(popcount_u32(w))
-                    mine = wp.where(c == target, s, mine)
+                        store_at(address_at(ptr, k, row_bytes), w)
+                s = warp_sum_i32(popcount_u32(w))
+                mine = wp.where(k == target, s, mine)
             if mine > 0:  # only lanes whose pose is in the chunk got a sum
-                wp.atomic_add(counts, chunk + lane, wp.int64(mine))
+                wp.atomic_add(counts, c_begin + target, wp.int64(mine))
 
     return count_inliers_staged
 
 
-count_inliers_staged = _staged_kernel(False, 1)
-count_inliers_staged_sums = _staged_kernel(True, 1)
-count_inliers_staged_sums2 = _staged_kernel(True, 2)
-#: The staged kernels by (byte_sums, poses_per_step).
-STAGED_KERNELS = {(False, 1): count_inliers_staged, (True, 1): count_inliers_staged_sums,
-                  (True, 2): count_inliers_staged_sums2}
+count_inliers_staged = _staged_kernel(write_mask=True)
+count_inliers_staged_counts = _staged_kernel(write_mask=False)
+#: The staged kernels by whether they store the mask.
+STAGED_KERNELS = {True: count_inliers_staged, False: count_inliers_staged_counts}

@@ -146,11 +146,12 @@ def load_quad(src: wp.array(dtype=Any), ref: wp.array(dtype=Any), q: int, num_po
 
 
 @wp.func
-def check_group_pose(rot: wp.array(dtype=wp.mat33f), trans: wp.array(dtype=wp.vec3f), c: int, mine: bool,
-                     flags: wp.array(dtype=wp.int32)):
-    """The fused input check of the group's poses: thread i of a group looks at its pose c_begin + i (``mine``
-    when that is one of the group's); non-finite R -> flags[0], t -> flags[1]."""
-    if mine:
+def check_group_pose(rot: wp.array(dtype=wp.mat33f), trans: wp.array(dtype=wp.vec3f), c_begin: int, c_end: int,
+                     i: int, threads_per_group: int, flags: wp.array(dtype=wp.int32)):
+    """The fused input check of the group's poses c_begin .. c_end - 1: thread i of a group looks at poses
+    c_begin + i, c_begin + i + threads_per_group, ... (a group may walk more poses than it has threads);
+    non-finite R -> flags[0], t -> flags[1]."""
+    for c in range(c_begin + i, c_end, threads_per_group):
         if not wp.isfinite(rot[c]):
             flags[0] = 1
         if not wp.isfinite(trans[c]):
@@ -238,7 +239,7 @@ def _streamed_kernel(quads: int, read_ahead: bool | str = True, max_registers: i
         c_begin = g * poses_per_group
         c_end = wp.min(c_begin + poses_per_group, num_poses)
         if check != 0:
-            check_group_pose(rot, trans, c_begin + i, i < poses_per_group and c_begin + i < c_end, flags)
+            check_group_pose(rot, trans, c_begin, c_end, i, threads_per_group, flags)
         words_per_pose = wp.int64(num_points // 4)
         word_a = wp.int64(c_begin) * words_per_pose + wp.int64(qa)
         word_b = word_a + wp.int64(threads_per_group)

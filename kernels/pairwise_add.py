@@ -200,18 +200,41 @@ def warp_pair_form(rot: wp.array(dtype=wp.mat33f), trans: wp.array(dtype=wp.vec3
 
 
 @wp.func
+def store_own_mean(out: wp.array(dtype=wp.float32), k0: int, last: int, num_poses: int, lane: int, a: int, b: int,
+                   count: wp.float32, s0: wp.float32, s1: wp.float32, s2: wp.float32, s3: wp.float32):
+    """:func:`store_means4` on CUDA when lane j (j < 4) formed pair k0 + j = (a, b) itself: the warp sums, then
+    lanes 0 .. 3 store their own pair's mean at once (no upper-triangle inversion after the loop)."""
+    m0 = warp_sum(s0) / count
+    m1 = warp_sum(s1) / count
+    m2 = warp_sum(s2) / count
+    m3 = warp_sum(s3) / count
+    if lane < PAIRS_PER_WARP and k0 + lane <= last:
+        m = m0
+        if lane == 1:
+            m = m1
+        elif lane == 2:
+            m = m2
+        elif lane == 3:
+            m = m3
+        out[a * num_poses + b] = m
+        out[b * num_poses + a] = m
+
+
+@wp.func
 def monomials_of(x: wp.vec3f):
     """(x0^2, x1^2, x2^2) and (x0 x1, x0 x2, x1 x2)."""
     return wp.cw_mul(x, x), wp.vec3f(x[0] * x[1], x[0] * x[2], x[1] * x[2])
 
 
-def _quad_kernel(points_per_step: int = 1, shuffled: bool = False):
+def _quad_kernel(points_per_step: int = 1, shuffled: bool = False, lane_stores: bool = True):
     """The quadratic-form ADD kernel. ``points_per_step`` 2: a lane takes points p and p + W per step (W =
     ``warp_width``; half the loop overhead, two independent FMA chains per pair), then a one-point tail;
     ``shuffled``: lane j forms pair k0 + j % 4's quadratic form and the warp shuffles the 40 values, instead of
     every lane forming all four (~760 PTX instructions before the loop, float64 triangle inversions included,
     against ~3,800 in it at 2048 points). Reading the point monomials from a first launch instead of forming
-    them in the loop lost in runs 20-21 (0.0698 against 0.0579 ms) and was removed."""
+    them in the loop lost in runs 20-21 (0.0698 against 0.0579 ms) and was removed. ``lane_stores`` (shuffled
+    builds): lanes 0 .. 3 store their own pair's mean with the (a, b) they inverted before the loop, instead of
+    the first lane inverting all four again after it (~550 of the ~4,700 SASS instructions a lane runs)."""
     if points_per_step not in (1, 2):
         raise ValueError("built: one or two points per step")
 
@@ -242,7 +265,8 @@ def _quad_kernel(points_per_step: int = 1, shuffled: bool = False):
             return
         last = num_pairs - 1
         if wp.static(shuffled):
-            sq, cr, li, c = pair_quad_form(rot, trans, wp.min(k0 + lane % PAIRS_PER_WARP, last), num_poses)
+            pa, pb = tri_pair(wp.min(k0 + lane % PAIRS_PER_WARP, last), num_poses)  # the lane's own pair
+            sq, cr, li, c = quad_form(rot[pa] - rot[pb], trans[pa] - trans[pb])
             sq0, cr0, li0, c0 = warp_pair_form(rot, trans, k0, 0, last, num_poses, warp_width, sq, cr, li, c)
             sq1, cr1, li1, c1 = warp_pair_form(rot, trans, k0, 1, last, num_poses, warp_width, sq, cr, li, c)
             sq2, cr2, li2, c2 = warp_pair_form(rot, trans, k0, 2, last, num_poses, warp_width, sq, cr, li, c)
@@ -279,7 +303,13 @@ def _quad_kernel(points_per_step: int = 1, shuffled: bool = False):
             s1 += quad_length(sq1, cr1, li1, c1, x, xx, xc)
             s2 += quad_length(sq2, cr2, li2, c2, x, xx, xc)
             s3 += quad_length(sq3, cr3, li3, c3, x, xx, xc)
-        store_means4(out, k0, last, num_poses, lane, float(n), s0, s1, s2, s3)
+        if wp.static(shuffled and lane_stores):
+            if warp_width == 1:  # the CPU: a thread is its own warp and formed all four pairs
+                store_means4(out, k0, last, num_poses, lane, float(n), s0, s1, s2, s3)
+            else:
+                store_own_mean(out, k0, last, num_poses, lane, pa, pb, float(n), s0, s1, s2, s3)
+        else:
+            store_means4(out, k0, last, num_poses, lane, float(n), s0, s1, s2, s3)
 
     return pose_add_quad4
 
@@ -288,6 +318,8 @@ pose_add_quad4 = _quad_kernel()
 pose_add_quad4_pairs = _quad_kernel(points_per_step=2)
 pose_add_quad4_shuffled = _quad_kernel(shuffled=True)
 pose_add_quad4_shuffled_pairs = _quad_kernel(points_per_step=2, shuffled=True)
-#: The quadratic-form ADD kernels by (points per step, shuffled).
+pose_add_quad4_shuffled_first_lane = _quad_kernel(shuffled=True, lane_stores=False)
+#: The quadratic-form ADD kernels by (points per step, shuffled: False, True, or "first-lane" for the shuffled
+#: build whose first lane stores all four means).
 QUAD_KERNELS = {(1, False): pose_add_quad4, (2, False): pose_add_quad4_pairs, (1, True): pose_add_quad4_shuffled,
-                (2, True): pose_add_quad4_shuffled_pairs}
+                (2, True): pose_add_quad4_shuffled_pairs, (1, "first-lane"): pose_add_quad4_shuffled_first_lane}

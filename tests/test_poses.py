@@ -326,7 +326,7 @@ def test_tiled_add_matches_float64(num_poses, num_points, target, full, monkeypa
     torch.testing.assert_close(got.double(), want, rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize("points_per_step,shuffled", [(1, False), (2, False), (1, True), (2, True)])
+@pytest.mark.parametrize("points_per_step,shuffled", [(1, False), (2, False), (1, True), (2, True), (1, "first-lane")])
 @pytest.mark.parametrize("num_poses,num_points", [(1, 10), (2, 5), (3, 1), (9, 150), (70, 203), (100, 2048)])
 def test_quad_add_matches_float64(num_poses, num_points, points_per_step, shuffled, monkeypatch):
     """The quadratic-form ADD (kernels.pairwise_add.pose_add_quad4, float32) against the float64 definition:
@@ -369,13 +369,17 @@ def test_tiled_add_layout(monkeypatch):
 @pytest.mark.parametrize("fused_add,tiled_add,quad_add", [(False, False, False), (True, False, False),
                                                            (False, True, False), (False, False, True),
                                                            (False, False, "p2"),
-                                                           (False, False, "shuffled"), (False, False, "shuffled-p2")])
+                                                           (False, False, "shuffled"), (False, False, "shuffled-p2"),
+                                                           (False, False, "first-lane")])
 def test_cuda_pose_kernels_match_reference(fused_add, tiled_add, quad_add, monkeypatch):
     from miretr_fast.bindings import poses as binding
 
-    if quad_add in ("p2", "shuffled", "shuffled-p2"):  # the quadratic form's other builds
+    if quad_add is True:
+        monkeypatch.setattr(binding, "ADD_QUAD_SHUFFLED", False)  # every lane forms all four pairs
+    if quad_add in ("p2", "shuffled", "shuffled-p2", "first-lane"):  # the quadratic form's other builds
         monkeypatch.setattr(binding, "ADD_QUAD_POINTS", 2 if quad_add.endswith("p2") else 1)
-        monkeypatch.setattr(binding, "ADD_QUAD_SHUFFLED", quad_add.startswith("shuffled"))
+        monkeypatch.setattr(binding, "ADD_QUAD_SHUFFLED", "first-lane" if quad_add == "first-lane"
+                            else quad_add.startswith("shuffled"))
         quad_add = True
     monkeypatch.setattr(binding, "ADD_FUSED", fused_add)
     monkeypatch.setattr(binding, "ADD_TILED", tiled_add)
@@ -513,9 +517,7 @@ def test_cuda_count_inliers_wide_matches_blocked_and_legacy(p, monkeypatch):
 # the streamed counting kernels (kernels.inliers_streamed.STREAMED_KERNELS) by the bindings' switches:
 # (STREAM_QUADS, STREAM_READ_AHEAD, STREAM_MAX_REGISTERS)
 STREAMED_VARIANTS = {"2": (2, True, None), "1": (1, True, None), "1-direct": (1, False, None),
-                     "1-r48": (1, False, 48), "1-pingpong": (1, "pingpong", None), "1-staged": (1, "staged", None),
-                     "1-staged-sums": (1, "staged", None, {"STAGED_SUMS": True}),
-                     "1-staged-sums2": (1, "staged", None, {"STAGED_SUMS": True, "STAGED_POSES_PER_STEP": 2})}
+                     "1-r48": (1, False, 48), "1-pingpong": (1, "pingpong", None), "1-staged": (1, "staged", None)}
 
 
 def _streamed(fn, monkeypatch, target_threads=None, variant="2"):
@@ -527,8 +529,6 @@ def _streamed(fn, monkeypatch, target_threads=None, variant="2"):
         m.setattr(bpo, "STREAMED", True)
         for name, value in zip(("STREAM_QUADS", "STREAM_READ_AHEAD", "STREAM_MAX_REGISTERS"),
                                STREAMED_VARIANTS[variant]):
-            m.setattr(bpo, name, value)
-        for name, value in (STREAMED_VARIANTS[variant][3:] or ({},))[0].items():  # the staged kernel's build
             m.setattr(bpo, name, value)
         if target_threads is not None:
             m.setattr(bpo, "STREAM_TARGET_THREADS", target_threads)
@@ -579,11 +579,11 @@ def test_count_inliers_streamed_layout_and_bad_input(monkeypatch):
         m.setattr(bpo, "STREAM_READ_AHEAD", False)
         with pytest.raises(ValueError, match="no streamed counting kernel"):
             bpo._count_streamed(rot, trans, src, ref, 0.1, False, False)
-    with monkeypatch.context() as m:  # pairs of poses are built with the shared warp sums only
-        m.setattr(bpo, "STREAM_READ_AHEAD", "staged")
-        m.setattr(bpo, "STAGED_POSES_PER_STEP", 2)
-        with pytest.raises(ValueError, match="no staged counting kernel"):
-            bpo._count_streamed(rot, trans, src, ref, 0.1, False, False)
+    with monkeypatch.context() as m:  # more warps per block than the staged kernel's shared memory holds
+        m.setattr(bpo, "STAGED_LANES", 512)
+        with pytest.raises(ValueError, match="at most 256 threads"):
+            bpo._streamed_kernel("staged", True, torch.device("cuda"))
+        assert bpo._streamed_kernel("staged", False, torch.device("cpu"))[2]  # the CPU: one thread per block
     bad = src.clone()
     bad[37, 2] = float("nan")  # in the last quad
     for variant in STREAMED_VARIANTS:
@@ -600,12 +600,22 @@ def test_count_inliers_streamed_layout_and_bad_input(monkeypatch):
                       None, variant)
 
 
+@pytest.mark.parametrize("variant", list(STREAMED_VARIANTS))
+def test_count_inliers_streamed_checks_every_pose_of_a_group(variant, monkeypatch):
+    # 3 correspondences (one thread per group on the CPU) and a thread target of 1: each group walks 6 poses,
+    # so the thread checks the poses after its own too
+    rot, trans, src, ref = _inlier_case(c=12, p=3, seed=5)
+    for name, r, t in (("R", rot.clone(), trans), ("t", rot, trans.clone())):
+        (r if name == "R" else t)[10, 0] = float("nan")
+        with pytest.raises(ValueError, match=f"{name} contains NaN"):
+            _streamed(lambda: ops.count_inliers(r, t, src, ref, 0.1, backend="warp"), monkeypatch, 1, variant)
+
+
 @pytest.mark.cuda
 @pytest.mark.parametrize("p", [4096, 32640, 70001])
 @pytest.mark.parametrize("target,variant", [(None, "2"), (4096, "2"), (None, "1"), (4096, "1"), (None, "1-direct"),
                                             (4096, "1-direct"), (None, "1-r48"), (None, "1-staged"),
-                                            (4096, "1-staged"), (4096, "1-staged-sums"), (4096, "1-staged-sums2"),
-                                            (None, "1-staged-sums2")])
+                                            (4096, "1-staged")])
 def test_cuda_count_inliers_streamed_matches_blocked(p, target, variant, monkeypatch):
     # 1001 poses: one pose per group (default target) or 64 per group with a partial last one (target 4096);
     # 70001 points: byte stores and a partial last quad; warps of 32 lanes sum the counts
