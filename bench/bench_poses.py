@@ -45,7 +45,7 @@ def _inlier_backends(device):
     # kernel in 256-thread blocks; the tensor-core kernels ("warp-mma*", run 17), the other streamed variants,
     # "warp-wide", "warp-x4" and "warp-legacy" lost at every size of runs 12-22 and are left out (their labels
     # still work)
-    cuda = ("torch", "warp", "warp-stream1", "warp-staged")
+    cuda = ("torch", "warp", "warp-stream1", "warp-staged", "warp-staged2", "warp-staged2-b256")
     return cuda if device == "cuda" else ("torch", "warp")
 
 
@@ -60,7 +60,8 @@ def _inlier_backends(device):
 # chunks; "-emulated": the same layout, the MMA elements computed from the arrays), and the tiled ADD from posed points
 # (kernels.add_tiled: "warp-add-tiled", about 528 blocks; "-t1k": 1056; "-t264": 264; "-tri": the upper-triangle
 # partial sums and the mirrored mean; they lost in run 17), the staged counting kernel (kernels.inliers_staged:
-# "warp-staged", "-b128", "-b64": blocks of 256 / 128 / 64 threads; the default since run 22 is "-b128") and
+# "warp-staged", "-b128", "-b64": blocks of 256 / 128 / 64 threads, the default since run 22 is "-b128";
+# "warp-staged2", "-b256": two quads per thread in blocks of 128 / 256 threads) and
 # the quadratic-form ADD (every lane forming all four pairs' forms: "warp-add-quad", the float32 default of
 # runs 21-22; "-b128"; "-p2": two points per lane and step; "-shfl", the default since run 22, "-shfl-p2":
 # the pairs' forms shuffled from four lanes, which store their own means; "-shfl-first": the first lane
@@ -92,6 +93,9 @@ VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False},
                                  "STAGED_LANES": 128},
             "warp-staged-b64": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged",
                                 "STAGED_LANES": 64},
+            "warp-staged2": {"STREAMED": True, "STREAM_QUADS": 2, "STREAM_READ_AHEAD": "staged", "STAGED_LANES": 128},
+            "warp-staged2-b256": {"STREAMED": True, "STREAM_QUADS": 2, "STREAM_READ_AHEAD": "staged",
+                                  "STAGED_LANES": 256},
             "warp-add-quad": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": False},
             "warp-add-quad-b128": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": False, "ADD_BLOCK_DIM": 128},
             "warp-add-quad-shfl-first": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": "first-lane"},

@@ -253,13 +253,13 @@ def stream_layout(c: int, p: int, device: torch.device) -> tuple[int, int, int]:
 
 def _streamed_kernel(read_ahead, return_mask: bool, device: torch.device):
     """(kernel, threads per block, staged) of the streamed counting kernel the switches name, or, for
-    ``read_ahead`` "staged" with one quad per thread, of the staged one."""
-    if read_ahead == "staged" and STREAM_QUADS == 1:
+    ``read_ahead`` "staged", of the staged one (STREAM_QUADS quads per thread)."""
+    if read_ahead == "staged":
         lanes = lanes_for(device, STAGED_LANES)
         if device.type == "cuda" and lanes > 32 * kst.STAGE_WARPS:
             raise ValueError(f"the staged counting kernel takes blocks of at most {32 * kst.STAGE_WARPS} threads "
                              f"(STAGED_LANES={STAGED_LANES})")
-        return kst.STAGED_KERNELS[bool(return_mask)], lanes, True
+        return kst.STAGED_KERNELS[(STREAM_QUADS, bool(return_mask))], lanes, True
     kernel = ks.STREAMED_KERNELS.get((STREAM_QUADS, read_ahead, STREAM_MAX_REGISTERS))
     if kernel is None:
         raise ValueError(f"no streamed counting kernel for STREAM_QUADS={STREAM_QUADS}, STREAM_READ_AHEAD="
@@ -276,8 +276,6 @@ def _count_streamed(rot, trans, src, ref, tau: float, return_mask: bool, check: 
     read_ahead = STREAM_READ_AHEAD
     if read_ahead in ("pingpong", "staged") and return_mask and not packed:
         read_ahead = True  # the ping-pong and staged kernels store packed words only
-    if read_ahead == "staged" and STREAM_QUADS != 1:
-        read_ahead = True  # the staged kernel holds one quad per thread
     kernel, lanes, staged = _streamed_kernel(read_ahead, return_mask, device)
     if staged:
         poses = min(poses, kst.STAGE_POSES)  # the poses a warp's slice of shared memory holds

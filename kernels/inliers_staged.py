@@ -132,8 +132,12 @@ def staged_word(rows: wp.array(dtype=wp.vec4f), handle: int, x0: wp.vec3f, x1: w
                        x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq)
 
 
-def _staged_kernel(write_mask: bool):
-    """The staged counting kernel, storing the packed mask (``write_mask``) or not."""
+def _staged_kernel(write_mask: bool, quads: int = 1):
+    """The staged counting kernel, storing the packed mask (``write_mask``) or not, with ``quads`` (1 or 2)
+    correspondence quads per thread (2: quads 2i and 2i + 1, eight correspondences, so each pose's staged
+    rows, warp sum and bookkeeping serve eight tests)."""
+    if quads not in (1, 2):
+        raise ValueError("built: one or two quads per thread")
 
     @wp.kernel(module="unique", enable_backward=False)
     def count_inliers_staged(
@@ -156,11 +160,11 @@ def _staged_kernel(write_mask: bool):
         flags: wp.array(dtype=wp.int32),
     ):
         """counts (C,) int64, zeroed, += the inliers of each pose; mask_words (C * P / 4,) int32 (P % 4 == 0)
-        the packed bool mask in the ``write_mask`` build, whose rows are ``row_bytes`` = P bytes apart; rows (3 C,)
-        vec4 the poses' rows (R_k., t_k); src,
-        ref (P,) vec3; ``neg_tau_sq`` = -tau^2. Launch with dim = groups * threads_per_group, groups = ceil(C /
-        poses_per_group), ``threads_per_group`` = ceil(P / 4) rounded up to ``warp_width`` (32 on CUDA, 1 on
-        the CPU), blocks of at most STAGE_WARPS warps, ``poses_per_group <= STAGE_POSES``."""
+        the packed bool mask in the ``write_mask`` build, whose rows are ``row_bytes`` = P bytes apart; rows
+        (3 C,) vec4 the poses' rows (R_k., t_k); src, ref (P,) vec3; ``neg_tau_sq`` = -tau^2. Launch with dim =
+        groups * threads_per_group, groups = ceil(C / poses_per_group), ``threads_per_group`` = ceil(P / (4 *
+        quads)) rounded up to ``warp_width`` (32 on CUDA, 1 on the CPU), blocks of at most STAGE_WARPS warps,
+        ``poses_per_group <= STAGE_POSES``."""
         tid = wp.tid()
         g = tid // threads_per_group
         i = tid - g * threads_per_group
@@ -169,15 +173,20 @@ def _staged_kernel(write_mask: bool):
         check_points = int(0)
         if check != 0 and g == 0:
             check_points = 1
-        x0, x1, x2, x3, y0, y1, y2, y3, nvalid = load_quad(src, ref, i, num_points, far, check_points, flags)
+        q = quads * i  # the thread's first quad
+        x0, x1, x2, x3, y0, y1, y2, y3, nvalid = load_quad(src, ref, q, num_points, far, check_points, flags)
+        if wp.static(quads == 2):
+            u0, u1, u2, u3, v0, v1, v2, v3, nvalid_b = load_quad(src, ref, q + 1, num_points, far, check_points,
+                                                                 flags)
         c_begin = g * poses_per_group
         c_end = wp.min(c_begin + poses_per_group, num_poses)
         if check != 0:
             check_group_pose(rot, trans, c_begin, c_end, i, threads_per_group, flags)
-        store = i < num_quads
+        store = q < num_quads
+        store_b = q + 1 < num_quads
         ptr = wp.uint64(0)
         if wp.static(write_mask):
-            ptr = word_pointer(mask_words, wp.int64(c_begin) * wp.int64(num_quads) + wp.int64(wp.min(i, num_quads - 1)))
+            ptr = word_pointer(mask_words, wp.int64(c_begin) * wp.int64(num_quads) + wp.int64(wp.min(q, num_quads - 1)))
         base = stage_rows(rows, 3 * c_begin, 3 * (c_end - c_begin), lane)
         # the loop runs on k, the pose's place in the group: its staged rows and its mask word are one
         # multiply-add each from it (a running pointer and handle cost register copies per pose)
@@ -185,11 +194,20 @@ def _staged_kernel(write_mask: bool):
             target = chunk + lane  # lane j keeps the warp sum of the chunk's j-th pose
             mine = int(0)
             for k in range(chunk, wp.min(chunk + warp_width, c_end - c_begin)):
-                w = staged_word(rows, handle_at(base, k), x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq)
+                h = handle_at(base, k)
+                w = staged_word(rows, h, x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq)
+                n = popcount_u32(w)
+                if wp.static(quads == 2):
+                    wb = staged_word(rows, h, u0, u1, u2, u3, v0, v1, v2, v3, neg_tau_sq)
+                    n += popcount_u32(wb)
                 if wp.static(write_mask):
+                    at = address_at(ptr, k, row_bytes)
                     if store:
-                        store_at(address_at(ptr, k, row_bytes), w)
-                s = warp_sum_i32(popcount_u32(w))
+                        store_at(at, w)
+                    if wp.static(quads == 2):
+                        if store_b:
+                            store_at(at + wp.uint64(4), wb)
+                s = warp_sum_i32(n)
                 mine = wp.where(k == target, s, mine)
             if mine > 0:  # only lanes whose pose is in the chunk got a sum
                 wp.atomic_add(counts, c_begin + target, wp.int64(mine))
@@ -199,5 +217,8 @@ def _staged_kernel(write_mask: bool):
 
 count_inliers_staged = _staged_kernel(write_mask=True)
 count_inliers_staged_counts = _staged_kernel(write_mask=False)
-#: The staged kernels by whether they store the mask.
-STAGED_KERNELS = {True: count_inliers_staged, False: count_inliers_staged_counts}
+count_inliers_staged2 = _staged_kernel(write_mask=True, quads=2)
+count_inliers_staged2_counts = _staged_kernel(write_mask=False, quads=2)
+#: The staged kernels by (quads per thread, whether they store the mask).
+STAGED_KERNELS = {(1, True): count_inliers_staged, (1, False): count_inliers_staged_counts,
+                  (2, True): count_inliers_staged2, (2, False): count_inliers_staged2_counts}
