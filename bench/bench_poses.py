@@ -65,7 +65,8 @@ def _inlier_backends(device):
 # the quadratic-form ADD (every lane forming all four pairs' forms: "warp-add-quad", the float32 default of
 # runs 21-22; "-b128"; "-p2": two points per lane and step; "-shfl", the default since run 22, "-shfl-p2":
 # the pairs' forms shuffled from four lanes, which store their own means; "-shfl-first": the first lane
-# stores all four, as timed in run 22; the split kernels, CUDA's path before: "warp-add-split"); "warp-x1" and
+# stores all four, as timed in run 22; the rotation-axis form, kernels.add_axis: "warp-add-axis"; the split
+# kernels, CUDA's path before: "warp-add-split"); "warp-x1" and
 # "warp-add-b128" lost in runs 15-16 and are left out (their labels still work)
 VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False},
             "warp-stream": {"STREAMED": True, "STREAM_QUADS": 2, "STREAM_READ_AHEAD": True},
@@ -99,6 +100,7 @@ VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False},
             "warp-add-quad": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": False},
             "warp-add-quad-b128": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": False, "ADD_BLOCK_DIM": 128},
             "warp-add-quad-shfl-first": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": "first-lane"},
+            "warp-add-axis": {"ADD_QUAD": True, "ADD_AXIS": True},
             "warp-add-split": {"ADD_QUAD": False},
             "warp-add-quad-p2": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": False, "ADD_QUAD_POINTS": 2},
             "warp-add-quad-shfl": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": True},
@@ -137,7 +139,7 @@ def _add_params():
     # ADD-S is O(C^2 P^2): CUDA only (on CPU it would take minutes per call)
     return [(b, d, s) for s in (False, True) for d in device_params(cpu_ok=not s)
             for b in _backends(d) + (("warp-add-split", "warp-add-quad", "warp-add-quad-shfl-first",
-                                      "warp-add-quad-shfl-p2") if d == "cuda" and not s else ())]
+                                      "warp-add-quad-shfl-p2", "warp-add-axis") if d == "cuda" and not s else ())]
 
 
 @pytest.mark.parametrize("backend,device,symmetric", _add_params())

@@ -8,7 +8,7 @@ from __future__ import annotations
 import torch
 import warp as wp
 
-from miretr_fast.kernels import add_tiled as kat, inliers_mma as km, inliers_staged as kst, inliers_streamed as ks
+from miretr_fast.kernels import add_axis as kaa, add_tiled as kat, inliers_mma as km, inliers_staged as kst, inliers_streamed as ks
 from miretr_fast.kernels import pairwise_add as kpa
 from miretr_fast.kernels import poses as k
 from . import runtime
@@ -50,6 +50,11 @@ ADD_QUAD_POINTS = 1
 # (H200, 256 poses x 2048 points, GPU time): "first-lane" 0.0537 ms against 0.0575 for False, 0.0554 for
 # "-shfl-p2" and 0.0618 for "-p2".
 ADD_QUAD_SHUFFLED = True
+# Pairwise ADD with each pair's squared distance in its rotation-axis form where the pair's rotations allow it
+# (float32: kernels.add_axis.pose_add_axis4, 8 FMAs per pair and point on |x|^2 instead of 9 on 9 monomials; a
+# warp whose four pairs are too close to identity for the form falls back to the quadratic form): True on
+# every device, False never (bench label "warp-add-axis"; not yet timed on a GPU).
+ADD_AXIS = False
 # Pairwise ADD from posed points in 32 x 32 pose tiles (kernels.add_tiled: q_a(p) - q_b(p), 3 subtractions per
 # pair and point instead of 9 FMAs), float32: True on every device, False never (bench label "warp-add-tiled";
 # run 17, H200, 256 poses x 2048 points: 0.090 ms of GPU time against 0.068 for "warp-add-fused-b128", so off);
@@ -432,6 +437,8 @@ def _distance(rot_a, trans_a, rot_b, trans_b, points, symmetric: bool, pairwise:
         warps = max(-(-tri // kpa.PAIRS_PER_WARP), -(-c // width))  # every diagonal entry has a thread
         shuffled = ADD_QUAD_SHUFFLED if isinstance(ADD_QUAD_SHUFFLED, str) else bool(ADD_QUAD_SHUFFLED)
         kernel = kpa.QUAD_KERNELS.get((ADD_QUAD_POINTS, shuffled)) if quad else kpa.pose_add_warp4
+        if quad and ADD_AXIS:
+            kernel = kaa.pose_add_axis4
         if kernel is None:
             raise ValueError(f"no quadratic-form ADD kernel for ADD_QUAD_POINTS={ADD_QUAD_POINTS}, ADD_QUAD_SHUFFLED="
                              f"{ADD_QUAD_SHUFFLED!r} (built: {sorted(kpa.QUAD_KERNELS, key=str)})")

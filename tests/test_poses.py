@@ -326,7 +326,8 @@ def test_tiled_add_matches_float64(num_poses, num_points, target, full, monkeypa
     torch.testing.assert_close(got.double(), want, rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize("points_per_step,shuffled", [(1, False), (2, False), (1, True), (2, True), (1, "first-lane")])
+@pytest.mark.parametrize("points_per_step,shuffled", [(1, False), (2, False), (1, True), (2, True), (1, "first-lane"),
+                                                     (1, "axis")])
 @pytest.mark.parametrize("num_poses,num_points", [(1, 10), (2, 5), (3, 1), (9, 150), (70, 203), (100, 2048)])
 def test_quad_add_matches_float64(num_poses, num_points, points_per_step, shuffled, monkeypatch):
     """The quadratic-form ADD (kernels.pairwise_add.pose_add_quad4, float32) against the float64 definition:
@@ -337,7 +338,8 @@ def test_quad_add_matches_float64(num_poses, num_points, points_per_step, shuffl
 
     monkeypatch.setattr(binding, "ADD_QUAD", True)
     monkeypatch.setattr(binding, "ADD_QUAD_POINTS", points_per_step)  # 2: a tail on the CPU (W = 1) when P is odd
-    monkeypatch.setattr(binding, "ADD_QUAD_SHUFFLED", shuffled)  # the CPU forms all four pairs in each thread
+    monkeypatch.setattr(binding, "ADD_QUAD_SHUFFLED", shuffled != "axis" and shuffled)  # the CPU forms all
+    monkeypatch.setattr(binding, "ADD_AXIS", shuffled == "axis")  # four pairs in each thread
     rot, trans = _poses(num_poses, 15)
     pts = torch.randn(num_points, 3, generator=torch.Generator().manual_seed(7), dtype=torch.float64)
     near = torch.tensor(Rotation.from_rotvec(1e-3 * np.random.default_rng(3).normal(size=(num_poses, 3)))
@@ -352,6 +354,48 @@ def test_quad_add_matches_float64(num_poses, num_points, points_per_step, shuffl
     quad64 = ops.pairwise_add(rot, trans, pts, backend="warp")  # float64: the direct kernel
     monkeypatch.setattr(binding, "ADD_QUAD", False)
     assert torch.equal(quad64, ops.pairwise_add(rot, trans, pts, backend="warp"))
+
+
+def test_add_axis_form_and_its_check():
+    """kernels.add_axis.axis_form against the float64 squared distance |dr x + dt|^2 (float32 rotations), and
+    its check: passed by random pairs and identical rotations, failed by rotations 1e-3 rad apart (where
+    float32's non-orthonormality is a large part of M) and by matrices that are no rotations."""
+    import warp as wp
+
+    from miretr_fast.bindings import runtime
+    from miretr_fast.kernels import add_axis
+
+    runtime.ensure_init()
+
+    @wp.kernel(module="unique")
+    def forms(rot_a: wp.array(dtype=wp.mat33f), rot_b: wp.array(dtype=wp.mat33f), dt: wp.array(dtype=wp.vec3f),
+              x: wp.array(dtype=wp.vec3f), ok: wp.array(dtype=wp.int32), sq: wp.array(dtype=wp.float32)):
+        i = wp.tid()
+        n, k, v2, c, good = add_axis.axis_form(rot_a[i] - rot_b[i], dt[i])
+        ok[i] = wp.where(good, 1, 0)
+        u = wp.dot(n, x[i])
+        sq[i] = k * wp.dot(x[i], x[i]) - u * u + wp.dot(v2, x[i]) + c
+
+    m = 64
+    rot_a, _ = _poses(m, 1)
+    far, _ = _poses(m, 2)
+    near = torch.tensor(Rotation.from_rotvec(1e-3 * np.random.default_rng(4).normal(size=(m, 3))).as_matrix()) @ rot_a
+    skew = rot_a * torch.tensor([1.0, 1.0, 1.001], dtype=torch.float64)  # no rotation
+    dt = torch.randn(m, 3, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
+    x = torch.randn(m, 3, generator=torch.Generator().manual_seed(6), dtype=torch.float64)
+    results = {}
+    for name, rot_b in (("far", far), ("same", rot_a), ("near", near), ("skew", skew)):
+        a32, b32 = rot_a.float(), rot_b.float()
+        ok = torch.empty(m, dtype=torch.int32)
+        sq = torch.empty(m, dtype=torch.float32)
+        wp.launch(forms, m, [wp.from_torch(a32, dtype=wp.mat33f), wp.from_torch(b32, dtype=wp.mat33f),
+                             wp.from_torch(dt.float(), dtype=wp.vec3f), wp.from_torch(x.float(), dtype=wp.vec3f),
+                             wp.from_torch(ok), wp.from_torch(sq)], device="cpu")
+        want = ((a32.double() - b32.double()) @ x.float().double()[:, :, None]).squeeze(-1) + dt.float().double()
+        results[name] = passed = ok.bool()
+        torch.testing.assert_close(sq.double()[passed], (want * want).sum(-1)[passed], rtol=2e-5, atol=1e-6)
+    assert results["far"].all() and results["same"].all()
+    assert results["near"].float().mean() < 0.5 and not results["skew"].any()
 
 
 def test_tiled_add_layout(monkeypatch):
@@ -370,13 +414,15 @@ def test_tiled_add_layout(monkeypatch):
                                                            (False, True, False), (False, False, True),
                                                            (False, False, "p2"),
                                                            (False, False, "shuffled"), (False, False, "shuffled-p2"),
-                                                           (False, False, "first-lane")])
+                                                           (False, False, "first-lane"), (False, False, "axis")])
 def test_cuda_pose_kernels_match_reference(fused_add, tiled_add, quad_add, monkeypatch):
     from miretr_fast.bindings import poses as binding
 
     if quad_add is True:
         monkeypatch.setattr(binding, "ADD_QUAD_SHUFFLED", False)  # every lane forms all four pairs
-    if quad_add in ("p2", "shuffled", "shuffled-p2", "first-lane"):  # the quadratic form's other builds
+    if quad_add == "axis":  # kernels.add_axis (its quadratic-form fallback: the near-identical poses below)
+        monkeypatch.setattr(binding, "ADD_AXIS", True)
+    if quad_add in ("p2", "shuffled", "shuffled-p2", "first-lane", "axis"):  # the quadratic form's other builds
         monkeypatch.setattr(binding, "ADD_QUAD_POINTS", 2 if quad_add.endswith("p2") else 1)
         monkeypatch.setattr(binding, "ADD_QUAD_SHUFFLED", "first-lane" if quad_add == "first-lane"
                             else quad_add.startswith("shuffled"))
@@ -404,6 +450,16 @@ def test_cuda_pose_kernels_match_reference(fused_add, tiled_add, quad_add, monke
         want = ops.add_metric(rot, trans, rot.flip(0), trans.flip(0), pts, symmetric=sym, backend="torch")
         got = ops.add_metric(rot, trans, rot.flip(0), trans.flip(0), pts, symmetric=sym, backend="warp")
         torch.testing.assert_close(got, want, atol=2e-5, rtol=1e-5)
+    # every other pose 1e-3 rad from the first: warps of near-identical pairs (small ADD, and for the axis form
+    # its quadratic-form fallback) beside warps of distant ones, against the float64 definition
+    near = torch.tensor(Rotation.from_rotvec(1e-3 * np.random.default_rng(8).normal(size=(40, 3))).as_matrix(),
+                        dtype=torch.float32, device="cuda") @ rot[:1]
+    mixed = torch.stack((near, rot[:40]), 1).reshape(80, 3, 3)
+    shift = torch.cat((trans[:1] + 1e-3 * trans[:40], trans[:40]), 1).reshape(80, 3)
+    got = ops.pairwise_add(mixed, shift, pts, backend="warp")
+    posed = torch.einsum("cij,pj->cpi", mixed.double(), pts.double()) + shift.double()[:, None]
+    want = (posed[:, None] - posed[None]).norm(dim=-1).mean(-1)
+    torch.testing.assert_close(got.double(), want, rtol=1e-5, atol=1e-8)
 
 
 @pytest.mark.cuda
