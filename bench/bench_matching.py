@@ -1,7 +1,7 @@
 """mutual_topk: torch reference (two torch.topk) vs Warp (row / column top-k by insertion, then the mutual
 test) on the register pipeline's shape: 256 candidates of 256 x 256 points, k = 3, with the GPU time per call.
-The Warp kernels run as "warp-kernels" ("warp" is the binding's default, which runs the reference until the
-kernels are timed on CUDA: ``bindings.matching.KERNEL_DEVICES``)."""
+The Warp kernels run as "warp-kernels" on every device; "warp" is the binding's default, the kernels on CUDA
+(since run 23) and the reference on the CPU (``bindings.matching.KERNEL_DEVICES``)."""
 
 import pytest
 import torch

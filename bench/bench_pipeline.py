@@ -110,7 +110,7 @@ STAGE_COLUMNS = ("pyramid", "backbone", "transformer", "candidates", "ot", "sele
 #: (miretr_fast.reference.group_norm.STATS); ``-gn-kernels`` runs ops.group_norm's Warp kernels (statistics,
 #: fused normalise + LeakyReLU); ``-no-grad``: ``register`` under torch.no_grad instead of torch.inference_mode
 #: (the default since session 17); ``-mutual-kernels``: ops.mutual_topk's Warp kernels on CUDA
-#: (miretr_fast.bindings.matching.KERNEL_DEVICES, empty until timed).
+#: (miretr_fast.bindings.matching.KERNEL_DEVICES, CUDA only by default since run 23).
 MODEL_STAGES = ("backbone", "forward")  # run 17 timed the GroupNorm variants in register too: no gain
 VARIANTS = {"gn-channels": ("miretr_fast.reference.group_norm", "STATS", "channels", ("torch", "warp"), MODEL_STAGES),
             "gn-kernels": ("miretr_fast.bindings.group_norm", "KERNELS", True, ("warp",), MODEL_STAGES),

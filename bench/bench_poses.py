@@ -45,7 +45,7 @@ def _inlier_backends(device):
     # kernel in 256-thread blocks; the tensor-core kernels ("warp-mma*", run 17), the other streamed variants,
     # "warp-wide", "warp-x4" and "warp-legacy" lost at every size of runs 12-22 and are left out (their labels
     # still work)
-    cuda = ("torch", "warp", "warp-stream1", "warp-staged", "warp-staged2", "warp-staged2-b256")
+    cuda = ("torch", "warp", "warp-stream1", "warp-staged-running", "warp-staged-s18", "warp-staged2")
     return cuda if device == "cuda" else ("torch", "warp")
 
 
@@ -94,6 +94,10 @@ VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False},
                                  "STAGED_LANES": 128},
             "warp-staged-b64": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged",
                                 "STAGED_LANES": 64},
+            "warp-staged-running": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged",
+                                    "STAGED_LOOP": "running"},
+            "warp-staged-s18": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged",
+                                "STAGED_LOOP": "s18"},
             "warp-staged2": {"STREAMED": True, "STREAM_QUADS": 2, "STREAM_READ_AHEAD": "staged", "STAGED_LANES": 128},
             "warp-staged2-b256": {"STREAMED": True, "STREAM_QUADS": 2, "STREAM_READ_AHEAD": "staged",
                                   "STAGED_LANES": 256},

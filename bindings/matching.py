@@ -13,12 +13,12 @@ from miretr_fast.kernels import mutual_topk as kern
 from miretr_fast.reference import matching as reference
 from . import runtime
 
-#: Device types whose tensors run the kernels; the others take the reference's two torch.topk. Empty by
-#: default: on CUDA the kernels are not timed yet (written in session 17, when no device machine could be had;
-#: run 19 measured the two torch.topk at 2.2 ms of GPU time per registration; bench labels ``-mutual-kernels``,
-#: ``warp-kernels``), and on the 2-core CPU VM the one-thread kernels lose to torch at the pipeline's shape
-#: (256 x 257 x 257: 217 vs 143 ms; 17 vs 20 ms at 64 x 129 x 129; bench/results/cpu-epyc-2core-s17).
-KERNEL_DEVICES: set[str] = set()
+#: Device types whose tensors run the kernels; the others take the reference's two torch.topk. CUDA since run
+#: 23 (H200; CUDA parity passed): 0.404 ms of GPU time against 1.84 for the two torch.topk at the pipeline's
+#: shape (256 x 257 x 257, k = 3), 0.142 against 0.146 at 64 x 129 x 129. Not the CPU: on the 2-core VM the
+#: one-thread kernels lose to torch (217 vs 143 ms at 256 x 257 x 257; 17 vs 20 ms at 64 x 129 x 129;
+#: bench/results/cpu-epyc-2core-s17).
+KERNEL_DEVICES: set[str] = {"cuda"}
 
 
 def mutual_topk(log_assignment, ref_masks, src_masks, k, threshold):

@@ -105,6 +105,10 @@ STREAM_MAX_REGISTERS = None
 # Threads per block of the staged kernel (runs 20-21, H200, 100k poses x 4096: 128 0.335 ms, 256 0.339, 64
 # 0.360; at most 32 * kernels.inliers_staged.STAGE_WARPS).
 STAGED_LANES = 128
+# A/B of the staged one-quad mask kernel's loop: "place" (a pose's rows and mask word from its place in the
+# group), "running" (handle and pointer advanced per pose), "s18" (that, with the run-time mask switch of
+# runs 20-21).
+STAGED_LOOP = "place"
 STREAM_LANES = 256
 STREAM_TARGET_THREADS = 1 << 20
 STREAM_MAX_POSES = 64
@@ -264,6 +268,8 @@ def _streamed_kernel(read_ahead, return_mask: bool, device: torch.device):
         if device.type == "cuda" and lanes > 32 * kst.STAGE_WARPS:
             raise ValueError(f"the staged counting kernel takes blocks of at most {32 * kst.STAGE_WARPS} threads "
                              f"(STAGED_LANES={STAGED_LANES})")
+        if STAGED_LOOP != "place" and STREAM_QUADS == 1 and return_mask:
+            return kst.RUNNING_KERNELS[STAGED_LOOP], lanes, True
         return kst.STAGED_KERNELS[(STREAM_QUADS, bool(return_mask))], lanes, True
     kernel = ks.STREAMED_KERNELS.get((STREAM_QUADS, read_ahead, STREAM_MAX_REGISTERS))
     if kernel is None:

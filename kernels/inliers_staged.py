@@ -222,3 +222,74 @@ count_inliers_staged2_counts = _staged_kernel(write_mask=False, quads=2)
 #: The staged kernels by (quads per thread, whether they store the mask).
 STAGED_KERNELS = {(1, True): count_inliers_staged, (1, False): count_inliers_staged_counts,
                   (2, True): count_inliers_staged2, (2, False): count_inliers_staged2_counts}
+
+
+def _staged_running_kernel(static_mask: bool):
+    """A/B builds of the one-quad mask kernel with the loop of run 20-21's staged kernel: the pose handle and
+    the mask pointer advanced per pose (``static_mask`` False: also its run-time mask switch, a stride of 0
+    without a store)."""
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def count_inliers_staged_running(
+        rot: wp.array(dtype=wp.mat33f),
+        trans: wp.array(dtype=wp.vec3f),
+        rows: wp.array(dtype=wp.vec4f),
+        src: wp.array(dtype=wp.vec3f),
+        ref: wp.array(dtype=wp.vec3f),
+        neg_tau_sq: wp.float32,
+        far: wp.vec3f,
+        num_poses: int,
+        num_points: int,
+        threads_per_group: int,
+        poses_per_group: int,
+        warp_width: int,
+        check: int,
+        row_bytes: int,
+        mask_words: wp.array(dtype=wp.int32),
+        counts: wp.array(dtype=wp.int64),
+        flags: wp.array(dtype=wp.int32),
+    ):
+        tid = wp.tid()
+        g = tid // threads_per_group
+        i = tid - g * threads_per_group
+        lane = i % warp_width
+        num_quads = (num_points + 3) // 4
+        check_points = int(0)
+        if check != 0 and g == 0:
+            check_points = 1
+        x0, x1, x2, x3, y0, y1, y2, y3, nvalid = load_quad(src, ref, i, num_points, far, check_points, flags)
+        c_begin = g * poses_per_group
+        c_end = wp.min(c_begin + poses_per_group, num_poses)
+        if check != 0:
+            check_group_pose(rot, trans, c_begin, c_end, i, threads_per_group, flags)
+        write = int(1)
+        if wp.static(not static_mask):
+            write = wp.where(row_bytes > 0, 1, 0)
+        store = write != 0 and i < num_quads
+        ptr = wp.uint64(0)
+        stride = wp.uint64(0)
+        if store:
+            ptr = word_pointer(mask_words, wp.int64(c_begin) * wp.int64(num_quads) + wp.int64(i))
+            stride = wp.uint64(row_bytes)
+        base = stage_rows(rows, 3 * c_begin, 3 * (c_end - c_begin), lane)
+        handle = base
+        for chunk in range(c_begin, c_end, warp_width):
+            chunk_end = wp.min(chunk + warp_width, c_end)
+            target = chunk + lane
+            mine = int(0)
+            for c in range(chunk, chunk_end):
+                w = staged_word(rows, handle, x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq)
+                handle = next_pose(handle)
+                if store:
+                    store_at(ptr, w)
+                ptr += stride  # 0 without a store
+                s = warp_sum_i32(popcount_u32(w))
+                mine = wp.where(c == target, s, mine)
+            if mine > 0:
+                wp.atomic_add(counts, chunk + lane, wp.int64(mine))
+
+    return count_inliers_staged_running
+
+
+#: A/B builds (bindings.poses.STAGED_LOOP): "running" and "s18" (the run-time mask switch of runs 20-21).
+RUNNING_KERNELS = {"running": _staged_running_kernel(True), "s18": _staged_running_kernel(False)}

@@ -12,8 +12,8 @@ BACKENDS = ["torch", "warp"]
 
 @pytest.fixture(autouse=True)
 def warp_runs_the_kernels(monkeypatch):
-    """backend="warp" runs the Warp kernels on every device (by default it takes the reference until they are
-    timed: bindings.matching.KERNEL_DEVICES)."""
+    """backend="warp" runs the Warp kernels on every device (by default on CUDA only, the CPU taking the
+    reference: bindings.matching.KERNEL_DEVICES)."""
     from miretr_fast.bindings import matching
 
     monkeypatch.setattr(matching, "KERNEL_DEVICES", {"cpu", "cuda"})
@@ -132,10 +132,10 @@ def test_cuda_parity(k):
     assert torch.equal(got, ref) and torch.equal(got.cpu(), cpu) and int(ref.sum()) > 0  # has no CPU compiler)
 
 
-def test_the_default_warp_path_takes_the_reference_until_the_kernels_are_timed(monkeypatch):
+def test_the_default_warp_path_takes_the_reference_where_the_kernels_lose(monkeypatch):
     from miretr_fast.bindings import matching
 
-    monkeypatch.setattr(matching, "KERNEL_DEVICES", set())
+    monkeypatch.setattr(matching, "KERNEL_DEVICES", {"cuda"})  # the default: CPU tensors take the reference
     calls = []
     monkeypatch.setattr(matching.kern, "line_topk", None)  # a kernel launch would fail
     monkeypatch.setattr(matching.reference, "mutual_topk", lambda *a: calls.append(a) or "reference")
