@@ -105,6 +105,8 @@ VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False},
             "warp-add-quad-b128": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": False, "ADD_BLOCK_DIM": 128},
             "warp-add-quad-shfl-first": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": "first-lane"},
             "warp-add-axis": {"ADD_QUAD": True, "ADD_AXIS": True},
+            "warp-add-axis-b128": {"ADD_QUAD": True, "ADD_AXIS": True, "ADD_BLOCK_DIM": 128},
+            "warp-add-axis-b512": {"ADD_QUAD": True, "ADD_AXIS": True, "ADD_BLOCK_DIM": 512},
             "warp-add-split": {"ADD_QUAD": False},
             "warp-add-quad-p2": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": False, "ADD_QUAD_POINTS": 2},
             "warp-add-quad-shfl": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": True},
@@ -143,7 +145,8 @@ def _add_params():
     # ADD-S is O(C^2 P^2): CUDA only (on CPU it would take minutes per call)
     return [(b, d, s) for s in (False, True) for d in device_params(cpu_ok=not s)
             for b in _backends(d) + (("warp-add-split", "warp-add-quad", "warp-add-quad-shfl-first",
-                                      "warp-add-quad-shfl-p2", "warp-add-axis") if d == "cuda" and not s else ())]
+                                      "warp-add-axis", "warp-add-axis-b128", "warp-add-axis-b512")
+                                     if d == "cuda" and not s else ())]
 
 
 @pytest.mark.parametrize("backend,device,symmetric", _add_params())
