@@ -45,7 +45,8 @@ def _inlier_backends(device):
     # kernel in 256-thread blocks; the tensor-core kernels ("warp-mma*", run 17), the other streamed variants,
     # "warp-wide", "warp-x4" and "warp-legacy" lost at every size of runs 12-22 and are left out (their labels
     # still work)
-    cuda = ("torch", "warp", "warp-stream1", "warp-staged-running", "warp-staged-s18", "warp-staged2")
+    cuda = ("torch", "warp", "warp-stream1", "warp-staged-running", "warp-staged-running-b64", "warp-staged-s18",
+            "warp-staged2")
     return cuda if device == "cuda" else ("torch", "warp")
 
 
@@ -63,10 +64,10 @@ def _inlier_backends(device):
 # "warp-staged", "-b128", "-b64": blocks of 256 / 128 / 64 threads, the default since run 22 is "-b128";
 # "warp-staged2", "-b256": two quads per thread in blocks of 128 / 256 threads) and
 # the quadratic-form ADD (every lane forming all four pairs' forms: "warp-add-quad", the float32 default of
-# runs 21-22; "-b128"; "-p2": two points per lane and step; "-shfl", the default since run 22, "-shfl-p2":
+# runs 21-22; "-b128"; "-p2": two points per lane and step; "-shfl", the default of run 23, "-shfl-p2":
 # the pairs' forms shuffled from four lanes, which store their own means; "-shfl-first": the first lane
-# stores all four, as timed in run 22; the rotation-axis form, kernels.add_axis: "warp-add-axis"; the split
-# kernels, CUDA's path before: "warp-add-split"); "warp-x1" and
+# stores all four, as timed in run 22; the rotation-axis form, kernels.add_axis, the default since run 24:
+# "warp-add-axis", "-b128", "-b512"; the split kernels, CUDA's path before: "warp-add-split"); "warp-x1" and
 # "warp-add-b128" lost in runs 15-16 and are left out (their labels still work)
 VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False},
             "warp-stream": {"STREAMED": True, "STREAM_QUADS": 2, "STREAM_READ_AHEAD": True},
@@ -89,28 +90,28 @@ VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False},
             "warp-add-tiled-t1k": {"ADD_QUAD": False, "ADD_TILED": True, "ADD_TILED_TARGET_BLOCKS": 1056},
             "warp-add-tiled-t264": {"ADD_QUAD": False, "ADD_TILED": True, "ADD_TILED_TARGET_BLOCKS": 264},
             "warp-add-tiled-tri": {"ADD_QUAD": False, "ADD_TILED": True, "ADD_TILED_FULL": False},
-            "warp-staged": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged", "STAGED_LANES": 256},
             "warp-staged-b128": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged",
                                  "STAGED_LANES": 128},
             "warp-staged-b64": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged",
                                 "STAGED_LANES": 64},
             "warp-staged-running": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged",
                                     "STAGED_LOOP": "running"},
+            "warp-staged-running-b64": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged",
+                                        "STAGED_LOOP": "running", "STAGED_LANES": 64},
             "warp-staged-s18": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged",
                                 "STAGED_LOOP": "s18"},
             "warp-staged2": {"STREAMED": True, "STREAM_QUADS": 2, "STREAM_READ_AHEAD": "staged", "STAGED_LANES": 128},
-            "warp-staged2-b256": {"STREAMED": True, "STREAM_QUADS": 2, "STREAM_READ_AHEAD": "staged",
-                                  "STAGED_LANES": 256},
-            "warp-add-quad": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": False},
-            "warp-add-quad-b128": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": False, "ADD_BLOCK_DIM": 128},
-            "warp-add-quad-shfl-first": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": "first-lane"},
+
+            "warp-add-quad": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": False, "ADD_AXIS": False},
+            "warp-add-quad-b128": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": False, "ADD_BLOCK_DIM": 128, "ADD_AXIS": False},
+            "warp-add-quad-shfl-first": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": "first-lane", "ADD_AXIS": False},
             "warp-add-axis": {"ADD_QUAD": True, "ADD_AXIS": True},
             "warp-add-axis-b128": {"ADD_QUAD": True, "ADD_AXIS": True, "ADD_BLOCK_DIM": 128},
             "warp-add-axis-b512": {"ADD_QUAD": True, "ADD_AXIS": True, "ADD_BLOCK_DIM": 512},
             "warp-add-split": {"ADD_QUAD": False},
-            "warp-add-quad-p2": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": False, "ADD_QUAD_POINTS": 2},
-            "warp-add-quad-shfl": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": True},
-            "warp-add-quad-shfl-p2": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": True, "ADD_QUAD_POINTS": 2}}
+            "warp-add-quad-p2": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": False, "ADD_QUAD_POINTS": 2, "ADD_AXIS": False},
+            "warp-add-quad-shfl": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": True, "ADD_AXIS": False},
+            "warp-add-quad-shfl-p2": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": True, "ADD_QUAD_POINTS": 2, "ADD_AXIS": False}}
 
 
 def _variant_call(backend, fn):
@@ -144,9 +145,8 @@ def test_count_inliers(benchmark, backend, c, device):
 def _add_params():
     # ADD-S is O(C^2 P^2): CUDA only (on CPU it would take minutes per call)
     return [(b, d, s) for s in (False, True) for d in device_params(cpu_ok=not s)
-            for b in _backends(d) + (("warp-add-split", "warp-add-quad", "warp-add-quad-shfl-first",
-                                      "warp-add-axis", "warp-add-axis-b128", "warp-add-axis-b512")
-                                     if d == "cuda" and not s else ())]
+            for b in _backends(d) + (("warp-add-split", "warp-add-quad", "warp-add-quad-shfl", "warp-add-axis-b128",
+                                      "warp-add-axis-b512") if d == "cuda" and not s else ())]
 
 
 @pytest.mark.parametrize("backend,device,symmetric", _add_params())

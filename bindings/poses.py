@@ -48,13 +48,16 @@ ADD_QUAD_POINTS = 1
 # "-shfl-p2"), and lanes 0 .. 3 store their own pair's mean; "first-lane": the first lane inverts and stores
 # all four (label "warp-add-quad-shfl-first"); False: every lane forms all four ("warp-add-quad"). Run 22
 # (H200, 256 poses x 2048 points, GPU time): "first-lane" 0.0537 ms against 0.0575 for False, 0.0554 for
-# "-shfl-p2" and 0.0618 for "-p2".
+# "-shfl-p2" and 0.0618 for "-p2"; runs 23-24: True 0.0499 / 0.0499 against 0.0538 / 0.0541 for "first-lane".
+# (With ADD_AXIS the axis-form kernel runs instead, its fallback the shuffled quadratic form.)
 ADD_QUAD_SHUFFLED = True
 # Pairwise ADD with each pair's squared distance in its rotation-axis form where the pair's rotations allow it
 # (float32: kernels.add_axis.pose_add_axis4, 8 FMAs per pair and point on |x|^2 instead of 9 on 9 monomials; a
-# warp whose four pairs are too close to identity for the form falls back to the quadratic form): True on
-# every device, False never (bench label "warp-add-axis"; not yet timed on a GPU).
-ADD_AXIS = False
+# warp whose four pairs are too close to identity for the form falls back to the quadratic form): True (the
+# default since run 24) on every device, False never (bench label "warp-add-axis"). Runs 23-24 (H200, 256 poses
+# x 2048 points, GPU time): 0.0481 / 0.0481 ms against 0.0499 / 0.0499 for the shuffled quadratic form and
+# 0.0578 / 0.0584 for the unshuffled one; 2-core EPYC: 75-83 ms against 99-104 for the shuffled form.
+ADD_AXIS = True
 # Pairwise ADD from posed points in 32 x 32 pose tiles (kernels.add_tiled: q_a(p) - q_b(p), 3 subtractions per
 # pair and point instead of 9 FMAs), float32: True on every device, False never (bench label "warp-add-tiled";
 # run 17, H200, 256 poses x 2048 points: 0.090 ms of GPU time against 0.068 for "warp-add-fused-b128", so off);

@@ -29,9 +29,10 @@ from miretr_fast.kernels.inliers_streamed import check_group_pose, inlier_word, 
 wp.set_module_options({"enable_backward": False})
 
 #: Most poses a group walks (the binding caps ``poses_per_group`` here) and most warps per block: a block's
-#: shared memory is STAGE_WARPS slices of SLICE rows of 16 bytes (24 KB).
+#: shared memory is STAGE_WARPS slices of SLICE rows of 16 bytes (12 KB: at 56 registers an SM then holds 9
+#: blocks of 128 threads, where 24 KB for 8 warps held 8).
 STAGE_POSES = 64
-STAGE_WARPS = 8
+STAGE_WARPS = 4
 SLICE = 3 * STAGE_POSES
 
 

@@ -420,8 +420,8 @@ def test_cuda_pose_kernels_match_reference(fused_add, tiled_add, quad_add, monke
 
     if quad_add is True:
         monkeypatch.setattr(binding, "ADD_QUAD_SHUFFLED", False)  # every lane forms all four pairs
-    if quad_add == "axis":  # kernels.add_axis (its quadratic-form fallback: the near-identical poses below)
-        monkeypatch.setattr(binding, "ADD_AXIS", True)
+    # kernels.add_axis only for "axis" (its quadratic-form fallback: the near-identical poses below)
+    monkeypatch.setattr(binding, "ADD_AXIS", quad_add == "axis")
     if quad_add in ("p2", "shuffled", "shuffled-p2", "first-lane", "axis"):  # the quadratic form's other builds
         monkeypatch.setattr(binding, "ADD_QUAD_POINTS", 2 if quad_add.endswith("p2") else 1)
         monkeypatch.setattr(binding, "ADD_QUAD_SHUFFLED", "first-lane" if quad_add == "first-lane"
@@ -641,8 +641,8 @@ def test_count_inliers_streamed_layout_and_bad_input(monkeypatch):
         with pytest.raises(ValueError, match="no streamed counting kernel"):
             bpo._count_streamed(rot, trans, src, ref, 0.1, False, False)
     with monkeypatch.context() as m:  # more warps per block than the staged kernel's shared memory holds
-        m.setattr(bpo, "STAGED_LANES", 512)
-        with pytest.raises(ValueError, match="at most 256 threads"):
+        m.setattr(bpo, "STAGED_LANES", 256)
+        with pytest.raises(ValueError, match="at most 128 threads"):
             bpo._streamed_kernel("staged", True, torch.device("cuda"))
         assert bpo._streamed_kernel("staged", False, torch.device("cpu"))[2]  # the CPU: one thread per block
     bad = src.clone()
