@@ -46,7 +46,7 @@ def _inlier_backends(device):
     # "warp-wide", "warp-x4" and "warp-legacy" lost at every size of runs 12-22 and are left out (their labels
     # still work)
     cuda = ("torch", "warp", "warp-stream1", "warp-staged-running", "warp-staged-running-b64", "warp-staged-s18",
-            "warp-staged2")
+            "warp-staged-running-check1", "warp-staged-s18-check1", "warp-staged2")
     return cuda if device == "cuda" else ("torch", "warp")
 
 
@@ -98,6 +98,10 @@ VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False},
                                     "STAGED_LOOP": "running"},
             "warp-staged-running-b64": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged",
                                         "STAGED_LOOP": "running", "STAGED_LANES": 64},
+            "warp-staged-running-check1": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged",
+                                           "STAGED_LOOP": "running-check1"},
+            "warp-staged-s18-check1": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged",
+                                       "STAGED_LOOP": "s18-check1"},
             "warp-staged-s18": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged",
                                 "STAGED_LOOP": "s18"},
             "warp-staged2": {"STREAMED": True, "STREAM_QUADS": 2, "STREAM_READ_AHEAD": "staged", "STAGED_LANES": 128},

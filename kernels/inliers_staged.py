@@ -225,7 +225,7 @@ STAGED_KERNELS = {(1, True): count_inliers_staged, (1, False): count_inliers_sta
                   (2, True): count_inliers_staged2, (2, False): count_inliers_staged2_counts}
 
 
-def _staged_running_kernel(static_mask: bool):
+def _staged_running_kernel(static_mask: bool, one_pose_check: bool = False):
     """A/B builds of the one-quad mask kernel with the loop of run 20-21's staged kernel: the pose handle and
     the mask pointer advanced per pose (``static_mask`` False: also its run-time mask switch, a stride of 0
     without a store)."""
@@ -262,7 +262,14 @@ def _staged_running_kernel(static_mask: bool):
         c_begin = g * poses_per_group
         c_end = wp.min(c_begin + poses_per_group, num_poses)
         if check != 0:
-            check_group_pose(rot, trans, c_begin, c_end, i, threads_per_group, flags)
+            if wp.static(one_pose_check):  # A/B only: runs 20-22's check of pose c_begin + i alone
+                if i < poses_per_group and c_begin + i < c_end:
+                    if not wp.isfinite(rot[c_begin + i]):
+                        flags[0] = 1
+                    if not wp.isfinite(trans[c_begin + i]):
+                        flags[1] = 1
+            else:
+                check_group_pose(rot, trans, c_begin, c_end, i, threads_per_group, flags)
         write = int(1)
         if wp.static(not static_mask):
             write = wp.where(row_bytes > 0, 1, 0)
@@ -293,4 +300,6 @@ def _staged_running_kernel(static_mask: bool):
 
 
 #: A/B builds (bindings.poses.STAGED_LOOP): "running" and "s18" (the run-time mask switch of runs 20-21).
-RUNNING_KERNELS = {"running": _staged_running_kernel(True), "s18": _staged_running_kernel(False)}
+RUNNING_KERNELS = {"running": _staged_running_kernel(True), "s18": _staged_running_kernel(False),
+                   "running-check1": _staged_running_kernel(True, one_pose_check=True),
+                   "s18-check1": _staged_running_kernel(False, one_pose_check=True)}
