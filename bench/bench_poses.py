@@ -45,8 +45,7 @@ def _inlier_backends(device):
     # kernel in 256-thread blocks; the tensor-core kernels ("warp-mma*", run 17), the other streamed variants,
     # "warp-wide", "warp-x4" and "warp-legacy" lost at every size of runs 12-22 and are left out (their labels
     # still work)
-    cuda = ("torch", "warp", "warp-stream1", "warp-staged-running", "warp-staged-running-b64", "warp-staged-s18",
-            "warp-staged-running-check1", "warp-staged-s18-check1", "warp-staged2")
+    cuda = ("torch", "warp", "warp-stream1", "warp-staged-running", "warp-staged-deferred", "warp-staged-s18-check1")
     return cuda if device == "cuda" else ("torch", "warp")
 
 
@@ -102,6 +101,8 @@ VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False},
                                            "STAGED_LOOP": "running-check1"},
             "warp-staged-s18-check1": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged",
                                        "STAGED_LOOP": "s18-check1"},
+            "warp-staged-deferred": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged",
+                                     "STAGED_LOOP": "running-deferred"},
             "warp-staged-s18": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged",
                                 "STAGED_LOOP": "s18"},
             "warp-staged2": {"STREAMED": True, "STREAM_QUADS": 2, "STREAM_READ_AHEAD": "staged", "STAGED_LANES": 128},
@@ -112,6 +113,9 @@ VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False},
             "warp-add-axis": {"ADD_QUAD": True, "ADD_AXIS": True},
             "warp-add-axis-b128": {"ADD_QUAD": True, "ADD_AXIS": True, "ADD_BLOCK_DIM": 128},
             "warp-add-axis-b512": {"ADD_QUAD": True, "ADD_AXIS": True, "ADD_BLOCK_DIM": 512},
+            "warp-add-axis-deferred": {"ADD_QUAD": True, "ADD_AXIS": True, "ADD_AXIS_DEFERRED": True},
+            "warp-add-axis-deferred-b512": {"ADD_QUAD": True, "ADD_AXIS": True, "ADD_AXIS_DEFERRED": True,
+                                            "ADD_BLOCK_DIM": 512},
             "warp-add-split": {"ADD_QUAD": False},
             "warp-add-quad-p2": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": False, "ADD_QUAD_POINTS": 2, "ADD_AXIS": False},
             "warp-add-quad-shfl": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": True, "ADD_AXIS": False},
@@ -149,8 +153,9 @@ def test_count_inliers(benchmark, backend, c, device):
 def _add_params():
     # ADD-S is O(C^2 P^2): CUDA only (on CPU it would take minutes per call)
     return [(b, d, s) for s in (False, True) for d in device_params(cpu_ok=not s)
-            for b in _backends(d) + (("warp-add-split", "warp-add-quad", "warp-add-quad-shfl", "warp-add-axis-b128",
-                                      "warp-add-axis-b512") if d == "cuda" and not s else ())]
+            for b in _backends(d) + (("warp-add-quad", "warp-add-quad-shfl", "warp-add-axis-b512",
+                                      "warp-add-axis-deferred", "warp-add-axis-deferred-b512")
+                                     if d == "cuda" and not s else ())]
 
 
 @pytest.mark.parametrize("backend,device,symmetric", _add_params())

@@ -58,6 +58,9 @@ ADD_QUAD_SHUFFLED = True
 # x 2048 points, GPU time): 0.0481 / 0.0481 ms against 0.0499 / 0.0499 for the shuffled quadratic form and
 # 0.0578 / 0.0584 for the unshuffled one; 2-core EPYC: 75-83 ms against 99-104 for the shuffled form.
 ADD_AXIS = True
+# The axis loop adds a point's lengths in the next step (kernels.add_axis, bench label "warp-add-axis-deferred";
+# not yet timed on a GPU).
+ADD_AXIS_DEFERRED = False
 # Pairwise ADD from posed points in 32 x 32 pose tiles (kernels.add_tiled: q_a(p) - q_b(p), 3 subtractions per
 # pair and point instead of 9 FMAs), float32: True on every device, False never (bench label "warp-add-tiled";
 # run 17, H200, 256 poses x 2048 points: 0.090 ms of GPU time against 0.068 for "warp-add-fused-b128", so off);
@@ -447,7 +450,7 @@ def _distance(rot_a, trans_a, rot_b, trans_b, points, symmetric: bool, pairwise:
         shuffled = ADD_QUAD_SHUFFLED if isinstance(ADD_QUAD_SHUFFLED, str) else bool(ADD_QUAD_SHUFFLED)
         kernel = kpa.QUAD_KERNELS.get((ADD_QUAD_POINTS, shuffled)) if quad else kpa.pose_add_warp4
         if quad and ADD_AXIS:
-            kernel = kaa.pose_add_axis4
+            kernel = kaa.AXIS_KERNELS[bool(ADD_AXIS_DEFERRED)]
         if kernel is None:
             raise ValueError(f"no quadratic-form ADD kernel for ADD_QUAD_POINTS={ADD_QUAD_POINTS}, ADD_QUAD_SHUFFLED="
                              f"{ADD_QUAD_SHUFFLED!r} (built: {sorted(kpa.QUAD_KERNELS, key=str)})")

@@ -225,7 +225,7 @@ STAGED_KERNELS = {(1, True): count_inliers_staged, (1, False): count_inliers_sta
                   (2, True): count_inliers_staged2, (2, False): count_inliers_staged2_counts}
 
 
-def _staged_running_kernel(static_mask: bool, one_pose_check: bool = False):
+def _staged_running_kernel(static_mask: bool, one_pose_check: bool = False, deferred: bool = False):
     """A/B builds of the one-quad mask kernel with the loop of run 20-21's staged kernel: the pose handle and
     the mask pointer advanced per pose (``static_mask`` False: also its run-time mask switch, a stride of 0
     without a store)."""
@@ -285,14 +285,26 @@ def _staged_running_kernel(static_mask: bool, one_pose_check: bool = False):
             chunk_end = wp.min(chunk + warp_width, c_end)
             target = chunk + lane
             mine = int(0)
-            for c in range(chunk, chunk_end):
-                w = staged_word(rows, handle, x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq)
-                handle = next_pose(handle)
-                if store:
-                    store_at(ptr, w)
-                ptr += stride  # 0 without a store
-                s = warp_sum_i32(popcount_u32(w))
-                mine = wp.where(c == target, s, mine)
+            if wp.static(deferred):  # a pose's warp sum taken in the next step, off its REDUX's latency
+                s = int(0)
+                for c in range(chunk, chunk_end):
+                    mine = wp.where(c - 1 == target, s, mine)
+                    w = staged_word(rows, handle, x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq)
+                    handle = next_pose(handle)
+                    if store:
+                        store_at(ptr, w)
+                    ptr += stride
+                    s = warp_sum_i32(popcount_u32(w))
+                mine = wp.where(chunk_end - 1 == target, s, mine)
+            else:
+                for c in range(chunk, chunk_end):
+                    w = staged_word(rows, handle, x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq)
+                    handle = next_pose(handle)
+                    if store:
+                        store_at(ptr, w)
+                    ptr += stride  # 0 without a store
+                    s = warp_sum_i32(popcount_u32(w))
+                    mine = wp.where(c == target, s, mine)
             if mine > 0:
                 wp.atomic_add(counts, chunk + lane, wp.int64(mine))
 
@@ -302,4 +314,5 @@ def _staged_running_kernel(static_mask: bool, one_pose_check: bool = False):
 #: A/B builds (bindings.poses.STAGED_LOOP): "running" and "s18" (the run-time mask switch of runs 20-21).
 RUNNING_KERNELS = {"running": _staged_running_kernel(True), "s18": _staged_running_kernel(False),
                    "running-check1": _staged_running_kernel(True, one_pose_check=True),
-                   "s18-check1": _staged_running_kernel(False, one_pose_check=True)}
+                   "s18-check1": _staged_running_kernel(False, one_pose_check=True),
+                   "running-deferred": _staged_running_kernel(True, deferred=True)}
