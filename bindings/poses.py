@@ -54,13 +54,12 @@ ADD_QUAD_SHUFFLED = True
 # Pairwise ADD with each pair's squared distance in its rotation-axis form where the pair's rotations allow it
 # (float32: kernels.add_axis.pose_add_axis4, 8 FMAs per pair and point on |x|^2 instead of 9 on 9 monomials; a
 # warp whose four pairs are too close to identity for the form falls back to the quadratic form): True (the
-# default since run 24) on every device, False never (bench label "warp-add-axis"). Runs 23-24 (H200, 256 poses
-# x 2048 points, GPU time): 0.0481 / 0.0481 ms against 0.0499 / 0.0499 for the shuffled quadratic form and
-# 0.0578 / 0.0584 for the unshuffled one; 2-core EPYC: 75-83 ms against 99-104 for the shuffled form.
+# default since run 24) on every device, False never (bench label "warp-add-axis"). H200, 256 poses x 2048
+# points, GPU time: 0.0481 / 0.0481 ms in runs 23-24 against 0.0499 / 0.0499 for the shuffled quadratic form;
+# with each point's lengths added to the sums in the next step (the kernel's loop since run 26), 0.0448 in run
+# 26 against 0.0477 without, 0.0498 for the shuffled form and 0.0576 for the unshuffled one. 2-core EPYC: 75-83
+# ms against 99-104 for the shuffled form.
 ADD_AXIS = True
-# The axis loop adds a point's lengths in the next step (kernels.add_axis, bench label "warp-add-axis-deferred";
-# not yet timed on a GPU).
-ADD_AXIS_DEFERRED = False
 # Pairwise ADD from posed points in 32 x 32 pose tiles (kernels.add_tiled: q_a(p) - q_b(p), 3 subtractions per
 # pair and point instead of 9 FMAs), float32: True on every device, False never (bench label "warp-add-tiled";
 # run 17, H200, 256 poses x 2048 points: 0.090 ms of GPU time against 0.068 for "warp-add-fused-b128", so off);
@@ -111,10 +110,9 @@ STREAM_MAX_REGISTERS = None
 # Threads per block of the staged kernel (runs 20-21, H200, 100k poses x 4096: 128 0.335 ms, 256 0.339, 64
 # 0.360; at most 32 * kernels.inliers_staged.STAGE_WARPS).
 STAGED_LANES = 128
-# A/B of the staged one-quad mask kernel's loop: "place" (a pose's rows and mask word from its place in the
-# group), "running" (handle and pointer advanced per pose), "s18" (that, with the run-time mask switch of
-# runs 20-21).
-STAGED_LOOP = "place"
+# Register cap of the staged kernel: None (56 registers on sm_90: 9 blocks of 128 threads per SM) or 48 (10
+# blocks; spills outside the pose loop only; bench label "warp-staged-r48").
+STAGED_MAX_REGISTERS = None
 STREAM_LANES = 256
 STREAM_TARGET_THREADS = 1 << 20
 STREAM_MAX_POSES = 64
@@ -268,15 +266,17 @@ def stream_layout(c: int, p: int, device: torch.device) -> tuple[int, int, int]:
 
 def _streamed_kernel(read_ahead, return_mask: bool, device: torch.device):
     """(kernel, threads per block, staged) of the streamed counting kernel the switches name, or, for
-    ``read_ahead`` "staged", of the staged one (STREAM_QUADS quads per thread)."""
-    if read_ahead == "staged":
+    ``read_ahead`` "staged" with one quad per thread, of the staged one."""
+    if read_ahead == "staged" and STREAM_QUADS == 1:
         lanes = lanes_for(device, STAGED_LANES)
         if device.type == "cuda" and lanes > 32 * kst.STAGE_WARPS:
             raise ValueError(f"the staged counting kernel takes blocks of at most {32 * kst.STAGE_WARPS} threads "
                              f"(STAGED_LANES={STAGED_LANES})")
-        if STAGED_LOOP != "place" and STREAM_QUADS == 1 and return_mask:
-            return kst.RUNNING_KERNELS[STAGED_LOOP], lanes, True
-        return kst.STAGED_KERNELS[(STREAM_QUADS, bool(return_mask))], lanes, True
+        kernel = kst.STAGED_KERNELS.get((bool(return_mask), STAGED_MAX_REGISTERS))
+        if kernel is None:
+            raise ValueError(f"no staged counting kernel for STAGED_MAX_REGISTERS={STAGED_MAX_REGISTERS} "
+                             f"(built: {sorted(kst.STAGED_KERNELS, key=str)})")
+        return kernel, lanes, True
     kernel = ks.STREAMED_KERNELS.get((STREAM_QUADS, read_ahead, STREAM_MAX_REGISTERS))
     if kernel is None:
         raise ValueError(f"no streamed counting kernel for STREAM_QUADS={STREAM_QUADS}, STREAM_READ_AHEAD="
@@ -293,6 +293,8 @@ def _count_streamed(rot, trans, src, ref, tau: float, return_mask: bool, check: 
     read_ahead = STREAM_READ_AHEAD
     if read_ahead in ("pingpong", "staged") and return_mask and not packed:
         read_ahead = True  # the ping-pong and staged kernels store packed words only
+    if read_ahead == "staged" and STREAM_QUADS != 1:
+        read_ahead = True  # the staged kernel holds one quad per thread
     kernel, lanes, staged = _streamed_kernel(read_ahead, return_mask, device)
     if staged:
         poses = min(poses, kst.STAGE_POSES)  # the poses a warp's slice of shared memory holds
@@ -450,7 +452,7 @@ def _distance(rot_a, trans_a, rot_b, trans_b, points, symmetric: bool, pairwise:
         shuffled = ADD_QUAD_SHUFFLED if isinstance(ADD_QUAD_SHUFFLED, str) else bool(ADD_QUAD_SHUFFLED)
         kernel = kpa.QUAD_KERNELS.get((ADD_QUAD_POINTS, shuffled)) if quad else kpa.pose_add_warp4
         if quad and ADD_AXIS:
-            kernel = kaa.AXIS_KERNELS[bool(ADD_AXIS_DEFERRED)]
+            kernel = kaa.pose_add_axis4
         if kernel is None:
             raise ValueError(f"no quadratic-form ADD kernel for ADD_QUAD_POINTS={ADD_QUAD_POINTS}, ADD_QUAD_SHUFFLED="
                              f"{ADD_QUAD_SHUFFLED!r} (built: {sorted(kpa.QUAD_KERNELS, key=str)})")

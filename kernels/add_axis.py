@@ -108,98 +108,79 @@ def warp_pair_axis(rot: wp.array(dtype=wp.mat33f), trans: wp.array(dtype=wp.vec3
     return lane_vec3(n, i), lane_value(k, i), lane_vec3(v2, i), lane_value(c, i)
 
 
-def _axis_kernel(deferred: bool):
-    """The axis-form ADD kernel; ``deferred``: the axis loop adds each point's four lengths to the running sums
-    in the next step (the same order of additions, so the same bits), so a sum's add does not wait for its MUFU
-    sqrt within the step."""
+# capped at 64 registers as the quadratic-form kernels (32 warps per SM)
+@wp.kernel(enable_backward=False, cuda_max_registers=64)
+def pose_add_axis4(
+    rot: wp.array(dtype=wp.mat33f),
+    trans: wp.array(dtype=wp.vec3f),
+    points: wp.array(dtype=wp.vec3f),
+    num_poses: int,
+    num_pairs: int,
+    warp_width: int,
+    out: wp.array(dtype=wp.float32),
+):
+    """:func:`kernels.pairwise_add.pose_add_warp4` (same layout and launch) for float32 with each pair's
+    squared distance in its axis form where the pair's rotations allow it (module docstring), else the general
+    quadratic form. The axis loop adds each point's four lengths to the running sums in the next step (the
+    same order of additions, so the same bits), so no add waits for its MUFU sqrt within the step: run 26
+    (H200, 256 poses x 2048 points) 0.0448 ms against 0.0477 for the loop that adds them at once."""
+    tid = wp.tid()
+    if tid < num_poses:
+        out[tid * num_poses + tid] = 0.0
+    w = tid // warp_width
+    lane = tid - w * warp_width
+    k0 = PAIRS_PER_WARP * w
+    if k0 >= num_pairs:  # warp-uniform
+        return
+    last = num_pairs - 1
+    pa, pb = tri_pair(wp.min(k0 + lane % PAIRS_PER_WARP, last), num_poses)  # the lane's own pair
+    dr = rot[pa] - rot[pb]
+    dt = trans[pa] - trans[pb]
+    an, ak, av, ac, ok = axis_form(dr, dt)
+    n = points.shape[0]
+    s0 = float(0.0)
+    s1 = float(0.0)
+    s2 = float(0.0)
+    s3 = float(0.0)
+    if all_axis_ok(rot, trans, k0, last, num_poses, warp_width, ok):  # warp-uniform
+        n0, kk0, v0, c0 = warp_pair_axis(rot, trans, k0, 0, last, num_poses, warp_width, an, ak, av, ac)
+        n1, kk1, v1, c1 = warp_pair_axis(rot, trans, k0, 1, last, num_poses, warp_width, an, ak, av, ac)
+        n2, kk2, v2, c2 = warp_pair_axis(rot, trans, k0, 2, last, num_poses, warp_width, an, ak, av, ac)
+        n3, kk3, v3, c3 = warp_pair_axis(rot, trans, k0, 3, last, num_poses, warp_width, an, ak, av, ac)
+        r0 = float(0.0)  # the previous point's lengths (0 before the first: 0 + x is x, bitwise)
+        r1 = float(0.0)
+        r2 = float(0.0)
+        r3 = float(0.0)
+        for p in range(lane, n, warp_width):
+            s0 += r0
+            s1 += r1
+            s2 += r2
+            s3 += r3
+            x = point_at(points, p)
+            x_sq = wp.dot(x, x)  # (not "xx": the other branch's monomials, a vec3, merge by name)
+            r0 = axis_length(n0, kk0, v0, c0, x, x_sq)
+            r1 = axis_length(n1, kk1, v1, c1, x, x_sq)
+            r2 = axis_length(n2, kk2, v2, c2, x, x_sq)
+            r3 = axis_length(n3, kk3, v3, c3, x, x_sq)
+        s0 += r0
+        s1 += r1
+        s2 += r2
+        s3 += r3
+    else:
+        sq, cr, li, c = quad_form(dr, dt)
+        sq0, cr0, li0, c0 = warp_pair_form(rot, trans, k0, 0, last, num_poses, warp_width, sq, cr, li, c)
+        sq1, cr1, li1, c1 = warp_pair_form(rot, trans, k0, 1, last, num_poses, warp_width, sq, cr, li, c)
+        sq2, cr2, li2, c2 = warp_pair_form(rot, trans, k0, 2, last, num_poses, warp_width, sq, cr, li, c)
+        sq3, cr3, li3, c3 = warp_pair_form(rot, trans, k0, 3, last, num_poses, warp_width, sq, cr, li, c)
+        for p in range(lane, n, warp_width):
+            x = point_at(points, p)
+            xx, xc = monomials_of(x)
+            s0 += quad_length(sq0, cr0, li0, c0, x, xx, xc)
+            s1 += quad_length(sq1, cr1, li1, c1, x, xx, xc)
+            s2 += quad_length(sq2, cr2, li2, c2, x, xx, xc)
+            s3 += quad_length(sq3, cr3, li3, c3, x, xx, xc)
+    if warp_width == 1:  # the CPU: a thread is its own warp and formed all four pairs
+        store_means4(out, k0, last, num_poses, lane, float(n), s0, s1, s2, s3)
+    else:
+        store_own_mean(out, k0, last, num_poses, lane, pa, pb, float(n), s0, s1, s2, s3)
 
-    # capped at 64 registers as the quadratic-form kernels (32 warps per SM)
-    @wp.kernel(module="unique", enable_backward=False, cuda_max_registers=64)
-    def pose_add_axis4(
-        rot: wp.array(dtype=wp.mat33f),
-        trans: wp.array(dtype=wp.vec3f),
-        points: wp.array(dtype=wp.vec3f),
-        num_poses: int,
-        num_pairs: int,
-        warp_width: int,
-        out: wp.array(dtype=wp.float32),
-    ):
-        """:func:`kernels.pairwise_add.pose_add_warp4` (same layout and launch) for float32 with each pair's
-        squared distance in its axis form where the pair's rotations allow it (module docstring), else the general
-        quadratic form."""
-        tid = wp.tid()
-        if tid < num_poses:
-            out[tid * num_poses + tid] = 0.0
-        w = tid // warp_width
-        lane = tid - w * warp_width
-        k0 = PAIRS_PER_WARP * w
-        if k0 >= num_pairs:  # warp-uniform
-            return
-        last = num_pairs - 1
-        pa, pb = tri_pair(wp.min(k0 + lane % PAIRS_PER_WARP, last), num_poses)  # the lane's own pair
-        dr = rot[pa] - rot[pb]
-        dt = trans[pa] - trans[pb]
-        an, ak, av, ac, ok = axis_form(dr, dt)
-        n = points.shape[0]
-        s0 = float(0.0)
-        s1 = float(0.0)
-        s2 = float(0.0)
-        s3 = float(0.0)
-        if all_axis_ok(rot, trans, k0, last, num_poses, warp_width, ok):  # warp-uniform
-            n0, kk0, v0, c0 = warp_pair_axis(rot, trans, k0, 0, last, num_poses, warp_width, an, ak, av, ac)
-            n1, kk1, v1, c1 = warp_pair_axis(rot, trans, k0, 1, last, num_poses, warp_width, an, ak, av, ac)
-            n2, kk2, v2, c2 = warp_pair_axis(rot, trans, k0, 2, last, num_poses, warp_width, an, ak, av, ac)
-            n3, kk3, v3, c3 = warp_pair_axis(rot, trans, k0, 3, last, num_poses, warp_width, an, ak, av, ac)
-            if wp.static(deferred):
-                r0 = float(0.0)  # the previous point's lengths (0 before the first: 0 + x is x, bitwise)
-                r1 = float(0.0)
-                r2 = float(0.0)
-                r3 = float(0.0)
-                for p in range(lane, n, warp_width):
-                    s0 += r0
-                    s1 += r1
-                    s2 += r2
-                    s3 += r3
-                    x = point_at(points, p)
-                    x_sq = wp.dot(x, x)  # (not "xx": the other branch's monomials, a vec3, merge by name)
-                    r0 = axis_length(n0, kk0, v0, c0, x, x_sq)
-                    r1 = axis_length(n1, kk1, v1, c1, x, x_sq)
-                    r2 = axis_length(n2, kk2, v2, c2, x, x_sq)
-                    r3 = axis_length(n3, kk3, v3, c3, x, x_sq)
-                s0 += r0
-                s1 += r1
-                s2 += r2
-                s3 += r3
-            else:
-                for p in range(lane, n, warp_width):
-                    x = point_at(points, p)
-                    x_sq = wp.dot(x, x)  # (not "xx": the other branch's monomials, a vec3, merge by name)
-                    s0 += axis_length(n0, kk0, v0, c0, x, x_sq)
-                    s1 += axis_length(n1, kk1, v1, c1, x, x_sq)
-                    s2 += axis_length(n2, kk2, v2, c2, x, x_sq)
-                    s3 += axis_length(n3, kk3, v3, c3, x, x_sq)
-        else:
-            sq, cr, li, c = quad_form(dr, dt)
-            sq0, cr0, li0, c0 = warp_pair_form(rot, trans, k0, 0, last, num_poses, warp_width, sq, cr, li, c)
-            sq1, cr1, li1, c1 = warp_pair_form(rot, trans, k0, 1, last, num_poses, warp_width, sq, cr, li, c)
-            sq2, cr2, li2, c2 = warp_pair_form(rot, trans, k0, 2, last, num_poses, warp_width, sq, cr, li, c)
-            sq3, cr3, li3, c3 = warp_pair_form(rot, trans, k0, 3, last, num_poses, warp_width, sq, cr, li, c)
-            for p in range(lane, n, warp_width):
-                x = point_at(points, p)
-                xx, xc = monomials_of(x)
-                s0 += quad_length(sq0, cr0, li0, c0, x, xx, xc)
-                s1 += quad_length(sq1, cr1, li1, c1, x, xx, xc)
-                s2 += quad_length(sq2, cr2, li2, c2, x, xx, xc)
-                s3 += quad_length(sq3, cr3, li3, c3, x, xx, xc)
-        if warp_width == 1:  # the CPU: a thread is its own warp and formed all four pairs
-            store_means4(out, k0, last, num_poses, lane, float(n), s0, s1, s2, s3)
-        else:
-            store_own_mean(out, k0, last, num_poses, lane, pa, pb, float(n), s0, s1, s2, s3)
-
-    return pose_add_axis4
-
-
-pose_add_axis4 = _axis_kernel(deferred=False)
-pose_add_axis4_deferred = _axis_kernel(deferred=True)
-#: The axis-form ADD kernels by whether the loop defers its sums (bindings.poses.ADD_AXIS_DEFERRED).
-AXIS_KERNELS = {False: pose_add_axis4, True: pose_add_axis4_deferred}

@@ -12,12 +12,15 @@ per-pose bookkeeping is cut too:
 - instead of the first lane's atomic per pose, lane ``j`` keeps the warp sum of the ``j``-th pose of each
   chunk of 32 poses (one compare and select per pose) and the warp adds its 32 counts with one atomic
   instruction per chunk (integer atomics: deterministic);
-- a pose's staged rows and its mask word are one multiply-add each from its place in the group, and a build
-  with the mask and one without it (``STAGED_KERNELS[write_mask]``) keep the store out of the loop that has
-  none.
+- a build with the mask and one without it (``STAGED_KERNELS``) keep the store and its run-time switch out
+  of the loop that has none.
 
-Run 22 (H200) also timed two builds that are gone: byte-wise warp sums of the mask words instead of a popcount
-per pose tied (0.335 ms at 100k poses x 4096), and walking the poses in pairs lost (0.364).
+Timed and gone (H200, 100k poses x 4096, GPU time; bench/RESULTS.md runs 22-26): byte-wise warp sums of the
+mask words instead of a popcount per pose tied (0.335 ms), poses in pairs lost (0.364), two quads per thread
+lost (0.385: 80 registers), and a pose's rows and mask word indexed from its place in the group lost (0.370,
+against 0.335 for the running handle and pointer here, though ~2 SASS instructions shorter per pose); taking
+a pose's warp sum in the next step tied (0.336). The timings of this loop swing by ~10 % with how ptxas
+schedules it (0.335-0.338 or 0.370 for builds a few instructions apart), so keep changes to it measured.
 
 Packed masks only (P % 4 == 0) or no mask; the binding takes the read-ahead kernel for byte-wise masks. On the
 CPU ``warp_width`` is 1: a thread is its own warp, reads the pose rows in place and adds its own count.
@@ -83,32 +86,6 @@ def next_pose(handle: int) -> int:
     ...
 
 
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-return handle + 48 * k;
-#else
-return handle + 3 * k;
-#endif
-""")
-def handle_at(handle: int, k: int) -> int:
-    """The handle of the k-th staged pose after the one at ``handle``."""
-    ...
-
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-wp::uint64 r;
-asm("mad.wide.u32 %0, %1, %2, %3;" : "=l"(r) : "r"(k), "r"(step), "l"(ptr));
-return r;
-#else
-return ptr + (wp::uint64)(unsigned)k * (wp::uint64)(unsigned)step;
-#endif
-""")
-def address_at(ptr: wp.uint64, k: int, step: int) -> wp.uint64:
-    """``ptr + k * step`` bytes (``k * step`` < 2^32: one wide multiply-add)."""
-    ...
-
-
 @wp.func_native("return (wp::uint64)(words.data + i);")
 def word_pointer(words: wp.array(dtype=wp.int32), i: wp.int64) -> wp.uint64: ...
 
@@ -133,14 +110,11 @@ def staged_word(rows: wp.array(dtype=wp.vec4f), handle: int, x0: wp.vec3f, x1: w
                        x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq)
 
 
-def _staged_kernel(write_mask: bool, quads: int = 1):
-    """The staged counting kernel, storing the packed mask (``write_mask``) or not, with ``quads`` (1 or 2)
-    correspondence quads per thread (2: quads 2i and 2i + 1, eight correspondences, so each pose's staged
-    rows, warp sum and bookkeeping serve eight tests)."""
-    if quads not in (1, 2):
-        raise ValueError("built: one or two quads per thread")
+def _staged_kernel(write_mask: bool, max_registers=None):
+    """The staged counting kernel, storing the packed mask (``write_mask``) or not; ``max_registers``: a
+    register cap (None: ptxas's choice, 56 on sm_90)."""
 
-    @wp.kernel(module="unique", enable_backward=False)
+    @wp.kernel(module="unique", enable_backward=False, cuda_max_registers=max_registers)
     def count_inliers_staged(
         rot: wp.array(dtype=wp.mat33f),
         trans: wp.array(dtype=wp.vec3f),
@@ -163,93 +137,9 @@ def _staged_kernel(write_mask: bool, quads: int = 1):
         """counts (C,) int64, zeroed, += the inliers of each pose; mask_words (C * P / 4,) int32 (P % 4 == 0)
         the packed bool mask in the ``write_mask`` build, whose rows are ``row_bytes`` = P bytes apart; rows
         (3 C,) vec4 the poses' rows (R_k., t_k); src, ref (P,) vec3; ``neg_tau_sq`` = -tau^2. Launch with dim =
-        groups * threads_per_group, groups = ceil(C / poses_per_group), ``threads_per_group`` = ceil(P / (4 *
-        quads)) rounded up to ``warp_width`` (32 on CUDA, 1 on the CPU), blocks of at most STAGE_WARPS warps,
+        groups * threads_per_group, groups = ceil(C / poses_per_group), ``threads_per_group`` = ceil(P / 4)
+        rounded up to ``warp_width`` (32 on CUDA, 1 on the CPU), blocks of at most STAGE_WARPS warps,
         ``poses_per_group <= STAGE_POSES``."""
-        tid = wp.tid()
-        g = tid // threads_per_group
-        i = tid - g * threads_per_group
-        lane = i % warp_width
-        num_quads = (num_points + 3) // 4
-        check_points = int(0)
-        if check != 0 and g == 0:
-            check_points = 1
-        q = quads * i  # the thread's first quad
-        x0, x1, x2, x3, y0, y1, y2, y3, nvalid = load_quad(src, ref, q, num_points, far, check_points, flags)
-        if wp.static(quads == 2):
-            u0, u1, u2, u3, v0, v1, v2, v3, nvalid_b = load_quad(src, ref, q + 1, num_points, far, check_points,
-                                                                 flags)
-        c_begin = g * poses_per_group
-        c_end = wp.min(c_begin + poses_per_group, num_poses)
-        if check != 0:
-            check_group_pose(rot, trans, c_begin, c_end, i, threads_per_group, flags)
-        store = q < num_quads
-        store_b = q + 1 < num_quads
-        ptr = wp.uint64(0)
-        if wp.static(write_mask):
-            ptr = word_pointer(mask_words, wp.int64(c_begin) * wp.int64(num_quads) + wp.int64(wp.min(q, num_quads - 1)))
-        base = stage_rows(rows, 3 * c_begin, 3 * (c_end - c_begin), lane)
-        # the loop runs on k, the pose's place in the group: its staged rows and its mask word are one
-        # multiply-add each from it (a running pointer and handle cost register copies per pose)
-        for chunk in range(0, c_end - c_begin, warp_width):
-            target = chunk + lane  # lane j keeps the warp sum of the chunk's j-th pose
-            mine = int(0)
-            for k in range(chunk, wp.min(chunk + warp_width, c_end - c_begin)):
-                h = handle_at(base, k)
-                w = staged_word(rows, h, x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq)
-                n = popcount_u32(w)
-                if wp.static(quads == 2):
-                    wb = staged_word(rows, h, u0, u1, u2, u3, v0, v1, v2, v3, neg_tau_sq)
-                    n += popcount_u32(wb)
-                if wp.static(write_mask):
-                    at = address_at(ptr, k, row_bytes)
-                    if store:
-                        store_at(at, w)
-                    if wp.static(quads == 2):
-                        if store_b:
-                            store_at(at + wp.uint64(4), wb)
-                s = warp_sum_i32(n)
-                mine = wp.where(k == target, s, mine)
-            if mine > 0:  # only lanes whose pose is in the chunk got a sum
-                wp.atomic_add(counts, c_begin + target, wp.int64(mine))
-
-    return count_inliers_staged
-
-
-count_inliers_staged = _staged_kernel(write_mask=True)
-count_inliers_staged_counts = _staged_kernel(write_mask=False)
-count_inliers_staged2 = _staged_kernel(write_mask=True, quads=2)
-count_inliers_staged2_counts = _staged_kernel(write_mask=False, quads=2)
-#: The staged kernels by (quads per thread, whether they store the mask).
-STAGED_KERNELS = {(1, True): count_inliers_staged, (1, False): count_inliers_staged_counts,
-                  (2, True): count_inliers_staged2, (2, False): count_inliers_staged2_counts}
-
-
-def _staged_running_kernel(static_mask: bool, one_pose_check: bool = False, deferred: bool = False):
-    """A/B builds of the one-quad mask kernel with the loop of run 20-21's staged kernel: the pose handle and
-    the mask pointer advanced per pose (``static_mask`` False: also its run-time mask switch, a stride of 0
-    without a store)."""
-
-    @wp.kernel(module="unique", enable_backward=False)
-    def count_inliers_staged_running(
-        rot: wp.array(dtype=wp.mat33f),
-        trans: wp.array(dtype=wp.vec3f),
-        rows: wp.array(dtype=wp.vec4f),
-        src: wp.array(dtype=wp.vec3f),
-        ref: wp.array(dtype=wp.vec3f),
-        neg_tau_sq: wp.float32,
-        far: wp.vec3f,
-        num_poses: int,
-        num_points: int,
-        threads_per_group: int,
-        poses_per_group: int,
-        warp_width: int,
-        check: int,
-        row_bytes: int,
-        mask_words: wp.array(dtype=wp.int32),
-        counts: wp.array(dtype=wp.int64),
-        flags: wp.array(dtype=wp.int32),
-    ):
         tid = wp.tid()
         g = tid // threads_per_group
         i = tid - g * threads_per_group
@@ -262,18 +152,9 @@ def _staged_running_kernel(static_mask: bool, one_pose_check: bool = False, defe
         c_begin = g * poses_per_group
         c_end = wp.min(c_begin + poses_per_group, num_poses)
         if check != 0:
-            if wp.static(one_pose_check):  # A/B only: runs 20-22's check of pose c_begin + i alone
-                if i < poses_per_group and c_begin + i < c_end:
-                    if not wp.isfinite(rot[c_begin + i]):
-                        flags[0] = 1
-                    if not wp.isfinite(trans[c_begin + i]):
-                        flags[1] = 1
-            else:
-                check_group_pose(rot, trans, c_begin, c_end, i, threads_per_group, flags)
-        write = int(1)
-        if wp.static(not static_mask):
-            write = wp.where(row_bytes > 0, 1, 0)
-        store = write != 0 and i < num_quads
+            check_group_pose(rot, trans, c_begin, c_end, i, threads_per_group, flags)
+        # (this loop is the one timed in runs 24-26, line for line: see the module docstring)
+        store = i < num_quads
         ptr = wp.uint64(0)
         stride = wp.uint64(0)
         if store:
@@ -283,36 +164,22 @@ def _staged_running_kernel(static_mask: bool, one_pose_check: bool = False, defe
         handle = base
         for chunk in range(c_begin, c_end, warp_width):
             chunk_end = wp.min(chunk + warp_width, c_end)
-            target = chunk + lane
+            target = chunk + lane  # lane j keeps the warp sum of the chunk's j-th pose
             mine = int(0)
-            if wp.static(deferred):  # a pose's warp sum taken in the next step, off its REDUX's latency
-                s = int(0)
-                for c in range(chunk, chunk_end):
-                    mine = wp.where(c - 1 == target, s, mine)
-                    w = staged_word(rows, handle, x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq)
-                    handle = next_pose(handle)
+            for c in range(chunk, chunk_end):
+                w = staged_word(rows, handle, x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq)
+                handle = next_pose(handle)
+                if wp.static(write_mask):
                     if store:
                         store_at(ptr, w)
-                    ptr += stride
-                    s = warp_sum_i32(popcount_u32(w))
-                mine = wp.where(chunk_end - 1 == target, s, mine)
-            else:
-                for c in range(chunk, chunk_end):
-                    w = staged_word(rows, handle, x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq)
-                    handle = next_pose(handle)
-                    if store:
-                        store_at(ptr, w)
-                    ptr += stride  # 0 without a store
-                    s = warp_sum_i32(popcount_u32(w))
-                    mine = wp.where(c == target, s, mine)
-            if mine > 0:
+                    ptr += stride  # 0 for the lanes past the last quad
+                s = warp_sum_i32(popcount_u32(w))
+                mine = wp.where(c == target, s, mine)
+            if mine > 0:  # only lanes whose pose is in the chunk got a sum
                 wp.atomic_add(counts, chunk + lane, wp.int64(mine))
 
-    return count_inliers_staged_running
+    return count_inliers_staged
 
 
-#: A/B builds (bindings.poses.STAGED_LOOP): "running" and "s18" (the run-time mask switch of runs 20-21).
-RUNNING_KERNELS = {"running": _staged_running_kernel(True), "s18": _staged_running_kernel(False),
-                   "running-check1": _staged_running_kernel(True, one_pose_check=True),
-                   "s18-check1": _staged_running_kernel(False, one_pose_check=True),
-                   "running-deferred": _staged_running_kernel(True, deferred=True)}
+#: The staged kernels by (whether they store the mask, register cap).
+STAGED_KERNELS = {(mask, cap): _staged_kernel(mask, cap) for mask in (True, False) for cap in (None, 48)}

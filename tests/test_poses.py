@@ -327,7 +327,7 @@ def test_tiled_add_matches_float64(num_poses, num_points, target, full, monkeypa
 
 
 @pytest.mark.parametrize("points_per_step,shuffled", [(1, False), (2, False), (1, True), (2, True), (1, "first-lane"),
-                                                     (1, "axis"), (1, "axis-deferred")])
+                                                     (1, "axis")])
 @pytest.mark.parametrize("num_poses,num_points", [(1, 10), (2, 5), (3, 1), (9, 150), (70, 203), (100, 2048)])
 def test_quad_add_matches_float64(num_poses, num_points, points_per_step, shuffled, monkeypatch):
     """The quadratic-form ADD (kernels.pairwise_add.pose_add_quad4, float32) against the float64 definition:
@@ -338,10 +338,9 @@ def test_quad_add_matches_float64(num_poses, num_points, points_per_step, shuffl
 
     monkeypatch.setattr(binding, "ADD_QUAD", True)
     monkeypatch.setattr(binding, "ADD_QUAD_POINTS", points_per_step)  # 2: a tail on the CPU (W = 1) when P is odd
-    axis = str(shuffled).startswith("axis")
+    axis = shuffled == "axis"
     monkeypatch.setattr(binding, "ADD_QUAD_SHUFFLED", not axis and shuffled)  # the CPU forms all four pairs in
     monkeypatch.setattr(binding, "ADD_AXIS", axis)  # each thread
-    monkeypatch.setattr(binding, "ADD_AXIS_DEFERRED", shuffled == "axis-deferred")
     rot, trans = _poses(num_poses, 15)
     pts = torch.randn(num_points, 3, generator=torch.Generator().manual_seed(7), dtype=torch.float64)
     near = torch.tensor(Rotation.from_rotvec(1e-3 * np.random.default_rng(3).normal(size=(num_poses, 3)))
@@ -416,17 +415,15 @@ def test_tiled_add_layout(monkeypatch):
                                                            (False, True, False), (False, False, True),
                                                            (False, False, "p2"),
                                                            (False, False, "shuffled"), (False, False, "shuffled-p2"),
-                                                           (False, False, "first-lane"), (False, False, "axis"),
-                                                           (False, False, "axis-deferred")])
+                                                           (False, False, "first-lane"), (False, False, "axis")])
 def test_cuda_pose_kernels_match_reference(fused_add, tiled_add, quad_add, monkeypatch):
     from miretr_fast.bindings import poses as binding
 
     if quad_add is True:
         monkeypatch.setattr(binding, "ADD_QUAD_SHUFFLED", False)  # every lane forms all four pairs
     # kernels.add_axis only for "axis" (its quadratic-form fallback: the near-identical poses below)
-    monkeypatch.setattr(binding, "ADD_AXIS", quad_add in ("axis", "axis-deferred"))
-    monkeypatch.setattr(binding, "ADD_AXIS_DEFERRED", quad_add == "axis-deferred")
-    if quad_add in ("p2", "shuffled", "shuffled-p2", "first-lane", "axis", "axis-deferred"):  # the other builds
+    monkeypatch.setattr(binding, "ADD_AXIS", quad_add == "axis")
+    if quad_add in ("p2", "shuffled", "shuffled-p2", "first-lane", "axis"):  # the quadratic form's other builds
         monkeypatch.setattr(binding, "ADD_QUAD_POINTS", 2 if quad_add.endswith("p2") else 1)
         monkeypatch.setattr(binding, "ADD_QUAD_SHUFFLED", "first-lane" if quad_add == "first-lane"
                             else quad_add.startswith("shuffled"))
@@ -578,10 +575,7 @@ def test_cuda_count_inliers_wide_matches_blocked_and_legacy(p, monkeypatch):
 # (STREAM_QUADS, STREAM_READ_AHEAD, STREAM_MAX_REGISTERS)
 STREAMED_VARIANTS = {"2": (2, True, None), "1": (1, True, None), "1-direct": (1, False, None),
                      "1-r48": (1, False, 48), "1-pingpong": (1, "pingpong", None), "1-staged": (1, "staged", None),
-                     "2-staged": (2, "staged", None),
-                     "1-staged-running": (1, "staged", None, {"STAGED_LOOP": "running"}),
-                     "1-staged-s18": (1, "staged", None, {"STAGED_LOOP": "s18"}),
-                     "1-staged-deferred": (1, "staged", None, {"STAGED_LOOP": "running-deferred"})}
+                     "1-staged-r48": (1, "staged", None, {"STAGED_MAX_REGISTERS": 48})}
 
 
 def _streamed(fn, monkeypatch, target_threads=None, variant="2"):
@@ -594,7 +588,7 @@ def _streamed(fn, monkeypatch, target_threads=None, variant="2"):
         for name, value in zip(("STREAM_QUADS", "STREAM_READ_AHEAD", "STREAM_MAX_REGISTERS"),
                                STREAMED_VARIANTS[variant]):
             m.setattr(bpo, name, value)
-        for name, value in (STREAMED_VARIANTS[variant][3:] or ({},))[0].items():  # the staged loop's A/B builds
+        for name, value in (STREAMED_VARIANTS[variant][3:] or ({},))[0].items():  # the staged kernel's builds
             m.setattr(bpo, name, value)
         if target_threads is not None:
             m.setattr(bpo, "STREAM_TARGET_THREADS", target_threads)
@@ -681,9 +675,7 @@ def test_count_inliers_streamed_checks_every_pose_of_a_group(variant, monkeypatc
 @pytest.mark.parametrize("p", [4096, 32640, 70001])
 @pytest.mark.parametrize("target,variant", [(None, "2"), (4096, "2"), (None, "1"), (4096, "1"), (None, "1-direct"),
                                             (4096, "1-direct"), (None, "1-r48"), (None, "1-staged"),
-                                            (4096, "1-staged"), (None, "2-staged"), (4096, "2-staged"),
-                                            (4096, "1-staged-running"), (4096, "1-staged-s18"),
-                                            (None, "1-staged-deferred"), (4096, "1-staged-deferred")])
+                                            (4096, "1-staged"), (None, "1-staged-r48"), (4096, "1-staged-r48")])
 def test_cuda_count_inliers_streamed_matches_blocked(p, target, variant, monkeypatch):
     # 1001 poses: one pose per group (default target) or 64 per group with a partial last one (target 4096);
     # 70001 points: byte stores and a partial last quad; warps of 32 lanes sum the counts
