@@ -41,11 +41,10 @@ def _backends(device):
 
 def _inlier_backends(device):
     # the default (from 10k poses on CUDA the staged kernel, kernels.inliers_staged, since run 22) beside the
-    # default before it (the one-quad streamed kernel with its read-ahead, "warp-stream1") and the staged
-    # kernel capped at 48 registers; the tensor-core kernels ("warp-mma*", run 17), the other streamed
-    # variants, "warp-wide", "warp-x4" and "warp-legacy" lost at every size of runs 12-26 and are left out
-    # (their labels still work)
-    cuda = ("torch", "warp", "warp-stream1", "warp-staged-r48")
+    # default before it (the one-quad streamed kernel with its read-ahead, "warp-stream1"); the tensor-core
+    # kernels ("warp-mma*", run 17), the other streamed variants, "warp-wide", "warp-x4" and "warp-legacy" lost
+    # at every size of runs 12-27 and are left out (their labels still work)
+    cuda = ("torch", "warp", "warp-stream1")
     return cuda if device == "cuda" else ("torch", "warp")
 
 
@@ -60,8 +59,8 @@ def _inlier_backends(device):
 # chunks; "-emulated": the same layout, the MMA elements computed from the arrays), and the tiled ADD from posed points
 # (kernels.add_tiled: "warp-add-tiled", about 528 blocks; "-t1k": 1056; "-t264": 264; "-tri": the upper-triangle
 # partial sums and the mirrored mean; they lost in run 17), the staged counting kernel (kernels.inliers_staged:
-# "warp-staged-b128", "-b64": blocks of 128 / 64 threads, the default since run 22 is "-b128"; "-r48": capped
-# at 48 registers; the A/B builds of runs 23-26 are gone, their numbers are in RESULTS.md) and
+# "warp-staged-b128", "-b64": blocks of 128 / 64 threads, the default since run 22 is "-b128"; the A/B builds
+# of runs 23-27 are gone, their numbers are in RESULTS.md) and
 # the quadratic-form ADD (every lane forming all four pairs' forms: "warp-add-quad", the float32 default of
 # runs 21-22; "-b128"; "-p2": two points per lane and step; "-shfl", the default of run 23, "-shfl-p2":
 # the pairs' forms shuffled from four lanes, which store their own means; "-shfl-first": the first lane
@@ -93,8 +92,6 @@ VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False},
                                  "STAGED_LANES": 128},
             "warp-staged-b64": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged",
                                 "STAGED_LANES": 64},
-            "warp-staged-r48": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged",
-                                "STAGED_MAX_REGISTERS": 48},
             "warp-add-quad": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": False, "ADD_AXIS": False},
             "warp-add-quad-b128": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": False, "ADD_BLOCK_DIM": 128, "ADD_AXIS": False},
             "warp-add-quad-shfl-first": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": "first-lane", "ADD_AXIS": False},

@@ -110,9 +110,6 @@ STREAM_MAX_REGISTERS = None
 # Threads per block of the staged kernel (runs 20-21, H200, 100k poses x 4096: 128 0.335 ms, 256 0.339, 64
 # 0.360; at most 32 * kernels.inliers_staged.STAGE_WARPS).
 STAGED_LANES = 128
-# Register cap of the staged kernel: None (56 registers on sm_90: 9 blocks of 128 threads per SM) or 48 (10
-# blocks; spills outside the pose loop only; bench label "warp-staged-r48").
-STAGED_MAX_REGISTERS = None
 STREAM_LANES = 256
 STREAM_TARGET_THREADS = 1 << 20
 STREAM_MAX_POSES = 64
@@ -272,11 +269,7 @@ def _streamed_kernel(read_ahead, return_mask: bool, device: torch.device):
         if device.type == "cuda" and lanes > 32 * kst.STAGE_WARPS:
             raise ValueError(f"the staged counting kernel takes blocks of at most {32 * kst.STAGE_WARPS} threads "
                              f"(STAGED_LANES={STAGED_LANES})")
-        kernel = kst.STAGED_KERNELS.get((bool(return_mask), STAGED_MAX_REGISTERS))
-        if kernel is None:
-            raise ValueError(f"no staged counting kernel for STAGED_MAX_REGISTERS={STAGED_MAX_REGISTERS} "
-                             f"(built: {sorted(kst.STAGED_KERNELS, key=str)})")
-        return kernel, lanes, True
+        return kst.STAGED_KERNELS[bool(return_mask)], lanes, True
     kernel = ks.STREAMED_KERNELS.get((STREAM_QUADS, read_ahead, STREAM_MAX_REGISTERS))
     if kernel is None:
         raise ValueError(f"no streamed counting kernel for STREAM_QUADS={STREAM_QUADS}, STREAM_READ_AHEAD="

@@ -19,7 +19,8 @@ Timed and gone (H200, 100k poses x 4096, GPU time; bench/RESULTS.md runs 22-26):
 mask words instead of a popcount per pose tied (0.335 ms), poses in pairs lost (0.364), two quads per thread
 lost (0.385: 80 registers), and a pose's rows and mask word indexed from its place in the group lost (0.370,
 against 0.335 for the running handle and pointer here, though ~2 SASS instructions shorter per pose); taking
-a pose's warp sum in the next step tied (0.336). The timings of this loop swing by ~10 % with how ptxas
+a pose's warp sum in the next step tied (0.336); a 48-register cap (10 blocks per SM, spills outside the
+loop) lost (0.373, run 27). The timings of this loop swing by ~10 % with how ptxas
 schedules it (0.335-0.338 or 0.370 for builds a few instructions apart), so keep changes to it measured.
 
 Packed masks only (P % 4 == 0) or no mask; the binding takes the read-ahead kernel for byte-wise masks. On the
@@ -110,11 +111,10 @@ def staged_word(rows: wp.array(dtype=wp.vec4f), handle: int, x0: wp.vec3f, x1: w
                        x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq)
 
 
-def _staged_kernel(write_mask: bool, max_registers=None):
-    """The staged counting kernel, storing the packed mask (``write_mask``) or not; ``max_registers``: a
-    register cap (None: ptxas's choice, 56 on sm_90)."""
+def _staged_kernel(write_mask: bool):
+    """The staged counting kernel, storing the packed mask (``write_mask``) or not (56 registers on sm_90)."""
 
-    @wp.kernel(module="unique", enable_backward=False, cuda_max_registers=max_registers)
+    @wp.kernel(module="unique", enable_backward=False)
     def count_inliers_staged(
         rot: wp.array(dtype=wp.mat33f),
         trans: wp.array(dtype=wp.vec3f),
@@ -181,5 +181,5 @@ def _staged_kernel(write_mask: bool, max_registers=None):
     return count_inliers_staged
 
 
-#: The staged kernels by (whether they store the mask, register cap).
-STAGED_KERNELS = {(mask, cap): _staged_kernel(mask, cap) for mask in (True, False) for cap in (None, 48)}
+#: The staged kernels by whether they store the mask.
+STAGED_KERNELS = {True: _staged_kernel(True), False: _staged_kernel(False)}
