@@ -111,8 +111,11 @@ def staged_word(rows: wp.array(dtype=wp.vec4f), handle: int, x0: wp.vec3f, x1: w
                        x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq)
 
 
-def _staged_kernel(write_mask: bool):
-    """The staged counting kernel, storing the packed mask (``write_mask``) or not (56 registers on sm_90)."""
+def _staged_kernel(write_mask: bool, loop: str = "running"):
+    """The staged counting kernel, storing the packed mask (``write_mask``) or not (56 registers on sm_90).
+    ``loop`` (A/B builds, bindings.poses.STAGED_LOOP): "ustride", every lane's mask pointer advances (lanes past
+    the last quad point at the last quad and do not store); "pairs": two poses per step, both poses' rows and
+    tests first (an odd chunk's last step repeats its pose and discards it)."""
 
     @wp.kernel(module="unique", enable_backward=False)
     def count_inliers_staged(
@@ -157,8 +160,13 @@ def _staged_kernel(write_mask: bool):
         store = i < num_quads
         ptr = wp.uint64(0)
         stride = wp.uint64(0)
-        if store:
-            ptr = word_pointer(mask_words, wp.int64(c_begin) * wp.int64(num_quads) + wp.int64(i))
+        if wp.static(loop == "running"):
+            if store:
+                ptr = word_pointer(mask_words, wp.int64(c_begin) * wp.int64(num_quads) + wp.int64(i))
+                stride = wp.uint64(row_bytes)
+        else:
+            ptr = word_pointer(mask_words, wp.int64(c_begin) * wp.int64(num_quads)
+                               + wp.int64(wp.min(i, num_quads - 1)))
             stride = wp.uint64(row_bytes)
         base = stage_rows(rows, 3 * c_begin, 3 * (c_end - c_begin), lane)
         handle = base
@@ -166,15 +174,35 @@ def _staged_kernel(write_mask: bool):
             chunk_end = wp.min(chunk + warp_width, c_end)
             target = chunk + lane  # lane j keeps the warp sum of the chunk's j-th pose
             mine = int(0)
-            for c in range(chunk, chunk_end):
-                w = staged_word(rows, handle, x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq)
-                handle = next_pose(handle)
-                if wp.static(write_mask):
-                    if store:
-                        store_at(ptr, w)
-                    ptr += stride  # 0 for the lanes past the last quad
-                s = warp_sum_i32(popcount_u32(w))
-                mine = wp.where(c == target, s, mine)
+            if wp.static(loop == "pairs"):
+                for c in range(chunk, chunk_end, 2):
+                    two = c + 1 < chunk_end  # warp-uniform
+                    second = handle
+                    if two:
+                        second = next_pose(handle)
+                    wa = staged_word(rows, handle, x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq)
+                    wb = staged_word(rows, second, x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq)
+                    handle = next_pose(second)
+                    if wp.static(write_mask):
+                        if store:
+                            store_at(ptr, wa)
+                            if two:
+                                store_at(ptr + stride, wb)
+                        ptr += wp.where(two, stride + stride, stride)
+                    sa = warp_sum_i32(popcount_u32(wa))
+                    sb = warp_sum_i32(popcount_u32(wb))
+                    mine = wp.where(c == target, sa, mine)
+                    mine = wp.where(two and c + 1 == target, sb, mine)
+            else:
+                for c in range(chunk, chunk_end):
+                    w = staged_word(rows, handle, x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq)
+                    handle = next_pose(handle)
+                    if wp.static(write_mask):
+                        if store:
+                            store_at(ptr, w)
+                        ptr += stride  # 0 for the lanes past the last quad
+                    s = warp_sum_i32(popcount_u32(w))
+                    mine = wp.where(c == target, s, mine)
             if mine > 0:  # only lanes whose pose is in the chunk got a sum
                 wp.atomic_add(counts, chunk + lane, wp.int64(mine))
 
@@ -183,3 +211,5 @@ def _staged_kernel(write_mask: bool):
 
 #: The staged kernels by whether they store the mask.
 STAGED_KERNELS = {True: _staged_kernel(True), False: _staged_kernel(False)}
+#: A/B builds of the mask kernel by loop (bindings.poses.STAGED_LOOP).
+STAGED_AB = {"ustride": _staged_kernel(True, "ustride"), "pairs": _staged_kernel(True, "pairs")}
