@@ -44,7 +44,7 @@ def _inlier_backends(device):
     # default before it (the one-quad streamed kernel with its read-ahead, "warp-stream1"); the tensor-core
     # kernels ("warp-mma*", run 17), the other streamed variants, "warp-wide", "warp-x4" and "warp-legacy" lost
     # at every size of runs 12-27 and are left out (their labels still work)
-    cuda = ("torch", "warp", "warp-stream1", "warp-staged-ustride", "warp-staged-pairs")
+    cuda = ("torch", "warp", "warp-stream1")
     return cuda if device == "cuda" else ("torch", "warp")
 
 
@@ -90,10 +90,6 @@ VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False},
             "warp-add-tiled-tri": {"ADD_QUAD": False, "ADD_TILED": True, "ADD_TILED_FULL": False},
             "warp-staged-b128": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged",
                                  "STAGED_LANES": 128},
-            "warp-staged-ustride": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged",
-                                    "STAGED_LOOP": "ustride"},
-            "warp-staged-pairs": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged",
-                                  "STAGED_LOOP": "pairs"},
             "warp-staged-b64": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged",
                                 "STAGED_LANES": 64},
             "warp-add-quad": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": False, "ADD_AXIS": False},

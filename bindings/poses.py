@@ -110,9 +110,6 @@ STREAM_MAX_REGISTERS = None
 # Threads per block of the staged kernel (runs 20-21, H200, 100k poses x 4096: 128 0.335 ms, 256 0.339, 64
 # 0.360; at most 32 * kernels.inliers_staged.STAGE_WARPS).
 STAGED_LANES = 128
-# A/B builds of the staged mask kernel's loop (kernels.inliers_staged.STAGED_AB): "running" (the default),
-# "ustride", "pairs".
-STAGED_LOOP = "running"
 STREAM_LANES = 256
 STREAM_TARGET_THREADS = 1 << 20
 STREAM_MAX_POSES = 64
@@ -272,8 +269,6 @@ def _streamed_kernel(read_ahead, return_mask: bool, device: torch.device):
         if device.type == "cuda" and lanes > 32 * kst.STAGE_WARPS:
             raise ValueError(f"the staged counting kernel takes blocks of at most {32 * kst.STAGE_WARPS} threads "
                              f"(STAGED_LANES={STAGED_LANES})")
-        if STAGED_LOOP != "running" and return_mask:
-            return kst.STAGED_AB[STAGED_LOOP], lanes, True
         return kst.STAGED_KERNELS[bool(return_mask)], lanes, True
     kernel = ks.STREAMED_KERNELS.get((STREAM_QUADS, read_ahead, STREAM_MAX_REGISTERS))
     if kernel is None:

@@ -20,7 +20,8 @@ mask words instead of a popcount per pose tied (0.335 ms), poses in pairs lost (
 lost (0.385: 80 registers), and a pose's rows and mask word indexed from its place in the group lost (0.370,
 against 0.335 for the running handle and pointer here, though ~2 SASS instructions shorter per pose); taking
 a pose's warp sum in the next step tied (0.336); a 48-register cap (10 blocks per SM, spills outside the
-loop) lost (0.373, run 27). The timings of this loop swing by ~10 % with how ptxas
+loop) lost (0.373, run 27); every lane's mask pointer advancing (no per-pose select of the stride) lost
+(0.370), and two poses per step with both poses' rows and tests first lost (0.382, run 28). The timings of this loop swing by ~10 % with how ptxas
 schedules it (0.335-0.338 or 0.370 for builds a few instructions apart), so keep changes to it measured.
 
 Packed masks only (P % 4 == 0) or no mask; the binding takes the read-ahead kernel for byte-wise masks. On the
@@ -111,11 +112,8 @@ def staged_word(rows: wp.array(dtype=wp.vec4f), handle: int, x0: wp.vec3f, x1: w
                        x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq)
 
 
-def _staged_kernel(write_mask: bool, loop: str = "running"):
-    """The staged counting kernel, storing the packed mask (``write_mask``) or not (56 registers on sm_90).
-    ``loop`` (A/B builds, bindings.poses.STAGED_LOOP): "ustride", every lane's mask pointer advances (lanes past
-    the last quad point at the last quad and do not store); "pairs": two poses per step, both poses' rows and
-    tests first (an odd chunk's last step repeats its pose and discards it)."""
+def _staged_kernel(write_mask: bool):
+    """The staged counting kernel, storing the packed mask (``write_mask``) or not (56 registers on sm_90)."""
 
     @wp.kernel(module="unique", enable_backward=False)
     def count_inliers_staged(
@@ -160,13 +158,8 @@ def _staged_kernel(write_mask: bool, loop: str = "running"):
         store = i < num_quads
         ptr = wp.uint64(0)
         stride = wp.uint64(0)
-        if wp.static(loop == "running"):
-            if store:
-                ptr = word_pointer(mask_words, wp.int64(c_begin) * wp.int64(num_quads) + wp.int64(i))
-                stride = wp.uint64(row_bytes)
-        else:
-            ptr = word_pointer(mask_words, wp.int64(c_begin) * wp.int64(num_quads)
-                               + wp.int64(wp.min(i, num_quads - 1)))
+        if store:
+            ptr = word_pointer(mask_words, wp.int64(c_begin) * wp.int64(num_quads) + wp.int64(i))
             stride = wp.uint64(row_bytes)
         base = stage_rows(rows, 3 * c_begin, 3 * (c_end - c_begin), lane)
         handle = base
@@ -174,35 +167,15 @@ def _staged_kernel(write_mask: bool, loop: str = "running"):
             chunk_end = wp.min(chunk + warp_width, c_end)
             target = chunk + lane  # lane j keeps the warp sum of the chunk's j-th pose
             mine = int(0)
-            if wp.static(loop == "pairs"):
-                for c in range(chunk, chunk_end, 2):
-                    two = c + 1 < chunk_end  # warp-uniform
-                    second = handle
-                    if two:
-                        second = next_pose(handle)
-                    wa = staged_word(rows, handle, x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq)
-                    wb = staged_word(rows, second, x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq)
-                    handle = next_pose(second)
-                    if wp.static(write_mask):
-                        if store:
-                            store_at(ptr, wa)
-                            if two:
-                                store_at(ptr + stride, wb)
-                        ptr += wp.where(two, stride + stride, stride)
-                    sa = warp_sum_i32(popcount_u32(wa))
-                    sb = warp_sum_i32(popcount_u32(wb))
-                    mine = wp.where(c == target, sa, mine)
-                    mine = wp.where(two and c + 1 == target, sb, mine)
-            else:
-                for c in range(chunk, chunk_end):
-                    w = staged_word(rows, handle, x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq)
-                    handle = next_pose(handle)
-                    if wp.static(write_mask):
-                        if store:
-                            store_at(ptr, w)
-                        ptr += stride  # 0 for the lanes past the last quad
-                    s = warp_sum_i32(popcount_u32(w))
-                    mine = wp.where(c == target, s, mine)
+            for c in range(chunk, chunk_end):
+                w = staged_word(rows, handle, x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq)
+                handle = next_pose(handle)
+                if wp.static(write_mask):
+                    if store:
+                        store_at(ptr, w)
+                    ptr += stride  # 0 for the lanes past the last quad
+                s = warp_sum_i32(popcount_u32(w))
+                mine = wp.where(c == target, s, mine)
             if mine > 0:  # only lanes whose pose is in the chunk got a sum
                 wp.atomic_add(counts, chunk + lane, wp.int64(mine))
 
@@ -211,5 +184,3 @@ def _staged_kernel(write_mask: bool, loop: str = "running"):
 
 #: The staged kernels by whether they store the mask.
 STAGED_KERNELS = {True: _staged_kernel(True), False: _staged_kernel(False)}
-#: A/B builds of the mask kernel by loop (bindings.poses.STAGED_LOOP).
-STAGED_AB = {"ustride": _staged_kernel(True, "ustride"), "pairs": _staged_kernel(True, "pairs")}

@@ -574,9 +574,7 @@ def test_cuda_count_inliers_wide_matches_blocked_and_legacy(p, monkeypatch):
 # the streamed counting kernels (kernels.inliers_streamed.STREAMED_KERNELS) by the bindings' switches:
 # (STREAM_QUADS, STREAM_READ_AHEAD, STREAM_MAX_REGISTERS)
 STREAMED_VARIANTS = {"2": (2, True, None), "1": (1, True, None), "1-direct": (1, False, None),
-                     "1-r48": (1, False, 48), "1-pingpong": (1, "pingpong", None), "1-staged": (1, "staged", None),
-                     "1-staged-ustride": (1, "staged", None, {"STAGED_LOOP": "ustride"}),
-                     "1-staged-pairs": (1, "staged", None, {"STAGED_LOOP": "pairs"})}
+                     "1-r48": (1, False, 48), "1-pingpong": (1, "pingpong", None), "1-staged": (1, "staged", None)}
 
 
 def _streamed(fn, monkeypatch, target_threads=None, variant="2"):
@@ -588,8 +586,6 @@ def _streamed(fn, monkeypatch, target_threads=None, variant="2"):
         m.setattr(bpo, "STREAMED", True)
         for name, value in zip(("STREAM_QUADS", "STREAM_READ_AHEAD", "STREAM_MAX_REGISTERS"),
                                STREAMED_VARIANTS[variant]):
-            m.setattr(bpo, name, value)
-        for name, value in (STREAMED_VARIANTS[variant][3:] or ({},))[0].items():  # the staged A/B builds
             m.setattr(bpo, name, value)
         if target_threads is not None:
             m.setattr(bpo, "STREAM_TARGET_THREADS", target_threads)
@@ -676,8 +672,7 @@ def test_count_inliers_streamed_checks_every_pose_of_a_group(variant, monkeypatc
 @pytest.mark.parametrize("p", [4096, 32640, 70001])
 @pytest.mark.parametrize("target,variant", [(None, "2"), (4096, "2"), (None, "1"), (4096, "1"), (None, "1-direct"),
                                             (4096, "1-direct"), (None, "1-r48"), (None, "1-staged"),
-                                            (4096, "1-staged"), (4096, "1-staged-ustride"), (4096, "1-staged-pairs"),
-                                            (None, "1-staged-pairs")])
+                                            (4096, "1-staged")])
 def test_cuda_count_inliers_streamed_matches_blocked(p, target, variant, monkeypatch):
     # 1001 poses: one pose per group (default target) or 64 per group with a partial last one (target 4096);
     # 70001 points: byte stores and a partial last quad; warps of 32 lanes sum the counts
