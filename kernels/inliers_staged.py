@@ -15,14 +15,14 @@ per-pose bookkeeping is cut too:
 - a build with the mask and one without it (``STAGED_KERNELS``) keep the store and its run-time switch out
   of the loop that has none.
 
-Timed and gone (H200, 100k poses x 4096, GPU time; bench/RESULTS.md runs 22-26): byte-wise warp sums of the
-mask words instead of a popcount per pose tied (0.335 ms), poses in pairs lost (0.364), two quads per thread
-lost (0.385: 80 registers), and a pose's rows and mask word indexed from its place in the group lost (0.370,
-against 0.335 for the running handle and pointer here, though ~2 SASS instructions shorter per pose); taking
-a pose's warp sum in the next step tied (0.336); a 48-register cap (10 blocks per SM, spills outside the
-loop) lost (0.373, run 27); every lane's mask pointer advancing (no per-pose select of the stride) lost
-(0.370), and two poses per step with both poses' rows and tests first lost (0.382, run 28). The timings of this loop swing by ~10 % with how ptxas
-schedules it (0.335-0.338 or 0.370 for builds a few instructions apart), so keep changes to it measured.
+Timed and gone (H200, 100k poses x 4096, GPU time; bench/RESULTS.md runs 22-28), against 0.335 ms for this
+loop: byte-wise warp sums of the mask words instead of a popcount per pose (0.335, tied); poses in pairs with
+those sums (0.364); two quads per thread (0.385: 80 registers); a pose's rows and mask word indexed from its
+place in the group (0.370, though ~2 SASS instructions shorter per pose); the warp sum taken in the next
+step (0.336, tied); a 48-register cap (0.373: 10 blocks per SM, spills outside the loop); every lane's mask
+pointer advancing, no per-pose select of the stride (0.370); two poses per step, both poses' rows and tests
+first (0.382). The timings of this loop swing by ~10 % with how ptxas schedules it (0.335-0.338 or
+0.370-0.373 for builds a few instructions apart), so keep changes to it measured on a GPU.
 
 Packed masks only (P % 4 == 0) or no mask; the binding takes the read-ahead kernel for byte-wise masks. On the
 CPU ``warp_width`` is 1: a thread is its own warp, reads the pose rows in place and adds its own count.
@@ -154,7 +154,7 @@ def _staged_kernel(write_mask: bool):
         c_end = wp.min(c_begin + poses_per_group, num_poses)
         if check != 0:
             check_group_pose(rot, trans, c_begin, c_end, i, threads_per_group, flags)
-        # (this loop is the one timed in runs 24-26, line for line: see the module docstring)
+        # (this loop is the one timed in runs 24-28, line for line: see the module docstring)
         store = i < num_quads
         ptr = wp.uint64(0)
         stride = wp.uint64(0)
