@@ -114,7 +114,9 @@ def pairwise_add(R, t, model_points, symmetric: bool = False, *, backend: str | 
     Args:
         R: (C, 3, 3) rotations, t: (C, 3); model_points: (P >= 1, 3); one float dtype and device.
     Returns:
-        (C, C) in that dtype. Not differentiable.
+        (C, C) in that dtype. Not differentiable. For float32 ADD the Warp backend expands each pair's squared
+        distance (the rotation-axis or the general quadratic form, ``bindings.poses.ADD_AXIS``): within ~3e-6
+        relative of the float64 definition, and bitwise symmetric.
     """
     R, t = _poses(R, t, finite=False)
     points = _model_points(model_points, R.dtype, R.device, finite=False)
