@@ -93,7 +93,8 @@ VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False},
             "warp-staged-b64": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged",
                                 "STAGED_LANES": 64},
             "warp-add-quad": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": False, "ADD_AXIS": False},
-            "warp-add-quad-b128": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": False, "ADD_BLOCK_DIM": 128, "ADD_AXIS": False},
+            "warp-add-quad-b128": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": False, "ADD_BLOCK_DIM": 128,
+                                   "ADD_AXIS": False},
             "warp-add-quad-shfl-first": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": "first-lane", "ADD_AXIS": False},
             "warp-add-axis": {"ADD_QUAD": True, "ADD_AXIS": True},
             "warp-add-axis-b128": {"ADD_QUAD": True, "ADD_AXIS": True, "ADD_BLOCK_DIM": 128},
@@ -101,7 +102,8 @@ VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False},
             "warp-add-split": {"ADD_QUAD": False},
             "warp-add-quad-p2": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": False, "ADD_QUAD_POINTS": 2, "ADD_AXIS": False},
             "warp-add-quad-shfl": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": True, "ADD_AXIS": False},
-            "warp-add-quad-shfl-p2": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": True, "ADD_QUAD_POINTS": 2, "ADD_AXIS": False}}
+            "warp-add-quad-shfl-p2": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": True, "ADD_QUAD_POINTS": 2,
+                                      "ADD_AXIS": False}}
 
 
 def _variant_call(backend, fn):

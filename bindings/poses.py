@@ -8,7 +8,8 @@ from __future__ import annotations
 import torch
 import warp as wp
 
-from miretr_fast.kernels import add_axis as kaa, add_tiled as kat, inliers_mma as km, inliers_staged as kst, inliers_streamed as ks
+from miretr_fast.kernels import add_axis as kaa, add_tiled as kat, inliers_mma as km
+from miretr_fast.kernels import inliers_staged as kst, inliers_streamed as ks
 from miretr_fast.kernels import pairwise_add as kpa
 from miretr_fast.kernels import poses as k
 from . import runtime
