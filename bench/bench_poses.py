@@ -61,11 +61,9 @@ def _inlier_backends(device):
 # partial sums and the mirrored mean; they lost in run 17), the staged counting kernel (kernels.inliers_staged:
 # "warp-staged-b128", "-b64": blocks of 128 / 64 threads, the default since run 22 is "-b128"; the A/B builds
 # of runs 23-27 are gone, their numbers are in RESULTS.md) and
-# the quadratic-form ADD (every lane forming all four pairs' forms: "warp-add-quad", the float32 default of
-# runs 21-22; "-b128"; "-p2": two points per lane and step; "-shfl", the default of run 23, "-shfl-p2":
-# the pairs' forms shuffled from four lanes, which store their own means; "-shfl-first": the first lane
-# stores all four, as timed in run 22; the rotation-axis form, kernels.add_axis, the default since run 24:
-# "warp-add-axis", "-b128", "-b512"; the split kernels, CUDA's path before: "warp-add-split"); "warp-x1" and
+# the quadratic-form ADD ("warp-add-quad"; its other builds lost in runs 20-24 and are gone, their labels with
+# them), the rotation-axis form, kernels.add_axis, the default since run 24: "warp-add-axis", "-b128", "-b512";
+# the split kernels, CUDA's path before: "warp-add-split"); "warp-x1" and
 # "warp-add-b128" lost in runs 15-16 and are left out (their labels still work)
 VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False},
             "warp-stream": {"STREAMED": True, "STREAM_QUADS": 2, "STREAM_READ_AHEAD": True},
@@ -92,18 +90,11 @@ VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False},
                                  "STAGED_LANES": 128},
             "warp-staged-b64": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged",
                                 "STAGED_LANES": 64},
-            "warp-add-quad": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": False, "ADD_AXIS": False},
-            "warp-add-quad-b128": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": False, "ADD_BLOCK_DIM": 128,
-                                   "ADD_AXIS": False},
-            "warp-add-quad-shfl-first": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": "first-lane", "ADD_AXIS": False},
+            "warp-add-quad": {"ADD_QUAD": True, "ADD_AXIS": False},
             "warp-add-axis": {"ADD_QUAD": True, "ADD_AXIS": True},
             "warp-add-axis-b128": {"ADD_QUAD": True, "ADD_AXIS": True, "ADD_BLOCK_DIM": 128},
             "warp-add-axis-b512": {"ADD_QUAD": True, "ADD_AXIS": True, "ADD_BLOCK_DIM": 512},
-            "warp-add-split": {"ADD_QUAD": False},
-            "warp-add-quad-p2": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": False, "ADD_QUAD_POINTS": 2, "ADD_AXIS": False},
-            "warp-add-quad-shfl": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": True, "ADD_AXIS": False},
-            "warp-add-quad-shfl-p2": {"ADD_QUAD": True, "ADD_QUAD_SHUFFLED": True, "ADD_QUAD_POINTS": 2,
-                                      "ADD_AXIS": False}}
+            "warp-add-split": {"ADD_QUAD": False}}
 
 
 def _variant_call(backend, fn):
@@ -137,7 +128,7 @@ def test_count_inliers(benchmark, backend, c, device):
 def _add_params():
     # ADD-S is O(C^2 P^2): CUDA only (on CPU it would take minutes per call)
     return [(b, d, s) for s in (False, True) for d in device_params(cpu_ok=not s)
-            for b in _backends(d) + (("warp-add-split", "warp-add-quad", "warp-add-quad-shfl", "warp-add-axis-b512")
+            for b in _backends(d) + (("warp-add-split", "warp-add-quad", "warp-add-axis-b512")
                                      if d == "cuda" and not s else ())]
 
 

@@ -34,24 +34,14 @@ ADD_BLOCK_DIM = 256
 # the thread-per-pair kernel over all C^2 pairs), not on CUDA until a GPU measures it (bench label "warp-add-fused"); True / False:
 # on every device / never.
 ADD_FUSED = None
-# The one-launch ADD with each pair's squared distance as a quadratic form in the point (float32:
-# kernels.pairwise_add.pose_add_quad4, 9 FMAs per pair and point instead of 12 ops; bench label
-# "warp-add-quad"): True (the default) takes it for float32 on every device, in place of the other pairwise
-# ADD kernels; False never. Runs 20-21 (H200, 256 poses x 2048 points, GPU time): 0.0579 / 0.0582 ms against
-# 0.0743 / 0.0741 for the split kernels (the CUDA path before) and 0.068 for "warp-add-fused-b128". 2-core
-# EPYC: 119-161 ms against 286-304 for the 4-pair kernel.
+# The one-launch ADD with each pair's squared distance expanded in the point (float32: True, the default,
+# takes it on every device in place of the other pairwise ADD kernels; False never): the rotation-axis form
+# below, or with ADD_AXIS False the general quadratic form (kernels.pairwise_add.pose_add_quad4, 9 FMAs per
+# pair and point instead of 12 ops, each lane forming one pair's form and the warp shuffling it; bench label
+# "warp-add-quad"). H200, 256 poses x 2048 points, GPU time: the quadratic form 0.0499 ms in runs 23-24
+# against 0.0741 for the split kernels, CUDA's path before run 21; 2-core EPYC 99-104 ms against 286-304 for
+# the 4-pair kernel. The quadratic form's other builds lost and are gone (kernels.pairwise_add.pose_add_quad4).
 ADD_QUAD = True
-# Model points per lane and step of the quadratic-form ADD (2: kernels.pairwise_add.pose_add_quad4_pairs, bench
-# label "warp-add-quad-p2"; not yet timed on a GPU).
-ADD_QUAD_POINTS = 1
-# Lane j forms pair k0 + j % 4's quadratic form and the warp shuffles it (kernels.pairwise_add.
-# pose_add_quad4_shuffled, "_shuffled_pairs" with ADD_QUAD_POINTS 2; bench labels "warp-add-quad-shfl",
-# "-shfl-p2"), and lanes 0 .. 3 store their own pair's mean; "first-lane": the first lane inverts and stores
-# all four (label "warp-add-quad-shfl-first"); False: every lane forms all four ("warp-add-quad"). Run 22
-# (H200, 256 poses x 2048 points, GPU time): "first-lane" 0.0537 ms against 0.0575 for False, 0.0554 for
-# "-shfl-p2" and 0.0618 for "-p2"; runs 23-24: True 0.0499 / 0.0499 against 0.0538 / 0.0541 for "first-lane".
-# (With ADD_AXIS the axis-form kernel runs instead, its fallback the shuffled quadratic form.)
-ADD_QUAD_SHUFFLED = True
 # Pairwise ADD with each pair's squared distance in its rotation-axis form where the pair's rotations allow it
 # (float32: kernels.add_axis.pose_add_axis4, 8 FMAs per pair and point on |x|^2 instead of 9 on 9 monomials; a
 # warp whose four pairs are too close to identity for the form falls back to the quadratic form): True (the
@@ -443,13 +433,7 @@ def _distance(rot_a, trans_a, rot_b, trans_b, points, symmetric: bool, pairwise:
         width = 32 if device.type == "cuda" else 1
         tri = c * (c - 1) // 2
         warps = max(-(-tri // kpa.PAIRS_PER_WARP), -(-c // width))  # every diagonal entry has a thread
-        shuffled = ADD_QUAD_SHUFFLED if isinstance(ADD_QUAD_SHUFFLED, str) else bool(ADD_QUAD_SHUFFLED)
-        kernel = kpa.QUAD_KERNELS.get((ADD_QUAD_POINTS, shuffled)) if quad else kpa.pose_add_warp4
-        if quad and ADD_AXIS:
-            kernel = kaa.pose_add_axis4
-        if kernel is None:
-            raise ValueError(f"no quadratic-form ADD kernel for ADD_QUAD_POINTS={ADD_QUAD_POINTS}, ADD_QUAD_SHUFFLED="
-                             f"{ADD_QUAD_SHUFFLED!r} (built: {sorted(kpa.QUAD_KERNELS, key=str)})")
+        kernel = (kaa.pose_add_axis4 if ADD_AXIS else kpa.pose_add_quad4) if quad else kpa.pose_add_warp4
         runtime.launch(kernel, warps * width, [poses[0], poses[1], poses[4], c, tri, width, a(out)], device,
                        block_dim=ADD_BLOCK_DIM)
     elif not symmetric and device.type == "cpu" and not SPLIT_ADD_ON_CPU:

@@ -12,8 +12,9 @@ which perturbs M by ~1e-7 absolute, a large relative error when the pair's rotat
 small). So each pair's form is checked: n' n'^T is read off k I - M and the form is used only when the rest,
 |M - (k I - n' n'^T)|_F, is at most ``AXIS_TOLERANCE`` * k (so its effect on a squared distance stays below
 ~2e-6 of k |x|^2); a warp takes the axis loop when all of its four pairs pass, else the general quadratic
-form's loop (exact for any matrices). Layout, launch and stores are those of the shuffled quadratic-form
-kernel (:mod:`kernels.pairwise_add`): lane j forms pair k0 + j % 4 and the warp shuffles the coefficients.
+form's loop (exact for any matrices). Layout, launch and stores are those of the quadratic-form kernel
+(:func:`kernels.pairwise_add.pose_add_quad4`): lane j forms pair k0 + j % 4 and the warp shuffles the
+coefficients.
 """
 import warp as wp
 
@@ -166,7 +167,8 @@ def pose_add_axis4(
         s1 += r1
         s2 += r2
         s3 += r3
-    else:
+    else:  # (kernels.pairwise_add.shuffled_quad_sums inline: called here, it moves ptxas's schedule of the axis
+        # loop above away from the one timed in runs 26-27)
         sq, cr, li, c = quad_form(dr, dt)
         sq0, cr0, li0, c0 = warp_pair_form(rot, trans, k0, 0, last, num_poses, warp_width, sq, cr, li, c)
         sq1, cr1, li1, c1 = warp_pair_form(rot, trans, k0, 1, last, num_poses, warp_width, sq, cr, li, c)

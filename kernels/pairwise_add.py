@@ -9,6 +9,9 @@ equal. Thread ``i < C`` writes the zero diagonal entry (i, i). No partial-sum bu
 (``kernels.poses.pose_add_split4`` + ``mean_columns_mirrored`` write and re-read C^2 / 2 * P / 64 partial sums).
 
 On the CPU ``warp_width`` is 1: a thread is its own warp and walks all points of its 4 pairs.
+
+This module also holds the general quadratic form of a pair's squared distance (:func:`quad_form`,
+:func:`shuffled_quad_sums`) and the shuffles and stores of the float32 kernels in :mod:`kernels.add_axis`.
 """
 from typing import Any
 
@@ -67,14 +70,17 @@ def store_mirrored(out: wp.array(dtype=Any), k: int, num_poses: int, value: Any)
 
 
 @wp.func
+def warp_means4(count: Any, s0: Any, s1: Any, s2: Any, s3: Any):
+    """The warp sums of the lanes' s0 .. s3 (:func:`warp_sum`), each divided by ``count``."""
+    return warp_sum(s0) / count, warp_sum(s1) / count, warp_sum(s2) / count, warp_sum(s3) / count
+
+
+@wp.func
 def store_means4(out: wp.array(dtype=Any), k0: int, last: int, num_poses: int, lane: int, count: Any, s0: Any,
                  s1: Any, s2: Any, s3: Any):
     """The means of upper-triangle pairs k0 .. k0 + 3 (those <= ``last``) from the lanes' sums s0 .. s3 (a
     warp sum each; every lane calls it), stored mirrored by the first lane."""
-    m0 = warp_sum(s0) / count
-    m1 = warp_sum(s1) / count
-    m2 = warp_sum(s2) / count
-    m3 = warp_sum(s3) / count
+    m0, m1, m2, m3 = warp_means4(count, s0, s1, s2, s3)
     if lane == 0:
         store_mirrored(out, k0, num_poses, m0)
         if k0 + 1 <= last:
@@ -200,14 +206,40 @@ def warp_pair_form(rot: wp.array(dtype=wp.mat33f), trans: wp.array(dtype=wp.vec3
 
 
 @wp.func
+def shuffled_quad_sums(rot: wp.array(dtype=wp.mat33f), trans: wp.array(dtype=wp.vec3f),
+                       points: wp.array(dtype=wp.vec3f), k0: int, last: int, num_poses: int, warp_width: int,
+                       lane: int, dr: wp.mat33f, dt: wp.vec3f):
+    """The running sums of |dr x + dt| over the lane's points (lane, lane + W, ...; W = ``warp_width``) for
+    upper-triangle pairs k0 .. k0 + 3 in the quadratic form (:func:`quad_form`): lane j forms pair k0 + j % 4's
+    form from its ``dr``, ``dt`` and the warp shuffles it (:func:`warp_pair_form`); per pair and point 9 FMAs
+    on the point's monomials, formed once per point. Rounding in the expanded form is relative to the pair's
+    scale (|dr| |x| + |dt|)^2, so a point whose distance is near 0 gets up to ~sqrt(2^-23) of that scale; over
+    a mean of many points the error stays ~1e-6 relative."""
+    sq, cr, li, c = quad_form(dr, dt)
+    sq0, cr0, li0, c0 = warp_pair_form(rot, trans, k0, 0, last, num_poses, warp_width, sq, cr, li, c)
+    sq1, cr1, li1, c1 = warp_pair_form(rot, trans, k0, 1, last, num_poses, warp_width, sq, cr, li, c)
+    sq2, cr2, li2, c2 = warp_pair_form(rot, trans, k0, 2, last, num_poses, warp_width, sq, cr, li, c)
+    sq3, cr3, li3, c3 = warp_pair_form(rot, trans, k0, 3, last, num_poses, warp_width, sq, cr, li, c)
+    s0 = float(0.0)
+    s1 = float(0.0)
+    s2 = float(0.0)
+    s3 = float(0.0)
+    for p in range(lane, points.shape[0], warp_width):
+        x = point_at(points, p)
+        xx, xc = monomials_of(x)
+        s0 += quad_length(sq0, cr0, li0, c0, x, xx, xc)
+        s1 += quad_length(sq1, cr1, li1, c1, x, xx, xc)
+        s2 += quad_length(sq2, cr2, li2, c2, x, xx, xc)
+        s3 += quad_length(sq3, cr3, li3, c3, x, xx, xc)
+    return s0, s1, s2, s3
+
+
+@wp.func
 def store_own_mean(out: wp.array(dtype=wp.float32), k0: int, last: int, num_poses: int, lane: int, a: int, b: int,
                    count: wp.float32, s0: wp.float32, s1: wp.float32, s2: wp.float32, s3: wp.float32):
     """:func:`store_means4` on CUDA when lane j (j < 4) formed pair k0 + j = (a, b) itself: the warp sums, then
     lanes 0 .. 3 store their own pair's mean at once (no upper-triangle inversion after the loop)."""
-    m0 = warp_sum(s0) / count
-    m1 = warp_sum(s1) / count
-    m2 = warp_sum(s2) / count
-    m3 = warp_sum(s3) / count
+    m0, m1, m2, m3 = warp_means4(count, s0, s1, s2, s3)
     if lane < PAIRS_PER_WARP and k0 + lane <= last:
         m = m0
         if lane == 1:
@@ -226,100 +258,39 @@ def monomials_of(x: wp.vec3f):
     return wp.cw_mul(x, x), wp.vec3f(x[0] * x[1], x[0] * x[2], x[1] * x[2])
 
 
-def _quad_kernel(points_per_step: int = 1, shuffled: bool = False, lane_stores: bool = True):
-    """The quadratic-form ADD kernel. ``points_per_step`` 2: a lane takes points p and p + W per step (W =
-    ``warp_width``; half the loop overhead, two independent FMA chains per pair), then a one-point tail;
-    ``shuffled``: lane j forms pair k0 + j % 4's quadratic form and the warp shuffles the 40 values, instead of
-    every lane forming all four (~760 PTX instructions before the loop, float64 triangle inversions included,
-    against ~3,800 in it at 2048 points). Reading the point monomials from a first launch instead of forming
-    them in the loop lost in runs 20-21 (0.0698 against 0.0579 ms) and was removed. ``lane_stores`` (shuffled
-    builds): lanes 0 .. 3 store their own pair's mean with the (a, b) they inverted before the loop, instead of
-    the first lane inverting all four again after it (~550 of the ~4,700 SASS instructions a lane runs)."""
-    if points_per_step not in (1, 2):
-        raise ValueError("built: one or two points per step")
+# capped at 64 registers (ptxas sm_90: 64; 32 warps per SM)
+@wp.kernel(enable_backward=False, cuda_max_registers=64)
+def pose_add_quad4(
+    rot: wp.array(dtype=wp.mat33f),
+    trans: wp.array(dtype=wp.vec3f),
+    points: wp.array(dtype=wp.vec3f),
+    num_poses: int,
+    num_pairs: int,
+    warp_width: int,
+    out: wp.array(dtype=wp.float32),
+):
+    """:func:`pose_add_warp4` (same layout and launch) for float32 with each pair's |dr x + dt|^2 as a quadratic
+    form in the point (:func:`shuffled_quad_sums`); lanes 0 .. 3 store their own pairs' means. Float64 keeps
+    the direct form; the float32 default is the axis form (:mod:`kernels.add_axis`), whose fallback this is.
 
-    # capped at 64 registers (ptxas sm_90: 64 for one point per step; 32 warps per SM)
-    @wp.kernel(module="unique", enable_backward=False, cuda_max_registers=64)
-    def pose_add_quad4(
-        rot: wp.array(dtype=wp.mat33f),
-        trans: wp.array(dtype=wp.vec3f),
-        points: wp.array(dtype=wp.vec3f),
-        num_poses: int,
-        num_pairs: int,
-        warp_width: int,
-        out: wp.array(dtype=wp.float32),
-    ):
-        """:func:`pose_add_warp4` (same layout and launch) for float32 with each pair's |dr x + dt|^2 as a
-        quadratic form in the point (:func:`quad_form`): per pair and point 9 FMAs on the point's monomials,
-        which a lane forms once per point for its 4 pairs, instead of the 12 ops of dr x + dt and
-        its norm. Rounding in the expanded form is relative to the pair's scale (|dr| |x| + |dt|)^2, so a
-        point whose distance is near 0 gets up to ~sqrt(2^-23) of that scale; over a mean of many points the
-        error stays ~1e-6 relative (float32 only; float64 keeps the direct form)."""
-        tid = wp.tid()
-        if tid < num_poses:
-            out[tid * num_poses + tid] = 0.0
-        w = tid // warp_width
-        lane = tid - w * warp_width
-        k0 = PAIRS_PER_WARP * w
-        if k0 >= num_pairs:  # warp-uniform
-            return
-        last = num_pairs - 1
-        if wp.static(shuffled):
-            pa, pb = tri_pair(wp.min(k0 + lane % PAIRS_PER_WARP, last), num_poses)  # the lane's own pair
-            sq, cr, li, c = quad_form(rot[pa] - rot[pb], trans[pa] - trans[pb])
-            sq0, cr0, li0, c0 = warp_pair_form(rot, trans, k0, 0, last, num_poses, warp_width, sq, cr, li, c)
-            sq1, cr1, li1, c1 = warp_pair_form(rot, trans, k0, 1, last, num_poses, warp_width, sq, cr, li, c)
-            sq2, cr2, li2, c2 = warp_pair_form(rot, trans, k0, 2, last, num_poses, warp_width, sq, cr, li, c)
-            sq3, cr3, li3, c3 = warp_pair_form(rot, trans, k0, 3, last, num_poses, warp_width, sq, cr, li, c)
-        else:
-            dr0, dt0, dr1, dt1, dr2, dt2, dr3, dt3 = pair_deltas4(rot, trans, k0, last, num_poses)
-            sq0, cr0, li0, c0 = quad_form(dr0, dt0)
-            sq1, cr1, li1, c1 = quad_form(dr1, dt1)
-            sq2, cr2, li2, c2 = quad_form(dr2, dt2)
-            sq3, cr3, li3, c3 = quad_form(dr3, dt3)
-        n = points.shape[0]
-        s0 = float(0.0)
-        s1 = float(0.0)
-        s2 = float(0.0)
-        s3 = float(0.0)
-        tail = lane
-        if wp.static(points_per_step == 2):
-            step = 2 * warp_width
-            full = n - n % step
-            tail = full + lane
-            for p in range(lane, full, step):
-                xa = point_at(points, p)
-                xb = point_at(points, p + warp_width)
-                xxa, xca = monomials_of(xa)
-                xxb, xcb = monomials_of(xb)
-                s0 += quad_length(sq0, cr0, li0, c0, xa, xxa, xca) + quad_length(sq0, cr0, li0, c0, xb, xxb, xcb)
-                s1 += quad_length(sq1, cr1, li1, c1, xa, xxa, xca) + quad_length(sq1, cr1, li1, c1, xb, xxb, xcb)
-                s2 += quad_length(sq2, cr2, li2, c2, xa, xxa, xca) + quad_length(sq2, cr2, li2, c2, xb, xxb, xcb)
-                s3 += quad_length(sq3, cr3, li3, c3, xa, xxa, xca) + quad_length(sq3, cr3, li3, c3, xb, xxb, xcb)
-        for p in range(tail, n, warp_width):
-            x = point_at(points, p)
-            xx, xc = monomials_of(x)
-            s0 += quad_length(sq0, cr0, li0, c0, x, xx, xc)
-            s1 += quad_length(sq1, cr1, li1, c1, x, xx, xc)
-            s2 += quad_length(sq2, cr2, li2, c2, x, xx, xc)
-            s3 += quad_length(sq3, cr3, li3, c3, x, xx, xc)
-        if wp.static(shuffled and lane_stores):
-            if warp_width == 1:  # the CPU: a thread is its own warp and formed all four pairs
-                store_means4(out, k0, last, num_poses, lane, float(n), s0, s1, s2, s3)
-            else:
-                store_own_mean(out, k0, last, num_poses, lane, pa, pb, float(n), s0, s1, s2, s3)
-        else:
-            store_means4(out, k0, last, num_poses, lane, float(n), s0, s1, s2, s3)
-
-    return pose_add_quad4
-
-
-pose_add_quad4 = _quad_kernel()
-pose_add_quad4_pairs = _quad_kernel(points_per_step=2)
-pose_add_quad4_shuffled = _quad_kernel(shuffled=True)
-pose_add_quad4_shuffled_pairs = _quad_kernel(points_per_step=2, shuffled=True)
-pose_add_quad4_shuffled_first_lane = _quad_kernel(shuffled=True, lane_stores=False)
-#: The quadratic-form ADD kernels by (points per step, shuffled: False, True, or "first-lane" for the shuffled
-#: build whose first lane stores all four means).
-QUAD_KERNELS = {(1, False): pose_add_quad4, (2, False): pose_add_quad4_pairs, (1, True): pose_add_quad4_shuffled,
-                (2, True): pose_add_quad4_shuffled_pairs, (1, "first-lane"): pose_add_quad4_shuffled_first_lane}
+    Timed and gone (H200, 256 poses x 2048 points; bench/RESULTS.md runs 20-24), against 0.0499 ms for this
+    kernel: every lane forming all four pairs' forms (0.0575), two points per lane and step (0.0618; with the
+    shuffled forms 0.0554), the first lane storing all four means (0.0538), the point monomials from a first
+    launch (0.0698)."""
+    tid = wp.tid()
+    if tid < num_poses:
+        out[tid * num_poses + tid] = 0.0
+    w = tid // warp_width
+    lane = tid - w * warp_width
+    k0 = PAIRS_PER_WARP * w
+    if k0 >= num_pairs:  # warp-uniform
+        return
+    last = num_pairs - 1
+    pa, pb = tri_pair(wp.min(k0 + lane % PAIRS_PER_WARP, last), num_poses)  # the lane's own pair
+    s0, s1, s2, s3 = shuffled_quad_sums(rot, trans, points, k0, last, num_poses, warp_width, lane,
+                                        rot[pa] - rot[pb], trans[pa] - trans[pb])
+    count = float(points.shape[0])
+    if warp_width == 1:  # the CPU: a thread is its own warp and formed all four pairs
+        store_means4(out, k0, last, num_poses, lane, count, s0, s1, s2, s3)
+    else:
+        store_own_mean(out, k0, last, num_poses, lane, pa, pb, count, s0, s1, s2, s3)

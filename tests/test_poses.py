@@ -326,21 +326,19 @@ def test_tiled_add_matches_float64(num_poses, num_points, target, full, monkeypa
     torch.testing.assert_close(got.double(), want, rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize("points_per_step,shuffled", [(1, False), (2, False), (1, True), (2, True), (1, "first-lane"),
-                                                     (1, "axis")])
+@pytest.mark.parametrize("axis", [False, True])
 @pytest.mark.parametrize("num_poses,num_points", [(1, 10), (2, 5), (3, 1), (9, 150), (70, 203), (100, 2048)])
-def test_quad_add_matches_float64(num_poses, num_points, points_per_step, shuffled, monkeypatch):
-    """The quadratic-form ADD (kernels.pairwise_add.pose_add_quad4, float32) against the float64 definition:
-    pair counts that are not a multiple of 4, fewer pair groups than poses (the zero diagonal still written),
-    exactly symmetric; also near-identical poses (tiny ADD: the expanded form's rounding is relative to the
-    pair's own scale) and poses far from the origin; float64 input keeps the direct kernel."""
+def test_quad_add_matches_float64(num_poses, num_points, axis, monkeypatch):
+    """The expanded-form ADD kernels (float32: kernels.pairwise_add.pose_add_quad4, the quadratic form, and
+    kernels.add_axis.pose_add_axis4, the axis form) against the float64 definition: pair counts that are not a
+    multiple of 4, fewer pair groups than poses (the zero diagonal still written), exactly symmetric; also
+    near-identical poses (tiny ADD: the expanded form's rounding is relative to the pair's own scale; the axis
+    kernel's quadratic fallback) and poses far from the origin; float64 input keeps the direct kernel. On the
+    CPU a thread forms all four pairs' forms itself."""
     from miretr_fast.bindings import poses as binding
 
     monkeypatch.setattr(binding, "ADD_QUAD", True)
-    monkeypatch.setattr(binding, "ADD_QUAD_POINTS", points_per_step)  # 2: a tail on the CPU (W = 1) when P is odd
-    axis = shuffled == "axis"
-    monkeypatch.setattr(binding, "ADD_QUAD_SHUFFLED", not axis and shuffled)  # the CPU forms all four pairs in
-    monkeypatch.setattr(binding, "ADD_AXIS", axis)  # each thread
+    monkeypatch.setattr(binding, "ADD_AXIS", axis)
     rot, trans = _poses(num_poses, 15)
     pts = torch.randn(num_points, 3, generator=torch.Generator().manual_seed(7), dtype=torch.float64)
     near = torch.tensor(Rotation.from_rotvec(1e-3 * np.random.default_rng(3).normal(size=(num_poses, 3)))
@@ -413,21 +411,13 @@ def test_tiled_add_layout(monkeypatch):
 @pytest.mark.cuda
 @pytest.mark.parametrize("fused_add,tiled_add,quad_add", [(False, False, False), (True, False, False),
                                                            (False, True, False), (False, False, True),
-                                                           (False, False, "p2"),
-                                                           (False, False, "shuffled"), (False, False, "shuffled-p2"),
-                                                           (False, False, "first-lane"), (False, False, "axis")])
+                                                           (False, False, "axis")])
 def test_cuda_pose_kernels_match_reference(fused_add, tiled_add, quad_add, monkeypatch):
     from miretr_fast.bindings import poses as binding
 
-    if quad_add is True:
-        monkeypatch.setattr(binding, "ADD_QUAD_SHUFFLED", False)  # every lane forms all four pairs
     # kernels.add_axis only for "axis" (its quadratic-form fallback: the near-identical poses below)
     monkeypatch.setattr(binding, "ADD_AXIS", quad_add == "axis")
-    if quad_add in ("p2", "shuffled", "shuffled-p2", "first-lane", "axis"):  # the quadratic form's other builds
-        monkeypatch.setattr(binding, "ADD_QUAD_POINTS", 2 if quad_add.endswith("p2") else 1)
-        monkeypatch.setattr(binding, "ADD_QUAD_SHUFFLED", "first-lane" if quad_add == "first-lane"
-                            else quad_add.startswith("shuffled"))
-        quad_add = True
+    quad_add = bool(quad_add)
     monkeypatch.setattr(binding, "ADD_FUSED", fused_add)
     monkeypatch.setattr(binding, "ADD_TILED", tiled_add)
     monkeypatch.setattr(binding, "ADD_QUAD", quad_add)
