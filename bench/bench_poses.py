@@ -40,11 +40,13 @@ def _backends(device):
 
 
 def _inlier_backends(device):
-    # the default (from 10k poses on CUDA the staged kernel, kernels.inliers_staged, since run 22) beside the
-    # default before it (the one-quad streamed kernel with its read-ahead, "warp-stream1"); the tensor-core
+    # the default (from 10k poses on CUDA the staged kernel, kernels.inliers_staged, since run 22; its tally of
+    # the lanes' counts since run 29) beside the staged kernel's warp reduction per pose (runs 22-28:
+    # "warp-staged-redux") and the default before it (the one-quad streamed kernel with its read-ahead,
+    # "warp-stream1"); the tensor-core
     # kernels ("warp-mma*", run 17), the other streamed variants, "warp-wide", "warp-x4" and "warp-legacy" lost
     # at every size of runs 12-27 and are left out (their labels still work)
-    cuda = ("torch", "warp", "warp-stream1")
+    cuda = ("torch", "warp", "warp-staged-redux", "warp-stream1")
     return cuda if device == "cuda" else ("torch", "warp")
 
 
@@ -59,7 +61,8 @@ def _inlier_backends(device):
 # chunks; "-emulated": the same layout, the MMA elements computed from the arrays), and the tiled ADD from posed points
 # (kernels.add_tiled: "warp-add-tiled", about 528 blocks; "-t1k": 1056; "-t264": 264; "-tri": the upper-triangle
 # partial sums and the mirrored mean; they lost in run 17), the staged counting kernel (kernels.inliers_staged:
-# "warp-staged-b128", "-b64": blocks of 128 / 64 threads, the default since run 22 is "-b128"; the A/B builds
+# "warp-staged-b128", "-b64": blocks of 128 / 64 threads, the default since run 22 is "-b128"; "-redux": a warp
+# reduction per pose instead of the tally, the default of runs 22-28; the A/B builds
 # of runs 23-27 are gone, their numbers are in RESULTS.md) and
 # the quadratic-form ADD ("warp-add-quad"; its other builds lost in runs 20-24 and are gone, their labels with
 # them), the rotation-axis form, kernels.add_axis, the default since run 24: "warp-add-axis", "-b128", "-b512";
@@ -90,6 +93,8 @@ VARIANTS = {"warp-x4": {"WIDE": False, "STREAMED": False},
                                  "STAGED_LANES": 128},
             "warp-staged-b64": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged",
                                 "STAGED_LANES": 64},
+            "warp-staged-redux": {"STREAMED": True, "STREAM_QUADS": 1, "STREAM_READ_AHEAD": "staged",
+                                  "STAGED_TALLY": False},
             "warp-add-quad": {"ADD_QUAD": True, "ADD_AXIS": False},
             "warp-add-axis": {"ADD_QUAD": True, "ADD_AXIS": True},
             "warp-add-axis-b128": {"ADD_QUAD": True, "ADD_AXIS": True, "ADD_BLOCK_DIM": 128},

@@ -88,6 +88,32 @@ def next_pose(handle: int) -> int:
     ...
 
 
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+asm volatile("st.global.u32 [%0], %1;" :: "l"(base + off), "r"(w) : "memory");
+#else
+*reinterpret_cast<wp::uint32*>(base + off) = w;
+#endif
+""")
+def store_past(base: wp.uint64, off: wp.uint32, w: wp.uint32):
+    """Stores the mask word ``off`` bytes past ``base``: a 32-bit running offset costs one add per pose less
+    than a running 64-bit pointer, whose update ptxas also copies around the pending store."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+return __shfl_sync(0xffffffffu, x, 0);
+#else
+return x;
+#endif
+""")
+def in_register(x: wp.float32) -> wp.float32:
+    """``x`` (warp-uniform), through a shuffle: held in a register, where ptxas would reload a kernel argument
+    from the constant bank on every step of the loop."""
+    ...
+
+
 @wp.func_native("return (wp::uint64)(words.data + i);")
 def word_pointer(words: wp.array(dtype=wp.int32), i: wp.int64) -> wp.uint64: ...
 
@@ -112,8 +138,59 @@ def staged_word(rows: wp.array(dtype=wp.vec4f), handle: int, x0: wp.vec3f, x1: w
                        x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq)
 
 
-def _staged_kernel(write_mask: bool):
-    """The staged counting kernel, storing the packed mask (``write_mask``) or not (56 registers on sm_90)."""
+@wp.func_native(f"""
+#if defined(__CUDA_ARCH__)
+__shared__ unsigned char tally[{STAGE_WARPS * 32 * 32}];
+return (int)__cvta_generic_to_shared(tally + (threadIdx.x >> 5) * 1024 + lane);
+#else
+return 0;
+#endif
+""")
+def tally_slot(lane: int) -> int:
+    """The shared-memory address of the calling lane's count byte of a chunk's first pose (its warp's 32 x 32
+    byte tally: pose-major, a byte per lane); 0 on the CPU, where no tally is kept."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+asm volatile("st.shared.u8 [%0], %1;" :: "r"(slot), "r"(n) : "memory");
+return 0;
+#else
+return n;
+#endif
+""")
+def deposit(slot: int, n: int) -> int:
+    """Puts the lane's count ``n`` (at most 4) of one pose into its tally byte at ``slot``; returns 0 on CUDA
+    and ``n`` on the CPU (a thread there is its own warp: its count is the pose's sum)."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+const unsigned row = (unsigned)slot - (unsigned)(lane) + 32u * (unsigned)(lane);
+unsigned a0, a1, a2, a3, b0, b1, b2, b3;
+__syncwarp();
+asm volatile("ld.shared.v4.u32 {%0, %1, %2, %3}, [%4];" : "=r"(a0), "=r"(a1), "=r"(a2), "=r"(a3) : "r"(row));
+asm volatile("ld.shared.v4.u32 {%0, %1, %2, %3}, [%4 + 16];" : "=r"(b0), "=r"(b1), "=r"(b2), "=r"(b3) : "r"(row));
+__syncwarp();
+const unsigned s = ((a0 + a1) + (a2 + a3)) + ((b0 + b1) + (b2 + b3));  // bytes: sums of 8 counts <= 32
+return (int)((s * 0x01010101u) >> 24);
+#else
+return mine;
+#endif
+""")
+def tally_total(slot: int, lane: int, mine: int) -> int:
+    """The warp's count of the chunk's ``lane``-th pose from the tally whose lane-0 byte of pose 0 is at
+    ``slot - lane`` (``slot`` from :func:`tally_slot`): the 32 bytes of that pose's row, summed; on the CPU
+    ``mine``."""
+    ...
+
+
+def _staged_kernel(write_mask: bool, tally: bool):
+    """The staged counting kernel, storing the packed mask (``write_mask``) or not (56 registers on sm_90),
+    summing each pose over the warp at once (``tally`` False: one REDUX per pose) or per chunk of 32 poses
+    from a shared-memory tally of the lanes' counts (``tally``: one byte store per pose)."""
 
     @wp.kernel(module="unique", enable_backward=False)
     def count_inliers_staged(
@@ -161,26 +238,53 @@ def _staged_kernel(write_mask: bool):
         if store:
             ptr = word_pointer(mask_words, wp.int64(c_begin) * wp.int64(num_quads) + wp.int64(i))
             stride = wp.uint64(row_bytes)
+        elif wp.static(tally):
+            # the tally build stores unconditionally: the lanes past the last quad (their words are 0) all
+            # write the spare word after the mask
+            ptr = word_pointer(mask_words, wp.int64(num_poses) * wp.int64(num_quads))
+        off = wp.uint32(0)  # the tally build's byte offset of the current pose's word from ptr
+        row_step = wp.uint32(stride)
         base = stage_rows(rows, 3 * c_begin, 3 * (c_end - c_begin), lane)
         handle = base
+        first_slot = int(0)
+        if wp.static(tally):
+            first_slot = tally_slot(lane)
         for chunk in range(c_begin, c_end, warp_width):
             chunk_end = wp.min(chunk + warp_width, c_end)
             target = chunk + lane  # lane j keeps the warp sum of the chunk's j-th pose
             mine = int(0)
-            for c in range(chunk, chunk_end):
-                w = staged_word(rows, handle, x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq)
-                handle = next_pose(handle)
-                if wp.static(write_mask):
-                    if store:
-                        store_at(ptr, w)
-                    ptr += stride  # 0 for the lanes past the last quad
-                s = warp_sum_i32(popcount_u32(w))
-                mine = wp.where(c == target, s, mine)
+            if wp.static(tally):
+                # the loop runs on the tally address, the pose index is not needed (one counter less)
+                slot = first_slot
+                tau_term = in_register(neg_tau_sq)
+                last_slot = first_slot + 32 * (chunk_end - chunk)
+                while slot != last_slot:
+                    w = staged_word(rows, handle, x0, x1, x2, x3, y0, y1, y2, y3, tau_term)
+                    handle = next_pose(handle)
+                    if wp.static(write_mask):
+                        store_past(ptr, off, w)
+                        off += row_step
+                    mine += deposit(slot, popcount_u32(w))
+                    slot += 32
+            else:
+                for c in range(chunk, chunk_end):
+                    w = staged_word(rows, handle, x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq)
+                    handle = next_pose(handle)
+                    if wp.static(write_mask):
+                        if store:
+                            store_at(ptr, w)
+                        ptr += stride  # 0 for the lanes past the last quad
+                    s = warp_sum_i32(popcount_u32(w))
+                    mine = wp.where(c == target, s, mine)
+            if wp.static(tally):
+                mine = tally_total(first_slot, lane, mine)
+                if target >= chunk_end:
+                    mine = 0
             if mine > 0:  # only lanes whose pose is in the chunk got a sum
                 wp.atomic_add(counts, chunk + lane, wp.int64(mine))
 
     return count_inliers_staged
 
 
-#: The staged kernels by whether they store the mask.
-STAGED_KERNELS = {True: _staged_kernel(True), False: _staged_kernel(False)}
+#: The staged kernels by (whether they store the mask, whether they sum through the tally).
+STAGED_KERNELS = {(m, t): _staged_kernel(m, t) for m in (True, False) for t in (True, False)}

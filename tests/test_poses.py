@@ -561,10 +561,11 @@ def test_cuda_count_inliers_wide_matches_blocked_and_legacy(p, monkeypatch):
         ops.count_inliers(rot, trans, bad, ref, 0.1, backend="warp")
 
 
-# the streamed counting kernels (kernels.inliers_streamed.STREAMED_KERNELS) by the bindings' switches:
-# (STREAM_QUADS, STREAM_READ_AHEAD, STREAM_MAX_REGISTERS)
-STREAMED_VARIANTS = {"2": (2, True, None), "1": (1, True, None), "1-direct": (1, False, None),
-                     "1-r48": (1, False, 48), "1-pingpong": (1, "pingpong", None), "1-staged": (1, "staged", None)}
+# the streamed counting kernels (kernels.inliers_streamed.STREAMED_KERNELS, kernels.inliers_staged) by the
+# bindings' switches: (STREAM_QUADS, STREAM_READ_AHEAD, STREAM_MAX_REGISTERS, STAGED_TALLY)
+STREAMED_VARIANTS = {"2": (2, True, None, True), "1": (1, True, None, True), "1-direct": (1, False, None, True),
+                     "1-r48": (1, False, 48, True), "1-pingpong": (1, "pingpong", None, True),
+                     "1-staged": (1, "staged", None, True), "1-staged-redux": (1, "staged", None, False)}
 
 
 def _streamed(fn, monkeypatch, target_threads=None, variant="2"):
@@ -574,7 +575,7 @@ def _streamed(fn, monkeypatch, target_threads=None, variant="2"):
 
     with monkeypatch.context() as m:
         m.setattr(bpo, "STREAMED", True)
-        for name, value in zip(("STREAM_QUADS", "STREAM_READ_AHEAD", "STREAM_MAX_REGISTERS"),
+        for name, value in zip(("STREAM_QUADS", "STREAM_READ_AHEAD", "STREAM_MAX_REGISTERS", "STAGED_TALLY"),
                                STREAMED_VARIANTS[variant]):
             m.setattr(bpo, name, value)
         if target_threads is not None:
@@ -612,6 +613,7 @@ def test_count_inliers_streamed_matches_reference(c, p, target, variant, monkeyp
 
 def test_count_inliers_streamed_layout_and_bad_input(monkeypatch):
     from miretr_fast.bindings import poses as bpo
+    from miretr_fast.kernels import inliers_staged as kst
 
     monkeypatch.setattr(bpo, "STREAM_TARGET_THREADS", 1 << 20)
     monkeypatch.setattr(bpo, "STREAM_MAX_POSES", 64)
@@ -629,8 +631,11 @@ def test_count_inliers_streamed_layout_and_bad_input(monkeypatch):
     with monkeypatch.context() as m:  # more warps per block than the staged kernel's shared memory holds
         m.setattr(bpo, "STAGED_LANES", 256)
         with pytest.raises(ValueError, match="at most 128 threads"):
-            bpo._streamed_kernel("staged", True, torch.device("cuda"))
-        assert bpo._streamed_kernel("staged", False, torch.device("cpu"))[2]  # the CPU: one thread per block
+            bpo._streamed_kernel("staged", True, torch.device("cuda"), 4096)
+        assert bpo._streamed_kernel("staged", False, torch.device("cpu"), 4096)[2]  # the CPU: one thread per block
+    # the tally build takes groups whose mask rows span less than 4 GiB (32-bit store offsets)
+    assert bpo._streamed_kernel("staged", True, torch.device("cuda"), 4096)[0] is kst.STAGED_KERNELS[(True, True)]
+    assert bpo._streamed_kernel("staged", True, torch.device("cuda"), 1 << 26)[0] is kst.STAGED_KERNELS[(True, False)]
     bad = src.clone()
     bad[37, 2] = float("nan")  # in the last quad
     for variant in STREAMED_VARIANTS:
@@ -659,13 +664,15 @@ def test_count_inliers_streamed_checks_every_pose_of_a_group(variant, monkeypatc
 
 
 @pytest.mark.cuda
-@pytest.mark.parametrize("p", [4096, 32640, 70001])
+@pytest.mark.parametrize("p", [4096, 4100, 32640, 70001])
 @pytest.mark.parametrize("target,variant", [(None, "2"), (4096, "2"), (None, "1"), (4096, "1"), (None, "1-direct"),
                                             (4096, "1-direct"), (None, "1-r48"), (None, "1-staged"),
-                                            (4096, "1-staged")])
+                                            (4096, "1-staged"), (None, "1-staged-redux"), (4096, "1-staged-redux")])
 def test_cuda_count_inliers_streamed_matches_blocked(p, target, variant, monkeypatch):
     # 1001 poses: one pose per group (default target) or 64 per group with a partial last one (target 4096);
-    # 70001 points: byte stores and a partial last quad; warps of 32 lanes sum the counts
+    # 4100 points: packed words, 1025 quads, so a group's last warp has lanes past the last quad (the tally
+    # build's spare-word stores); 70001 points: byte stores and a partial last quad; warps of 32 lanes sum the
+    # counts
     rot, trans, src, ref = (x.cuda() for x in _inlier_case(c=1001, p=p, seed=26))
     blocked = _with_blocked(lambda: ops.count_inliers(rot, trans, src, ref, 0.1, return_mask=True, backend="warp"))
     got = _streamed(lambda: ops.count_inliers(rot, trans, src, ref, 0.1, return_mask=True, backend="warp"),
