@@ -12,6 +12,8 @@ with one pose pair per thread as "warp-x1"), and
 set beside the bounds, while the median latency also pays Python, launch and the one validation read.
 """
 
+import os
+
 import pytest
 import torch
 from scipy.spatial.transform import Rotation
@@ -41,12 +43,13 @@ def _backends(device):
 
 def _inlier_backends(device):
     # the default (from 10k poses on CUDA the staged kernel, kernels.inliers_staged, since run 22; its tally of
-    # the lanes' counts since run 29) beside the staged kernel's warp reduction per pose (runs 22-28:
+    # the lanes' counts since run 30) beside the staged kernel's warp reduction per pose (runs 22-28:
     # "warp-staged-redux") and the default before it (the one-quad streamed kernel with its read-ahead,
-    # "warp-stream1"); the tensor-core
+    # "warp-stream1"), and on CUDA the labels of MIRETR_BENCH_EXTRA (comma-separated); the tensor-core
     # kernels ("warp-mma*", run 17), the other streamed variants, "warp-wide", "warp-x4" and "warp-legacy" lost
     # at every size of runs 12-27 and are left out (their labels still work)
-    cuda = ("torch", "warp", "warp-staged-redux", "warp-stream1")
+    extra = tuple(label for label in os.environ.get("MIRETR_BENCH_EXTRA", "").split(",") if label)
+    cuda = ("torch", "warp", "warp-staged-redux", "warp-stream1") + extra
     return cuda if device == "cuda" else ("torch", "warp")
 
 

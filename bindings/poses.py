@@ -102,7 +102,7 @@ STREAM_MAX_REGISTERS = None
 # 0.360; at most 32 * kernels.inliers_staged.STAGE_WARPS).
 STAGED_LANES = 128
 # Whether the staged kernel sums a pose's lane counts per chunk of 32 poses from a shared-memory tally (a byte
-# store per pose) rather than by a warp reduction per pose (False).
+# store per pose; the default since run 30) or by a warp reduction per pose (False: runs 22-28).
 STAGED_TALLY = True
 STREAM_LANES = 256
 STREAM_TARGET_THREADS = 1 << 20
@@ -255,17 +255,15 @@ def stream_layout(c: int, p: int, device: torch.device) -> tuple[int, int, int]:
     return per_group, max(1, min(STREAM_MAX_POSES, poses)), warp_width
 
 
-def _streamed_kernel(read_ahead, return_mask: bool, device: torch.device, p: int):
+def _streamed_kernel(read_ahead, return_mask: bool, device: torch.device):
     """(kernel, threads per block, staged) of the streamed counting kernel the switches name, or, for
-    ``read_ahead`` "staged" with one quad per thread, of the staged one (with the tally when ``STAGED_TALLY``
-    and a group's mask rows span less than 4 GiB: its store offsets are 32-bit)."""
+    ``read_ahead`` "staged" with one quad per thread, of the staged one."""
     if read_ahead == "staged" and STREAM_QUADS == 1:
         lanes = lanes_for(device, STAGED_LANES)
         if device.type == "cuda" and lanes > 32 * kst.STAGE_WARPS:
             raise ValueError(f"the staged counting kernel takes blocks of at most {32 * kst.STAGE_WARPS} threads "
                              f"(STAGED_LANES={STAGED_LANES})")
-        tally = bool(STAGED_TALLY) and p * kst.STAGE_POSES < 2**32
-        return kst.STAGED_KERNELS[(bool(return_mask), tally)], lanes, True
+        return kst.STAGED_KERNELS[(bool(return_mask), bool(STAGED_TALLY))], lanes, True
     kernel = ks.STREAMED_KERNELS.get((STREAM_QUADS, read_ahead, STREAM_MAX_REGISTERS))
     if kernel is None:
         raise ValueError(f"no streamed counting kernel for STREAM_QUADS={STREAM_QUADS}, STREAM_READ_AHEAD="
@@ -284,13 +282,9 @@ def _count_streamed(rot, trans, src, ref, tau: float, return_mask: bool, check: 
         read_ahead = True  # the ping-pong and staged kernels store packed words only
     if read_ahead == "staged" and STREAM_QUADS != 1:
         read_ahead = True  # the staged kernel holds one quad per thread
-    kernel, lanes, staged = _streamed_kernel(read_ahead, return_mask, device, p)
+    kernel, lanes, staged = _streamed_kernel(read_ahead, return_mask, device)
     if staged:
         poses = min(poses, kst.STAGE_POSES)  # the poses a warp's slice of shared memory holds
-        if return_mask and STAGED_TALLY:
-            # the tally build's lanes past the last quad store their (zero) words to a spare word after the mask
-            spare = torch.empty(c * p // 4 + 1, dtype=torch.int32, device=device)
-            words, mask = spare, spare[:-1].view(torch.bool).view(c, p)
     flags = torch.zeros(8, dtype=torch.int32, device=device) if check else _placeholder(device, torch.int32)
     rot, trans = rot.detach(), trans.detach()
     rows = torch.cat((rot, trans.unsqueeze(-1)), dim=-1)  # (C, 3, 4): pose rows (R_k., t_k), 16-byte aligned

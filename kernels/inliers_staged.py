@@ -9,19 +9,27 @@ three L1/L2 loads whose latency needed a read-ahead (and its 12 register copies 
 per-pose bookkeeping is cut too:
 
 - the mask word goes through a running 64-bit pointer (no index arithmetic, no negative-index wrap);
-- instead of the first lane's atomic per pose, lane ``j`` keeps the warp sum of the ``j``-th pose of each
-  chunk of 32 poses (one compare and select per pose) and the warp adds its 32 counts with one atomic
-  instruction per chunk (integer atomics: deterministic);
+- the counts (the tally build, the default since run 30): each lane puts its popcount of a pose into its byte
+  of the warp's 32 x 32-byte tally in shared memory (one ``st.shared.u8`` per pose, conflict-free), and at the
+  end of each chunk of 32 poses lane ``j`` sums the 32 bytes of the chunk's ``j``-th pose (two
+  ``ld.shared.v4`` and a byte sum) and adds them with the warp's one atomic instruction (integer atomics:
+  deterministic); -tau^2 comes through a shuffle, so ptxas keeps it in a register instead of reloading it
+  from the constant bank every pose. The loop is 78 SASS instructions per pose (sm_90) against 83 for the
+  loop of runs 22-28 (``tally`` False), where every pose took a warp reduction (REDUX and its
+  ``WARPSYNC``) and lane ``j`` kept the sum of the chunk's ``j``-th pose by a compare and select;
 - a build with the mask and one without it (``STAGED_KERNELS``) keep the store and its run-time switch out
   of the loop that has none.
 
-Timed and gone (H200, 100k poses x 4096, GPU time; bench/RESULTS.md runs 22-28), against 0.335 ms for this
-loop: byte-wise warp sums of the mask words instead of a popcount per pose (0.335, tied); poses in pairs with
-those sums (0.364); two quads per thread (0.385: 80 registers); a pose's rows and mask word indexed from its
-place in the group (0.370, though ~2 SASS instructions shorter per pose); the warp sum taken in the next
-step (0.336, tied); a 48-register cap (0.373: 10 blocks per SM, spills outside the loop); every lane's mask
-pointer advancing, no per-pose select of the stride (0.370); two poses per step, both poses' rows and tests
-first (0.382). The timings of this loop swing by ~10 % with how ptxas schedules it (0.335-0.338 or
+Timed and gone (H200, 100k poses x 4096, GPU time; bench/RESULTS.md runs 22-30), against 0.327 ms for the
+tally loop (run 30; 0.335 for the reduction loop in runs 27, 29 and 30): byte-wise warp sums of the mask
+words instead of a popcount per pose (0.335, tied); poses in pairs with those sums (0.364); two quads per
+thread (0.385: 80 registers); a pose's rows and mask word indexed from its place in the group (0.370, though
+~2 SASS instructions shorter per pose); the warp sum taken in the next step (0.336, tied); a 48-register cap
+(0.373: 10 blocks per SM, spills outside the loop); every lane's mask pointer advancing, no per-pose select
+of the stride (0.370); two poses per step, both poses' rows and tests first (0.382); the tally with the
+mask stored through a 32-bit running offset from the lane's first word, every lane storing (77 instructions:
+0.344 and 0.353 in runs 29-30; 0.331 with -tau^2 from the constant bank); the reduction loop with -tau^2 in a
+register (0.330). The timings of this loop swing by up to ~10 % with how ptxas schedules it (0.335-0.338 or
 0.370-0.373 for builds a few instructions apart), so keep changes to it measured on a GPU.
 
 Packed masks only (P % 4 == 0) or no mask; the binding takes the read-ahead kernel for byte-wise masks. On the
@@ -35,7 +43,7 @@ wp.set_module_options({"enable_backward": False})
 
 #: Most poses a group walks (the binding caps ``poses_per_group`` here) and most warps per block: a block's
 #: shared memory is STAGE_WARPS slices of SLICE rows of 16 bytes (12 KB: at 56 registers an SM then holds 9
-#: blocks of 128 threads, where 24 KB for 8 warps held 8).
+#: blocks of 128 threads, where 24 KB for 8 warps held 8), plus the tally build's 1 KB per warp.
 STAGE_POSES = 64
 STAGE_WARPS = 4
 SLICE = 3 * STAGE_POSES
@@ -85,19 +93,6 @@ return handle + 3;
 """)
 def next_pose(handle: int) -> int:
     """The handle of the next staged pose (3 rows of 16 bytes on; 3 rows in place on the CPU)."""
-    ...
-
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-asm volatile("st.global.u32 [%0], %1;" :: "l"(base + off), "r"(w) : "memory");
-#else
-*reinterpret_cast<wp::uint32*>(base + off) = w;
-#endif
-""")
-def store_past(base: wp.uint64, off: wp.uint32, w: wp.uint32):
-    """Stores the mask word ``off`` bytes past ``base``: a 32-bit running offset costs one add per pose less
-    than a running 64-bit pointer, whose update ptxas also copies around the pending store."""
     ...
 
 
@@ -188,9 +183,9 @@ def tally_total(slot: int, lane: int, mine: int) -> int:
 
 
 def _staged_kernel(write_mask: bool, tally: bool):
-    """The staged counting kernel, storing the packed mask (``write_mask``) or not (56 registers on sm_90),
-    summing each pose over the warp at once (``tally`` False: one REDUX per pose) or per chunk of 32 poses
-    from a shared-memory tally of the lanes' counts (``tally``: one byte store per pose)."""
+    """The staged counting kernel, storing the packed mask (``write_mask``) or not, summing each pose's lane
+    counts per chunk of 32 poses from a shared-memory tally with -tau^2 held in a register (``tally``: 56
+    registers on sm_90) or, the loop of runs 22-28, by a warp reduction per pose (56 registers)."""
 
     @wp.kernel(module="unique", enable_backward=False)
     def count_inliers_staged(
@@ -238,12 +233,9 @@ def _staged_kernel(write_mask: bool, tally: bool):
         if store:
             ptr = word_pointer(mask_words, wp.int64(c_begin) * wp.int64(num_quads) + wp.int64(i))
             stride = wp.uint64(row_bytes)
-        elif wp.static(tally):
-            # the tally build stores unconditionally: the lanes past the last quad (their words are 0) all
-            # write the spare word after the mask
-            ptr = word_pointer(mask_words, wp.int64(num_poses) * wp.int64(num_quads))
-        off = wp.uint32(0)  # the tally build's byte offset of the current pose's word from ptr
-        row_step = wp.uint32(stride)
+        tau_term = neg_tau_sq
+        if wp.static(tally):
+            tau_term = in_register(neg_tau_sq)
         base = stage_rows(rows, 3 * c_begin, 3 * (c_end - c_begin), lane)
         handle = base
         first_slot = int(0)
@@ -256,19 +248,22 @@ def _staged_kernel(write_mask: bool, tally: bool):
             if wp.static(tally):
                 # the loop runs on the tally address, the pose index is not needed (one counter less)
                 slot = first_slot
-                tau_term = in_register(neg_tau_sq)
                 last_slot = first_slot + 32 * (chunk_end - chunk)
                 while slot != last_slot:
                     w = staged_word(rows, handle, x0, x1, x2, x3, y0, y1, y2, y3, tau_term)
                     handle = next_pose(handle)
                     if wp.static(write_mask):
-                        store_past(ptr, off, w)
-                        off += row_step
+                        if store:
+                            store_at(ptr, w)
+                        ptr += stride
                     mine += deposit(slot, popcount_u32(w))
                     slot += 32
+                mine = tally_total(first_slot, lane, mine)
+                if target >= chunk_end:
+                    mine = 0
             else:
                 for c in range(chunk, chunk_end):
-                    w = staged_word(rows, handle, x0, x1, x2, x3, y0, y1, y2, y3, neg_tau_sq)
+                    w = staged_word(rows, handle, x0, x1, x2, x3, y0, y1, y2, y3, tau_term)
                     handle = next_pose(handle)
                     if wp.static(write_mask):
                         if store:
@@ -276,10 +271,6 @@ def _staged_kernel(write_mask: bool, tally: bool):
                         ptr += stride  # 0 for the lanes past the last quad
                     s = warp_sum_i32(popcount_u32(w))
                     mine = wp.where(c == target, s, mine)
-            if wp.static(tally):
-                mine = tally_total(first_slot, lane, mine)
-                if target >= chunk_end:
-                    mine = 0
             if mine > 0:  # only lanes whose pose is in the chunk got a sum
                 wp.atomic_add(counts, chunk + lane, wp.int64(mine))
 

@@ -631,11 +631,12 @@ def test_count_inliers_streamed_layout_and_bad_input(monkeypatch):
     with monkeypatch.context() as m:  # more warps per block than the staged kernel's shared memory holds
         m.setattr(bpo, "STAGED_LANES", 256)
         with pytest.raises(ValueError, match="at most 128 threads"):
-            bpo._streamed_kernel("staged", True, torch.device("cuda"), 4096)
-        assert bpo._streamed_kernel("staged", False, torch.device("cpu"), 4096)[2]  # the CPU: one thread per block
-    # the tally build takes groups whose mask rows span less than 4 GiB (32-bit store offsets)
-    assert bpo._streamed_kernel("staged", True, torch.device("cuda"), 4096)[0] is kst.STAGED_KERNELS[(True, True)]
-    assert bpo._streamed_kernel("staged", True, torch.device("cuda"), 1 << 26)[0] is kst.STAGED_KERNELS[(True, False)]
+            bpo._streamed_kernel("staged", True, torch.device("cuda"))
+        assert bpo._streamed_kernel("staged", False, torch.device("cpu"))[2]  # the CPU: one thread per block
+    assert bpo._streamed_kernel("staged", True, torch.device("cuda"))[0] is kst.STAGED_KERNELS[(True, True)]
+    with monkeypatch.context() as m:  # the warp reduction per pose (runs 22-28) instead of the tally
+        m.setattr(bpo, "STAGED_TALLY", False)
+        assert bpo._streamed_kernel("staged", False, torch.device("cuda"))[0] is kst.STAGED_KERNELS[(False, False)]
     bad = src.clone()
     bad[37, 2] = float("nan")  # in the last quad
     for variant in STREAMED_VARIANTS:
@@ -670,8 +671,7 @@ def test_count_inliers_streamed_checks_every_pose_of_a_group(variant, monkeypatc
                                             (4096, "1-staged"), (None, "1-staged-redux"), (4096, "1-staged-redux")])
 def test_cuda_count_inliers_streamed_matches_blocked(p, target, variant, monkeypatch):
     # 1001 poses: one pose per group (default target) or 64 per group with a partial last one (target 4096);
-    # 4100 points: packed words, 1025 quads, so a group's last warp has lanes past the last quad (the tally
-    # build's spare-word stores); 70001 points: byte stores and a partial last quad; warps of 32 lanes sum the
+    # 4100 points: packed words, 1025 quads, so a group's last warp has lanes past the last quad; 70001 points: byte stores and a partial last quad; warps of 32 lanes sum the
     # counts
     rot, trans, src, ref = (x.cuda() for x in _inlier_case(c=1001, p=p, seed=26))
     blocked = _with_blocked(lambda: ops.count_inliers(rot, trans, src, ref, 0.1, return_mask=True, backend="warp"))
