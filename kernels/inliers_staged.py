@@ -182,7 +182,7 @@ def tally_total(slot: int, lane: int, mine: int) -> int:
     ...
 
 
-def _staged_kernel(write_mask: bool, tally: bool):
+def _staged_kernel(write_mask: bool, tally: bool, pairs: bool = False):
     """The staged counting kernel, storing the packed mask (``write_mask``) or not, summing each pose's lane
     counts per chunk of 32 poses from a shared-memory tally with -tau^2 held in a register (``tally``: 56
     registers on sm_90) or, the loop of runs 22-28, by a warp reduction per pose (56 registers)."""
@@ -249,6 +249,23 @@ def _staged_kernel(write_mask: bool, tally: bool):
                 # the loop runs on the tally address, the pose index is not needed (one counter less)
                 slot = first_slot
                 last_slot = first_slot + 32 * (chunk_end - chunk)
+                if wp.static(pairs):
+                    pairs_end = first_slot + 64 * ((chunk_end - chunk) // 2)
+                    while slot != pairs_end:
+                        w = staged_word(rows, handle, x0, x1, x2, x3, y0, y1, y2, y3, tau_term)
+                        if wp.static(write_mask):
+                            if store:
+                                store_at(ptr, w)
+                            ptr += stride
+                        mine += deposit(slot, popcount_u32(w))
+                        v = staged_word(rows, next_pose(handle), x0, x1, x2, x3, y0, y1, y2, y3, tau_term)
+                        if wp.static(write_mask):
+                            if store:
+                                store_at(ptr, v)
+                            ptr += stride
+                        mine += deposit(slot + 32, popcount_u32(v))
+                        handle = next_pose(next_pose(handle))
+                        slot += 64
                 while slot != last_slot:
                     w = staged_word(rows, handle, x0, x1, x2, x3, y0, y1, y2, y3, tau_term)
                     handle = next_pose(handle)
@@ -279,3 +296,4 @@ def _staged_kernel(write_mask: bool, tally: bool):
 
 #: The staged kernels by (whether they store the mask, whether they sum through the tally).
 STAGED_KERNELS = {(m, t): _staged_kernel(m, t) for m in (True, False) for t in (True, False)}
+STAGED_KERNELS.update({(m, "pairs"): _staged_kernel(m, True, pairs=True) for m in (True, False)})
