@@ -102,8 +102,7 @@ STREAM_MAX_REGISTERS = None
 # 0.360; at most 32 * kernels.inliers_staged.STAGE_WARPS).
 STAGED_LANES = 128
 # Whether the staged kernel sums a pose's lane counts per chunk of 32 poses from a shared-memory tally (a byte
-# store per pose; the default since run 30; "pairs": its loop two poses a step) or by a warp reduction per pose
-# (False: runs 22-28).
+# store per pose; the default since run 30) or by a warp reduction per pose (False: runs 22-28).
 STAGED_TALLY = True
 STREAM_LANES = 256
 STREAM_TARGET_THREADS = 1 << 20
@@ -264,8 +263,7 @@ def _streamed_kernel(read_ahead, return_mask: bool, device: torch.device):
         if device.type == "cuda" and lanes > 32 * kst.STAGE_WARPS:
             raise ValueError(f"the staged counting kernel takes blocks of at most {32 * kst.STAGE_WARPS} threads "
                              f"(STAGED_LANES={STAGED_LANES})")
-        tally = STAGED_TALLY if STAGED_TALLY == "pairs" else bool(STAGED_TALLY)
-        return kst.STAGED_KERNELS[(bool(return_mask), tally)], lanes, True
+        return kst.STAGED_KERNELS[(bool(return_mask), bool(STAGED_TALLY))], lanes, True
     kernel = ks.STREAMED_KERNELS.get((STREAM_QUADS, read_ahead, STREAM_MAX_REGISTERS))
     if kernel is None:
         raise ValueError(f"no streamed counting kernel for STREAM_QUADS={STREAM_QUADS}, STREAM_READ_AHEAD="

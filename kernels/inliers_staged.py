@@ -20,8 +20,9 @@ per-pose bookkeeping is cut too:
 - a build with the mask and one without it (``STAGED_KERNELS``) keep the store and its run-time switch out
   of the loop that has none.
 
-Timed and gone (H200, 100k poses x 4096, GPU time; bench/RESULTS.md runs 22-30), against 0.327 ms for the
-tally loop (run 30; 0.335 for the reduction loop in runs 27, 29 and 30): byte-wise warp sums of the mask
+Timed and gone (H200 unless named, 100k poses x 4096, GPU time; bench/RESULTS.md runs 22-32), against 0.327 ms
+for the tally loop (run 30; 0.331 and 0.327 on H100 in runs 31-32; the reduction loop 0.335 on H200 in runs
+27, 29 and 30, 0.338 and 0.335 on H100): byte-wise warp sums of the mask
 words instead of a popcount per pose (0.335, tied); poses in pairs with those sums (0.364); two quads per
 thread (0.385: 80 registers); a pose's rows and mask word indexed from its place in the group (0.370, though
 ~2 SASS instructions shorter per pose); the warp sum taken in the next step (0.336, tied); a 48-register cap
@@ -29,7 +30,9 @@ thread (0.385: 80 registers); a pose's rows and mask word indexed from its place
 of the stride (0.370); two poses per step, both poses' rows and tests first (0.382); the tally with the
 mask stored through a 32-bit running offset from the lane's first word, every lane storing (77 instructions:
 0.344 and 0.353 in runs 29-30; 0.331 with -tau^2 from the constant bank); the reduction loop with -tau^2 in a
-register (0.330). The timings of this loop swing by up to ~10 % with how ptxas schedules it (0.335-0.338 or
+register (0.330); the tally loop two poses a step (149 instructions per two poses: 0.354 against 0.327,
+H100, run 32); stores adding to the address's low half only, where a group's words stay inside 4 GiB (71
+registers, not timed). The timings of this loop swing by up to ~10 % with how ptxas schedules it (0.335-0.338 or
 0.370-0.373 for builds a few instructions apart), so keep changes to it measured on a GPU.
 
 Packed masks only (P % 4 == 0) or no mask; the binding takes the read-ahead kernel for byte-wise masks. On the
@@ -182,7 +185,7 @@ def tally_total(slot: int, lane: int, mine: int) -> int:
     ...
 
 
-def _staged_kernel(write_mask: bool, tally: bool, pairs: bool = False):
+def _staged_kernel(write_mask: bool, tally: bool):
     """The staged counting kernel, storing the packed mask (``write_mask``) or not, summing each pose's lane
     counts per chunk of 32 poses from a shared-memory tally with -tau^2 held in a register (``tally``: 56
     registers on sm_90) or, the loop of runs 22-28, by a warp reduction per pose (56 registers)."""
@@ -249,23 +252,6 @@ def _staged_kernel(write_mask: bool, tally: bool, pairs: bool = False):
                 # the loop runs on the tally address, the pose index is not needed (one counter less)
                 slot = first_slot
                 last_slot = first_slot + 32 * (chunk_end - chunk)
-                if wp.static(pairs):
-                    pairs_end = first_slot + 64 * ((chunk_end - chunk) // 2)
-                    while slot != pairs_end:
-                        w = staged_word(rows, handle, x0, x1, x2, x3, y0, y1, y2, y3, tau_term)
-                        if wp.static(write_mask):
-                            if store:
-                                store_at(ptr, w)
-                            ptr += stride
-                        mine += deposit(slot, popcount_u32(w))
-                        v = staged_word(rows, next_pose(handle), x0, x1, x2, x3, y0, y1, y2, y3, tau_term)
-                        if wp.static(write_mask):
-                            if store:
-                                store_at(ptr, v)
-                            ptr += stride
-                        mine += deposit(slot + 32, popcount_u32(v))
-                        handle = next_pose(next_pose(handle))
-                        slot += 64
                 while slot != last_slot:
                     w = staged_word(rows, handle, x0, x1, x2, x3, y0, y1, y2, y3, tau_term)
                     handle = next_pose(handle)
@@ -296,4 +282,3 @@ def _staged_kernel(write_mask: bool, tally: bool, pairs: bool = False):
 
 #: The staged kernels by (whether they store the mask, whether they sum through the tally).
 STAGED_KERNELS = {(m, t): _staged_kernel(m, t) for m in (True, False) for t in (True, False)}
-STAGED_KERNELS.update({(m, "pairs"): _staged_kernel(m, True, pairs=True) for m in (True, False)})

@@ -565,8 +565,7 @@ def test_cuda_count_inliers_wide_matches_blocked_and_legacy(p, monkeypatch):
 # bindings' switches: (STREAM_QUADS, STREAM_READ_AHEAD, STREAM_MAX_REGISTERS, STAGED_TALLY)
 STREAMED_VARIANTS = {"2": (2, True, None, True), "1": (1, True, None, True), "1-direct": (1, False, None, True),
                      "1-r48": (1, False, 48, True), "1-pingpong": (1, "pingpong", None, True),
-                     "1-staged": (1, "staged", None, True), "1-staged-redux": (1, "staged", None, False),
-                     "1-staged-pairs": (1, "staged", None, "pairs")}
+                     "1-staged": (1, "staged", None, True), "1-staged-redux": (1, "staged", None, False)}
 
 
 def _streamed(fn, monkeypatch, target_threads=None, variant="2"):
@@ -669,8 +668,7 @@ def test_count_inliers_streamed_checks_every_pose_of_a_group(variant, monkeypatc
 @pytest.mark.parametrize("p", [4096, 4100, 32640, 70001])
 @pytest.mark.parametrize("target,variant", [(None, "2"), (4096, "2"), (None, "1"), (4096, "1"), (None, "1-direct"),
                                             (4096, "1-direct"), (None, "1-r48"), (None, "1-staged"),
-                                            (4096, "1-staged"), (None, "1-staged-redux"), (4096, "1-staged-redux"),
-                                            (4096, "1-staged-pairs")])
+                                            (4096, "1-staged"), (None, "1-staged-redux"), (4096, "1-staged-redux")])
 def test_cuda_count_inliers_streamed_matches_blocked(p, target, variant, monkeypatch):
     # 1001 poses: one pose per group (default target) or 64 per group with a partial last one (target 4096);
     # 4100 points: packed words, 1025 quads, so a group's last warp has lanes past the last quad; 70001 points: byte stores and a partial last quad; warps of 32 lanes sum the
