@@ -71,7 +71,8 @@ first, then test; numbers in the commit message):
   107 with the adopted tau_3 and duplicate threshold). 0.3 can merge real neighbours (in 60 bin scenes, 14 pairs
   of distinct instances lie closer than 0.2 diameter, see below); the measured recall includes that. Test,
   measured once after the choice (``miretr-fast evaluate --config bin --split test --scenes 10``, CPU,
-  warp): MR 32.2 %, MP 46.7 %, MF 38.1 %.
+  warp): MR 32.2 %, MP 46.7 %, MF 38.1 % with the weights of the sweep (2,091 steps); the weights shipped
+  since session 20 (3,141 steps) give MR 34.5 %, MP 50.2 %, MF 40.9 % at the same settings.
 * duplicate suppression (``duplicate_threshold = 0.1``, every config; ``None`` / 0 restores the authors'
   output): after the pruning, a kept instance whose posed model lies within ADD-S < 0.1 * diameter of a
   better-ranked one (by model-point inliers) is dropped (selection step 8). The authors' NMS compares poses by
