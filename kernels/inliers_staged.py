@@ -229,7 +229,8 @@ def _staged_kernel(write_mask: bool, tally: bool):
         c_end = wp.min(c_begin + poses_per_group, num_poses)
         if check != 0:
             check_group_pose(rot, trans, c_begin, c_end, i, threads_per_group, flags)
-        # (this loop is the one timed in runs 24-28, line for line: see the module docstring)
+        # (the loops timed in runs 30-33, the tally, and 24-28, the reduction, line for line: see the module
+        # docstring)
         store = i < num_quads
         ptr = wp.uint64(0)
         stride = wp.uint64(0)

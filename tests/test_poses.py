@@ -671,8 +671,8 @@ def test_count_inliers_streamed_checks_every_pose_of_a_group(variant, monkeypatc
                                             (4096, "1-staged"), (None, "1-staged-redux"), (4096, "1-staged-redux")])
 def test_cuda_count_inliers_streamed_matches_blocked(p, target, variant, monkeypatch):
     # 1001 poses: one pose per group (default target) or 64 per group with a partial last one (target 4096);
-    # 4100 points: packed words, 1025 quads, so a group's last warp has lanes past the last quad; 70001 points: byte stores and a partial last quad; warps of 32 lanes sum the
-    # counts
+    # 4100 points: packed words, 1025 quads, so a group's last warp has lanes past the last quad; 70001 points:
+    # byte stores and a partial last quad; warps of 32 lanes sum the counts
     rot, trans, src, ref = (x.cuda() for x in _inlier_case(c=1001, p=p, seed=26))
     blocked = _with_blocked(lambda: ops.count_inliers(rot, trans, src, ref, 0.1, return_mask=True, backend="warp"))
     got = _streamed(lambda: ops.count_inliers(rot, trans, src, ref, 0.1, return_mask=True, backend="warp"),

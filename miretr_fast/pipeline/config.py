@@ -72,7 +72,9 @@ first, then test; numbers in the commit message):
   of distinct instances lie closer than 0.2 diameter, see below); the measured recall includes that. Test,
   measured once after the choice (``miretr-fast evaluate --config bin --split test --scenes 10``, CPU,
   warp): MR 32.2 %, MP 46.7 %, MF 38.1 % with the weights of the sweep (2,091 steps); the weights shipped
-  since session 20 (3,141 steps) give MR 34.5 %, MP 50.2 %, MF 40.9 % at the same settings.
+  since session 20 (3,141 steps) give MR 34.5 %, MP 50.2 %, MF 40.9 % at the same settings. Swept again with
+  those weights on the same 8 val scenes, 6 / 6 instead of 10 / 10 scored MF 61.5 against 57.7 %, but 42.7
+  against 48.0 % on val scenes 10000008-15, so 10 / 10 stays (bench/results/cpu-epyc-2core-s20).
 * duplicate suppression (``duplicate_threshold = 0.1``, every config; ``None`` / 0 restores the authors'
   output): after the pruning, a kept instance whose posed model lies within ADD-S < 0.1 * diameter of a
   better-ranked one (by model-point inliers) is dropped (selection step 8). The authors' NMS compares poses by
