@@ -20,8 +20,8 @@ import warp as wp
 
 from miretr_fast.kernels.intrinsics import sqrt_approx_f32
 from miretr_fast.kernels.pairwise_add import (PAIRS_PER_WARP, lane_value, lane_vec3, monomials_of, point_at,
-                                              quad_form, quad_length, store_means4, store_own_mean,
-                                              warp_pair_form)
+                                              quad_form, quad_length, store_pair_means, warp_pair_form,
+                                              warp_pairs4)
 from miretr_fast.kernels.poses import pair_delta, tri_pair
 
 wp.set_module_options({"enable_backward": False})
@@ -125,12 +125,7 @@ def pose_add_axis4(
     quadratic form. The axis loop adds each point's four lengths to the running sums in the next step (the
     same order of additions, so the same bits), so no add waits for its MUFU sqrt within the step: run 26
     (H200, 256 poses x 2048 points) 0.0448 ms against 0.0477 for the loop that adds them at once."""
-    tid = wp.tid()
-    if tid < num_poses:
-        out[tid * num_poses + tid] = 0.0
-    w = tid // warp_width
-    lane = tid - w * warp_width
-    k0 = PAIRS_PER_WARP * w
+    lane, k0 = warp_pairs4(out, wp.tid(), num_poses, warp_width)
     if k0 >= num_pairs:  # warp-uniform
         return
     last = num_pairs - 1
@@ -181,8 +176,5 @@ def pose_add_axis4(
             s1 += quad_length(sq1, cr1, li1, c1, x, xx, xc)
             s2 += quad_length(sq2, cr2, li2, c2, x, xx, xc)
             s3 += quad_length(sq3, cr3, li3, c3, x, xx, xc)
-    if warp_width == 1:  # the CPU: a thread is its own warp and formed all four pairs
-        store_means4(out, k0, last, num_poses, lane, float(n), s0, s1, s2, s3)
-    else:
-        store_own_mean(out, k0, last, num_poses, lane, pa, pb, float(n), s0, s1, s2, s3)
+    store_pair_means(out, k0, last, num_poses, lane, pa, pb, warp_width, float(n), s0, s1, s2, s3)
 

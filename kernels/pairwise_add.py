@@ -258,6 +258,28 @@ def monomials_of(x: wp.vec3f):
     return wp.cw_mul(x, x), wp.vec3f(x[0] * x[1], x[0] * x[2], x[1] * x[2])
 
 
+@wp.func
+def warp_pairs4(out: wp.array(dtype=wp.float32), tid: int, num_poses: int, warp_width: int):
+    """The float32 one-launch ADD kernels' layout: zeroes out's diagonal entry ``tid`` (tid < C) and returns
+    (lane, k0) of the thread: its lane in its warp, whose pairs are k0 .. k0 + 3."""
+    if tid < num_poses:
+        out[tid * num_poses + tid] = 0.0
+    w = tid // warp_width
+    return tid - w * warp_width, PAIRS_PER_WARP * w
+
+
+@wp.func
+def store_pair_means(out: wp.array(dtype=wp.float32), k0: int, last: int, num_poses: int, lane: int, a: int,
+                     b: int, warp_width: int, count: wp.float32, s0: wp.float32, s1: wp.float32, s2: wp.float32,
+                     s3: wp.float32):
+    """The four pairs' means from the lanes' sums: :func:`store_means4` on the CPU (a thread is its own warp
+    and formed all four pairs), :func:`store_own_mean` on CUDA (lane j < 4 formed pair k0 + j = (a, b))."""
+    if warp_width == 1:
+        store_means4(out, k0, last, num_poses, lane, count, s0, s1, s2, s3)
+    else:
+        store_own_mean(out, k0, last, num_poses, lane, a, b, count, s0, s1, s2, s3)
+
+
 # capped at 64 registers (ptxas sm_90: 64; 32 warps per SM)
 @wp.kernel(enable_backward=False, cuda_max_registers=64)
 def pose_add_quad4(
@@ -277,20 +299,11 @@ def pose_add_quad4(
     kernel: every lane forming all four pairs' forms (0.0575), two points per lane and step (0.0618; with the
     shuffled forms 0.0554), the first lane storing all four means (0.0538), the point monomials from a first
     launch (0.0698)."""
-    tid = wp.tid()
-    if tid < num_poses:
-        out[tid * num_poses + tid] = 0.0
-    w = tid // warp_width
-    lane = tid - w * warp_width
-    k0 = PAIRS_PER_WARP * w
+    lane, k0 = warp_pairs4(out, wp.tid(), num_poses, warp_width)
     if k0 >= num_pairs:  # warp-uniform
         return
     last = num_pairs - 1
     pa, pb = tri_pair(wp.min(k0 + lane % PAIRS_PER_WARP, last), num_poses)  # the lane's own pair
     s0, s1, s2, s3 = shuffled_quad_sums(rot, trans, points, k0, last, num_poses, warp_width, lane,
                                         rot[pa] - rot[pb], trans[pa] - trans[pb])
-    count = float(points.shape[0])
-    if warp_width == 1:  # the CPU: a thread is its own warp and formed all four pairs
-        store_means4(out, k0, last, num_poses, lane, count, s0, s1, s2, s3)
-    else:
-        store_own_mean(out, k0, last, num_poses, lane, pa, pb, count, s0, s1, s2, s3)
+    store_pair_means(out, k0, last, num_poses, lane, pa, pb, warp_width, float(points.shape[0]), s0, s1, s2, s3)
