@@ -5,6 +5,7 @@
 #
 #   CONFIG=complete MINUTES=8 bash tools/gpu_train.sh              # from scratch
 #   CONFIG=complete INIT=runs/complete/weights.pt bash tools/gpu_train.sh   # continue from earlier weights
+#   CONFIG=complete RESUME=1 bash tools/gpu_train.sh    # the next call on the same warm machine: resume last.pt
 #
 # Join the parts here with `cat OUT/weights.pt.part-* > miretr_fast/weights/<config>.pt` (the shipped format of
 # miretr_fast.pipeline.save_weights). Extra train flags go in TRAIN_ARGS. Warp must be importable (on the GPU
@@ -21,6 +22,8 @@ export PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name --format=csv,noheader >>"$OUT/train.log" 2>&1
 init=()
 [ -n "${INIT:-}" ] && init=(--init-weights "$INIT")
+# RESUME=1 on a warm machine: go on from the previous call's last.pt (model, Adam state, schedule, step, best)
+[ -n "${RESUME:-}" ] && [ -f "$RUN/last.pt" ] && init=(--resume "$RUN/last.pt")
 # metrics.jsonl reaches $OUT every 15 s, so a call cut short still returns the curves so far
 ( while sleep 15; do cp "$RUN/metrics.jsonl" "$OUT/" 2>/dev/null; done ) &
 copier=$!

@@ -1,0 +1,149 @@
+"""Where the host time of one training step goes, phase by phase (the bin benchmark scene of bench_train).
+
+A training step that is bound by launches, not kernels, is as slow as its host side: this times, without any
+synchronisation inside the step, how long the host spends issuing each phase (the model's top-level modules
+in the forward, the losses, the backward, gradient clipping, Adam), next to the GPU time of the same phase
+(CUDA events) and the number of aten ops each phase dispatched (a TorchDispatchMode count, one extra step).
+
+    python tools/profile_train_phases.py [--device cuda] [--backend warp] [--repeats 10]
+
+Host time in the backward is the autograd engine's (its own thread on CUDA); "wall" is the step's time
+with one synchronisation at its end, as bench_train times it.
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repo root: bench/
+
+import torch  # noqa: E402
+from torch.utils._python_dispatch import TorchDispatchMode  # noqa: E402
+
+
+class _Phases:
+    """Host clock and CUDA events at phase boundaries; the aten-op counter reads ``current``."""
+
+    def __init__(self, cuda: bool):
+        self.cuda = cuda
+        self.current = "setup"
+        self.marks: list[tuple[str, float, object]] = []
+
+    def enter(self, name: str) -> None:
+        event = None
+        if self.cuda:
+            event = torch.cuda.Event(enable_timing=True)
+            event.record()
+        self.marks.append((name, time.perf_counter(), event))
+        self.current = name
+
+    def table(self) -> dict[str, tuple[float, float]]:
+        """phase -> (host ms, GPU ms) summed over the marks recorded so far."""
+        if self.cuda:
+            torch.cuda.synchronize()
+        out: dict[str, list[float]] = collections.defaultdict(lambda: [0.0, 0.0])
+        for (name, t0, e0), (_, t1, e1) in zip(self.marks, self.marks[1:]):
+            if name == "end":
+                continue
+            out[name][0] += (t1 - t0) * 1e3
+            if e0 is not None:
+                out[name][1] += e0.elapsed_time(e1)
+        return {k: (v[0], v[1]) for k, v in out.items()}
+
+
+class _CountOps(TorchDispatchMode):
+    def __init__(self, phases: _Phases):
+        super().__init__()
+        self.phases = phases
+        self.counts: collections.Counter = collections.Counter()
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        self.counts[self.phases.current] += 1
+        return func(*args, **(kwargs or {}))
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--backend", default="warp")
+    p.add_argument("--config", default="bin")
+    p.add_argument("--repeats", type=int, default=10)
+    args = p.parse_args(argv)
+
+    import miretr_fast  # noqa: PLC0415
+    from bench.bench_train import _batch  # noqa: PLC0415
+    from miretr_fast.model import get_config  # noqa: PLC0415
+    from miretr_fast.train import Trainer  # noqa: PLC0415
+
+    cuda = args.device.startswith("cuda")
+    batch, n_points = _batch(args.device)
+    trainer = Trainer(get_config(args.config), [], device=args.device, backend=args.backend, progress=False)
+    phases = _Phases(cuda)
+    model = trainer.model
+    for name, module in model.named_children():
+        module.register_forward_pre_hook(lambda m, i, name=name: phases.enter(f"forward.{name}"))
+        module.register_forward_hook(lambda m, i, o: phases.enter("forward.miretr (own code)"))
+    loss_fn = trainer.loss_fn
+    loss_fn.register_forward_pre_hook(lambda m, i: phases.enter("losses"))
+    loss_fn.register_forward_hook(lambda m, i, o: phases.enter("loss read-back, zero_grad"))
+    original_backward = torch.Tensor.backward
+    original_clip = torch.nn.utils.clip_grad_norm_
+    original_opt_step = trainer.optimizer.step
+
+    def backward(self, *a, **k):
+        phases.enter("backward")
+        return original_backward(self, *a, **k)
+
+    def clip(*a, **k):
+        phases.enter("clip_grad_norm")
+        return original_clip(*a, **k)
+
+    def opt_step(*a, **k):
+        phases.enter("adam")
+        return original_opt_step(*a, **k)
+
+    torch.Tensor.backward = backward
+    torch.nn.utils.clip_grad_norm_ = clip
+    trainer.optimizer.step = opt_step
+    sync = torch.cuda.synchronize if cuda else (lambda: None)
+
+    def step():
+        phases.enter("step start")
+        trainer.train_step(batch)
+        phases.enter("end")
+
+    for _ in range(2):  # warm-up: kernel compilation, allocator
+        step()
+    sync()
+    phases.marks.clear()
+    start = time.perf_counter()
+    for _ in range(args.repeats):
+        step()
+    sync()
+    wall = (time.perf_counter() - start) / args.repeats * 1e3
+    table = phases.table()
+    counter = _CountOps(phases)
+    with counter:
+        step()
+    sync()
+    name = torch.cuda.get_device_name() if cuda else "cpu"
+    print(f"train step, config {args.config}, backend {args.backend}, {name}, bin scene {n_points:,} points: "
+          f"wall {wall:.1f} ms per step ({args.repeats} steps)\n")
+    print("| phase | host ms | GPU ms | aten ops |\n|---|---:|---:|---:|")
+    host_total = gpu_total = 0.0
+    for phase, (host, gpu) in table.items():
+        host, gpu = host / args.repeats, gpu / args.repeats
+        host_total += host
+        gpu_total += gpu
+        print(f"| {phase} | {host:.2f} | {gpu:.2f} | {counter.counts.get(phase, 0)} |")
+    print(f"| total | {host_total:.2f} | {gpu_total:.2f} | {sum(counter.counts.values())} |")
+    torch.Tensor.backward = original_backward
+    torch.nn.utils.clip_grad_norm_ = original_clip
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
