@@ -45,6 +45,23 @@ def test_training_steps_lower_the_loss(batch):
     assert trainer.step == 3
 
 
+def test_train_step_restores_training_mode_and_clips_gradients(batch):
+    """A submodule left in eval mode (dropout off) is put back in training mode, and after the step the
+    gradients Adam used have a total norm of at most ``max_grad_norm``."""
+    cfg = _cfg()
+    cfg.train.max_grad_norm = 1e-3
+    trainer = Trainer(cfg, [batch], progress=False)
+    trainer.model.transformer.eval()
+    assert not trainer.model.transformer.training
+    terms = trainer.train_step(batch)
+    assert not terms["skipped"]
+    assert all(m.training for m in trainer.model.modules())
+    grads = [p.grad for p in trainer.model.parameters() if p.grad is not None]
+    assert len(grads) > 10
+    total = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))
+    assert float(total) <= 1e-3 * (1 + 1e-4), float(total)
+
+
 def test_checkpoint_round_trip_and_resume(batch, tmp_path):
     cfg = _cfg()
     cfg.train.epochs = 1

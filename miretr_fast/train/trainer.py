@@ -132,6 +132,10 @@ class Trainer:
         self.epoch, self.step, self.best = 0, 0, (math.inf, math.inf)
         self.progress = progress and self.rank == 0
         self.amp = bool(self.tc.amp) and self.device.type == "cuda"
+        # walked once here, not every step: ``net.train()`` and ``model.parameters()`` recurse over ~330 modules
+        # (~2-3 ms of host time per step on the bin model, which is launch-bound on CUDA)
+        self._all_modules = list(self.net.modules())
+        self._params = list(self.model.parameters())  # clipping skips those without a gradient
 
     # ------------------------------------------------------------------ logging / checkpoints
     def log(self, record: dict) -> None:
@@ -174,7 +178,8 @@ class Trainer:
 
     def train_step(self, batch) -> dict:
         """One optimisation step; returns the loss terms as floats (``skipped`` True on a non-finite loss)."""
-        self.net.train()
+        if not all(m.training for m in self._all_modules):
+            self.net.train()
         terms = self._forward(batch)
         loss = terms["loss"]
         # the step's one device-to-host read: every loss term, and whether the loss is finite (on all ranks)
@@ -190,7 +195,8 @@ class Trainer:
         if ok:
             loss.backward()
             if self.tc.max_grad_norm:
-                torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.tc.max_grad_norm)
+                torch.nn.utils.clip_grad_norm_(self._params, self.tc.max_grad_norm,
+                                               foreach=self.device.type == "cuda" or None)
             self.optimizer.step()
         self.step += 1
         out = dict(zip(LOSS_KEYS, host[:-1]))
