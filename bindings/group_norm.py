@@ -5,10 +5,14 @@ d bias and d weight per channel over row chunks, derives the per-group means of 
 them (sum_c w_c d bias_c, sum_c w_c d weight_c) and writes dx in one pass, from the saved per-group mean and
 1 / std and the recomputed pre-activation.
 
-``KERNELS`` picks the path: None (auto) the Warp kernels on CUDA and the torch reference on the CPU (Warp's CPU
-kernels are serial, torch's batch norm is not); True / False: the kernels / the reference everywhere. The
-default is False: in run 17 (H200) ``register`` took 55.6 ms with the kernels against 54.2 ms without (bench
-label ``warp-gn-kernels``); the call is host-bound, so their GPU-time saving is off its critical path.
+``KERNELS`` picks the path: None (the default) the Warp kernels on CUDA for a call autograd will differentiate
+(grad mode on and an input that requires grad) and the torch reference otherwise; True / False: the kernels /
+the reference everywhere. Why the split: in a training step torch's batch-norm kernels, which the reference
+runs on the (N, G, C / G) view, spend ~14 ms of GPU time per bin-scene step, 8.8 ms of it in the backward
+(session 21 profile, H200: they reduce per batch-norm channel, here the G = 32 groups, too few to fill the
+GPU), and the step's backward is GPU-bound; in ``register`` (no grad) the forward is host-bound, and in run 17
+(H200) it took 55.6 ms with the kernels against 54.2 ms without (bench label ``warp-gn-kernels``). On the CPU
+Warp's kernels are serial and torch's batch norm is not.
 """
 from __future__ import annotations
 
@@ -20,7 +24,7 @@ from miretr_fast.reference.group_norm import group_norm as _reference
 from . import runtime
 from .runtime import scalar
 
-KERNELS = False
+KERNELS: bool | None = None
 #: Elements of one group a statistics thread sums (chunks = rows / (this / group size), at most MAX_CHUNKS).
 ELEMENTS_PER_THREAD = 256
 MAX_CHUNKS = 256
@@ -90,7 +94,10 @@ class GroupNormFunction(torch.autograd.Function):
 
 def group_norm(x, weight, bias, num_groups: int, eps: float, negative_slope):
     """(N, C) GroupNorm (+ LeakyReLU); see :func:`miretr_fast.ops.group_norm`."""
-    kernels = KERNELS if KERNELS is not None else x.device.type == "cuda"
+    kernels = KERNELS
+    if kernels is None:
+        kernels = x.device.type == "cuda" and torch.is_grad_enabled() and (
+            x.requires_grad or weight.requires_grad or bias.requires_grad)
     if not kernels:
         return _reference(x, weight, bias, num_groups, eps, negative_slope)
     return GroupNormFunction.apply(x, weight, bias, num_groups, eps, negative_slope)

@@ -119,3 +119,35 @@ def test_cuda_group_norm_matches_reference(n, c, warp_kernels):
     g = torch.randn(n, c, generator=gen).cuda()
     for got, ref in zip(torch.autograd.grad(y, (x, w, b), g), torch.autograd.grad(want, (x, w, b), g)):
         torch.testing.assert_close(got, ref, rtol=1e-3, atol=1e-3)
+
+
+def _path_taken(x, w, b) -> str:
+    """Which implementation the warp backend ran: the Warp kernels leave a GroupNormFunction node."""
+    y = ops.group_norm(x, w, b, 2, 1e-5, 0.1, backend="warp")
+    return "kernels" if y.grad_fn is not None and "GroupNormFunction" in type(y.grad_fn).__name__ else "reference"
+
+
+def test_group_norm_default_path_on_cpu_is_the_reference():
+    from miretr_fast.bindings import group_norm as binding
+
+    assert binding.KERNELS is None
+    x, w, b = torch.randn(50, 4, requires_grad=True), torch.ones(4, requires_grad=True), torch.zeros(4)
+    assert _path_taken(x, w, b) == "reference"
+
+
+@pytest.mark.cuda
+def test_cuda_group_norm_default_path_kernels_only_when_differentiated():
+    """The default (KERNELS None): the Warp kernels when autograd will differentiate the call, the reference
+    under no_grad or for inputs without grad; both give the same values."""
+    from miretr_fast.bindings import group_norm as binding
+
+    assert binding.KERNELS is None
+    x = torch.randn(3000, 64, device="cuda") * 2 + 1
+    w, b = torch.randn(64, device="cuda"), torch.randn(64, device="cuda")
+    wg = w.clone().requires_grad_()
+    assert _path_taken(x, wg, b) == "kernels"
+    assert _path_taken(x, w, b) == "reference"
+    with torch.no_grad():
+        y = ops.group_norm(x, wg, b, 2, 1e-5, 0.1, backend="warp")
+    assert y.grad_fn is None
+    torch.testing.assert_close(y, ops.group_norm(x, w, b, 2, 1e-5, 0.1, backend="torch"), rtol=1e-4, atol=1e-4)
