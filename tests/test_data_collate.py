@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from miretr_fast.data.collate import Collate, collate
+from miretr_fast.data.collate import Collate, HostCollate, collate, move_batch
 from miretr_fast.data.config import DataConfig
 from miretr_fast.data.dataset import NpzSceneDataset, SyntheticSceneDataset, scene_to_item
 from miretr_fast.data.scene_complete import make_complete_scene
@@ -101,6 +101,30 @@ def test_dataloader_batches(item):
     assert len(out["gt"]) == 2 and out["pyramid"].lengths[0].numel() == 4
     with pytest.raises(ValueError, match="batch"):
         collate([], CFG)
+
+
+def test_host_collate_through_spawned_workers(batch):
+    """HostCollate in spawned worker processes (the --worker-device cuda loader, here on the CPU): the batch
+    arrives whole, on the CPU, equal to a collate in this process."""
+    ds = SyntheticSceneDataset("complete", "val", 2, base_seed=5, config=CFG)
+    loader = torch.utils.data.DataLoader(ds, batch_size=1, num_workers=1, multiprocessing_context="spawn",
+                                         collate_fn=HostCollate(CFG, device="cpu", backend="torch"))
+    got = list(loader)
+    assert len(got) == 2
+    want = collate([ds[1]], CFG, backend="torch")
+    for a, b in zip(got[1]["pyramid"].points, want["pyramid"].points):
+        assert a.device.type == "cpu" and torch.equal(a, b)
+    for key, value in want["gt"][0].items():
+        assert torch.equal(got[1]["gt"][0][key], value), key
+
+
+def test_move_batch_reaches_nested_tensors(batch):
+    moved = move_batch({"a": [torch.zeros(2), (torch.ones(1, dtype=torch.float64), "x")], "p": batch["pyramid"]},
+                       "meta")
+    assert moved["a"][0].is_meta and moved["a"][1][0].is_meta and moved["a"][1][0].dtype == torch.float64
+    assert moved["a"][1][1] == "x" and isinstance(moved["a"][1], tuple)
+    assert all(t.is_meta for t in moved["p"].points + moved["p"].neighbors)
+    assert not batch["pyramid"].points[0].is_meta
 
 
 @pytest.mark.cuda

@@ -169,3 +169,31 @@ def test_best_checkpoint_follows_validation_mf(batch, tmp_path):
     other = Trainer(_cfg(), [batch], out_dir=tmp_path / "resumed", progress=False)
     other.load_checkpoint(tmp_path / "legacy.pt")
     assert other.best == (float("inf"), 0.001)
+
+
+def test_worker_device_option():
+    from miretr_fast.commands.train import _worker_device
+
+    assert _worker_device("cpu", torch.device("cpu")) == "cpu"
+    assert _worker_device("cuda", torch.device("cuda", 1)) == "cuda:1"  # the training GPU
+    assert _worker_device("cuda:0", torch.device("cuda", 1)) == "cuda:0"
+    with pytest.raises(ValueError, match="CUDA training device"):
+        _worker_device("cuda", torch.device("cpu"))
+    for bad in ("meta", "gpu0"):
+        with pytest.raises(ValueError, match="cpu or cuda"):
+            _worker_device(bad, torch.device("cpu"))
+
+
+@pytest.mark.cuda
+def test_cuda_training_with_spawned_cuda_workers(tmp_path):
+    """`train --workers 2 --worker-device cuda`: spawned workers make and collate bin scenes on the GPU and
+    hand them over on the CPU; three steps train and validate."""
+    from miretr_fast.cli import main
+
+    rc = main(["train", "--config", "bin", "--device", "cuda", "--backend", "warp", "--workers", "2",
+               "--worker-device", "cuda", "--steps-per-epoch", "3", "--epochs", "1", "--train-scenes", "6",
+               "--val-scenes", "1", "--no-val-metrics", "--no-progress", "--out", str(tmp_path)])
+    assert rc == 0
+    records = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    epoch = [r for r in records if r["kind"] == "epoch"][-1]
+    assert epoch["steps"] == 3 and epoch["train_loss"] == epoch["train_loss"] and "val_loss" in epoch

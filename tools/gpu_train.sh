@@ -9,8 +9,9 @@
 #
 # Join the parts here with `cat OUT/weights.pt.part-* > miretr_fast/weights/<config>.pt` (the shipped format of
 # miretr_fast.pipeline.save_weights). Extra train flags go in TRAIN_ARGS. Warp must be importable (on the GPU
-# machine: `source .device/pN/install.sh` first). Scenes are generated, ray cast and collated on the GPU
-# (--workers 0): the GPU machine's Warp has no CPU compiler.
+# machine: `source .device/pN/install.sh` first). Scenes are generated, ray cast and collated on the GPU: in the
+# training process (WORKERS=0, the default) or in WORKERS spawned processes on the same GPU (WORKER_DEVICE=cuda);
+# the GPU machine's Warp has no CPU compiler, so CPU workers would fall back to the slow torch reference.
 set -uo pipefail
 OUT=${OUT:-/tmp/miretr-train-out}
 CONFIG=${CONFIG:-complete}
@@ -29,7 +30,8 @@ init=()
 copier=$!
 # a hard stop GRACE seconds after the time limit (a slow last validation must not eat the export below)
 timeout --signal=INT --kill-after=20 "$(python3 -c "print(int(${MINUTES} * 60 + ${GRACE:-75}))")" \
-python3 -m miretr_fast.cli train --config "$CONFIG" --device "${DEVICE:-cuda}" --backend warp --workers 0 --no-progress \
+python3 -m miretr_fast.cli train --config "$CONFIG" --device "${DEVICE:-cuda}" --backend warp --no-progress \
+  --workers "${WORKERS:-0}" --worker-device "${WORKER_DEVICE:-cuda}" \
   --time-limit "$MINUTES" --steps-per-epoch "${STEPS_PER_EPOCH:-250}" --val-scenes "${VAL_SCENES:-6}" \
   --train-scenes "${TRAIN_SCENES:-100000}" --epochs "${EPOCHS:-1000}" --out "$RUN" "${init[@]}" ${TRAIN_ARGS:-} \
   >>"$OUT/train.log" 2>&1

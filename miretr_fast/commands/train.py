@@ -27,6 +27,10 @@ def register(sub) -> None:
     p.add_argument("--lr", type=float, default=None, help="learning rate (default: the config's, 1e-4)")
     p.add_argument("--amp", action="store_true", help="bf16 autocast on CUDA for the dense layers")
     p.add_argument("--workers", type=int, default=0, help="DataLoader workers")
+    p.add_argument("--worker-device", default="cpu",
+                   help="with --workers: where the workers ray cast and collate training scenes: cpu (default; "
+                        "forked workers) or cuda (spawned workers, each with its own CUDA context, on the training "
+                        "GPU; batches reach the trainer through CPU memory)")
     p.add_argument("--log-every", type=int, default=10, help="training steps between JSONL records")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--init-weights", default=None,
@@ -44,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
     from torch.utils.data import DataLoader, DistributedSampler
 
-    from miretr_fast.data.collate import Collate
+    from miretr_fast.data.collate import Collate, HostCollate
     from miretr_fast.data.config import DataConfig
     from miretr_fast.data.dataset import SyntheticSceneDataset
     from miretr_fast.model import get_config
@@ -72,21 +76,32 @@ def run(args: argparse.Namespace) -> int:
     if abs(data_cfg.voxel_size - cfg.voxel_size) > 1e-12:
         raise ValueError(f"config {args.config!r} has voxel_size {cfg.voxel_size}, the data {data_cfg.voxel_size}")
     # Without workers, scenes are ray cast and collated (pyramid + ground truth) on the training device. Worker
-    # processes stay on the CPU (no CUDA in forked workers) with Warp's CPU kernels where this install has
-    # them (a collated bin scene: ~0.4 s against ~30 s for the brute-force torch reference), else torch.
+    # processes stay on the CPU by default (no CUDA in forked workers) with Warp's CPU kernels where this install
+    # has them (a collated bin scene: ~0.4 s against ~30 s for the brute-force torch reference), else torch.
+    # --worker-device cuda spawns the workers instead, each generating and collating on the training GPU with
+    # Warp and returning the batch on the CPU (HostCollate): the trainer's process keeps only the training step.
+    cuda_workers = bool(args.workers) and _worker_device(args.worker_device, device) != "cpu"
     data_device = "cpu" if args.workers else str(device)
     worker_backend = "warp" if backend_available("warp", "cpu") else "torch"
-    train_ds = SyntheticSceneDataset(protocol, "train", args.train_scenes, base_seed=cfg.train.seed * 1000,
-                                     config=data_cfg, device=data_device, cache_dir=args.cache_dir)
-    val_ds = SyntheticSceneDataset(protocol, "val", args.val_scenes, base_seed=10_000_000, config=data_cfg,
-                                   device=data_device, cache_dir=args.cache_dir)
     collate = Collate(data_cfg, device=data_device, backend=worker_backend if args.workers else None)
+    val_ds = SyntheticSceneDataset(protocol, "val", args.val_scenes, base_seed=10_000_000, config=data_cfg,
+                                   device=str(device) if cuda_workers else data_device, cache_dir=args.cache_dir)
+    if cuda_workers:  # the few validation scenes are made in the trainer's process, on its device
+        worker_device = _worker_device(args.worker_device, device)
+        train_collate = HostCollate(data_cfg, device=worker_device)
+        val_collate, val_workers = Collate(data_cfg, device=str(device)), 0
+        loader_options = {"multiprocessing_context": "spawn", "persistent_workers": True}
+    else:
+        worker_device, train_collate, val_collate, val_workers, loader_options = (
+            data_device, collate, collate, args.workers, {})
+    train_ds = SyntheticSceneDataset(protocol, "train", args.train_scenes, base_seed=cfg.train.seed * 1000,
+                                     config=data_cfg, device=worker_device, cache_dir=args.cache_dir)
     sampler = DistributedSampler(train_ds, world, rank, shuffle=True, seed=cfg.train.seed) if world > 1 else None
     val_sampler = DistributedSampler(val_ds, world, rank, shuffle=False) if world > 1 else None
-    train_dl = DataLoader(train_ds, batch_size=1, shuffle=sampler is None, sampler=sampler, collate_fn=collate,
-                          num_workers=args.workers)
-    val_dl = DataLoader(val_ds, batch_size=1, shuffle=False, sampler=val_sampler, collate_fn=collate,
-                        num_workers=args.workers) if args.val_scenes > 0 else None
+    train_dl = DataLoader(train_ds, batch_size=1, shuffle=sampler is None, sampler=sampler,
+                          collate_fn=train_collate, num_workers=args.workers, **loader_options)
+    val_dl = DataLoader(val_ds, batch_size=1, shuffle=False, sampler=val_sampler, collate_fn=val_collate,
+                        num_workers=val_workers) if args.val_scenes > 0 else None
     val_fn = None if args.no_val_metrics else RegistrationValidation(data_cfg, backend=args.backend)
     trainer = Trainer(cfg, train_dl, val_dl, out_dir=args.out, device=device, backend=args.backend,
                       val_metrics_fn=val_fn, progress=not args.no_progress)
@@ -108,3 +123,21 @@ def run(args: argparse.Namespace) -> int:
     if world > 1:
         torch.distributed.destroy_process_group()
     return 0
+
+
+def _worker_device(name: str, training_device) -> str:
+    """The workers' device for ``--worker-device``: "cpu", or "cuda" / "cuda:N" (only with a CUDA training
+    device; plain "cuda" means the training GPU)."""
+    import torch
+
+    try:
+        dev = torch.device(name)
+    except RuntimeError as err:
+        raise ValueError(f"--worker-device must be cpu or cuda, got {name!r}") from err
+    if dev.type == "cpu":
+        return "cpu"
+    if dev.type != "cuda":
+        raise ValueError(f"--worker-device must be cpu or cuda, got {name!r}")
+    if training_device.type != "cuda":
+        raise ValueError(f"--worker-device {name} needs a CUDA training device, got {training_device}")
+    return str(dev if dev.index is not None else training_device)

@@ -73,6 +73,20 @@ def collate(batch: list[dict], config: DataConfig = DataConfig(), device=None, b
     }
 
 
+def move_batch(batch, device):
+    """``batch`` (nested dicts / lists / tuples of tensors and :class:`ops.Pyramid`) with every tensor on
+    ``device``; other values unchanged."""
+    if torch.is_tensor(batch):
+        return batch.to(device)
+    if isinstance(batch, dict):
+        return {k: move_batch(v, device) for k, v in batch.items()}
+    if isinstance(batch, (list, tuple)):
+        return type(batch)(move_batch(v, device) for v in batch)
+    if hasattr(batch, "to") and hasattr(batch, "points"):  # ops.Pyramid
+        return batch.to(device)
+    return batch
+
+
 class Collate:
     """Picklable collate for a ``DataLoader``: ``DataLoader(ds, collate_fn=Collate(config, device))``."""
 
@@ -81,3 +95,11 @@ class Collate:
 
     def __call__(self, batch: list[dict]) -> dict:
         return collate(batch, self.config, self.device, self.backend)
+
+
+class HostCollate(Collate):
+    """Collate on ``device`` (a DataLoader worker's GPU, say), then hand the batch over on the CPU: a worker
+    process returns it through shared CPU memory, not CUDA IPC, and the trainer moves it to its device."""
+
+    def __call__(self, batch: list[dict]) -> dict:
+        return move_batch(super().__call__(batch), "cpu")

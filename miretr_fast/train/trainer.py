@@ -21,6 +21,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
+from miretr_fast.data.collate import move_batch
 from miretr_fast.model import MIRETR, MIRETRConfig, MIRETRLoss
 from .validation import add_f1
 
@@ -44,18 +45,6 @@ def init_distributed(device: torch.device | None = None) -> tuple[int, int]:
     backend = "nccl" if device is not None and device.type == "cuda" else "gloo"
     dist.init_process_group(backend=backend)
     return dist.get_rank(), dist.get_world_size()
-
-
-def _move(batch, device):
-    if torch.is_tensor(batch):
-        return batch.to(device)
-    if isinstance(batch, dict):
-        return {k: _move(v, device) for k, v in batch.items()}
-    if isinstance(batch, (list, tuple)):
-        return type(batch)(_move(v, device) for v in batch)
-    if hasattr(batch, "to") and hasattr(batch, "points"):  # ops.Pyramid
-        return batch.to(device)
-    return batch
 
 
 class ProgressBar:
@@ -170,7 +159,7 @@ class Trainer:
     def _forward(self, batch) -> dict:
         import miretr_fast
 
-        batch = _move(batch, self.device)
+        batch = move_batch(batch, self.device)
         with miretr_fast.use_backend(self.backend or miretr_fast.get_backend()):
             with torch.autocast("cuda", dtype=torch.bfloat16, enabled=self.amp):
                 out = self.net(batch)
@@ -212,7 +201,7 @@ class Trainer:
         for batch in self.val_data or []:
             terms = {k: float(v) for k, v in self._forward(batch).items() if k in LOSS_KEYS}
             if self.val_metrics_fn is not None:
-                terms.update(self.val_metrics_fn(self.model, _move(batch, self.device)))
+                terms.update(self.val_metrics_fn(self.model, move_batch(batch, self.device)))
             for k, v in terms.items():
                 sums[k] = sums.get(k, 0.0) + v
             count += 1
