@@ -33,9 +33,9 @@ def _params():
     """(backend, device) cases; ``warp+bf16`` (the trainer's ``--amp``, bf16 autocast of the dense layers) is
     CUDA-only; ``warp-kernels`` (CPU only) is the warp backend with its Warp kernels instead of the BLAS CPU
     paths of Sinkhorn and KPConv (``bindings.sinkhorn.CPU_SCALED``, ``bindings.kpconv.CPU_BLAS``);
-    ``warp-gn-reference`` (CUDA) runs ops.group_norm's torch reference instead of its Warp kernels
-    (``bindings.group_norm.KERNELS = False``; the default takes the kernels for a differentiated CUDA call)."""
-    extra = {"cuda": ("warp+bf16", "warp-gn-reference"), "cpu": ("warp-kernels",)}
+    ``warp-gn-kernels`` (CUDA) runs ops.group_norm's Warp kernels for the differentiated calls instead of its
+    torch reference (``bindings.group_norm.KERNELS = None``)."""
+    extra = {"cuda": ("warp+bf16", "warp-gn-kernels"), "cpu": ("warp-kernels",)}
     cases = [(b, d) for d in DEVICES for b in ("torch", "warp") + extra.get(d, ())]
     # the torch reference's full-size step takes ~50 s on a 2-core CPU, too long for this suite; under
     # MIRETR_BENCH_QUICK=1 (config tiny) it runs
@@ -47,10 +47,10 @@ def test_train_step(benchmark, backend, device, monkeypatch):
     from miretr_fast.model import get_config
     from miretr_fast.train import Trainer
 
-    if backend == "warp-gn-reference":
+    if backend == "warp-gn-kernels":
         from miretr_fast.bindings import group_norm
 
-        monkeypatch.setattr(group_norm, "KERNELS", False)
+        monkeypatch.setattr(group_norm, "KERNELS", None)
     batch, n_scene = _batch(device)
     cfg = get_config(CONFIG)
     cfg.train.amp = backend == "warp+bf16"

@@ -5,14 +5,15 @@ d bias and d weight per channel over row chunks, derives the per-group means of 
 them (sum_c w_c d bias_c, sum_c w_c d weight_c) and writes dx in one pass, from the saved per-group mean and
 1 / std and the recomputed pre-activation.
 
-``KERNELS`` picks the path: None (the default) the Warp kernels on CUDA for a call autograd will differentiate
-(grad mode on and an input that requires grad) and the torch reference otherwise; True / False: the kernels /
-the reference everywhere. Why the split: in a training step torch's batch-norm kernels, which the reference
-runs on the (N, G, C / G) view, spend ~14 ms of GPU time per bin-scene step, 8.8 ms of it in the backward
-(session 21 profile, H200: they reduce per batch-norm channel, here the G = 32 groups, too few to fill the
-GPU), and the step's backward is GPU-bound; in ``register`` (no grad) the forward is host-bound, and in run 17
-(H200) it took 55.6 ms with the kernels against 54.2 ms without (bench label ``warp-gn-kernels``). On the CPU
-Warp's kernels are serial and torch's batch norm is not.
+``KERNELS`` picks the path: False (the default) the torch reference everywhere; True the Warp kernels everywhere;
+None the kernels on CUDA only for a call autograd will differentiate (grad mode on and an input that requires
+grad), the reference otherwise. In a training step torch's batch-norm kernels, which the reference runs on the
+(N, G, C / G) view, take ~14 ms of GPU time per bin-scene step, 8.8 ms of it in the backward (run 35, H200:
+they reduce per batch-norm channel, here the G = 32 groups, too few to fill the GPU); but the step is bound by
+host time, and the kernels' seven launches per layer cost more of it than the reference's aten ops: in run 36
+(H200, side by side) the step took 142.0 ms with None against 127.7 ms with the reference (bench label
+``warp-gn-kernels``). In ``register`` (no grad), run 17 (H200): 55.6 ms with the kernels against 54.2 ms
+without. On the CPU Warp's kernels are serial and torch's batch norm is not.
 """
 from __future__ import annotations
 
@@ -24,7 +25,7 @@ from miretr_fast.reference.group_norm import group_norm as _reference
 from . import runtime
 from .runtime import scalar
 
-KERNELS: bool | None = None
+KERNELS: bool | None = False
 #: Elements of one group a statistics thread sums (chunks = rows / (this / group size), at most MAX_CHUNKS).
 ELEMENTS_PER_THREAD = 256
 MAX_CHUNKS = 256

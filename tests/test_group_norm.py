@@ -127,21 +127,26 @@ def _path_taken(x, w, b) -> str:
     return "kernels" if y.grad_fn is not None and "GroupNormFunction" in type(y.grad_fn).__name__ else "reference"
 
 
-def test_group_norm_default_path_on_cpu_is_the_reference():
+@pytest.mark.parametrize("kernels", [False, None])
+def test_group_norm_cpu_path_is_the_reference(kernels, monkeypatch):
+    """The default (False) and the training-only mode (None) both take the reference on the CPU."""
     from miretr_fast.bindings import group_norm as binding
 
-    assert binding.KERNELS is None
+    assert binding.KERNELS is False
+    monkeypatch.setattr(binding, "KERNELS", kernels)
     x, w, b = torch.randn(50, 4, requires_grad=True), torch.ones(4, requires_grad=True), torch.zeros(4)
     assert _path_taken(x, w, b) == "reference"
+    monkeypatch.setattr(binding, "KERNELS", True)
+    assert _path_taken(x, w, b) == "kernels"
 
 
 @pytest.mark.cuda
-def test_cuda_group_norm_default_path_kernels_only_when_differentiated():
-    """The default (KERNELS None): the Warp kernels when autograd will differentiate the call, the reference
-    under no_grad or for inputs without grad; both give the same values."""
+def test_cuda_group_norm_training_mode_kernels_only_when_differentiated(monkeypatch):
+    """KERNELS None: the Warp kernels when autograd will differentiate the call, the reference under no_grad
+    or for inputs without grad; both give the same values."""
     from miretr_fast.bindings import group_norm as binding
 
-    assert binding.KERNELS is None
+    monkeypatch.setattr(binding, "KERNELS", None)
     x = torch.randn(3000, 64, device="cuda") * 2 + 1
     w, b = torch.randn(64, device="cuda"), torch.randn(64, device="cuda")
     wg = w.clone().requires_grad_()
