@@ -80,14 +80,14 @@ def run(args: argparse.Namespace) -> int:
     # has them (a collated bin scene: ~0.4 s against ~30 s for the brute-force torch reference), else torch.
     # --worker-device cuda spawns the workers instead, each generating and collating on the training GPU with
     # Warp and returning the batch on the CPU (HostCollate): the trainer's process keeps only the training step.
-    cuda_workers = bool(args.workers) and _worker_device(args.worker_device, device) != "cpu"
+    worker_device = _worker_device(args.worker_device, device) if args.workers else None
+    cuda_workers = worker_device not in (None, "cpu")
     data_device = "cpu" if args.workers else str(device)
     worker_backend = "warp" if backend_available("warp", "cpu") else "torch"
     collate = Collate(data_cfg, device=data_device, backend=worker_backend if args.workers else None)
     val_ds = SyntheticSceneDataset(protocol, "val", args.val_scenes, base_seed=10_000_000, config=data_cfg,
                                    device=str(device) if cuda_workers else data_device, cache_dir=args.cache_dir)
     if cuda_workers:  # the few validation scenes are made in the trainer's process, on its device
-        worker_device = _worker_device(args.worker_device, device)
         train_collate = HostCollate(data_cfg, device=worker_device)
         val_collate, val_workers = Collate(data_cfg, device=str(device)), 0
         loader_options = {"multiprocessing_context": "spawn", "persistent_workers": True}

@@ -122,7 +122,7 @@ class Trainer:
         self.progress = progress and self.rank == 0
         self.amp = bool(self.tc.amp) and self.device.type == "cuda"
         # walked once here, not every step: ``net.train()`` and ``model.parameters()`` recurse over ~330 modules
-        # (~2-3 ms of host time per step on the bin model, which is launch-bound on CUDA)
+        # (``net.train()`` alone took ~3 ms per bin step under cProfile, run 35; the step is host-bound on CUDA)
         self._all_modules = list(self.net.modules())
         self._params = list(self.model.parameters())  # clipping skips those without a gradient
 
