@@ -2,8 +2,10 @@
 
 A training step that is bound by launches, not kernels, is as slow as its host side: this times, without any
 synchronisation inside the step, how long the host spends issuing each phase (the model's top-level modules
-in the forward, the losses, the backward, gradient clipping, Adam), next to the GPU time of the same phase
-(CUDA events) and the number of aten ops each phase dispatched (a TorchDispatchMode count, one extra step).
+in the forward, the losses, the backward, gradient clipping, Adam), next to the time the GPU's stream takes
+between the same marks (CUDA events: the phase's kernels plus any idle gap while the GPU waits for the host,
+so a phase whose GPU time equals its host time is host-bound) and the number of aten ops each phase
+dispatched (a TorchDispatchMode count, one extra step).
 
     python tools/profile_train_phases.py [--device cuda] [--backend warp] [--repeats 10]
 
