@@ -1,0 +1,26 @@
+"""tools/profile_train_phases.py on the CPU (config tiny): every phase of a training step appears once, with
+host time and aten ops, and the phase rows add up to the total row."""
+from __future__ import annotations
+
+import importlib.util
+import re
+from pathlib import Path
+
+TOOL = Path(__file__).resolve().parent.parent / "tools" / "profile_train_phases.py"
+
+
+def test_profile_train_phases_table(capsys):
+    spec = importlib.util.spec_from_file_location("profile_train_phases", TOOL)
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    assert tool.main(["--device", "cpu", "--config", "tiny", "--repeats", "1"]) == 0
+    out = capsys.readouterr().out
+    rows = dict((m.group(1), (float(m.group(2)), int(m.group(4))))
+                for m in re.finditer(r"^\| ([^|]+?) \| ([\d.]+) \| ([\d.]+) \| (\d+) \|$", out, re.M))
+    phases = {"forward.backbone", "forward.transformer", "forward.optimal_transport", "losses", "backward",
+              "clip_grad_norm", "adam"}
+    assert phases <= rows.keys(), rows.keys()
+    total_host, total_ops = rows.pop("total")
+    assert abs(sum(h for h, _ in rows.values()) - total_host) < 0.05 + 1e-3 * total_host
+    assert sum(n for _, n in rows.values()) == total_ops
+    assert rows["backward"][1] > 100 and rows["forward.backbone"][1] > 10 and rows["backward"][0] > 0
