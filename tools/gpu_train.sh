@@ -1,11 +1,13 @@
 #!/usr/bin/env bash
 # One GPU-machine call of MIRETR training that survives the call's hard time limit and the file limits of the
 # way back (at most 8 files of 16 MiB): trains CONFIG for MINUTES (stopping with a validated checkpoint),
-# then writes to $OUT the fp16 weights split into 15 MiB parts, metrics.jsonl and a log.
+# then writes to $OUT the fp16 weights split into 15 MiB parts (NO_PARTS=1: only to $RUN/weights.pt), metrics.jsonl
+# and a log.
 #
 #   CONFIG=complete MINUTES=8 bash tools/gpu_train.sh              # from scratch
 #   CONFIG=complete INIT=runs/complete/weights.pt bash tools/gpu_train.sh   # continue from earlier weights
 #   CONFIG=complete RESUME=1 bash tools/gpu_train.sh    # the next call on the same warm machine: resume last.pt
+#   RUN=/tmp/miretr-train/bin-b OUT=$OUT/b CONFIG=bin ... bash tools/gpu_train.sh &   # a second run beside the first
 #
 # Join the parts here with `cat OUT/weights.pt.part-* > miretr_fast/weights/<config>.pt` (the shipped format of
 # miretr_fast.pipeline.save_weights). Extra train flags go in TRAIN_ARGS. Warp must be importable (on the GPU
@@ -16,7 +18,7 @@ set -uo pipefail
 OUT=${OUT:-/tmp/miretr-train-out}
 CONFIG=${CONFIG:-complete}
 MINUTES=${MINUTES:-8}
-RUN=/tmp/miretr-train/$CONFIG
+RUN=${RUN:-/tmp/miretr-train/$CONFIG}  # RUN=DIR: two trainings of one config side by side need their own
 mkdir -p "$OUT" "$RUN"
 export PYTHONUNBUFFERED=1
 [ -n "${SKIP_INSTALL:-}" ] || python3 -m pip install -q --no-deps --no-build-isolation -e . >"$OUT/train.log" 2>&1 || { cat "$OUT/train.log"; exit 1; }
@@ -58,6 +60,6 @@ model.load_state_dict(state["model"])
 save_weights(model, run / "weights.pt")
 print(f"exported {ckpt} (epoch {state['epoch']}, step {state['step']}) -> {run / 'weights.pt'}")
 PY
-[ -f "$RUN/weights.pt" ] && split -b 15M -d "$RUN/weights.pt" "$OUT/weights.pt.part-"
+[ -f "$RUN/weights.pt" ] && [ -z "${NO_PARTS:-}" ] && split -b 15M -d "$RUN/weights.pt" "$OUT/weights.pt.part-"
 ls -la "$OUT" >>"$OUT/train.log"
 tail -5 "$OUT/train.log"
