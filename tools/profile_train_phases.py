@@ -8,6 +8,12 @@ so a phase whose GPU time equals its host time is host-bound) and the number of 
 dispatched (a TorchDispatchMode count, one extra step).
 
     python tools/profile_train_phases.py [--device cuda] [--backend warp] [--repeats 10]
+    python tools/profile_train_phases.py --device cpu --repeats 1 --ops 12 --kernel-paths   # op names, on the CPU
+
+``--ops N`` adds, per phase, its N most dispatched aten ops. The op counts do not depend on the device except
+where the CPU has its own paths (KPConv as chunked BLAS, the scaling-form Sinkhorn): ``--kernel-paths`` turns
+those off, so a CPU run dispatches nearly the CUDA step's ops (a bin step: 5,074 on the CPU in session 22,
+4,527 on the H200 in run 35).
 
 Host time in the backward is the autograd engine's (its own thread on CUDA); "wall" is the step's time
 with one synchronisation at its end, as bench_train times it.
@@ -61,9 +67,11 @@ class _CountOps(TorchDispatchMode):
         super().__init__()
         self.phases = phases
         self.counts: collections.Counter = collections.Counter()
+        self.by_op: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
 
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
         self.counts[self.phases.current] += 1
+        self.by_op[self.phases.current][str(func.overloadpacket)] += 1
         return func(*args, **(kwargs or {}))
 
 
@@ -73,8 +81,24 @@ def main(argv=None) -> int:
     p.add_argument("--backend", default="warp")
     p.add_argument("--config", default="bin")
     p.add_argument("--repeats", type=int, default=10)
+    p.add_argument("--ops", type=int, default=0, metavar="N", help="also list each phase's N most dispatched aten ops")
+    p.add_argument("--kernel-paths", action="store_true",
+                   help="on the CPU, the Warp kernels instead of the CPU-only KPConv / Sinkhorn paths (CUDA's ops)")
     args = p.parse_args(argv)
+    if args.ops < 0:
+        raise ValueError(f"--ops must be >= 0, got {args.ops}")
+    from miretr_fast.bindings import kpconv, sinkhorn  # noqa: PLC0415
 
+    cpu_paths = kpconv.CPU_BLAS, sinkhorn.CPU_SCALED
+    if args.kernel_paths:
+        kpconv.CPU_BLAS, sinkhorn.CPU_SCALED = False, False
+    try:
+        return _profile(args)
+    finally:
+        kpconv.CPU_BLAS, sinkhorn.CPU_SCALED = cpu_paths
+
+
+def _profile(args) -> int:
     import miretr_fast  # noqa: PLC0415
     from bench.bench_train import _batch  # noqa: PLC0415
     from miretr_fast.model import get_config  # noqa: PLC0415
@@ -110,40 +134,46 @@ def main(argv=None) -> int:
     torch.Tensor.backward = backward
     torch.nn.utils.clip_grad_norm_ = clip
     trainer.optimizer.step = opt_step
-    sync = torch.cuda.synchronize if cuda else (lambda: None)
+    try:
+        sync = torch.cuda.synchronize if cuda else (lambda: None)
 
-    def step():
-        phases.enter("step start")
-        trainer.train_step(batch)
-        phases.enter("end")
+        def step():
+            phases.enter("step start")
+            trainer.train_step(batch)
+            phases.enter("end")
 
-    for _ in range(2):  # warm-up: kernel compilation, allocator
-        step()
-    sync()
-    phases.marks.clear()
-    start = time.perf_counter()
-    for _ in range(args.repeats):
-        step()
-    sync()
-    wall = (time.perf_counter() - start) / args.repeats * 1e3
-    table = phases.table()
-    counter = _CountOps(phases)
-    with counter:
-        step()
-    sync()
-    name = torch.cuda.get_device_name() if cuda else "cpu"
-    print(f"train step, config {args.config}, backend {args.backend}, {name}, bin scene {n_points:,} points: "
-          f"wall {wall:.1f} ms per step ({args.repeats} steps)\n")
-    print("| phase | host ms | GPU ms | aten ops |\n|---|---:|---:|---:|")
-    host_total = gpu_total = 0.0
-    for phase, (host, gpu) in table.items():
-        host, gpu = host / args.repeats, gpu / args.repeats
-        host_total += host
-        gpu_total += gpu
-        print(f"| {phase} | {host:.2f} | {gpu:.2f} | {counter.counts.get(phase, 0)} |")
-    print(f"| total | {host_total:.2f} | {gpu_total:.2f} | {sum(counter.counts.values())} |")
-    torch.Tensor.backward = original_backward
-    torch.nn.utils.clip_grad_norm_ = original_clip
+        for _ in range(2):  # warm-up: kernel compilation, allocator
+            step()
+        sync()
+        phases.marks.clear()
+        start = time.perf_counter()
+        for _ in range(args.repeats):
+            step()
+        sync()
+        wall = (time.perf_counter() - start) / args.repeats * 1e3
+        table = phases.table()
+        counter = _CountOps(phases)
+        with counter:
+            step()
+        sync()
+        name = torch.cuda.get_device_name() if cuda else "cpu"
+        print(f"train step, config {args.config}, backend {args.backend}, {name}, bin scene {n_points:,} points: "
+              f"wall {wall:.1f} ms per step ({args.repeats} steps)\n")
+        print("| phase | host ms | GPU ms | aten ops |\n|---|---:|---:|---:|")
+        host_total = gpu_total = 0.0
+        for phase, (host, gpu) in table.items():
+            host, gpu = host / args.repeats, gpu / args.repeats
+            host_total += host
+            gpu_total += gpu
+            print(f"| {phase} | {host:.2f} | {gpu:.2f} | {counter.counts.get(phase, 0)} |")
+        print(f"| total | {host_total:.2f} | {gpu_total:.2f} | {sum(counter.counts.values())} |")
+        if args.ops:
+            print(f"\n| phase | its {args.ops} most dispatched ops (count) |\n|---|---|")
+            for phase, ops in counter.by_op.items():
+                print(f"| {phase} | " + ", ".join(f"{op} {n}" for op, n in ops.most_common(args.ops)) + " |")
+    finally:
+        torch.Tensor.backward = original_backward
+        torch.nn.utils.clip_grad_norm_ = original_clip
     return 0
 
 
