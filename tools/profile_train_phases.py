@@ -10,7 +10,7 @@ dispatched (a TorchDispatchMode count, one extra step).
     python tools/profile_train_phases.py [--device cuda] [--backend warp] [--repeats 10]
     python tools/profile_train_phases.py --device cpu --repeats 1 --ops 12 --kernel-paths   # op names, on the CPU
 
-``--ops N`` adds, per phase, its N most dispatched aten ops. The op counts do not depend on the device except
+``--ops N`` adds, per phase, its N most dispatched aten ops. The op counts differ between devices mostly
 where the CPU has its own paths (KPConv as chunked BLAS, the scaling-form Sinkhorn): ``--kernel-paths`` turns
 those off, so a CPU run dispatches nearly the CUDA step's ops (a bin step: 5,074 on the CPU in session 22,
 4,527 on the H200 in run 35).
