@@ -66,13 +66,14 @@ class _CountOps(TorchDispatchMode):
     def __init__(self, phases: _Phases):
         super().__init__()
         self.phases = phases
-        self.counts: collections.Counter = collections.Counter()
         self.by_op: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
 
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-        self.counts[self.phases.current] += 1
-        self.by_op[self.phases.current][str(func.overloadpacket)] += 1
+        self.by_op[self.phases.current][func.overloadpacket] += 1
         return func(*args, **(kwargs or {}))
+
+    def count(self, phase: str) -> int:
+        return sum(self.by_op[phase].values()) if phase in self.by_op else 0
 
 
 def main(argv=None) -> int:
@@ -165,8 +166,8 @@ def _profile(args) -> int:
             host, gpu = host / args.repeats, gpu / args.repeats
             host_total += host
             gpu_total += gpu
-            print(f"| {phase} | {host:.2f} | {gpu:.2f} | {counter.counts.get(phase, 0)} |")
-        print(f"| total | {host_total:.2f} | {gpu_total:.2f} | {sum(counter.counts.values())} |")
+            print(f"| {phase} | {host:.2f} | {gpu:.2f} | {counter.count(phase)} |")
+        print(f"| total | {host_total:.2f} | {gpu_total:.2f} | {sum(map(counter.count, counter.by_op))} |")
         if args.ops:
             print(f"\n| phase | its {args.ops} most dispatched ops (count) |\n|---|---|")
             for phase, ops in counter.by_op.items():

@@ -81,19 +81,18 @@ def run(args: argparse.Namespace) -> int:
     # --worker-device cuda spawns the workers instead, each generating and collating on the training GPU with
     # Warp and returning the batch on the CPU (HostCollate): the trainer's process keeps only the training step.
     worker_device = _worker_device(args.worker_device, device) if args.workers else None
-    cuda_workers = worker_device not in (None, "cpu")
-    data_device = "cpu" if args.workers else str(device)
-    worker_backend = "warp" if backend_available("warp", "cpu") else "torch"
-    collate = Collate(data_cfg, device=data_device, backend=worker_backend if args.workers else None)
-    val_ds = SyntheticSceneDataset(protocol, "val", args.val_scenes, base_seed=10_000_000, config=data_cfg,
-                                   device=str(device) if cuda_workers else data_device, cache_dir=args.cache_dir)
-    if cuda_workers:  # the few validation scenes are made in the trainer's process, on its device
+    if worker_device not in (None, "cpu"):  # the few validation scenes are made in the trainer's process
         train_collate = HostCollate(data_cfg, device=worker_device)
-        val_collate, val_workers = Collate(data_cfg, device=str(device)), 0
+        val_device, val_collate, val_workers = str(device), Collate(data_cfg, device=str(device)), 0
         loader_options = {"multiprocessing_context": "spawn", "persistent_workers": True}
     else:
-        worker_device, train_collate, val_collate, val_workers, loader_options = (
-            data_device, collate, collate, args.workers, {})
+        worker_device = val_device = "cpu" if args.workers else str(device)
+        worker_backend = "warp" if backend_available("warp", "cpu") else "torch"
+        train_collate = val_collate = Collate(data_cfg, device=worker_device,
+                                              backend=worker_backend if args.workers else None)
+        val_workers, loader_options = args.workers, {}
+    val_ds = SyntheticSceneDataset(protocol, "val", args.val_scenes, base_seed=10_000_000, config=data_cfg,
+                                   device=val_device, cache_dir=args.cache_dir)
     train_ds = SyntheticSceneDataset(protocol, "train", args.train_scenes, base_seed=cfg.train.seed * 1000,
                                      config=data_cfg, device=worker_device, cache_dir=args.cache_dir)
     sampler = DistributedSampler(train_ds, world, rank, shuffle=True, seed=cfg.train.seed) if world > 1 else None
