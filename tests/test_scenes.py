@@ -12,9 +12,9 @@ import pytest
 from miretr_fast.bindings.raycast import RayMesh
 from miretr_fast.data.config import DataConfig
 from miretr_fast.data.geometry import nearest, transform
-from miretr_fast.data.parts import sample_surface
+from miretr_fast.data.parts import make_part, sample_surface
 from miretr_fast.data.scene import Scene
-from miretr_fast.data.scene_bin import bin_meshes, camera_rays, make_bin_scene, render_depth
+from miretr_fast.data.scene_bin import bin_meshes, camera_rays, make_bin_scene, render_depth, stack_parts
 from miretr_fast.data.scene_complete import make_complete_scene
 
 CFG = DataConfig()
@@ -104,7 +104,8 @@ def test_bin_floor_is_seen_wherever_the_camera_sees_it(bin_scene):
     verts = np.concatenate([pv for pv, _ in pieces])
     faces = np.concatenate([pf + o for (_, pf), o in zip(pieces, offsets)])
     face, t = render_depth(verts, faces, origin, dirs)
-    visible = inner & ~((face >= 0) & (t < t_floor - 1e-6))
+    seen = ~((face >= 0) & (t < t_floor - 1e-6))  # the ray reaches the floor plane (inside the bin or not)
+    visible = inner & seen
     pts = bin_scene.points.astype(np.float64)
     floor = pts[(bin_scene.labels == -1) & (np.abs(pts[:, 2]) < v)]
     floor = floor[(np.abs(floor[:, 0]) < ax) & (np.abs(floor[:, 1]) < ay)]
@@ -119,8 +120,9 @@ def test_bin_floor_is_seen_wherever_the_camera_sees_it(bin_scene):
     near, _ = nearest(flat(floor_xy[inner]), flat(footprint))
     close = (near > 1e-3) & (near < 1e-2)
     assert visible[inner][close].sum() > 100 and visible[inner][close].mean() > 0.5
-    # ... and floor points appear only where the floor is seen
-    d, _ = nearest(flat(floor[:, :2]), flat(floor_xy[visible]))
+    # ... and floor points appear only where the floor is seen (by any ray: a point just inside the inner box
+    # can come from rays just outside it)
+    d, _ = nearest(flat(floor[:, :2]), flat(floor_xy[seen]))
     assert d.max() < 1.5 * v
 
 
@@ -136,6 +138,47 @@ def test_bin_copies_do_not_interpenetrate(bin_scene):
         assert pts[:, 2].min() > 0  # above the floor
         assert np.abs(pts[:, 0]).max() < SMALL_BIN.bin_interior[0] / 2  # inside the walls
         assert np.abs(pts[:, 1]).max() < SMALL_BIN.bin_interior[1] / 2
+
+
+def _pile(config: DataConfig, k: int, family: str):
+    """A ~10 cm part and the poses of ``k`` copies of it stacked in ``config``'s tote; the pile's top (m)."""
+    part = make_part(family, np.random.default_rng(3), (0.095, 0.1))
+    poses = stack_parts(part, k, config, np.random.default_rng(3))
+    return poses, max(float(transform(p, part.vertices)[:, 2].max()) for p in poses)
+
+
+@pytest.mark.parametrize("family", ["hex_nut", "l_bracket"])
+def test_bin_pile_fills_gaps_instead_of_growing_a_tower(family):
+    """30 copies of a 10 cm part in the default 24 x 18 cm tote: one random drop per copy builds a tower (about
+    1 m); resting each copy at the lowest of ``drop_candidates`` drops keeps the pile at most 60 % as high,
+    and a full bin takes only the copies that end below ``max_pile_height``."""
+    unlimited = replace(CFG, max_pile_height=10.0)
+    one, tower = _pile(replace(unlimited, drop_candidates=1), 30, family)
+    many, pile = _pile(unlimited, 30, family)
+    assert len(one) == len(many) == 30
+    assert tower > 0.6 and pile < 0.6 * tower
+    capped, top = _pile(CFG, 30, family)
+    assert 1 <= len(capped) < 30 and top <= CFG.max_pile_height
+
+
+def test_bin_camera_stays_above_the_pile():
+    """With the camera set lower than the pile, it rises to camera_clearance above the highest copy, and the
+    picture still covers the bin (floor points out to the walls)."""
+    low = replace(SMALL_BIN, camera_height=0.02, camera_clearance=0.05)
+    scene = make_bin_scene("train", 7, low, num_instances=10, family="l_bracket")
+    top = max(float(transform(p, scene.mesh_vertices)[:, 2].max()) for p in scene.poses)
+    assert top > 0.02 and scene.camera[2, 3] == pytest.approx(top + 0.05)
+    floor = scene.points[(scene.labels == -1) & (np.abs(scene.points[:, 2]) < low.voxel_size)]
+    half = np.array(low.bin_interior) / 2
+    assert (np.abs(floor[:, :2]).max(0) > half - 0.01).all()
+    assert make_bin_scene("train", 7, SMALL_BIN, num_instances=10, family="l_bracket").camera[2, 3] == 0.6
+
+
+def test_bin_stacking_settings_are_checked():
+    part = make_part("hex_nut", np.random.default_rng(0), (0.03, 0.04))
+    for bad in (dict(drop_candidates=0), dict(drop_candidates=2.5), dict(max_pile_height=0.0)):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            stack_parts(part, 3, replace(CFG, **bad), np.random.default_rng(0))
 
 
 def _same(a: Scene, b: Scene):

@@ -30,9 +30,12 @@ class DataConfig:
     bin_wall_thickness: float = 0.01
     stack_cell: float = 0.002  # height-field cell of the stacking (m)
     stack_gap: float = 0.0005  # clearance added when a part is dropped onto the pile
+    drop_candidates: int = 16  # random xy drops tried per copy; it rests at the lowest (parts fill the gaps)
+    max_pile_height: float = 0.3  # a copy that would end higher is left out (the bin is full)
     flat_probability: float = 0.75  # fraction of copies resting on their flattest side (rest: any orientation)
     camera_height: float = 0.6  # above the floor
     camera_jitter: float = 0.01  # random xy offset of the camera
+    camera_clearance: float = 0.1  # the camera rises to stay this far above the highest copy
     image_size: tuple[int, int] = (320, 240)  # width, height (pixels); ~0.8 mm per pixel at the floor
     depth_noise: float = 0.0003  # std of depth noise along each ray (m)
 

@@ -1,13 +1,18 @@
-"""Bin protocol: 5-30 copies stacked in a tote and seen by a depth camera above it (Warp ray casting).
+"""Bin protocol: 5-30 copies (fewer when the tote is full) stacked in a tote and seen by a depth camera above it
+(Warp ray casting).
 
-1. Settling (:func:`stack_parts`, on the host, before and independent of any device work): copies are dropped one by one at random xy inside the bin onto a height
-   field of the pile (max z per cell, dilated by one cell). A copy rests where its lowest point per cell
-   clears the pile plus a small gap, so copies never interpenetrate (a conservative "simple stacking").
-   Most copies lie on their flattest side (smallest principal axis up, tilted up to 20 degrees), the rest
-   take any orientation. Every number of the pile (orientations, drop positions, cell indices, drop heights)
-   comes from basic IEEE float64 operations in a fixed order (no BLAS/LAPACK, no SIMD transcendentals:
-   see :mod:`.geometry`), so the discrete choices (which cells a copy covers, the max over the pile) and the
-   poses are bit-identical on every machine; the random draws never depend on computed results.
+1. Settling (:func:`stack_parts`, on the host, before and independent of any device work): copies are dropped
+   one by one onto a height field of the pile (max z per cell, dilated by one cell). A copy rests where its
+   lowest point per cell clears the pile plus a small gap, so copies never interpenetrate (a conservative
+   "simple stacking"); of ``drop_candidates`` random xy positions inside the bin it takes the one where it
+   comes to lie lowest, so copies fill the gaps of the pile instead of growing a tower, and a copy that would
+   end above ``max_pile_height`` is left out (the bin is full). Most copies lie on their flattest side
+   (smallest principal axis up, tilted up to 20 degrees), the rest take any orientation. Every number of the
+   pile (orientations, drop positions, cell indices, drop heights) comes from basic IEEE float64 operations in
+   a fixed order (no BLAS/LAPACK, no SIMD transcendentals: see :mod:`.geometry`), so the discrete choices
+   (which cells a copy covers, the max over the pile, the lowest drop) and the poses are bit-identical on
+   every machine; the random draws never depend on computed results. The camera rises above the pile where
+   the pile would come within ``camera_clearance`` of it.
 2. Rendering (:func:`render_depth`): one Warp BVH over the posed copies, the floor and four walls; one ray
    per pixel of a pinhole camera looking straight down. The kernel returns only the hit face; hit points are
    recomputed in float64 on the host from that face, and depth noise is drawn with numpy from the scene
@@ -85,11 +90,53 @@ def _orientation(flat_axis: np.ndarray, config: DataConfig, rng: np.random.Gener
     return matmul3(matmul3(tilt, yaw), r)
 
 
-def stack_parts(part: Part, k: int, config: DataConfig, rng: np.random.Generator) -> np.ndarray:
-    """Poses (k, 4, 4) of k copies settled in the bin without interpenetration.
+def _footprint(px: np.ndarray, py: np.ndarray, pz: np.ndarray, c: float) -> np.ndarray:
+    """Lowest z (A, B) per cell of a copy's own grid (cell (0, 0) at its min x, min y; cells without samples:
+    +inf)."""
+    ix = np.floor((px - float(px.min())) / c).astype(np.int64)
+    iy = np.floor((py - float(py.min())) / c).astype(np.int64)
+    a, b = int(ix.max()) + 1, int(iy.max()) + 1
+    zmin = np.full(a * b, np.inf)
+    np.minimum.at(zmin, ix * b + iy, pz)
+    return zmin.reshape(a, b)
 
-    Bit-identical on every machine for the same inputs and generator state: no device, BLAS or LAPACK
-    call, and no transcendental outside :func:`.geometry.sincos` (see the module docstring)."""
+
+def _settle(px, py, pz, ox: float, oy: float, height: np.ndarray, config: DataConfig,
+            limit: float = math.inf) -> float | None:
+    """Rest height oz of a copy (rotated sample columns px, py, pz) shifted by (ox, oy): its lowest point per
+    bin cell clears the pile's dilated height field plus ``stack_gap``. Raises the field where the copy lies
+    and returns oz; None (the field unchanged) if the copy's top would end above ``limit``."""
+    c, (lx, ly) = config.stack_cell, config.bin_interior
+    nx, ny = height.shape
+    ix = np.clip(np.floor((px + ox + lx / 2) / c).astype(np.int64), 0, nx - 1)
+    iy = np.clip(np.floor((py + oy + ly / 2) / c).astype(np.int64), 0, ny - 1)
+    cell = ix * ny + iy
+    zmin = np.full(nx * ny, np.inf)
+    zmax = np.full(nx * ny, -np.inf)
+    np.minimum.at(zmin, cell, pz)
+    np.maximum.at(zmax, cell, pz)
+    used = np.isfinite(zmin)
+    oz = float(np.max(_dilate(height).reshape(-1)[used] - zmin[used])) + config.stack_gap
+    if float(pz.max()) + oz > limit:
+        return None
+    flat = height.reshape(-1)
+    flat[used] = np.maximum(flat[used], zmax[used] + oz)
+    return oz
+
+
+def stack_parts(part: Part, k: int, config: DataConfig, rng: np.random.Generator) -> np.ndarray:
+    """Poses (k', 4, 4) of k' <= k copies settled in the bin without interpenetration.
+
+    Each copy takes one orientation and ``config.drop_candidates`` random cell-aligned xy positions inside
+    the walls, and rests at the position where it comes to lie lowest on the pile (its lowest point per cell
+    clears the pile's dilated height field plus ``stack_gap``). A copy that would end above
+    ``config.max_pile_height`` is left out (a full bin; the first copy always stays). Bit-identical on every
+    machine for the same inputs and generator state: no device, BLAS or LAPACK call, and no transcendental
+    outside :func:`.geometry.sincos` (see the module docstring); the draws never depend on computed results."""
+    if int(config.drop_candidates) != config.drop_candidates or config.drop_candidates < 1:
+        raise ValueError(f"drop_candidates must be an integer >= 1, got {config.drop_candidates!r}")
+    if not config.max_pile_height > 0:
+        raise ValueError(f"max_pile_height must be > 0, got {config.max_pile_height!r}")
     c = config.stack_cell
     lx, ly = config.bin_interior
     nx, ny = int(np.ceil(lx / c)), int(np.ceil(ly / c))
@@ -99,40 +146,49 @@ def stack_parts(part: Part, k: int, config: DataConfig, rng: np.random.Generator
     samples = np.concatenate([sample_surface(part.vertices, part.faces, n, rng), part.vertices])
     cols = tuple(np.ascontiguousarray(samples[:, i]) for i in range(3))
     flat_axis = _flattest_axis(cols)
+    tries = int(config.drop_candidates)
     poses = []
-    margin = 0.5 * c
     for _ in range(k):
         rot = _orientation(flat_axis, config, rng)
         px, py, pz = rotate_columns(cols, rot)
-        lo = [float(px.min()), float(py.min())]
-        hi = [float(px.max()), float(py.max())]
-        ox = rng.uniform(-lx / 2 - lo[0] + margin, lx / 2 - hi[0] - margin) if hi[0] - lo[0] < lx - 2 * margin else -0.5 * (lo[0] + hi[0])
-        oy = rng.uniform(-ly / 2 - lo[1] + margin, ly / 2 - hi[1] - margin) if hi[1] - lo[1] < ly - 2 * margin else -0.5 * (lo[1] + hi[1])
-        ix = np.clip(np.floor((px + ox + lx / 2) / c).astype(np.int64), 0, nx - 1)
-        iy = np.clip(np.floor((py + oy + ly / 2) / c).astype(np.int64), 0, ny - 1)
-        cell = ix * ny + iy
-        zmin = np.full(nx * ny, np.inf)
-        zmax = np.full(nx * ny, -np.inf)
-        np.minimum.at(zmin, cell, pz)
-        np.maximum.at(zmax, cell, pz)
-        used = np.isfinite(zmin)
-        oz = float(np.max(_dilate(height).reshape(-1)[used] - zmin[used])) + config.stack_gap
-        flat = height.reshape(-1)
-        flat[used] = np.maximum(flat[used], zmax[used] + oz)
-        poses.append(make_pose(rot, (ox, oy, oz)))
+        zmin = _footprint(px, py, pz, c)
+        a, b = zmin.shape
+        # first cell of the copy's grid: >= 1 cell off the wall, its last cell inside the bin
+        hi_i = min(nx - a, int(np.floor((lx - (float(px.max()) - float(px.min()))) / c)) - 1)
+        hi_j = min(ny - b, int(np.floor((ly - (float(py.max()) - float(py.min()))) / c)) - 1)
+        starts_i = rng.integers(1, max(hi_i, 1) + 1, size=tries)
+        starts_j = rng.integers(1, max(hi_j, 1) + 1, size=tries)
+        if hi_i < 1 or hi_j < 1:  # wider than the bin: centred (the draws above keep the stream fixed)
+            ox, oy = -0.5 * (float(px.min()) + float(px.max())), -0.5 * (float(py.min()) + float(py.max()))
+        else:
+            # rank the positions on the copy's own grid laid onto bin cell (i, j); the chosen one then settles
+            # on the cells its shifted samples really fall in, so rounding at cell edges cannot matter
+            used = np.isfinite(zmin)
+            dilated = _dilate(height)
+            rests = [float(np.max(dilated[i:i + a, j:j + b][used] - zmin[used])) for i, j in zip(starts_i, starts_j)]
+            best = int(np.argmin(rests))  # the first of equal rests
+            i, j = int(starts_i[best]), int(starts_j[best])
+            ox, oy = -lx / 2 + i * c - float(px.min()), -ly / 2 + j * c - float(py.min())
+        oz = _settle(px, py, pz, ox, oy, height, config, limit=config.max_pile_height if poses else math.inf)
+        if oz is not None:
+            poses.append(make_pose(rot, (ox, oy, oz)))
     return np.stack(poses)
 
 
-def camera_rays(config: DataConfig, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def camera_rays(config: DataConfig, rng: np.random.Generator,
+                min_height: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Camera pose (4, 4) looking down -z, its origin (3,) and unit ray directions (H*W, 3), float64.
 
-    The focal length makes the image cover the bin's outer footprint."""
+    The camera sits ``config.camera_height`` above the floor, or at ``min_height`` where that is higher (a pile
+    that would reach the camera). The focal length makes the image cover the bin's outer footprint at the
+    floor, so the directions do not depend on the height."""
     w, h = config.image_size
     t = config.bin_wall_thickness
     jitter = rng.uniform(-config.camera_jitter, config.camera_jitter, size=2)
-    origin = np.array([jitter[0], jitter[1], config.camera_height])
+    height = max(float(config.camera_height), float(min_height))
+    origin = np.array([jitter[0], jitter[1], height])
     half = max((config.bin_interior[0] / 2 + t) / (w / 2), (config.bin_interior[1] / 2 + t) / (h / 2))
-    f = config.camera_height / half  # pixels per unit depth
+    f = height / half  # pixels per unit depth
     u, v = np.meshgrid(np.arange(w) + 0.5 - w / 2, np.arange(h) + 0.5 - h / 2)
     d = np.stack([u.reshape(-1) / f, -v.reshape(-1) / f, -np.ones(w * h)], 1)
     d /= np.linalg.norm(d, axis=1, keepdims=True)
@@ -177,6 +233,7 @@ def make_bin_scene(split: str, seed: int, config: DataConfig = DataConfig(), dev
         raise ValueError(f"num_instances must be >= 1, got {k}")
     model = sample_cloud(part, config, rng)
     poses = stack_parts(part, k, config, rng)
+    k = len(poses)  # fewer where the bin is full
 
     verts, faces, owner = [], [], []
     offset = 0
@@ -189,7 +246,8 @@ def make_bin_scene(split: str, seed: int, config: DataConfig = DataConfig(), dev
         offset += len(v)
     verts, faces, owner = np.concatenate(verts), np.concatenate(faces), np.concatenate(owner)
 
-    cam, origin, dirs = camera_rays(config, rng)
+    top = max(float(v[:, 2].max()) for v, _, lab in pieces if lab >= 0)
+    cam, origin, dirs = camera_rays(config, rng, min_height=top + config.camera_clearance)
     noise = rng.normal(0.0, config.depth_noise, size=len(dirs)) if config.depth_noise > 0 else np.zeros(len(dirs))
     face, t = render_depth(verts, faces, origin, dirs, device)
     hit = face >= 0
