@@ -201,8 +201,8 @@ def test_pipeline_config_defaults_per_protocol():
     assert PipelineConfig.for_model(get_config("complete"), prune_factor=0.3).prune_factor == 0.3
     # complete: confidence 0.02 and N_c 256; bin: its own val sweep (tools/sweep_pipeline.py); robi: the authors'
     assert complete.confidence == 0.02 and complete.num_correspondences == 256
-    assert (binc.confidence, binc.num_correspondences, binc.min_correspondences, binc.min_inliers,
-            binc.prune_factor, binc.duplicate_threshold) == (0.01, 256, 10, 10, 0.4, 0.3)
+    assert (binc.confidence, binc.num_correspondences, binc.min_correspondences, binc.min_inliers, binc.topk,
+            binc.prune_factor, binc.duplicate_threshold) == (0.01, 256, 10, 10, 6, 0.6, 0.3)
     assert robi.confidence == 0.05 and robi.num_correspondences is None and robi.topk == complete.topk == 3
     assert PipelineConfig.for_model(get_config("bin"), min_inliers=30).min_inliers == 30  # overrides still win
     scan2cad = PipelineConfig.for_model(get_config("scan2cad"))

@@ -41,19 +41,20 @@ def test_complete_weights_register_a_held_out_scene(tmp_path):
 
 
 def test_bin_weights_register_a_held_out_scene(tmp_path):
-    """Seed 20000006 of the test families (a flange, 14 instances in a bin): with the bin config's pipeline
-    settings the weights register 9 of the 14 and report no wrong pose when shipped (the held-out MF is 38 %,
-    README)."""
+    """Seed 20000007 of the test families (a flange, 11 instances in a bin): with the bin config's pipeline
+    settings the shipped weights register all 11 and report no wrong pose (the held-out MF over 20 test scenes
+    is 63 %, README; this scene is one of the good ones, so a regression in the weights, the pipeline or the
+    scene generator shows here)."""
     from miretr_fast.cli import main
 
     out = tmp_path / "eval.json"
-    assert main(["evaluate", "--config", "bin", "--split", "test", "--scenes", "1", "--base-seed", "20000006",
+    assert main(["evaluate", "--config", "bin", "--split", "test", "--scenes", "1", "--base-seed", "20000007",
                  "--device", "cpu", "--out", str(out)]) == 0
     result = json.loads(out.read_text())
     assert result["trained"]
     scene = result["scenes"][0]
-    assert scene["gt"] == 14
-    assert scene["recall"] >= 0.5 and scene["precision"] >= 0.8, scene
+    assert scene["gt"] == 11
+    assert scene["recall"] >= 0.8 and scene["precision"] >= 0.8, scene
 
 
 @pytest.mark.parametrize("config", ["robi"])

@@ -51,8 +51,9 @@ first, then test; numbers in the commit message):
   scenes, numbers in the commit message).
   ``num_correspondences=None`` passed to :meth:`PipelineConfig.for_model` keeps the per-config default
   (``evaluate`` and ``demo`` pass None without ``--correspondences``); pass 128 for the paper's N_c.
-* ``bin`` (:data:`CONFIG_OVERRIDES`, session 16): confidence > 0.01, N_c = 256, >= 10 correspondences and
-  > 10 inliers per candidate, tau_3 = 0.4, duplicate suppression at ADD-S < 0.3 diameter. With the authors'
+* ``bin`` (:data:`CONFIG_OVERRIDES`, sessions 16 and 23): confidence > 0.01, N_c = 256, >= 10 correspondences
+  and > 10 inliers per candidate, duplicate suppression at ADD-S < 0.3 diameter (session 16; its tau_3 was
+  0.4), mutual top-6 point matching and tau_3 = 0.6 (session 23, below). With the authors'
   values the bin weights (step 2,091) found nothing: ``tools/diagnose_recall.py`` on two val scenes showed 9
   GT instances with a right candidate pose, but candidates carry a median of 11 point correspondences at
   confidence 0.05, so the 30-correspondence / 30-inlier filters removed every candidate. Swept with
@@ -75,6 +76,22 @@ first, then test; numbers in the commit message):
   since session 20 (3,141 steps) give MR 34.5 %, MP 50.2 %, MF 40.9 % at the same settings. Swept again with
   those weights on the same 8 val scenes, 6 / 6 instead of 10 / 10 scored MF 61.5 against 57.7 %, but 42.7
   against 48.0 % on val scenes 10000008-15, so 10 / 10 stays (bench/results/cpu-epyc-2core-s20).
+  Session 23, after the bin piles were corrected (``miretr_fast.data.scene_bin``), with the step-5,128 weights
+  on val scenes 10000000..10000031 (512 GT instances; halves 0-15 / 16-31 in brackets; all outputs in
+  ``bench/results/cpu-epyc-2core-s23``): mutual top-6 instead of 3, and tau_3 = 0.6 instead of 0.4, from the
+  middle of a plateau (topk 5-10 x tau_3 0.5-0.7: MF 67.5-71.2 %), MR / MP / MF in %::
+
+      the session-16 settings (topk 3, tau_3 0.4)          57.6 / 62.5 / 59.9   (60.5 / 59.1)
+      topk 5 / 6 / 8                                       65.2 / 64.9 / 65.1,  66.0 / 67.1 / 66.5,  68.2 / 66.8 / 67.5
+      tau_3 0.5                                            56.0 / 68.5 / 61.6
+      topk 5, tau_3 0.5                                    63.8 / 71.7 / 67.5   (68.1 / 66.6)
+      topk 6, tau_3 0.6                        (adopted)   63.5 / 78.4 / 70.2   (69.5 / 70.7)
+      topk 6 or 8, tau_3 0.55 / 0.7; topk 10, tau_3 0.5   MF 69.2-71.2 (MR 61.6-66.9, MP 72.7-84.3)
+      confidence 0.02 (with or without topk 5, tau_3 0.5)  lower MF; duplicates at 0.4, 8 / 8: within 2.2 MF
+
+  More matches per point give more candidates with enough inliers (recall), the stricter pruning removes the
+  extra wrong poses (precision). The former piles (same weights, same 32 seeds) pointed the same way, more
+  weakly: topk 5 53.1 %, topk 5 + tau_3 0.5 + confidence 0.02 54.0 % against 50.4 %.
 * duplicate suppression (``duplicate_threshold = 0.1``, every config; ``None`` / 0 restores the authors'
   output): after the pruning, a kept instance whose posed model lies within ADD-S < 0.1 * diameter of a
   better-ranked one (by model-point inliers) is dropped (selection step 8). The authors' NMS compares poses by
@@ -114,7 +131,7 @@ COMPLETE_INSTANCE_CONFIGS = ("complete", "scan2cad")  # configs whose instances 
 CONFIG_OVERRIDES = {
     "complete": {"confidence": 0.02, "num_correspondences": 256},
     "bin": {"confidence": 0.01, "num_correspondences": 256, "min_correspondences": 10, "min_inliers": 10,
-            "prune_factor": 0.4, "duplicate_threshold": 0.3},
+            "topk": 6, "prune_factor": 0.6, "duplicate_threshold": 0.3},
 }
 
 
