@@ -165,7 +165,8 @@ def stack_parts(part: Part, k: int, config: DataConfig, rng: np.random.Generator
             # on the cells its shifted samples really fall in, so rounding at cell edges cannot matter
             used = np.isfinite(zmin)
             dilated = _dilate(height)
-            rests = [float(np.max(dilated[i:i + a, j:j + b][used] - zmin[used])) for i, j in zip(starts_i, starts_j)]
+            rests = [float(np.max(dilated[i:i + a, j:j + b][used] - zmin[used]))
+                     for i, j in zip(starts_i, starts_j)]
             best = int(np.argmin(rests))  # the first of equal rests
             i, j = int(starts_i[best]), int(starts_j[best])
             ox, oy = -lx / 2 + i * c - float(px.min()), -ly / 2 + j * c - float(py.min())
@@ -181,7 +182,7 @@ def camera_rays(config: DataConfig, rng: np.random.Generator,
 
     The camera sits ``config.camera_height`` above the floor, or at ``min_height`` where that is higher (a pile
     that would reach the camera). The focal length makes the image cover the bin's outer footprint at the
-    floor, so the directions do not depend on the height."""
+    floor from either height."""
     w, h = config.image_size
     t = config.bin_wall_thickness
     jitter = rng.uniform(-config.camera_jitter, config.camera_jitter, size=2)
