@@ -171,7 +171,8 @@ def test_bin_camera_stays_above_the_pile():
     floor = scene.points[(scene.labels == -1) & (np.abs(scene.points[:, 2]) < low.voxel_size)]
     half = np.array(low.bin_interior) / 2
     assert (np.abs(floor[:, :2]).max(0) > half - 0.01).all()
-    assert make_bin_scene("train", 7, SMALL_BIN, num_instances=10, family="l_bracket").camera[2, 3] == 0.6
+    assert make_bin_scene("train", 7, SMALL_BIN, num_instances=10, family="l_bracket").camera[2, 3] == \
+        SMALL_BIN.camera_height  # a pile well below the camera leaves it where it is
 
 
 def test_bin_stacking_settings_are_checked():

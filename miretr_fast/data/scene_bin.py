@@ -101,11 +101,12 @@ def _footprint(px: np.ndarray, py: np.ndarray, pz: np.ndarray, c: float) -> np.n
     return zmin.reshape(a, b)
 
 
-def _settle(px, py, pz, ox: float, oy: float, height: np.ndarray, config: DataConfig,
+def _settle(px, py, pz, ox: float, oy: float, height: np.ndarray, dilated: np.ndarray, config: DataConfig,
             limit: float = math.inf) -> float | None:
     """Rest height oz of a copy (rotated sample columns px, py, pz) shifted by (ox, oy): its lowest point per
-    bin cell clears the pile's dilated height field plus ``stack_gap``. Raises the field where the copy lies
-    and returns oz; None (the field unchanged) if the copy's top would end above ``limit``."""
+    bin cell clears the pile's dilated height field (``dilated`` = ``_dilate(height)``) plus ``stack_gap``.
+    Raises ``height`` where the copy lies and returns oz; None (the field unchanged) if the copy's top would
+    end above ``limit``."""
     c, (lx, ly) = config.stack_cell, config.bin_interior
     nx, ny = height.shape
     ix = np.clip(np.floor((px + ox + lx / 2) / c).astype(np.int64), 0, nx - 1)
@@ -116,7 +117,7 @@ def _settle(px, py, pz, ox: float, oy: float, height: np.ndarray, config: DataCo
     np.minimum.at(zmin, cell, pz)
     np.maximum.at(zmax, cell, pz)
     used = np.isfinite(zmin)
-    oz = float(np.max(_dilate(height).reshape(-1)[used] - zmin[used])) + config.stack_gap
+    oz = float(np.max(dilated.reshape(-1)[used] - zmin[used])) + config.stack_gap
     if float(pz.max()) + oz > limit:
         return None
     flat = height.reshape(-1)
@@ -158,19 +159,20 @@ def stack_parts(part: Part, k: int, config: DataConfig, rng: np.random.Generator
         hi_j = min(ny - b, int(np.floor((ly - (float(py.max()) - float(py.min()))) / c)) - 1)
         starts_i = rng.integers(1, max(hi_i, 1) + 1, size=tries)
         starts_j = rng.integers(1, max(hi_j, 1) + 1, size=tries)
+        dilated = _dilate(height)
         if hi_i < 1 or hi_j < 1:  # wider than the bin: centred (the draws above keep the stream fixed)
             ox, oy = -0.5 * (float(px.min()) + float(px.max())), -0.5 * (float(py.min()) + float(py.max()))
         else:
             # rank the positions on the copy's own grid laid onto bin cell (i, j); the chosen one then settles
             # on the cells its shifted samples really fall in, so rounding at cell edges cannot matter
             used = np.isfinite(zmin)
-            dilated = _dilate(height)
             rests = [float(np.max(dilated[i:i + a, j:j + b][used] - zmin[used]))
                      for i, j in zip(starts_i, starts_j)]
             best = int(np.argmin(rests))  # the first of equal rests
             i, j = int(starts_i[best]), int(starts_j[best])
             ox, oy = -lx / 2 + i * c - float(px.min()), -ly / 2 + j * c - float(py.min())
-        oz = _settle(px, py, pz, ox, oy, height, config, limit=config.max_pile_height if poses else math.inf)
+        oz = _settle(px, py, pz, ox, oy, height, dilated, config,
+                     limit=config.max_pile_height if poses else math.inf)
         if oz is not None:
             poses.append(make_pose(rot, (ox, oy, oz)))
     return np.stack(poses)
