@@ -88,8 +88,29 @@ def implementation(backend: str, module: str, function: str) -> Callable:
 
 
 def dispatch(backend: str | None, device: torch.device, module: str, function: str) -> Callable:
-    """Resolve the backend for ``device`` and return its implementation of ``module.function``."""
+    """Resolve the backend for ``device`` and return its implementation of ``module.function``.
+
+    While ``torch.compile`` traces, the checks and the import run once at trace time (:func:`_traced_resolve`:
+    dynamo can trace neither the import machinery nor Warp's device check), and the implementation's
+    ``traceable`` variant, where it has one, is returned. The default backend is read from a ``ContextVar``,
+    which dynamo cannot trace (a graph break): pass ``backend`` by name there; dynamo specialises the graph on
+    it.
+    """
+    if torch.compiler.is_compiling():
+        key = _traced_resolve(get_backend() if backend is None else backend, device, module, function)
+        impl = _implementations[key]
+        return getattr(impl, "traceable", impl)
     return implementation(resolve_backend(backend, device), module, function)
+
+
+@torch._dynamo.assume_constant_result
+def _traced_resolve(backend: str, device: torch.device, module: str, function: str) -> tuple[str, str, str]:
+    """Check ``backend`` for ``device`` and look its ``module.function`` up into the implementation cache;
+    returns the cache key. Evaluated by dynamo at trace time as a constant: the result depends on the arguments
+    only, and dynamo guards on those (the backend name and the tensors' device)."""
+    name = resolve_backend(backend, device)
+    implementation(name, module, function)
+    return (name, module, function)
 
 
 def backend_available(name: str, device: torch.device | str) -> bool:

@@ -26,8 +26,10 @@ _state = threading.local()
 
 
 def values_checked() -> bool:
-    """False inside :func:`trusted_inputs` (on this thread)."""
-    return not getattr(_state, "trusted", False)
+    """False inside :func:`trusted_inputs` (on this thread), and while ``torch.compile`` traces: a read of the
+    data would break the graph, and the checks only turn bad input into a clear error (the warp attention's
+    custom op makes its index check at run time instead, see :mod:`miretr_fast.bindings.attention`)."""
+    return not getattr(_state, "trusted", False) and not torch.compiler.is_compiling()
 
 
 @contextlib.contextmanager

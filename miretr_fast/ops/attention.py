@@ -41,6 +41,13 @@ def masked_local_attention(
         ``out`` (N, H, D), and with ``return_weights`` also ``weights`` (N, H, K), both in the dtype of q.
         Differentiable in q, k, v, rel and bias (also through the weights). Values are not checked for NaN/inf
         (they propagate as usual); a ``-inf`` bias on every kept slot of a row gives NaN, as in torch.
+
+    Under ``torch.compile``: pass ``backend`` explicitly (resolving the default reads a ``ContextVar``, which
+    TorchDynamo cannot trace: a graph break); dynamo then guards on the name. The warp backend runs as the
+    custom op ``miretr_fast::masked_local_attention_fwd`` (see :mod:`miretr_fast.bindings.attention`), which
+    checks the neighbour index range at run time; the torch backend is traced as it is and skips that check
+    while compiling (it reads the data), so an out-of-range index there is torch's own indexing error.
+    ``return_weights=True`` with the warp backend runs eagerly, outside the compiled graph.
     """
     q = check.float_tensor(q, "q", (None, None, None), finite=False)
     n, h, d = q.shape
