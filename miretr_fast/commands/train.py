@@ -26,6 +26,8 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=None, help="training seed (default: the config's)")
     p.add_argument("--lr", type=float, default=None, help="learning rate (default: the config's, 1e-4)")
     p.add_argument("--amp", action="store_true", help="bf16 autocast on CUDA for the dense layers")
+    p.add_argument("--compile", action="store_true",
+                   help="torch.compile the transformer (inductor; the first steps compile, for a minute or more)")
     p.add_argument("--workers", type=int, default=0, help="DataLoader workers")
     p.add_argument("--worker-device", default="cpu",
                    help="with --workers: where the workers ray cast and collate training scenes: cpu (default; "
@@ -62,6 +64,7 @@ def run(args: argparse.Namespace) -> int:
     if args.lr is not None:
         cfg.train.lr = args.lr
     cfg.train.amp = bool(args.amp)
+    cfg.train.compile = bool(args.compile)
     if args.device is None:
         local = int(os.environ.get("LOCAL_RANK", "0"))
         device = torch.device(f"cuda:{local}" if torch.cuda.is_available() else "cpu")

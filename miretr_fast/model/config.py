@@ -89,6 +89,10 @@ class TrainConfig:
     seed: int = 7351
     amp: bool = False  # bf16 autocast on CUDA for the backbone and transformer (losses stay float32)
     num_workers: int = 0
+    # torch.compile the transformer's layers (InstanceAwareGeometricTransformer.compile_forward) with this
+    # torch.compile backend ("inductor"; "aot_eager" traces without generating code, for debugging and tests)
+    compile: bool = False
+    compile_backend: str = "inductor"
 
 
 @dataclass

@@ -17,6 +17,12 @@
 
 Every attention layer is post-LayerNorm: ``x = LN(x + Dropout(W_o Attn(x)))``, then the feed-forward
 ``x = LN(x + Dropout(W_2 ReLU(W_1 x)))`` (d -> 2d -> d). 4 heads, dropout 0.1, d = 256.
+
+The layers are ~600 small aten ops in the forward (more in the backward), so a CUDA training step spends more
+host time issuing them than the GPU spends running them. :meth:`InstanceAwareGeometricTransformer.compile_forward`
+(``TrainConfig.compile``, ``miretr-fast train --compile``) runs them through ``torch.compile``: with the warp
+backend the local attention is a custom op (:mod:`miretr_fast.bindings.attention`), so the whole transformer is
+one graph, forward and backward, for inductor to fuse.
 """
 from __future__ import annotations
 
@@ -45,8 +51,8 @@ class FeedForward(nn.Module):
 class LocalRPEAttention(nn.Module):
     """Self-attention over a kNN graph with a relative embedding added to the keys, post-LN, no FFN.
 
-    Forward: ``(x (N, d), neighbor_idx (N, k) padded with N, embedding (N, k, d), mask (N, k) bool or None)
-    -> (N, d)``.
+    Forward: ``(x (N, d), neighbor_idx (N, k) padded with N, embedding (N, k, d), mask (N, k) bool or None,
+    backend: op backend name or None = the current default) -> (N, d)``.
     """
 
     def __init__(self, d: int, num_heads: int, dropout: float):
@@ -60,7 +66,7 @@ class LocalRPEAttention(nn.Module):
         self.dropout = nn.Dropout(dropout)
         self.norm = nn.LayerNorm(d)
 
-    def forward(self, x, neighbor_idx, embedding, mask=None):
+    def forward(self, x, neighbor_idx, embedding, mask=None, backend: str | None = None):
         n, k = neighbor_idx.shape
         q = self.proj_q(x).view(n, self.h, self.dh)
         kk = self.proj_k(x).view(n, self.h, self.dh)
@@ -68,7 +74,8 @@ class LocalRPEAttention(nn.Module):
         rel = self.proj_p(embedding).view(n, k, self.h, self.dh)
         # the ops take float32/float64 only: under autocast the projections may come back in half precision
         dt = embedding.dtype
-        out = ops.masked_local_attention(q.to(dt), kk.to(dt), v.to(dt), neighbor_idx, rel=rel.to(dt), mask=mask)
+        out = ops.masked_local_attention(q.to(dt), kk.to(dt), v.to(dt), neighbor_idx, rel=rel.to(dt), mask=mask,
+                                         backend=backend)
         return self.norm(x + self.dropout(self.linear(out.reshape(n, -1))))
 
 
@@ -148,7 +155,14 @@ class InstanceAwareGeometricTransformer(nn.Module):
     Returns a dict: ``ref_feats`` (N, out_dim), ``src_feats`` (M, out_dim), ``mask_logits`` (list of N_t
     (N, k) tensors, differentiable), ``masks`` (list of N_t (N, k) bool, detached, the attend-masks produced by
     each masking block; ``masks[-1]`` is the final instance mask).
+
+    :meth:`compile_forward` compiles the layers with ``torch.compile`` (opt-in, ``TrainConfig.compile``): the
+    stacking checks and the backend lookup stay eager in :meth:`forward`, which then calls the compiled
+    :meth:`layers` with the backend's name (dynamo guards on it; looking it up inside would break the graph).
+    The compiled function is not a submodule: ``state_dict`` is unchanged.
     """
+
+    _compiled = None  # torch.compile(self.layers) once compile_forward is on (a class default: not in state_dict)
 
     def __init__(self, cfg: TransformerConfig):
         super().__init__()
@@ -164,11 +178,34 @@ class InstanceAwareGeometricTransformer(nn.Module):
         self.mask_ffn = nn.ModuleList([FeedForward(d, cfg.ffn_dim, p) for _ in range(cfg.num_modules)])
         self.mask_head = MaskHead(d)
 
+    def compile_forward(self, enabled: bool = True, *, backend: str = "inductor", mode: str | None = None,
+                        dynamic: bool = True) -> "InstanceAwareGeometricTransformer":
+        """Run :meth:`layers` through ``torch.compile(backend=backend, mode=mode, dynamic=dynamic)`` from now on
+        (``enabled=False``: eager again). ``dynamic=True`` traces the superpoint counts N, M symbolically, so
+        scenes of other sizes reuse the compiled graphs. Compilation happens at the first call. Returns self."""
+        self._compiled = (torch.compile(self.layers, backend=backend, mode=mode, dynamic=dynamic)
+                          if enabled else None)
+        return self
+
+    @property
+    def is_compiled(self) -> bool:
+        """Whether :meth:`compile_forward` is on."""
+        return self._compiled is not None
+
     def forward(self, feats, num_ref: int, knn, embedding, mask_embedding, geo_embedding):
         n, total = int(num_ref), feats.shape[0]
         if not 0 <= n <= total or knn.shape[0] != total or embedding.shape[:2] != knn.shape:
             raise ValueError(f"feats ({total} rows), knn {tuple(knn.shape)} and embedding "
                              f"{tuple(embedding.shape)} must stack the same N + M superpoints, num_ref={n}")
+        if self._compiled is None:
+            return self.layers(feats, n, knn, embedding, mask_embedding, geo_embedding)
+        backend = ops.resolve_backend(None, feats.device)
+        return self._compiled(feats, n, knn, embedding, mask_embedding, geo_embedding, backend)
+
+    def layers(self, feats, n: int, knn, embedding, mask_embedding, geo_embedding, backend: str | None = None):
+        """The transformer proper (:meth:`forward` without its checks), with every attention op on ``backend``
+        (None = the current default); what :meth:`compile_forward` compiles."""
+        total = feats.shape[0]
         ref_knn = torch.where(knn[:n] < n, knn[:n], n)  # the scene's own indices, padded with N
         ref_valid = ref_knn < n
         model_rows_open = torch.ones((total - n, knn.shape[1]), dtype=torch.bool, device=knn.device)
@@ -179,13 +216,13 @@ class InstanceAwareGeometricTransformer(nn.Module):
         for t in range(len(self.self_attn)):
             # geometric encoding (shared weights for both clouds, mask on the scene side only)
             stacked_mask = None if mask is None else torch.cat([mask, model_rows_open])
-            x = self.self_ffn[t](self.self_attn[t](x, knn, embedding, stacked_mask))
+            x = self.self_ffn[t](self.self_attn[t](x, knn, embedding, stacked_mask, backend))
             ref, src = x[:n], x[n:]
             # cross-attention: ref first, then src attends to the updated ref
             ref = self.cross_ffn[t](self.cross_attn[t](ref, src))
             src = self.cross_ffn[t](self.cross_attn[t](src, ref))
             # instance masking (scene only); y is not written back into ref
-            y = self.mask_ffn[t](self.mask_attn[t](ref, ref_knn, mask_embedding, mask))
+            y = self.mask_ffn[t](self.mask_attn[t](ref, ref_knn, mask_embedding, mask, backend))
             logits = self.mask_head(y, ref_knn, geo_term).to(geo_embedding.dtype)  # up from autocast's half
             logits = logits.masked_fill(~ref_valid, 0.0)
             mask = masks_from_logits(logits, ref_valid, self.threshold)

@@ -1,6 +1,7 @@
 """Training loop for MIRETR: Adam + ExponentialLR (the paper's schedule), gradient clipping, seeds, optional
-bf16 autocast on CUDA, a text progress bar, checkpoints with resume, per-epoch validation, JSONL metrics, and
-DistributedDataParallel when launched by ``torchrun`` (NCCL on CUDA, gloo on CPU).
+bf16 autocast on CUDA, an opt-in ``torch.compile`` of the transformer (``TrainConfig.compile``), a text
+progress bar, checkpoints with resume, per-epoch validation, JSONL metrics, and DistributedDataParallel when
+launched by ``torchrun`` (NCCL on CUDA, gloo on CPU).
 
 Validation reports the loss terms on the validation split, plus whatever ``val_metrics_fn`` returns (``miretr-fast
 train`` passes :class:`~miretr_fast.train.validation.RegistrationValidation`: MP / MR of the inference pipeline,
@@ -102,6 +103,8 @@ class Trainer:
         self.rank, self.world = init_distributed(self.device)
         seed_everything(self.tc.seed + self.rank)
         self.model = (model if model is not None else MIRETR(config)).to(self.device)
+        if self.tc.compile:  # the layers only: the state_dict keys stay those of an eager model
+            self.model.transformer.compile_forward(backend=self.tc.compile_backend)
         self.net = self.model
         if self.world > 1:
             ids = [self.device.index] if self.device.type == "cuda" else None

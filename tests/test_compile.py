@@ -1,0 +1,204 @@
+"""torch.compile of the transformer: the Warp attention's custom ops (opcheck, parity with the autograd.Function),
+the compiled transformer against the eager one (outputs and gradients), no graph breaks, no recompiles for other
+superpoint counts, an inductor-compiled attention block, and a training step with ``TrainConfig.compile``.
+
+Inductor compiles the whole tiny transformer in about 1.5 minutes on a 2-core CPU, so the transformer and
+training tests use the ``aot_eager`` backend (dynamo + AOTAutograd, the same graphs and custom-op nodes
+without code generation) and one attention block runs through inductor.
+"""
+from __future__ import annotations
+
+import pytest
+import torch
+from torch._dynamo.utils import counters
+
+import miretr_fast
+from miretr_fast import ops
+from miretr_fast.bindings import attention as warp_attention
+from miretr_fast.model import MIRETR, get_config
+from miretr_fast.model.transformer import FeedForward, InstanceAwareGeometricTransformer, LocalRPEAttention
+from test_attention import make_inputs
+
+
+@pytest.fixture(autouse=True)
+def _fresh_dynamo():
+    """Each test starts from empty dynamo caches and counters (compiled code of earlier tests would count)."""
+    torch._dynamo.reset()
+    counters.clear()
+    yield
+    torch._dynamo.reset()
+
+
+def _graphs() -> int:
+    return counters["stats"]["unique_graphs"]
+
+
+# ------------------------------------------------------------------------------------------- custom ops
+@pytest.mark.parametrize("opts", [dict(), dict(rel=False, bias=False, mask=False)])
+def test_custom_ops_pass_opcheck(opts):
+    q, k, v, nbr, rel, bias, mask = make_inputs(n=9, m=7, kk=4, h=2, d=3, **opts)
+    grad = lambda t: None if t is None else t.requires_grad_()  # noqa: E731
+    torch.library.opcheck(warp_attention.masked_local_attention_fwd,
+                          (grad(q), grad(k), grad(v), nbr, grad(rel), grad(bias), mask))
+    out, keep, lse = warp_attention.masked_local_attention_fwd(q, k, v, nbr, rel, bias, mask)
+    detach = lambda t: None if t is None else t.detach()  # noqa: E731
+    torch.library.opcheck(warp_attention.masked_local_attention_bwd,
+                          (detach(q), detach(k), detach(v), nbr, detach(rel), detach(bias), keep, lse, out.detach(),
+                           torch.randn_like(out), True, True, rel is not None, bias is not None))
+
+
+def test_custom_ops_match_the_autograd_function():
+    """Same outputs and gradients (float64, bitwise: the same kernels) as the eager path, and
+    ``torch.autograd.gradcheck`` through the registered autograd formula."""
+    q, k, v, nbr, rel, bias, mask = make_inputs(n=11, m=8, kk=5, h=2, d=3, dtype=torch.float64)
+    results = []
+    for traced in (False, True):
+        ins = [t.clone().requires_grad_() for t in (q, k, v, rel, bias)]
+        f = warp_attention.masked_local_attention_traceable if traced else warp_attention.masked_local_attention
+        out = f(ins[0], ins[1], ins[2], nbr, ins[3], ins[4], mask)
+        out.backward(torch.randn(out.shape, generator=torch.Generator().manual_seed(0), dtype=out.dtype))
+        results.append([out] + [t.grad for t in ins])
+    for a, b in zip(*results):
+        assert torch.equal(a, b)
+    args = [t.clone().requires_grad_() for t in (q, k, v, rel, bias)]
+    assert torch.autograd.gradcheck(
+        lambda q, k, v, rel, bias: warp_attention.masked_local_attention_traceable(q, k, v, nbr, rel, bias, mask),
+        args, eps=1e-6, atol=1e-7)
+
+
+def test_compiled_attention_checks_indices_at_run_time():
+    q, k, v, nbr, rel, _, mask = make_inputs(bias=False)
+    f = torch.compile(lambda q, k, v, nbr, rel, mask: ops.masked_local_attention(q, k, v, nbr, rel, mask=mask,
+                                                                                 backend="warp"),
+                      backend="aot_eager", fullgraph=True)
+    torch.testing.assert_close(f(q, k, v, nbr, rel, mask),
+                               ops.masked_local_attention(q, k, v, nbr, rel, mask=mask, backend="warp"))
+    with pytest.raises(ValueError, match="neighbor_idx values"):
+        f(q, k, v, nbr + 1, rel, mask)
+    with ops.trusted_inputs():  # the model's forward: no check (and no host read)
+        f(q, k, v, nbr.clamp(max=k.shape[0]), rel, mask)
+
+
+# ------------------------------------------------------------------------------------------- transformer
+def _transformer_inputs(n: int, m: int, cfg, seed: int):
+    """Stacked scene (n) / model (m) superpoints with each cloud's kNN (self included, padded with n + m when a
+    cloud has fewer than k points) and random features / embeddings, float32."""
+    g = torch.Generator().manual_seed(seed)
+    k, d = cfg.num_neighbors, cfg.hidden_dim
+
+    def cloud_knn(points, offset):
+        order = torch.cdist(points, points).argsort(dim=1)[:, :k] + offset
+        if points.shape[0] < k:
+            order = torch.cat([order, order.new_full((points.shape[0], k - points.shape[0]), n + m)], dim=1)
+        return order
+
+    knn = torch.cat([cloud_knn(torch.rand(n, 3, generator=g), 0), cloud_knn(torch.rand(m, 3, generator=g), n)])
+    return (torch.randn(n + m, cfg.input_dim, generator=g), n, knn, torch.randn(n + m, k, d, generator=g),
+            torch.randn(n, k, d, generator=g), torch.randn(n, k, d, generator=g))
+
+
+def _run_and_grads(net, inputs):
+    """Outputs (features, mask logits, masks as floats), parameter gradients and input gradients of a loss that
+    touches every output."""
+    ins = [t.clone().requires_grad_() if isinstance(t, torch.Tensor) and t.is_floating_point() else t
+           for t in inputs]
+    net.zero_grad(set_to_none=True)
+    out = net(*ins)
+    loss = out["ref_feats"].square().sum() + out["src_feats"].sin().sum() + sum(x.sum() for x in out["mask_logits"])
+    loss.backward()
+    values = [out["ref_feats"], out["src_feats"], *out["mask_logits"], *[x.float() for x in out["masks"]]]
+    return values, [p.grad for p in net.parameters()], [t.grad for t in ins if isinstance(t, torch.Tensor)
+                                                       and t.is_floating_point()]
+
+
+@pytest.mark.parametrize("backend", ["warp", "torch"])
+def test_compiled_transformer_matches_eager_without_breaks_or_recompiles(backend):
+    """Same weights, eval mode (no dropout) with gradients on: outputs, parameter and input gradients agree;
+    one graph (no graph break) serves three different superpoint counts (N, M), one of them a model cloud
+    smaller than k (padded kNN rows)."""
+    cfg = get_config("tiny").transformer
+    eager = InstanceAwareGeometricTransformer(cfg).eval()
+    compiled = InstanceAwareGeometricTransformer(cfg).eval()
+    compiled.load_state_dict(eager.state_dict())
+    compiled.compile_forward(backend="aot_eager")
+    assert compiled.state_dict().keys() == eager.state_dict().keys()
+    with miretr_fast.use_backend(backend):
+        for n, m in [(23, 9), (31, 12), (40, 5)]:
+            inputs = _transformer_inputs(n, m, cfg, seed=n)
+            got, want = _run_and_grads(compiled, inputs), _run_and_grads(eager, inputs)
+            for a, b in zip(sum(got, []), sum(want, [])):
+                assert (a is None) == (b is None)
+                if a is not None:
+                    torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+    assert _graphs() == 1, dict(counters["stats"])  # compiled once (dynamic shapes), never again
+    assert not counters["graph_break"], dict(counters["graph_break"])
+
+
+def test_warp_transformer_layers_have_no_graph_break():
+    cfg = get_config("tiny").transformer
+    net = InstanceAwareGeometricTransformer(cfg).eval()
+    explanation = torch._dynamo.explain(net.layers)(*_transformer_inputs(17, 6, cfg, seed=0), "warp")
+    assert explanation.graph_break_count == 0, [str(b.reason) for b in explanation.break_reasons]
+    assert explanation.graph_count == 1
+    assert "masked_local_attention_fwd" in str(explanation.graphs[0].code)
+
+
+def test_inductor_attention_block_matches_eager():
+    """One geometric encoding block (local RPE attention on Warp + feed-forward) through inductor: forward and
+    backward match eager, and a second size reuses the compiled code."""
+    torch.manual_seed(0)
+    d, k = 16, 8
+    attention, ffn = LocalRPEAttention(d, 2, 0.0), FeedForward(d, 32, 0.0)
+    params = list(attention.parameters()) + list(ffn.parameters())
+
+    def block(x, neighbor_idx, embedding, mask, backend):
+        return ffn(attention(x, neighbor_idx, embedding, mask, backend))
+
+    compiled = torch.compile(block, dynamic=True, fullgraph=True)
+    for n in (20, 33):
+        g = torch.Generator().manual_seed(n)
+        x, emb = torch.randn(n, d, generator=g), torch.randn(n, k, d, generator=g)
+        nbr = torch.randint(0, n + 1, (n, k), generator=g)
+        mask = torch.rand(n, k, generator=g) > 0.3
+        results = []
+        for f in (compiled, block):
+            xx, ee = x.clone().requires_grad_(), emb.clone().requires_grad_()
+            for p in params:
+                p.grad = None
+            y = f(xx, nbr, ee, mask, "warp")
+            y.square().sum().backward()
+            results.append([y, xx.grad, ee.grad] + [p.grad for p in params])
+        for a, b in zip(*results):
+            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+    assert _graphs() == 1
+
+
+# ------------------------------------------------------------------------------------------- training
+def test_train_step_with_compile(tmp_path):
+    """``TrainConfig.compile``: training steps on two scenes give finite losses and gradients, lower the loss on
+    the first scene, compile once; the weights load into an eager model."""
+    from miretr_fast.pipeline import load_model, save_weights
+    from miretr_fast.train import Trainer
+    from test_model import make_batch
+
+    cfg = get_config("tiny")
+    cfg.train.lr = 1e-3
+    cfg.train.compile, cfg.train.compile_backend = True, "aot_eager"
+    batches = [make_batch(cfg, seed=5), make_batch(cfg, seed=6)]
+    torch.manual_seed(0)
+    trainer = Trainer(cfg, batches, progress=False, backend="warp")
+    assert trainer.model.transformer.is_compiled
+    losses = []
+    for batch in batches + batches[:1]:
+        terms = trainer.train_step(batch)
+        assert not terms["skipped"] and all(v == v and abs(v) < float("inf") for k, v in terms.items()
+                                            if k != "skipped")
+        grads = [p.grad for p in trainer.model.transformer.parameters() if p.grad is not None]
+        assert grads and all(torch.isfinite(g).all() for g in grads)
+        losses.append(terms["loss"])
+    assert losses[2] < losses[0], losses
+    assert _graphs() == 1 and not counters["graph_break"], (dict(counters["stats"]), dict(counters["graph_break"]))
+    save_weights(trainer.model, tmp_path / "w.pt")
+    eager, _ = load_model(cfg, tmp_path / "w.pt")
+    assert not eager.transformer.is_compiled
+    assert eager.state_dict().keys() == MIRETR(get_config("tiny")).state_dict().keys()
