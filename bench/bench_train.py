@@ -31,11 +31,13 @@ def _batch(device: str):
 
 def _params():
     """(backend, device) cases; ``warp+bf16`` (the trainer's ``--amp``, bf16 autocast of the dense layers) is
-    CUDA-only; ``warp-kernels`` (CPU only) is the warp backend with its Warp kernels instead of the BLAS CPU
-    paths of Sinkhorn and KPConv (``bindings.sinkhorn.CPU_SCALED``, ``bindings.kpconv.CPU_BLAS``);
+    CUDA-only, as are ``torch+compile`` and ``warp+compile`` (the trainer's ``--compile``: the transformer's
+    layers through ``torch.compile``, inductor; compiled in warm-up steps before the timing); ``warp-kernels``
+    (CPU only) is the warp backend with its Warp kernels instead of the BLAS CPU paths of Sinkhorn and KPConv
+    (``bindings.sinkhorn.CPU_SCALED``, ``bindings.kpconv.CPU_BLAS``);
     ``warp-gn-kernels`` (CUDA) runs ops.group_norm's Warp kernels for the differentiated calls instead of its
     torch reference (``bindings.group_norm.KERNELS = None``)."""
-    extra = {"cuda": ("warp+bf16", "warp-gn-kernels"), "cpu": ("warp-kernels",)}
+    extra = {"cuda": ("warp+bf16", "warp-gn-kernels", "torch+compile", "warp+compile"), "cpu": ("warp-kernels",)}
     cases = [(b, d) for d in DEVICES for b in ("torch", "warp") + extra.get(d, ())]
     # the torch reference's full-size step takes ~50 s on a 2-core CPU, too long for this suite; under
     # MIRETR_BENCH_QUICK=1 (config tiny) it runs
@@ -54,8 +56,12 @@ def test_train_step(benchmark, backend, device, monkeypatch):
     batch, n_scene = _batch(device)
     cfg = get_config(CONFIG)
     cfg.train.amp = backend == "warp+bf16"
-    trainer = Trainer(cfg, [], device=device, backend="warp" if backend.startswith("warp") else backend,
+    cfg.train.compile = backend.endswith("+compile")
+    trainer = Trainer(cfg, [], device=device, backend="warp" if backend.startswith("warp") else "torch",
                       progress=False)
+    if cfg.train.compile:  # compilation (forward and backward graphs) outside measure's warm-up and timing
+        for _ in range(2):
+            trainer.train_step(batch)
     with warp_kernels_on_cpu(backend == "warp-kernels"):
         measure(benchmark, lambda: trainer.train_step(batch), op="training step (fwd+bwd+Adam)",
                 case=f"bin scene {n_scene:,} points, config {CONFIG}", backend=backend, device=device,

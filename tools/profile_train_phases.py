@@ -9,11 +9,16 @@ dispatched (a TorchDispatchMode count, one extra step).
 
     python tools/profile_train_phases.py [--device cuda] [--backend warp] [--repeats 10]
     python tools/profile_train_phases.py --device cpu --repeats 1 --ops 12 --kernel-paths   # op names, on the CPU
+    python tools/profile_train_phases.py --compile   # the transformer through torch.compile (the trainer's --compile)
 
 ``--ops N`` adds, per phase, its N most dispatched aten ops. The op counts differ between devices mostly
 where the CPU has its own paths (KPConv as chunked BLAS, the scaling-form Sinkhorn): ``--kernel-paths`` turns
 those off, so a CPU run dispatches nearly the CUDA step's ops (a bin step: 5,074 on the CPU in session 22,
 4,527 on the H200 in run 35).
+
+With ``--compile`` the warm-up steps compile the transformer, and the op count is of what the compiled code
+still dispatches (inductor's own kernels are not aten ops; its calls of extern kernels such as matmuls, and the
+custom attention op with the ops inside it, are).
 
 Host time in the backward is the autograd engine's (its own thread on CUDA); "wall" is the step's time
 with one synchronisation at its end, as bench_train times it.
@@ -85,6 +90,8 @@ def main(argv=None) -> int:
     p.add_argument("--ops", type=int, default=0, metavar="N", help="also list each phase's N most dispatched aten ops")
     p.add_argument("--kernel-paths", action="store_true",
                    help="on the CPU, the Warp kernels instead of the CPU-only KPConv / Sinkhorn paths (CUDA's ops)")
+    p.add_argument("--compile", action="store_true", help="torch.compile the transformer (TrainConfig.compile)")
+    p.add_argument("--compile-backend", default="inductor", help="torch.compile backend with --compile")
     args = p.parse_args(argv)
     if args.ops < 0:
         raise ValueError(f"--ops must be >= 0, got {args.ops}")
@@ -107,7 +114,9 @@ def _profile(args) -> int:
 
     cuda = args.device.startswith("cuda")
     batch, n_points = _batch(args.device)
-    trainer = Trainer(get_config(args.config), [], device=args.device, backend=args.backend, progress=False)
+    cfg = get_config(args.config)
+    cfg.train.compile, cfg.train.compile_backend = bool(args.compile), args.compile_backend
+    trainer = Trainer(cfg, [], device=args.device, backend=args.backend, progress=False)
     phases = _Phases(cuda)
     model = trainer.model
     for name, module in model.named_children():
@@ -143,7 +152,7 @@ def _profile(args) -> int:
             trainer.train_step(batch)
             phases.enter("end")
 
-        for _ in range(2):  # warm-up: kernel compilation, allocator
+        for _ in range(2):  # warm-up: kernel compilation (and torch.compile's), allocator
             step()
         sync()
         phases.marks.clear()
@@ -158,7 +167,9 @@ def _profile(args) -> int:
             step()
         sync()
         name = torch.cuda.get_device_name() if cuda else "cpu"
-        print(f"train step, config {args.config}, backend {args.backend}, {name}, bin scene {n_points:,} points: "
+        compiled = f" (transformer compiled, {args.compile_backend})" if args.compile else ""
+        print(f"train step, config {args.config}, backend {args.backend}{compiled}, {name}, "
+              f"bin scene {n_points:,} points: "
               f"wall {wall:.1f} ms per step ({args.repeats} steps)\n")
         print("| phase | host ms | GPU ms | aten ops |\n|---|---:|---:|---:|")
         host_total = gpu_total = 0.0
