@@ -15,7 +15,7 @@ from torch._dynamo.utils import counters
 import miretr_fast
 from miretr_fast import ops
 from miretr_fast.bindings import attention as warp_attention
-from miretr_fast.model import MIRETR, get_config
+from miretr_fast.model import MIRETR, MIRETRConfig, get_config
 from miretr_fast.model.transformer import FeedForward, InstanceAwareGeometricTransformer, LocalRPEAttention
 from test_attention import make_inputs
 
@@ -202,3 +202,6 @@ def test_train_step_with_compile(tmp_path):
     eager, _ = load_model(cfg, tmp_path / "w.pt")
     assert not eager.transformer.is_compiled
     assert eager.state_dict().keys() == MIRETR(get_config("tiny")).state_dict().keys()
+    old = get_config("tiny").to_dict()  # a config saved before the compile fields existed still loads
+    del old["train"]["compile"], old["train"]["compile_backend"]
+    assert MIRETRConfig.from_dict(old).train.compile is False

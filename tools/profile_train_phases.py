@@ -73,6 +73,12 @@ class _CountOps(TorchDispatchMode):
         self.phases = phases
         self.by_op: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
 
+    @classmethod
+    def ignore_compile_internals(cls) -> bool:
+        # dynamo runs compiled code under such a mode only (under any other it runs the frames eagerly): the count
+        # is then of the ops the compiled code dispatches
+        return True
+
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
         self.by_op[self.phases.current][func.overloadpacket] += 1
         return func(*args, **(kwargs or {}))
