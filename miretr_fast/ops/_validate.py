@@ -29,7 +29,9 @@ def values_checked() -> bool:
     """False inside :func:`trusted_inputs` (on this thread), and while ``torch.compile`` traces: a read of the
     data would break the graph, and the checks only turn bad input into a clear error (the warp attention's
     custom op makes its index check at run time instead, see :mod:`miretr_fast.bindings.attention`)."""
-    return not getattr(_state, "trusted", False) and not torch.compiler.is_compiling()
+    if torch.compiler.is_compiling():  # first: no guard on the thread-local flag in the compiled graph
+        return False
+    return not getattr(_state, "trusted", False)
 
 
 @contextlib.contextmanager
