@@ -5,12 +5,12 @@ and launch counts.
     python tools/profile_stages.py [--device cuda] [--backend warp] [--stage STAGE] [--rows 30]
 
 ``--stage forward`` profiles the model's forward alone, ``train`` one training step (forward, losses,
-backward, Adam) on the same scene; ``knn`` / ``radius`` one kNN (k = 32) / radius search (limit 16) on the
-neighbour benchmark's cloud pair of ``--points`` points, ``hashgrid`` the radius benchmark's HashGrid peer
-on the same pair (CUDA); ``add`` the pose benchmark's pairwise ADD (256 poses x 2048 model points), ``inliers``
-its inlier counting with the mask (``--points`` poses x 4096 correspondences; ``--streamed`` takes the streamed
-kernel). Wall time well above the summed kernel time means the stage is bound by
-Python and launch overhead, not by the kernels.
+backward, Adam) on the same scene (``--compile``: the transformer compiled, as ``train --compile``);
+``knn`` / ``radius`` one kNN (k = 32) / radius search (limit 16) on the neighbour benchmark's cloud pair of
+``--points`` points, ``hashgrid`` the radius benchmark's HashGrid peer on the same pair (CUDA); ``add`` the
+pose benchmark's pairwise ADD (256 poses x 2048 model points), ``inliers`` its inlier counting with the mask
+(``--points`` poses x 4096 correspondences; ``--streamed`` takes the streamed kernel). Wall time well above
+the summed kernel time means the stage is bound by Python and launch overhead, not by the kernels.
 """
 from __future__ import annotations
 
@@ -45,7 +45,7 @@ def _pose_callable(stage: str, device: str, backend: str, points: int):
     return lambda: ops.count_inliers(rot, trans, src, ref, 0.1, return_mask=True, backend=backend)
 
 
-def _callable(stage: str, device: str, backend: str, points: int, limit: int = 16):
+def _callable(stage: str, device: str, backend: str, points: int, limit: int = 16, compiled: bool = False):
     if stage in ("add", "inliers"):
         return _pose_callable(stage, device, backend, points)
     if stage in ("knn", "radius", "hashgrid"):
@@ -74,7 +74,12 @@ def _callable(stage: str, device: str, backend: str, points: int, limit: int = 1
     from miretr_fast.train import Trainer  # noqa: PLC0415
 
     batch, _ = _batch(device)
-    trainer = Trainer(get_config(CONFIG), [], device=device, backend=backend, progress=False)
+    cfg = get_config(CONFIG)
+    cfg.train.compile = compiled
+    trainer = Trainer(cfg, [], device=device, backend=backend, progress=False)
+    if compiled:  # torch.compile's forward and backward graphs, before the timed and profiled calls
+        for _ in range(2):
+            trainer.train_step(batch)
     return lambda: trainer.train_step(batch)
 
 
@@ -160,6 +165,8 @@ def main(argv=None) -> int:
     p.add_argument("--limit", type=int, default=16, help="neighbour limit of the radius / hashgrid stages")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--rows", type=int, default=30)
+    p.add_argument("--compile", action="store_true",
+                   help="train: the transformer through torch.compile (the trainer's --compile)")
     p.add_argument("--python", action="store_true",
                    help="also cProfile the calls: Python functions by own time (where host time goes)")
     p.add_argument("--syncs", action="store_true",
@@ -170,7 +177,9 @@ def main(argv=None) -> int:
         from miretr_fast.bindings import poses as bpo  # noqa: PLC0415
 
         bpo.STREAMED = True
-    run = _callable(args.stage, args.device, args.backend, args.points, args.limit)
+    if args.compile and args.stage != "train":
+        raise ValueError("--compile applies to --stage train only")
+    run = _callable(args.stage, args.device, args.backend, args.points, args.limit, args.compile)
     cuda = args.device.startswith("cuda")
     sync = torch.cuda.synchronize if cuda else (lambda: None)
     run()
@@ -208,7 +217,8 @@ def main(argv=None) -> int:
     kernels = [e for e in events if e.device_type == DeviceType.CUDA]
     gpu_ms = sum(e.time_range.elapsed_us() for e in kernels) / 1e3 / args.repeats
     name = torch.cuda.get_device_name() if cuda else "CPU"
-    print(f"{args.stage}, backend {args.backend}, {name}: wall {wall * 1e3:.2f} ms per call (unprofiled), "
+    label = args.stage + (" (transformer compiled)" if args.compile else "")
+    print(f"{label}, backend {args.backend}, {name}: wall {wall * 1e3:.2f} ms per call (unprofiled), "
           f"GPU busy {gpu_ms:.2f} ms, {len(kernels) / args.repeats:.0f} device activities per call")
     table = prof.key_averages()
     if cuda:
