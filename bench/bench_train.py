@@ -32,12 +32,15 @@ def _batch(device: str):
 def _params():
     """(backend, device) cases; ``warp+bf16`` (the trainer's ``--amp``, bf16 autocast of the dense layers) is
     CUDA-only, as are ``torch+compile`` and ``warp+compile`` (the trainer's ``--compile``: the transformer's
-    layers through ``torch.compile``, inductor; compiled in warm-up steps before the timing); ``warp-kernels``
+    layers through ``torch.compile``, inductor; compiled in warm-up steps before the timing) and ``torch+graphs``
+    / ``warp+graphs`` (``--compile --compile-mode reduce-overhead --compile-pad 64``: the same, replayed as CUDA
+    graphs, the superpoint counts padded to multiples of 64); ``warp-kernels``
     (CPU only) is the warp backend with its Warp kernels instead of the BLAS CPU paths of Sinkhorn and KPConv
     (``bindings.sinkhorn.CPU_SCALED``, ``bindings.kpconv.CPU_BLAS``);
     ``warp-gn-kernels`` (CUDA) runs ops.group_norm's Warp kernels for the differentiated calls instead of its
     torch reference (``bindings.group_norm.KERNELS = None``)."""
-    extra = {"cuda": ("warp+bf16", "warp-gn-kernels", "torch+compile", "warp+compile"), "cpu": ("warp-kernels",)}
+    compiled = ("torch+compile", "warp+compile", "torch+graphs", "warp+graphs")
+    extra = {"cuda": ("warp+bf16", "warp-gn-kernels") + compiled, "cpu": ("warp-kernels",)}
     cases = [(b, d) for d in DEVICES for b in ("torch", "warp") + extra.get(d, ())]
     # the torch reference's full-size step takes ~50 s on a 2-core CPU, too long for this suite; under
     # MIRETR_BENCH_QUICK=1 (config tiny) it runs
@@ -56,7 +59,9 @@ def test_train_step(benchmark, backend, device, monkeypatch):
     batch, n_scene = _batch(device)
     cfg = get_config(CONFIG)
     cfg.train.amp = backend == "warp+bf16"
-    cfg.train.compile = backend.endswith("+compile")
+    cfg.train.compile = backend.endswith(("+compile", "+graphs"))
+    if backend.endswith("+graphs"):
+        cfg.train.compile_mode, cfg.train.compile_pad = "reduce-overhead", 64
     trainer = Trainer(cfg, [], device=device, backend="warp" if backend.startswith("warp") else "torch",
                       progress=False)
     if cfg.train.compile:  # compilation (forward and backward graphs) outside measure's warm-up and timing

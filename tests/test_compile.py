@@ -16,6 +16,7 @@ import miretr_fast
 from miretr_fast import ops
 from miretr_fast.bindings import attention as warp_attention
 from miretr_fast.model import MIRETR, MIRETRConfig, get_config
+from miretr_fast.model.superpoint_padding import pad_superpoints, padded_size
 from miretr_fast.model.transformer import FeedForward, InstanceAwareGeometricTransformer, LocalRPEAttention
 from test_attention import make_inputs
 
@@ -173,10 +174,70 @@ def test_inductor_attention_block_matches_eager():
     assert _graphs() == 1
 
 
+# ------------------------------------------------------------------------------------------- padding
+def test_pad_superpoints_layout():
+    """Scene rows keep their indices, model rows move by Np - N, the padding index becomes Np + Mp, padded rows
+    are zeros with padding neighbours only, and the key masks mark the real rows."""
+    cfg = get_config("tiny").transformer
+    inputs = _transformer_inputs(5, 3, cfg, seed=3)
+    feats, np_, knn, emb, mask_emb, geo_emb, ref_keys, src_keys = pad_superpoints(*inputs, multiple=4)
+    n, m, k = 5, 3, cfg.num_neighbors
+    assert (np_, feats.shape[0], knn.shape, emb.shape[0], mask_emb.shape[0]) == (8, 12, (12, k), 12, 8)
+    old_knn = inputs[2]
+    expected = torch.where(old_knn < n, old_knn, torch.where(old_knn < n + m, old_knn + 3, 12))
+    assert torch.equal(knn[:n], expected[:n]) and torch.equal(knn[8:11], expected[n:])
+    assert (knn[n:8] == 12).all() and (knn[11:] == 12).all()
+    assert torch.equal(feats[:n], inputs[0][:n]) and torch.equal(feats[8:11], inputs[0][n:])
+    assert not feats[n:8].any() and not feats[11:].any() and not emb[n:8].any() and not geo_emb[n:].any()
+    assert ref_keys.tolist() == [True] * 5 + [False] * 3 and src_keys.tolist() == [True] * 3 + [False]
+    assert padded_size(8, 4) == 8 and padded_size(9, 4) == 12 and padded_size(0, 4) == 0
+
+
+@pytest.mark.parametrize("backend", ["warp", "torch"])
+def test_padded_transformer_matches_unpadded(backend):
+    """With ``pad_multiple`` the real rows' outputs, masks and every gradient equal those of the unpadded
+    transformer (key-masked cross-attention, padded rows with padding neighbours only); a cloud size that is
+    already a multiple included."""
+    cfg = get_config("tiny").transformer
+    eager = InstanceAwareGeometricTransformer(cfg).eval()
+    padded = InstanceAwareGeometricTransformer(cfg).eval()
+    padded.load_state_dict(eager.state_dict())
+    padded.compile_forward(backend="aot_eager", pad_multiple=16)
+    with miretr_fast.use_backend(backend):
+        for n, m in [(23, 9), (32, 16), (40, 5)]:
+            inputs = _transformer_inputs(n, m, cfg, seed=n + m)
+            got, want = _run_and_grads(padded, inputs), _run_and_grads(eager, inputs)
+            assert got[0][0].shape == (n, cfg.output_dim) and got[0][1].shape == (m, cfg.output_dim)
+            for a, b in zip(sum(got, []), sum(want, [])):
+                assert (a is None) == (b is None)
+                if a is not None:
+                    torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+
+
+def test_compile_forward_rejects_a_bad_pad_multiple():
+    net = InstanceAwareGeometricTransformer(get_config("tiny").transformer)
+    for bad in (-1, 2.0, True):
+        with pytest.raises(ValueError, match="pad_multiple"):
+            net.compile_forward(pad_multiple=bad)
+    assert not net.is_compiled
+
+
+def test_train_cli_rejects_bad_compile_options(capsys):
+    from miretr_fast.cli import main
+
+    assert main(["train", "--config", "tiny", "--compile-pad", "32", "--device", "cpu"]) == 2
+    assert "with --compile only" in capsys.readouterr().err
+    assert main(["train", "--config", "tiny", "--compile", "--compile-pad", "-1", "--device", "cpu"]) == 2
+    assert "--compile-pad must be >= 0" in capsys.readouterr().err
+
+
 # ------------------------------------------------------------------------------------------- training
-def test_train_step_with_compile(tmp_path):
+@pytest.mark.parametrize("mode,pad", [("", 0), ("reduce-overhead", 16)])
+def test_train_step_with_compile(tmp_path, mode, pad):
     """``TrainConfig.compile``: training steps on two scenes give finite losses and gradients, lower the loss on
-    the first scene, compile once; the weights load into an eager model."""
+    the first scene, compile once; the weights load into an eager model. With ``compile_mode`` reduce-overhead
+    and ``compile_pad`` the trainer marks each step for the CUDA graph trees (on the CPU, and with aot_eager,
+    there are no graphs: this checks the plumbing and the padded transformer in training mode)."""
     from miretr_fast.pipeline import load_model, save_weights
     from miretr_fast.train import Trainer
     from test_model import make_batch
@@ -184,10 +245,11 @@ def test_train_step_with_compile(tmp_path):
     cfg = get_config("tiny")
     cfg.train.lr = 1e-3
     cfg.train.compile, cfg.train.compile_backend = True, "aot_eager"
+    cfg.train.compile_mode, cfg.train.compile_pad = mode, pad
     batches = [make_batch(cfg, seed=5), make_batch(cfg, seed=6)]
     torch.manual_seed(0)
     trainer = Trainer(cfg, batches, progress=False, backend="warp")
-    assert trainer.model.transformer.is_compiled
+    assert trainer.model.transformer.is_compiled and trainer.model.transformer.pad_multiple == pad
     losses = []
     for batch in batches + batches[:1]:
         terms = trainer.train_step(batch)
@@ -203,5 +265,6 @@ def test_train_step_with_compile(tmp_path):
     assert not eager.transformer.is_compiled
     assert eager.state_dict().keys() == MIRETR(get_config("tiny")).state_dict().keys()
     old = get_config("tiny").to_dict()  # a config saved before the compile fields existed still loads
-    del old["train"]["compile"], old["train"]["compile_backend"]
+    for key in ("compile", "compile_backend", "compile_mode", "compile_pad"):
+        del old["train"][key]
     assert MIRETRConfig.from_dict(old).train.compile is False

@@ -28,6 +28,10 @@ def register(sub) -> None:
     p.add_argument("--amp", action="store_true", help="bf16 autocast on CUDA for the dense layers")
     p.add_argument("--compile", action="store_true",
                    help="torch.compile the transformer (inductor; the first steps compile, for a minute or more)")
+    p.add_argument("--compile-mode", default="", choices=["", "reduce-overhead", "max-autotune-no-cudagraphs"],
+                   help="with --compile: torch.compile's mode (reduce-overhead: CUDA graph replay; use --compile-pad)")
+    p.add_argument("--compile-pad", type=int, default=0, metavar="N",
+                   help="with --compile: pad the superpoint counts to multiples of N (few shapes for CUDA graphs)")
     p.add_argument("--workers", type=int, default=0, help="DataLoader workers")
     p.add_argument("--worker-device", default="cpu",
                    help="with --workers: where the workers ray cast and collate training scenes: cpu (default; "
@@ -65,6 +69,11 @@ def run(args: argparse.Namespace) -> int:
         cfg.train.lr = args.lr
     cfg.train.amp = bool(args.amp)
     cfg.train.compile = bool(args.compile)
+    if args.compile_pad < 0:
+        raise ValueError(f"--compile-pad must be >= 0, got {args.compile_pad}")
+    if (args.compile_mode or args.compile_pad) and not args.compile:
+        raise ValueError("--compile-mode and --compile-pad apply with --compile only")
+    cfg.train.compile_mode, cfg.train.compile_pad = args.compile_mode, args.compile_pad
     if args.device is None:
         local = int(os.environ.get("LOCAL_RANK", "0"))
         device = torch.device(f"cuda:{local}" if torch.cuda.is_available() else "cpu")

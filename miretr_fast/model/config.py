@@ -93,6 +93,10 @@ class TrainConfig:
     # torch.compile backend ("inductor"; "aot_eager" traces without generating code, for debugging and tests)
     compile: bool = False
     compile_backend: str = "inductor"
+    # torch.compile mode ("" = the default; "reduce-overhead" replays CUDA graphs, best with compile_pad) and the
+    # multiple the transformer's superpoint counts are padded to (0 = none; superpoint_padding)
+    compile_mode: str = ""
+    compile_pad: int = 0
 
 
 @dataclass

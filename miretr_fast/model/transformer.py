@@ -34,6 +34,7 @@ from miretr_fast import ops
 from miretr_fast.reference.gather import gather_rows
 
 from .config import TransformerConfig
+from .superpoint_padding import pad_superpoints, unpad_outputs
 
 
 class FeedForward(nn.Module):
@@ -90,12 +91,14 @@ class CrossAttention(nn.Module):
         self.dropout = nn.Dropout(dropout)
         self.norm = nn.LayerNorm(d)
 
-    def forward(self, x, memory):
+    def forward(self, x, memory, key_mask=None):
+        """x (N, d), memory (M, d), key_mask (M,) bool or None (True: the memory row takes part) -> (N, d)."""
         n, m = x.shape[0], memory.shape[0]
         q = self.proj_q(x).view(n, self.h, self.dh).transpose(0, 1)
         k = self.proj_k(memory).view(m, self.h, self.dh).transpose(0, 1)
         v = self.proj_v(memory).view(m, self.h, self.dh).transpose(0, 1)
-        out = F.scaled_dot_product_attention(q, k, v)  # (H, N, D); softmax(q k^T / sqrt(D)) v
+        attn_mask = None if key_mask is None else key_mask.view(1, 1, m)
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)  # (H, N, D); softmax(q k^T / sqrt(D)) v
         return self.norm(x + self.dropout(self.linear(out.transpose(0, 1).reshape(n, -1))))
 
 
@@ -159,10 +162,13 @@ class InstanceAwareGeometricTransformer(nn.Module):
     :meth:`compile_forward` compiles the layers with ``torch.compile`` (opt-in, ``TrainConfig.compile``): the
     stacking checks and the backend lookup stay eager in :meth:`forward`, which then calls the compiled
     :meth:`layers` with the backend's name (dynamo guards on it; looking it up inside would break the graph).
-    The compiled function is not a submodule: ``state_dict`` is unchanged.
+    The compiled function is not a submodule: ``state_dict`` is unchanged. With ``pad_multiple`` the scene and
+    model blocks are padded to multiples of it first (:mod:`~miretr_fast.model.superpoint_padding`, exact for
+    the real rows), so CUDA graph replay (``mode="reduce-overhead"``) meets a few shapes only.
     """
 
     _compiled = None  # torch.compile(self.layers) once compile_forward is on (a class default: not in state_dict)
+    pad_multiple = 0  # > 0: the stacked superpoints are padded to multiples of it (compile_forward)
 
     def __init__(self, cfg: TransformerConfig):
         super().__init__()
@@ -179,12 +185,17 @@ class InstanceAwareGeometricTransformer(nn.Module):
         self.mask_head = MaskHead(d)
 
     def compile_forward(self, enabled: bool = True, *, backend: str = "inductor", mode: str | None = None,
-                        dynamic: bool = True) -> "InstanceAwareGeometricTransformer":
+                        dynamic: bool = True, pad_multiple: int = 0) -> "InstanceAwareGeometricTransformer":
         """Run :meth:`layers` through ``torch.compile(backend=backend, mode=mode, dynamic=dynamic)`` from now on
-        (``enabled=False``: eager again). ``dynamic=True`` traces the superpoint counts N, M symbolically, so
-        scenes of other sizes reuse the compiled graphs. Compilation happens at the first call. Returns self."""
+        (``enabled=False``: eager again, unpadded). ``dynamic=True`` traces the superpoint counts N, M
+        symbolically, so scenes of other sizes reuse the compiled graphs. ``pad_multiple`` > 0 pads N and M up to
+        multiples of it before each call (for ``mode="reduce-overhead"``: one recorded CUDA graph per padded
+        shape). Compilation happens at the first call. Returns self."""
+        if isinstance(pad_multiple, bool) or not isinstance(pad_multiple, int) or pad_multiple < 0:
+            raise ValueError(f"pad_multiple must be an int >= 0, got {pad_multiple!r}")
         self._compiled = (torch.compile(self.layers, backend=backend, mode=mode, dynamic=dynamic)
                           if enabled else None)
+        self.pad_multiple = pad_multiple if enabled else 0
         return self
 
     @property
@@ -200,11 +211,19 @@ class InstanceAwareGeometricTransformer(nn.Module):
         if self._compiled is None:
             return self.layers(feats, n, knn, embedding, mask_embedding, geo_embedding)
         backend = ops.resolve_backend(None, feats.device)
-        return self._compiled(feats, n, knn, embedding, mask_embedding, geo_embedding, backend)
+        m = total - n
+        if not self.pad_multiple or n == 0 or m == 0:  # an empty side: nothing to key-mask, no padding
+            return self._compiled(feats, n, knn, embedding, mask_embedding, geo_embedding, backend)
+        *padded, ref_keys, src_keys = pad_superpoints(feats, n, knn, embedding, mask_embedding, geo_embedding,
+                                                      self.pad_multiple)
+        out = self._compiled(*padded, backend, ref_keys, src_keys)
+        return unpad_outputs(out, n, m)
 
-    def layers(self, feats, n: int, knn, embedding, mask_embedding, geo_embedding, backend: str | None = None):
+    def layers(self, feats, n: int, knn, embedding, mask_embedding, geo_embedding, backend: str | None = None,
+               ref_keys=None, src_keys=None):
         """The transformer proper (:meth:`forward` without its checks), with every attention op on ``backend``
-        (None = the current default); what :meth:`compile_forward` compiles."""
+        (None = the current default); what :meth:`compile_forward` compiles. ``ref_keys`` (N,) / ``src_keys``
+        (M,) bool, when given, mask the cross-attention's keys (False: a padded row)."""
         total = feats.shape[0]
         ref_knn = torch.where(knn[:n] < n, knn[:n], n)  # the scene's own indices, padded with N
         ref_valid = ref_knn < n
@@ -219,8 +238,8 @@ class InstanceAwareGeometricTransformer(nn.Module):
             x = self.self_ffn[t](self.self_attn[t](x, knn, embedding, stacked_mask, backend))
             ref, src = x[:n], x[n:]
             # cross-attention: ref first, then src attends to the updated ref
-            ref = self.cross_ffn[t](self.cross_attn[t](ref, src))
-            src = self.cross_ffn[t](self.cross_attn[t](src, ref))
+            ref = self.cross_ffn[t](self.cross_attn[t](ref, src, src_keys))
+            src = self.cross_ffn[t](self.cross_attn[t](src, ref, ref_keys))
             # instance masking (scene only); y is not written back into ref
             y = self.mask_ffn[t](self.mask_attn[t](ref, ref_knn, mask_embedding, mask, backend))
             logits = self.mask_head(y, ref_knn, geo_term).to(geo_embedding.dtype)  # up from autocast's half
