@@ -95,26 +95,29 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _ddp_worker(rank: int, world: int, port: int, out_dir: str) -> None:
+def _ddp_worker(rank: int, world: int, port: int, out_dir: str, compiled: bool = False) -> None:
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world),
                       LOCAL_RANK=str(rank))
     torch.set_num_threads(1)
     import torch.distributed as dist
 
     cfg = get_config("tiny")
+    cfg.train.compile, cfg.train.compile_backend = compiled, "aot_eager"  # dynamo + AOTAutograd, no codegen
     torch.manual_seed(0)  # DDP broadcasts rank 0's weights anyway
     batches = [make_batch(cfg, seed=10 + rank)]  # each rank its own scene
     trainer = Trainer(cfg, batches, val_data=batches, out_dir=out_dir, progress=False)
     assert trainer.world == world and dist.get_backend() == "gloo"
+    assert trainer.model.transformer.is_compiled == compiled
     init = {k: v.clone() for k, v in trainer.model.state_dict().items()}
     trainer.fit(epochs=2)
     torch.save({"params": trainer.model.state_dict(), "init": init}, os.path.join(out_dir, f"rank{rank}.pt"))
     dist.destroy_process_group()
 
 
-def test_ddp_two_processes_gloo(tmp_path):
+@pytest.mark.parametrize("compiled", [False, True], ids=["eager", "compiled-transformer"])
+def test_ddp_two_processes_gloo(tmp_path, compiled):
     port = _free_port()
-    mp.spawn(_ddp_worker, args=(2, port, str(tmp_path)), nprocs=2, join=True)
+    mp.spawn(_ddp_worker, args=(2, port, str(tmp_path), compiled), nprocs=2, join=True)
     r0 = torch.load(tmp_path / "rank0.pt", weights_only=False)
     r1 = torch.load(tmp_path / "rank1.pt", weights_only=False)
     p0, p1 = r0["params"], r1["params"]
