@@ -135,6 +135,24 @@ def test_compiled_transformer_matches_eager_without_breaks_or_recompiles(backend
     assert not counters["graph_break"], dict(counters["graph_break"])
 
 
+def test_compiled_transformer_under_bf16_autocast():
+    """The trainer's ``--amp`` (bf16 autocast of the dense layers; the attention op stays float32): compiled and
+    eager agree to bf16 precision, in one graph without a break."""
+    cfg = get_config("tiny").transformer
+    eager = InstanceAwareGeometricTransformer(cfg).eval()
+    compiled = InstanceAwareGeometricTransformer(cfg).eval()
+    compiled.load_state_dict(eager.state_dict())
+    compiled.compile_forward(backend="aot_eager")
+    inputs = _transformer_inputs(29, 11, cfg, seed=4)
+    with miretr_fast.use_backend("warp"), torch.autocast("cpu", dtype=torch.bfloat16):
+        got, want = _run_and_grads(compiled, inputs), _run_and_grads(eager, inputs)
+    assert got[0][0].dtype == torch.bfloat16 and got[0][2].dtype == torch.float32  # features, mask logits
+    for a, b in zip(got[0] + got[1], want[0] + want[1]):
+        if a is not None:
+            torch.testing.assert_close(a.float(), b.float(), rtol=2e-2, atol=2e-2)
+    assert _graphs() == 1 and not counters["graph_break"], dict(counters["graph_break"])
+
+
 def test_warp_transformer_layers_have_no_graph_break():
     cfg = get_config("tiny").transformer
     net = InstanceAwareGeometricTransformer(cfg).eval()
