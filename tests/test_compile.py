@@ -249,6 +249,41 @@ def test_train_cli_rejects_bad_compile_options(capsys):
     assert "--compile-pad must be >= 0" in capsys.readouterr().err
 
 
+# ------------------------------------------------------------------------------------------- CUDA
+def _compiled_matches_eager(cfg, device: str, op_backend: str, sizes, **compile_options) -> None:
+    """The transformer compiled with ``compile_options`` against eager on ``device``, each (N, M) in ``sizes``
+    in turn: outputs, masks and all gradients close (inductor may reorder float32 sums)."""
+    eager = InstanceAwareGeometricTransformer(cfg).to(device).eval()
+    compiled = InstanceAwareGeometricTransformer(cfg).to(device).eval()
+    compiled.load_state_dict(eager.state_dict())
+    compiled.compile_forward(**compile_options)
+    with miretr_fast.use_backend(op_backend):
+        for n, m in sizes:
+            inputs = [t.to(device) if isinstance(t, torch.Tensor) else t
+                      for t in _transformer_inputs(n, m, cfg, seed=n)]
+            torch.compiler.cudagraph_mark_step_begin()  # graph replay: the previous step's outputs are done
+            got, want = _run_and_grads(compiled, inputs), _run_and_grads(eager, inputs)
+            for a, b in zip(sum(got, []), sum(want, [])):
+                assert (a is None) == (b is None)
+                if a is not None:
+                    torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-4)
+
+
+def test_compiled_matches_eager_helper_on_the_cpu():
+    """The CUDA test's body, on the CPU without code generation (so it is known to run before a GPU does)."""
+    _compiled_matches_eager(get_config("tiny").transformer, "cpu", "warp", [(21, 9), (21, 9)],
+                            backend="aot_eager", mode="reduce-overhead", pad_multiple=8)
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("mode,pad", [(None, 0), ("reduce-overhead", 32)], ids=["inductor", "cuda-graphs"])
+def test_cuda_compiled_transformer_matches_eager(mode, pad):
+    """The bin config's transformer through inductor on CUDA (and with CUDA graph replay of padded shapes: the
+    third size replays the first's graph), warp backend, against eager."""
+    _compiled_matches_eager(get_config("bin").transformer, "cuda", "warp", [(70, 30), (90, 41), (75, 20)],
+                            mode=mode, pad_multiple=pad)
+
+
 # ------------------------------------------------------------------------------------------- training
 @pytest.mark.parametrize("mode,pad", [("", 0), ("reduce-overhead", 16)])
 def test_train_step_with_compile(tmp_path, mode, pad):
