@@ -232,6 +232,23 @@ def test_padded_transformer_matches_unpadded(backend):
                     torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
 
 
+def test_transformer_with_an_empty_cloud():
+    """An empty model (or scene) cloud gives finite outputs of the right shapes, eager and compiled with padding
+    (which then pads nothing: there is no key to mask on the empty side)."""
+    cfg = get_config("tiny").transformer
+    eager = InstanceAwareGeometricTransformer(cfg).eval()
+    padded = InstanceAwareGeometricTransformer(cfg).eval()
+    padded.load_state_dict(eager.state_dict())
+    padded.compile_forward(backend="aot_eager", pad_multiple=8)
+    for n, m in [(12, 0), (0, 7)]:
+        inputs = _transformer_inputs(n, m, cfg, seed=2)
+        want, got = eager(*inputs), padded(*inputs)
+        assert want["ref_feats"].shape == (n, cfg.output_dim) and want["src_feats"].shape == (m, cfg.output_dim)
+        assert torch.isfinite(want["ref_feats"]).all() and torch.isfinite(want["src_feats"]).all()
+        for key in ("ref_feats", "src_feats"):
+            torch.testing.assert_close(got[key], want[key], rtol=1e-4, atol=1e-5)
+
+
 def test_compile_forward_rejects_a_bad_pad_multiple():
     net = InstanceAwareGeometricTransformer(get_config("tiny").transformer)
     for bad in (-1, 2.0, True):

@@ -77,7 +77,7 @@ class LocalRPEAttention(nn.Module):
         dt = embedding.dtype
         out = ops.masked_local_attention(q.to(dt), kk.to(dt), v.to(dt), neighbor_idx, rel=rel.to(dt), mask=mask,
                                          backend=backend)
-        return self.norm(x + self.dropout(self.linear(out.reshape(n, -1))))
+        return self.norm(x + self.dropout(self.linear(out.reshape(n, self.h * self.dh))))
 
 
 class CrossAttention(nn.Module):
@@ -99,7 +99,7 @@ class CrossAttention(nn.Module):
         v = self.proj_v(memory).view(m, self.h, self.dh).transpose(0, 1)
         attn_mask = None if key_mask is None else key_mask.view(1, 1, m)
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)  # (H, N, D); softmax(q k^T / sqrt(D)) v
-        return self.norm(x + self.dropout(self.linear(out.transpose(0, 1).reshape(n, -1))))
+        return self.norm(x + self.dropout(self.linear(out.transpose(0, 1).reshape(n, self.h * self.dh))))
 
 
 class MaskHead(nn.Module):
