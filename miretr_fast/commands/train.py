@@ -29,7 +29,8 @@ def register(sub) -> None:
     p.add_argument("--compile", action="store_true",
                    help="torch.compile the transformer (inductor; the first steps compile, for a minute or more)")
     p.add_argument("--compile-mode", default="", choices=["", "reduce-overhead", "max-autotune-no-cudagraphs"],
-                   help="with --compile: torch.compile's mode (reduce-overhead: CUDA graph replay; use --compile-pad)")
+                   help="with --compile: torch.compile's mode (reduce-overhead: CUDA graph replay; "
+                        "give it --compile-pad)")
     p.add_argument("--compile-pad", type=int, default=0, metavar="N",
                    help="with --compile: pad the superpoint counts to multiples of N (few shapes for CUDA graphs)")
     p.add_argument("--workers", type=int, default=0, help="DataLoader workers")
