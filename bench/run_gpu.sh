@@ -7,6 +7,9 @@
 #   SWEEP=1 BENCHES="pyramid:25" bash bench/run_gpu.sh       # also the one-table sweep of all Sinkhorn kernels
 #   SWEEP=1 SWEEP_ARGS="--sizes 256 --families torch,staged" ...  # a subset of the sweep
 #   NO_PROFILE=1 TESTS=tests/test_poses.py BENCHES=poses:40 bash bench/run_gpu.sh   # without the overhead profile
+#   WARMUP=1 NO_PROFILE=1 TESTS=tests/test_compile.py TEST_LIMIT=240 BENCHES=train:420 bash bench/run_gpu.sh
+#                                                           # the training step's cases (eager, compiled, CUDA graphs)
+#                                                           # after building every Warp kernel (a fresh machine)
 #   PROFILES="radius:100000 radius@64:100000 hashgrid@64:100000 knn:50000 register add inliers+s:100000" ...
 #                                                           # tools/profile_stages.py, one file each
 #   PROFILE_ARGS="--syncs" ...                              # extra profile_stages.py flags (--syncs: sync sites)
@@ -29,6 +32,10 @@ if ls .whl/keopscore* >/dev/null 2>&1; then
 fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader >>"$OUT/info.txt"
 python3 -m miretr_fast.cli info >>"$OUT/info.txt" 2>&1
+if [ -n "${WARMUP:-}" ]; then  # WARMUP=1: build every Warp kernel module first (minutes on a fresh machine)
+  echo "== warm-up" | tee -a "$OUT/info.txt"
+  timeout "${WARMUP_LIMIT:-300}" python3 -m miretr_fast.cli info --warmup 2>&1 | tail -2 | tee -a "$OUT/info.txt"
+fi
 echo "== CUDA tests"
 timeout "${TEST_LIMIT:-150}" python3 -m pytest -q -m cuda ${TESTS:-tests} -p no:cacheprovider --continue-on-collection-errors -rfE \
   >"$OUT/cuda-tests.log" 2>&1
