@@ -278,7 +278,6 @@ def _compiled_matches_eager(cfg, device: str, op_backend: str, sizes, **compile_
         for n, m in sizes:
             inputs = [t.to(device) if isinstance(t, torch.Tensor) else t
                       for t in _transformer_inputs(n, m, cfg, seed=n)]
-            torch.compiler.cudagraph_mark_step_begin()  # graph replay: the previous step's outputs are done
             got, want = _run_and_grads(compiled, inputs), _run_and_grads(eager, inputs)
             for a, b in zip(sum(got, []), sum(want, [])):
                 assert (a is None) == (b is None)
@@ -306,7 +305,7 @@ def test_cuda_compiled_transformer_matches_eager(mode, pad):
 def test_train_step_with_compile(tmp_path, mode, pad):
     """``TrainConfig.compile``: training steps on two scenes give finite losses and gradients, lower the loss on
     the first scene, compile once; the weights load into an eager model. With ``compile_mode`` reduce-overhead
-    and ``compile_pad`` the trainer marks each step for the CUDA graph trees (on the CPU, and with aot_eager,
+    and ``compile_pad`` each transformer call marks a step for the CUDA graph trees (on the CPU, and with aot_eager,
     there are no graphs: this checks the plumbing and the padded transformer in training mode)."""
     from miretr_fast.pipeline import load_model, save_weights
     from miretr_fast.train import Trainer
@@ -319,7 +318,9 @@ def test_train_step_with_compile(tmp_path, mode, pad):
     batches = [make_batch(cfg, seed=5), make_batch(cfg, seed=6)]
     torch.manual_seed(0)
     trainer = Trainer(cfg, batches, progress=False, backend="warp")
-    assert trainer.model.transformer.is_compiled and trainer.model.transformer.pad_multiple == pad
+    transformer = trainer.model.transformer
+    assert transformer.is_compiled and transformer.pad_multiple == pad
+    assert transformer._graph_steps == (mode == "reduce-overhead")
     losses = []
     for batch in batches + batches[:1]:
         terms = trainer.train_step(batch)

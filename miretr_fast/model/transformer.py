@@ -169,6 +169,7 @@ class InstanceAwareGeometricTransformer(nn.Module):
 
     _compiled = None  # torch.compile(self.layers) once compile_forward is on (a class default: not in state_dict)
     pad_multiple = 0  # > 0: the stacked superpoints are padded to multiples of it (compile_forward)
+    _graph_steps = False  # mode "reduce-overhead": each call starts a new step of torch's CUDA graph trees
 
     def __init__(self, cfg: TransformerConfig):
         super().__init__()
@@ -190,12 +191,15 @@ class InstanceAwareGeometricTransformer(nn.Module):
         (``enabled=False``: eager again, unpadded). ``dynamic=True`` traces the superpoint counts N, M
         symbolically, so scenes of other sizes reuse the compiled graphs. ``pad_multiple`` > 0 pads N and M up to
         multiples of it before each call (for ``mode="reduce-overhead"``: one recorded CUDA graph per padded
-        shape). Compilation happens at the first call. Returns self."""
+        shape). With ``mode="reduce-overhead"`` each call marks a new step for torch's CUDA graph trees (the
+        replay overwrites the previous call's outputs): run a call's backward before the next call, as a
+        training step does. Compilation happens at the first call. Returns self."""
         if isinstance(pad_multiple, bool) or not isinstance(pad_multiple, int) or pad_multiple < 0:
             raise ValueError(f"pad_multiple must be an int >= 0, got {pad_multiple!r}")
         self._compiled = (torch.compile(self.layers, backend=backend, mode=mode, dynamic=dynamic)
                           if enabled else None)
         self.pad_multiple = pad_multiple if enabled else 0
+        self._graph_steps = enabled and mode == "reduce-overhead"
         return self
 
     @property
@@ -211,6 +215,8 @@ class InstanceAwareGeometricTransformer(nn.Module):
         if self._compiled is None:
             return self.layers(feats, n, knn, embedding, mask_embedding, geo_embedding)
         backend = ops.resolve_backend(None, feats.device)
+        if self._graph_steps:
+            torch.compiler.cudagraph_mark_step_begin()
         m = total - n
         if not self.pad_multiple or n == 0 or m == 0:  # an empty side: nothing to key-mask, no padding
             return self._compiled(feats, n, knn, embedding, mask_embedding, geo_embedding, backend)

@@ -107,8 +107,6 @@ class Trainer:
             tc = self.tc
             self.model.transformer.compile_forward(backend=tc.compile_backend, mode=tc.compile_mode or None,
                                                    pad_multiple=tc.compile_pad)
-        # CUDA graph replay overwrites a graph's outputs on its next run: each step tells the graph trees it began
-        self._graph_steps = self.tc.compile and self.tc.compile_mode == "reduce-overhead"
         self.net = self.model
         if self.world > 1:
             ids = [self.device.index] if self.device.type == "cuda" else None
@@ -167,8 +165,6 @@ class Trainer:
         import miretr_fast
 
         batch = move_batch(batch, self.device)
-        if self._graph_steps:
-            torch.compiler.cudagraph_mark_step_begin()
         with miretr_fast.use_backend(self.backend or miretr_fast.get_backend()):
             with torch.autocast("cuda", dtype=torch.bfloat16, enabled=self.amp):
                 out = self.net(batch)
