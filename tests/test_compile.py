@@ -19,6 +19,7 @@ from miretr_fast.model import MIRETR, MIRETRConfig, get_config
 from miretr_fast.model.superpoint_padding import pad_superpoints, padded_size
 from miretr_fast.model.transformer import FeedForward, InstanceAwareGeometricTransformer, LocalRPEAttention
 from test_attention import make_inputs
+from test_transformer import _cloud_knn
 
 
 @pytest.fixture(autouse=True)
@@ -86,14 +87,8 @@ def _transformer_inputs(n: int, m: int, cfg, seed: int):
     cloud has fewer than k points) and random features / embeddings, float32."""
     g = torch.Generator().manual_seed(seed)
     k, d = cfg.num_neighbors, cfg.hidden_dim
-
-    def cloud_knn(points, offset):
-        order = torch.cdist(points, points).argsort(dim=1)[:, :k] + offset
-        if points.shape[0] < k:
-            order = torch.cat([order, order.new_full((points.shape[0], k - points.shape[0]), n + m)], dim=1)
-        return order
-
-    knn = torch.cat([cloud_knn(torch.rand(n, 3, generator=g), 0), cloud_knn(torch.rand(m, 3, generator=g), n)])
+    knn = torch.cat([_cloud_knn(torch.rand(n, 3, generator=g), k, 0, n + m),
+                     _cloud_knn(torch.rand(m, 3, generator=g), k, n, n + m)])
     return (torch.randn(n + m, cfg.input_dim, generator=g), n, knn, torch.randn(n + m, k, d, generator=g),
             torch.randn(n, k, d, generator=g), torch.randn(n, k, d, generator=g))
 

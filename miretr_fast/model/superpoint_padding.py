@@ -19,12 +19,10 @@ def padded_size(count: int, multiple: int) -> int:
     return -(-count // multiple) * multiple
 
 
-def _pad_rows(x: torch.Tensor, start: int, rows: int, value=0) -> torch.Tensor:
-    """``x`` with ``rows`` rows of ``value`` inserted before row ``start``."""
-    if rows == 0:
-        return x
-    fill = x.new_full((rows,) + tuple(x.shape[1:]), value)
-    return torch.cat([x[:start], fill, x[start:]])
+def _pad_blocks(x: torch.Tensor, n: int, pad_n: int, pad_m: int, value=0) -> torch.Tensor:
+    """``x`` with ``pad_n`` rows of ``value`` after its first ``n`` rows and ``pad_m`` at its end (one copy)."""
+    fill = lambda rows: x.new_full((rows,) + tuple(x.shape[1:]), value)  # noqa: E731
+    return torch.cat([x[:n], fill(pad_n), x[n:], fill(pad_m)])
 
 
 def pad_superpoints(feats, n: int, knn, embedding, mask_embedding, geo_embedding, multiple: int):
@@ -44,12 +42,13 @@ def pad_superpoints(feats, n: int, knn, embedding, mask_embedding, geo_embedding
     np_, mp_ = padded_size(n, multiple), padded_size(m, multiple)
     pad_index = np_ + mp_
     # real indices keep their cloud's offset (scene 0.., model Np..); the padding index becomes Np + Mp
-    knn = torch.where(knn < n, knn, torch.where(knn < total, knn + (np_ - n), pad_index))
-    knn = _pad_rows(_pad_rows(knn, total, mp_ - m, pad_index), n, np_ - n, pad_index)
-    feats = _pad_rows(_pad_rows(feats, total, mp_ - m), n, np_ - n)
-    embedding = _pad_rows(_pad_rows(embedding, total, mp_ - m), n, np_ - n)
-    mask_embedding = _pad_rows(mask_embedding, n, np_ - n)
-    geo_embedding = _pad_rows(geo_embedding, n, np_ - n)
+    pad_n, pad_m = np_ - n, mp_ - m
+    knn = torch.where(knn < n, knn, torch.where(knn < total, knn + pad_n, pad_index))
+    knn = _pad_blocks(knn, n, pad_n, pad_m, pad_index)
+    feats = _pad_blocks(feats, n, pad_n, pad_m)
+    embedding = _pad_blocks(embedding, n, pad_n, pad_m)
+    mask_embedding = _pad_blocks(mask_embedding, n, pad_n, 0)
+    geo_embedding = _pad_blocks(geo_embedding, n, pad_n, 0)
     ref_keys = torch.arange(np_, device=feats.device) < n
     src_keys = torch.arange(mp_, device=feats.device) < m
     return feats, np_, knn, embedding, mask_embedding, geo_embedding, ref_keys, src_keys
