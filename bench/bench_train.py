@@ -34,12 +34,15 @@ def _params():
     CUDA-only, as are ``torch+compile`` and ``warp+compile`` (the trainer's ``--compile``: the transformer's
     layers through ``torch.compile``, inductor; compiled in warm-up steps before the timing) and ``torch+graphs``
     / ``warp+graphs`` (``--compile --compile-mode reduce-overhead --compile-pad 64``: the same, replayed as CUDA
-    graphs, the superpoint counts padded to multiples of 64); ``warp-kernels``
+    graphs, the superpoint counts padded to multiples of 64), ``warp+backbone-graphs`` (``--graph-backbone``: the
+    backbone's forward and backward replayed as CUDA graphs over bucketed padded pyramids) and
+    ``torch+graphs+backbone`` / ``warp+graphs+backbone`` (both); ``warp-kernels``
     (CPU only) is the warp backend with its Warp kernels instead of the BLAS CPU paths of Sinkhorn and KPConv
     (``bindings.sinkhorn.CPU_SCALED``, ``bindings.kpconv.CPU_BLAS``);
     ``warp-gn-kernels`` (CUDA) runs ops.group_norm's Warp kernels for the differentiated calls instead of its
     torch reference (``bindings.group_norm.KERNELS = None``)."""
-    compiled = ("torch+compile", "warp+compile", "torch+graphs", "warp+graphs")
+    compiled = ("torch+compile", "warp+compile", "torch+graphs", "warp+graphs", "warp+backbone-graphs",
+                "torch+graphs+backbone", "warp+graphs+backbone")
     extra = {"cuda": ("warp+bf16", "warp-gn-kernels") + compiled, "cpu": ("warp-kernels",)}
     cases = [(b, d) for d in DEVICES for b in ("torch", "warp") + extra.get(d, ())]
     # the torch reference's full-size step takes ~50 s on a 2-core CPU, too long for this suite; under
@@ -59,12 +62,13 @@ def test_train_step(benchmark, backend, device, monkeypatch):
     batch, n_scene = _batch(device)
     cfg = get_config(CONFIG)
     cfg.train.amp = backend == "warp+bf16"
-    cfg.train.compile = backend.endswith(("+compile", "+graphs"))
-    if backend.endswith("+graphs"):
+    cfg.train.compile = "+compile" in backend or "+graphs" in backend
+    if "+graphs" in backend:
         cfg.train.compile_mode, cfg.train.compile_pad = "reduce-overhead", 64
+    cfg.train.graph_backbone = "backbone" in backend
     trainer = Trainer(cfg, [], device=device, backend="warp" if backend.startswith("warp") else "torch",
                       progress=False)
-    if cfg.train.compile:  # compilation (forward and backward graphs) outside measure's warm-up and timing
+    if cfg.train.compile or cfg.train.graph_backbone:  # compiling / recording outside measure's warm-up and timing
         for _ in range(2):
             trainer.train_step(batch)
     with warp_kernels_on_cpu(backend == "warp-kernels"):

@@ -274,10 +274,27 @@ def _compiled_matches_eager(cfg, device: str, op_backend: str, sizes, **compile_
             inputs = [t.to(device) if isinstance(t, torch.Tensor) else t
                       for t in _transformer_inputs(n, m, cfg, seed=n)]
             got, want = _run_and_grads(compiled, inputs), _run_and_grads(eager, inputs)
-            for a, b in zip(sum(got, []), sum(want, [])):
-                assert (a is None) == (b is None)
-                if a is not None:
-                    torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-4)
+            _assert_runs_close(got, want, f"size ({n}, {m})", cfg.mask_threshold)
+
+
+def _assert_runs_close(got, want, where: str, threshold: float) -> None:
+    """Two :func:`_run_and_grads` results agree; every failure names its tensor. A mask entry may differ only
+    where the eager sigmoid(logit) lies within 1e-5 of ``threshold`` (a float-rounding flip of the test)."""
+    (values_g, params_g, inputs_g), (values_w, params_w, inputs_w) = got, want
+    blocks = (len(values_w) - 2) // 2
+    names = ["ref_feats", "src_feats"] + [f"mask_logits[{i}]" for i in range(blocks)]
+    for i, (a, b) in enumerate(zip(values_g[:2 + blocks], values_w[:2 + blocks])):
+        torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-4, msg=lambda m, i=i: f"{where} {names[i]}: {m}")
+    for i, (a, b) in enumerate(zip(values_g[2 + blocks:], values_w[2 + blocks:])):
+        flips = a != b
+        near = (torch.sigmoid(values_w[2 + i]) - threshold).abs() < 1e-5
+        assert not (flips & ~near).any(), f"{where} masks[{i}]: {int(flips.sum())} entries differ"
+    for kind, gs, ws in (("parameter", params_g, params_w), ("input", inputs_g, inputs_w)):
+        for i, (a, b) in enumerate(zip(gs, ws)):
+            assert (a is None) == (b is None), f"{where} {kind} gradient {i}: None on one side only"
+            if a is not None:
+                torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-4,
+                                           msg=lambda m, i=i, kind=kind: f"{where} {kind} gradient {i}: {m}")
 
 
 def test_compiled_matches_eager_helper_on_the_cpu():

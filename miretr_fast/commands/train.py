@@ -33,6 +33,9 @@ def register(sub) -> None:
                         "give it --compile-pad)")
     p.add_argument("--compile-pad", type=int, default=0, metavar="N",
                    help="with --compile: pad the superpoint counts to multiples of N (few shapes for CUDA graphs)")
+    p.add_argument("--graph-backbone", action="store_true",
+                   help="replay the backbone's forward and backward as CUDA graphs (stages padded to bucketed "
+                        "sizes, one recording per bucket; one process)")
     p.add_argument("--workers", type=int, default=0, help="DataLoader workers")
     p.add_argument("--worker-device", default="cpu",
                    help="with --workers: where the workers ray cast and collate training scenes: cpu (default; "
@@ -75,6 +78,7 @@ def run(args: argparse.Namespace) -> int:
     if (args.compile_mode or args.compile_pad) and not args.compile:
         raise ValueError("--compile-mode and --compile-pad apply with --compile only")
     cfg.train.compile_mode, cfg.train.compile_pad = args.compile_mode, args.compile_pad
+    cfg.train.graph_backbone = bool(args.graph_backbone)
     if args.device is None:
         local = int(os.environ.get("LOCAL_RANK", "0"))
         device = torch.device(f"cuda:{local}" if torch.cuda.is_available() else "cpu")

@@ -97,6 +97,9 @@ class TrainConfig:
     # multiple the transformer's superpoint counts are padded to (0 = none; superpoint_padding)
     compile_mode: str = ""
     compile_pad: int = 0
+    # replay the backbone's forward and backward as CUDA graphs over bucketed padded pyramids
+    # (KPConvFPN.replay_cuda_graphs; single process; on the CPU the padded layout runs eagerly)
+    graph_backbone: bool = False
 
 
 @dataclass

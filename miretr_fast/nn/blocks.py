@@ -6,6 +6,11 @@ Point features are (N, C) tensors of a stacked batch. Blocks take the pyramid's 
 :func:`miretr_fast.ops.precompute_pyramid` lays them out per stage: ``neighbors[l]`` (conv, queries = supports
 = stage l), ``subsampling[l]`` (queries = stage l + 1, supports = stage l) and ``upsampling[l]`` (queries =
 stage l, supports = stage l + 1), all padded with the support count.
+
+Every block also takes optional row masks ((rows,) bool, the ``valid`` / ``s_valid`` / ``q_valid`` arguments)
+for a padded layout (:mod:`miretr_fast.model.backbone_graphs`): the GroupNorm statistics then run over the
+marked rows only (:func:`~miretr_fast.nn.masked_group_norm.masked_group_norm`). Without them (the default) the
+blocks are the authors' over all rows.
 """
 from __future__ import annotations
 
@@ -14,6 +19,7 @@ from torch import nn
 
 from miretr_fast import ops
 from .kpconv import KPConv
+from .masked_group_norm import masked_group_norm
 
 NEGATIVE_SLOPE = 0.1
 
@@ -26,7 +32,8 @@ class GroupNorm(nn.Module):
     then the per-channel affine, on the (N, C) layout: ``nn.GroupNorm`` on the transposed (1, C, N) view first
     copies it to contiguous memory and hands back a transposed result that the next KPConv copies again. The
     parameters stay those of the wrapped ``nn.GroupNorm`` (``norm.weight``, ``norm.bias``), so checkpoints are
-    unchanged. Input (N, C) float, output (N, C) contiguous.
+    unchanged. Input (N, C) float (and optionally ``valid`` (N,) bool: statistics over those rows only), output
+    (N, C) contiguous.
     """
 
     def __init__(self, num_groups: int, num_channels: int, negative_slope: float | None = None):
@@ -36,8 +43,10 @@ class GroupNorm(nn.Module):
         self.norm = nn.GroupNorm(num_groups, num_channels)
         self.negative_slope = negative_slope
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
         gn = self.norm
+        if valid is not None:
+            return masked_group_norm(x, valid, gn.weight, gn.bias, gn.num_groups, gn.eps, self.negative_slope)
         return ops.group_norm(x, gn.weight, gn.bias, gn.num_groups, gn.eps, self.negative_slope)
 
 
@@ -52,14 +61,18 @@ class UnaryBlock(nn.Module):
         self.norm = GroupNorm(group_norm, out_channels, slope) if group_norm else nn.Identity()
         self.act = nn.LeakyReLU(NEGATIVE_SLOPE) if has_relu and not group_norm else nn.Identity()  # else fused
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.act(self.norm(self.mlp(x)))
+    def forward(self, x: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+        y = self.mlp(x)
+        if isinstance(self.norm, GroupNorm):
+            y = self.norm(y, valid)
+        return self.act(y)
 
 
 class SimpleBlock(nn.Module):
     """KPConv + GroupNorm + LeakyReLU(0.1) (MIRETR's first block, 1 -> 64).
 
-    Forward: ``(features (S, C_in), q_points (M, 3), s_points (S, 3), neighbor_idx (M, H)) -> (M, C_out)``.
+    Forward: ``(features (S, C_in), q_points (M, 3), s_points (S, 3), neighbor_idx (M, H), valid (M,) bool
+    or None) -> (M, C_out)``.
     """
 
     def __init__(self, in_channels: int, out_channels: int, radius: float, sigma: float, group_norm: int = 32,
@@ -68,8 +81,8 @@ class SimpleBlock(nn.Module):
         self.conv = KPConv(in_channels, out_channels, radius, sigma, kernel_size, seed=seed)
         self.norm = GroupNorm(group_norm, out_channels, NEGATIVE_SLOPE)  # LeakyReLU fused
 
-    def forward(self, features, q_points, s_points, neighbor_idx):
-        return self.norm(self.conv(features, q_points, s_points, neighbor_idx))
+    def forward(self, features, q_points, s_points, neighbor_idx, valid=None):
+        return self.norm(self.conv(features, q_points, s_points, neighbor_idx), valid)
 
 
 class ResnetBottleneckBlock(nn.Module):
@@ -80,8 +93,8 @@ class ResnetBottleneckBlock(nn.Module):
     then a unary in -> out without activation when in != out. Sum, then LeakyReLU(0.1). A strided block uses
     the finer stage's radius and sigma, with ``neighbor_idx`` = that stage's ``subsampling`` indices.
 
-    Forward: ``(features (S, C_in), q_points (M, 3), s_points (S, 3), neighbor_idx (M, H)) -> (M, C_out)``;
-    without stride, q_points is s_points (M = S).
+    Forward: ``(features (S, C_in), q_points (M, 3), s_points (S, 3), neighbor_idx (M, H), s_valid (S,) and
+    q_valid (M,) bool or None) -> (M, C_out)``; without stride, q_points is s_points (M = S).
     """
 
     def __init__(self, in_channels: int, out_channels: int, radius: float, sigma: float, group_norm: int = 32,
@@ -99,12 +112,14 @@ class ResnetBottleneckBlock(nn.Module):
                          if in_channels != out_channels else nn.Identity())
         self.act = nn.LeakyReLU(NEGATIVE_SLOPE)
 
-    def forward(self, features, q_points, s_points, neighbor_idx):
-        x = self.unary1(features)
-        x = self.norm_conv(self.conv(x, q_points, s_points, neighbor_idx))
-        x = self.unary2(x)
+    def forward(self, features, q_points, s_points, neighbor_idx, s_valid=None, q_valid=None):
+        x = features if isinstance(self.unary1, nn.Identity) else self.unary1(features, s_valid)
+        x = self.norm_conv(self.conv(x, q_points, s_points, neighbor_idx), q_valid)
+        x = self.unary2(x, q_valid)
         shortcut = ops.max_pool(features, neighbor_idx) if self.strided else features
-        return self.act(x + self.shortcut(shortcut))
+        if not isinstance(self.shortcut, nn.Identity):
+            shortcut = self.shortcut(shortcut, q_valid)
+        return self.act(x + shortcut)
 
 
 def nearest_upsample(features: torch.Tensor, upsampling_idx: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,238 @@
+"""The backbone's CUDA-graph layout: bucket sizes, the padded pyramid, the row-masked GroupNorm, padded ==
+unpadded outputs and gradients on both backends (CPU, float64), the trainer's ``graph_backbone`` plumbing, and
+on CUDA the recorded graphs against the eager backbone, replayed over scenes of one bucket."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import miretr_fast
+from miretr_fast import ops
+from miretr_fast.model import MIRETR, get_config
+from miretr_fast.model.backbone_graphs import BackboneGraphs, bucket_size, pad_pyramid
+from miretr_fast.nn.masked_group_norm import masked_group_norm
+from test_model import make_batch
+
+
+# ------------------------------------------------------------------------------------------- bucket sizes
+def test_bucket_sizes_bound_the_padding_and_are_few():
+    sizes = [bucket_size(n) for n in range(1, 70_000)]
+    for n, p in zip(range(1, 70_000), sizes):
+        assert p >= n and p % 64 == 0
+        if n >= 512:
+            assert p - n < n / 8 + 1, (n, p)
+    assert sizes == sorted(sizes)  # monotone
+    # 20k-25k points (a bin scene's first stage): 4 buckets of 2,048 rows
+    assert {bucket_size(n) for n in range(20_000, 25_001)} == {20_480, 22_528, 24_576, 26_624}
+    assert bucket_size(1000, granule_bits=0) == 1024 and bucket_size(0) == 64
+    with pytest.raises(ValueError, match="n must be"):
+        bucket_size(-1)
+    with pytest.raises(ValueError, match="granule_bits"):
+        BackboneGraphs(torch.nn.Identity(), granule_bits=-1)
+
+
+# ------------------------------------------------------------------------------------------- masked GroupNorm
+@pytest.mark.parametrize("slope", [None, 0.1])
+def test_masked_group_norm_is_group_norm_of_the_valid_rows(slope):
+    g = torch.Generator().manual_seed(3)
+    n, c, groups = 50, 16, 4
+    x = (torch.randn(n, c, generator=g, dtype=torch.float64) * 3 + 1).requires_grad_()
+    w = torch.randn(c, generator=g, dtype=torch.float64).requires_grad_()
+    b = torch.randn(c, generator=g, dtype=torch.float64).requires_grad_()
+    valid = torch.rand(n, generator=g) < 0.6
+    up = torch.randn(n, c, generator=g, dtype=torch.float64)
+
+    got = masked_group_norm(x, valid, w, b, groups, 1e-5, slope)
+    (got[valid] * up[valid]).sum().backward()
+    grads = [t.grad.clone() for t in (x, w, b)]
+    for t in (x, w, b):
+        t.grad = None
+    want = ops.group_norm(x[valid], w, b, groups, 1e-5, slope, backend="torch")
+    (want * up[valid]).sum().backward()
+    torch.testing.assert_close(got[valid], want)
+    torch.testing.assert_close(grads[0][valid], x.grad[valid])
+    assert torch.equal(grads[0][~valid], torch.zeros_like(grads[0][~valid]))
+    torch.testing.assert_close(grads[1], w.grad)
+    torch.testing.assert_close(grads[2], b.grad)
+    # independent float64 numpy statistics for one group
+    xv = x.detach()[valid][:, :4].numpy()
+    ref = (xv - xv.mean()) / np.sqrt(xv.var() + 1e-5) * w.detach()[:4].numpy() + b.detach()[:4].numpy()
+    if slope is not None:
+        ref = np.where(ref >= 0, ref, slope * ref)
+    np.testing.assert_allclose(got.detach()[valid][:, :4].numpy(), ref, rtol=1e-10, atol=1e-12)
+
+
+def test_masked_group_norm_ignores_what_invalid_rows_hold():
+    x = torch.randn(10, 8, dtype=torch.float64)
+    valid = torch.arange(10) < 7
+    w, b = torch.rand(8, dtype=torch.float64), torch.rand(8, dtype=torch.float64)
+    poisoned = x.clone()
+    poisoned[7:] = torch.tensor([float("nan"), float("inf"), -1e30, 0, 0, 0, 0, 0], dtype=torch.float64)
+    a = masked_group_norm(x, valid, w, b, 2)
+    p = masked_group_norm(poisoned, valid, w, b, 2)
+    torch.testing.assert_close(a[:7], p[:7])
+    assert torch.equal(p[7:], b.expand(3, 8))
+    with pytest.raises(ValueError, match="valid"):
+        masked_group_norm(x, valid.float(), w, b, 2)
+    with pytest.raises(ValueError, match="divide"):
+        masked_group_norm(x, valid, w, b, 3)
+
+
+# ------------------------------------------------------------------------------------------- padded layout
+@pytest.fixture(scope="module")
+def tiny_batch():
+    return make_batch(get_config("tiny"), copies=3)
+
+
+def test_pad_pyramid_layout(tiny_batch):
+    pyr = tiny_batch["pyramid"]
+    feats = torch.ones(pyr.points[0].shape[0], 1)
+    flat, counts = pad_pyramid(feats, pyr)
+    assert counts == [p.shape[0] for p in pyr.points]
+    sizes = [bucket_size(n) for n in counts]
+    f, pts, nbr, sub, up, masks = flat[0], flat[1:5], flat[5:9], flat[9:12], flat[12:15], flat[15:]
+    assert len(flat) == 19 and f.shape == (sizes[0], 1) and torch.equal(f[counts[0]:], torch.zeros_like(f[counts[0]:]))
+    for l in range(4):
+        assert pts[l].shape == (sizes[l], 3) and torch.equal(pts[l][: counts[l]], pyr.points[l])
+        assert masks[l].dtype == torch.bool and int(masks[l].sum()) == counts[l] and bool(masks[l][: counts[l]].all())
+        n_orig = pyr.neighbors[l]
+        # real rows: the same neighbours, padding index N_l -> P_l; extra rows: padding only
+        want = torch.where(n_orig >= counts[l], sizes[l], n_orig)
+        assert torch.equal(nbr[l][: counts[l]], want) and bool((nbr[l][counts[l]:] == sizes[l]).all())
+    for l in range(3):
+        assert sub[l].shape == (sizes[l + 1], pyr.subsampling[l].shape[1])
+        assert bool((sub[l][counts[l + 1]:] == sizes[l]).all())
+        assert int(sub[l].max()) <= sizes[l]
+        assert up[l].shape == (sizes[l], pyr.upsampling[l].shape[1])
+        assert torch.equal(up[l][: counts[l]], torch.where(pyr.upsampling[l] >= counts[l + 1], sizes[l + 1],
+                                                           pyr.upsampling[l]))
+
+
+def _backbone_run(model, feats, pyr):
+    model.zero_grad(set_to_none=True)
+    s3, s1 = model.backbone(feats, pyr)
+    (s3.square().sum() + s1.sin().sum()).backward()
+    return [s3.detach(), s1.detach()], [p.grad.clone() for p in model.backbone.parameters()]
+
+
+@pytest.mark.parametrize("backend", ["torch", "warp"])
+def test_padded_backbone_equals_the_unpadded_one(tiny_batch, backend):
+    """float64: the real rows' outputs and every parameter gradient agree to rounding."""
+    torch.manual_seed(0)
+    model = MIRETR(get_config("tiny")).double().train()
+    pyr = tiny_batch["pyramid"]
+    p64 = {"points": [p.double() for p in pyr.points], "neighbors": pyr.neighbors,
+           "subsampling": pyr.subsampling, "upsampling": pyr.upsampling}
+    feats = torch.ones(pyr.points[0].shape[0], 1, dtype=torch.float64)
+    assert any(bucket_size(p.shape[0]) != p.shape[0] for p in pyr.points)  # there is padding to get right
+    with miretr_fast.use_backend(backend):
+        want = _backbone_run(model, feats, p64)
+        model.backbone.replay_cuda_graphs()
+        got = _backbone_run(model, feats, p64)
+        model.eval()  # evaluation takes the eager path
+        with torch.no_grad():
+            ev = model.backbone(feats, p64)
+    assert got[0][0].shape == want[0][0].shape and got[0][1].shape == want[0][1].shape
+    for a, b in zip(got[0] + got[1], want[0] + want[1]):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+    for a, b in zip(ev, want[0]):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+    model.backbone.replay_cuda_graphs(False)
+    assert model.backbone._graphs is None
+    assert "_graphs" not in "".join(model.state_dict())
+
+
+def test_trainer_graph_backbone_step_matches_eager(tiny_batch):
+    """On the CPU ``graph_backbone`` runs the padded layout eagerly: same loss terms and gradients as the plain
+    trainer from the same seed; the state_dict keys are unchanged."""
+    from miretr_fast.train import Trainer
+
+    runs = []
+    for graphs in (False, True):
+        cfg = get_config("tiny")
+        cfg.train.lr, cfg.train.graph_backbone = 1e-3, graphs
+        trainer = Trainer(cfg, [tiny_batch], progress=False)
+        assert (trainer.model.backbone._graphs is not None) == graphs
+        terms = trainer.train_step(tiny_batch)
+        runs.append((terms, [p.grad for p in trainer.model.parameters()], trainer.model.state_dict().keys()))
+    (t0, g0, k0), (t1, g1, k1) = runs
+    assert not t0["skipped"] and not t1["skipped"] and k0 == k1
+    for key in t0:
+        if key != "skipped":
+            assert t1[key] == pytest.approx(t0[key], rel=1e-4, abs=1e-6), key
+    for a, b in zip(g1, g0):
+        assert (a is None) == (b is None)
+        if a is not None:
+            torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-6)
+
+
+def test_graph_backbone_refuses_ddp(monkeypatch, tiny_batch):
+    from miretr_fast.train import trainer as trainer_module
+
+    monkeypatch.setattr(trainer_module, "init_distributed", lambda device: (0, 2))
+    cfg = get_config("tiny")
+    cfg.train.graph_backbone = True
+    with pytest.raises(ValueError, match="one process"):
+        trainer_module.Trainer(cfg, [tiny_batch], progress=False)
+
+
+def test_train_cli_graph_backbone_flag(monkeypatch, tmp_path):
+    from miretr_fast.commands import train as train_command
+
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def fake_trainer(cfg, *a, **k):
+        seen["graph_backbone"] = cfg.train.graph_backbone
+        raise Stop
+
+    monkeypatch.setattr("miretr_fast.train.Trainer", fake_trainer)
+    from miretr_fast.cli import main
+
+    with pytest.raises(Stop):
+        main(["train", "--config", "tiny", "--device", "cpu", "--graph-backbone", "--epochs", "1",
+              "--steps-per-epoch", "1", "--val-scenes", "0", "--out", str(tmp_path)])
+    assert seen == {"graph_backbone": True}
+
+
+# ------------------------------------------------------------------------------------------- CUDA
+@pytest.mark.cuda
+@pytest.mark.parametrize("backend", ["warp", "torch"])
+def test_cuda_recorded_backbone_matches_eager(backend):
+    """The bin config's backbone on CUDA (float32): recorded on the first scene, replayed for a second of the
+    same bucket and a third of another, each against the eager backbone: outputs and gradients close, one
+    recording per bucket, and the gradients of a replay are the replayed scene's, not a stale recording's."""
+    from miretr_fast.data.collate import collate
+    from miretr_fast.data.dataset import make_scene, scene_to_item
+
+    cfg = get_config("bin")
+    torch.manual_seed(0)
+    eager = MIRETR(cfg).cuda().train()
+    graphed = MIRETR(cfg).cuda().train()
+    graphed.load_state_dict(eager.state_dict())
+    graphed.backbone.replay_cuda_graphs()
+    with miretr_fast.use_backend(backend), ops.trusted_inputs():
+        batches = []
+        for seed in range(12):
+            with miretr_fast.use_backend("warp"):
+                b = collate([scene_to_item(make_scene("bin", "train", seed, device="cuda"))], device="cuda")
+            pyr = b["pyramid"]
+            pts = pyr["points"] if isinstance(pyr, dict) else pyr.points
+            key = tuple(bucket_size(p.shape[0]) for p in pts)
+            batches.append((key, b))
+        first = batches[0][0]
+        same = next((b for k, b in batches[1:] if k == first), None)
+        other = next(b for k, b in batches[1:] if k != first)
+        order = [batches[0][1]] + ([same] if same is not None else []) + [other, batches[0][1]]
+        for b in order:
+            pyr = b["pyramid"]
+            pts = pyr["points"] if isinstance(pyr, dict) else pyr.points
+            feats = torch.ones(pts[0].shape[0], 1, device="cuda")
+            want = _backbone_run(eager, feats, pyr)
+            got = _backbone_run(graphed, feats, pyr)
+            for a, w in zip(got[0] + got[1], want[0] + want[1]):
+                torch.testing.assert_close(a, w, rtol=2e-3, atol=2e-4)
+    assert graphed.backbone._graphs.num_graphs == 2
