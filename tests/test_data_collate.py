@@ -33,6 +33,29 @@ def test_pyramid_layout(batch, item):
     assert pyr.lengths[0].tolist() == [len(item["points"]), len(item["model_points"])]
     assert batch["features"].shape == (pyr.points[0].shape[0], 1)
     assert all(int(l.min()) > 0 for l in pyr.lengths)
+    assert batch["stage_lengths"] == [l.tolist() for l in pyr.lengths]
+    assert all(type(v) is int for row in batch["stage_lengths"] for v in row)
+
+
+def test_model_takes_the_host_stage_lengths(batch):
+    """MIRETR splits the clouds by the collate's host-side ``stage_lengths`` (no device read) with the same
+    result as by the device lengths, and refuses sizes that do not split the stages' points."""
+    from miretr_fast.model import MIRETR, get_config
+
+    torch.manual_seed(0)
+    model = MIRETR(get_config("tiny")).eval()
+    plain = {k: v for k, v in batch.items() if k != "stage_lengths"}
+    with torch.no_grad():
+        a = model(batch, generator=torch.Generator().manual_seed(1))
+        b = model(plain, generator=torch.Generator().manual_seed(1))
+    for key in ("ref_node_feats", "src_node_feats", "ref_feats", "src_feats"):
+        assert torch.equal(a[key], b[key]), key
+    bad = dict(batch, stage_lengths=[list(r) for r in batch["stage_lengths"]])
+    bad["stage_lengths"][3][0] += 1
+    with pytest.raises(ValueError, match="does not split"):
+        model(bad)
+    with pytest.raises(ValueError, match="2 clouds"):
+        model(dict(batch, stage_lengths=[r + [1] for r in batch["stage_lengths"]]))
 
 
 def test_node_labels_and_masks_match_brute_force(batch, item):

@@ -14,10 +14,6 @@ from . import ground_truth as gt
 from .config import DataConfig
 
 
-def _split(t: torch.Tensor, lengths: torch.Tensor) -> list[torch.Tensor]:
-    return list(torch.split(t, lengths.tolist()))
-
-
 def pair_ground_truth(ref_m, src_m, ref_c, src_c, poses, config: DataConfig, backend=None) -> dict:
     """Ground truth of one pair from its stage-1 points and superpoints (see :mod:`.ground_truth`)."""
     v = config.voxel_size
@@ -38,7 +34,8 @@ def pair_ground_truth(ref_m, src_m, ref_c, src_c, poses, config: DataConfig, bac
 def collate(batch: list[dict], config: DataConfig = DataConfig(), device=None, backend=None) -> dict:
     """Stack items of :class:`~miretr_fast.data.dataset.SyntheticSceneDataset` and build pyramid + GT.
 
-    Returns a dict with ``pyramid`` (the :func:`ops.precompute_pyramid` result), ``features`` (N0, 1) ones,
+    Returns a dict with ``pyramid`` (the :func:`ops.precompute_pyramid` result), ``stage_lengths`` (its
+    ``lengths`` as host ints: one list per stage, one int per cloud), ``features`` (N0, 1) ones,
     ``poses`` / ``symmetric`` / ``diameter`` / ``labels`` (stage-0 scene labels) / ``model_points`` as lists
     of per-pair tensors, and ``gt``: one dict per pair (keys of :func:`pair_ground_truth`).
     """
@@ -54,8 +51,11 @@ def collate(batch: list[dict], config: DataConfig = DataConfig(), device=None, b
     v = config.voxel_size
     pyramid = ops.precompute_pyramid(points, lengths, config.num_stages, v, config.radius_factor * v,
                                      list(config.neighbor_limits), backend=backend)
-    stage_m = _split(pyramid.points[1], pyramid.lengths[1])
-    stage_c = _split(pyramid.points[-1], pyramid.lengths[-1])
+    # every stage's cloud sizes as host ints, in one read here (the data side) so that the model need not
+    # read them back from the device in the training step (a synchronisation there)
+    stage_lengths = [[int(v) for v in row] for row in torch.stack(pyramid.lengths).tolist()]
+    stage_m = list(torch.split(pyramid.points[1], stage_lengths[1]))
+    stage_c = list(torch.split(pyramid.points[-1], stage_lengths[-1]))
     gts = []
     for b, item in enumerate(batch):
         poses = item["poses"].to(dev, torch.float32)
@@ -63,6 +63,7 @@ def collate(batch: list[dict], config: DataConfig = DataConfig(), device=None, b
                                      poses, config, backend))
     return {
         "pyramid": pyramid,
+        "stage_lengths": stage_lengths,
         "features": torch.ones((points.shape[0], 1), device=dev),
         "poses": [item["poses"].to(dev) for item in batch],
         "labels": [item["labels"].to(dev) for item in batch],

@@ -133,7 +133,23 @@ class BackboneGraphs:
     def _record(self, flat):
         if self._pool is None:
             self._pool = torch.cuda.graph_pool_handle()
+        _prepare_warp_stream(flat[0].device)
         module = _PaddedForward(self.backbone, 4)  # make_graphed_callables replaces its forward
         sample = tuple(t.clone() for t in flat)  # the graphs' own input buffers
         return torch.cuda.make_graphed_callables(module, sample, num_warmup_iters=self.warmup_iters,
                                                  allow_unused_input=True, pool=self._pool)
+
+
+def _prepare_warp_stream(device: torch.device) -> None:
+    """Create Warp's wrapper of the stream that ``torch.cuda.graph`` records on before the recording: the Warp
+    bindings make it at their first launch on a stream, which registers the stream with Warp's runtime, not
+    something to do inside a capture."""
+    try:
+        from miretr_fast.bindings import runtime  # noqa: PLC0415 (only where Warp is installed)
+    except ImportError:
+        return
+    graph = torch.cuda.graphs.graph
+    if graph.default_capture_stream is None:  # torch creates it lazily, at the first capture
+        graph.default_capture_stream = torch.cuda.Stream(device)
+    with torch.cuda.stream(graph.default_capture_stream), runtime.torch_stream(device):
+        pass

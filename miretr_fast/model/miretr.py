@@ -30,7 +30,8 @@ Deviations from the authors' code (see also :mod:`miretr_fast.model.losses`):
 Batch format (a dict; ``batch["pyramid"]`` may instead hold an object or dict with the same lists):
 ``points``, ``lengths``, ``neighbors``, ``subsampling``, ``upsampling`` -- lists over the 4 stages as
 :func:`miretr_fast.ops.precompute_pyramid` returns them, with 2 clouds per stage (scene, then model);
-optional ``features`` (N0, 1) (default: ones); optional ``matching``, a dict of the superpoint matching's
+optional ``features`` (N0, 1) (default: ones); optional ``stage_lengths`` (the pyramid's lengths as host ints,
+one list per stage, as the collate adds them: spares the model a device-to-host read); optional ``matching``, a dict of the superpoint matching's
 ``num_correspondences`` (default: the config's N_c) and ``per_ref`` (see
 :func:`~miretr_fast.model.superpoint_matching`; default None, the global top N_c), as the inference pipeline
 sets them; optional ``transforms`` (I, 4, 4) GT poses model -> scene
@@ -93,6 +94,24 @@ def _split_pairs(*lengths: tuple[torch.Tensor, str]) -> list[int]:
         if x.numel() != 2:
             raise ValueError(f"{name} must hold 2 clouds (scene, model), got {x.numel()}")
     return [int(v) for v in torch.cat([x for x, _ in lengths]).tolist()]
+
+
+def _pair_sizes(batch, pts, lens) -> list[int]:
+    """(scene, model) sizes of stages 3 and 1: from the collate's host-side ``stage_lengths`` when the batch has
+    them (checked against the point counts), else read from the device lengths."""
+    host = batch.get("stage_lengths") if isinstance(batch, dict) else None
+    if host is None:
+        return _split_pairs((lens[3], "lengths[3]"), (lens[1], "lengths[1]"))
+    try:
+        sizes = [int(v) for l in (3, 1) for v in host[l]]
+    except (TypeError, ValueError, IndexError):
+        raise ValueError("batch['stage_lengths'] must hold one list of cloud sizes per stage") from None
+    if len(sizes) != 4:
+        raise ValueError(f"stage_lengths must hold 2 clouds (scene, model) per stage, got {host[3]} and {host[1]}")
+    for l, pair in ((3, sizes[:2]), (1, sizes[2:])):
+        if min(pair) < 0 or sum(pair) != pts[l].shape[0]:
+            raise ValueError(f"stage_lengths[{l}] = {pair} does not split the stage's {pts[l].shape[0]} points")
+    return sizes
 
 
 def _localise(idx: torch.Tensor, valid: torch.Tensor, offset: int, pad: int) -> torch.Tensor:
@@ -215,7 +234,7 @@ class MIRETR(nn.Module):
             feats0 = pts[0].new_ones((pts[0].shape[0], cfg.backbone.input_dim))
         with torch.autocast(pts[0].device.type, enabled=False):  # the KPConv ops take float32/float64 only
             feats_s3, feats_s1 = self.backbone(feats0, pyr)
-        n, m, nr, ns = _split_pairs((lens[3], "lengths[3]"), (lens[1], "lengths[1]"))
+        n, m, nr, ns = _pair_sizes(batch, pts, lens)
         nodes, points1 = pts[3], pts[1]
         ref_nodes, src_nodes = nodes[:n], nodes[n:]
         ref_points, src_points = points1[:nr], points1[nr:]
