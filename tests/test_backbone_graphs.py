@@ -198,41 +198,71 @@ def test_train_cli_graph_backbone_flag(monkeypatch, tmp_path):
     assert seen == {"graph_backbone": True}
 
 
+def test_padded_backbone_equals_the_unpadded_one_on_a_bin_scene():
+    """The bin config on a bin scene (four stages of real sizes, 32 groups), float64, warp backend."""
+    from miretr_fast.data.collate import collate
+    from miretr_fast.data.dataset import make_scene, scene_to_item
+
+    with miretr_fast.use_backend("warp"):
+        b = collate([scene_to_item(make_scene("bin", "train", 0))])
+    pyr = b["pyramid"]
+    p64 = {"points": [p.double() for p in pyr.points], "neighbors": pyr.neighbors,
+           "subsampling": pyr.subsampling, "upsampling": pyr.upsampling}
+    feats = torch.ones(pyr.points[0].shape[0], 1, dtype=torch.float64)
+    torch.manual_seed(0)
+    model = MIRETR(get_config("bin")).double().train()
+    with miretr_fast.use_backend("warp"), ops.trusted_inputs():
+        want = _backbone_run(model, feats, p64)
+        model.backbone.replay_cuda_graphs()
+        got = _backbone_run(model, feats, p64)
+    for a, b in zip(got[0] + got[1], want[0] + want[1]):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-11 * float(b.abs().max()))
+
+
+def _normalised_error(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float((a - b).abs().max() / b.abs().max().clamp_min(1e-30))
+
+
 # ------------------------------------------------------------------------------------------- CUDA
 @pytest.mark.cuda
 @pytest.mark.parametrize("backend", ["warp", "torch"])
 def test_cuda_recorded_backbone_matches_eager(backend):
-    """The bin config's backbone on CUDA (float32): recorded on the first scene, replayed for a second of the
-    same bucket and a third of another, each against the eager backbone: outputs and gradients close, one
-    recording per bucket, and the gradients of a replay are the replayed scene's, not a stale recording's."""
+    """The bin config's backbone on CUDA (float32): recorded on the first scene, replayed for another of the
+    same bucket (when one of 12 scenes shares it), for one of another bucket and for the first again. Each call
+    against the same padded layout run eagerly (the same kernels: outputs and gradients within 1e-4 of each
+    tensor's largest value) and against the plain backbone (float32 GroupNorm statistics of another form: within
+    3e-2, what float32 gets on a bin scene against float64 either way, ~7e-3 measured on the CPU). One recording
+    per bucket; a replay's gradients are the replayed scene's, not a stale recording's."""
     from miretr_fast.data.collate import collate
     from miretr_fast.data.dataset import make_scene, scene_to_item
 
     cfg = get_config("bin")
     torch.manual_seed(0)
-    eager = MIRETR(cfg).cuda().train()
-    graphed = MIRETR(cfg).cuda().train()
-    graphed.load_state_dict(eager.state_dict())
-    graphed.backbone.replay_cuda_graphs()
+    model = MIRETR(cfg).cuda().train()
+    graphs = model.backbone.replay_cuda_graphs()._graphs
+    batches = []
+    for seed in range(12):
+        with miretr_fast.use_backend("warp"):
+            b = collate([scene_to_item(make_scene("bin", "train", seed, device="cuda"))], device="cuda")
+        batches.append((tuple(bucket_size(p.shape[0]) for p in b["pyramid"].points), b["pyramid"]))
+    first = batches[0][0]
+    same = [p for k, p in batches[1:] if k == first][:1]
+    other = next(p for k, p in batches[1:] if k != first)
+    recorded = []
     with miretr_fast.use_backend(backend), ops.trusted_inputs():
-        batches = []
-        for seed in range(12):
-            with miretr_fast.use_backend("warp"):
-                b = collate([scene_to_item(make_scene("bin", "train", seed, device="cuda"))], device="cuda")
-            pyr = b["pyramid"]
-            pts = pyr["points"] if isinstance(pyr, dict) else pyr.points
-            key = tuple(bucket_size(p.shape[0]) for p in pts)
-            batches.append((key, b))
-        first = batches[0][0]
-        same = next((b for k, b in batches[1:] if k == first), None)
-        other = next(b for k, b in batches[1:] if k != first)
-        order = [batches[0][1]] + ([same] if same is not None else []) + [other, batches[0][1]]
-        for b in order:
-            pyr = b["pyramid"]
-            pts = pyr["points"] if isinstance(pyr, dict) else pyr.points
-            feats = torch.ones(pts[0].shape[0], 1, device="cuda")
-            want = _backbone_run(eager, feats, pyr)
-            got = _backbone_run(graphed, feats, pyr)
-            for a, w in zip(got[0] + got[1], want[0] + want[1]):
-                torch.testing.assert_close(a, w, rtol=2e-3, atol=2e-4)
-    assert graphed.backbone._graphs.num_graphs == 2
+        for pyr in [batches[0][1]] + same + [other, batches[0][1]]:
+            feats = torch.ones(pyr.points[0].shape[0], 1, device="cuda")
+            got = _backbone_run(model, feats, pyr)
+            recorded.append(graphs.num_graphs)
+            model.backbone.replay_cuda_graphs(False)
+            plain = _backbone_run(model, feats, pyr)
+            model.backbone._graphs = graphs
+            model.zero_grad(set_to_none=True)
+            s3, s1 = graphs.padded_forward(feats, pyr)
+            (s3.square().sum() + s1.sin().sum()).backward()
+            padded = [s3.detach(), s1.detach()], [p.grad.clone() for p in model.backbone.parameters()]
+            for a, p, q in zip(got[0] + got[1], padded[0] + padded[1], plain[0] + plain[1]):
+                assert a.shape == p.shape == q.shape
+                assert _normalised_error(a, p) < 1e-4
+                assert _normalised_error(a, q) < 3e-2
+    assert recorded == [1] + [1] * len(same) + [2, 2]

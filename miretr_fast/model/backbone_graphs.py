@@ -22,6 +22,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from miretr_fast import ops
+
 #: The pyramid lists in the order of the flat argument tuple (after the input features, before the row masks).
 FIELDS = ("points", "neighbors", "subsampling", "upsampling")
 
@@ -119,15 +121,20 @@ class BackboneGraphs:
         return len(self._graphed)
 
     def __call__(self, features: torch.Tensor, pyramid):
+        if features.device.type != "cuda":
+            return self.padded_forward(features, pyramid)
         flat, counts = pad_pyramid(features, pyramid, self.granule_bits)
-        if features.device.type == "cuda":
-            key = (features.device.index,) + tuple((tuple(t.shape), t.dtype) for t in flat)
-            graphed = self._graphed.get(key)
-            if graphed is None:
-                graphed = self._graphed[key] = self._record(flat)
-            feats_s3, feats_s1 = graphed(*flat)
-        else:
-            feats_s3, feats_s1 = self._forward(*flat)
+        key = (features.device.index,) + tuple((tuple(t.shape), t.dtype) for t in flat)
+        graphed = self._graphed.get(key)
+        if graphed is None:
+            graphed = self._graphed[key] = self._record(flat)
+        feats_s3, feats_s1 = graphed(*flat)
+        return feats_s3[: counts[3]], feats_s1[: counts[1]]
+
+    def padded_forward(self, features: torch.Tensor, pyramid):
+        """The padded layout run eagerly (what a recording records; the CPU's path): same outputs."""
+        flat, counts = pad_pyramid(features, pyramid, self.granule_bits)
+        feats_s3, feats_s1 = self._forward(*flat)
         return feats_s3[: counts[3]], feats_s1[: counts[1]]
 
     def _record(self, flat):
@@ -136,8 +143,10 @@ class BackboneGraphs:
         _prepare_warp_stream(flat[0].device)
         module = _PaddedForward(self.backbone, 4)  # make_graphed_callables replaces its forward
         sample = tuple(t.clone() for t in flat)  # the graphs' own input buffers
-        return torch.cuda.make_graphed_callables(module, sample, num_warmup_iters=self.warmup_iters,
-                                                 allow_unused_input=True, pool=self._pool)
+        # no value checks (host reads) inside a recording: the pyramid is trusted, as MIRETR.forward trusts it
+        with ops.trusted_inputs():
+            return torch.cuda.make_graphed_callables(module, sample, num_warmup_iters=self.warmup_iters,
+                                                     allow_unused_input=True, pool=self._pool)
 
 
 def _prepare_warp_stream(device: torch.device) -> None:
