@@ -45,6 +45,42 @@ def test_training_steps_lower_the_loss(batch):
     assert trainer.step == 3
 
 
+@pytest.mark.parametrize("fused", [True, False])
+def test_non_finite_step_is_skipped(batch, monkeypatch, fused):
+    """A NaN loss leaves the weights and the Adam state as they were and reports ``skipped``; the next finite
+    step updates them. Fused Adam (CPU and CUDA) skips on the device, after the backward; otherwise the step
+    reads the loss first."""
+    torch.manual_seed(0)
+    trainer = Trainer(_cfg(), [batch], progress=False)
+    if not fused:
+        trainer.optimizer = torch.optim.Adam(trainer.model.parameters(), lr=1e-3, foreach=False)
+        trainer._skip_on_device = False
+    assert trainer._skip_on_device == fused
+    trainer.train_step(batch)
+    before = {k: v.clone() for k, v in trainer.model.state_dict().items()}
+    state = {id(p): {k: v.clone() for k, v in st.items()} for p, st in trainer.optimizer.state.items()}
+    loss_fn = trainer.loss_fn
+
+    def nan_loss(out):
+        terms = loss_fn(out)
+        terms["loss"] = terms["loss"] * float("nan")
+        return terms
+
+    monkeypatch.setattr(trainer, "loss_fn", nan_loss)
+    terms = trainer.train_step(batch)
+    assert terms["skipped"] and terms["loss"] != terms["loss"]
+    for k, v in trainer.model.state_dict().items():
+        assert torch.equal(v, before[k]), k
+    for p, st in trainer.optimizer.state.items():
+        for k, v in st.items():
+            assert torch.equal(v, state[id(p)][k]), k
+    monkeypatch.setattr(trainer, "loss_fn", loss_fn)
+    terms = trainer.train_step(batch)
+    assert not terms["skipped"]
+    assert any(not torch.equal(v, before[k]) for k, v in trainer.model.state_dict().items())
+    assert all(int(st["step"]) == 2 for st in trainer.optimizer.state.values())
+
+
 def test_train_step_restores_training_mode_and_clips_gradients(batch):
     """A submodule left in eval mode (dropout off) is put back in training mode, and after the step the
     gradients Adam used have a total norm of at most ``max_grad_norm``."""

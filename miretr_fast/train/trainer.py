@@ -123,6 +123,8 @@ class Trainer:
         # against ~210-810 ms for the per-parameter loop, measured side by side under load)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.tc.lr, weight_decay=self.tc.weight_decay,
                                           fused=self.device.type in ("cuda", "cpu") or None)
+        # a fused Adam takes the skip of a non-finite step on the device (train_step)
+        self._skip_on_device = bool(self.optimizer.defaults.get("fused"))
         self.scheduler = torch.optim.lr_scheduler.ExponentialLR(self.optimizer, gamma=self.tc.lr_gamma)
         self.train_data, self.val_data, self.val_metrics_fn = train_data, val_data, val_metrics_fn
         self.out_dir = Path(out_dir) if out_dir is not None else None
@@ -188,19 +190,32 @@ class Trainer:
             flag = finite.float().to(self.device)
             dist.all_reduce(flag, op=dist.ReduceOp.MIN)
             finite = flag > 0
-        host = torch.cat([values, finite.to(values)]).tolist()
-        ok = host[-1] > 0
         self.optimizer.zero_grad(set_to_none=True)
-        if ok:
+        if self._skip_on_device:
+            # the fused Adam skips a non-finite step itself (its found_inf input, as under a GradScaler), so the
+            # read waits for the step's end: no synchronisation between the forward and the backward
             loss.backward()
-            if self.tc.max_grad_norm:
-                torch.nn.utils.clip_grad_norm_(self._params, self.tc.max_grad_norm,
-                                               foreach=self.device.type == "cuda" or None)
+            self._clip_gradients()
+            self.optimizer.found_inf = (~finite).to(torch.float32).reshape(())
             self.optimizer.step()
+            host = torch.cat([values, finite.to(values)]).tolist()
+            ok = host[-1] > 0
+        else:
+            host = torch.cat([values, finite.to(values)]).tolist()
+            ok = host[-1] > 0
+            if ok:
+                loss.backward()
+                self._clip_gradients()
+                self.optimizer.step()
         self.step += 1
         out = dict(zip(LOSS_KEYS, host[:-1]))
         out["skipped"] = not ok
         return out
+
+    def _clip_gradients(self) -> None:
+        if self.tc.max_grad_norm:
+            torch.nn.utils.clip_grad_norm_(self._params, self.tc.max_grad_norm,
+                                           foreach=self.device.type == "cuda" or None)
 
     @torch.no_grad()
     def validate(self) -> dict:
