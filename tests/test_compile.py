@@ -244,6 +244,18 @@ def test_transformer_with_an_empty_cloud():
             torch.testing.assert_close(got[key], want[key], rtol=1e-4, atol=1e-5)
 
 
+def test_compile_forward_warns_that_codegen_gradients_are_unverified():
+    import warnings
+
+    net = InstanceAwareGeometricTransformer(get_config("tiny").transformer)
+    with pytest.warns(RuntimeWarning, match="not verified"):
+        net.compile_forward(backend="inductor")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        net.compile_forward(backend="aot_eager")
+        net.compile_forward(False)
+
+
 def test_compile_forward_rejects_a_bad_pad_multiple():
     net = InstanceAwareGeometricTransformer(get_config("tiny").transformer)
     for bad in (-1, 2.0, True):
@@ -264,37 +276,54 @@ def test_train_cli_rejects_bad_compile_options(capsys):
 # ------------------------------------------------------------------------------------------- CUDA
 def _compiled_matches_eager(cfg, device: str, op_backend: str, sizes, **compile_options) -> None:
     """The transformer compiled with ``compile_options`` against eager on ``device``, each (N, M) in ``sizes``
-    in turn: outputs, masks and all gradients close (inductor may reorder float32 sums)."""
+    in turn, both float32 and both measured against the eager transformer in float64: every output, mask and
+    gradient of the compiled one is as close to float64 as the eager one's (within 4x its error, or 1e-5 of
+    the tensor's largest value). Float32 itself is off by ~1e-3 on some gradients (long reductions in the
+    backward), and inductor may order its sums otherwise, so a fixed float32 tolerance does not decide."""
     eager = InstanceAwareGeometricTransformer(cfg).to(device).eval()
     compiled = InstanceAwareGeometricTransformer(cfg).to(device).eval()
     compiled.load_state_dict(eager.state_dict())
+    exact = InstanceAwareGeometricTransformer(cfg).to(device).eval()
+    exact.load_state_dict(eager.state_dict())
+    exact.double()
     compiled.compile_forward(**compile_options)
     with miretr_fast.use_backend(op_backend):
         for n, m in sizes:
             inputs = [t.to(device) if isinstance(t, torch.Tensor) else t
                       for t in _transformer_inputs(n, m, cfg, seed=n)]
+            inputs64 = [t.double() if isinstance(t, torch.Tensor) and t.is_floating_point() else t for t in inputs]
             got, want = _run_and_grads(compiled, inputs), _run_and_grads(eager, inputs)
-            _assert_runs_close(got, want, f"size ({n}, {m})", cfg.mask_threshold)
+            _assert_as_close_as_eager(got, want, _run_and_grads(exact, inputs64), f"size ({n}, {m})",
+                                      cfg.mask_threshold)
 
 
-def _assert_runs_close(got, want, where: str, threshold: float) -> None:
-    """Two :func:`_run_and_grads` results agree; every failure names its tensor. A mask entry may differ only
-    where the eager sigmoid(logit) lies within 1e-5 of ``threshold`` (a float-rounding flip of the test)."""
-    (values_g, params_g, inputs_g), (values_w, params_w, inputs_w) = got, want
-    blocks = (len(values_w) - 2) // 2
+def _normalised_error(a: torch.Tensor, ref: torch.Tensor) -> float:
+    return float((a.double() - ref).abs().max() / ref.abs().max().clamp_min(1e-30)) if ref.numel() else 0.0
+
+
+def _assert_as_close_as_eager(got, want, exact, where: str, threshold: float) -> None:
+    """:func:`_run_and_grads` results: ``got`` (compiled) within 4x the error of ``want`` (eager, same dtype)
+    against ``exact`` (float64), or 1e-5; every failure names its tensor and both errors. A mask entry may
+    differ from float64's only where the float64 sigmoid(logit) lies within 1e-4 of ``threshold``."""
+    (values_g, params_g, inputs_g), (values_w, params_w, inputs_w), (values_x, params_x, inputs_x) = got, want, exact
+    blocks = (len(values_x) - 2) // 2
     names = ["ref_feats", "src_feats"] + [f"mask_logits[{i}]" for i in range(blocks)]
-    for i, (a, b) in enumerate(zip(values_g[:2 + blocks], values_w[:2 + blocks])):
-        torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-4, msg=lambda m, i=i: f"{where} {names[i]}: {m}")
-    for i, (a, b) in enumerate(zip(values_g[2 + blocks:], values_w[2 + blocks:])):
-        flips = a != b
-        near = (torch.sigmoid(values_w[2 + i]) - threshold).abs() < 1e-5
-        assert not (flips & ~near).any(), f"{where} masks[{i}]: {int(flips.sum())} entries differ"
-    for kind, gs, ws in (("parameter", params_g, params_w), ("input", inputs_g, inputs_w)):
-        for i, (a, b) in enumerate(zip(gs, ws)):
-            assert (a is None) == (b is None), f"{where} {kind} gradient {i}: None on one side only"
+    pairs = [(names[i], values_g[i], values_w[i], values_x[i]) for i in range(2 + blocks)]
+    for kind, gs, ws, xs in (("parameter gradient", params_g, params_w, params_x),
+                             ("input gradient", inputs_g, inputs_w, inputs_x)):
+        for i, (a, b, c) in enumerate(zip(gs, ws, xs)):
+            assert (a is None) == (c is None) and (b is None) == (c is None), f"{where} {kind} {i}: None mismatch"
             if a is not None:
-                torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-4,
-                                           msg=lambda m, i=i, kind=kind: f"{where} {kind} gradient {i}: {m}")
+                pairs.append((f"{kind} {i} {tuple(a.shape)}", a, b, c))
+    for name, a, b, c in pairs:
+        err_compiled, err_eager = _normalised_error(a, c), _normalised_error(b, c)
+        assert err_compiled <= max(4 * err_eager, 1e-5), \
+            f"{where} {name}: compiled {err_compiled:.2e} against eager {err_eager:.2e} (of float64)"
+    for i in range(blocks):
+        mask_g, mask_x = values_g[2 + blocks + i], values_x[2 + blocks + i]
+        near = (torch.sigmoid(values_x[2 + i]) - threshold).abs() < 1e-4
+        flips = (mask_g != mask_x.to(mask_g.dtype)) & ~near
+        assert not flips.any(), f"{where} masks[{i}]: {int(flips.sum())} entries differ from float64's"
 
 
 def test_compiled_matches_eager_helper_on_the_cpu():

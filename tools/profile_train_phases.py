@@ -10,8 +10,6 @@ dispatched (a TorchDispatchMode count, one extra step).
     python tools/profile_train_phases.py [--device cuda] [--backend warp] [--repeats 10]
     python tools/profile_train_phases.py --device cpu --repeats 1 --ops 12 --kernel-paths   # op names, on the CPU
     python tools/profile_train_phases.py --compile   # the transformer through torch.compile (the trainer's --compile)
-    python tools/profile_train_phases.py --graphs    # CUDA graphs: the compiled transformer (reduce-overhead,
-                                                     # padded to 64) and the backbone (--graph-backbone)
 
 ``--ops N`` adds, per phase, its N most dispatched aten ops. The op counts differ between devices mostly
 where the CPU has its own paths (KPConv as chunked BLAS, the scaling-form Sinkhorn): ``--kernel-paths`` turns
@@ -48,8 +46,6 @@ class _Phases:
         self.marks: list[tuple[str, float, object]] = []
 
     def enter(self, name: str) -> None:
-        if self.cuda and torch.cuda.is_current_stream_capturing():
-            return  # a module called inside a CUDA-graph recording (the backbone's): its replay is what counts
         event = None
         if self.cuda:
             event = torch.cuda.Event(enable_timing=True)
@@ -102,8 +98,6 @@ def main(argv=None) -> int:
                    help="on the CPU, the Warp kernels instead of the CPU-only KPConv / Sinkhorn paths (CUDA's ops)")
     p.add_argument("--compile", action="store_true", help="torch.compile the transformer (TrainConfig.compile)")
     p.add_argument("--compile-backend", default="inductor", help="torch.compile backend with --compile")
-    p.add_argument("--graphs", action="store_true",
-                   help="CUDA graphs: --compile with reduce-overhead and --compile-pad 64, and --graph-backbone")
     args = p.parse_args(argv)
     if args.ops < 0:
         raise ValueError(f"--ops must be >= 0, got {args.ops}")
@@ -127,9 +121,7 @@ def _profile(args) -> int:
     cuda = args.device.startswith("cuda")
     batch, n_points = _batch(args.device)
     cfg = get_config(args.config)
-    cfg.train.compile, cfg.train.compile_backend = bool(args.compile or args.graphs), args.compile_backend
-    if args.graphs:
-        cfg.train.compile_mode, cfg.train.compile_pad, cfg.train.graph_backbone = "reduce-overhead", 64, True
+    cfg.train.compile, cfg.train.compile_backend = bool(args.compile), args.compile_backend
     trainer = Trainer(cfg, [], device=args.device, backend=args.backend, progress=False)
     phases = _Phases(cuda)
     model = trainer.model
@@ -182,7 +174,6 @@ def _profile(args) -> int:
         sync()
         name = torch.cuda.get_device_name() if cuda else "cpu"
         compiled = f" (transformer compiled, {args.compile_backend})" if args.compile else ""
-        compiled = " (CUDA graphs: transformer and backbone)" if args.graphs else compiled
         print(f"train step, config {args.config}, backend {args.backend}{compiled}, {name}, "
               f"bin scene {n_points:,} points: "
               f"wall {wall:.1f} ms per step ({args.repeats} steps)\n")

@@ -26,6 +26,8 @@ one graph, forward and backward, for inductor to fuse.
 """
 from __future__ import annotations
 
+import warnings
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -140,6 +142,14 @@ def masks_from_logits(logits: torch.Tensor, valid: torch.Tensor, threshold: floa
     return torch.where(empty, valid, keep)
 
 
+#: Why :meth:`InstanceAwareGeometricTransformer.compile_forward` warns for code-generating torch.compile backends.
+UNVERIFIED_CODEGEN = (
+    "the transformer's gradients through inductor are not verified: on the CPU, 2 of ~10 runs of the bin-size "
+    "transformer with the Warp attention gave gradients of the first block up to 9% off float64 (eager: ~1e-6; "
+    "aot_eager is exact), and the CUDA comparison failed in runs 40-41 (bench/RESULTS.md, session 25). "
+    "Use backend='aot_eager' or eager mode for training whose gradients matter.")
+
+
 class InstanceAwareGeometricTransformer(nn.Module):
     """in_proj -> N_t x [geometric encoding, cross-attention, instance masking] -> out_proj.
 
@@ -196,6 +206,8 @@ class InstanceAwareGeometricTransformer(nn.Module):
         training step does. Compilation happens at the first call. Returns self."""
         if isinstance(pad_multiple, bool) or not isinstance(pad_multiple, int) or pad_multiple < 0:
             raise ValueError(f"pad_multiple must be an int >= 0, got {pad_multiple!r}")
+        if enabled and backend not in ("aot_eager", "eager"):
+            warnings.warn(UNVERIFIED_CODEGEN, RuntimeWarning, stacklevel=2)
         self._compiled = (torch.compile(self.layers, backend=backend, mode=mode, dynamic=dynamic)
                           if enabled else None)
         self.pad_multiple = pad_multiple if enabled else 0
