@@ -31,7 +31,8 @@ Batch format (a dict; ``batch["pyramid"]`` may instead hold an object or dict wi
 ``points``, ``lengths``, ``neighbors``, ``subsampling``, ``upsampling`` -- lists over the 4 stages as
 :func:`miretr_fast.ops.precompute_pyramid` returns them, with 2 clouds per stage (scene, then model);
 optional ``features`` (N0, 1) (default: ones); optional ``stage_lengths`` (the pyramid's lengths as host ints,
-one list per stage, as the collate adds them: spares the model a device-to-host read); optional ``matching``, a dict of the superpoint matching's
+one list per stage, as the collate adds them: spares the model a device-to-host read; trusted, checked only
+against the point counts); optional ``matching``, a dict of the superpoint matching's
 ``num_correspondences`` (default: the config's N_c) and ``per_ref`` (see
 :func:`~miretr_fast.model.superpoint_matching`; default None, the global top N_c), as the inference pipeline
 sets them; optional ``transforms`` (I, 4, 4) GT poses model -> scene

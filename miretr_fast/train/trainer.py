@@ -110,7 +110,7 @@ class Trainer:
                                                    pad_multiple=tc.compile_pad)
         if self.tc.graph_backbone:
             if self.world > 1:
-                raise ValueError("train.graph_backbone runs in one process (the graphs bypass DDP's gradient hooks)")
+                raise ValueError("train.graph_backbone runs in one process (its graphs are not set up for DDP)")
             self.model.backbone.replay_cuda_graphs()
         self.net = self.model
         if self.world > 1:
