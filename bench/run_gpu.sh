@@ -4,12 +4,15 @@
 #   bash bench/run_gpu.sh                                   # everything, default limits
 #   BENCHES="grid_subsample:30 procrustes:60" bash bench/run_gpu.sh
 #   TESTS="tests/test_a.py" bash bench/run_gpu.sh           # subset of CUDA tests
+#   TEST_ARGS="-x --tb=short" ...                           # extra pytest flags (pytest prints failures at its end:
+#                                                           # a TEST_LIMIT that cuts it loses them; -x stops early)
 #   SWEEP=1 BENCHES="pyramid:25" bash bench/run_gpu.sh       # also the one-table sweep of all Sinkhorn kernels
 #   SWEEP=1 SWEEP_ARGS="--sizes 256 --families torch,staged" ...  # a subset of the sweep
 #   NO_PROFILE=1 TESTS=tests/test_poses.py BENCHES=poses:40 bash bench/run_gpu.sh   # without the overhead profile
-#   WARMUP=1 NO_PROFILE=1 TESTS=tests/test_compile.py TEST_LIMIT=240 BENCHES=train:420 bash bench/run_gpu.sh
-#                                                           # the training step's cases (eager, compiled, CUDA graphs)
-#                                                           # after building every Warp kernel (a fresh machine)
+#   WARMUP=1 NO_PROFILE=1 TESTS="tests/test_transformer_graphs.py tests/test_backbone_graphs.py" TEST_ARGS="-x" \
+#     TEST_LIMIT=200 BENCHES="train%torch-cuda+warp-cuda+eager-graphs:300" bash bench/run_gpu.sh
+#                                                           # the graph tests, then the training step's eager and
+#                                                           # CUDA-graph cases, after building every Warp kernel
 #   PROFILES="radius:100000 radius@64:100000 hashgrid@64:100000 knn:50000 register add inliers+s:100000" ...
 #                                                           # tools/profile_stages.py, one file each
 #   PROFILE_ARGS="--syncs" ...                              # extra profile_stages.py flags (--syncs: sync sites)
@@ -37,7 +40,7 @@ if [ -n "${WARMUP:-}" ]; then  # WARMUP=1: build every Warp kernel module first 
   timeout "${WARMUP_LIMIT:-300}" python3 -m miretr_fast.cli info --warmup 2>&1 | tail -2 | tee -a "$OUT/info.txt"
 fi
 echo "== CUDA tests"
-timeout "${TEST_LIMIT:-150}" python3 -m pytest -q -m cuda ${TESTS:-tests} -p no:cacheprovider --continue-on-collection-errors -rfE \
+timeout "${TEST_LIMIT:-150}" python3 -m pytest -q -m cuda ${TESTS:-tests} -p no:cacheprovider --continue-on-collection-errors -rfE ${TEST_ARGS:-} \
   >"$OUT/cuda-tests.log" 2>&1
 tail -8 "$OUT/cuda-tests.log"
 if [ -z "${NO_PROFILE:-}" ]; then  # NO_PROFILE=1 skips the per-call overhead profile (up to 60 s)

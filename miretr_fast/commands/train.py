@@ -36,6 +36,9 @@ def register(sub) -> None:
     p.add_argument("--graph-backbone", action="store_true",
                    help="replay the backbone's forward and backward as CUDA graphs (stages padded to bucketed "
                         "sizes, one recording per bucket; one process)")
+    p.add_argument("--graph-transformer", action="store_true",
+                   help="replay the transformer's eager layers as CUDA graphs (superpoints padded to multiples "
+                        "of 64; one process; not with --compile or --amp)")
     p.add_argument("--workers", type=int, default=0, help="DataLoader workers")
     p.add_argument("--worker-device", default="cpu",
                    help="with --workers: where the workers ray cast and collate training scenes: cpu (default; "
@@ -79,6 +82,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--compile-mode and --compile-pad apply with --compile only")
     cfg.train.compile_mode, cfg.train.compile_pad = args.compile_mode, args.compile_pad
     cfg.train.graph_backbone = bool(args.graph_backbone)
+    cfg.train.graph_transformer = bool(args.graph_transformer)
     if args.device is None:
         local = int(os.environ.get("LOCAL_RANK", "0"))
         device = torch.device(f"cuda:{local}" if torch.cuda.is_available() else "cpu")

@@ -22,7 +22,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from miretr_fast import ops
+from .graph_recordings import GraphRecordings
 
 #: The pyramid lists in the order of the flat argument tuple (after the input features, before the row masks).
 FIELDS = ("points", "neighbors", "subsampling", "upsampling")
@@ -96,13 +96,10 @@ class _PaddedForward(nn.Module):
 
 class BackboneGraphs:
     """``(features, pyramid) -> (feats_s3 (N_3, C3), feats_s1 (N_1, C1))`` as the backbone's forward, through
-    the padded layout: on CUDA one recorded graph pair per bucket of stage sizes (recorded on the first scene
-    of that bucket: a few eager warm-up passes, then the capture), replayed after; on the CPU eagerly.
-
-    Graphs read and write fixed buffers: each call copies its padded inputs into the bucket's, and the outputs
-    (and the parameters' gradients, which the backward hands to autograd) live in the bucket's memory until
-    that bucket replays again. So each call's backward must run before the same bucket's next forward, as in
-    a training step, and gradients are not accumulated over several forwards. The buckets share one memory pool.
+    the padded layout: on CUDA one recorded graph pair per bucket of stage sizes
+    (:class:`~.graph_recordings.GraphRecordings`: recorded on the first scene of that bucket, replayed after;
+    each call's backward before the same bucket's next forward, no gradient accumulation over several
+    forwards); on the CPU eagerly.
     """
 
     def __init__(self, backbone: nn.Module, granule_bits: int = 3, warmup_iters: int = 3):
@@ -110,25 +107,21 @@ class BackboneGraphs:
             raise ValueError(f"granule_bits must be an int in [0, 10], got {granule_bits!r}")
         self.backbone = backbone
         self.granule_bits = granule_bits
-        self.warmup_iters = int(warmup_iters)
         self._forward = _PaddedForward(backbone, 4)
-        self._graphed: dict = {}
-        self._pool = None
+        self._recordings = GraphRecordings(warmup_iters)
 
     @property
     def num_graphs(self) -> int:
         """Buckets recorded so far."""
-        return len(self._graphed)
+        return len(self._recordings)
 
     def __call__(self, features: torch.Tensor, pyramid):
         if features.device.type != "cuda":
             return self.padded_forward(features, pyramid)
         flat, counts = pad_pyramid(features, pyramid, self.granule_bits)
         key = (features.device.index,) + tuple((tuple(t.shape), t.dtype) for t in flat)
-        graphed = self._graphed.get(key)
-        if graphed is None:
-            graphed = self._graphed[key] = self._record(flat)
-        feats_s3, feats_s1 = graphed(*flat)
+        # a fresh wrapper per recording: make_graphed_callables replaces its forward
+        feats_s3, feats_s1 = self._recordings.call(key, lambda: _PaddedForward(self.backbone, 4), flat)
         return feats_s3[: counts[3]], feats_s1[: counts[1]]
 
     def padded_forward(self, features: torch.Tensor, pyramid):
@@ -136,29 +129,3 @@ class BackboneGraphs:
         flat, counts = pad_pyramid(features, pyramid, self.granule_bits)
         feats_s3, feats_s1 = self._forward(*flat)
         return feats_s3[: counts[3]], feats_s1[: counts[1]]
-
-    def _record(self, flat):
-        if self._pool is None:
-            self._pool = torch.cuda.graph_pool_handle()
-        _prepare_warp_stream(flat[0].device)
-        module = _PaddedForward(self.backbone, 4)  # make_graphed_callables replaces its forward
-        sample = tuple(t.clone() for t in flat)  # the graphs' own input buffers
-        # no value checks (host reads) inside a recording: the pyramid is trusted, as MIRETR.forward trusts it
-        with ops.trusted_inputs():
-            return torch.cuda.make_graphed_callables(module, sample, num_warmup_iters=self.warmup_iters,
-                                                     allow_unused_input=True, pool=self._pool)
-
-
-def _prepare_warp_stream(device: torch.device) -> None:
-    """Create Warp's wrapper of the stream that ``torch.cuda.graph`` records on before the recording: the Warp
-    bindings make it at their first launch on a stream, which registers the stream with Warp's runtime, not
-    something to do inside a capture."""
-    try:
-        from miretr_fast.bindings import runtime  # noqa: PLC0415 (only where Warp is installed)
-    except ImportError:
-        return
-    graph = torch.cuda.graphs.graph
-    if graph.default_capture_stream is None:  # torch creates it lazily, at the first capture
-        graph.default_capture_stream = torch.cuda.Stream(device)
-    with torch.cuda.stream(graph.default_capture_stream), runtime.torch_stream(device):
-        pass

@@ -100,6 +100,9 @@ class TrainConfig:
     # replay the backbone's forward and backward as CUDA graphs over bucketed padded pyramids
     # (KPConvFPN.replay_cuda_graphs; single process; on the CPU the padded layout runs eagerly)
     graph_backbone: bool = False
+    # the same for the transformer's eager layers, superpoints padded to multiples of 64
+    # (InstanceAwareGeometricTransformer.replay_cuda_graphs; exclusive with compile; not with amp)
+    graph_transformer: bool = False
 
 
 @dataclass

@@ -180,6 +180,7 @@ class InstanceAwareGeometricTransformer(nn.Module):
     _compiled = None  # torch.compile(self.layers) once compile_forward is on (a class default: not in state_dict)
     pad_multiple = 0  # > 0: the stacked superpoints are padded to multiples of it (compile_forward)
     _graph_steps = False  # mode "reduce-overhead": each call starts a new step of torch's CUDA graph trees
+    _graphs = None  # TransformerGraphs once replay_cuda_graphs() is on (a class default: not in state_dict)
 
     def __init__(self, cfg: TransformerConfig):
         super().__init__()
@@ -206,12 +207,28 @@ class InstanceAwareGeometricTransformer(nn.Module):
         training step does. Compilation happens at the first call. Returns self."""
         if isinstance(pad_multiple, bool) or not isinstance(pad_multiple, int) or pad_multiple < 0:
             raise ValueError(f"pad_multiple must be an int >= 0, got {pad_multiple!r}")
+        if enabled and self._graphs is not None:
+            raise ValueError("compile_forward and replay_cuda_graphs are exclusive: turn one off first")
         if enabled and backend not in ("aot_eager", "eager"):
             warnings.warn(UNVERIFIED_CODEGEN, RuntimeWarning, stacklevel=2)
         self._compiled = (torch.compile(self.layers, backend=backend, mode=mode, dynamic=dynamic)
                           if enabled else None)
         self.pad_multiple = pad_multiple if enabled else 0
         self._graph_steps = enabled and mode == "reduce-overhead"
+        return self
+
+    def replay_cuda_graphs(self, enabled: bool = True, pad_multiple: int = 64) -> "InstanceAwareGeometricTransformer":
+        """Replay the training forward and backward as CUDA graphs of the eager layers
+        (:class:`~miretr_fast.model.transformer_graphs.TransformerGraphs`: N and M padded to multiples of
+        ``pad_multiple``, one recording per padded (N, M); no compiler, so the gradients are the eager ones).
+        Only in training mode with gradients enabled; on the CPU the padded layout runs eagerly. Each call's
+        backward must run before the next call of the same padded shape. Not with bf16 autocast (a recording
+        refuses autocast's cache). Exclusive with :meth:`compile_forward`. Returns self."""
+        from .transformer_graphs import TransformerGraphs  # noqa: PLC0415 (imports this module)
+
+        if enabled and self._compiled is not None:
+            raise ValueError("compile_forward and replay_cuda_graphs are exclusive: turn one off first")
+        self._graphs = TransformerGraphs(self, pad_multiple) if enabled else None
         return self
 
     @property
@@ -224,6 +241,8 @@ class InstanceAwareGeometricTransformer(nn.Module):
         if not 0 <= n <= total or knn.shape[0] != total or embedding.shape[:2] != knn.shape:
             raise ValueError(f"feats ({total} rows), knn {tuple(knn.shape)} and embedding "
                              f"{tuple(embedding.shape)} must stack the same N + M superpoints, num_ref={n}")
+        if self._graphs is not None and self.training and torch.is_grad_enabled():
+            return self._graphs(feats, n, knn, embedding, mask_embedding, geo_embedding)
         if self._compiled is None:
             return self.layers(feats, n, knn, embedding, mask_embedding, geo_embedding)
         backend = ops.resolve_backend(None, feats.device)

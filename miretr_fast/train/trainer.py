@@ -1,6 +1,6 @@
 """Training loop for MIRETR: Adam + ExponentialLR (the paper's schedule), gradient clipping, seeds, optional
 bf16 autocast on CUDA, an opt-in ``torch.compile`` of the transformer (``TrainConfig.compile``), opt-in CUDA-graph
-replay of the backbone (``TrainConfig.graph_backbone``), a text
+replay of the backbone and the transformer (``TrainConfig.graph_backbone`` / ``graph_transformer``), a text
 progress bar, checkpoints with resume, per-epoch validation, JSONL metrics, and DistributedDataParallel when
 launched by ``torchrun`` (NCCL on CUDA, gloo on CPU).
 
@@ -108,10 +108,15 @@ class Trainer:
             tc = self.tc
             self.model.transformer.compile_forward(backend=tc.compile_backend, mode=tc.compile_mode or None,
                                                    pad_multiple=tc.compile_pad)
+        if (self.tc.graph_backbone or self.tc.graph_transformer) and self.world > 1:
+            raise ValueError("train.graph_backbone / graph_transformer run in one process (their graphs are not "
+                             "set up for DDP)")
+        if self.tc.graph_transformer and (self.tc.compile or self.tc.amp):
+            raise ValueError("train.graph_transformer excludes compile and amp")
         if self.tc.graph_backbone:
-            if self.world > 1:
-                raise ValueError("train.graph_backbone runs in one process (its graphs are not set up for DDP)")
             self.model.backbone.replay_cuda_graphs()
+        if self.tc.graph_transformer:
+            self.model.transformer.replay_cuda_graphs()
         self.net = self.model
         if self.world > 1:
             ids = [self.device.index] if self.device.type == "cuda" else None
