@@ -43,9 +43,9 @@ def _params():
     (``bindings.sinkhorn.CPU_SCALED``, ``bindings.kpconv.CPU_BLAS``);
     ``warp-gn-kernels`` (CUDA) runs ops.group_norm's Warp kernels for the differentiated calls instead of its
     torch reference (``bindings.group_norm.KERNELS = None``)."""
-    compiled = ("torch+compile", "warp+compile", "torch+graphs", "warp+graphs", "warp+backbone-graphs",
-                "torch+graphs+backbone", "warp+graphs+backbone", "torch+eager-graphs", "warp+eager-graphs")
-    extra = {"cuda": ("warp+bf16", "warp-gn-kernels") + compiled, "cpu": ("warp-kernels",)}
+    compiled_or_graphed = ("torch+compile", "warp+compile", "torch+graphs", "warp+graphs", "warp+backbone-graphs",
+                           "torch+graphs+backbone", "warp+graphs+backbone", "torch+eager-graphs", "warp+eager-graphs")
+    extra = {"cuda": ("warp+bf16", "warp-gn-kernels") + compiled_or_graphed, "cpu": ("warp-kernels",)}
     cases = [(b, d) for d in DEVICES for b in ("torch", "warp") + extra.get(d, ())]
     # the torch reference's full-size step takes ~50 s on a 2-core CPU, too long for this suite; under
     # MIRETR_BENCH_QUICK=1 (config tiny) it runs
