@@ -32,10 +32,6 @@ def _inputs(n, m, cfg, device="cpu", dtype=torch.float32):
             else (t.to(device) if isinstance(t, torch.Tensor) else t) for t in _transformer_inputs(n, m, cfg, seed=n)]
 
 
-def _normalised_error(a, b) -> float:
-    return float((a - b).abs().max() / b.abs().max().clamp_min(1e-30)) if b.numel() else 0.0
-
-
 @pytest.mark.parametrize("backend", ["warp", "torch"])
 def test_padded_layers_equal_the_plain_transformer_in_training_mode(backend):
     cfg = _no_dropout(get_config("tiny").transformer)
@@ -147,9 +143,13 @@ def test_cuda_recorded_transformer_matches_eager(backend):
             graphed._graphs = _PaddedEagerly(graphs)
             padded = _run_and_grads(graphed, inputs)
             graphed._graphs = graphs
+            # a tensor's largest value, floored at 1e-3 of the largest over all of them: some gradients are zero
+            # in exact arithmetic (key biases under softmax) and hold only rounding noise
+            floor = 1e-3 * max(float(q.float().abs().max()) for q in sum(want, []) if q is not None and q.numel())
             for a, p, q in zip(sum(got, []), sum(padded, []), sum(want, [])):
                 assert (a is None) == (q is None)
-                if a is not None:
-                    assert _normalised_error(a.float(), p.float()) < 1e-4
-                    assert _normalised_error(a.float(), q.float()) < 1e-3
+                if a is not None and a.numel():
+                    scale = max(float(q.float().abs().max()), floor)
+                    assert float((a.float() - p.float()).abs().max()) < 1e-4 * scale
+                    assert float((a.float() - q.float()).abs().max()) < 1e-3 * scale
     assert counts == [1, 1, 2, 2]
