@@ -297,8 +297,11 @@ def _compiled_matches_eager(cfg, device: str, op_backend: str, sizes, **compile_
                                       cfg.mask_threshold)
 
 
-def _normalised_error(a: torch.Tensor, ref: torch.Tensor) -> float:
-    return float((a.double() - ref).abs().max() / ref.abs().max().clamp_min(1e-30)) if ref.numel() else 0.0
+def _normalised_error(a: torch.Tensor, ref: torch.Tensor, floor: float = 0.0) -> float:
+    """max |a - ref| over max(max |ref|, floor)."""
+    if not ref.numel():
+        return 0.0
+    return float((a.detach().double() - ref).abs().max()) / max(float(ref.abs().max()), floor, 1e-30)
 
 
 def _assert_as_close_as_eager(got, want, exact, where: str, threshold: float) -> None:
@@ -315,8 +318,15 @@ def _assert_as_close_as_eager(got, want, exact, where: str, threshold: float) ->
             assert (a is None) == (c is None) and (b is None) == (c is None), f"{where} {kind} {i}: None mismatch"
             if a is not None:
                 pairs.append((f"{kind} {i} {tuple(a.shape)}", a, b, c))
+    # each tensor's scale floored at 1e-3 of the largest of its kind: some gradients are zero in exact arithmetic
+    # (key biases under softmax) and hold only rounding noise
+    floors = {}
+    for name, _, _, c in pairs:
+        kind = name.split(" ")[0]
+        floors[kind] = max(floors.get(kind, 0.0), 1e-3 * float(c.abs().max()) if c.numel() else 0.0)
     for name, a, b, c in pairs:
-        err_compiled, err_eager = _normalised_error(a, c), _normalised_error(b, c)
+        floor = floors[name.split(" ")[0]]
+        err_compiled, err_eager = _normalised_error(a, c, floor), _normalised_error(b, c, floor)
         assert err_compiled <= max(4 * err_eager, 1e-5), \
             f"{where} {name}: compiled {err_compiled:.2e} against eager {err_eager:.2e} (of float64)"
     for i in range(blocks):
