@@ -7,7 +7,8 @@ import torch
 import torch.nn.functional as F
 
 from miretr_fast.model import Targets, build_targets, circle_loss, get_config, mask_loss, nll_loss
-from miretr_fast.model.losses import point_match_labels, sample_gt_correspondences, targets_from_collate
+from miretr_fast.model.losses import (point_match_labels, sample_gt_correspondence_slots, sample_gt_correspondences,
+                                     targets_from_collate)
 
 CFG = get_config("tiny").loss
 
@@ -109,3 +110,48 @@ def test_build_targets_recovers_instances_and_pairs():
           "node_corr_instance": t.node_corr_instance, "node_labels": t.ref_node_instance}
     t2 = targets_from_collate(gt, ref_knn)
     assert torch.equal(t2.gt_masks, t.gt_masks)
+
+
+def test_gt_correspondence_slots_sample_positives_uniformly_in_a_host_known_size():
+    """P = min(N_g, #correspondences) slots; the positives first (at most P, distinct, uniform without
+    replacement), marked valid; the other slots invalid."""
+    cfg = get_config("tiny").loss  # N_g = 16
+    overlaps = [0.9, 0.05, 0.3, 0.0, 0.5, 0.2, 0.01]  # 4 positives (> 0.1)
+    t = _targets([[i, i] for i in range(7)], overlaps, 7)
+    sel, valid = sample_gt_correspondence_slots(t, cfg, torch.Generator().manual_seed(0))
+    assert sel.shape == valid.shape == (7,) and valid.dtype == torch.bool
+    assert sorted(sel.tolist()) == list(range(7))
+    assert valid.tolist() == [True] * 4 + [False] * 3
+    assert set(sel[valid].tolist()) == {0, 2, 4, 5}
+    # N_g below the positives: a uniform subset of them, every slot valid
+    small = type(cfg)(**{**cfg.__dict__, "num_gt_correspondences": 2})
+    picks = torch.zeros(7)
+    g = torch.Generator().manual_seed(1)
+    for _ in range(3000):
+        sel, valid = sample_gt_correspondence_slots(t, small, g)
+        assert sel.shape == (2,) and bool(valid.all()) and sel[0] != sel[1]
+        picks[sel] += 1
+    assert torch.equal(picks[[1, 3, 6]], torch.zeros(3))
+    torch.testing.assert_close(picks[[0, 2, 4, 5]] / 3000, torch.full((4,), 0.5), atol=0.04, rtol=0)
+    # no correspondence at all: no slot
+    empty = _targets([], [], 3)
+    sel, valid = sample_gt_correspondence_slots(empty, cfg)
+    assert sel.numel() == 0 and valid.numel() == 0
+
+
+def test_mask_loss_row_valid_is_the_loss_of_the_valid_rows():
+    g = torch.Generator().manual_seed(2)
+    n, k = 8, 4
+    logits = [torch.randn(n, k, generator=g, requires_grad=True) for _ in range(2)]
+    gt = torch.rand(n, k, generator=g) > 0.5
+    valid = torch.rand(n, k, generator=g) > 0.2
+    rows = torch.tensor([0, 3, 5, 6, 1])
+    row_valid = torch.tensor([True, False, True, True, False])
+    got = mask_loss(logits, gt, valid, rows, row_valid)
+    want = mask_loss(logits, gt, valid, rows[row_valid])
+    for a, b in zip(got, want):
+        torch.testing.assert_close(a, b)
+    none = mask_loss(logits, gt, valid, rows, torch.zeros(5, dtype=torch.bool))
+    assert all(float(x) == 0.0 for x in none)
+    sum(none).backward()  # a gradient path, all zeros
+    assert all(torch.equal(l.grad, torch.zeros_like(l)) for l in logits)

@@ -233,3 +233,24 @@ def test_build_candidates_uses_masked_neighbours_and_their_patches():
     ri, rm, _, _ = build_candidates(ref_knn, src_knn, masks, ref_patches, src_patches, torch.tensor([1]),
                                     torch.tensor([0]), 3, 8, 6)
     assert ri.shape == (1, 3) and rm.all()  # capped at max_points
+
+
+def test_invalid_gt_slots_change_no_loss(tiny, batch):
+    """With more sample slots than positive GT correspondences, the invalid slots' candidates are empty and
+    every loss term equals the one over the valid slots alone; ``superpoint_matches=False`` drops the matches."""
+    cfg = copy.deepcopy(tiny)
+    cfg.loss.num_gt_correspondences = 100_000
+    torch.manual_seed(0)
+    model = MIRETR(cfg).eval()
+    out = model(batch, generator=torch.Generator().manual_seed(0), superpoint_matches=False)
+    assert "corr_ref" not in out and "corr_scores" not in out
+    valid = out["gt_corr_valid"]
+    assert valid.shape == out["gt_corr_sel"].shape and bool(valid.any()) and bool((~valid).any())
+    cand = out["candidates"]
+    assert not cand["ref_masks"][~valid].any() and not cand["src_masks"][~valid].any()
+    assert not cand["labels"][~valid].any() and torch.isfinite(cand["log_assignment"]).all()
+    sub = dict(out, gt_corr_sel=out["gt_corr_sel"][valid], gt_corr_valid=None,
+               candidates={k: v[valid] for k, v in cand.items()})
+    got, want = MIRETRLoss(cfg.loss)(out), MIRETRLoss(cfg.loss)(sub)
+    for key in want:
+        torch.testing.assert_close(got[key], want[key], msg=key)

@@ -38,6 +38,8 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from miretr_fast.reference.random_keys import uniform_keys
+
 from .config import LossConfig
 
 
@@ -172,6 +174,21 @@ def sample_gt_correspondences(targets: Targets, cfg: LossConfig, generator: torc
     return pos
 
 
+def sample_gt_correspondence_slots(targets: Targets, cfg: LossConfig, generator: torch.Generator | None = None):
+    """The sample of :func:`sample_gt_correspondences` in a size known on the host, so that no device data is
+    read back: ``(sel (P,) int64, valid (P,) bool)`` with P = min(``num_gt_correspondences``, number of GT
+    correspondences). The positives (overlap > ``positive_overlap``) come first, a uniform sample without
+    replacement of at most P of them (the P largest of i.i.d. uniform keys), marked ``valid``; the remaining
+    slots hold other correspondences, marked invalid, which the losses leave out."""
+    overlaps = targets.node_corr_overlaps
+    count = min(int(cfg.num_gt_correspondences), overlaps.shape[0])
+    keys = uniform_keys(tuple(overlaps.shape), generator, overlaps.device)
+    positive = overlaps > cfg.positive_overlap
+    keys = torch.where(positive, keys, torch.full_like(keys, -1.0))
+    top, sel = keys.topk(count)
+    return sel, top >= 0
+
+
 def circle_loss(ref_feats, src_feats, targets: Targets, cfg: LossConfig) -> torch.Tensor:
     """Overlap-aware weighted circle loss on superpoint features (both directions averaged).
 
@@ -225,14 +242,18 @@ def nll_loss(log_assignment: torch.Tensor, labels: torch.Tensor) -> torch.Tensor
 
 
 def mask_loss(mask_logits: list[torch.Tensor], gt_masks: torch.Tensor, valid: torch.Tensor,
-              rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """(BCE, Dice) averaged over the masking blocks, on ``rows`` (anchor superpoints), valid slots only."""
+              rows: torch.Tensor, row_valid: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """(BCE, Dice) averaged over the masking blocks, on ``rows`` (anchor superpoints), valid slots only;
+    ``row_valid`` (rows,) bool leaves rows out (as if not in ``rows``) without a host read."""
     if rows.numel() == 0:
         zero = sum(l.sum() for l in mask_logits) * 0.0
         return zero, zero
     g = gt_masks[rows].to(mask_logits[0].dtype)
     v = valid[rows]
+    if row_valid is not None:
+        v = v & row_valid[:, None]
     vf = v.to(g.dtype)
+    rw = row_valid.to(g.dtype) if row_valid is not None else None
     bces, dices = [], []
     for logits in mask_logits:
         x = logits[rows]
@@ -240,7 +261,7 @@ def mask_loss(mask_logits: list[torch.Tensor], gt_masks: torch.Tensor, valid: to
         bces.append((bce * vf).sum() / vf.sum().clamp_min(1.0))
         p = torch.sigmoid(x) * vf
         dice = 1.0 - (2.0 * (p * g).sum(1) + 1.0) / (p.sum(1) + (g * vf).sum(1) + 1.0)
-        dices.append(dice.mean())
+        dices.append(dice.mean() if rw is None else (dice * rw).sum() / rw.sum().clamp_min(1.0))
     return sum(bces) / len(bces), sum(dices) / len(dices)
 
 
@@ -268,6 +289,6 @@ class MIRETRLoss(torch.nn.Module):
             terms["nll"] = out["ref_node_feats"].sum() * 0.0
         rows = t.node_corr[out["gt_corr_sel"], 0]
         terms["mask_bce"], terms["mask_dice"] = mask_loss(out["mask_logits"], t.gt_masks, out["ref_knn"] < out[
-            "ref_node_feats"].shape[0], rows)
+            "ref_node_feats"].shape[0], rows, out.get("gt_corr_valid"))
         terms["loss"] = total_loss(terms, self.cfg)
         return terms

@@ -179,10 +179,14 @@ class MIRETR(nn.Module):
         ``ref_point_to_node`` (Nr,), ``src_point_to_node`` (Ns,);
       - ``mask_logits``: list of N_t (N, k) logits; ``masks``: list of N_t (N, k) bool attend-masks
         (``masks[-1]`` at the transformer's threshold); ``geodesic`` (N, k) scene geodesic distances;
-      - ``corr_ref``, ``corr_src``, ``corr_scores``: the top N_c superpoint correspondences (``batch["matching"]``);
+      - ``corr_ref``, ``corr_src``, ``corr_scores``: the top N_c superpoint correspondences (``batch["matching"]``;
+        absent with ``superpoint_matches=False``);
       - with ``batch["transforms"]``: ``targets`` (:class:`~miretr_fast.model.losses.Targets`),
-        ``gt_corr_sel`` (indices of the sampled GT correspondences) and ``candidates`` (dict with
-        ``ref_idx``, ``ref_masks``, ``src_idx``, ``src_masks``, ``log_assignment`` (P, A+1, B+1), ``labels``).
+        ``gt_corr_sel`` (indices of the sampled GT correspondences,
+        :func:`~miretr_fast.model.losses.sample_gt_correspondence_slots`), ``gt_corr_valid`` (which of them are
+        sampled positives; the others' candidates are empty and the losses leave them out) and ``candidates``
+        (dict with ``ref_idx``, ``ref_masks``, ``src_idx``, ``src_masks``, ``log_assignment`` (P, A+1, B+1),
+        ``labels``).
     """
 
     def __init__(self, config: MIRETRConfig):
@@ -200,13 +204,17 @@ class MIRETR(nn.Module):
 
     # ------------------------------------------------------------------ pieces usable by the pipeline
     def candidate_assignment(self, out: dict, ref_anchor, src_anchor, ref_neighbor_masks,
-                             generator: torch.Generator | None = None) -> dict:
+                             generator: torch.Generator | None = None, anchor_valid=None) -> dict:
         """Instance candidates for correspondences (ref_anchor, src_anchor) and their OT log assignment
-        ``(P, A+1, B+1)`` on ``<f_ref, f_src> / sqrt(C)`` of the fine features (dustbin included)."""
+        ``(P, A+1, B+1)`` on ``<f_ref, f_src> / sqrt(C)`` of the fine features (dustbin included).
+        ``anchor_valid`` (P,) bool, when given, empties the candidates of the False correspondences (no valid
+        point on either side: no label, no gradient)."""
         ref_idx, ref_masks, src_idx, src_masks = build_candidates(
             out["ref_knn"], out["src_knn"], ref_neighbor_masks, out["ref_patches"], out["src_patches"],
             ref_anchor, src_anchor, self.config.matching.max_candidate_points, out["ref_points"].shape[0],
             out["src_points"].shape[0], generator)
+        if anchor_valid is not None:
+            ref_masks, src_masks = ref_masks & anchor_valid[:, None], src_masks & anchor_valid[:, None]
         rf = gather_rows(torch.cat([out["ref_feats"], out["ref_feats"].new_zeros(1, out["ref_feats"].shape[1])]),
                          ref_idx)
         sf = gather_rows(torch.cat([out["src_feats"], out["src_feats"].new_zeros(1, out["src_feats"].shape[1])]),
@@ -218,13 +226,16 @@ class MIRETR(nn.Module):
                 "log_assignment": log_assignment}
 
     # ------------------------------------------------------------------ forward
-    def forward(self, batch: dict, generator: torch.Generator | None = None) -> dict:
+    def forward(self, batch: dict, generator: torch.Generator | None = None, *,
+                superpoint_matches: bool = True) -> dict:
+        """See the class docstring; ``superpoint_matches=False`` leaves out ``corr_ref`` / ``corr_src`` /
+        ``corr_scores`` (no loss reads them, and their count is a host read), as the trainer does."""
         # every op input below comes from the pyramid (checked when it was built) or from this model, so the
         # ops skip their value checks, each a host synchronisation on CUDA (ops.trusted_inputs)
         with ops.trusted_inputs():
-            return self._forward(batch, generator)
+            return self._forward(batch, generator, superpoint_matches)
 
-    def _forward(self, batch: dict, generator: torch.Generator | None) -> dict:
+    def _forward(self, batch: dict, generator: torch.Generator | None, superpoint_matches: bool = True) -> dict:
         cfg, tc = self.config, self.config.transformer
         pyr = pyramid_fields(batch)
         pts, lens = pyr["points"], pyr["lengths"]
@@ -267,10 +278,11 @@ class MIRETR(nn.Module):
             "mask_logits": t["mask_logits"], "masks": t["masks"], "geodesic": geodesic,
         }
         match = (batch.get("matching") if isinstance(batch, dict) else None) or {}
-        out["corr_ref"], out["corr_src"], out["corr_scores"] = superpoint_matching(
-            out["ref_node_feats"], out["src_node_feats"],
-            int(match.get("num_correspondences") or cfg.matching.num_correspondences),
-            out["ref_node_masks"], out["src_node_masks"], per_ref=match.get("per_ref"))
+        if superpoint_matches:
+            out["corr_ref"], out["corr_src"], out["corr_scores"] = superpoint_matching(
+                out["ref_node_feats"], out["src_node_feats"],
+                int(match.get("num_correspondences") or cfg.matching.num_correspondences),
+                out["ref_node_masks"], out["src_node_masks"], per_ref=match.get("per_ref"))
 
         transforms = batch_transforms(batch)
         if transforms is not None:
@@ -281,12 +293,14 @@ class MIRETR(nn.Module):
             else:
                 targets = L.build_targets(ref_nodes, src_nodes, ref_points, src_points, ref_patches, src_patches,
                                           transforms, ref_knn, cfg.loss)
-            sel = L.sample_gt_correspondences(targets, cfg.loss, generator)
-            out["targets"], out["gt_corr_sel"] = targets, sel
+            # a sample of host-known size, the slots of non-positive correspondences marked invalid: no read-back
+            sel, sel_valid = L.sample_gt_correspondence_slots(targets, cfg.loss, generator)
+            out["targets"], out["gt_corr_sel"], out["gt_corr_valid"] = targets, sel, sel_valid
             out["candidates"] = None
             if sel.numel():
                 anchors = targets.node_corr[sel]
-                cand = self.candidate_assignment(out, anchors[:, 0], anchors[:, 1], targets.gt_masks, generator)
+                cand = self.candidate_assignment(out, anchors[:, 0], anchors[:, 1], targets.gt_masks, generator,
+                                                 anchor_valid=sel_valid)
                 pad = lambda p: torch.cat([p, p.new_zeros(1, 3)])  # noqa: E731
                 cand["labels"] = L.point_match_labels(
                     pad(ref_points)[cand["ref_idx"]], pad(src_points)[cand["src_idx"]], cand["ref_masks"],

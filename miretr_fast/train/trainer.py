@@ -179,7 +179,7 @@ class Trainer:
         batch = move_batch(batch, self.device)
         with miretr_fast.use_backend(self.backend or miretr_fast.get_backend()):
             with torch.autocast("cuda", dtype=torch.bfloat16, enabled=self.amp):
-                out = self.net(batch)
+                out = self.net(batch, superpoint_matches=False)  # no loss reads them (a host read)
             return self.loss_fn(out)
 
     def train_step(self, batch) -> dict:
