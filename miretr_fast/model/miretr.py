@@ -24,7 +24,9 @@ Deviations from the authors' code (see also :mod:`miretr_fast.model.losses`):
   (:func:`miretr_fast.ops.geodesic_distances`), not the first-found BFS path over dense N x N maps; the
   search graph is the same kNN graph as the attention (the authors build a separate one with k - 1);
 - the kNN-distance masks the authors compute but never use are not computed;
-- candidate points are sampled with torch's RNG (``generator``), not Python's ``random.sample``;
+- candidate points are sampled with torch's RNG (``generator``), not Python's ``random.sample``; the N_g GT
+  correspondences too, by random keys in slots of a host-known size (the same uniform sample of the positives,
+  without reading their count back);
 - dense cross-attention uses ``torch.nn.functional.scaled_dot_product_attention`` (the same math).
 
 Batch format (a dict; ``batch["pyramid"]`` may instead hold an object or dict with the same lists):
