@@ -157,14 +157,20 @@ def test_trainer_graph_backbone_step_matches_eager(tiny_batch):
         terms = trainer.train_step(tiny_batch)
         runs.append((terms, [p.grad for p in trainer.model.parameters()], trainer.model.state_dict().keys()))
     (t0, g0, k0), (t1, g1, k1) = runs
-    assert not t0["skipped"] and not t1["skipped"] and k0 == k1
-    for key in t0:
+    assert k0 == k1
+    assert_same_step(t0, g0, t1, g1, rtol=1e-3, atol=1e-6)
+
+
+def assert_same_step(terms0, grads0, terms1, grads1, rtol: float, atol: float) -> None:
+    """Two training steps' loss terms (relative 1e-4) and parameter gradients (``rtol`` / ``atol``) agree."""
+    assert not terms0["skipped"] and not terms1["skipped"]
+    for key in terms0:
         if key != "skipped":
-            assert t1[key] == pytest.approx(t0[key], rel=1e-4, abs=1e-6), key
-    for a, b in zip(g1, g0):
+            assert terms1[key] == pytest.approx(terms0[key], rel=1e-4, abs=1e-6), key
+    for a, b in zip(grads1, grads0):
         assert (a is None) == (b is None)
         if a is not None:
-            torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-6)
+            torch.testing.assert_close(a, b, rtol=rtol, atol=atol)
 
 
 def test_graph_backbone_refuses_ddp(monkeypatch, tiny_batch):

@@ -11,6 +11,7 @@ import torch
 import miretr_fast
 from miretr_fast.model import get_config
 from miretr_fast.model.transformer import InstanceAwareGeometricTransformer
+from test_backbone_graphs import assert_same_step
 from test_compile import _run_and_grads, _transformer_inputs
 
 
@@ -96,14 +97,7 @@ def test_trainer_graph_transformer_step_matches_eager():
         terms = trainer.train_step(batch)
         runs.append((terms, [p.grad for p in trainer.model.parameters()]))
     (t0, g0), (t1, g1) = runs
-    assert not t0["skipped"] and not t1["skipped"]
-    for key in t0:
-        if key != "skipped":
-            assert t1[key] == pytest.approx(t0[key], rel=1e-4, abs=1e-6), key
-    for a, b in zip(g1, g0):
-        assert (a is None) == (b is None)
-        if a is not None:
-            torch.testing.assert_close(a, b, rtol=1e-7, atol=1e-10)
+    assert_same_step(t0, g0, t1, g1, rtol=1e-7, atol=1e-10)
     for other in ("compile", "amp"):
         cfg = get_config("tiny")
         cfg.train.graph_transformer = True
