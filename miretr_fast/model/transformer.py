@@ -144,7 +144,7 @@ def masks_from_logits(logits: torch.Tensor, valid: torch.Tensor, threshold: floa
 
 #: Why :meth:`InstanceAwareGeometricTransformer.compile_forward` warns for code-generating torch.compile backends.
 UNVERIFIED_CODEGEN = (
-    "the transformer's gradients through inductor are not verified: on the CPU, 2 of ~10 runs of the bin-size "
+    "the transformer's gradients through inductor are not verified: on the CPU, 2 of 13 runs of the bin-size "
     "transformer with the Warp attention gave gradients of the first block up to 9% off float64 (eager: ~1e-6; "
     "aot_eager is exact), and the CUDA comparison failed in runs 40-41 (bench/RESULTS.md, session 25). "
     "Use backend='aot_eager' or eager mode for training whose gradients matter.")
