@@ -125,6 +125,14 @@ def _stream_for(device: torch.device) -> wp.Stream | None:
     return stream
 
 
+def prepare_stream(device: torch.device, stream: torch.cuda.Stream) -> None:
+    """Make (and cache) the Warp wrapper of torch stream ``stream`` now, before a CUDA graph is recorded on it:
+    made at the first launch otherwise, it registers the stream with Warp's runtime, not something to do inside
+    a capture."""
+    with torch.cuda.stream(stream):
+        _stream_for(device)
+
+
 @contextlib.contextmanager
 def torch_stream(device: torch.device) -> Iterator[None]:
     """Run the Warp calls inside on torch's current stream of ``device`` (no-op on CPU)."""

@@ -41,24 +41,10 @@ class GraphRecordings:
     def _record(self, module: nn.Module, args: tuple):
         if self._pool is None:
             self._pool = torch.cuda.graph_pool_handle()
-        _prepare_warp_stream(args[0].device)
+        ops.prepare_graph_capture(args[0].device)  # outside the capture
         # the recording's own input buffers, with the inputs' requires_grad (make_graphed_callables' contract)
         sample = tuple(t.detach().clone().requires_grad_(t.requires_grad) for t in args)
         with ops.trusted_inputs():
             return torch.cuda.make_graphed_callables(module, sample, num_warmup_iters=self.warmup_iters,
                                                      allow_unused_input=True, pool=self._pool)
 
-
-def _prepare_warp_stream(device: torch.device) -> None:
-    """Create Warp's wrapper of the stream that ``torch.cuda.graph`` records on before the recording: the Warp
-    bindings make it at their first launch on a stream, which registers the stream with Warp's runtime, not
-    something to do inside a capture."""
-    try:
-        from miretr_fast.bindings import runtime  # noqa: PLC0415 (only where Warp is installed)
-    except ImportError:
-        return
-    graph = torch.cuda.graphs.graph
-    if graph.default_capture_stream is None:  # torch creates it lazily, at the first capture
-        graph.default_capture_stream = torch.cuda.Stream(device)
-    with torch.cuda.stream(graph.default_capture_stream), runtime.torch_stream(device):
-        pass

@@ -3,8 +3,8 @@
 Model and pipeline code calls these functions only, never a kernel directly, so switching the backend
 (:func:`set_backend`, :func:`use_backend`, or per call ``backend=``) swaps every kernel at once.
 """
-from ._dispatch import (BACKENDS, BackendError, backend_available, get_backend, resolve_backend, set_backend,
-                        use_backend)
+from ._dispatch import (BACKENDS, BackendError, backend_available, get_backend, prepare_graph_capture,
+                        resolve_backend, set_backend, use_backend)
 from ._validate import trusted_inputs
 from .attention import masked_local_attention
 from .geodesic import geodesic_distances
@@ -24,6 +24,7 @@ __all__ = [
     "BackendError",
     "backend_available",
     "get_backend",
+    "prepare_graph_capture",
     "resolve_backend",
     "set_backend",
     "use_backend",

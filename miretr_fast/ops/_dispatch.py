@@ -73,6 +73,17 @@ def resolve_backend(backend: str | None, device: torch.device) -> str:
     return name
 
 
+def prepare_graph_capture(device: torch.device) -> None:
+    """Get the backends ready for a CUDA graph recorded by ``torch.cuda.graph`` on ``device`` (on its default
+    capture stream, made here if torch has not yet): the warp backend makes its wrapper of that stream now,
+    outside the capture (see ``bindings.runtime.prepare_stream``). A no-op where Warp cannot run."""
+    graph = torch.cuda.graphs.graph
+    if graph.default_capture_stream is None:  # torch creates it lazily, at the first capture
+        graph.default_capture_stream = torch.cuda.Stream(device)
+    if backend_available("warp", device):
+        implementation("warp", "runtime", "prepare_stream")(device, graph.default_capture_stream)
+
+
 _implementations: dict[tuple[str, str, str], Callable] = {}
 
 

@@ -104,15 +104,15 @@ class Trainer:
         self.rank, self.world = init_distributed(self.device)
         seed_everything(self.tc.seed + self.rank)
         self.model = (model if model is not None else MIRETR(config)).to(self.device)
-        if self.tc.compile:  # the layers only: the state_dict keys stay those of an eager model
-            tc = self.tc
-            self.model.transformer.compile_forward(backend=tc.compile_backend, mode=tc.compile_mode or None,
-                                                   pad_multiple=tc.compile_pad)
         if (self.tc.graph_backbone or self.tc.graph_transformer) and self.world > 1:
             raise ValueError("train.graph_backbone / graph_transformer run in one process (their graphs are not "
                              "set up for DDP)")
         if self.tc.graph_transformer and (self.tc.compile or self.tc.amp):
             raise ValueError("train.graph_transformer excludes compile and amp")
+        if self.tc.compile:  # the layers only: the state_dict keys stay those of an eager model
+            tc = self.tc
+            self.model.transformer.compile_forward(backend=tc.compile_backend, mode=tc.compile_mode or None,
+                                                   pad_multiple=tc.compile_pad)
         if self.tc.graph_backbone:
             self.model.backbone.replay_cuda_graphs()
         if self.tc.graph_transformer:
