@@ -5,7 +5,9 @@ and launch counts.
     python tools/profile_stages.py [--device cuda] [--backend warp] [--stage STAGE] [--rows 30]
 
 ``--stage forward`` profiles the model's forward alone, ``train`` one training step (forward, losses,
-backward, Adam) on the same scene (``--compile``: the transformer compiled, as ``train --compile``);
+backward, Adam) on the same scene (``--compile``: the transformer compiled, as ``train --compile``;
+``--graphs``: the backbone and the transformer replayed as CUDA graphs, as ``train --graph-backbone
+--graph-transformer``, whose kernels the profiler records without the host ops that recorded them);
 ``knn`` / ``radius`` one kNN (k = 32) / radius search (limit 16) on the neighbour benchmark's cloud pair of
 ``--points`` points, ``hashgrid`` the radius benchmark's HashGrid peer on the same pair (CUDA); ``add`` the
 pose benchmark's pairwise ADD (256 poses x 2048 model points), ``inliers`` its inlier counting with the mask
@@ -45,7 +47,8 @@ def _pose_callable(stage: str, device: str, backend: str, points: int):
     return lambda: ops.count_inliers(rot, trans, src, ref, 0.1, return_mask=True, backend=backend)
 
 
-def _callable(stage: str, device: str, backend: str, points: int, limit: int = 16, compiled: bool = False):
+def _callable(stage: str, device: str, backend: str, points: int, limit: int = 16, compiled: bool = False,
+              graphs: bool = False):
     if stage in ("add", "inliers"):
         return _pose_callable(stage, device, backend, points)
     if stage in ("knn", "radius", "hashgrid"):
@@ -76,8 +79,9 @@ def _callable(stage: str, device: str, backend: str, points: int, limit: int = 1
     batch, _ = _batch(device)
     cfg = get_config(CONFIG)
     cfg.train.compile = compiled
+    cfg.train.graph_backbone = cfg.train.graph_transformer = graphs
     trainer = Trainer(cfg, [], device=device, backend=backend, progress=False)
-    if compiled:  # torch.compile's forward and backward graphs, before the timed and profiled calls
+    if compiled or graphs:  # torch.compile's graphs / the CUDA-graph recordings, before the timed and profiled calls
         for _ in range(2):
             trainer.train_step(batch)
     return lambda: trainer.train_step(batch)
@@ -167,6 +171,8 @@ def main(argv=None) -> int:
     p.add_argument("--rows", type=int, default=30)
     p.add_argument("--compile", action="store_true",
                    help="train: the transformer through torch.compile (the trainer's --compile)")
+    p.add_argument("--graphs", action="store_true",
+                   help="train: the backbone and transformer as CUDA graphs (--graph-backbone --graph-transformer)")
     p.add_argument("--python", action="store_true",
                    help="also cProfile the calls: Python functions by own time (where host time goes)")
     p.add_argument("--syncs", action="store_true",
@@ -177,9 +183,11 @@ def main(argv=None) -> int:
         from miretr_fast.bindings import poses as bpo  # noqa: PLC0415
 
         bpo.STREAMED = True
-    if args.compile and args.stage != "train":
-        raise ValueError("--compile applies to --stage train only")
-    run = _callable(args.stage, args.device, args.backend, args.points, args.limit, args.compile)
+    if (args.compile or args.graphs) and args.stage != "train":
+        raise ValueError("--compile and --graphs apply to --stage train only")
+    if args.compile and args.graphs:
+        raise ValueError("--graphs replays the eager transformer: it excludes --compile")
+    run = _callable(args.stage, args.device, args.backend, args.points, args.limit, args.compile, args.graphs)
     cuda = args.device.startswith("cuda")
     sync = torch.cuda.synchronize if cuda else (lambda: None)
     run()
@@ -217,7 +225,7 @@ def main(argv=None) -> int:
     kernels = [e for e in events if e.device_type == DeviceType.CUDA]
     gpu_ms = sum(e.time_range.elapsed_us() for e in kernels) / 1e3 / args.repeats
     name = torch.cuda.get_device_name() if cuda else "CPU"
-    label = args.stage + (" (transformer compiled)" if args.compile else "")
+    label = args.stage + (" (transformer compiled)" if args.compile else "") + (" (CUDA graphs)" if args.graphs else "")
     print(f"{label}, backend {args.backend}, {name}: wall {wall * 1e3:.2f} ms per call (unprofiled), "
           f"GPU busy {gpu_ms:.2f} ms, {len(kernels) / args.repeats:.0f} device activities per call")
     table = prof.key_averages()

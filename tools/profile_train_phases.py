@@ -10,6 +10,8 @@ dispatched (a TorchDispatchMode count, one extra step).
     python tools/profile_train_phases.py [--device cuda] [--backend warp] [--repeats 10]
     python tools/profile_train_phases.py --device cpu --repeats 1 --ops 12 --kernel-paths   # op names, on the CPU
     python tools/profile_train_phases.py --compile   # the transformer through torch.compile (the trainer's --compile)
+    python tools/profile_train_phases.py --graphs    # backbone and transformer as CUDA graphs (--graph-backbone
+                                                     # --graph-transformer); recorded before the hooks go in
 
 ``--ops N`` adds, per phase, its N most dispatched aten ops. The op counts differ between devices mostly
 where the CPU has its own paths (KPConv as chunked BLAS, the scaling-form Sinkhorn): ``--kernel-paths`` turns
@@ -98,7 +100,12 @@ def main(argv=None) -> int:
                    help="on the CPU, the Warp kernels instead of the CPU-only KPConv / Sinkhorn paths (CUDA's ops)")
     p.add_argument("--compile", action="store_true", help="torch.compile the transformer (TrainConfig.compile)")
     p.add_argument("--compile-backend", default="inductor", help="torch.compile backend with --compile")
+    p.add_argument("--graphs", action="store_true",
+                   help="the backbone and the transformer replayed as CUDA graphs (TrainConfig.graph_backbone and "
+                        "graph_transformer)")
     args = p.parse_args(argv)
+    if args.graphs and args.compile:
+        raise ValueError("--graphs replays the eager transformer: it excludes --compile")
     if args.ops < 0:
         raise ValueError(f"--ops must be >= 0, got {args.ops}")
     from miretr_fast.bindings import kpconv, sinkhorn  # noqa: PLC0415
@@ -122,7 +129,11 @@ def _profile(args) -> int:
     batch, n_points = _batch(args.device)
     cfg = get_config(args.config)
     cfg.train.compile, cfg.train.compile_backend = bool(args.compile), args.compile_backend
+    cfg.train.graph_backbone = cfg.train.graph_transformer = bool(args.graphs)
     trainer = Trainer(cfg, [], device=args.device, backend=args.backend, progress=False)
+    if args.graphs:  # recorded without the hooks: no CUDA event or host mark inside a capture
+        for _ in range(2):
+            trainer.train_step(batch)
     phases = _Phases(cuda)
     model = trainer.model
     for name, module in model.named_children():
@@ -174,6 +185,7 @@ def _profile(args) -> int:
         sync()
         name = torch.cuda.get_device_name() if cuda else "cpu"
         compiled = f" (transformer compiled, {args.compile_backend})" if args.compile else ""
+        compiled += " (backbone and transformer as CUDA graphs)" if args.graphs else ""
         print(f"train step, config {args.config}, backend {args.backend}{compiled}, {name}, "
               f"bin scene {n_points:,} points: "
               f"wall {wall:.1f} ms per step ({args.repeats} steps)\n")
