@@ -1,9 +1,9 @@
-"""The backbone's CUDA-graph layout: bucket sizes, the padded pyramid, the row-masked GroupNorm, padded ==
+"""The backbone's CUDA-graph layout: bucket sizes, the padded pyramid, padded ==
 unpadded outputs and gradients on both backends (CPU, float64), the trainer's ``graph_backbone`` plumbing, and
-on CUDA the recorded graphs against the eager backbone, replayed over scenes of one bucket."""
+on CUDA the recorded graphs against the eager backbone, replayed over scenes of one bucket. (The row-masked
+GroupNorm they rely on: tests/test_group_norm.py.)"""
 from __future__ import annotations
 
-import numpy as np
 import pytest
 import torch
 
@@ -11,7 +11,6 @@ import miretr_fast
 from miretr_fast import ops
 from miretr_fast.model import MIRETR, get_config
 from miretr_fast.model.backbone_graphs import BackboneGraphs, bucket_size, pad_pyramid
-from miretr_fast.nn.masked_group_norm import masked_group_norm
 from test_model import make_batch
 
 
@@ -30,53 +29,6 @@ def test_bucket_sizes_bound_the_padding_and_are_few():
         bucket_size(-1)
     with pytest.raises(ValueError, match="granule_bits"):
         BackboneGraphs(torch.nn.Identity(), granule_bits=-1)
-
-
-# ------------------------------------------------------------------------------------------- masked GroupNorm
-@pytest.mark.parametrize("slope", [None, 0.1])
-def test_masked_group_norm_is_group_norm_of_the_valid_rows(slope):
-    g = torch.Generator().manual_seed(3)
-    n, c, groups = 50, 16, 4
-    x = (torch.randn(n, c, generator=g, dtype=torch.float64) * 3 + 1).requires_grad_()
-    w = torch.randn(c, generator=g, dtype=torch.float64).requires_grad_()
-    b = torch.randn(c, generator=g, dtype=torch.float64).requires_grad_()
-    valid = torch.rand(n, generator=g) < 0.6
-    up = torch.randn(n, c, generator=g, dtype=torch.float64)
-
-    got = masked_group_norm(x, valid, w, b, groups, 1e-5, slope)
-    (got[valid] * up[valid]).sum().backward()
-    grads = [t.grad.clone() for t in (x, w, b)]
-    for t in (x, w, b):
-        t.grad = None
-    want = ops.group_norm(x[valid], w, b, groups, 1e-5, slope, backend="torch")
-    (want * up[valid]).sum().backward()
-    torch.testing.assert_close(got[valid], want)
-    torch.testing.assert_close(grads[0][valid], x.grad[valid])
-    assert torch.equal(grads[0][~valid], torch.zeros_like(grads[0][~valid]))
-    torch.testing.assert_close(grads[1], w.grad)
-    torch.testing.assert_close(grads[2], b.grad)
-    # independent float64 numpy statistics for one group
-    xv = x.detach()[valid][:, :4].numpy()
-    ref = (xv - xv.mean()) / np.sqrt(xv.var() + 1e-5) * w.detach()[:4].numpy() + b.detach()[:4].numpy()
-    if slope is not None:
-        ref = np.where(ref >= 0, ref, slope * ref)
-    np.testing.assert_allclose(got.detach()[valid][:, :4].numpy(), ref, rtol=1e-10, atol=1e-12)
-
-
-def test_masked_group_norm_ignores_what_invalid_rows_hold():
-    x = torch.randn(10, 8, dtype=torch.float64)
-    valid = torch.arange(10) < 7
-    w, b = torch.rand(8, dtype=torch.float64), torch.rand(8, dtype=torch.float64)
-    poisoned = x.clone()
-    poisoned[7:] = torch.tensor([float("nan"), float("inf"), -1e30, 0, 0, 0, 0, 0], dtype=torch.float64)
-    a = masked_group_norm(x, valid, w, b, 2)
-    p = masked_group_norm(poisoned, valid, w, b, 2)
-    torch.testing.assert_close(a[:7], p[:7])
-    assert torch.equal(p[7:], b.expand(3, 8))
-    with pytest.raises(ValueError, match="valid"):
-        masked_group_norm(x, valid.float(), w, b, 2)
-    with pytest.raises(ValueError, match="divide"):
-        masked_group_norm(x, valid, w, b, 3)
 
 
 # ------------------------------------------------------------------------------------------- padded layout
@@ -116,9 +68,15 @@ def _backbone_run(model, feats, pyr):
     return [s3.detach(), s1.detach()], [p.grad.clone() for p in model.backbone.parameters()]
 
 
-@pytest.mark.parametrize("backend", ["torch", "warp"])
-def test_padded_backbone_equals_the_unpadded_one(tiny_batch, backend):
-    """float64: the real rows' outputs and every parameter gradient agree to rounding."""
+@pytest.mark.parametrize("backend", ["torch", "warp", "warp-masked-kernels"])
+def test_padded_backbone_equals_the_unpadded_one(tiny_batch, backend, monkeypatch):
+    """float64: the real rows' outputs and every parameter gradient agree to rounding (``warp-masked-kernels``:
+    the masked GroupNorm's Warp kernels, CUDA's path, forced on the CPU)."""
+    if backend == "warp-masked-kernels":
+        from miretr_fast.bindings import group_norm as binding
+
+        monkeypatch.setattr(binding, "MASKED_KERNELS", True)
+        backend = "warp"
     torch.manual_seed(0)
     model = MIRETR(get_config("tiny")).double().train()
     pyr = tiny_batch["pyramid"]

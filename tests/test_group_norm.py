@@ -2,6 +2,7 @@
 LeakyReLU, gradients (gradcheck of the Warp path), edge sizes and bad input."""
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -156,3 +157,146 @@ def test_cuda_group_norm_training_mode_kernels_only_when_differentiated(monkeypa
         y = ops.group_norm(x, wg, b, 2, 1e-5, 0.1, backend="warp")
     assert y.grad_fn is None
     torch.testing.assert_close(y, ops.group_norm(x, w, b, 2, 1e-5, 0.1, backend="torch"), rtol=1e-4, atol=1e-4)
+
+
+# ------------------------------------------------------------------------------------------- row mask (valid)
+@pytest.fixture(params=["torch", "warp-kernels"])
+def masked_path(request, monkeypatch):
+    """The two implementations of the masked call: the torch reference and the Warp kernels (forced on the CPU)."""
+    from miretr_fast.bindings import group_norm as binding
+
+    if request.param == "torch":
+        return "torch"
+    monkeypatch.setattr(binding, "MASKED_KERNELS", True)
+    return "warp"
+
+
+def _masked_case(n, c, seed, fraction=0.6):
+    g = torch.Generator().manual_seed(seed)
+    x = (torch.randn(n, c, generator=g, dtype=torch.float64) * 3 + 40).requires_grad_()  # an offset: shifts matter
+    w = torch.randn(c, generator=g, dtype=torch.float64).requires_grad_()
+    b = torch.randn(c, generator=g, dtype=torch.float64).requires_grad_()
+    valid = torch.rand(n, generator=g) < fraction
+    up = torch.randn(n, c, generator=g, dtype=torch.float64)
+    return x, w, b, valid, up
+
+
+@pytest.mark.parametrize("slope", [None, 0.1])
+@pytest.mark.parametrize("n,c,groups", [(50, 16, 4), (1003, 64, 32), (300, 96, 3)])
+def test_masked_group_norm_is_group_norm_of_the_valid_rows(masked_path, slope, n, c, groups):
+    x, w, b, valid, up = _masked_case(n, c, n + c)
+    got = ops.group_norm(x, w, b, groups, 1e-5, slope, valid=valid, backend=masked_path)
+    assert got.shape == (n, c) and got.dtype == torch.float64 and got.is_contiguous()
+    (got * up).sum().backward()  # the invalid rows' outputs (bias) carry gradient to bias only
+    grads = [t.grad.clone() for t in (x, w, b)]
+    for t in (x, w, b):
+        t.grad = None
+    want = ops.group_norm(x[valid], w, b, groups, 1e-5, slope, backend="torch")
+    invalid_out = b.expand(int((~valid).sum()), c)
+    if slope is not None:
+        invalid_out = torch.nn.functional.leaky_relu(invalid_out, slope)
+    ((want * up[valid]).sum() + (invalid_out * up[~valid]).sum()).backward()
+    torch.testing.assert_close(got[valid], want, rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(got[~valid], invalid_out, rtol=0, atol=0)
+    torch.testing.assert_close(grads[0][valid], x.grad[valid], rtol=1e-9, atol=1e-10)
+    assert torch.equal(grads[0][~valid], torch.zeros_like(grads[0][~valid]))
+    torch.testing.assert_close(grads[1], w.grad, rtol=1e-9, atol=1e-10)
+    torch.testing.assert_close(grads[2], b.grad, rtol=1e-9, atol=1e-10)
+    # independent float64 numpy statistics for the first group
+    cg = c // groups
+    xv = x.detach()[valid][:, :cg].numpy()
+    ref = (xv - xv.mean()) / np.sqrt(xv.var() + 1e-5) * w.detach()[:cg].numpy() + b.detach()[:cg].numpy()
+    if slope is not None:
+        ref = np.where(ref >= 0, ref, slope * ref)
+    np.testing.assert_allclose(got.detach()[valid][:, :cg].numpy(), ref, rtol=1e-10, atol=1e-12)
+
+
+def test_masked_group_norm_ignores_what_invalid_rows_hold(masked_path):
+    x = torch.randn(10, 8, dtype=torch.float64)
+    valid = torch.arange(10) < 7
+    w, b = torch.rand(8, dtype=torch.float64), torch.rand(8, dtype=torch.float64)
+    poisoned = x.clone()
+    poisoned[7:] = torch.tensor([float("nan"), float("inf"), -1e30, 0, 0, 0, 0, 0], dtype=torch.float64)
+    poisoned[0, 0] = x[0, 0]
+    a = ops.group_norm(x, w, b, 2, valid=valid, backend=masked_path)
+    p = ops.group_norm(poisoned, w, b, 2, valid=valid, backend=masked_path)
+    torch.testing.assert_close(a[:7], p[:7], rtol=1e-12, atol=1e-12)
+    assert torch.equal(p[7:], b.expand(3, 8))
+    # an invalid first row (the kernels' chunk shift must come from a valid one) and no valid row at all
+    first_invalid = torch.arange(10) >= 3
+    head_poisoned = x.clone()
+    head_poisoned[:3] = float("nan")
+    torch.testing.assert_close(ops.group_norm(head_poisoned, w, b, 2, valid=first_invalid, backend=masked_path)[3:],
+                               ops.group_norm(x[3:], w, b, 2, backend="torch"), rtol=1e-10, atol=1e-10)
+    none = ops.group_norm(poisoned, w, b, 2, 1e-5, 0.1, valid=torch.zeros(10, dtype=torch.bool), backend=masked_path)
+    assert torch.equal(none, torch.nn.functional.leaky_relu(b, 0.1).expand(10, 8))
+
+
+def test_masked_group_norm_kernels_chunks_and_float32(monkeypatch):
+    """Many statistics chunks, some without a valid row, merged in order; float32 against float64."""
+    from miretr_fast.bindings import group_norm as binding
+
+    monkeypatch.setattr(binding, "MASKED_KERNELS", True)
+    monkeypatch.setattr(binding, "ELEMENTS_PER_THREAD", 4)
+    x, w, b, valid, up = _masked_case(1003, 64, 5)
+    valid[100:300] = False  # whole chunks of 2 rows without a valid row
+    stats = binding.statistics(x.detach(), 32, 1e-5, valid)
+    v = x.detach()[valid].view(-1, 32, 2)
+    torch.testing.assert_close(stats[:, 0], v.mean((0, 2)), rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(stats[:, 1], (v.var((0, 2), unbiased=False) + 1e-5).rsqrt(), rtol=1e-9, atol=0)
+    assert stats[:, 2].tolist() == [float(v.shape[0] * 2)] * 32
+    want = ops.group_norm(x, w, b, 32, 1e-5, 0.1, valid=valid, backend="torch")
+    got32 = ops.group_norm(x.detach().float(), w.detach().float(), b.detach().float(), 32, 1e-5, 0.1,
+                           valid=valid, backend="warp")
+    torch.testing.assert_close(got32.double(), want.detach(), rtol=1e-4, atol=1e-4)
+
+
+def test_masked_group_norm_gradcheck_kernels(monkeypatch):
+    from miretr_fast.bindings import group_norm as binding
+
+    monkeypatch.setattr(binding, "MASKED_KERNELS", True)
+    gen = torch.Generator().manual_seed(4)
+    x = (torch.randn(12, 6, generator=gen, dtype=torch.float64) + 0.3).requires_grad_()
+    w = torch.randn(6, generator=gen, dtype=torch.float64).requires_grad_()
+    b = torch.randn(6, generator=gen, dtype=torch.float64).requires_grad_()
+    valid = torch.tensor([1, 0, 1, 1, 0, 1, 1, 1, 0, 1, 1, 0], dtype=torch.bool)
+    assert torch.autograd.gradcheck(
+        lambda x, w, b: ops.group_norm(x, w, b, 3, 1e-5, 0.1, valid=valid, backend="warp"), (x, w, b))
+
+
+def test_masked_group_norm_path_and_bad_mask(monkeypatch):
+    """Masked calls take the kernels on CUDA only by default (MASKED_KERNELS None); a bad mask is refused."""
+    from miretr_fast.bindings import group_norm as binding
+
+    assert binding.MASKED_KERNELS is None
+    x, w, b = torch.randn(6, 4, requires_grad=True), torch.ones(4, requires_grad=True), torch.zeros(4)
+    valid = torch.ones(6, dtype=torch.bool)
+    node = lambda: type(ops.group_norm(x, w, b, 2, valid=valid, backend="warp").grad_fn).__name__  # noqa: E731
+    assert "GroupNormFunction" not in node()
+    monkeypatch.setattr(binding, "MASKED_KERNELS", True)
+    assert "GroupNormFunction" in node()
+    with pytest.raises(TypeError, match="valid must be a bool tensor"):
+        ops.group_norm(x, w, b, 2, valid=valid.float())
+    with pytest.raises(ValueError, match=r"valid must have shape \(6,\)"):
+        ops.group_norm(x, w, b, 2, valid=valid[:5])
+    with pytest.raises(TypeError, match="valid must be a torch.Tensor"):
+        ops.group_norm(x, w, b, 2, valid=[True] * 6)
+    with pytest.raises(ValueError, match="divide"):
+        ops.group_norm(x, w, b, 3, valid=valid)
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("n,c,fraction", [(22_712, 64, 0.9), (5000, 256, 0.95), (700, 1024, 0.9), (64, 32, 0.0)])
+def test_cuda_masked_group_norm_kernels_match_reference(n, c, fraction):
+    """The default CUDA path of a masked call (the kernels) against the reference's masked form."""
+    gen = torch.Generator().manual_seed(n)
+    x = (torch.randn(n, c, generator=gen) * 2 + 1).cuda().requires_grad_()
+    w, b = (torch.randn(c, generator=gen).cuda().requires_grad_() for _ in range(2))
+    valid = (torch.rand(n, generator=gen) < fraction).cuda()
+    y = ops.group_norm(x, w, b, 32, 1e-5, 0.1, valid=valid, backend="warp")
+    assert "GroupNormFunction" in type(y.grad_fn).__name__
+    want = ops.group_norm(x, w, b, 32, 1e-5, 0.1, valid=valid, backend="torch")
+    torch.testing.assert_close(y, want, rtol=1e-4, atol=1e-4)
+    g = torch.randn(n, c, generator=gen).cuda()
+    for got, ref in zip(torch.autograd.grad(y, (x, w, b), g), torch.autograd.grad(want, (x, w, b), g)):
+        torch.testing.assert_close(got, ref, rtol=1e-3, atol=1e-3 * max(1.0, float(ref.abs().max())))

@@ -11,7 +11,7 @@ The padded layout (:func:`pad_pyramid`): stage l's ``N_l`` rows become ``P_l``; 
 hold zero points and features, and list only padding neighbours; every neighbour list's padding index
 ``N_l`` becomes ``P_l``. A real row never reads an extra row (its neighbours are real points or padding), so
 the extra rows could only change the GroupNorm statistics, which skip them
-(:func:`~miretr_fast.nn.masked_group_norm.masked_group_norm`, on the row masks the layout carries). The real
+(:func:`miretr_fast.ops.group_norm` with ``valid``, the row masks the layout carries; Warp kernels on CUDA). The real
 rows' outputs and all gradients therefore equal the unpadded backbone's up to float rounding
 (``tests/test_backbone_graphs.py``).
 

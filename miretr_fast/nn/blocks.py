@@ -9,7 +9,7 @@ stage l, supports = stage l + 1), all padded with the support count.
 
 Every block also takes optional row masks ((rows,) bool, the ``valid`` / ``s_valid`` / ``q_valid`` arguments)
 for a padded layout (:mod:`miretr_fast.model.backbone_graphs`): the GroupNorm statistics then run over the
-marked rows only (:func:`~miretr_fast.nn.masked_group_norm.masked_group_norm`). Without them (the default) the
+marked rows only (:func:`miretr_fast.ops.group_norm`'s ``valid``). Without them (the default) the
 blocks are the authors' over all rows.
 """
 from __future__ import annotations
@@ -19,7 +19,6 @@ from torch import nn
 
 from miretr_fast import ops
 from .kpconv import KPConv
-from .masked_group_norm import masked_group_norm
 
 NEGATIVE_SLOPE = 0.1
 
@@ -45,9 +44,7 @@ class GroupNorm(nn.Module):
 
     def forward(self, x: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
         gn = self.norm
-        if valid is not None:
-            return masked_group_norm(x, valid, gn.weight, gn.bias, gn.num_groups, gn.eps, self.negative_slope)
-        return ops.group_norm(x, gn.weight, gn.bias, gn.num_groups, gn.eps, self.negative_slope)
+        return ops.group_norm(x, gn.weight, gn.bias, gn.num_groups, gn.eps, self.negative_slope, valid=valid)
 
 
 class UnaryBlock(nn.Module):

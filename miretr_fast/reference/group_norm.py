@@ -33,10 +33,28 @@ def _by_channels(x, weight, bias, g, eps):
     return torch.addcmul(shift.view(c), x, scale.view(c))
 
 
+def _over_valid_rows(x, valid, weight, bias, g, eps):
+    """The statistics over the rows ``valid`` marks, their count read on the device (no host read, fixed
+    shapes: the padded layout of CUDA-graph replays); two passes (mean, then the centred variance), so it
+    matches the unmasked op on ``x[valid]`` to rounding. Invalid rows come out as ``bias``, whatever they hold
+    (NaN included), and take no part in the statistics or their gradients."""
+    n, c = x.shape
+    keep = valid.view(n, 1, 1)
+    xg = torch.where(keep, x.view(n, g, c // g), 0.0)
+    count = valid.sum().clamp_min(1).to(x.dtype) * (c // g)
+    mean = xg.sum((0, 2), keepdim=True) / count  # (1, G, 1)
+    centred = torch.where(keep, xg - mean, 0.0)
+    var = (centred * centred).sum((0, 2), keepdim=True) / count
+    return torch.addcmul(bias, (centred * torch.rsqrt(var + eps)).view(n, c), weight)
+
+
 def group_norm(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, num_groups: int, eps: float,
-               negative_slope: float | None) -> torch.Tensor:
+               negative_slope: float | None, valid: torch.Tensor | None = None) -> torch.Tensor:
     """Per group, the mean and biased variance over the points and the group's channels (GroupNorm's
-    statistics, computed as :data:`STATS` says), the per-channel affine, then LeakyReLU when a slope is given.
-    (N >= 1, C) in, (N, C) contiguous out."""
-    y = (_by_channels if STATS == "channels" else _by_batch_norm)(x, weight, bias, num_groups, eps)
+    statistics, computed as :data:`STATS` says; over the rows ``valid`` (N,) bool marks when given), the
+    per-channel affine, then LeakyReLU when a slope is given. (N >= 1, C) in, (N, C) contiguous out."""
+    if valid is not None:
+        y = _over_valid_rows(x, valid, weight, bias, num_groups, eps)
+    else:
+        y = (_by_channels if STATS == "channels" else _by_batch_norm)(x, weight, bias, num_groups, eps)
     return y if negative_slope is None else torch.nn.functional.leaky_relu(y, negative_slope)
