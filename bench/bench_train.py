@@ -35,16 +35,16 @@ def _params():
     layers through ``torch.compile``, inductor; compiled in warm-up steps before the timing) and ``torch+graphs``
     / ``warp+graphs`` (``--compile --compile-mode reduce-overhead --compile-pad 64``: the same, replayed as CUDA
     graphs, the superpoint counts padded to multiples of 64), ``warp+backbone-graphs`` (``--graph-backbone``: the
-    backbone's forward and backward replayed as CUDA graphs over bucketed padded pyramids) and
-    ``torch+graphs+backbone`` / ``warp+graphs+backbone`` (both), and ``torch+eager-graphs`` /
+    backbone's forward and backward replayed as CUDA graphs over bucketed padded pyramids), ``torch+eager-graphs`` /
     ``warp+eager-graphs`` (``--graph-backbone --graph-transformer``: the backbone and the transformer's eager
-    layers replayed as CUDA graphs, no compiler); ``warp-kernels``
+    layers replayed as CUDA graphs, no compiler; the session-25 cases ``*+graphs+backbone``, inductor's graph
+    trees beside the backbone's, are gone: the trainer refuses that pair since run 44); ``warp-kernels``
     (CPU only) is the warp backend with its Warp kernels instead of the BLAS CPU paths of Sinkhorn and KPConv
     (``bindings.sinkhorn.CPU_SCALED``, ``bindings.kpconv.CPU_BLAS``);
     ``warp-gn-kernels`` (CUDA) runs ops.group_norm's Warp kernels for the differentiated calls instead of its
     torch reference (``bindings.group_norm.KERNELS = None``)."""
     compiled_or_graphed = ("torch+compile", "warp+compile", "torch+graphs", "warp+graphs", "warp+backbone-graphs",
-                           "torch+graphs+backbone", "warp+graphs+backbone", "torch+eager-graphs", "warp+eager-graphs")
+                           "torch+eager-graphs", "warp+eager-graphs")
     extra = {"cuda": ("warp+bf16", "warp-gn-kernels") + compiled_or_graphed, "cpu": ("warp-kernels",)}
     cases = [(b, d) for d in DEVICES for b in ("torch", "warp") + extra.get(d, ())]
     # the torch reference's full-size step takes ~50 s on a 2-core CPU, too long for this suite; under
@@ -67,7 +67,7 @@ def test_train_step(benchmark, backend, device, monkeypatch):
     cfg.train.compile = "+compile" in backend or "+graphs" in backend
     if "+graphs" in backend:
         cfg.train.compile_mode, cfg.train.compile_pad = "reduce-overhead", 64
-    cfg.train.graph_backbone = "backbone" in backend or "eager-graphs" in backend
+    cfg.train.graph_backbone = "backbone-graphs" in backend or "eager-graphs" in backend
     cfg.train.graph_transformer = "eager-graphs" in backend
     trainer = Trainer(cfg, [], device=device, backend="warp" if backend.startswith("warp") else "torch",
                       progress=False)

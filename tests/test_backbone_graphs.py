@@ -141,6 +141,15 @@ def test_graph_backbone_refuses_ddp(monkeypatch, tiny_batch):
         trainer_module.Trainer(cfg, [tiny_batch], progress=False)
 
 
+def test_graph_backbone_refuses_inductor_graph_trees(tiny_batch):
+    cfg = get_config("tiny")
+    cfg.train.graph_backbone, cfg.train.compile, cfg.train.compile_mode = True, True, "reduce-overhead"
+    from miretr_fast.train import Trainer
+
+    with pytest.raises(ValueError, match="excludes compile_mode 'reduce-overhead'"):
+        Trainer(cfg, [tiny_batch], progress=False)
+
+
 def test_train_cli_graph_backbone_flag(monkeypatch, tmp_path):
     from miretr_fast.commands import train as train_command
 

@@ -109,6 +109,11 @@ class Trainer:
                              "set up for DDP)")
         if self.tc.graph_transformer and (self.tc.compile or self.tc.amp):
             raise ValueError("train.graph_transformer excludes compile and amp")
+        if self.tc.graph_backbone and self.tc.compile and self.tc.compile_mode == "reduce-overhead":
+            # two CUDA-graph systems in one step: inductor's graph trees failed their live-tensor check
+            # beside the backbone's recordings (run 44, H100; run 41 passed): use graph_transformer instead
+            raise ValueError("train.graph_backbone excludes compile_mode 'reduce-overhead' (use graph_transformer "
+                             "for the transformer's CUDA graphs)")
         if self.tc.compile:  # the layers only: the state_dict keys stay those of an eager model
             tc = self.tc
             self.model.transformer.compile_forward(backend=tc.compile_backend, mode=tc.compile_mode or None,
