@@ -38,8 +38,10 @@ dominates stage 0 (18.4 MiB), ``d weights`` stage 3. These numbers come from tra
 CPU; the same tracker reproduces the reference's H100 figures to 1 MiB. The previous design kept the whole
 (M, K, C_in) aggregate for the backward and materialised (M, K, C_in) ``d agg`` plus an int64 sort.
 
-``max_pool`` and ``nearest_upsample`` are pure gathers for which torch is already bandwidth-bound; this
-backend runs the reference implementations for them.
+``max_pool`` is :mod:`bindings.max_pool` (on CUDA a one-launch forward that keeps the argmax and a
+deterministic backward over the same transposed neighbour list; the reference on the CPU).
+``nearest_upsample`` is a pure gather for which torch is already bandwidth-bound; this backend runs the
+reference implementation for it.
 """
 from __future__ import annotations
 
@@ -48,10 +50,11 @@ from torch.autograd.function import once_differentiable
 import warp as wp
 
 from miretr_fast.kernels import kpconv as k
-from miretr_fast.reference.kpconv import max_pool, nearest_upsample  # noqa: F401  (re-exported, see above)
+from miretr_fast.reference.kpconv import nearest_upsample  # noqa: F401  (re-exported, see above)
 from . import runtime
 from .batching import sort_pairs
 from .kpconv_blas import KPConvBlasFunction
+from .max_pool import max_pool  # noqa: F401  (re-exported, see above)
 
 #: Size in bytes of the per-chunk (rows, K, C_in) buffer the queries are processed in (see module docstring):
 #: on the CPU, and on CUDA.
