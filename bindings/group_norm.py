@@ -33,9 +33,10 @@ from .runtime import scalar
 
 KERNELS: bool | None = False
 MASKED_KERNELS: bool | None = None
-#: Elements of one group a statistics thread sums (chunks = rows / (this / group size), at most MAX_CHUNKS).
-ELEMENTS_PER_THREAD = 256
-MAX_CHUNKS = 256
+#: Elements a partial-sum thread adds (chunks = rows / (this / group size), at most MAX_CHUNKS); the chunks'
+#: sums are then added by one torch column reduction.
+ELEMENTS_PER_THREAD = 64
+MAX_CHUNKS = 4096
 
 
 def chunk_rows(n: int, group_size: int) -> int:
@@ -53,16 +54,16 @@ def _mask_args(x: torch.Tensor, valid: torch.Tensor | None) -> tuple[torch.Tenso
 
 def statistics(x: torch.Tensor, num_groups: int, eps: float, valid: torch.Tensor | None = None) -> torch.Tensor:
     """(G, 3): per group (mean, 1 / sqrt(var + eps), element count) of (N, C) x, N >= 1, over the rows
-    ``valid`` (N,) bool marks (all rows when None), two launches."""
+    ``valid`` (N,) bool marks (all rows when None): two launches and a torch column sum."""
     n, c = x.shape
     group_size = c // num_groups
     rows = chunk_rows(n, group_size)
     chunks = -(-n // rows)
-    partial = torch.empty((chunks, num_groups, 3), dtype=x.dtype, device=x.device)
+    partial = torch.empty((chunks, num_groups, 3), dtype=torch.float64, device=x.device)
     stats = torch.empty((num_groups, 3), dtype=x.dtype, device=x.device)
     mask, masked = _mask_args(x, valid)
     runtime.launch(k.group_partials, (chunks, num_groups), [x, mask, masked, group_size, rows, partial], x.device)
-    runtime.launch(k.group_stats, num_groups, [partial, scalar(eps, x.dtype), stats], x.device)
+    runtime.launch(k.group_stats, num_groups, [partial.sum(0), scalar(eps, x.dtype), stats], x.device)
     return stats
 
 
@@ -93,11 +94,13 @@ class GroupNormFunction(torch.autograd.Function):
         rows = chunk_rows(n, 1)  # per-channel sums: ELEMENTS_PER_THREAD rows per thread, at most MAX_CHUNKS
         chunks = -(-n // rows)
         partial = torch.empty((chunks, c, 3), dtype=x.dtype, device=x.device)
-        valid_dy, d_bias, d_weight = (torch.empty(c, dtype=x.dtype, device=x.device) for _ in range(3))
         masked = ctx.masked
         runtime.launch(k.channel_grad_partials, (chunks, c),
                        [x, mask, masked, dy, stats, weight, bias, group_size, act, wslope, rows, partial], x.device)
-        runtime.launch(k.channel_grads, c, [partial, valid_dy, d_bias, d_weight], x.device)
+        # per channel: d y over the valid rows, its xhat-weighted sum (d weight), d y over the invalid rows
+        valid_dy, d_weight, invalid_dy = partial.sum(0).t().contiguous()
+        d_bias = valid_dy + invalid_dy
+        d_weight = d_weight.clone()  # its own storage, not a view of the three sums
         d_x = None
         if ctx.needs_input_grad[0]:
             coefs = torch.empty((g, 2), dtype=x.dtype, device=x.device)

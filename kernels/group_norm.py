@@ -1,11 +1,17 @@
 """GroupNorm (+ LeakyReLU) over point features (N, C), C = G groups of Cg channels, in three launches.
 
-* ``group_partials``: thread (chunk, g) sums the group's Cg channels over the chunk's rows, shifted by the
-  chunk's first value (so the squares do not cancel), into (count, mean, M2) (the lanes of a warp, 32
-  consecutive groups, read one row's consecutive channels: coalesced).
-* ``group_stats``: thread g merges the chunks in order (Chan et al.'s pairwise update: deterministic) into the
-  group's mean, 1 / sqrt(var + eps) and element count, var biased (GroupNorm's).
+* ``group_partials``: thread (chunk, g) sums the group's Cg channels over the chunk's few rows (~64 elements) into
+  float64 (count, sum, sum of squares) (the lanes of a warp, consecutive groups, read one row's consecutive
+  channels: coalesced); the binding adds the chunks up with one torch column sum (deterministic, parallel);
+* ``group_stats``: thread g: the group's mean, 1 / sqrt(var + eps) and element count, var biased (GroupNorm's)
+  as E[x^2] - mean^2 in float64 (for float32 input exact to its precision unless |mean| / std > ~1e4);
 * ``group_apply``: thread (i, c): y = (x - mean_g) rstd_g w_c + b_c, then LeakyReLU(slope) when ``act``.
+
+The backward: ``channel_grad_partials`` (per chunk of ~64 rows and channel: the sums of d y through the
+activation, and of it times xhat), one torch column sum over the chunks, ``group_grad_sums`` (per group) and
+``group_input_grad`` (per element). Tens of thousands of threads per launch at the bin model's sizes: the first
+design merged at most 256 chunks serially per group / channel and left the GPU waiting on a few thousand
+threads (127 us per backward partials launch, run 46, H100).
 
 Every kernel also takes a row mask (``valid``, uint8, read only when ``masked`` is 1): the statistics then run
 over the valid rows alone (empty chunks merge as nothing), an invalid row comes out as ``b_c`` (then the
@@ -31,62 +37,40 @@ def is_valid(valid: wp.array(dtype=wp.uint8), masked: int, r: int):
 
 @wp.kernel
 def group_partials(x: wp.array2d(dtype=Any), valid: wp.array(dtype=wp.uint8), masked: int, group_size: int,
-                   rows_per_chunk: int, partial: wp.array3d(dtype=Any)):
-    """partial[chunk, g] = (count, mean, M2) of x[valid rows of chunk, g * Cg : (g + 1) * Cg] ((0, 0, 0) for a
-    chunk without one); dim = (chunks, G)."""
+                   rows_per_chunk: int, partial: wp.array3d(dtype=wp.float64)):
+    """partial[chunk, g] = (count, sum, sum of squares) of x[valid rows of chunk, g * Cg : (g + 1) * Cg], in
+    float64 whatever the dtype of x; dim = (chunks, G)."""
     chunk, g = wp.tid()
-    n = x.shape[0]
     r0 = chunk * rows_per_chunk
-    r1 = wp.min(r0 + rows_per_chunk, n)
+    r1 = wp.min(r0 + rows_per_chunk, x.shape[0])
     c0 = g * group_size
-    zero = x[r0, c0] - x[r0, c0]
-    if masked != 0:
-        zero = type(zero)(0.0)  # an invalid row may hold NaN
-    shift = zero
-    s1 = zero
-    s2 = zero
+    s1 = wp.float64(0.0)
+    s2 = wp.float64(0.0)
     rows = int(0)
     for r in range(r0, r1):
         if is_valid(valid, masked, r):
-            if rows == 0:
-                shift = x[r, c0]
             rows += 1
             for c in range(c0, c0 + group_size):
-                d = x[r, c] - shift
-                s1 += d
-                s2 += d * d
-    if rows == 0:
-        partial[chunk, g, 0] = zero
-        partial[chunk, g, 1] = zero
-        partial[chunk, g, 2] = zero
-    else:
-        count = type(zero)(float(rows * group_size))
-        m = s1 / count
-        partial[chunk, g, 0] = count
-        partial[chunk, g, 1] = shift + m
-        partial[chunk, g, 2] = wp.max(s2 - s1 * m, zero)
+                v = wp.float64(x[r, c])
+                s1 += v
+                s2 += v * v
+    partial[chunk, g, 0] = wp.float64(rows * group_size)
+    partial[chunk, g, 1] = s1
+    partial[chunk, g, 2] = s2
 
 
 @wp.kernel
-def group_stats(partial: wp.array3d(dtype=Any), eps: Any, stats: wp.array2d(dtype=Any)):
-    """stats[g] = (mean, 1 / sqrt(var + eps), count) from the chunks' (count, mean, M2), merged in chunk order
-    (empty chunks skipped; no element at all: mean 0, var 0, count 0)."""
+def group_stats(totals: wp.array2d(dtype=wp.float64), eps: Any, stats: wp.array2d(dtype=Any)):
+    """stats[g] = (mean, 1 / sqrt(var + eps), count) from the group's float64 (count, sum, sum of squares)
+    (no element: mean 0, var 0, count 0); dim = G."""
     g = wp.tid()
-    zero = eps - eps
-    n = zero
-    mean = zero
-    m2 = zero
-    for chunk in range(partial.shape[0]):
-        nb = partial[chunk, g, 0]
-        if nb > zero:
-            delta = partial[chunk, g, 1] - mean
-            total = n + nb
-            mean += delta * (nb / total)
-            m2 += partial[chunk, g, 2] + delta * delta * (n * nb / total)
-            n = total
-    stats[g, 0] = mean
-    stats[g, 1] = type(eps)(1.0) / wp.sqrt(m2 / wp.max(n, type(eps)(1.0)) + eps)
-    stats[g, 2] = n
+    n = totals[g, 0]
+    scale = wp.float64(1.0) / wp.max(n, wp.float64(1.0))
+    mean = totals[g, 1] * scale
+    var = wp.max(totals[g, 2] * scale - mean * mean, wp.float64(0.0))
+    stats[g, 0] = type(eps)(mean)
+    stats[g, 1] = type(eps)(wp.float64(1.0) / wp.sqrt(var + wp.float64(eps)))
+    stats[g, 2] = type(eps)(n)
 
 
 @wp.func
@@ -145,24 +129,6 @@ def channel_grad_partials(x: wp.array2d(dtype=Any), valid: wp.array(dtype=wp.uin
     partial[chunk, c, 0] = s_dy
     partial[chunk, c, 1] = s_dy_xhat
     partial[chunk, c, 2] = s_dy_invalid
-
-
-@wp.kernel
-def channel_grads(partial: wp.array3d(dtype=Any), valid_dy: wp.array(dtype=Any), d_bias: wp.array(dtype=Any),
-                  d_weight: wp.array(dtype=Any)):
-    """Backward, part 2: the chunks' partial sums added in chunk order: valid_dy_c (sum of g over the valid
-    rows), d bias_c (over all rows), d weight_c; dim = C."""
-    c = wp.tid()
-    s0 = partial[0, c, 0]
-    s1 = partial[0, c, 1]
-    s2 = partial[0, c, 2]
-    for chunk in range(1, partial.shape[0]):
-        s0 += partial[chunk, c, 0]
-        s1 += partial[chunk, c, 1]
-        s2 += partial[chunk, c, 2]
-    valid_dy[c] = s0
-    d_bias[c] = s0 + s2
-    d_weight[c] = s1
 
 
 @wp.kernel

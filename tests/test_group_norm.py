@@ -47,7 +47,8 @@ def test_group_norm_statistics_chunks(warp_kernels, monkeypatch):
     v = x.view(1003, 32, 2)
     torch.testing.assert_close(stats[:, 0], v.mean((0, 2)), rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(stats[:, 1], (v.var((0, 2), unbiased=False) + 1e-5).rsqrt(), rtol=1e-9, atol=0)
-    assert warp_kernels.chunk_rows(1003, 2) == 4  # 2 rows of 2 channels, but at most 256 chunks: 251 of 4
+    assert warp_kernels.chunk_rows(1003, 2) == 2  # 2 rows of 2 channels per chunk
+    assert warp_kernels.chunk_rows(20_000, 2) == 5  # at most MAX_CHUNKS = 4096 chunks
     one = warp_kernels.statistics(torch.full((1, 4), 3.0, dtype=torch.float64), 2, 1e-5)
     assert one[:, 0].tolist() == [3.0, 3.0]
 
