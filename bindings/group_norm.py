@@ -1,6 +1,6 @@
 """``group_norm`` on Warp (inputs validated by :func:`miretr_fast.ops.group_norm`): the statistics over
 chunks x groups threads, a fixed-order merge, and one fused normalise + affine + LeakyReLU pass
-(:mod:`miretr_fast.kernels.group_norm`). The backward (four launches, deterministic: no float atomics) sums
+(:mod:`miretr_fast.kernels.group_norm`). The backward (three kernels and a torch sum, deterministic: no float atomics) sums
 d bias and d weight per channel over row chunks, derives the per-group means of d xhat and d xhat * xhat from
 them (sum_c w_c d bias_c, sum_c w_c d weight_c) and writes dx in one pass, from the saved per-group mean and
 1 / std and the recomputed pre-activation. With a row mask (``valid``) the statistics and the input gradient
@@ -93,21 +93,20 @@ class GroupNormFunction(torch.autograd.Function):
         act, wslope = int(slope is not None), scalar(slope or 0.0, x.dtype)
         rows = chunk_rows(n, 1)  # per-channel sums: ELEMENTS_PER_THREAD rows per thread, at most MAX_CHUNKS
         chunks = -(-n // rows)
-        partial = torch.empty((chunks, c, 3), dtype=x.dtype, device=x.device)
-        masked = ctx.masked
+        partial = torch.empty((3, chunks, c), dtype=x.dtype, device=x.device)
         runtime.launch(k.channel_grad_partials, (chunks, c),
-                       [x, mask, masked, dy, stats, weight, bias, group_size, act, wslope, rows, partial], x.device)
-        # per channel: d y over the valid rows, its xhat-weighted sum (d weight), d y over the invalid rows
-        valid_dy, d_weight, invalid_dy = partial.sum(0).t().contiguous()
-        d_bias = valid_dy + invalid_dy
-        d_weight = d_weight.clone()  # its own storage, not a view of the three sums
+                       [x, mask, ctx.masked, dy, stats, weight, bias, group_size, act, wslope, rows, partial],
+                       x.device)
+        d_bias = torch.empty(c, dtype=x.dtype, device=x.device)
+        d_weight = torch.empty(c, dtype=x.dtype, device=x.device)
+        coefs = torch.empty((g, 2), dtype=x.dtype, device=x.device)
+        runtime.launch(k.group_grad_sums, g, [partial.sum(1), weight, stats, group_size, d_bias, d_weight, coefs],
+                       x.device)
         d_x = None
         if ctx.needs_input_grad[0]:
-            coefs = torch.empty((g, 2), dtype=x.dtype, device=x.device)
-            runtime.launch(k.group_grad_sums, g, [valid_dy, d_weight, weight, stats, group_size, coefs], x.device)
             d_x = torch.empty_like(x)
             runtime.launch(k.group_input_grad, (n, c),
-                           [x, mask, masked, dy, stats, weight, bias, coefs, group_size, act, wslope, d_x],
+                           [x, mask, ctx.masked, dy, stats, weight, bias, coefs, group_size, act, wslope, d_x],
                            x.device)
         return (d_x, d_weight if ctx.needs_input_grad[1] else None, d_bias if ctx.needs_input_grad[2] else None,
                 None, None, None, None)

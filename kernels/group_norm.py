@@ -106,8 +106,8 @@ def channel_grad_partials(x: wp.array2d(dtype=Any), valid: wp.array(dtype=wp.uin
                           dy: wp.array2d(dtype=Any), stats: wp.array2d(dtype=Any), weight: wp.array(dtype=Any),
                           bias: wp.array(dtype=Any), group_size: int, act: int, slope: Any, rows_per_chunk: int,
                           partial: wp.array3d(dtype=Any)):
-    """Backward, part 1: partial[chunk, c] = (sum of g, sum of g xhat) over the chunk's valid rows, and the sum
-    of g over its invalid rows (their output is b: xhat 0), g = dy through the activation; dim = (chunks, C)."""
+    """Backward, part 1: partial[:, chunk, c] = (sum of g, sum of g xhat) over the chunk's valid rows, and the
+    sum of g over its invalid rows (their output is b: xhat 0), g = dy through the activation; dim = (chunks, C)."""
     chunk, c = wp.tid()
     r0 = chunk * rows_per_chunk
     r1 = wp.min(r0 + rows_per_chunk, x.shape[0])
@@ -126,24 +126,28 @@ def channel_grad_partials(x: wp.array2d(dtype=Any), valid: wp.array(dtype=wp.uin
             s_dy_xhat += gr * xhat
         else:
             s_dy_invalid += activation_grad(dy[r, c], zero, w, b, act, slope)
-    partial[chunk, c, 0] = s_dy
-    partial[chunk, c, 1] = s_dy_xhat
-    partial[chunk, c, 2] = s_dy_invalid
+    partial[0, chunk, c] = s_dy
+    partial[1, chunk, c] = s_dy_xhat
+    partial[2, chunk, c] = s_dy_invalid
 
 
 @wp.kernel
-def group_grad_sums(valid_dy: wp.array(dtype=Any), d_weight: wp.array(dtype=Any), weight: wp.array(dtype=Any),
-                    stats: wp.array2d(dtype=Any), group_size: int, coefs: wp.array2d(dtype=Any)):
-    """Backward, part 3: per group the means over its valid N * Cg elements (the count in stats[g, 2]) of
-    d xhat = g w and of d xhat * xhat, from the channel sums (sum_c w_c valid_dy_c, sum_c w_c d weight_c);
-    dim = G."""
+def group_grad_sums(sums: wp.array2d(dtype=Any), weight: wp.array(dtype=Any), stats: wp.array2d(dtype=Any),
+                    group_size: int, d_bias: wp.array(dtype=Any), d_weight: wp.array(dtype=Any),
+                    coefs: wp.array2d(dtype=Any)):
+    """Backward, part 2 (after the chunk sums, ``sums`` (3, C): the valid rows' sum of g, of g xhat, the invalid
+    rows' sum of g): per group its channels' d bias (all rows) and d weight, and the means over its valid
+    N * Cg elements (the count in stats[g, 2]) of d xhat = g w and of d xhat * xhat
+    (sum_c w_c valid g_c, sum_c w_c d weight_c); dim = G."""
     g = wp.tid()
     c0 = g * group_size
-    s1 = weight[c0] * valid_dy[c0]
-    s2 = weight[c0] * d_weight[c0]
-    for c in range(c0 + 1, c0 + group_size):
-        s1 += weight[c] * valid_dy[c]
-        s2 += weight[c] * d_weight[c]
+    s1 = weight[c0] - weight[c0]
+    s2 = s1
+    for c in range(c0, c0 + group_size):
+        d_bias[c] = sums[0, c] + sums[2, c]
+        d_weight[c] = sums[1, c]
+        s1 += weight[c] * sums[0, c]
+        s2 += weight[c] * sums[1, c]
     count = stats[g, 2]
     if count > s1 - s1:
         coefs[g, 0] = s1 / count
