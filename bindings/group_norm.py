@@ -1,9 +1,9 @@
 """``group_norm`` on Warp (inputs validated by :func:`miretr_fast.ops.group_norm`): float64 partial sums over
 chunks x groups threads, one torch sum over the chunks, the group statistics, and one fused normalise + affine +
 LeakyReLU pass (:mod:`miretr_fast.kernels.group_norm`). The backward (three kernels and a torch sum,
-deterministic: no float atomics) sums d bias and d weight per channel over row chunks, derives the per-group means of d xhat and d xhat * xhat from
-them (sum_c w_c d bias_c, sum_c w_c d weight_c) and writes dx in one pass, from the saved per-group mean and
-1 / std and the recomputed pre-activation. With a row mask (``valid``) the statistics and the input gradient
+deterministic: no float atomics) sums d bias and d weight per channel over row chunks, derives the per-group
+means of d xhat and d xhat * xhat from them (sum_c w_c d bias_c, sum_c w_c d weight_c) and writes dx in one
+pass, from the saved per-group mean and 1 / std and the recomputed pre-activation. With a row mask (``valid``) the statistics and the input gradient
 cover the valid rows only (:mod:`miretr_fast.kernels.group_norm`); the count stays on the device.
 
 ``KERNELS`` picks the path: False (the default) the torch reference everywhere; True the Warp kernels everywhere;

@@ -139,7 +139,8 @@ def test_cuda_recorded_transformer_matches_eager(backend):
             graphed._graphs = graphs
             # a tensor's largest value, floored at 1e-3 of the largest over all of them: some gradients are zero
             # in exact arithmetic (key biases under softmax) and hold only rounding noise
-            floor = 1e-3 * max(float(q.float().abs().max()) for q in sum(want, []) if q is not None and q.numel())
+            floor = 1e-3 * max(float(q.detach().float().abs().max())
+                               for q in sum(want, []) if q is not None and q.numel())
             for a, p, q in zip(sum(got, []), sum(padded, []), sum(want, [])):
                 assert (a is None) == (q is None)
                 if a is not None and a.numel():
