@@ -7,7 +7,7 @@ import torch
 import torch.nn.functional as F
 
 from miretr_fast.model import Targets, build_targets, circle_loss, get_config, mask_loss, nll_loss
-from miretr_fast.model.losses import (point_match_labels, sample_gt_correspondence_slots, sample_gt_correspondences,
+from miretr_fast.model.losses import (point_match_labels, sample_gt_correspondence_slots,
                                      targets_from_collate)
 
 CFG = get_config("tiny").loss
@@ -103,8 +103,8 @@ def test_build_targets_recovers_instances_and_pairs():
     got = {(int(a), int(b), int(k)) for (a, b), k in zip(t.node_corr[full], t.node_corr_instance[full])}
     assert got == {(i, i, 0) for i in range(4)} | {(4 + i, i, 1) for i in range(4)}
     assert t.gt_masks[3].tolist() == [True, False] and t.gt_masks[8].tolist() == [True, False]
-    sel = sample_gt_correspondences(t, CFG, torch.Generator().manual_seed(0))
-    assert (t.node_corr_overlaps[sel] > CFG.positive_overlap).all()
+    sel, valid = sample_gt_correspondence_slots(t, CFG, torch.Generator().manual_seed(0))
+    assert bool(valid.any()) and (t.node_corr_overlaps[sel[valid]] > CFG.positive_overlap).all()
     # the collate's ground truth gives the same targets over the same kNN
     gt = {"node_corr": t.node_corr, "node_corr_overlap": t.node_corr_overlaps,
           "node_corr_instance": t.node_corr_instance, "node_labels": t.ref_node_instance}

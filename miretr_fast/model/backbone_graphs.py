@@ -98,8 +98,8 @@ class BackboneGraphs:
     """``(features, pyramid) -> (feats_s3 (N_3, C3), feats_s1 (N_1, C1))`` as the backbone's forward, through
     the padded layout: on CUDA one recorded graph pair per bucket of stage sizes
     (:class:`~.graph_recordings.GraphRecordings`: recorded on the first scene of that bucket, replayed after;
-    each call's backward before the same bucket's next forward, no gradient accumulation over several
-    forwards); on the CPU eagerly.
+    each call's backward before the next forward, no gradient accumulation over several forwards); on the CPU
+    eagerly.
     """
 
     def __init__(self, backbone: nn.Module, granule_bits: int = 3, warmup_iters: int = 3):
@@ -119,7 +119,7 @@ class BackboneGraphs:
         if features.device.type != "cuda":
             return self.padded_forward(features, pyramid)
         flat, counts = pad_pyramid(features, pyramid, self.granule_bits)
-        key = (features.device.index,) + tuple((tuple(t.shape), t.dtype) for t in flat)
+        key = (features.device.index,) + tuple((tuple(t.shape), t.dtype, t.requires_grad) for t in flat)
         # a fresh wrapper per recording: make_graphed_callables replaces its forward
         feats_s3, feats_s1 = self._recordings.call(key, lambda: _PaddedForward(self.backbone, 4), flat)
         return feats_s3[: counts[3]], feats_s1[: counts[1]]

@@ -6,8 +6,10 @@ forward and of the backward) on its first call, replayed on every later call wit
 run under :func:`miretr_fast.ops.trusted_inputs` (no value checks, i.e. no host reads, inside a capture).
 
 Graphs read and write fixed buffers: each call copies its inputs into the recording's, and the outputs (and
-the gradients the backward hands to autograd) live in the recording's memory until it replays again. So each
-call's backward must run before the same key's next forward, as in a training step.
+the gradients the backward hands to autograd) live in the recording's memory until it replays again. The keys
+share one memory pool, so a recording's saved activations may sit where another key's graphs write: each
+call's backward must run before the next forward of any key, as in a training step (no gradient accumulation
+over several forwards).
 """
 from __future__ import annotations
 

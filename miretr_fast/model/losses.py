@@ -164,22 +164,13 @@ def targets_from_collate(gt: dict, ref_knn: torch.Tensor) -> Targets:
                    gt_masks=gt_masks)
 
 
-def sample_gt_correspondences(targets: Targets, cfg: LossConfig, generator: torch.Generator | None = None):
-    """Indices (into ``targets.node_corr``) of at most ``num_gt_correspondences`` pairs with overlap
-    > ``positive_overlap``, drawn uniformly without replacement (the authors' ``CoarseTargetGenerator``)."""
-    pos = (targets.node_corr_overlaps > cfg.positive_overlap).nonzero().squeeze(1)
-    if pos.numel() > cfg.num_gt_correspondences:
-        perm = torch.randperm(pos.numel(), generator=generator, device="cpu")[: cfg.num_gt_correspondences]
-        pos = pos[perm.to(pos.device)]
-    return pos
-
-
 def sample_gt_correspondence_slots(targets: Targets, cfg: LossConfig, generator: torch.Generator | None = None):
-    """The sample of :func:`sample_gt_correspondences` in a size known on the host, so that no device data is
-    read back: ``(sel (P,) int64, valid (P,) bool)`` with P = min(``num_gt_correspondences``, number of GT
-    correspondences). The positives (overlap > ``positive_overlap``) come first, a uniform sample without
-    replacement of at most P of them (the P largest of i.i.d. uniform keys), marked ``valid``; the remaining
-    slots hold other correspondences, marked invalid, which the losses leave out."""
+    """At most ``num_gt_correspondences`` GT correspondences with overlap > ``positive_overlap``, drawn uniformly
+    without replacement (the authors' ``CoarseTargetGenerator``), in slots of a size known on the host, so that
+    no device data is read back: ``(sel (P,) int64, valid (P,) bool)`` indices into ``targets.node_corr``, P =
+    min(``num_gt_correspondences``, number of GT correspondences). The sampled positives (the P largest of
+    i.i.d. uniform keys) come first, marked ``valid``; the remaining slots hold other correspondences, marked
+    invalid, which the losses leave out."""
     overlaps = targets.node_corr_overlaps
     count = min(int(cfg.num_gt_correspondences), overlaps.shape[0])
     keys = uniform_keys(tuple(overlaps.shape), generator, overlaps.device)

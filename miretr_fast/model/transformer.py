@@ -146,7 +146,8 @@ def masks_from_logits(logits: torch.Tensor, valid: torch.Tensor, threshold: floa
 UNVERIFIED_CODEGEN = (
     "the transformer's gradients through inductor are not verified: on the CPU, 2 of 13 runs of the bin-size "
     "transformer with the Warp attention gave gradients of the first block up to 9% off float64 (eager: ~1e-6; "
-    "aot_eager is exact), and the CUDA comparison failed in runs 40-41 (bench/RESULTS.md, session 25). "
+    "aot_eager is exact), and on CUDA the input projection's weight gradient came out 4.3e-4 off float64 against "
+    "5e-7 eager (run 44, bench/RESULTS.md, session 26). "
     "Use backend='aot_eager' or eager mode for training whose gradients matter.")
 
 
@@ -222,8 +223,8 @@ class InstanceAwareGeometricTransformer(nn.Module):
         (:class:`~miretr_fast.model.transformer_graphs.TransformerGraphs`: N and M padded to multiples of
         ``pad_multiple``, one recording per padded (N, M); no compiler, so the gradients are the eager ones).
         Only in training mode with gradients enabled; on the CPU the padded layout runs eagerly. Each call's
-        backward must run before the next call of the same padded shape. Not with bf16 autocast (a recording
-        refuses autocast's cache). Exclusive with :meth:`compile_forward`. Returns self."""
+        backward must run before the next call (the recordings share a memory pool). Not with bf16 autocast
+        (a recording refuses autocast's cache). Exclusive with :meth:`compile_forward`. Returns self."""
         from .transformer_graphs import TransformerGraphs  # noqa: PLC0415 (imports this module)
 
         if enabled and self._compiled is not None:
